@@ -1,0 +1,161 @@
+"""The Python API: everything the command line does.
+
+    import exutorso as et
+    case = et.load_case("cases/scoliosis.toml", overrides=["params.kv_gamma=1.1"])
+    model = et.build(case)
+    eq = et.solve(model)                       # the case's engine backend (default: exudyn)
+    summary = et.analyse(model, eq)            # Cobb angles, displacements, ...
+    run = et.run(case, out_dir="runs/scoliosis")   # all of the above + result files
+    res = et.read_results("runs/scoliosis")
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__, registry
+from .case import Case, dumps_toml
+from .equilibrium import Equilibrium, SolveSettings, feature_points, rest_state, spine_angles
+from .model import Model, build_model
+from .results import write_json, write_npz, write_text
+
+
+def build(case: Case) -> Model:
+    """Build the model of a case (subject, joints, tissue, loads, features)."""
+    return build_model(case)
+
+
+def solve(model: Model, backend: str | None = None, settings: SolveSettings | None = None) -> Equilibrium:
+    """Static equilibrium of a model with the named engine backend (default: the case's)."""
+    case = model.case
+    name = backend or (case.data["solve"]["backend"] if case is not None else "exudyn")
+    opts = case.data["solve"]["options"] if (case is not None and backend is None) else {}
+    engine = registry.create("engine", name, opts, "[solve]")
+    if settings is None:
+        settings = SolveSettings.from_case(case) if case is not None else SolveSettings()
+    return engine.solve(model, settings)
+
+
+def analyse(model: Model, eq: Equilibrium) -> dict[str, Any]:
+    """Derived quantities of an equilibrium: features, Cobb angles, displacements, stretches."""
+    rest = rest_state(model)
+    z0 = feature_points(model, rest.position, rest.rotation)
+    z1 = feature_points(model, eq.position, eq.rotation)
+    a0 = spine_angles(model, rest.rotation)
+    a1 = spine_angles(model, eq.rotation)
+    disp = np.linalg.norm(z1 - z0, axis=1)
+    names = model.features.bone_name
+    per_bone = {}
+    for b in dict.fromkeys(names):
+        sel = names == b
+        per_bone[b] = float(np.sqrt(np.mean(disp[sel] ** 2)))
+    vert = [b for b in per_bone if b != "pelvis"]
+    com_disp = np.linalg.norm(eq.position - model.com, axis=1)
+    out: dict[str, Any] = {
+        "z_rest": z0,
+        "z_loaded": z1,
+        "cobb_deg": {
+            "rest": a0["cobb_deg"],
+            "loaded": a1["cobb_deg"],
+            "rest_end_vertebrae": [a0["upper_end"], a0["lower_end"]],
+            "loaded_end_vertebrae": [a1["upper_end"], a1["lower_end"]],
+        },
+        "spine": {
+            "apical_vertebra_rest": a0["apical_vertebra"],
+            "apical_axial_rotation_deg": {"rest": a0["apical_axial_rotation_deg"],
+                                          "loaded": a1["axial_rotation_deg"][a0["apical_vertebra"]]},
+            "vertebra_rms_corner_displacement_mm": {b: 1e3 * per_bone[b] for b in per_bone},
+            "max_vertebra_displacement_mm": 1e3 * max(per_bone[b] for b in vert),
+            "max_vertebra_displacement_at": max(vert, key=lambda b: per_bone[b]),
+            "max_vertebra_com_displacement_mm": 1e3 * float(com_disp[model.vertebrae].max()),
+        },
+    }
+    if model.tissue is not None and eq.nodes is not None:
+        lam = model.tissue.elements.principal_stretches(eq.nodes)
+        out["tissue"] = {"principal_stretch_min": float(lam.min()), "principal_stretch_max": float(lam.max())}
+    return out
+
+
+@dataclass
+class Run:
+    """A finished run: the model, its equilibrium and the summary written to result.json."""
+
+    model: Model
+    equilibrium: Equilibrium
+    summary: dict[str, Any]
+    out_dir: Path | None
+
+
+def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
+    L = model.loads
+    res: dict[str, Any] = {
+        "exutorso_version": __version__,
+        "case": model.case.data["name"] if model.case is not None else "",
+        "model": {
+            "n_bodies": model.n_bones,
+            "n_joints": len(model.joints),
+            "n_dof": model.n_dof,
+            "n_constraints": model.n_fixed,
+            "n_free_dof": model.n_dof - model.n_fixed,
+            "joint_types": {t: model.joints.types.count(t) for t in dict.fromkeys(model.joints.types)},
+        },
+        "load": {
+            "total_N": L.magnitude_sum(),
+            "resultant_N": L.total_force(),
+            **L.info,
+        },
+        "cobb_deg": ana["cobb_deg"],
+        "spine": ana["spine"],
+        "solver": {
+            "backend": model.plugins.get("engine", {}).get("name", ""),
+            "converged": eq.converged,
+            "newton_iterations": eq.newton_iterations,
+            "residual_norm": eq.residual_norm,
+        },
+        "reactions": eq.reactions,
+        "timings_s": timings,
+        "plugins": model.plugins,
+    }
+    if model.tissue is not None:
+        q = model.tissue.mesh.quality
+        res["model"].update({"n_tets": int(model.tissue.elements.n_tets), "n_nodes": int(len(model.tissue.mesh.nodes)),
+                             "n_free_nodes": int(len(model.tissue.free)), "mesh_quality": q})
+        res["tissue"] = ana.get("tissue", {})
+        res["tissue"].update({"mu_pa": model.mu, "lambda_pa": model.lam})
+    res["resolved_case"] = model.case.data if model.case is not None else {}
+    return res
+
+
+def run(case: Case, out_dir: str | Path | None = None) -> Run:
+    """Build, solve, analyse and (with ``out_dir``) write the result files."""
+    t_all = time.perf_counter()
+    t0 = time.perf_counter()
+    model = build(case)
+    t_build = time.perf_counter() - t0
+    eq = solve(model)
+    t0 = time.perf_counter()
+    ana = analyse(model, eq)
+    t_an = time.perf_counter() - t0
+    timings = {"build": t_build, **{f"build.{k}": v for k, v in model.timings.items()},
+               **{f"equilibrium.{k}": v for k, v in eq.timings.items()}, "analyse": t_an}
+    timings["total"] = time.perf_counter() - t_all
+    summary = _summary(model, eq, ana, timings)
+    out = None
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        arrays = {"z_rest": ana["z_rest"], "z_loaded": ana["z_loaded"], "bone": model.features.bone_name.astype(str)}
+        if case.data["output"]["tissue_nodes"] and eq.nodes is not None:
+            arrays["nodes_rest"] = model.tissue.mesh.nodes
+            arrays["nodes_loaded"] = eq.nodes
+            arrays["tets"] = model.tissue.mesh.tets
+        write_text(out / "case.resolved.toml", dumps_toml(case.data))
+        if case.data["output"]["features"]:
+            write_npz(out / "features.npz", **arrays)
+        write_json(out / "result.json", summary)
+    return Run(model=model, equilibrium=eq, summary=summary, out_dir=out)

@@ -1,0 +1,347 @@
+"""Energy, generalized forces and exact tangent of a :class:`~exutorso.model.Model` in
+the generalized coordinates of Exudyn's ``NodeRigidBodyRxyz``.
+
+Coordinates ``q`` (all displacements from the rest configuration):
+
+* bone ``b``: ``q[6b:6b+3]`` translation of its centre of mass [m],
+  ``q[6b+3:6b+6]`` Tait-Bryan angles ``(a, b, c)`` with ``A = Rx(a) Ry(b) Rz(c)`` [rad];
+* free tissue node ``n`` (in the order of ``model.tissue.free``): ``q[6 nb + 3n : ...]`` [m].
+
+Joints (METHOD.md section 2): with ``M_p = R0^T A_p^T``,
+
+    d     = M_p (p_c + A_c r_c - p_p - A_p r_p)
+    theta = log(R0^T A_p^T A_c R0)
+
+and, for global angular variations ``dphi = G(angles) d(angles)``,
+
+    dd     = M_p (du_c - du_p) + M_p [p_c + A_c r_c - p_p]_x G_p da_p - M_p [A_c r_c]_x G_c da_c
+    dtheta = Jr^-1(theta) R0^T A_c^T (G_c da_c - G_p da_p)
+
+so ``du6 = B dq`` with ``B`` the ``(6, 12)`` joint Jacobian. The generalized joint
+force is ``B^T w`` (``w`` the law's wrench) and the tangent
+``B^T H B + d(B^T w)/dq |_(w fixed)``. The second, geometric term is computed by the
+complex step (``rotations`` is complex-analytic), exact to rounding, so the tangent is
+the exact, symmetric Hessian of the energy.
+
+Soft tissue: attached nodes are at ``p_b + A_b r_i`` (exact rigid attachment, no
+constraints); ``x = x(q)`` with ``dx = T dq``; forces ``T^T f`` and tangent
+``T^T K_x T`` plus the geometric term of each bone, again by the complex step.
+
+Dead loads at material points of bones have the potential ``-F . (p_b + A_b r)``; their
+(geometric) load stiffness is included, so Newton's method converges quadratically.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .rotations import jr_inv, log_so3, rxyz, rxyz_G, skew
+
+H_CS = 1e-30  # complex-step size
+
+
+def _mv(M, v):
+    return np.einsum("...ij,...j->...i", M, v)
+
+
+class RxyzAssembly:
+    """Vectorised assembly for one model (see the module docstring)."""
+
+    def __init__(self, model):
+        self.model = model
+        self.nb = model.n_bones
+        self.nbd = 6 * self.nb
+        tis = model.tissue
+        self.nf = len(tis.free) if tis is not None else 0
+        self.ndof = self.nbd + 3 * self.nf
+        J = model.joints
+        self.jdofs = np.concatenate(
+            [6 * J.parent[:, None] + np.arange(6), 6 * J.child[:, None] + np.arange(6)], axis=1
+        )  # (nj, 12)
+        L = model.loads
+        self.load_bone = np.asarray(L.bone, dtype=int)
+        self.load_r = np.asarray(L.bone_point, float) - model.com[self.load_bone] if len(L.bone) else np.zeros((0, 3))
+        self.load_f = np.asarray(L.bone_force, float)
+        if tis is not None:
+            self._setup_tissue(tis)
+
+    # ------------------------------------------------------------------ bones
+    def bone_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``(nb, 3)`` and rotation matrices ``(nb, 3, 3)`` of the bones."""
+        qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
+        return self.model.com + qb[:, :3], rxyz(qb[:, 3:])
+
+    def fixed_dofs(self) -> np.ndarray:
+        """Indices of the coordinates fixed by the supports (Rxyz coordinate constraints)."""
+        out = []
+        for s in self.model.supports:
+            out += [6 * s.bone + a for a in s.translation] + [6 * s.bone + 3 + a for a in s.rotation]
+        return np.array(sorted(out), dtype=int)
+
+    # ----------------------------------------------------------------- joints
+    def _joint_parts(self, qp, qc):
+        J = self.model.joints
+        pp = self.model.com[J.parent] + qp[:, :3]
+        pc = self.model.com[J.child] + qc[:, :3]
+        Ap, Ac = rxyz(qp[:, 3:]), rxyz(qc[:, 3:])
+        R0T = np.swapaxes(J.R0, 1, 2)
+        Mp = R0T @ np.swapaxes(Ap, 1, 2)
+        Acrc = _mv(Ac, J.r_c)
+        d = _mv(Mp, pc + Acrc - pp - _mv(Ap, J.r_p))
+        theta = log_so3(Mp @ Ac @ J.R0)
+        return pp, pc, Ap, Ac, Mp, Acrc, d, theta
+
+    def joint_displacements(self, q: np.ndarray) -> np.ndarray:
+        """``(nj, 6)`` joint displacements ``[d, theta]``."""
+        qp, qc = self._split(q)
+        *_, d, theta = self._joint_parts(qp, qc)
+        return np.concatenate([d, theta], axis=1)
+
+    def _split(self, q):
+        qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
+        J = self.model.joints
+        return qb[J.parent], qb[J.child]
+
+    def _joint_B(self, qp, qc):
+        J = self.model.joints
+        pp, pc, Ap, Ac, Mp, Acrc, d, theta = self._joint_parts(qp, qc)
+        Gp, Gc = rxyz_G(qp[:, 3:]), rxyz_G(qc[:, 3:])
+        n = len(J.names)
+        B = np.zeros((n, 6, 12), dtype=np.result_type(qp, qc, float))
+        B[:, :3, 0:3] = -Mp
+        B[:, :3, 3:6] = Mp @ skew(pc + Acrc - pp) @ Gp
+        B[:, :3, 6:9] = Mp
+        B[:, :3, 9:12] = -Mp @ skew(Acrc) @ Gc
+        Jt = jr_inv(theta) @ np.swapaxes(J.R0, 1, 2) @ np.swapaxes(Ac, 1, 2)
+        B[:, 3:, 3:6] = -Jt @ Gp
+        B[:, 3:, 9:12] = Jt @ Gc
+        return np.concatenate([d, theta], axis=1), B
+
+    def joints_energy(self, q, k=None) -> float:
+        k = self.model.k if k is None else k
+        return float(np.sum(self.model.joint_law.energy(self.joint_displacements(q), k)))
+
+    def joints_force(self, q, k=None) -> np.ndarray:
+        """``(6 nb,)`` ``dE_joints/dq``."""
+        k = self.model.k if k is None else k
+        qp, qc = self._split(q)
+        u, B = self._joint_B(qp, qc)
+        w = self.model.joint_law.wrench(u, k)
+        Qe = np.einsum("nai,na->ni", B, w)
+        return np.bincount(self.jdofs.ravel(), weights=Qe.ravel(), minlength=self.nbd)
+
+    def joints_element_matrices(self, q, k=None) -> np.ndarray:
+        """``(nj, 12, 12)`` exact joint Hessians in the joint's 12 bone coordinates."""
+        k = self.model.k if k is None else k
+        qp, qc = self._split(q)
+        u, B = self._joint_B(qp, qc)
+        law = self.model.joint_law
+        w = law.wrench(u, k)
+        H = law.tangent(u, k)
+        Ke = np.einsum("nai,nab,nbj->nij", B, H, B)
+        ql = np.concatenate([qp, qc], axis=1).astype(complex)
+        for i in range(12):
+            qi = ql.copy()
+            qi[:, i] += 1j * H_CS
+            _, Bc = self._joint_B(qi[:, :6], qi[:, 6:])
+            Ke[:, :, i] += np.einsum("nai,na->ni", Bc, w).imag / H_CS
+        return Ke
+
+    def joints_stiffness(self, q, k=None) -> sp.csr_matrix:
+        """``(6 nb, 6 nb)`` sparse joint tangent ``d2E_joints/dq2``."""
+        Ke = self.joints_element_matrices(q, k)
+        rows = np.repeat(self.jdofs, 12, axis=1).ravel()
+        cols = np.tile(self.jdofs, (1, 12)).ravel()
+        return sp.csr_matrix((Ke.ravel(), (rows, cols)), shape=(self.nbd, self.nbd))
+
+    def joints_force_dk(self, q, k=None) -> np.ndarray:
+        """``(nj, 12, 6)``: ``d (joint force in its 12 coordinates) / d k[j, c]``."""
+        k = self.model.k if k is None else k
+        qp, qc = self._split(q)
+        u, B = self._joint_B(qp, qc)
+        D = self.model.joint_law.wrench_dk(u, k)
+        return np.einsum("nai,nac->nic", B, D)
+
+    # ------------------------------------------------------------ bone loads
+    def _load_gen(self, ang):
+        """Angular part ``G^T ((A r) x F)`` of the generalized load, for angles ``(m, 3)``."""
+        Ar = _mv(rxyz(ang), self.load_r)
+        return np.einsum("nji,nj->ni", rxyz_G(ang), np.cross(Ar, self.load_f))
+
+    def bone_load_force(self, q) -> np.ndarray:
+        """``(6 nb,)`` generalized dead load on the bones."""
+        out = np.zeros(self.nbd)
+        if not len(self.load_bone):
+            return out
+        qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
+        ang = qb[self.load_bone, 3:]
+        for a in range(3):
+            np.add.at(out, 6 * self.load_bone + a, self.load_f[:, a])
+        g = self._load_gen(ang)
+        for a in range(3):
+            np.add.at(out, 6 * self.load_bone + 3 + a, g[:, a])
+        return out
+
+    def bone_load_stiffness(self, q) -> sp.csr_matrix:
+        """``(6 nb, 6 nb)`` load stiffness ``-d(bone load)/dq`` (angle blocks only)."""
+        if not len(self.load_bone):
+            return sp.csr_matrix((self.nbd, self.nbd))
+        qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
+        ang = qb[self.load_bone, 3:].astype(complex)
+        blocks = np.zeros((len(self.load_bone), 3, 3))
+        for i in range(3):
+            a = ang.copy()
+            a[:, i] += 1j * H_CS
+            blocks[:, :, i] = -self._load_gen(a).imag / H_CS
+        base = 6 * self.load_bone + 3
+        rows = (base[:, None, None] + np.arange(3)[None, :, None] + 0 * np.arange(3)[None, None, :]).ravel()
+        cols = (base[:, None, None] + 0 * np.arange(3)[None, :, None] + np.arange(3)[None, None, :]).ravel()
+        return sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(self.nbd, self.nbd))
+
+    def bone_load_potential(self, q) -> float:
+        if not len(self.load_bone):
+            return 0.0
+        p, A = self.bone_pose(q)
+        x = p[self.load_bone] + _mv(A[self.load_bone], self.load_r)
+        return float(-np.sum(self.load_f * x))
+
+    # ----------------------------------------------------------------- tissue
+    def _setup_tissue(self, tis):
+        nn = len(tis.mesh.nodes)
+        self.nn = nn
+        self.t_free = tis.free
+        self.t_att = tis.attached
+        self.t_bone = tis.attached_bone
+        self.t_r = tis.attached_local
+        na = len(self.t_att)
+        # T pattern: free node rows (identity), attached rows (3 x 6 blocks)
+        fr = (3 * self.t_free[:, None] + np.arange(3)).ravel()
+        fc = (self.nbd + 3 * np.arange(self.nf)[:, None] + np.arange(3)).ravel()
+        ar = np.repeat(3 * self.t_att[:, None] + np.arange(3), 6, axis=1).reshape(na, 3, 6)
+        ac = np.broadcast_to((6 * self.t_bone[:, None] + np.arange(6))[:, None, :], (na, 3, 6))
+        self._T_rows = np.concatenate([fr, ar.ravel()])
+        self._T_cols = np.concatenate([fc, ac.ravel()])
+        self._T_nfree = len(fr)
+        ext = self.model.loads.node_force
+        self.node_f = np.zeros((nn, 3)) if ext is None else np.asarray(ext, float)
+
+    def tissue_positions(self, q) -> np.ndarray:
+        """``(n_nodes, 3)`` current tissue node positions."""
+        tis = self.model.tissue
+        x = np.array(tis.mesh.nodes, dtype=float)
+        x[self.t_free] += np.asarray(q)[self.nbd :].reshape(self.nf, 3)
+        p, A = self.bone_pose(q)
+        x[self.t_att] = p[self.t_bone] + _mv(A[self.t_bone], self.t_r)
+        return x
+
+    def _T(self, q) -> sp.csr_matrix:
+        qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
+        ang = qb[self.t_bone, 3:]
+        Ar = _mv(rxyz(ang), self.t_r)
+        blk = np.zeros((len(self.t_att), 3, 6))
+        blk[:, :, :3] = np.eye(3)
+        blk[:, :, 3:] = -skew(Ar) @ rxyz_G(ang)
+        data = np.concatenate([np.ones(self._T_nfree), blk.ravel()])
+        return sp.csr_matrix((data, (self._T_rows, self._T_cols)), shape=(3 * self.nn, self.ndof))
+
+    def _reduce(self, f_nodes, q) -> np.ndarray:
+        """Generalized force ``T^T f`` for nodal forces ``(n_nodes, 3)``."""
+        out = np.zeros(self.ndof)
+        out[self.nbd :] = f_nodes[self.t_free].ravel()
+        fa = f_nodes[self.t_att]
+        qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
+        ang = qb[self.t_bone, 3:]
+        Ar = _mv(rxyz(ang), self.t_r)
+        mom = np.einsum("nji,nj->ni", rxyz_G(ang), np.cross(Ar, fa))
+        for a in range(3):
+            out[a : self.nbd : 6] += np.bincount(self.t_bone, fa[:, a], minlength=self.nb)
+            out[3 + a : self.nbd : 6] += np.bincount(self.t_bone, mom[:, a], minlength=self.nb)
+        return out
+
+    def _tissue_geometric(self, f_nodes, q) -> sp.csr_matrix:
+        """``d(T^T f)/dq`` at fixed ``f``: the bones' angle blocks."""
+        fa = f_nodes[self.t_att]
+        qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
+        ang = qb[:, 3:].astype(complex)
+        blocks = np.zeros((self.nb, 3, 3))
+        for i in range(3):
+            a = ang.copy()
+            a[:, i] += 1j * H_CS
+            ab = a[self.t_bone]
+            Ar = _mv(rxyz(ab), self.t_r)
+            mom = np.einsum("nji,nj->ni", rxyz_G(ab), np.cross(Ar, fa))
+            for c in range(3):
+                blocks[:, c, i] = np.bincount(self.t_bone, mom[:, c].imag, minlength=self.nb) / H_CS
+        base = 6 * np.arange(self.nb) + 3
+        rows = np.repeat(base[:, None] + np.arange(3), 3, axis=1).ravel()
+        cols = np.tile(base[:, None] + np.arange(3), (1, 3)).ravel()
+        return sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(self.ndof, self.ndof))
+
+    def tissue_energy(self, q, mu=None, lam=None) -> float:
+        m = self.model
+        return float(m.tissue.elements.energy(self.tissue_positions(q), m.mu if mu is None else mu,
+                                              m.lam if lam is None else lam))
+
+    def tissue_force(self, q, mu=None, lam=None) -> np.ndarray:
+        """``(ndof,)`` ``dE_tissue/dq``."""
+        m = self.model
+        f = m.tissue.elements.forces(self.tissue_positions(q), m.mu if mu is None else mu, m.lam if lam is None else lam)
+        return self._reduce(f, q)
+
+    def tissue_stiffness(self, q, mu=None, lam=None) -> sp.csr_matrix:
+        """``(ndof, ndof)`` exact tangent of the tissue energy in ``q``."""
+        m = self.model
+        mu = m.mu if mu is None else mu
+        lam = m.lam if lam is None else lam
+        x = self.tissue_positions(q)
+        Kx = m.tissue.elements.stiffness(x, mu, lam)
+        f = m.tissue.elements.forces(x, mu, lam)
+        T = self._T(q)
+        return (T.T @ Kx @ T + self._tissue_geometric(f, q)).tocsr()
+
+    def tissue_force_dparams(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """``d(dE_tissue/dq)/dmu`` and ``/dlambda``, each ``(ndof,)``."""
+        m = self.model
+        fm, fl = m.tissue.elements.forces_dparams(self.tissue_positions(q), m.mu, m.lam)
+        return self._reduce(fm, q), self._reduce(fl, q)
+
+    def node_load_force(self, q) -> np.ndarray:
+        """``(ndof,)`` generalized dead load on tissue nodes."""
+        if self.model.tissue is None:
+            return np.zeros(self.ndof)
+        return self._reduce(self.node_f, q)
+
+    def node_load_stiffness(self, q) -> sp.csr_matrix:
+        return -self._tissue_geometric(self.node_f, q)
+
+    # ----------------------------------------------------------------- totals
+    def _pad(self, v):
+        if len(v) == self.ndof:
+            return v
+        out = np.zeros(self.ndof)
+        out[: len(v)] = v
+        return out
+
+    def energy(self, q) -> float:
+        """Total potential: joints + tissue - work of the dead loads [J]."""
+        e = self.joints_energy(q) + self.bone_load_potential(q)
+        if self.model.tissue is not None:
+            x = self.tissue_positions(q)
+            e += self.tissue_energy(q) - float(np.sum(self.node_f * x))
+        return e
+
+    def gradient(self, q) -> np.ndarray:
+        """``(ndof,)`` ``d(potential)/dq = f_int - f_ext``; zero at equilibrium."""
+        g = self._pad(self.joints_force(q) - self.bone_load_force(q))
+        if self.model.tissue is not None:
+            g = g + self.tissue_force(q) - self.node_load_force(q)
+        return g
+
+    def hessian(self, q) -> sp.csr_matrix:
+        """``(ndof, ndof)`` exact tangent of the potential (symmetric)."""
+        Kb = (self.joints_stiffness(q) + self.bone_load_stiffness(q)).tocoo()
+        K = sp.csr_matrix((Kb.data, (Kb.row, Kb.col)), shape=(self.ndof, self.ndof))
+        if self.model.tissue is not None:
+            K = K + self.tissue_stiffness(q) + self.node_load_stiffness(q)
+        return K.tocsr()

@@ -1,0 +1,302 @@
+"""Case files: TOML, validated strictly, every default filled in.
+
+A case names the subject, the plugin for each slot with its options, the parameter
+ratios, the supports, the load scenario, the solver settings and the outputs. Unknown
+keys are errors that name the key and the file; so are values of the wrong type.
+Plugin options are validated against each plugin's declared defaults.
+
+``load_case(path, overrides=["params.kv_gamma=1.1"])`` applies ``--set`` style
+overrides (a dotted key and a TOML value; a bare word is taken as a string) before
+validation. The resolved case (:attr:`Case.data`) is plain data and can be written back
+with :func:`dumps_toml` and re-run as it is; relative paths resolve against
+``base_dir`` (by default the case file's folder).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from . import registry
+from .params import GROUPED
+
+AXES = ("x", "y", "z")
+
+
+class CaseError(ValueError):
+    """A case file or an override is invalid."""
+
+
+# Schema: key -> default. A dict default is a table (validated recursively), except the
+# keys listed in _FREE (plugin options, validated by the plugin registry) and 'params'.
+SCHEMA: dict[str, Any] = {
+    "name": "",
+    "description": "",
+    "base_dir": "",
+    "subject": {"source": "synthetic", "options": {}},
+    "joints": {"law": "linear_axis_angle", "options": {}},
+    "tissue": {
+        "enabled": False,
+        "material": "neo_hookean",
+        "options": {},
+        "young_pa": 30e3,
+        "poisson": 0.4,
+        "n_tets": 20000,
+        "skin": "",
+        "skin_units": "m",
+        "bone_sample_spacing": 0.0,
+    },
+    "params": {name: 1.0 for name in GROUPED},
+    "supports": {
+        "T1": {"translation": ["x", "z"], "rotation": []},
+        "pelvis": {"translation": ["x", "y", "z"], "rotation": ["y", "z"]},
+    },
+    "load": {"scenario": "bone_pads", "options": {}},
+    "solve": {
+        "backend": "exudyn",
+        "options": {},
+        "load_steps": 2,
+        "rel_tol": 1e-10,
+        "abs_tol": 1e-9,
+        "max_iterations": 30,
+    },
+    "output": {"features": True, "tissue_nodes": False},
+}
+_FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options")}
+_PLUGIN_SLOTS = {
+    "subject": ("subject", "source"),
+    "joint_law": ("joints", "law"),
+    "material": ("tissue", "material"),
+    "load": ("load", "scenario"),
+    "engine": ("solve", "backend"),
+}
+
+
+@dataclass
+class Case:
+    """A validated case with every default filled in.
+
+    data   : the resolved case (plain TOML-able data)
+    path   : the case file, or None for a case built in a script
+    """
+
+    data: dict[str, Any]
+    path: Path | None = None
+
+    @property
+    def base_dir(self) -> Path:
+        return Path(self.data["base_dir"])
+
+    def __getitem__(self, key: str) -> Any:
+        return self.data[key]
+
+    def get(self, dotted: str) -> Any:
+        node: Any = self.data
+        for part in dotted.split("."):
+            node = node[part]
+        return node
+
+    def with_overrides(self, overrides: list[str] | dict[str, Any]) -> "Case":
+        """A new validated case with ``dotted.key=value`` overrides applied."""
+        raw = copy.deepcopy(self.data)
+        apply_overrides(raw, overrides, where="override")
+        return validate(raw, where=str(self.path or "<case>"), path=self.path)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str] | dict[str, Any], where: str) -> None:
+    """Set ``dotted.key=value`` items (strings) or ``{dotted.key: value}`` into ``raw``."""
+    items = overrides.items() if isinstance(overrides, dict) else [_split(o, where) for o in overrides]
+    for key, val in items:
+        parts = key.split(".")
+        if not all(parts):
+            raise CaseError(f"{where}: bad key {key!r} (expected a dotted key such as params.kv_gamma)")
+        node = raw
+        for p in parts[:-1]:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise CaseError(f"{where}: {key!r}: {p!r} is a value, not a table")
+            node = nxt
+        node[parts[-1]] = _parse_value(val) if isinstance(val, str) and not isinstance(overrides, dict) else val
+
+
+def _split(item: str, where: str) -> tuple[str, str]:
+    if "=" not in item:
+        raise CaseError(f"{where}: {item!r} is not of the form dotted.key=value")
+    k, v = item.split("=", 1)
+    return k.strip(), v.strip()
+
+
+def _check_type(default: Any, val: Any, key: str, where: str) -> Any:
+    if isinstance(default, bool):
+        ok = isinstance(val, bool)
+    elif isinstance(default, float):
+        ok = isinstance(val, (int, float)) and not isinstance(val, bool)
+        if ok:
+            val = float(val)
+            if not math.isfinite(val):
+                raise CaseError(f"{where}: {key} must be finite, got {val!r}")
+    elif isinstance(default, int):
+        ok = isinstance(val, int) and not isinstance(val, bool)
+    elif isinstance(default, str):
+        ok = isinstance(val, str)
+    elif isinstance(default, list):
+        ok = isinstance(val, list)
+    else:
+        ok = True
+    if not ok:
+        raise CaseError(f"{where}: {key} must be {type(default).__name__}, got {val!r}")
+    return val
+
+
+def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
+    out: dict[str, Any] = {}
+    for key in given:
+        if key not in schema:
+            raise CaseError(f"{where}: unknown key {prefix + key!r}; valid keys here: {sorted(schema)}")
+    for key, default in schema.items():
+        dotted = prefix + key
+        if tuple(dotted.split(".")) in _FREE:
+            val = given.get(key, {})
+            if not isinstance(val, dict):
+                raise CaseError(f"{where}: {dotted} must be a table")
+            out[key] = copy.deepcopy(val)
+        elif dotted == "supports":
+            val = given.get(key, {})
+            if not isinstance(val, dict):
+                raise CaseError(f"{where}: supports must be a table of bones")
+            out[key] = copy.deepcopy(default)
+            out[key].update(copy.deepcopy(val))
+        elif isinstance(default, dict) and dotted != "params":
+            sub = given.get(key, {})
+            if not isinstance(sub, dict):
+                raise CaseError(f"{where}: {dotted} must be a table")
+            out[key] = _merge(default, sub, dotted + ".", where)
+        elif dotted == "params":
+            sub = given.get(key, {})
+            if not isinstance(sub, dict):
+                raise CaseError(f"{where}: params must be a table")
+            out[key] = dict(default)
+            for pk, pv in sub.items():
+                if pk not in GROUPED and not pk.startswith("k."):
+                    raise CaseError(
+                        f"{where}: unknown parameter params.{pk}; valid: {list(GROUPED)} or 'k.<joint>.<axis>'"
+                    )
+                pv = _check_type(1.0, pv, f"params.{pk}", where)
+                if pv <= 0:
+                    raise CaseError(f"{where}: params.{pk} = {pv} must be a positive ratio")
+                out[key][pk] = pv
+        else:
+            out[key] = _check_type(default, given[key], dotted, where) if key in given else copy.deepcopy(default)
+    return out
+
+
+def _validate_supports(sup: dict, where: str) -> None:
+    for bone, spec in sup.items():
+        if not isinstance(spec, dict):
+            raise CaseError(f"{where}: supports.{bone} must be a table with 'translation' and 'rotation'")
+        for key in spec:
+            if key not in ("translation", "rotation"):
+                raise CaseError(f"{where}: unknown key supports.{bone}.{key}; valid: ['rotation', 'translation']")
+        spec.setdefault("translation", [])
+        spec.setdefault("rotation", [])
+        for key in ("translation", "rotation"):
+            axes = spec[key]
+            if not isinstance(axes, list) or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
+                raise CaseError(f"{where}: supports.{bone}.{key} = {axes!r}; give distinct axes from {list(AXES)}")
+        if len(spec["rotation"]) == 1:
+            raise CaseError(
+                f"{where}: supports.{bone}.rotation = {spec['rotation']!r}: fix no, two or three rotation axes "
+                "(two fixed axes leave an exact hinge about the third global axis)"
+            )
+
+
+def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
+    """Validate a raw case dictionary and fill every default (including plugin options)."""
+    data = _merge(SCHEMA, raw, "", where)
+    _validate_supports(data["supports"], where)
+    if not data["base_dir"]:
+        data["base_dir"] = str((path.parent if path else Path.cwd()).resolve())
+    t = data["tissue"]
+    if t["young_pa"] <= 0 or not (-1.0 < t["poisson"] < 0.5):
+        raise CaseError(f"{where}: tissue.young_pa must be > 0 and tissue.poisson in (-1, 0.5)")
+    if t["n_tets"] < 100:
+        raise CaseError(f"{where}: tissue.n_tets = {t['n_tets']} is too small (>= 100)")
+    if t["skin_units"] not in ("m", "mm"):
+        raise CaseError(f"{where}: tissue.skin_units must be 'm' or 'mm'")
+    s = data["solve"]
+    if s["load_steps"] < 1 or s["max_iterations"] < 1 or s["rel_tol"] <= 0 or s["abs_tol"] <= 0:
+        raise CaseError(f"{where}: solve.load_steps, max_iterations >= 1 and tolerances > 0 required")
+    for kind, (table, key) in _PLUGIN_SLOTS.items():
+        name = data[table][key]
+        try:
+            data[table]["options"] = registry.resolve_options(kind, name, data[table]["options"], f"{where} [{table}]")
+        except registry.PluginError as exc:
+            raise CaseError(str(exc)) from None
+    return Case(data=data, path=path)
+
+
+def load_case(path: str | Path, overrides: list[str] | dict[str, Any] | None = None) -> Case:
+    """Read, override and validate a case file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CaseError(f"case file {path} does not exist")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise CaseError(f"{path}: not valid TOML: {exc}") from None
+    if overrides:
+        apply_overrides(raw, overrides, where=f"{path} (--set)")
+    return validate(raw, where=str(path), path=path)
+
+
+def case_from_dict(raw: dict[str, Any], overrides: list[str] | dict[str, Any] | None = None) -> Case:
+    """Validate a case given as a dictionary (for scripts)."""
+    raw = copy.deepcopy(raw)
+    if overrides:
+        apply_overrides(raw, overrides, where="<dict> (overrides)")
+    return validate(raw, where="<dict>")
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if v is None:
+        raise CaseError("None cannot be written to TOML")
+    raise CaseError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(data: dict[str, Any]) -> str:
+    """Write nested dictionaries of scalars and lists as TOML (``None`` values are omitted)."""
+    lines: list[str] = []
+
+    def emit(table: dict, prefix: str) -> None:
+        scalars = [(k, v) for k, v in table.items() if not isinstance(v, dict) and v is not None]
+        tables = [(k, v) for k, v in table.items() if isinstance(v, dict)]
+        if prefix and (scalars or not tables):
+            lines.append(f"\n[{prefix}]")
+        for k, v in scalars:
+            key = k if k.replace("_", "").replace("-", "").isalnum() else _toml_value(k)
+            lines.append(f"{key} = {_toml_value(v)}")
+        for k, v in tables:
+            key = k if k.replace("_", "").replace("-", "").isalnum() else _toml_value(k)
+            emit(v, f"{prefix}.{key}" if prefix else key)
+
+    emit(data, "")
+    return "\n".join(lines).lstrip("\n") + "\n"

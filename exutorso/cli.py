@@ -1,0 +1,81 @@
+"""Command line: ``exutorso run CASE --out DIR [--set key=value ...]``, ``exutorso plugins``,
+``exutorso case CASE`` (print the resolved case)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from . import registry
+from .case import CaseError, dumps_toml, load_case
+from .contracts import KINDS
+
+
+def _run(args) -> int:
+    from .api import run
+
+    case = load_case(args.case, overrides=args.set)
+    r = run(case, out_dir=args.out)
+    s = r.summary
+    print(f"case      {args.case}  ->  {args.out}")
+    print(f"model     {s['model']['n_bodies']} bodies, {s['model']['n_joints']} joints, "
+          f"{s['model']['n_dof']} dof" + (f", {s['model']['n_tets']} tets" if "n_tets" in s["model"] else ""))
+    print(f"load      {s['load']['total_N']:.1f} N ({case.data['load']['scenario']})")
+    c = s["cobb_deg"]
+    print(f"cobb      rest {c['rest']:.2f} deg ({'-'.join(c['rest_end_vertebrae'])}), "
+          f"loaded {c['loaded']:.2f} deg ({'-'.join(c['loaded_end_vertebrae'])})")
+    print(f"spine     max vertebra displacement {s['spine']['max_vertebra_displacement_mm']:.2f} mm "
+          f"({s['spine']['max_vertebra_displacement_at']})")
+    v = s["solver"]
+    print(f"solver    {v['backend']}: converged={v['converged']} newton={v['newton_iterations']} "
+          f"residual={v['residual_norm']:.2e}")
+    print(f"time      {s['timings_s']['total']:.2f} s")
+    if not v["converged"]:
+        print("error: the static solve did not converge; see result.json", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _plugins(args) -> int:
+    out = {}
+    for kind in KINDS:
+        out[kind] = {}
+        for name in registry.available(kind):
+            cls = registry.get(kind, name)
+            out[kind][name] = {"version": cls.version, "options": cls.options}
+    print(json.dumps(out, indent=2, default=str))
+    return 0
+
+
+def _case(args) -> int:
+    case = load_case(args.case, overrides=args.set)
+    print(dumps_toml(case.data), end="")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="exutorso", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="build, solve and analyse a case; write results to --out")
+    r.add_argument("case")
+    r.add_argument("--out", required=True, help="result directory")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a case value, e.g. params.kv_gamma=1.1 (repeatable)")
+    r.set_defaults(func=_run)
+    c = sub.add_parser("case", help="print the resolved case (every default filled in)")
+    c.add_argument("case")
+    c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    c.set_defaults(func=_case)
+    pl = sub.add_parser("plugins", help="list the registered plugins with versions and options")
+    pl.set_defaults(func=_plugins)
+    args = p.parse_args(argv)
+    try:
+        return args.func(args)
+    except (CaseError, registry.PluginError, ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

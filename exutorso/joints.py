@@ -1,0 +1,196 @@
+"""Joint topology, joint frames and default stiffness of the torso skeleton.
+
+61 joints (METHOD.md section 3, interpretation): 17 intervertebral (T1-T2 ... L4-L5,
+L5-pelvis), 24 rib-vertebra (rib i of each side with vertebra Ti), 20 rib-sternum (ribs
+1-10 of each side; 11 and 12 float).
+
+Frames (METHOD.md section 2; bones have the identity rotation at rest, so a frame in the
+parent's local axes equals the global one at rest):
+
+* Intervertebral: parent = the caudal bone, child = the cranial one. Origin at the
+  midpoint of the two centres of mass; Y along the line from the parent's to the
+  child's centre of mass; X = Y x e_Z normalised (in the global frontal plane,
+  orthogonal to Y, towards the subject's left); Z = X x Y (anterior).
+* Rib-vertebra (parent vertebra, child rib) and rib-sternum (parent rib, child sternum
+  with its costal cartilages): origin at the midpoint of the closest points of the two
+  bones' surfaces; X along the rib's centre line there (first principal axis of the rib
+  vertices within ``RIB_AXIS_RADIUS`` of the origin), pointing from the parent's side to
+  the child's; Y the component of the global vertical orthogonal to X; Z = X x Y.
+
+Default stiffness: Table 1 of the paper (Ignasiak et al. 2016 for the segments), in SI
+(N/m, N*m/rad). Segments whose cranial vertebra is thoracic (T1-T2 ... T12-L1) use the
+thoracic row, L1-L2 ... L5-pelvis the lumbar row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from .subject import VERTEBRAE, Subject
+
+COMPONENTS = ("x", "y", "z", "alpha", "beta", "gamma")
+JOINT_TYPES = ("thoracic", "lumbar", "rib_vertebra", "rib_sternum")
+
+#: Paper Table 1, translation kN/m and rotation N*m/rad, converted to N/m and N*m/rad.
+TABLE1 = {
+    "thoracic": np.array([262e3, 1720e3, 262e3, 154.0, 137.0, 154.0]),
+    "lumbar": np.array([245e3, 1720e3, 245e3, 143.0, 498.0, 149.0]),
+    "rib_vertebra": np.array([53.9e3, 123e3, 123e3, 9.7, 6.87, 6.87]),
+    "rib_sternum": np.array([51.85e3, 8e3, 8e3, 9.7, 2.29, 2.29]),
+}
+#: Parameter-ratio group prefix of each joint type (METHOD.md section 8).
+GROUP_PREFIX = {"thoracic": "kv", "lumbar": "kv", "rib_vertebra": "kr", "rib_sternum": "ks"}
+
+RIB_AXIS_RADIUS = 0.025  # m
+N_STERNAL_RIBS = 10
+
+
+@dataclass
+class JointSet:
+    """All joints of a model, as arrays (one row per joint).
+
+    names  : (n,) joint names, e.g. 'T1-T2', 'T1-rib_L1', 'rib_L1-sternum'
+    types  : (n,) one of JOINT_TYPES
+    parent : (n,) bone index of the parent
+    child  : (n,) bone index of the child
+    origin : (n, 3) joint origin at rest [m]
+    R0     : (n, 3, 3) joint frame at rest (columns X, Y, Z), in the parent's frame
+    r_p    : (n, 3) origin relative to the parent's centre of mass, parent frame [m]
+    r_c    : (n, 3) origin relative to the child's centre of mass, child frame [m]
+    kbar   : (n, 6) default stiffness [N/m, N*m/rad]
+    """
+
+    names: list[str]
+    types: list[str]
+    parent: np.ndarray
+    child: np.ndarray
+    origin: np.ndarray
+    R0: np.ndarray
+    r_p: np.ndarray
+    r_c: np.ndarray
+    kbar: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+def _frame_from_xy(x: np.ndarray, y_hint: np.ndarray) -> np.ndarray:
+    x = x / np.linalg.norm(x)
+    y = y_hint - np.dot(y_hint, x) * x
+    ny = np.linalg.norm(y)
+    if ny < 1e-8:
+        raise ValueError("joint frame: X axis is parallel to the vertical; cannot build the frame")
+    y = y / ny
+    z = np.cross(x, y)
+    return np.column_stack([x, y, z])
+
+
+def intervertebral_frame(com_parent: np.ndarray, com_child: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Origin and frame of an intervertebral joint (see the module docstring)."""
+    y = com_child - com_parent
+    ny = np.linalg.norm(y)
+    if ny < 1e-6:
+        raise ValueError("intervertebral joint: the two centres of mass coincide")
+    y = y / ny
+    x = np.cross(y, np.array([0.0, 0.0, 1.0]))
+    nx = np.linalg.norm(x)
+    if nx < 1e-8:
+        raise ValueError("intervertebral joint: the centre line is antero-posterior; X is undefined")
+    x = x / nx
+    z = np.cross(x, y)
+    return 0.5 * (com_parent + com_child), np.column_stack([x, y, z])
+
+
+def closest_surface_points(a: trimesh.Trimesh, b: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray, float]:
+    """Closest pair of points between two surfaces: ``(point on a, point on b, distance)``."""
+    pb, db, _ = trimesh.proximity.closest_point(b, a.vertices)
+    i = int(np.argmin(db))
+    pa_from_b, da, _ = trimesh.proximity.closest_point(a, b.vertices)
+    j = int(np.argmin(da))
+    if db[i] <= da[j]:
+        qa, qb = a.vertices[i], pb[i]
+    else:
+        qa, qb = pa_from_b[j], b.vertices[j]
+    # one refinement sweep from the better point
+    qa = trimesh.proximity.closest_point(a, qb[None])[0][0]
+    qb = trimesh.proximity.closest_point(b, qa[None])[0][0]
+    return np.asarray(qa), np.asarray(qb), float(np.linalg.norm(qa - qb))
+
+
+def rib_frame(rib: trimesh.Trimesh, other: trimesh.Trimesh, rib_is_parent: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """Origin, frame and surface gap of a rib joint (see the module docstring)."""
+    qr, qo, gap = closest_surface_points(rib, other)
+    origin = 0.5 * (qr + qo)
+    v = rib.vertices
+    near = v[np.linalg.norm(v - origin, axis=1) < RIB_AXIS_RADIUS]
+    if len(near) < 6:
+        raise ValueError(
+            f"rib joint at {origin}: fewer than 6 rib vertices within {RIB_AXIS_RADIUS} m; refine the rib mesh"
+        )
+    c = near.mean(axis=0)
+    _, _, vt = np.linalg.svd(near - c, full_matrices=False)
+    x = vt[0]
+    # towards the child: for a rib parent the child (sternum) lies beyond the rib end
+    into_rib = c - origin
+    if np.dot(x, into_rib) < 0:
+        x = -x
+    if rib_is_parent:
+        x = -x
+    return origin, _frame_from_xy(x, np.array([0.0, 1.0, 0.0])), gap
+
+
+def build_joints(subject: Subject) -> JointSet:
+    """The 61 joints of the paper's skeleton for a subject."""
+    idx = {b.name: i for i, b in enumerate(subject.bones)}
+    for name in list(VERTEBRAE) + ["pelvis", "sternum"]:
+        if name not in idx:
+            raise ValueError(f"subject {subject.name!r} lacks the bone {name!r}")
+    com = np.array([b.com for b in subject.bones])
+    names, types, par, chi, org, frames = [], [], [], [], [], []
+
+    spine = list(VERTEBRAE) + ["pelvis"]
+    for upper, lower in zip(spine[:-1], spine[1:]):
+        p, c = idx[lower], idx[upper]
+        o, R = intervertebral_frame(com[p], com[c])
+        names.append(f"{upper}-{lower}")
+        types.append("thoracic" if upper.startswith("T") else "lumbar")
+        par.append(p), chi.append(c), org.append(o), frames.append(R)
+
+    sternum = subject.bone("sternum").mesh
+    for side in ("L", "R"):
+        for i in range(1, 13):
+            rib = f"rib_{side}{i}"
+            if rib not in idx:
+                raise ValueError(f"subject {subject.name!r} lacks the bone {rib!r}")
+            vert = subject.rib_heads.get(rib, f"T{i}")
+            if vert not in idx:
+                raise ValueError(f"subject {subject.name!r}: rib {rib!r} articulates with unknown bone {vert!r}")
+            o, R, _ = rib_frame(subject.bones[idx[rib]].mesh, subject.bones[idx[vert]].mesh, rib_is_parent=False)
+            names.append(f"{vert}-{rib}")
+            types.append("rib_vertebra")
+            par.append(idx[vert]), chi.append(idx[rib]), org.append(o), frames.append(R)
+    for side in ("L", "R"):
+        for i in range(1, N_STERNAL_RIBS + 1):
+            rib = f"rib_{side}{i}"
+            o, R, _ = rib_frame(subject.bones[idx[rib]].mesh, sternum, rib_is_parent=True)
+            names.append(f"{rib}-sternum")
+            types.append("rib_sternum")
+            par.append(idx[rib]), chi.append(idx["sternum"]), org.append(o), frames.append(R)
+
+    par = np.array(par)
+    chi = np.array(chi)
+    org = np.array(org)
+    return JointSet(
+        names=names,
+        types=types,
+        parent=par,
+        child=chi,
+        origin=org,
+        R0=np.array(frames),
+        r_p=org - com[par],
+        r_c=org - com[chi],
+        kbar=np.array([TABLE1[t] for t in types]),
+    )

@@ -1,0 +1,91 @@
+"""External loads: what a load scenario receives and returns.
+
+All loads are dead loads (fixed in magnitude and direction): forces at material points
+of bones, and forces on soft-tissue (skin) nodes. Units: N, m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .subject import Subject
+
+
+@dataclass
+class SkinInfo:
+    """Skin of the tissue mesh, for pressure loads.
+
+    node_ids : (s,) indices of skin nodes in the tissue mesh
+    points   : (s, 3) their rest positions [m]
+    normals  : (s, 3) outward unit normals
+    areas    : (s,) lumped nodal areas [m^2]
+    """
+
+    node_ids: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    areas: np.ndarray
+
+
+@dataclass
+class LoadContext:
+    """What a load scenario may look at.
+
+    subject    : the subject at rest
+    bone_names : (n_bones,) names in model order
+    com        : (n_bones, 3) centres of mass at rest [m]
+    skin       : SkinInfo or None (no soft tissue in the model)
+    n_nodes    : number of tissue nodes (0 without tissue)
+    base_dir   : folder of the case file, for scenarios that read files
+    """
+
+    subject: Subject
+    bone_names: list[str]
+    com: np.ndarray
+    skin: SkinInfo | None
+    n_nodes: int
+    base_dir: Any
+
+
+@dataclass
+class Loads:
+    """Dead external loads.
+
+    bone         : (m,) bone index of each point force
+    bone_point   : (m, 3) application point at rest, global [m] (a material point of the bone)
+    bone_force   : (m, 3) force [N]
+    node_force   : (n_nodes, 3) forces on tissue nodes [N], or None
+    info         : JSON-able description (pads, totals) for the result file
+    """
+
+    bone: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    bone_point: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    bone_force: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    node_force: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def total_force(self) -> np.ndarray:
+        """(3,) resultant force [N]."""
+        f = self.bone_force.sum(axis=0)
+        if self.node_force is not None:
+            f = f + self.node_force.sum(axis=0)
+        return f
+
+    def magnitude_sum(self) -> float:
+        """Sum of the magnitudes of all point and nodal forces [N] (what a brace pushes in total)."""
+        s = float(np.linalg.norm(self.bone_force, axis=1).sum())
+        if self.node_force is not None:
+            s += float(np.linalg.norm(self.node_force, axis=1).sum())
+        return s
+
+    def total_moment(self, about: np.ndarray, node_points: np.ndarray | None = None) -> np.ndarray:
+        """(3,) resultant moment about a point at rest [N*m]."""
+        m = np.cross(self.bone_point - about, self.bone_force).sum(axis=0)
+        if self.node_force is not None:
+            if node_points is None:
+                raise ValueError("total_moment: node forces need the node positions")
+            m = m + np.cross(node_points - about, self.node_force).sum(axis=0)
+        return m

@@ -1,0 +1,275 @@
+"""The torso model: an engine-agnostic description assembled from a case.
+
+Data path: case -> subject (plugin) -> joints (frames, Table 1 stiffness, ratios) ->
+soft tissue (skin, tetrahedral mesh, material plugin) -> loads (plugin) -> features.
+Engine backends take a :class:`Model` and solve its static equilibrium; they share the
+very same plugin objects (joint law, material), so comparing engines compares engines.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from . import registry
+from .case import Case, CaseError
+from .features import FEATURE_BONES, FeatureLayout, obb_corners
+from .joints import JointSet, build_joints
+from .loads import LoadContext, Loads, SkinInfo
+from .params import joint_ratio_matrix
+from .subject import VERTEBRAE, Subject
+
+AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+
+
+def lame(young: float, poisson: float) -> tuple[float, float]:
+    """Lame constants ``(mu, lambda)`` [Pa] from Young's modulus [Pa] and Poisson's ratio."""
+    mu = young / (2 * (1 + poisson))
+    lam = young * poisson / ((1 + poisson) * (1 - 2 * poisson))
+    return mu, lam
+
+
+@dataclass
+class Support:
+    """Fixed degrees of freedom of one bone: global translation and rotation axes (0, 1, 2)."""
+
+    bone: int
+    translation: tuple[int, ...]
+    rotation: tuple[int, ...]
+
+
+@dataclass
+class Tissue:
+    """Soft tissue embedded around the bones.
+
+    mesh          : exutorso.mesh.TetMesh (nodes, tets, bone of each node or -1, skin faces, quality)
+    elements      : exutorso.tissue.TetElements (forces, stiffness)
+    material      : the material plugin instance
+    mu_bar, lam_bar : default Lame constants [Pa]
+    free          : (n_free,) indices of free nodes
+    attached      : (n_att,) indices of nodes that move with a bone
+    attached_bone : (n_att,) bone index of each attached node
+    attached_local: (n_att, 3) their position relative to the bone's centre of mass at rest [m]
+    """
+
+    mesh: Any
+    elements: Any
+    material: Any
+    mu_bar: float
+    lam_bar: float
+    free: np.ndarray
+    attached: np.ndarray
+    attached_bone: np.ndarray
+    attached_local: np.ndarray
+
+
+@dataclass
+class Model:
+    """Everything an engine needs, in SI units, at rest."""
+
+    bone_names: list[str]
+    bone_kinds: list[str]
+    com: np.ndarray
+    joints: JointSet
+    joint_law: Any
+    k: np.ndarray
+    supports: list[Support]
+    loads: Loads
+    tissue: Tissue | None = None
+    mu: float = 0.0
+    lam: float = 0.0
+    case: Case | None = None
+    subject: Subject | None = None
+    features: FeatureLayout | None = None
+    vertebrae: np.ndarray | None = None
+    endplate_sup: np.ndarray | None = None
+    endplate_inf: np.ndarray | None = None
+    vertebra_frames: np.ndarray | None = None
+    plugins: dict[str, dict[str, str]] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def n_bones(self) -> int:
+        return len(self.bone_names)
+
+    @property
+    def n_dof(self) -> int:
+        """Unknowns before supports: 6 per bone plus 3 per free tissue node."""
+        return 6 * self.n_bones + (3 * len(self.tissue.free) if self.tissue is not None else 0)
+
+    @property
+    def n_fixed(self) -> int:
+        return sum(len(s.translation) + len(s.rotation) for s in self.supports)
+
+    def with_params(self, params: dict[str, float]) -> "Model":
+        """A copy with other parameter ratios (joint stiffness, Lame constants); geometry is shared."""
+        base = dict(self.case.data["params"]) if self.case is not None else {}
+        full = {**base, **params}
+        m = joint_ratio_matrix(full, self.joints.names, self.joints.types)
+        mu, lam = self.mu, self.lam
+        if self.tissue is not None:
+            mu, lam = self.tissue.mu_bar * full.get("mu", 1.0), self.tissue.lam_bar * full.get("lambda", 1.0)
+        case = self.case
+        if case is not None:
+            data = copy.deepcopy(case.data)
+            data["params"] = full
+            case = Case(data=data, path=case.path)
+        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case)
+
+
+def _supports(case: Case, names: list[str]) -> list[Support]:
+    out = []
+    for bone, spec in case.data["supports"].items():
+        if bone not in names:
+            raise CaseError(f"{case.path}: supports.{bone}: no such bone; bones: {names}")
+        if not spec["translation"] and not spec["rotation"]:
+            continue
+        out.append(
+            Support(
+                bone=names.index(bone),
+                translation=tuple(AXIS_INDEX[a] for a in spec["translation"]),
+                rotation=tuple(AXIS_INDEX[a] for a in spec["rotation"]),
+            )
+        )
+    return out
+
+
+def _features(subject: Subject, names: list[str], com: np.ndarray) -> FeatureLayout:
+    bi, bn, loc = [], [], []
+    for name in FEATURE_BONES:
+        b = names.index(name)
+        c = obb_corners(subject.bones[b].mesh.vertices)
+        bi += [b] * 8
+        bn += [name] * 8
+        loc.append(c - com[b])
+    return FeatureLayout(bone_index=np.array(bi), bone_name=np.array(bn), local=np.concatenate(loc))
+
+
+def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
+    """Skin, tetrahedral mesh with bone samples as nodes, and the element set."""
+    from . import mesh as meshing
+    from .tissue import TetElements
+
+    t = case.data["tissue"]
+    tm: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if t["skin"]:
+        skin = meshing.load_skin(case.base_dir / t["skin"], t["skin_units"], subject=subject)
+    elif subject.skin is not None:
+        skin = subject.skin
+    else:
+        skin = meshing.synthetic_skin(subject)
+    tm["skin_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    edge = meshing.edge_for_tets(float(skin.volume), t["n_tets"])
+    spacing = t["bone_sample_spacing"] or edge
+    pts, bidx = meshing.sample_bones(subject, spacing)
+    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge)
+    tm["mesh_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    elements = TetElements(tmesh.nodes, tmesh.tets, material)
+    tm["elements_s"] = time.perf_counter() - t0
+    mu_bar, lam_bar = lame(t["young_pa"], t["poisson"])
+    attached = np.flatnonzero(tmesh.bone >= 0)
+    com = np.array([b.com for b in subject.bones])
+    tissue = Tissue(
+        mesh=tmesh,
+        elements=elements,
+        material=material,
+        mu_bar=mu_bar,
+        lam_bar=lam_bar,
+        free=np.flatnonzero(tmesh.bone < 0),
+        attached=attached,
+        attached_bone=tmesh.bone[attached],
+        attached_local=tmesh.nodes[attached] - com[tmesh.bone[attached]],
+    )
+    return tissue, tm
+
+
+def build_model(case: Case, subject: Subject | None = None) -> Model:
+    """Assemble the model of a case (the subject may be given to reuse a built one)."""
+    timings: dict[str, float] = {}
+    data = case.data
+    plugins: dict[str, dict[str, str]] = {}
+    t0 = time.perf_counter()
+    src = registry.create("subject", data["subject"]["source"], data["subject"]["options"], f"{case.path} [subject]")
+    plugins["subject"] = registry.describe(src)
+    if subject is None:
+        subject = src.build(case.base_dir)
+    timings["subject_s"] = time.perf_counter() - t0
+
+    names = subject.names
+    com = np.array([b.com for b in subject.bones], dtype=float)
+    t0 = time.perf_counter()
+    joints = build_joints(subject)
+    timings["joints_s"] = time.perf_counter() - t0
+    law = registry.create("joint_law", data["joints"]["law"], data["joints"]["options"], f"{case.path} [joints]")
+    plugins["joint_law"] = registry.describe(law)
+    try:
+        mult = joint_ratio_matrix(data["params"], joints.names, joints.types)
+    except KeyError as exc:
+        raise CaseError(f"{case.path}: {exc.args[0]}") from None
+
+    tissue = None
+    mu = lam = 0.0
+    if data["tissue"]["enabled"]:
+        material = registry.create(
+            "material", data["tissue"]["material"], data["tissue"]["options"], f"{case.path} [tissue]"
+        )
+        plugins["material"] = registry.describe(material)
+        tissue, tm = build_tissue(case, subject, material)
+        timings.update({f"tissue_{k}": v for k, v in tm.items()})
+        mu, lam = tissue.mu_bar * data["params"]["mu"], tissue.lam_bar * data["params"]["lambda"]
+
+    skin = None
+    n_nodes = 0
+    if tissue is not None:
+        from .mesh import skin_nodes_and_normals
+
+        ids, normals, areas = skin_nodes_and_normals(tissue.mesh)
+        skin = SkinInfo(node_ids=ids, points=tissue.mesh.nodes[ids], normals=normals, areas=areas)
+        n_nodes = len(tissue.mesh.nodes)
+    scen = registry.create("load", data["load"]["scenario"], data["load"]["options"], f"{case.path} [load]")
+    plugins["load"] = registry.describe(scen)
+    t0 = time.perf_counter()
+    ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir)
+    loads = scen.build(ctx)
+    if loads.node_force is not None:
+        if tissue is None:
+            raise CaseError(f"{case.path}: load scenario {scen.name!r} loads the skin, but tissue.enabled = false")
+        if tissue is not None and loads.node_force.shape != (n_nodes, 3):
+            raise CaseError(f"load scenario {scen.name!r} returned node forces of shape {loads.node_force.shape}, "
+                            f"expected ({n_nodes}, 3)")
+    timings["loads_s"] = time.perf_counter() - t0
+
+    engine_cls = registry.get("engine", data["solve"]["backend"])
+    plugins["engine"] = {"name": engine_cls.name, "version": engine_cls.version,
+                         "class": f"{engine_cls.__module__}.{engine_cls.__qualname__}"}
+
+    vidx = np.array([names.index(v) for v in VERTEBRAE])
+    return Model(
+        case=case,
+        subject=subject,
+        bone_names=names,
+        bone_kinds=[b.kind for b in subject.bones],
+        com=com,
+        joints=joints,
+        joint_law=law,
+        k=joints.kbar * mult,
+        supports=_supports(case, names),
+        loads=loads,
+        tissue=tissue,
+        mu=mu,
+        lam=lam,
+        features=_features(subject, names, com),
+        vertebrae=vidx,
+        endplate_sup=np.array([subject.endplates[v][0] for v in VERTEBRAE]),
+        endplate_inf=np.array([subject.endplates[v][1] for v in VERTEBRAE]),
+        vertebra_frames=np.array([subject.frames[v] for v in VERTEBRAE]),
+        plugins=plugins,
+        timings=timings,
+    )

@@ -1,0 +1,139 @@
+"""Rotation utilities, vectorised and complex-analytic.
+
+Every function here is built from operations that are analytic in their arguments
+(products, sums, ``sin``/``cos``, ``sqrt`` of a sum of squares, power series), so the
+same code accepts complex input. The assembly uses that to take exact directional
+derivatives by the complex step (``f(x + i h e).imag / h``), which has no subtractive
+cancellation and therefore no step-size dilemma.
+
+Conventions: rotation matrices ``(..., 3, 3)``; ``skew(a) @ b == cross(a, b)``;
+the rotation vector ``theta`` of ``R`` satisfies ``R = expm(skew(theta))``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_SMALL = 1e-2  # below |theta|^2 of this, series expansions are used
+
+
+def skew(a: np.ndarray) -> np.ndarray:
+    """``(..., 3) -> (..., 3, 3)`` cross-product matrix."""
+    a = np.asarray(a)
+    z = np.zeros_like(a[..., 0])
+    return np.stack(
+        [
+            np.stack([z, -a[..., 2], a[..., 1]], axis=-1),
+            np.stack([a[..., 2], z, -a[..., 0]], axis=-1),
+            np.stack([-a[..., 1], a[..., 0], z], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def vee(M: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3) -> (..., 3)`` axial vector of the skew part: ``vee(skew(a)) == a``."""
+    return 0.5 * np.stack(
+        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], axis=-1
+    )
+
+
+def _rx(a):
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+
+
+def _ry(a):
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def _rz(a):
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def rxyz(angles: np.ndarray) -> np.ndarray:
+    """``(..., 3) -> (..., 3, 3)``: ``A = Rx(a) Ry(b) Rz(c)`` (Exudyn's Rxyz node convention)."""
+    angles = np.asarray(angles)
+    return _rx(angles[..., 0]) @ _ry(angles[..., 1]) @ _rz(angles[..., 2])
+
+
+def rxyz_G(angles: np.ndarray) -> np.ndarray:
+    """``(..., 3) -> (..., 3, 3)``: global angular velocity ``omega = G(angles) d(angles)/dt``
+    for ``A = Rx Ry Rz``: columns ``e_x, Rx e_y, Rx Ry e_z``."""
+    angles = np.asarray(angles)
+    a, b = angles[..., 0], angles[..., 1]
+    ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    c0 = np.stack([o, z, z], -1)
+    c1 = np.stack([z, ca, sa], -1)
+    c2 = np.stack([sb, -sa * cb, ca * cb], -1)
+    return np.stack([c0, c1, c2], -1)
+
+
+def _series_asin_over_x(w):
+    """``asin(sqrt(w))/sqrt(w)`` as a power series in ``w`` (|w| small)."""
+    return 1 + w / 6 + 3 * w**2 / 40 + 5 * w**3 / 112 + 35 * w**4 / 1152
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of ``R`` (``(..., 3, 3) -> (..., 3)``), for rotation angles below 90 deg.
+
+    ``theta = asin(|s|)/|s| * s`` with ``s = vee(R)`` (``|s| = sin(angle)``), written with
+    ``|s| = sqrt(s.s)`` so that it stays complex-analytic. Raises ``ValueError`` for
+    larger rotations (``tr R <= 1``), which a joint of this model never reaches.
+    """
+    R = np.asarray(R)
+    tr = np.real(R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2])
+    if np.any(tr <= 1.0):
+        raise ValueError(
+            f"log_so3: relative joint rotation of 90 deg or more (min trace {tr.min():.3f}); "
+            "the joint law is defined for smaller rotations"
+        )
+    s = vee(R)
+    w = np.sum(s * s, axis=-1)
+    small = np.abs(w) < _SMALL
+    sq = np.sqrt(np.where(small, 1.0, w))
+    big = np.arcsin(sq) / sq
+    g = np.where(small, _series_asin_over_x(w), big)
+    return g[..., None] * s
+
+
+def _series_beta(w):
+    """``1/w - (1 + cos x)/(2 x sin x)`` with ``x = sqrt(w)``, as a series in ``w``."""
+    return 1 / 12 + w / 720 + w**2 / 30240 + w**3 / 1209600
+
+
+def jr_inv(theta: np.ndarray) -> np.ndarray:
+    """Inverse right Jacobian of SO(3): ``d theta = Jr^-1(theta) d psi`` for ``R -> R exp(skew(d psi))``.
+
+    ``Jr^-1 = I + skew(theta)/2 + beta(|theta|^2) skew(theta)^2``.
+    """
+    theta = np.asarray(theta)
+    w = np.sum(theta * theta, axis=-1)
+    small = np.abs(w) < _SMALL
+    ww = np.where(small, 1.0, w)
+    x = np.sqrt(ww)
+    beta_big = 1 / ww - (1 + np.cos(x)) / (2 * x * np.sin(x))
+    beta = np.where(small, _series_beta(w), beta_big)
+    S = skew(theta)
+    eye = np.broadcast_to(np.eye(3), S.shape)
+    return eye + 0.5 * S + beta[..., None, None] * (S @ S)
+
+
+def expm_so3(theta: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula ``(..., 3) -> (..., 3, 3)``."""
+    theta = np.asarray(theta, dtype=float)
+    w = np.sum(theta * theta, axis=-1)
+    x = np.sqrt(w)
+    small = w < 1e-12
+    xs = np.where(small, 1.0, x)
+    a = np.where(small, 1 - w / 6, np.sin(xs) / xs)
+    b = np.where(small, 0.5 - w / 24, (1 - np.cos(xs)) / np.where(small, 1.0, w))
+    S = skew(theta)
+    eye = np.broadcast_to(np.eye(3), S.shape)
+    return eye + a[..., None, None] * S + b[..., None, None] * (S @ S)

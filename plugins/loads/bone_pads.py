@@ -1,0 +1,100 @@
+"""A 3-point brace applied directly to bones: the paper's early approximation.
+
+Three pads (METHOD.md section 5, anatomy notes section 5.1):
+
+* main pad: on the ribs of the convex side of the main thoracic curve, at the apex and
+  the levels around it, pushing towards the concave side;
+* upper counter pad: on the concave-side ribs of the upper thorax (axillary pad),
+  pushing towards the convex side;
+* lower counter pad: on the concave side of the pelvis (trochanter/iliac pad), pushing
+  towards the convex side.
+
+The pad magnitudes are in the ratio ``ratio`` (default 2:1:1) and add up to
+``total_N``; the lateral components balance exactly. Each pad's force is split equally
+over its bones and applied at each bone's most lateral surface point on the pad's side.
+``direction_deg`` turns the push from pure lateral towards anterior in the transverse
+plane (a dorsolateral-to-ventromedial push for positive values).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from exutorso.loads import LoadContext, Loads
+
+
+def spine_curve_side(context: LoadContext) -> tuple[str, str]:
+    """(apex vertebra, convex side 'left'|'right') of the main thoracic curve, from the
+    lateral deviation of the thoracic centres of mass from the T1-T12 chord."""
+    names = [f"T{i}" for i in range(1, 13)]
+    idx = [context.bone_names.index(n) for n in names]
+    c = context.com[idx]
+    a, b = c[0], c[-1]
+    t = np.clip(((c - a) @ (b - a)) / np.dot(b - a, b - a), 0, 1)
+    dev = c[:, 0] - (a[0] + t * (b[0] - a[0]))
+    k = int(np.argmax(np.abs(dev[1:-1]))) + 1
+    return names[k], ("left" if dev[k] > 0 else "right")
+
+
+class BonePads:
+    name = "bone_pads"
+    version = "0.1.0"
+    options = {
+        "total_N": 250.0,
+        "ratio": [2.0, 1.0, 1.0],
+        "apex": "",
+        "side": "auto",
+        "main_offsets": [-1, 0, 1],
+        "upper_ribs": [3, 4, 5],
+        "direction_deg": 0.0,
+    }
+
+    def __init__(self, total_N=250.0, ratio=(2.0, 1.0, 1.0), apex="", side="auto", main_offsets=(-1, 0, 1),
+                 upper_ribs=(3, 4, 5), direction_deg=0.0):
+        if total_N < 0:
+            raise ValueError(f"bone_pads: total_N = {total_N} must be >= 0")
+        ratio = np.asarray(ratio, dtype=float)
+        if ratio.shape != (3,) or np.any(ratio < 0) or ratio.sum() <= 0:
+            raise ValueError(f"bone_pads: ratio = {list(ratio)} must be three non-negative numbers (main, upper, lower)")
+        if ratio[0] != ratio[1] + ratio[2]:
+            raise ValueError(f"bone_pads: ratio = {list(ratio)}: the main pad must balance the two counter pads "
+                             "(main = upper + lower)")
+        if side not in ("auto", "left", "right"):
+            raise ValueError(f"bone_pads: side = {side!r}; valid: 'auto', 'left', 'right'")
+        if apex and apex not in [f"T{i}" for i in range(1, 13)]:
+            raise ValueError(f"bone_pads: apex = {apex!r}; give a thoracic vertebra T1..T12 or '' for automatic")
+        for r in upper_ribs:
+            if not 1 <= int(r) <= 12:
+                raise ValueError(f"bone_pads: upper_ribs {list(upper_ribs)} must be rib numbers 1..12")
+        self.total, self.ratio = float(total_N), ratio
+        self.apex, self.side = apex, side
+        self.main_offsets, self.upper_ribs = [int(o) for o in main_offsets], [int(r) for r in upper_ribs]
+        self.direction = np.radians(direction_deg)
+
+    def build(self, context: LoadContext) -> Loads:
+        apex_auto, side_auto = spine_curve_side(context)
+        apex = self.apex or apex_auto
+        side = side_auto if self.side == "auto" else self.side
+        s = 1.0 if side == "left" else -1.0  # +X is the subject's left
+        convex, concave = ("L", "R") if side == "left" else ("R", "L")
+        level = int(apex[1:])
+        main_ribs = [level + o for o in self.main_offsets if 1 <= level + o <= 12]
+        fractions = self.ratio / self.ratio.sum()
+        pads = [
+            ("main", [f"rib_{convex}{i}" for i in main_ribs], s, -s, fractions[0]),
+            ("upper", [f"rib_{concave}{i}" for i in self.upper_ribs], -s, s, fractions[1]),
+            ("lower", ["pelvis"], -s, s, fractions[2]),
+        ]
+        bones, points, forces, info = [], [], [], {"apex": apex, "convex_side": side, "pads": []}
+        for pad, names, pad_side, push, frac in pads:
+            mag = self.total * frac
+            d = np.array([push * np.cos(self.direction), 0.0, np.sin(self.direction)])
+            for n in names:
+                b = context.bone_names.index(n)
+                v = context.subject.bone(n).mesh.vertices
+                if n == "pelvis":  # the iliac crest region: upper half of the pelvis
+                    v = v[v[:, 1] > np.median(v[:, 1])]
+                p = v[np.argmax(pad_side * v[:, 0])]
+                bones.append(b), points.append(p), forces.append(d * mag / len(names))
+            info["pads"].append({"pad": pad, "bones": names, "force_N": mag})
+        return Loads(bone=np.array(bones), bone_point=np.array(points), bone_force=np.array(forces), info=info)
