@@ -32,13 +32,59 @@ def build(case: Case) -> Model:
 
 def solve(model: Model, backend: str | None = None, settings: SolveSettings | None = None) -> Equilibrium:
     """Static equilibrium of a model with the named engine backend (default: the case's)."""
+    if settings is None:
+        settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
+    return engine_of(model, backend).solve(model, settings)
+
+
+def engine_of(model: Model, backend: str | None = None):
+    """The engine backend instance a model's case selects (or ``backend``)."""
     case = model.case
     name = backend or (case.data["solve"]["backend"] if case is not None else "exudyn")
     opts = case.data["solve"]["options"] if (case is not None and backend is None) else {}
-    engine = registry.create("engine", name, opts, "[solve]")
-    if settings is None:
-        settings = SolveSettings.from_case(case) if case is not None else SolveSettings()
-    return engine.solve(model, settings)
+    return registry.create("engine", name, opts, "[solve]")
+
+
+def sensitivity(model: Model, eq: Equilibrium, params: list[str] | None = None, mode: str | None = None,
+                check_fd: bool | None = None, validate: bool | None = None, backend: str | None = None
+                ) -> dict[str, Any]:
+    """Implicit sensitivity matrix ``S = dz/dxi`` at an equilibrium, with its analysis
+    (ranking, SVD, tolerances) and, on request, the finite-difference check and the
+    Fig. 4 validation. Arguments default to the case's ``[sensitivity]`` table."""
+    from . import sensitivity as sen
+    from .params import parameterisation
+
+    cfg = model.case.data["sensitivity"] if model.case is not None else {}
+    mode = mode or cfg.get("mode", "grouped")
+    subset = params if params is not None else (cfg.get("params") or None)
+    check_fd = cfg.get("check_fd", False) if check_fd is None else check_fd
+    validate = cfg.get("validate", False) if validate is None else validate
+    engine = engine_of(model, backend)
+    settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
+    par = parameterisation(model.joints.names, model.joints.types, mode, subset)
+    if model.tissue is None:
+        par = parameterisation(model.joints.names, model.joints.types, mode,
+                               [n for n in par.names if n not in ("mu", "lambda")])
+    t0 = time.perf_counter()
+    lin = engine.linearize(model, eq, par)
+    t1 = time.perf_counter()
+    S = sen.sensitivity_matrix(lin, par)
+    t2 = time.perf_counter()
+    bound = cfg.get("bound_mm", 5.0) * 1e-3
+    ana = sen.analyse(S.S, par.names, model.features.bone_name, bound, cfg.get("n_modes", 4))
+    out: dict[str, Any] = {"S": S, "analysis": ana, "parameterisation": par,
+                           "timings_s": {"linearize": t1 - t0, "factorize_and_solve": t2 - t1,
+                                         "sensitivity_step": t2 - t0, **S.timings}}
+    solve_fn = lambda m, s: engine.solve(m, s)  # noqa: E731
+    if check_fd:
+        out["fd_check"] = sen.fd_check(model, S, solve_fn, settings, engine.linearize, par,
+                                       rel_step=cfg.get("fd_rel_step", 1e-3))
+    if validate:
+        t0 = time.perf_counter()
+        out["validation"] = sen.validate(model, eq, S, solve_fn, settings, tuple(cfg.get("validation_steps",
+                                                                                       (0.01, 0.1))))
+        out["timings_s"]["validation"] = time.perf_counter() - t0
+    return out
 
 
 def analyse(model: Model, eq: Equilibrium) -> dict[str, Any]:
@@ -79,6 +125,54 @@ def analyse(model: Model, eq: Equilibrium) -> dict[str, Any]:
         lam = model.tissue.elements.principal_stretches(eq.nodes)
         out["tissue"] = {"principal_stretch_min": float(lam.min()), "principal_stretch_max": float(lam.max())}
     return out
+
+
+def _sensitivity_summary(model: Model, sens: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
+    a = sens["analysis"]
+    out = {
+        "params": sens["S"].params,
+        "mode": model.case.data["sensitivity"]["mode"] if model.case is not None else "grouped",
+        "ranking": a["ranking"],
+        "column_norm_mm": {k: 1e3 * v for k, v in a["column_norm_m"].items()},
+        "singular_values_mm": [1e3 * v for v in a["singular_values"]],
+        "tolerance_pct": {
+            "bound_mm": 1e3 * a["tolerance"]["bound_m"],
+            "uniform_max": 100 * a["tolerance"]["uniform_max"],
+            "uniform_rmse": 100 * a["tolerance"]["uniform_rmse"],
+            "max": {k: 100 * v for k, v in a["tolerance"]["max"].items()},
+            "rmse": {k: 100 * v for k, v in a["tolerance"]["rmse"].items()},
+        },
+        "timings_s": {**sens["timings_s"], "equilibrium": timings.get("equilibrium.solve_s", float("nan"))},
+    }
+    eq_t = timings.get("equilibrium.solve_s")
+    if eq_t:
+        out["timings_s"]["ratio_sensitivity_to_equilibrium"] = sens["timings_s"]["sensitivity_step"] / eq_t
+    if "fd_check" in sens:
+        out["fd_check"] = sens["fd_check"]
+    else:
+        out["fd_check"] = "not run (sensitivity.check_fd = false)"
+    if "validation" in sens:
+        v = sens["validation"]
+        out["validation_max_rel_error"] = {str(s): max(r["max_rel_error"] for r in v if r["step"] == s)
+                                           for s in dict.fromkeys(r["step"] for r in v)}
+    return out
+
+
+def _write_sensitivity(out: Path, model: Model, sens: dict[str, Any]) -> None:
+    a = sens["analysis"]
+    S = sens["S"]
+    write_npz(out / "sensitivity.npz", S=S.S, params=np.array(S.params), bone=model.features.bone_name.astype(str),
+              corner_local=model.features.local, singular_values=a["singular_values"], V=a["V"],
+              modes_scaled=a["modes_scaled_m"], per_bone_rms=a["per_bone_rms_m"]["values"],
+              per_bone_names=np.array(a["per_bone_rms_m"]["bones"]))
+    t = a["tolerance"]
+    lines = ["param,max_5mm_pct,rmse_5mm_pct", f"all,{100 * t['uniform_max']:.6g},{100 * t['uniform_rmse']:.6g}"]
+    lines += [f"{p},{100 * t['max'][p]:.6g},{100 * t['rmse'][p]:.6g}" for p in S.params]
+    write_text(out / "tolerances.csv", "\n".join(lines) + "\n")
+    if "validation" in sens:
+        rows = ["param,step,max_rel_error"] + [f"{r['param']},{r['step']:g},{r['max_rel_error']:.6g}"
+                                               for r in sens["validation"]]
+        write_text(out / "validation.csv", "\n".join(rows) + "\n")
 
 
 @dataclass
@@ -143,8 +237,18 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
     t_an = time.perf_counter() - t0
     timings = {"build": t_build, **{f"build.{k}": v for k, v in model.timings.items()},
                **{f"equilibrium.{k}": v for k, v in eq.timings.items()}, "analyse": t_an}
+    sens = None
+    if case.data["sensitivity"]["enabled"]:
+        sens = sensitivity(model, eq)
+        timings["sensitivity"] = sens["timings_s"]["sensitivity_step"]
+        if "validation" in sens:
+            timings["validation"] = sens["timings_s"]["validation"]
+        if "fd_check" in sens:
+            timings["fd_check"] = sens["fd_check"]["time_s"]
     timings["total"] = time.perf_counter() - t_all
     summary = _summary(model, eq, ana, timings)
+    if sens is not None:
+        summary["sensitivity"] = _sensitivity_summary(model, sens, timings)
     out = None
     if out_dir is not None:
         out = Path(out_dir)
@@ -157,5 +261,7 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
         write_text(out / "case.resolved.toml", dumps_toml(case.data))
         if case.data["output"]["features"]:
             write_npz(out / "features.npz", **arrays)
+        if sens is not None:
+            _write_sensitivity(out, model, sens)
         write_json(out / "result.json", summary)
     return Run(model=model, equilibrium=eq, summary=summary, out_dir=out)

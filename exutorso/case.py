@@ -64,6 +64,17 @@ SCHEMA: dict[str, Any] = {
         "abs_tol": 1e-9,
         "max_iterations": 30,
     },
+    "sensitivity": {
+        "enabled": False,
+        "mode": "grouped",
+        "params": [],
+        "check_fd": False,
+        "fd_rel_step": 1e-3,
+        "validate": False,
+        "validation_steps": [0.01, 0.1],
+        "bound_mm": 5.0,
+        "n_modes": 4,
+    },
     "output": {"features": True, "tissue_nodes": False},
 }
 _FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options")}
@@ -237,6 +248,15 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     s = data["solve"]
     if s["load_steps"] < 1 or s["max_iterations"] < 1 or s["rel_tol"] <= 0 or s["abs_tol"] <= 0:
         raise CaseError(f"{where}: solve.load_steps, max_iterations >= 1 and tolerances > 0 required")
+    sen = data["sensitivity"]
+    if sen["mode"] not in ("grouped", "ungrouped"):
+        raise CaseError(f"{where}: sensitivity.mode = {sen['mode']!r}; valid: 'grouped', 'ungrouped'")
+    if not 0 < sen["fd_rel_step"] < 0.5 or sen["bound_mm"] <= 0 or sen["n_modes"] < 1:
+        raise CaseError(f"{where}: sensitivity.fd_rel_step must be in (0, 0.5), bound_mm > 0, n_modes >= 1")
+    if any(not isinstance(v, (int, float)) or isinstance(v, bool) or v == 0 for v in sen["validation_steps"]):
+        raise CaseError(f"{where}: sensitivity.validation_steps must be non-zero numbers (relative changes)")
+    if any(not isinstance(v, str) for v in sen["params"]):
+        raise CaseError(f"{where}: sensitivity.params must be a list of parameter names")
     for kind, (table, key) in _PLUGIN_SLOTS.items():
         name = data[table][key]
         try:

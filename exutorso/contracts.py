@@ -113,4 +113,13 @@ class EngineBackend(Plugin, Protocol):
     """A static equilibrium solver for a :class:`exutorso.model.Model`."""
 
     def solve(self, model: Any, settings: Any) -> Any:
-        """Return an :class:`exutorso.equilibrium.Equilibrium` for the model under its loads."""
+        """Return an :class:`exutorso.equilibrium.Equilibrium` for the model under its loads.
+
+        ``Equilibrium.q`` is in the backend's own coordinates; ``Equilibrium.engine["gradient"]``
+        holds the gradient of the potential (the residual) at the solution in the same
+        coordinates.
+        """
+
+    def linearize(self, model: Any, equilibrium: Any, parameterisation: Any) -> Any:
+        """Return an :class:`exutorso.linearization.Linearization` (tangent, ``dg/dxi`` and
+        ``dz/dx`` on the backend's free coordinates) at an equilibrium it computed."""

@@ -104,19 +104,28 @@ def intervertebral_frame(com_parent: np.ndarray, com_child: np.ndarray) -> tuple
     return 0.5 * (com_parent + com_child), np.column_stack([x, y, z])
 
 
-def closest_surface_points(a: trimesh.Trimesh, b: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray, float]:
-    """Closest pair of points between two surfaces: ``(point on a, point on b, distance)``."""
-    pb, db, _ = trimesh.proximity.closest_point(b, a.vertices)
-    i = int(np.argmin(db))
-    pa_from_b, da, _ = trimesh.proximity.closest_point(a, b.vertices)
-    j = int(np.argmin(da))
-    if db[i] <= da[j]:
-        qa, qb = a.vertices[i], pb[i]
-    else:
-        qa, qb = pa_from_b[j], b.vertices[j]
-    # one refinement sweep from the better point
-    qa = trimesh.proximity.closest_point(a, qb[None])[0][0]
-    qb = trimesh.proximity.closest_point(b, qa[None])[0][0]
+def closest_surface_points(a: trimesh.Trimesh, b: trimesh.Trimesh, n_candidates: int = 24) -> tuple[np.ndarray, np.ndarray, float]:
+    """Closest pair of points between two surfaces: ``(point on a, point on b, distance)``.
+
+    Candidates are the vertices of each mesh nearest to the other's vertices (k-d trees);
+    they are projected exactly onto the other surface and the best pair is refined by
+    alternating projections.
+    """
+    from scipy.spatial import cKDTree
+
+    best = None
+    for src, dst, flip in ((a, b, False), (b, a, True)):
+        d, _ = cKDTree(dst.vertices).query(src.vertices)
+        cand = src.vertices[np.argsort(d)[:n_candidates]]
+        proj, dist, _ = trimesh.proximity.closest_point(dst, cand)
+        i = int(np.argmin(dist))
+        pair = (proj[i], cand[i]) if flip else (cand[i], proj[i])
+        if best is None or dist[i] < best[2]:
+            best = (pair[0], pair[1], float(dist[i]))
+    qa, qb, _ = best
+    for _ in range(3):
+        qa = trimesh.proximity.closest_point(a, np.asarray(qb)[None])[0][0]
+        qb = trimesh.proximity.closest_point(b, np.asarray(qa)[None])[0][0]
     return np.asarray(qa), np.asarray(qb), float(np.linalg.norm(qa - qb))
 
 

@@ -29,7 +29,7 @@ _METHODS = {
     "joint_law": ("energy", "wrench", "tangent", "wrench_dk"),
     "material": ("energy_density", "stress", "tangent", "stress_dparams"),
     "load": ("build",),
-    "engine": ("solve",),
+    "engine": ("solve", "linearize"),
     "subject": ("build",),
 }
 

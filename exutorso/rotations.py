@@ -81,25 +81,31 @@ def _series_asin_over_x(w):
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vector of ``R`` (``(..., 3, 3) -> (..., 3)``), for rotation angles below 90 deg.
+    """Rotation vector of ``R`` (``(..., 3, 3) -> (..., 3)``), for rotation angles below 180 deg.
 
-    ``theta = asin(|s|)/|s| * s`` with ``s = vee(R)`` (``|s| = sin(angle)``), written with
-    ``|s| = sqrt(s.s)`` so that it stays complex-analytic. Raises ``ValueError`` for
-    larger rotations (``tr R <= 1``), which a joint of this model never reaches.
+    With ``s = vee(R)`` (``|s| = sin(angle)``): ``theta = asin(|s|)/|s| * s`` below 90 deg
+    (a power series near 0), ``theta = acos(c)/sin(acos(c)) * s`` with
+    ``c = (tr R - 1)/2`` above; both written with ``sqrt(s.s)`` and ``acos`` so that they
+    stay complex-analytic. Raises ``ValueError`` within 1e-6 of 180 deg, where the
+    rotation vector is not a smooth function of ``R``.
     """
     R = np.asarray(R)
-    tr = np.real(R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2])
-    if np.any(tr <= 1.0):
+    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    if np.any(np.real(tr) < -1.0 + 1e-6):
         raise ValueError(
-            f"log_so3: relative joint rotation of 90 deg or more (min trace {tr.min():.3f}); "
-            "the joint law is defined for smaller rotations"
+            f"log_so3: a rotation of (nearly) 180 deg (min trace {np.real(tr).min():.6f}); "
+            "its rotation vector is undefined"
         )
     s = vee(R)
     w = np.sum(s * s, axis=-1)
-    small = np.abs(w) < _SMALL
-    sq = np.sqrt(np.where(small, 1.0, w))
-    big = np.arcsin(sq) / sq
-    g = np.where(small, _series_asin_over_x(w), big)
+    obtuse = np.real(tr) <= 1.0
+    small = (np.abs(w) < _SMALL) & ~obtuse
+    sq = np.sqrt(np.where(small | obtuse, 1.0, w))
+    acute_g = np.arcsin(sq) / sq
+    c = np.where(obtuse, (tr - 1) / 2, 0.0)
+    phi = np.arccos(c)
+    obtuse_g = phi / np.sin(np.where(obtuse, phi, 1.0))
+    g = np.where(small, _series_asin_over_x(w), np.where(obtuse, obtuse_g, acute_g))
     return g[..., None] * s
 
 

@@ -5,14 +5,14 @@ from exutorso.rotations import expm_so3, jr_inv, log_so3, rxyz, rxyz_G, skew, ve
 
 
 def test_log_inverts_exp(rng):
-    th = rng.normal(size=(50, 3)) * rng.uniform(1e-9, 1.4, size=(50, 1)) / np.sqrt(3)
-    th = th[np.linalg.norm(th, axis=1) < 1.5]
-    assert np.allclose(log_so3(expm_so3(th)), th, atol=1e-12, rtol=1e-10)
+    th = rng.normal(size=(200, 3))
+    th *= rng.uniform(1e-9, 3.1, size=(200, 1)) / np.linalg.norm(th, axis=1, keepdims=True)
+    assert np.allclose(log_so3(expm_so3(th)), th, atol=1e-10, rtol=1e-9)
 
 
-def test_log_refuses_large_rotations():
-    with pytest.raises(ValueError, match="90 deg"):
-        log_so3(expm_so3(np.array([0.0, 0.0, 1.7])))
+def test_log_refuses_half_turns():
+    with pytest.raises(ValueError, match="180 deg"):
+        log_so3(expm_so3(np.array([0.0, 0.0, np.pi])))
 
 
 def test_skew_vee(rng):
@@ -34,7 +34,7 @@ def test_rxyz_and_G(rng):
         assert np.allclose(vee(dA @ A.T), rxyz_G(ang)[:, i], atol=1e-9)
 
 
-@pytest.mark.parametrize("scale", [1e-6, 1e-2, 0.3, 1.2])
+@pytest.mark.parametrize("scale", [1e-6, 1e-2, 0.3, 1.2, 2.0, 2.9])
 def test_jr_inv_is_the_log_derivative(rng, scale):
     """d theta = Jr^-1(theta) d psi for R -> R exp(skew(d psi))."""
     th = rng.normal(size=3)

@@ -35,6 +35,7 @@ from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 
 from exutorso.assembly import RxyzAssembly
 from exutorso.equilibrium import Equilibrium, SolveSettings
+from exutorso.linearization import Linearization, rxyz_linearization
 
 
 def _container(K: sp.spmatrix, factor: float) -> "exu.MatrixContainer":
@@ -224,5 +225,16 @@ class ExudynEngine:
                 "user_force_s": system.calls["force_s"],
                 "user_jacobian_s": system.calls["jacobian_s"],
             },
-            engine={"system": system, "jacobian_calls": system.calls["jacobian"]},
+            engine={"system": system, "jacobian_calls": system.calls["jacobian"],
+                    "gradient": system.asm.gradient(q)},
         )
+
+    def linearize(self, model, eq: Equilibrium, par) -> Linearization:
+        """Tangent, parameter derivatives and feature Jacobian on the free Rxyz coordinates.
+
+        The tangent is the sum of the sparse Jacobians that the two GenericODE2 user
+        functions hand to Exudyn's Newton solver (Exudyn exports system Jacobians only
+        densely); the supports' coordinate constraints are eliminated, which is the same
+        as solving the KKT system of these linear constraints.
+        """
+        return rxyz_linearization(model, eq.q, par)

@@ -11,7 +11,16 @@ Three pads (METHOD.md section 5, anatomy notes section 5.1):
 
 The pad magnitudes are in the ratio ``ratio`` (default 2:1:1) and add up to
 ``total_N``; the lateral components balance exactly. Each pad's force is split equally
-over its bones and applied at each bone's most lateral surface point on the pad's side.
+over its bones and applied at a surface point of each bone chosen by ``contact``:
+
+* ``"coronal"`` (default): the most lateral point on the pad's side among the bone's
+  surface points within ``coronal_band_m`` of the coronal plane through the spine at
+  that level (the centre of mass of the rib's vertebra; the pelvis's own), so that a
+  lateral push makes no axial torque about the spine: an idealised 3-point bending
+  brace;
+* ``"support"``: the support point facing the pad (the surface point farthest along
+  the reverse push direction), where a real pad touches first; on the rib cage, which
+  lies anterior to the spine, a lateral push there also twists the trunk.
 ``direction_deg`` turns the push from pure lateral towards anterior in the transverse
 plane (a dorsolateral-to-ventromedial push for positive values).
 """
@@ -47,10 +56,17 @@ class BonePads:
         "main_offsets": [-1, 0, 1],
         "upper_ribs": [3, 4, 5],
         "direction_deg": 0.0,
+        "contact": "coronal",
+        "coronal_band_m": 0.01,
     }
 
     def __init__(self, total_N=250.0, ratio=(2.0, 1.0, 1.0), apex="", side="auto", main_offsets=(-1, 0, 1),
-                 upper_ribs=(3, 4, 5), direction_deg=0.0):
+                 upper_ribs=(3, 4, 5), direction_deg=0.0, contact="coronal", coronal_band_m=0.01):
+        if contact not in ("coronal", "support"):
+            raise ValueError(f"bone_pads: contact = {contact!r}; valid: 'coronal', 'support'")
+        if coronal_band_m <= 0:
+            raise ValueError(f"bone_pads: coronal_band_m = {coronal_band_m} must be > 0")
+        self.contact, self.band = contact, float(coronal_band_m)
         if total_N < 0:
             raise ValueError(f"bone_pads: total_N = {total_N} must be >= 0")
         ratio = np.asarray(ratio, dtype=float)
@@ -94,7 +110,16 @@ class BonePads:
                 v = context.subject.bone(n).mesh.vertices
                 if n == "pelvis":  # the iliac crest region: upper half of the pelvis
                     v = v[v[:, 1] > np.median(v[:, 1])]
-                p = v[np.argmax(pad_side * v[:, 0])]
+                if self.contact == "support":
+                    p = v[np.argmax(v @ -d)]
+                else:
+                    ref = n if n == "pelvis" else context.subject.rib_heads.get(n, f"T{n[5:]}")
+                    z0 = context.com[context.bone_names.index(ref), 2]
+                    band = v[np.abs(v[:, 2] - z0) <= self.band]
+                    if len(band) == 0:
+                        raise ValueError(f"bone_pads: bone {n!r} has no surface point within {self.band} m of "
+                                         f"the coronal plane z = {z0:.4f} m; raise coronal_band_m")
+                    p = band[np.argmax(pad_side * band[:, 0])]
                 bones.append(b), points.append(p), forces.append(d * mag / len(names))
             info["pads"].append({"pad": pad, "bones": names, "force_N": mag})
         return Loads(bone=np.array(bones), bone_point=np.array(points), bone_force=np.array(forces), info=info)

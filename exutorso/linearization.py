@@ -1,0 +1,100 @@
+"""Linearization of an equilibrium for implicit sensitivities, in Rxyz coordinates.
+
+At an equilibrium ``g(x, xi) = dPi/dx = f_int - f_ext = 0`` on the free coordinates
+(supports eliminate the fixed ones, which is the same as the KKT system of the linear
+coordinate constraints), the implicit function theorem gives
+
+    dx/dxi = -K^-1 dg/dxi,      K = d2Pi/dx2 = -(df/dx)
+
+and the features follow with ``S = dz/dx dx/dxi`` (METHOD.md section 7). An engine
+backend provides the three pieces in its own coordinates as a :class:`Linearization`;
+:mod:`exutorso.sensitivity` combines them with one factorisation of ``K``.
+
+Parameter derivatives are analytic: every joint energy is linear in its stiffness and
+the Neo-Hookean energy is linear in ``mu`` and ``lambda``, so each column of ``dg/dxi``
+is the part of the internal force that its parameter scales, assembled by the same code
+as the force itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .assembly import RxyzAssembly
+from .params import Parameterisation
+from .rotations import rxyz, rxyz_G, skew
+
+
+@dataclass
+class Linearization:
+    """The pieces of ``S = -Z K^-1 G`` on the free coordinates.
+
+    K    : (n_free, n_free) sparse symmetric tangent of the potential
+    G    : (n_free, p) dense ``dg/dxi`` (gradient of the potential w.r.t. the ratios)
+    Z    : (3 n_corners, n_free) sparse ``dz/dx``, row ``3 i + a`` for corner i, axis a
+    free : (n_free,) indices of the free coordinates in the engine's coordinate vector
+    """
+
+    K: sp.csr_matrix
+    G: np.ndarray
+    Z: sp.csr_matrix
+    free: np.ndarray
+
+
+def current_ratios(model, par: Parameterisation) -> np.ndarray:
+    """``(p,)`` current value of each parameter ratio of ``par`` in the model's case."""
+    given = model.case.data["params"] if model.case is not None else {}
+    return np.array([float(given.get(n, 1.0)) for n in par.names])
+
+
+def dgradient_dparams(model, asm: RxyzAssembly, q: np.ndarray, par: Parameterisation) -> np.ndarray:
+    """``(ndof, p)`` ``d(f_int)/dxi`` at ``q``: joint part from ``wrench_dk``, tissue part
+    from the material's ``dP/dmu``, ``dP/dlambda``. ``dk/dxi = k / xi`` for the joint
+    components a ratio multiplies (the stiffness is a product of ratios and defaults)."""
+    xi = current_ratios(model, par)
+    D = asm.joints_force_dk(q)  # (nj, 12, 6)
+    nj = len(model.joints)
+    # scale: dk[j,c]/dxi_p = k[j,c] / xi_p for members of p
+    Bc = par.B.tocoo()
+    G = np.zeros((asm.ndof, par.n))
+    if Bc.nnz:
+        j, c, p = Bc.row // 6, Bc.row % 6, Bc.col
+        vals = D[j, :, c] * (model.k[j, c] / xi[p])[:, None]  # (nnz, 12)
+        rows = asm.jdofs[j]  # (nnz, 12)
+        np.add.at(G, (rows.ravel(), np.repeat(p, 12)), vals.ravel())
+    if model.tissue is not None and np.any(par.T):
+        fm, fl = asm.tissue_force_dparams(q)
+        for t, (f, val) in enumerate(((fm, model.mu), (fl, model.lam))):
+            for p in np.flatnonzero(par.T[t]):
+                G[:, p] += f * (val / xi[p])
+    del nj
+    return G
+
+
+def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:
+    """``(3 n_corners, ndof)`` ``dz/dq`` of the OBB corners (rigid with their bones)."""
+    F = model.features
+    qb = np.asarray(q)[: asm.nbd].reshape(asm.nb, 6)
+    b = F.bone_index
+    ang = qb[b, 3:]
+    Ar = np.einsum("nij,nj->ni", rxyz(ang), F.local)
+    blk = np.zeros((len(b), 3, 6))
+    blk[:, :, :3] = np.eye(3)
+    blk[:, :, 3:] = -skew(Ar) @ rxyz_G(ang)
+    rows = np.repeat((3 * np.arange(len(b))[:, None] + np.arange(3))[:, :, None], 6, axis=2)
+    cols = np.broadcast_to((6 * b[:, None] + np.arange(6))[:, None, :], rows.shape)
+    return sp.csr_matrix((blk.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * len(b), asm.ndof))
+
+
+def rxyz_linearization(model, q: np.ndarray, par: Parameterisation) -> Linearization:
+    """The linearization of an equilibrium ``q`` in Rxyz coordinates."""
+    asm = RxyzAssembly(model)
+    fixed = asm.fixed_dofs()
+    free = np.setdiff1d(np.arange(asm.ndof), fixed)
+    K = asm.hessian(q)[free][:, free].tocsr()
+    G = dgradient_dparams(model, asm, q, par)[free]
+    Z = feature_jacobian(model, asm, q)[:, free].tocsr()
+    return Linearization(K=K, G=G, Z=Z, free=free)

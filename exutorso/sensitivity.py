@@ -1,0 +1,230 @@
+"""Implicit sensitivities of the feature points and the paper's analyses.
+
+* :func:`sensitivity_matrix`: ``S = dz/dxi = -Z K^-1 G`` (METHOD.md section 7) with one
+  sparse factorisation of ``K`` for all parameters; ``S`` is ``(3 n_corners, p)``,
+  row ``3 i + a`` = corner ``i``, axis ``a``, in metres per unit ratio.
+* :func:`fd_check`: central finite differences of the full nonlinear solve, per
+  parameter, with an error bound derived from the residuals the solver left.
+* :func:`validate`: the paper's Fig. 4 (1 % and 10 % changes, per-vertebra RMS error
+  normalised by the largest per-vertebra RMS displacement under the brace).
+* :func:`analyse`: column norms, per-vertebra RMS of each column (Fig. 5), SVD with the
+  first singular vectors scaled by ``sigma / sqrt(n_corners)`` (Fig. 6), and the
+  uniform (eq. 12) and sensitivity-based (eq. 13) tolerances for a bound applied per
+  corner or as an RMS over all corners (METHOD.md section 9).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from .linearization import Linearization
+from .params import Parameterisation
+
+
+@dataclass
+class Sensitivity:
+    """S and how it was obtained.
+
+    S       : (3 n_corners, p) [m per unit ratio]
+    dx      : (n_free, p) ``dx/dxi`` on the free coordinates
+    params  : (p,) names
+    timings : seconds (factorisation, solves, assembly)
+    """
+
+    S: np.ndarray
+    dx: np.ndarray
+    params: list[str]
+    lin: Linearization
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def factorize(K):
+    """Sparse LU of the tangent (SuperLU with COLAMD ordering)."""
+    return spla.splu(K.tocsc(), permc_spec="COLAMD")
+
+
+def sensitivity_matrix(lin: Linearization, par: Parameterisation) -> Sensitivity:
+    t0 = time.perf_counter()
+    lu = factorize(lin.K)
+    t1 = time.perf_counter()
+    dx = -lu.solve(np.asarray(lin.G))
+    t2 = time.perf_counter()
+    S = lin.Z @ dx
+    t3 = time.perf_counter()
+    return Sensitivity(S=np.asarray(S), dx=dx, params=list(par.names), lin=lin,
+                       timings={"factorize_s": t1 - t0, "solve_s": t2 - t1, "features_s": t3 - t2})
+
+
+# ----------------------------------------------------------------- tolerances
+def uniform_tolerance(S: np.ndarray, E: float) -> float:
+    """Eq. 12: ``|dxi_k| < E / (sqrt(N) sigma_max)`` for all k."""
+    N = S.shape[1]
+    smax = np.linalg.svd(S, compute_uv=False)[0]
+    return float(np.inf if smax == 0 else E / (np.sqrt(N) * smax))
+
+
+def sensitivity_tolerance(S: np.ndarray, E: float) -> np.ndarray:
+    """Eq. 13: ``|dxi_k| < E / (N sqrt(sum_i sigma_i) max_j(sqrt(sigma_j) |v_kj|))``, ``(N,)``."""
+    N = S.shape[1]
+    _, sig, Vt = np.linalg.svd(S, full_matrices=False)
+    V = Vt.T  # (N, r)
+    denom = N * np.sqrt(sig.sum()) * np.max(np.sqrt(sig)[None, :] * np.abs(V), axis=1)
+    with np.errstate(divide="ignore"):
+        return np.where(denom > 0, E / denom, np.inf)
+
+
+def tolerances(S: np.ndarray, bound: float = 5e-3, mode: str = "max") -> tuple[float, np.ndarray]:
+    """(uniform, per-parameter) tolerances on the ratios for a feature bound [m].
+
+    mode 'max': the bound holds at every corner: each 3 x N corner block with E = bound,
+    the tightest over corners kept. mode 'rmse': the RMS over corners is bounded:
+    the full S with E = sqrt(n_corners) * bound.
+    """
+    nc = S.shape[0] // 3
+    if mode == "rmse":
+        return uniform_tolerance(S, np.sqrt(nc) * bound), sensitivity_tolerance(S, np.sqrt(nc) * bound)
+    if mode != "max":
+        raise ValueError(f"tolerance mode {mode!r}; valid: 'max', 'rmse'")
+    u, t = np.inf, np.full(S.shape[1], np.inf)
+    for i in range(nc):
+        blk = S[3 * i : 3 * i + 3]
+        if not np.any(blk):
+            continue
+        u = min(u, uniform_tolerance(blk, bound))
+        t = np.minimum(t, sensitivity_tolerance(blk, bound))
+    return u, t
+
+
+# ------------------------------------------------------------------- analysis
+def per_bone_rms(S: np.ndarray, bone_names: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """(bones, ``(n_bones, p)``): RMS over each bone's corners of the displacement of each
+    column (a 100 % change of the parameter, Fig. 5)."""
+    disp2 = (S.reshape(-1, 3, S.shape[1]) ** 2).sum(axis=1)  # (nc, p)
+    bones = list(dict.fromkeys(bone_names))
+    out = np.array([np.sqrt(disp2[bone_names == b].mean(axis=0)) for b in bones])
+    return bones, out
+
+
+def analyse(S: np.ndarray, params: list[str], bone_names: np.ndarray, bound: float = 5e-3,
+            n_modes: int = 4) -> dict[str, Any]:
+    """Ranking, SVD and tolerances of a sensitivity matrix."""
+    nc = S.shape[0] // 3
+    norms = np.linalg.norm(S, axis=0)
+    order = np.argsort(-norms)
+    bones, rms = per_bone_rms(S, bone_names)
+    U, sig, Vt = np.linalg.svd(S, full_matrices=False)
+    k = min(n_modes, len(sig))
+    modes = Vt[:k].T * (sig[:k] / np.sqrt(nc))  # (p, k) RMS displacement per corner [m]
+    u_max, t_max = tolerances(S, bound, "max")
+    u_rms, t_rms = tolerances(S, bound, "rmse")
+    return {
+        "column_norm_m": dict(zip(params, norms)),
+        "ranking": [params[i] for i in order],
+        "per_bone_rms_m": {"bones": bones, "values": rms},
+        "singular_values": sig,
+        "V": Vt.T,
+        "modes_scaled_m": modes,
+        "tolerance": {
+            "bound_m": bound,
+            "uniform_max": u_max,
+            "uniform_rmse": u_rms,
+            "max": dict(zip(params, t_max)),
+            "rmse": dict(zip(params, t_rms)),
+        },
+    }
+
+
+# --------------------------------------------------------- checks by re-solving
+def _solve_z(model, params: dict[str, float], solve, settings):
+    from .equilibrium import feature_points
+
+    m = model.with_params(params)
+    eq = solve(m, settings)
+    if not eq.converged:
+        raise RuntimeError(f"re-solve with {params} did not converge (residual {eq.residual_norm:.3e})")
+    return m, eq, feature_points(m, eq.position, eq.rotation)
+
+
+def fd_check(model, sens: Sensitivity, solve, settings, linearize, par: Parameterisation,
+             rel_step: float = 1e-3, which: list[str] | None = None) -> dict[str, Any]:
+    """Central finite differences of the full nonlinear solve, parameter by parameter.
+
+    Error bound per parameter: the solver stops with a residual ``r``; the solution error
+    is then ``dx = K^-1 r`` (computed with the factorised tangent of each re-solve's
+    model at its own solution, by ``linearize``) and the feature error ``|Z dx|``. The FD
+    quotient inherits ``(|dz+| + |dz-|) / (2 h)`` from it, plus the truncation error
+    ``h^2 |z'''| / 6``, estimated as ``h^2 |S_col|`` (for compliance-like responses
+    ``z ~ 1/xi``, ``|z'''| = 6 |z'|``). A parameter passes when the largest entry of
+    ``|S_fd - S|`` is below 2 x that bound (the factor 2 covers the estimates).
+    """
+    from .linearization import current_ratios
+
+    xi0 = current_ratios(model, par)
+    names = par.names if which is None else which
+    out: dict[str, Any] = {"rel_step": rel_step, "params": {}, "passed": True}
+    t0 = time.perf_counter()
+    for name in names:
+        p = par.names.index(name)
+        h = rel_step * xi0[p]
+        zs, errs = [], []
+        for sgn in (+1, -1):
+            m, eq, z = _solve_z(model, {name: xi0[p] + sgn * h}, solve, settings)
+            lin = linearize(m, eq, par)
+            r = _residual_free(m, eq, lin)
+            dxe = factorize(lin.K).solve(r)
+            errs.append(np.abs(lin.Z @ dxe).max())
+            zs.append(z.ravel())
+        s_fd = (zs[0] - zs[1]) / (2 * h)
+        col = sens.S[:, p]
+        err = float(np.abs(s_fd - col).max())
+        bound = float(2 * ((errs[0] + errs[1]) / (2 * h) + (h / xi0[p]) ** 2 * np.abs(col).max()) + 1e-14)
+        ok = err <= bound
+        out["params"][name] = {"max_abs_error": err, "bound": bound, "max_abs_S": float(np.abs(col).max()),
+                               "passed": bool(ok)}
+        out["passed"] = out["passed"] and bool(ok)
+    out["time_s"] = time.perf_counter() - t0
+    return out
+
+
+def _residual_free(model, eq, lin: Linearization) -> np.ndarray:
+    """Gradient of the potential at the solution, on the free coordinates (the residual)."""
+    g = eq.engine.get("gradient")
+    if g is None:
+        from .assembly import RxyzAssembly
+
+        g = RxyzAssembly(model).gradient(eq.q)
+    return np.asarray(g)[lin.free]
+
+
+def validate(model, eq0, sens: Sensitivity, solve, settings, steps=(0.01, 0.1)) -> list[dict[str, Any]]:
+    """Fig. 4: relative error of the linear prediction for each parameter and step.
+
+    Error per vertebra: RMS over its corners of ``|dz_true - S dxi|``, normalised by the
+    largest per-vertebra RMS displacement under the brace.
+    """
+    from .equilibrium import feature_points, rest_state
+
+    rest = rest_state(model)
+    z_rest = feature_points(model, rest.position, rest.rotation)
+    z0 = feature_points(model, eq0.position, eq0.rotation)
+    bones = model.features.bone_name
+    vert = np.array([b != "pelvis" for b in bones])
+    brace = np.linalg.norm(z0 - z_rest, axis=1)
+    norm = max(np.sqrt(np.mean(brace[bones == b] ** 2)) for b in dict.fromkeys(bones[vert]))
+    rows = []
+    par_names = sens.params
+    given = model.case.data["params"] if model.case is not None else {}
+    for p, name in enumerate(par_names):
+        xi = float(given.get(name, 1.0))
+        for step in steps:
+            _, _, z = _solve_z(model, {name: xi * (1 + step)}, solve, settings)
+            pred = z0 + (sens.S[:, p] * xi * step).reshape(-1, 3)
+            e = np.linalg.norm(z - pred, axis=1)
+            per = [np.sqrt(np.mean(e[bones == b] ** 2)) for b in dict.fromkeys(bones[vert])]
+            rows.append({"param": name, "step": step, "max_rel_error": float(max(per) / norm)})
+    return rows

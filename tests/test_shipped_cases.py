@@ -1,0 +1,108 @@
+"""The shipped skeleton cases run end to end and their joints are built as METHOD.md says."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import exutorso as et
+from exutorso.joints import JOINT_TYPES, TABLE1, build_joints
+from exutorso.subject import VERTEBRAE
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+
+
+@pytest.fixture(scope="module")
+def subject():
+    from exutorso import anatomy
+
+    return anatomy.generate("scoliosis")
+
+
+@pytest.fixture(scope="module")
+def joints(subject):
+    return build_joints(subject)
+
+
+def test_joint_counts_and_defaults(joints):
+    assert len(joints) == 61
+    counts = {t: joints.types.count(t) for t in JOINT_TYPES}
+    assert counts == {"thoracic": 12, "lumbar": 5, "rib_vertebra": 24, "rib_sternum": 20}
+    for t in JOINT_TYPES:
+        assert np.all(joints.kbar[np.array(joints.types) == t] == TABLE1[t])
+    assert TABLE1["thoracic"][1] == 1720e3 and TABLE1["lumbar"][4] == 498.0  # SI: N/m, N*m/rad
+
+
+def test_frames_orthonormal_right_handed(joints):
+    R = joints.R0
+    assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+
+
+def test_intervertebral_frames(subject, joints):
+    com = {b.name: b.com for b in subject.bones}
+    spine = list(VERTEBRAE) + ["pelvis"]
+    for j, (upper, lower) in enumerate(zip(spine[:-1], spine[1:])):
+        assert joints.names[j] == f"{upper}-{lower}"
+        X, Y, Z = joints.R0[j].T
+        y = com[upper] - com[lower]
+        assert np.allclose(Y, y / np.linalg.norm(y))  # along the centres of mass, cranial
+        assert abs(X[2]) < 1e-12 and X[0] > 0  # in the frontal plane, towards the left
+        assert np.allclose(joints.origin[j], 0.5 * (com[upper] + com[lower]))
+        assert Z[2] > 0  # anterior
+
+
+def test_rib_frames(subject, joints):
+    for j, name in enumerate(joints.names):
+        if joints.types[j] not in ("rib_vertebra", "rib_sternum"):
+            continue
+        X, Y, Z = joints.R0[j].T
+        rib = name.split("-")[1] if joints.types[j] == "rib_vertebra" else name.split("-")[0]
+        mesh = subject.bone(rib).mesh
+        o = joints.origin[j]
+        # the origin is between the two surfaces, close to both
+        d_rib = abs(float(np.min(np.linalg.norm(mesh.vertices - o, axis=1))))
+        assert d_rib < 0.01
+        # X is along the rib there: the rib vertices near the joint spread mostly along X
+        near = mesh.vertices[np.linalg.norm(mesh.vertices - o, axis=1) < 0.025]
+        c = near - near.mean(axis=0)
+        spread = np.abs(c @ np.column_stack([X, Y, Z])).max(axis=0)
+        assert spread[0] > max(spread[1], spread[2])
+        assert abs(Y @ np.cross(X, [0, 1, 0])) < 1e-12  # Y: the vertical made orthogonal to X
+
+
+@pytest.mark.parametrize("name", ["scoliosis", "healthy"])
+def test_shipped_case_runs(tmp_path, name):
+    r = et.run(et.load_case(CASES / f"{name}.toml"), out_dir=tmp_path)
+    res = json.loads((tmp_path / "result.json").read_text())
+    assert res["model"]["n_bodies"] == 43 and res["model"]["n_joints"] == 61
+    assert res["model"]["n_dof"] == 6 * 43 + res["model"].get("n_free_nodes", 0) * 3
+    assert res["solver"]["converged"] is True
+    assert res["solver"]["residual_norm"] < 1e-6
+    assert abs(res["load"]["total_N"] - 250.0) < 1e-9
+    assert np.allclose(res["load"]["resultant_N"][0], 0.0, atol=1e-9)  # the pads balance laterally
+    target = 32.0 if name == "scoliosis" else 3.0
+    assert abs(res["cobb_deg"]["rest"] - target) < 1.0
+    assert res["cobb_deg"]["loaded"] != res["cobb_deg"]["rest"]
+    for k in ("subject", "joint_law", "load", "engine"):
+        assert res["plugins"][k]["name"] and res["plugins"][k]["version"]
+    assert res["resolved_case"]["params"]["kv_gamma"] == 1.0
+    f = np.load(tmp_path / "features.npz")
+    assert f["z_rest"].shape == (144, 3) and f["z_loaded"].shape == (144, 3) and f["bone"].shape == (144,)
+    assert (tmp_path / "case.resolved.toml").is_file()
+    # the equilibrium balances the loads: supports carry the resultant
+    again = et.load_case(tmp_path / "case.resolved.toml")
+    assert again.data == r.model.case.data
+
+
+def test_cli_set_and_errors(tmp_path, capsys):
+    from exutorso.cli import main
+
+    assert main(["run", str(CASES / "scoliosis.toml"), "--out", str(tmp_path / "a"), "--set",
+                 "params.kv_gamma=1.1", "--set", "load.options.total_N=100"]) == 0
+    res = json.loads((tmp_path / "a" / "result.json").read_text())
+    assert res["resolved_case"]["params"]["kv_gamma"] == 1.1 and abs(res["load"]["total_N"] - 100) < 1e-9
+    assert main(["run", str(CASES / "scoliosis.toml"), "--out", str(tmp_path / "b"), "--set", "solve.nope=1"]) == 2
+    assert "solve.nope" in capsys.readouterr().err
+    assert not (tmp_path / "b" / "result.json").exists()
