@@ -243,8 +243,8 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
         raise CaseError(f"{where}: tissue.young_pa must be > 0 and tissue.poisson in (-1, 0.5)")
     if t["n_tets"] < 100:
         raise CaseError(f"{where}: tissue.n_tets = {t['n_tets']} is too small (>= 100)")
-    if t["skin_units"] not in ("m", "mm"):
-        raise CaseError(f"{where}: tissue.skin_units must be 'm' or 'mm'")
+    if t["skin_units"] not in ("m", "cm", "mm"):
+        raise CaseError(f"{where}: tissue.skin_units must be 'm', 'cm' or 'mm'")
     s = data["solve"]
     if s["load_steps"] < 1 or s["max_iterations"] < 1 or s["rel_tol"] <= 0 or s["abs_tol"] <= 0:
         raise CaseError(f"{where}: solve.load_steps, max_iterations >= 1 and tolerances > 0 required")

@@ -168,7 +168,7 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     edge = meshing.edge_for_tets(float(skin.volume), t["n_tets"])
     spacing = t["bone_sample_spacing"] or edge
     pts, bidx = meshing.sample_bones(subject, spacing)
-    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge)
+    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones])
     tm["mesh_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     elements = TetElements(tmesh.nodes, tmesh.tets, material)

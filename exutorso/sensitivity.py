@@ -154,13 +154,18 @@ def fd_check(model, sens: Sensitivity, solve, settings, linearize, par: Paramete
              rel_step: float = 1e-3, which: list[str] | None = None) -> dict[str, Any]:
     """Central finite differences of the full nonlinear solve, parameter by parameter.
 
-    Error bound per parameter: the solver stops with a residual ``r``; the solution error
-    is then ``dx = K^-1 r`` (computed with the factorised tangent of each re-solve's
-    model at its own solution, by ``linearize``) and the feature error ``|Z dx|``. The FD
-    quotient inherits ``(|dz+| + |dz-|) / (2 h)`` from it, plus the truncation error
-    ``h^2 |z'''| / 6``, estimated as ``h^2 |S_col|`` (for compliance-like responses
-    ``z ~ 1/xi``, ``|z'''| = 6 |z'|``). A parameter passes when the largest entry of
-    ``|S_fd - S|`` is below 2 x that bound (the factor 2 covers the estimates).
+    For each parameter the model is re-solved at ``xi +- h`` and ``xi +- 2h``
+    (``h = rel_step * xi``), giving the central quotients ``D(h)`` and ``D(2h)``.
+    The error bound of ``D(h)`` has two parts, both measured, none assumed:
+
+    * solver error: each re-solve stops with a residual ``r``; its solution error is
+      ``dx = K^-1 r`` (with the factorised tangent of that re-solve, from ``linearize``)
+      and its feature error ``|Z dx|``; ``D(h)`` inherits ``(e+ + e-) / (2h)``;
+    * truncation error ``O(h^2)``: estimated by Richardson as ``|D(2h) - D(h)| / 3``,
+      itself uncertain by the solver error of both quotients.
+
+    A parameter passes when ``max |D(h) - S|`` is within twice that bound. The report
+    also gives the Richardson-extrapolated quotient's error (fourth order).
     """
     from .linearization import current_ratios
 
@@ -171,21 +176,24 @@ def fd_check(model, sens: Sensitivity, solve, settings, linearize, par: Paramete
     for name in names:
         p = par.names.index(name)
         h = rel_step * xi0[p]
-        zs, errs = [], []
-        for sgn in (+1, -1):
-            m, eq, z = _solve_z(model, {name: xi0[p] + sgn * h}, solve, settings)
+        z, e = {}, {}
+        for k in (1, -1, 2, -2):
+            m, eq, zk = _solve_z(model, {name: xi0[p] + k * h}, solve, settings)
             lin = linearize(m, eq, par)
-            r = _residual_free(m, eq, lin)
-            dxe = factorize(lin.K).solve(r)
-            errs.append(np.abs(lin.Z @ dxe).max())
-            zs.append(z.ravel())
-        s_fd = (zs[0] - zs[1]) / (2 * h)
+            dxe = factorize(lin.K).solve(_residual_free(m, eq, lin))
+            z[k], e[k] = zk.ravel(), float(np.abs(lin.Z @ dxe).max())
+        d1 = (z[1] - z[-1]) / (2 * h)
+        d2 = (z[2] - z[-2]) / (4 * h)
+        e1 = (e[1] + e[-1]) / (2 * h)
+        e2 = (e[2] + e[-2]) / (4 * h)
+        trunc = float(np.abs(d2 - d1).max()) / 3
         col = sens.S[:, p]
-        err = float(np.abs(s_fd - col).max())
-        bound = float(2 * ((errs[0] + errs[1]) / (2 * h) + (h / xi0[p]) ** 2 * np.abs(col).max()) + 1e-14)
+        err = float(np.abs(d1 - col).max())
+        bound = float(2 * (trunc + e1 + (e1 + e2) / 3) + 1e-15)
         ok = err <= bound
-        out["params"][name] = {"max_abs_error": err, "bound": bound, "max_abs_S": float(np.abs(col).max()),
-                               "passed": bool(ok)}
+        out["params"][name] = {"max_abs_error": err, "bound": bound, "truncation_estimate": trunc,
+                               "solver_error": e1, "richardson_error": float(np.abs(d1 + (d1 - d2) / 3 - col).max()),
+                               "max_abs_S": float(np.abs(col).max()), "passed": bool(ok)}
         out["passed"] = out["passed"] and bool(ok)
     out["time_s"] = time.perf_counter() - t0
     return out

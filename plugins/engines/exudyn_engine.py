@@ -196,7 +196,10 @@ class ExudynEngine:
         t_build = time.perf_counter() - t0
         mbs = system.mbs
         t0 = time.perf_counter()
-        ok = mbs.SolveStatic(system.settings, updateInitialValues=False, storeSolver=True)
+        try:
+            ok = mbs.SolveStatic(system.settings, updateInitialValues=False, storeSolver=True)
+        except exu.SolverError:  # no convergence (step size below the minimum): reported, not raised
+            ok = False
         t_solve = time.perf_counter() - t0
         solver = mbs.sys["staticSolver"]
         iters = int(solver.it.newtonStepsCount)

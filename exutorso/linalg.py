@@ -1,0 +1,238 @@
+"""Sparse symmetric linear solves for the Newton loop and the sensitivity solves.
+
+One entry point, :func:`factorize`, factorises a sparse symmetric matrix ``K``
+``(n, n)`` (the free-coordinate tangent of the torso; positive definite at a stable
+equilibrium, possibly indefinite during Newton iterations) once and returns a
+:class:`Factorization` whose ``solve(b)`` takes ``b`` of shape ``(n,)`` or ``(n, m)``
+and returns ``x`` of the same shape, in the units of ``b`` divided by those of ``K``.
+
+Solvers (``solver=`` by name, or ``"auto"``):
+
+* ``"pardiso"``: Intel MKL PARDISO through ``pypardiso`` (optional extra ``fast``),
+  symmetric indefinite mode (``mtype=-2``, Bunch-Kaufman pivoting with perturbation,
+  iterative refinement), upper triangle only, multithreaded;
+* ``"cholmod"``: SuiteSparse CHOLMOD supernodal Cholesky through ``scikit-sparse``
+  (needs the system library ``libsuitesparse-dev`` to build); positive definite only
+  (a non-positive-definite matrix falls through to the next solver);
+* ``"superlu"``: ``scipy.sparse.linalg.splu`` with the ``MMD_AT_PLUS_A`` ordering
+  (symmetric mode): always available, the fallback;
+* ``"superlu_colamd"``: the same with ``COLAMD`` (the former default, kept for
+  comparison);
+* ``"dense"``: LAPACK LU of the dense matrix (tests and tiny systems only).
+
+``"auto"`` tries, in the order of :data:`AUTO_ORDER` (chosen by measurement on the
+torso tangents, see ``benchmarks/README.md``), every solver that is installed and uses
+the first that factorises ``K`` without error. The returned object records which solver
+ran, which were skipped and why (``Factorization.info``), so a missing optional package
+is never a crash, only a slower run with an informative record.
+
+This module does not import Exudyn.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+import warnings
+from typing import Any, Callable
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+#: Order in which ``solver="auto"`` tries the solvers (fastest first, by measurement).
+AUTO_ORDER: tuple[str, ...] = ("pardiso", "cholmod", "superlu")
+
+#: Every solver name :func:`factorize` accepts (besides ``"auto"``).
+SOLVERS: tuple[str, ...] = ("pardiso", "cholmod", "superlu", "superlu_colamd", "dense")
+
+#: Names forced unavailable (tests simulate missing optional packages with this).
+DISABLED: set[str] = set()
+
+_PACKAGE = {"pardiso": "pypardiso", "cholmod": "sksparse"}
+
+
+class LinalgError(RuntimeError):
+    """No requested solver could factorise the matrix."""
+
+
+def why_unavailable(name: str) -> str | None:
+    """``None`` if solver ``name`` can be used here, else the reason (a sentence)."""
+    if name not in SOLVERS:
+        raise ValueError(f"linear solver {name!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+    if name in DISABLED:
+        return f"{name} disabled (exutorso.linalg.DISABLED)"
+    pkg = _PACKAGE.get(name)
+    if pkg is not None and importlib.util.find_spec(pkg) is None:
+        extra = " (pip install 'exutorso[fast]')" if name == "pardiso" else (
+            " (needs libsuitesparse-dev; pip install 'scikit-sparse<0.5')")
+        return f"{name}: python package {pkg!r} not installed{extra}"
+    if name == "pardiso":
+        try:
+            import pypardiso  # noqa: F401
+            from pypardiso import PyPardisoSolver
+
+            PyPardisoSolver()
+        except Exception as e:  # MKL runtime missing, ...
+            return f"pardiso: {type(e).__name__}: {e}"
+    if name == "cholmod":
+        try:
+            from sksparse import cholmod  # noqa: F401
+        except Exception as e:
+            return f"cholmod: {type(e).__name__}: {e}"
+    return None
+
+
+def available() -> dict[str, str | None]:
+    """``{solver: None or reason it is unavailable}`` for every solver."""
+    return {s: why_unavailable(s) for s in SOLVERS}
+
+
+class Factorization:
+    """A factorised ``K``.
+
+    solve(b) : b ``(n,)`` or ``(n, m)`` -> x of the same shape with ``K x = b``
+    solver   : name of the solver that ran
+    info     : {'solver', 'requested', 'n', 'nnz', 'factorize_s', 'skipped': [[name, reason], ...]}
+    """
+
+    def __init__(self, solver: str, solve: Callable[[np.ndarray], np.ndarray], n: int, info: dict[str, Any],
+                 release: Callable[[], None] | None = None):
+        self.solver = solver
+        self._solve = solve
+        self.n = n
+        self.info = info
+        self._release = release
+        self.shape = (n, n)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, dtype=float)
+        if b.shape[0] != self.n:
+            raise ValueError(f"linalg.solve: b has {b.shape[0]} rows, K is {self.n} x {self.n}")
+        if b.ndim not in (1, 2):
+            raise ValueError(f"linalg.solve: b must be (n,) or (n, m), got shape {b.shape}")
+        if b.ndim == 2 and b.shape[1] == 0:
+            return np.zeros_like(b)
+        x = self._solve(np.ascontiguousarray(b) if b.ndim == 1 else np.asfortranarray(b))
+        return np.asarray(x).reshape(b.shape)
+
+    def release(self) -> None:
+        """Free the solver's memory now (otherwise on garbage collection)."""
+        if self._release is not None:
+            self._release()
+            self._release = None
+
+    def __del__(self):
+        try:
+            self.release()
+        except Exception:
+            pass
+
+    def __repr__(self) -> str:
+        return f"Factorization({self.solver}, n={self.n}, {self.info.get('factorize_s', 0):.3g} s)"
+
+
+# --------------------------------------------------------------- the solvers
+def _pardiso(K: sp.csr_matrix):
+    from pypardiso import PyPardisoSolver
+
+    A = sp.triu(K, format="csr")
+    A.sort_indices()
+    A.data = np.ascontiguousarray(A.data, dtype=np.float64)
+    ps = PyPardisoSolver(mtype=-2)
+    # default iparm (iparm[0] = 0): nested-dissection ordering, 1e-8 pivot perturbation,
+    # up to 2 steps of iterative refinement
+    ps.factorize(A)
+
+    def solve(b):
+        return ps.solve(A, b)
+
+    def release():
+        ps.free_memory(everything=True)
+
+    return solve, release
+
+
+def _cholmod(K: sp.csr_matrix):
+    from sksparse import cholmod
+
+    with warnings.catch_warnings():
+        # CHOLMOD reports a non-positive-definite matrix as a warning in some versions
+        warnings.simplefilter("error", cholmod.CholmodWarning)
+        F = cholmod.cholesky(K.tocsc(), mode="supernodal", ordering_method="default")
+
+    def solve(b):
+        return F(b)
+
+    return solve, None
+
+
+def _superlu(K: sp.csr_matrix, permc: str = "MMD_AT_PLUS_A"):
+    opts = {"SymmetricMode": True} if permc == "MMD_AT_PLUS_A" else {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.SparseEfficiencyWarning)
+        lu = spla.splu(K.tocsc(), permc_spec=permc, diag_pivot_thresh=0.1 if opts else 1.0, options=opts)
+    return lu.solve, None
+
+
+def _dense(K: sp.csr_matrix):
+    lu = sla.lu_factor(K.toarray())
+    return (lambda b: sla.lu_solve(lu, b)), None
+
+
+_FACTOR = {
+    "pardiso": _pardiso,
+    "cholmod": _cholmod,
+    "superlu": _superlu,
+    "superlu_colamd": lambda K: _superlu(K, "COLAMD"),
+    "dense": _dense,
+}
+
+
+def factorize(K, solver: str = "auto") -> Factorization:
+    """Factorise the sparse symmetric ``K`` ``(n, n)`` with ``solver`` (a name or
+    ``"auto"``; see the module docstring).
+
+    A named solver that is not installed, or that fails on ``K`` (e.g. CHOLMOD on an
+    indefinite matrix), falls back along :data:`AUTO_ORDER` to ``"superlu"``; the
+    record of what ran and why is ``Factorization.info``. Raises :class:`LinalgError`
+    if nothing could factorise ``K`` (e.g. it is singular) and ``ValueError`` for an
+    unknown name or a non-square ``K``.
+    """
+    if solver != "auto" and solver not in SOLVERS:
+        raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+    K = sp.csr_matrix(K, dtype=float)
+    if K.shape[0] != K.shape[1]:
+        raise ValueError(f"linalg.factorize: K must be square, got {K.shape}")
+    n = K.shape[0]
+    if solver == "auto":
+        order = list(AUTO_ORDER)
+    else:
+        order = [solver] + [s for s in AUTO_ORDER if s != solver]
+    skipped: list[list[str]] = []
+    for name in order:
+        why = why_unavailable(name)
+        if why is not None:
+            skipped.append([name, why])
+            continue
+        t0 = time.perf_counter()
+        try:
+            solve, release = _FACTOR[name](K)
+        except Exception as e:  # a solver-specific failure: try the next one
+            skipped.append([name, f"{name} failed: {type(e).__name__}: {e}"])
+            continue
+        info = {"solver": name, "requested": solver, "n": n, "nnz": int(K.nnz),
+                "factorize_s": time.perf_counter() - t0, "skipped": skipped}
+        return Factorization(name, solve, n, info, release)
+    raise LinalgError(f"linalg.factorize: no solver could factorise the {n} x {n} matrix: "
+                      + "; ".join(r for _, r in skipped))
+
+
+def solve(K, b: np.ndarray, solver: str = "auto") -> np.ndarray:
+    """``K^-1 b`` with one factorisation (``b`` ``(n,)`` or ``(n, m)``)."""
+    F = factorize(K, solver)
+    try:
+        return F.solve(b)
+    finally:
+        F.release()

@@ -1,0 +1,76 @@
+"""A brace force field carried from another subject's skin (the paper carries the
+scoliotic subject's brace field to the healthy subject, METHOD.md section 5).
+
+The source is another case file (``source_case``, relative to this case file): its
+model is built (subject, tissue mesh, load scenario) and its nodal skin forces are
+carried to this model's skin through the anatomical correspondence of
+:mod:`exutorso.skinmap`: skin points correspond where their vertebral level and angle
+around the trunk agree. In the embedding ``(level * h, R cos(angle), R sin(angle))``
+(``h`` the mean level height of this subject, ``R = radius_m``), each source force is
+split over its ``k`` nearest target skin nodes with inverse-distance weights that sum
+to one, so the total force is preserved exactly; each force keeps its direction.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from exutorso.loads import LoadContext, Loads
+from exutorso.skinmap import mean_level_spacing, skin_coordinates
+
+
+def embed(level: np.ndarray, angle: np.ndarray, h: float, radius: float) -> np.ndarray:
+    return np.column_stack([level * h, radius * np.cos(angle), radius * np.sin(angle)])
+
+
+def transfer_forces(src_pts, src_f, src_names, src_com, dst_pts, dst_names, dst_com, k=4, radius=0.1):
+    """``(n_dst, 3)`` forces on the target skin points from forces on the source skin points."""
+    h = mean_level_spacing(dst_names, dst_com)
+    sl, sa = skin_coordinates(src_pts, src_names, src_com)
+    dl, da = skin_coordinates(dst_pts, dst_names, dst_com)
+    loaded = np.flatnonzero(np.linalg.norm(src_f, axis=1) > 0)
+    d, idx = cKDTree(embed(dl, da, h, radius)).query(embed(sl[loaded], sa[loaded], h, radius), k=k)
+    d = np.atleast_2d(d).reshape(len(loaded), k)
+    idx = np.atleast_2d(idx).reshape(len(loaded), k)
+    w = 1.0 / np.maximum(d, 1e-9)
+    w /= w.sum(axis=1, keepdims=True)
+    out = np.zeros((len(dst_pts), 3))
+    np.add.at(out, idx.ravel(), (w[:, :, None] * src_f[loaded][:, None, :]).reshape(-1, 3))
+    return out
+
+
+class TransferredField:
+    name = "transfer"
+    version = "0.1.0"
+    options = {"source_case": "", "k": 4, "radius_m": 0.1}
+
+    def __init__(self, source_case="", k=4, radius_m=0.1):
+        if not source_case:
+            raise ValueError("transfer: give 'source_case', the case file whose skin forces are carried over")
+        if k < 1 or radius_m <= 0:
+            raise ValueError("transfer: k must be >= 1 and radius_m > 0")
+        self.source, self.k, self.radius = source_case, int(k), float(radius_m)
+
+    def build(self, context: LoadContext) -> Loads:
+        from exutorso.case import load_case
+        from exutorso.model import build_model
+
+        if context.skin is None:
+            raise ValueError("transfer loads the skin: enable the soft tissue (tissue.enabled = true)")
+        path = Path(context.base_dir) / self.source
+        src = build_model(load_case(path))
+        if src.tissue is None or src.loads.node_force is None:
+            raise ValueError(f"transfer: the source case {path} has no skin forces (tissue off or a bone load)")
+        ids = np.flatnonzero(np.linalg.norm(src.loads.node_force, axis=1) > 0)
+        sp, sf = src.tissue.mesh.nodes[ids], src.loads.node_force[ids]
+        f = transfer_forces(sp, sf, src.bone_names, src.com, context.skin.points, context.bone_names, context.com,
+                            self.k, self.radius)
+        node_force = np.zeros((context.n_nodes, 3))
+        node_force[context.skin.node_ids] = f
+        return Loads(node_force=node_force, info={"source_case": str(path), "source_subject": src.subject.name,
+                                                  "source_total_N": src.loads.magnitude_sum(),
+                                                  "source_resultant_N": src.loads.total_force().tolist(),
+                                                  "source_pads": src.loads.info.get("pads", [])})
