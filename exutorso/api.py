@@ -21,7 +21,7 @@ import numpy as np
 from . import __version__, registry
 from .case import Case, dumps_toml
 from .equilibrium import Equilibrium, SolveSettings, feature_points, rest_state, spine_angles
-from .model import Model, build_model
+from .model import Model, build_model  # noqa: F401  (build_model: reuse a subject)
 from .results import write_json, write_npz, write_text
 
 
@@ -199,9 +199,10 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
             "joint_types": {t: model.joints.types.count(t) for t in dict.fromkeys(model.joints.types)},
         },
         "load": {
-            "total_N": L.magnitude_sum(),
-            "resultant_N": L.total_force(),
             **L.info,
+            "total_N": L.total(),
+            "force_magnitude_sum_N": L.magnitude_sum(),
+            "resultant_N": L.total_force(),
         },
         "cobb_deg": ana["cobb_deg"],
         "spine": ana["spine"],
@@ -261,6 +262,10 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
         write_text(out / "case.resolved.toml", dumps_toml(case.data))
         if case.data["output"]["features"]:
             write_npz(out / "features.npz", **arrays)
+        if model.loads.node_force is not None:
+            nf = model.loads.node_force
+            ids = np.flatnonzero(np.linalg.norm(nf, axis=1) > 0)
+            write_npz(out / "skin_forces.npz", points=model.tissue.mesh.nodes[ids], forces=nf[ids])
         if sens is not None:
             _write_sensitivity(out, model, sens)
         write_json(out / "result.json", summary)

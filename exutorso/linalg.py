@@ -20,6 +20,9 @@ Solvers (``solver=`` by name, or ``"auto"``):
   comparison);
 * ``"dense"``: LAPACK LU of the dense matrix (tests and tiny systems only).
 
+:class:`Solver` does the same for a sequence of matrices with one sparsity pattern (the
+Newton tangents): the ordering and symbolic analysis are computed once and reused.
+
 ``"auto"`` tries, in the order of :data:`AUTO_ORDER` (chosen by measurement on the
 torso tangents, see ``benchmarks/README.md``), every solver that is installed and uses
 the first that factorises ``K`` without error. The returned object records which solver
@@ -70,10 +73,7 @@ def why_unavailable(name: str) -> str | None:
         return f"{name}: python package {pkg!r} not installed{extra}"
     if name == "pardiso":
         try:
-            import pypardiso  # noqa: F401
-            from pypardiso import PyPardisoSolver
-
-            PyPardisoSolver()
+            _pardiso_solver()
         except Exception as e:  # MKL runtime missing, ...
             return f"pardiso: {type(e).__name__}: {e}"
     if name == "cholmod":
@@ -134,16 +134,48 @@ class Factorization:
 
 
 # --------------------------------------------------------------- the solvers
-def _pardiso(K: sp.csr_matrix):
+def _pardiso_solver():
+    """A ``PyPardisoSolver(mtype=-2)``; the MKL runtime is located once per process
+    (pypardiso otherwise searches ``sys.prefix`` on every construction, ~0.1 s)."""
+    import os
+
+    # Intel OpenMP threads spin for 200 ms after each parallel region by default and then
+    # steal the cores from the Python/numpy work between factorisations (measured on 2
+    # cores: 10.0 s -> 5.0 s for the default-mesh equilibrium); must be set before MKL's
+    # OpenMP runtime starts, an explicit user setting wins
+    os.environ.setdefault("KMP_BLOCKTIME", "0")
     from pypardiso import PyPardisoSolver
 
+    ps = PyPardisoSolver(mtype=-2)
+    if "PYPARDISO_MKL_RT" not in os.environ and getattr(ps.libmkl, "_name", None):
+        os.environ["PYPARDISO_MKL_RT"] = ps.libmkl._name
+    return ps
+
+
+def _same_pattern(cache: dict, A: sp.csr_matrix) -> bool:
+    return ("indptr" in cache and np.array_equal(cache["indptr"], A.indptr)
+            and np.array_equal(cache["indices"], A.indices))
+
+
+def _pardiso(K: sp.csr_matrix, cache: dict | None = None):
     A = sp.triu(K, format="csr")
     A.sort_indices()
     A.data = np.ascontiguousarray(A.data, dtype=np.float64)
-    ps = PyPardisoSolver(mtype=-2)
-    # default iparm (iparm[0] = 0): nested-dissection ordering, 1e-8 pivot perturbation,
-    # up to 2 steps of iterative refinement
-    ps.factorize(A)
+    # default iparm (iparm[0] = 0): nested-dissection (METIS) ordering, 1e-8 pivot
+    # perturbation, iterative refinement when pivots were perturbed
+    if cache is not None and "ps" in cache and _same_pattern(cache, A):
+        ps = cache["ps"]
+        ps.set_phase(22)  # numerical factorisation only: reuse the ordering and symbolic analysis
+        ps._call_pardiso(A, np.zeros((A.shape[0], 1)))
+        ps.factorized_A = A
+        cache["reused"] = True
+    else:
+        if cache is not None and "ps" in cache:
+            cache.pop("ps").free_memory(everything=True)
+        ps = _pardiso_solver()
+        ps.factorize(A)  # phase 12: analysis + numerical factorisation
+        if cache is not None:
+            cache.update(ps=ps, indptr=A.indptr.copy(), indices=A.indices.copy(), reused=False)
 
     def solve(b):
         return ps.solve(A, b)
@@ -151,16 +183,25 @@ def _pardiso(K: sp.csr_matrix):
     def release():
         ps.free_memory(everything=True)
 
-    return solve, release
+    return solve, (None if cache is not None else release)
 
 
-def _cholmod(K: sp.csr_matrix):
+def _cholmod(K: sp.csr_matrix, cache: dict | None = None):
     from sksparse import cholmod
 
+    C = K.tocsc()
+    C.sort_indices()
     with warnings.catch_warnings():
         # CHOLMOD reports a non-positive-definite matrix as a warning in some versions
         warnings.simplefilter("error", cholmod.CholmodWarning)
-        F = cholmod.cholesky(K.tocsc(), mode="supernodal", ordering_method="default")
+        if cache is not None and "factor" in cache and _same_pattern(cache, C):
+            F = cache["factor"]
+            F.cholesky_inplace(C)  # numerical factorisation with the cached symbolic one
+            cache["reused"] = True
+        else:
+            F = cholmod.cholesky(C, mode="supernodal", ordering_method="default")
+            if cache is not None:
+                cache.update(factor=F, indptr=C.indptr.copy(), indices=C.indices.copy(), reused=False)
 
     def solve(b):
         return F(b)
@@ -168,7 +209,7 @@ def _cholmod(K: sp.csr_matrix):
     return solve, None
 
 
-def _superlu(K: sp.csr_matrix, permc: str = "MMD_AT_PLUS_A"):
+def _superlu(K: sp.csr_matrix, cache: dict | None = None, permc: str = "MMD_AT_PLUS_A"):
     opts = {"SymmetricMode": True} if permc == "MMD_AT_PLUS_A" else {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", sp.SparseEfficiencyWarning)
@@ -176,7 +217,7 @@ def _superlu(K: sp.csr_matrix, permc: str = "MMD_AT_PLUS_A"):
     return lu.solve, None
 
 
-def _dense(K: sp.csr_matrix):
+def _dense(K: sp.csr_matrix, cache: dict | None = None):
     lu = sla.lu_factor(K.toarray())
     return (lambda b: sla.lu_solve(lu, b)), None
 
@@ -185,7 +226,7 @@ _FACTOR = {
     "pardiso": _pardiso,
     "cholmod": _cholmod,
     "superlu": _superlu,
-    "superlu_colamd": lambda K: _superlu(K, "COLAMD"),
+    "superlu_colamd": lambda K, cache=None: _superlu(K, cache, "COLAMD"),
     "dense": _dense,
 }
 
@@ -200,30 +241,71 @@ def factorize(K, solver: str = "auto") -> Factorization:
     if nothing could factorise ``K`` (e.g. it is singular) and ``ValueError`` for an
     unknown name or a non-square ``K``.
     """
+    return _factorize(K, solver, None)
+
+
+class Solver:
+    """Repeated factorisations of matrices with one sparsity pattern (Newton loops).
+
+    ``Solver(name).factorize(K)`` is :func:`factorize`, except that the fill-reducing
+    ordering and symbolic analysis of PARDISO (phase 11) and CHOLMOD (``analyze``) are
+    computed once and reused while the pattern of ``K`` stays the same; only the
+    numerical factorisation is redone. A solver holds one factorisation at a time: the
+    :class:`Factorization` a call returns is valid until the next call.
+    ``info['reused_analysis']`` says whether the analysis was reused.
+    """
+
+    def __init__(self, solver: str = "auto"):
+        if solver != "auto" and solver not in SOLVERS:
+            raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+        self.solver = solver
+        self._cache: dict[str, dict] = {}
+
+    def factorize(self, K) -> Factorization:
+        return _factorize(K, self.solver, self._cache)
+
+    def close(self) -> None:
+        """Free the cached factorisations."""
+        for c in self._cache.values():
+            if "ps" in c:
+                c["ps"].free_memory(everything=True)
+        self._cache.clear()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def _factorize(K, solver: str, caches: dict | None) -> Factorization:
     if solver != "auto" and solver not in SOLVERS:
         raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
     K = sp.csr_matrix(K, dtype=float)
     if K.shape[0] != K.shape[1]:
         raise ValueError(f"linalg.factorize: K must be square, got {K.shape}")
     n = K.shape[0]
-    if solver == "auto":
-        order = list(AUTO_ORDER)
-    else:
-        order = [solver] + [s for s in AUTO_ORDER if s != solver]
+    order = list(AUTO_ORDER) if solver == "auto" else [solver] + [s for s in AUTO_ORDER if s != solver]
     skipped: list[list[str]] = []
     for name in order:
         why = why_unavailable(name)
         if why is not None:
             skipped.append([name, why])
             continue
+        cache = None if caches is None else caches.setdefault(name, {})
         t0 = time.perf_counter()
         try:
-            solve, release = _FACTOR[name](K)
+            solve, release = _FACTOR[name](K, cache)
         except Exception as e:  # a solver-specific failure: try the next one
+            if cache is not None:
+                if "ps" in cache:
+                    cache["ps"].free_memory(everything=True)
+                cache.clear()
             skipped.append([name, f"{name} failed: {type(e).__name__}: {e}"])
             continue
         info = {"solver": name, "requested": solver, "n": n, "nnz": int(K.nnz),
-                "factorize_s": time.perf_counter() - t0, "skipped": skipped}
+                "factorize_s": time.perf_counter() - t0, "skipped": skipped,
+                "reused_analysis": bool(cache.get("reused", False)) if cache is not None else False}
         return Factorization(name, solve, n, info, release)
     raise LinalgError(f"linalg.factorize: no solver could factorise the {n} x {n} matrix: "
                       + "; ".join(r for _, r in skipped))

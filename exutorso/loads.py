@@ -58,14 +58,22 @@ class Loads:
     bone_point   : (m, 3) application point at rest, global [m] (a material point of the bone)
     bone_force   : (m, 3) force [N]
     node_force   : (n_nodes, 3) forces on tissue nodes [N], or None
-    info         : JSON-able description (pads, totals) for the result file
+    groups       : pad name -> indices of the tissue nodes it loads (skin pads), or {}
+    info         : JSON-able description (pads, totals) for the result file; ``total_N``
+                   there, when given, is the scenario's total (the sum of the pads'
+                   resultant magnitudes), else the sum of the force magnitudes is used
     """
 
     bone: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     bone_point: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     bone_force: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     node_force: np.ndarray | None = None
+    groups: dict[str, np.ndarray] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+
+    def total(self) -> float:
+        """The scenario's total force [N] (see ``info``)."""
+        return float(self.info.get("total_N", self.magnitude_sum()))
 
     def total_force(self) -> np.ndarray:
         """(3,) resultant force [N]."""

@@ -199,7 +199,10 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     src = registry.create("subject", data["subject"]["source"], data["subject"]["options"], f"{case.path} [subject]")
     plugins["subject"] = registry.describe(src)
     if subject is None:
-        subject = src.build(case.base_dir)
+        try:
+            subject = src.build(case.base_dir)
+        except ValueError as exc:
+            raise CaseError(f"{case.path} [subject] {src.name!r}: {exc}") from None
     timings["subject_s"] = time.perf_counter() - t0
 
     names = subject.names
@@ -237,7 +240,10 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     plugins["load"] = registry.describe(scen)
     t0 = time.perf_counter()
     ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir)
-    loads = scen.build(ctx)
+    try:
+        loads = scen.build(ctx)
+    except ValueError as exc:
+        raise CaseError(f"{case.path} [load] scenario {scen.name!r}: {exc}") from None
     if loads.node_force is not None:
         if tissue is None:
             raise CaseError(f"{case.path}: load scenario {scen.name!r} loads the skin, but tissue.enabled = false")

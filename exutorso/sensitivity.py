@@ -44,8 +44,12 @@ class Sensitivity:
 
 
 def factorize(K):
-    """Sparse LU of the tangent (SuperLU with COLAMD ordering)."""
-    return spla.splu(K.tocsc(), permc_spec="COLAMD")
+    """Factorisation of the symmetric tangent ``K`` ``(n_free, n_free)``: an object with
+    ``.solve(b)`` (``b`` ``(n_free,)`` or ``(n_free, p)``) and ``.info`` (which solver ran,
+    which were unavailable); :func:`exutorso.linalg.factorize` with ``"auto"``."""
+    from .linalg import factorize as _factorize
+
+    return _factorize(K, "auto")
 
 
 def sensitivity_matrix(lin: Linearization, par: Parameterisation) -> Sensitivity:

@@ -56,11 +56,16 @@ def ring_centres(points: np.ndarray, n_bins: int = 30) -> tuple[np.ndarray, np.n
     return np.array(mids), np.array(cents)
 
 
-def skin_coordinates(points: np.ndarray, bone_names: list[str], com: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(level, angle)`` of skin points ``(n, 3)`` (see the module docstring)."""
+def skin_coordinates(points: np.ndarray, bone_names: list[str], com: np.ndarray,
+                     skin_points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(level, angle)`` of points ``(n, 3)`` on a skin (see the module docstring).
+
+    ``skin_points``: all the skin's points, whose ring centroids define the angle; by
+    default ``points`` itself (then it must be the whole skin, not a patch of it).
+    """
     heights = vertebra_heights(bone_names, com)
     level = fractional_level(points[:, 1], heights)
-    my, mc = ring_centres(points)
+    my, mc = ring_centres(points if skin_points is None else skin_points)
     cx = np.interp(points[:, 1], my, mc[:, 0])
     cz = np.interp(points[:, 1], my, mc[:, 1])
     angle = np.arctan2(points[:, 2] - cz, points[:, 0] - cx)

@@ -72,9 +72,15 @@ def test_rib_frames(subject, joints):
         assert abs(Y @ np.cross(X, [0, 1, 0])) < 1e-12  # Y: the vertical made orthogonal to X
 
 
-@pytest.mark.parametrize("name", ["scoliosis", "healthy"])
+COARSE = {"scoliosis": ["tissue.n_tets=3000"],
+          "healthy": ["tissue.n_tets=3000", 'load.options.source_overrides=["tissue.n_tets=3000"]'],
+          "bone_pads": [], "user_meshes": []}
+
+
+@pytest.mark.parametrize("name", sorted(COARSE))
 def test_shipped_case_runs(tmp_path, name):
-    r = et.run(et.load_case(CASES / f"{name}.toml"), out_dir=tmp_path)
+    """Every shipped case runs (coarse meshes here; the set-up command runs the default mesh)."""
+    r = et.run(et.load_case(CASES / f"{name}.toml", overrides=COARSE[name]), out_dir=tmp_path)
     res = json.loads((tmp_path / "result.json").read_text())
     assert res["model"]["n_bodies"] == 43 and res["model"]["n_joints"] == 61
     assert res["model"]["n_dof"] == 6 * 43 + res["model"].get("n_free_nodes", 0) * 3
@@ -82,7 +88,7 @@ def test_shipped_case_runs(tmp_path, name):
     assert res["solver"]["residual_norm"] < 1e-6
     assert abs(res["load"]["total_N"] - 250.0) < 1e-9
     assert np.allclose(res["load"]["resultant_N"][0], 0.0, atol=1e-9)  # the pads balance laterally
-    target = 32.0 if name == "scoliosis" else 3.0
+    target = 3.0 if name == "healthy" else 32.0
     assert abs(res["cobb_deg"]["rest"] - target) < 1.0
     assert res["cobb_deg"]["loaded"] != res["cobb_deg"]["rest"]
     for k in ("subject", "joint_law", "load", "engine"):
@@ -91,6 +97,13 @@ def test_shipped_case_runs(tmp_path, name):
     f = np.load(tmp_path / "features.npz")
     assert f["z_rest"].shape == (144, 3) and f["z_loaded"].shape == (144, 3) and f["bone"].shape == (144,)
     assert (tmp_path / "case.resolved.toml").is_file()
+    if res["resolved_case"]["sensitivity"]["enabled"]:
+        sen = np.load(tmp_path / "sensitivity.npz")
+        assert sen["S"].shape == (432, 20) and list(sen["params"])[-2:] == ["mu", "lambda"]
+        rows = (tmp_path / "tolerances.csv").read_text().splitlines()
+        assert rows[0] == "param,max_5mm_pct,rmse_5mm_pct" and rows[1].startswith("all,") and len(rows) == 22
+        assert len(res["sensitivity"]["ranking"]) == 20
+        assert res["sensitivity"]["timings_s"]["sensitivity_step"] > 0
     # the equilibrium balances the loads: supports carry the resultant
     again = et.load_case(tmp_path / "case.resolved.toml")
     assert again.data == r.model.case.data
@@ -99,10 +112,10 @@ def test_shipped_case_runs(tmp_path, name):
 def test_cli_set_and_errors(tmp_path, capsys):
     from exutorso.cli import main
 
-    assert main(["run", str(CASES / "scoliosis.toml"), "--out", str(tmp_path / "a"), "--set",
+    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "a"), "--set",
                  "params.kv_gamma=1.1", "--set", "load.options.total_N=100"]) == 0
     res = json.loads((tmp_path / "a" / "result.json").read_text())
     assert res["resolved_case"]["params"]["kv_gamma"] == 1.1 and abs(res["load"]["total_N"] - 100) < 1e-9
-    assert main(["run", str(CASES / "scoliosis.toml"), "--out", str(tmp_path / "b"), "--set", "solve.nope=1"]) == 2
+    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "b"), "--set", "solve.nope=1"]) == 2
     assert "solve.nope" in capsys.readouterr().err
     assert not (tmp_path / "b" / "result.json").exists()

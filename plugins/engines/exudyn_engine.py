@@ -69,18 +69,15 @@ class ExudynSystem:
 
         def skel_force(mbs_, t, item, q, q_t):
             t0 = time.perf_counter()
-            q = np.asarray(q)
-            out = t * asm.bone_load_force(q) - asm.joints_force(q)
+            out = self.skeleton_force(np.asarray(q), t)
             calls["force"] += 1
             calls["force_s"] += time.perf_counter() - t0
             return out
 
         def skel_jac(mbs_, t, item, q, q_t, fODE2, fODE2_t):
             t0 = time.perf_counter()
-            q = np.asarray(q)
-            K = asm.joints_stiffness(q) + t * asm.bone_load_stiffness(q)
+            out = _container(self.skeleton_stiffness(np.asarray(q), t), fODE2)
             calls["jacobian"] += 1
-            out = _container(K, fODE2)
             calls["jacobian_s"] += time.perf_counter() - t0
             return out
 
@@ -96,18 +93,15 @@ class ExudynSystem:
 
             def tis_force(mbs_, t, item, q, q_t):
                 t0 = time.perf_counter()
-                q = np.asarray(q)
-                out = t * asm.node_load_force(q) - asm.tissue_force(q)
+                out = self.tissue_force(np.asarray(q), t)
                 calls["force"] += 1
                 calls["force_s"] += time.perf_counter() - t0
                 return out
 
             def tis_jac(mbs_, t, item, q, q_t, fODE2, fODE2_t):
                 t0 = time.perf_counter()
-                q = np.asarray(q)
-                K = asm.tissue_stiffness(q) + t * asm.node_load_stiffness(q)
+                out = _container(self.tissue_stiffness(np.asarray(q), t), fODE2)
                 calls["jacobian"] += 1
-                out = _container(K, fODE2)
                 calls["jacobian_s"] += time.perf_counter() - t0
                 return out
 
@@ -137,6 +131,47 @@ class ExudynSystem:
         )
         if idx != expected:
             raise RuntimeError("exudyn: unexpected ODE2 coordinate layout; the assembly cannot map coordinates")
+
+    # ------------------------------------------------ the user functions' physics
+    # (the force and sparse-Jacobian user functions handed to Exudyn call exactly these;
+    # the fast Newton loop assembles its tangent from the same two pieces)
+    def skeleton_force(self, qb: np.ndarray, t: float) -> np.ndarray:
+        """``(6 nb,)`` RHS of the joints object: ``t f_bone_loads - f_joints`` [N, N*m]."""
+        asm = self.asm
+        return t * asm.bone_load_force(qb) - asm.joints_force(qb)
+
+    def skeleton_stiffness(self, qb: np.ndarray, t: float) -> sp.csr_matrix:
+        """``(6 nb, 6 nb)`` ``-d(skeleton_force)/dq`` (sparse, symmetric)."""
+        asm = self.asm
+        return asm.joints_stiffness(qb) + t * asm.bone_load_stiffness(qb)
+
+    def tissue_force(self, q: np.ndarray, t: float) -> np.ndarray:
+        """``(ndof,)`` RHS of the tissue object: ``t f_skin_loads - f_tissue``."""
+        asm = self.asm
+        return t * asm.node_load_force(q) - asm.tissue_force(q)
+
+    def tissue_stiffness(self, q: np.ndarray, t: float) -> sp.csr_matrix:
+        """``(ndof, ndof)`` ``-d(tissue_force)/dq`` (sparse, symmetric)."""
+        asm = self.asm
+        return asm.tissue_stiffness(q) + t * asm.node_load_stiffness(q)
+
+    def tangent(self, q: np.ndarray, t: float) -> sp.csr_matrix:
+        """``(ndof, ndof)`` tangent ``K = -d(f_ext t - f_int)/dq`` at load factor ``t``:
+        the sum of the two user-function Jacobians that Exudyn's Newton would assemble."""
+        asm = self.asm
+        Kb = self.skeleton_stiffness(q[: asm.nbd], t).tocoo()
+        K = sp.csr_matrix((Kb.data, (Kb.row, Kb.col)), shape=(asm.ndof, asm.ndof))
+        if self.model.tissue is not None:
+            K = K + self.tissue_stiffness(q, t)
+        return K.tocsr()
+
+    def ae_indices(self) -> np.ndarray:
+        """``(n_constraints,)`` index of each support constraint's multiplier in Exudyn's AE vector."""
+        return np.array([self.mbs.systemData.GetObjectLTGAE(o)[0] for o, _, _ in self.constraints], dtype=int)
+
+    def constrained_dofs(self) -> np.ndarray:
+        """``(n_constraints,)`` ODE2 index each support constraint fixes (in constraint order)."""
+        return np.array([6 * b + c for _, b, c in self.constraints], dtype=int)
 
     @staticmethod
     def _settings(settings: SolveSettings, threads: int):
@@ -176,15 +211,219 @@ class ExudynSystem:
         return r, J
 
 
-class ExudynEngine:
-    name = "exudyn"
-    version = "0.1.0"
-    options = {"threads": 1}
+class ExudynResidual:
+    """Exudyn's static Newton residual at given coordinates and load factor.
 
-    def __init__(self, threads: int = 1):
+    Wraps one ``exu.MainSolverStatic`` (``InitializeSolver`` resets the state to the
+    initial one and the time to 0, so it is called once, here). ``__call__(q, t)`` writes
+    ``q`` ``(ndof,)`` into Exudyn's current configuration, sets the time to the load factor
+    ``t`` (the user functions scale the loads by ``t``), and returns Exudyn's residual
+    ``[t f_ext - f_int + C_q^T lambda ; C(q)]`` ``(ndof + n_ae,)`` [N, N*m; m, rad].
+    """
+
+    def __init__(self, system: "ExudynSystem"):
+        self.system = system
+        self.mbs = system.mbs
+        self.solver = exu.MainSolverStatic()
+        self.solver.InitializeSolver(self.mbs, system.settings)
+        self.calls = 0
+        self.seconds = 0.0
+
+    def __call__(self, q: np.ndarray, t: float) -> np.ndarray:
+        t0 = time.perf_counter()
+        sd = self.mbs.systemData
+        sd.SetODE2Coordinates(np.asarray(q, dtype=float), exu.ConfigurationType.Current)
+        sd.SetTime(float(t), exu.ConfigurationType.Current)
+        self.solver.ComputeNewtonResidual(self.mbs, self.system.settings)
+        r = np.array(self.solver.GetSystemResidual())
+        self.calls += 1
+        self.seconds += time.perf_counter() - t0
+        return r
+
+    def finalize(self) -> None:
+        self.solver.FinalizeSolver(self.mbs, self.system.settings)
+
+
+def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
+                max_halvings: int = 12, max_growth: float = 10.0) -> dict:
+    """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
+
+    * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
+      (the supports are linear coordinate constraints ``q_fixed = 0``; they are
+      eliminated, so their multipliers never enter the free rows);
+    * tangent: :meth:`ExudynSystem.tangent`, the same sparse user-function Jacobians
+      Exudyn's own Newton assembles, restricted to the free coordinates, factorised by
+      :func:`exutorso.linalg.factorize` (``linear_solver``);
+    * load steps: ``settings.load_steps`` equal steps of the load factor; a step that
+      fails (iteration limit, no residual decrease, non-finite values) is retried with a
+      quarter of the increment (as Exudyn's ``adaptiveStep``), down to ``1e-8``;
+    * convergence per load step, as Exudyn's Newton (``weightTolerancePerCoordinate``
+      off, ``adaptInitialResidual`` on): ``|r_free| <= abs_tol`` or
+      ``|r_free| <= rel_tol r_ref`` (2-norm; ``r_ref`` = the larger of the residual at the
+      start of the step and after its first iteration), at most
+      ``settings.max_iterations`` iterations per step;
+    * safeguard: backtracking on the residual norm (halving, up to ``max_halvings``
+      times) when a step gives a non-finite residual or one more than ``max_growth``
+      times the current one. The full Newton step is otherwise taken, as in Exudyn:
+      after a load increment the residual of the torso typically grows 3-4x in the
+      first iteration before converging quadratically, and a monotone residual
+      decrease test would reject those good steps (measured: 142 instead of 15
+      iterations at the default mesh).
+
+    The converged coordinates, the load factor and the support multipliers (recovered
+    from the residual rows of the fixed coordinates) are written back into Exudyn's
+    current state. Returns a dict with ``converged``, ``q`` ``(ndof,)``, ``load_factor``,
+    ``iterations``, ``message``, ``linear_solver`` (what ran, what was skipped) and
+    per-phase ``timings`` [s].
+    """
+    from exutorso import linalg
+
+    asm = system.asm
+    n = asm.ndof
+    free = np.setdiff1d(np.arange(n), asm.fixed_dofs())
+    res = ExudynResidual(system)
+    q = system.q()  # the initial state (InitializeSolver reset it)
+    tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0}
+    lsolver = linalg.Solver(linear_solver)  # reuses the ordering/analysis across iterations
+    solvers_used: dict[str, int] = {}
+    skipped: dict[str, str] = {}
+    iterations, factorizations, halvings = 0, 0, 0
+    steps: list[dict] = []
+    message = ""
+
+    def norm(r):
+        e = float(np.linalg.norm(r[free]))
+        return e if np.isfinite(e) else np.inf
+
+    def load_step(q0, t):
+        """Newton at load factor t from q0: (ok, q, iterations, residual, why)."""
+        nonlocal factorizations, halvings
+        qk = q0.copy()
+        r = res(qk, t)
+        e = e_ref = norm(r)
+        it = 0
+        while True:
+            if it == 1:
+                e_ref = max(e_ref, e)
+            if e <= settings.abs_tol or e <= settings.rel_tol * e_ref:
+                return True, qk, it, e, ""
+            if not np.isfinite(e):
+                return False, qk, it, e, "non-finite residual"
+            if it >= settings.max_iterations:
+                return False, qk, it, e, f"{it} iterations without convergence (residual {e:.3e})"
+            t0 = time.perf_counter()
+            K = system.tangent(qk, t)[free][:, free]
+            t1 = time.perf_counter()
+            try:
+                F = lsolver.factorize(K)
+            except linalg.LinalgError as err:
+                return False, qk, it, e, f"tangent not factorisable: {err}"
+            t2 = time.perf_counter()
+            dq = F.solve(r[free])
+            F.release()
+            t3 = time.perf_counter()
+            tm["tangent_s"] += t1 - t0
+            tm["factorize_s"] += t2 - t1
+            tm["linear_solve_s"] += t3 - t2
+            factorizations += 1
+            solvers_used[F.solver] = solvers_used.get(F.solver, 0) + 1
+            skipped.update({k: v for k, v in F.info["skipped"]})
+            alpha = 1.0
+            for _ in range(max_halvings + 1):
+                qn = qk.copy()
+                qn[free] += alpha * dq
+                rn = res(qn, t)
+                en = norm(rn)
+                if en <= max_growth * e:
+                    break
+                alpha *= 0.5
+                halvings += 1
+            else:
+                return False, qk, it, e, (f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
+                                          f"after {max_halvings} halvings")
+            qk, r, e = qn, rn, en
+            it += 1
+
+    t_done, dt = 0.0, 1.0 / max(1, settings.load_steps)
+    ok = True
+    while t_done < 1.0 - 1e-12:
+        t = min(1.0, t_done + dt)
+        good, q_new, it, e, why = load_step(q, t)
+        iterations += it
+        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good})
+        if good:
+            q, t_done = q_new, t
+            continue
+        dt *= 0.25
+        if dt < 1e-8:
+            ok = False
+            message = f"load factor {t:.6g}: {why}; step size below 1e-8, stopped at load factor {t_done:.6g}"
+            break
+
+    # write the state back into Exudyn: coordinates, time, support multipliers
+    cd = system.constrained_dofs()
+    ae = system.ae_indices()
+    n_ae = system.mbs.systemData.AEsize()
+    lam = np.zeros(n_ae)
+    system.mbs.systemData.SetAECoordinates(lam, exu.ConfigurationType.Current)
+    r0 = res(q, t_done)
+    if len(cd):
+        # the residual rows of the fixed coordinates are r0 + s lambda with s = +-1 (C_q^T)
+        probe = np.zeros(n_ae)
+        probe[ae] = 1.0
+        system.mbs.systemData.SetAECoordinates(probe, exu.ConfigurationType.Current)
+        s = res(q, t_done)[cd] - r0[cd]
+        lam[ae] = -r0[cd] / s
+        system.mbs.systemData.SetAECoordinates(lam, exu.ConfigurationType.Current)
+    r = res(q, t_done)
+    t_res = res.seconds
+    lsolver.close()
+    res.finalize()
+    sd = system.mbs.systemData
+    sd.SetODE2Coordinates(q, exu.ConfigurationType.Current)
+    sd.SetAECoordinates(lam, exu.ConfigurationType.Current)
+    sd.SetTime(t_done, exu.ConfigurationType.Current)
+    return {
+        "converged": ok, "q": q, "lambda": lam, "load_factor": t_done, "iterations": iterations,
+        "factorizations": factorizations, "line_search_halvings": halvings, "message": message,
+        "residual_ode2": r[:n], "steps": steps,
+        "linear_solver": {"requested": linear_solver, "used": solvers_used, "skipped": skipped},
+        "timings": {**tm, "residual_s": t_res, "residual_calls": res.calls},
+    }
+
+
+class ExudynEngine:
+    """Exudyn backend.
+
+    Options:
+
+    * ``threads``: Exudyn's ``parallel.numberOfThreads`` (C++ object loops);
+    * ``newton``: ``"fast"`` (default): a Newton loop driven from Python on Exudyn's
+      residual, with the user-function tangent factorised by :mod:`exutorso.linalg`
+      (:func:`newton_fast`); ``"exudyn"``: Exudyn's own ``mbs.SolveStatic`` with
+      ``EigenSparse`` (Eigen's SparseLU; ~10-40x slower factorisations on torso meshes);
+    * ``linear_solver``: for ``newton = "fast"``: ``"auto"`` or a solver name of
+      :mod:`exutorso.linalg` (``pardiso``, ``cholmod``, ``superlu``, ...); a missing
+      optional solver falls back (recorded in ``Equilibrium.engine["linear_solver"]``).
+    """
+
+    name = "exudyn"
+    version = "0.2.0"
+    options = {"threads": 1, "newton": "fast", "linear_solver": "auto"}
+
+    def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto"):
+        from exutorso import linalg
+
         if threads < 1:
             raise ValueError(f"exudyn engine: threads = {threads} must be >= 1")
+        if newton not in ("fast", "exudyn"):
+            raise ValueError(f"exudyn engine: newton = {newton!r}; valid: 'fast', 'exudyn'")
+        if linear_solver != "auto" and linear_solver not in linalg.SOLVERS:
+            raise ValueError(f"exudyn engine: linear_solver = {linear_solver!r}; valid: 'auto', "
+                             + ", ".join(repr(x) for x in linalg.SOLVERS))
         self.threads = threads
+        self.newton = newton
+        self.linear_solver = linear_solver
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:
         return ExudynSystem(model, settings or SolveSettings(), self.threads)
@@ -195,20 +434,35 @@ class ExudynEngine:
         system = self.build(model, settings)
         t_build = time.perf_counter() - t0
         mbs = system.mbs
+        extra: dict = {"newton": self.newton}
+        timings: dict = {}
         t0 = time.perf_counter()
-        try:
-            ok = mbs.SolveStatic(system.settings, updateInitialValues=False, storeSolver=True)
-        except exu.SolverError:  # no convergence (step size below the minimum): reported, not raised
-            ok = False
-        t_solve = time.perf_counter() - t0
-        solver = mbs.sys["staticSolver"]
-        iters = int(solver.it.newtonStepsCount)
-        q = system.q()
-        lam = np.array(mbs.systemData.GetAECoordinates())
-        r, _ = system.residual_and_jacobian(dense=False)
+        if self.newton == "fast":
+            out = newton_fast(system, settings, self.linear_solver)
+            t_solve = time.perf_counter() - t0
+            ok, iters = out["converged"], out["iterations"]
+            q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
+            extra.update({k: out[k] for k in ("linear_solver", "load_factor", "message", "steps",
+                                              "factorizations", "line_search_halvings")})
+            timings = {f"newton_{k}": v for k, v in out["timings"].items()}
+        else:
+            message = ""
+            try:
+                ok = mbs.SolveStatic(system.settings, updateInitialValues=False, storeSolver=True)
+            except exu.SolverError as err:  # no convergence (step size below the minimum): reported, not raised
+                ok, message = False, str(err)
+            t_solve = time.perf_counter() - t0
+            solver = mbs.sys["staticSolver"]
+            iters = int(solver.it.newtonStepsCount)
+            extra.update({"factorizations": int(solver.it.newtonJacobiCount), "message": message,
+                          "linear_solver": {"used": {"exudyn EigenSparse": int(solver.it.newtonJacobiCount)}}})
+            q = system.q()
+            lam = np.array(mbs.systemData.GetAECoordinates())
+            r, _ = system.residual_and_jacobian(dense=False)
         n2 = system.asm.ndof
+        ae = system.ae_indices()
         reactions = [
-            {"bone": model.bone_names[b], "dof": ["ux", "uy", "uz", "a", "b", "c"][c], "value": float(lam[i])}
+            {"bone": model.bone_names[b], "dof": ["ux", "uy", "uz", "a", "b", "c"][c], "value": float(lam[ae[i]])}
             for i, (_, b, c) in enumerate(system.constraints)
         ]
         p, A = system.asm.bone_pose(q)
@@ -220,16 +474,17 @@ class ExudynEngine:
             nodes=nodes,
             reactions=reactions,
             converged=bool(ok),
-            newton_iterations=iters,
+            newton_iterations=int(iters),
             residual_norm=float(np.linalg.norm(r[:n2])),
             timings={
                 "engine_build_s": t_build,
                 "solve_s": t_solve,
                 "user_force_s": system.calls["force_s"],
                 "user_jacobian_s": system.calls["jacobian_s"],
+                **timings,
             },
             engine={"system": system, "jacobian_calls": system.calls["jacobian"],
-                    "gradient": system.asm.gradient(q)},
+                    "gradient": system.asm.gradient(q), **extra},
         )
 
     def linearize(self, model, eq: Equilibrium, par) -> Linearization:

@@ -101,7 +101,8 @@ class BonePads:
             ("upper", [f"rib_{concave}{i}" for i in self.upper_ribs], -s, s, fractions[1]),
             ("lower", ["pelvis"], -s, s, fractions[2]),
         ]
-        bones, points, forces, info = [], [], [], {"apex": apex, "convex_side": side, "pads": []}
+        bones, points, forces, info = [], [], [], {"apex": apex, "convex_side": side, "pads": [],
+                                                   "total_N": self.total}
         for pad, names, pad_side, push, frac in pads:
             mag = self.total * frac
             d = np.array([push * np.cos(self.direction), 0.0, np.sin(self.direction)])

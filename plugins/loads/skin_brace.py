@@ -135,12 +135,14 @@ class SkinThreePointBrace:
         else:
             mags = self.total * share
         node_force = np.zeros((context.n_nodes, 3))
+        groups = {}
         for k, d in enumerate(info_pads):
             node_force[sk.node_ids] += mags[k] * unit_f[k]
+            groups[d["pad"]] = sk.node_ids[nodes_of[k]]
             d["force_N"] = float(mags[k])
             d["resultant_N"] = (mags[k] * e[k]).tolist()
             d["peak_pressure_kPa"] = float(mags[k] * d.pop("_peak_per_N") * 1e-3)
             d.pop("_unit_resultant")
-        info = {"apex": apex, "convex_side": convex, "pads": info_pads,
+        info = {"apex": apex, "convex_side": convex, "pads": info_pads, "total_N": float(mags.sum()),
                 "shares": (mags / max(mags.sum(), 1e-300)).tolist()}
-        return Loads(node_force=node_force, info=info)
+        return Loads(node_force=node_force, groups=groups, info=info)

@@ -1,14 +1,16 @@
 """A brace force field carried from another subject's skin (the paper carries the
 scoliotic subject's brace field to the healthy subject, METHOD.md section 5).
 
-The source is another case file (``source_case``, relative to this case file): its
-model is built (subject, tissue mesh, load scenario) and its nodal skin forces are
+The source is another case file (``source_case``, relative to this case file, with
+``source_overrides`` such as ``["tissue.n_tets=5000"]`` applied): its model is built (subject, tissue mesh, load scenario) and its nodal skin forces are
 carried to this model's skin through the anatomical correspondence of
 :mod:`exutorso.skinmap`: skin points correspond where their vertebral level and angle
 around the trunk agree. In the embedding ``(level * h, R cos(angle), R sin(angle))``
 (``h`` the mean level height of this subject, ``R = radius_m``), each source force is
 split over its ``k`` nearest target skin nodes with inverse-distance weights that sum
-to one, so the total force is preserved exactly; each force keeps its direction.
+to one, so the total force is preserved exactly; each force keeps its direction. When
+the source scenario has pads, each pad is carried separately, so every pad's resultant
+(and hence the brace total) is preserved exactly too.
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ def embed(level: np.ndarray, angle: np.ndarray, h: float, radius: float) -> np.n
     return np.column_stack([level * h, radius * np.cos(angle), radius * np.sin(angle)])
 
 
-def transfer_forces(src_pts, src_f, src_names, src_com, dst_pts, dst_names, dst_com, k=4, radius=0.1):
-    """``(n_dst, 3)`` forces on the target skin points from forces on the source skin points."""
+def transfer_forces(src_pts, src_f, src_skin, src_names, src_com, dst_pts, dst_names, dst_com, k=4, radius=0.1):
+    """``(n_dst, 3)`` forces on the target skin points ``dst_pts`` (the whole target skin)
+    from forces ``src_f`` at source points ``src_pts`` on the source skin ``src_skin``."""
     h = mean_level_spacing(dst_names, dst_com)
-    sl, sa = skin_coordinates(src_pts, src_names, src_com)
+    sl, sa = skin_coordinates(src_pts, src_names, src_com, skin_points=src_skin)
     dl, da = skin_coordinates(dst_pts, dst_names, dst_com)
     loaded = np.flatnonzero(np.linalg.norm(src_f, axis=1) > 0)
     d, idx = cKDTree(embed(dl, da, h, radius)).query(embed(sl[loaded], sa[loaded], h, radius), k=k)
@@ -45,14 +48,15 @@ def transfer_forces(src_pts, src_f, src_names, src_com, dst_pts, dst_names, dst_
 class TransferredField:
     name = "transfer"
     version = "0.1.0"
-    options = {"source_case": "", "k": 4, "radius_m": 0.1}
+    options = {"source_case": "", "source_overrides": [], "k": 4, "radius_m": 0.1}
 
-    def __init__(self, source_case="", k=4, radius_m=0.1):
+    def __init__(self, source_case="", source_overrides=(), k=4, radius_m=0.1):
         if not source_case:
             raise ValueError("transfer: give 'source_case', the case file whose skin forces are carried over")
         if k < 1 or radius_m <= 0:
             raise ValueError("transfer: k must be >= 1 and radius_m > 0")
         self.source, self.k, self.radius = source_case, int(k), float(radius_m)
+        self.source_overrides = [str(o) for o in source_overrides]
 
     def build(self, context: LoadContext) -> Loads:
         from exutorso.case import load_case
@@ -61,16 +65,29 @@ class TransferredField:
         if context.skin is None:
             raise ValueError("transfer loads the skin: enable the soft tissue (tissue.enabled = true)")
         path = Path(context.base_dir) / self.source
-        src = build_model(load_case(path))
+        src = build_model(load_case(path, overrides=self.source_overrides + ["sensitivity.enabled=false"]))
         if src.tissue is None or src.loads.node_force is None:
             raise ValueError(f"transfer: the source case {path} has no skin forces (tissue off or a bone load)")
-        ids = np.flatnonzero(np.linalg.norm(src.loads.node_force, axis=1) > 0)
-        sp, sf = src.tissue.mesh.nodes[ids], src.loads.node_force[ids]
-        f = transfer_forces(sp, sf, src.bone_names, src.com, context.skin.points, context.bone_names, context.com,
-                            self.k, self.radius)
+        nf = src.loads.node_force
+        groups = src.loads.groups or {"field": np.flatnonzero(np.linalg.norm(nf, axis=1) > 0)}
+        covered = np.concatenate(list(groups.values()))
+        rest = np.setdiff1d(np.flatnonzero(np.linalg.norm(nf, axis=1) > 0), covered)
+        if len(rest):
+            groups = {**groups, "other": rest}
+        from exutorso.mesh import skin_nodes_and_normals
+
+        src_skin = src.tissue.mesh.nodes[skin_nodes_and_normals(src.tissue.mesh)[0]]
         node_force = np.zeros((context.n_nodes, 3))
-        node_force[context.skin.node_ids] = f
-        return Loads(node_force=node_force, info={"source_case": str(path), "source_subject": src.subject.name,
-                                                  "source_total_N": src.loads.magnitude_sum(),
-                                                  "source_resultant_N": src.loads.total_force().tolist(),
-                                                  "source_pads": src.loads.info.get("pads", [])})
+        out_groups, pads = {}, []
+        for name, ids in groups.items():
+            f = transfer_forces(src.tissue.mesh.nodes[ids], nf[ids], src_skin, src.bone_names, src.com,
+                                context.skin.points, context.bone_names, context.com, self.k, self.radius)
+            node_force[context.skin.node_ids] += f
+            out_groups[name] = context.skin.node_ids[np.linalg.norm(f, axis=1) > 0]
+            res = f.sum(axis=0)
+            pads.append({"pad": name, "resultant_N": res.tolist(), "force_N": float(np.linalg.norm(res)),
+                         "n_nodes": int(len(out_groups[name]))})
+        info = {"source_case": str(path), "source_subject": src.subject.name, "pads": pads,
+                "total_N": float(sum(p["force_N"] for p in pads)), "source_total_N": src.loads.total(),
+                "source_resultant_N": src.loads.total_force().tolist()}
+        return Loads(node_force=node_force, groups=out_groups, info=info)

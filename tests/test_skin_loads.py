@@ -1,0 +1,109 @@
+"""Skin load scenarios: what the case asks is what is applied; transfers preserve force."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import exutorso as et
+from exutorso.loads import LoadContext, SkinInfo
+from exutorso.mesh import skin_nodes_and_normals
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false"]
+
+
+@pytest.fixture(scope="module")
+def scol():
+    return et.build(et.load_case(CASES / "scoliosis.toml", overrides=COARSE))
+
+
+def _context(model, base_dir):
+    ids, normals, areas = skin_nodes_and_normals(model.tissue.mesh)
+    skin = SkinInfo(node_ids=ids, points=model.tissue.mesh.nodes[ids], normals=normals, areas=areas)
+    return LoadContext(subject=model.subject, bone_names=model.bone_names, com=model.com, skin=skin,
+                       n_nodes=len(model.tissue.mesh.nodes), base_dir=base_dir)
+
+
+def _pads(loads):
+    return {p["pad"]: p for p in loads.info["pads"]}
+
+
+def test_three_point_brace_totals(scol):
+    L = scol.loads
+    pads = _pads(L)
+    assert np.isclose(sum(p["force_N"] for p in pads.values()), 250.0, rtol=1e-12)
+    assert abs(L.total_force()[0]) < 1e-9  # laterally balanced
+    # the reported pad resultants are the applied forces
+    assert np.allclose(sum(np.array(p["resultant_N"]) for p in pads.values()), L.total_force(), atol=1e-9)
+    # main pad pushes from the convex (right, -X) side towards the left, counter pads the other way
+    assert pads["main"]["side"] == "right" and pads["main"]["resultant_N"][0] > 0
+    assert pads["upper"]["resultant_N"][0] < 0 and pads["lower"]["resultant_N"][0] < 0
+    # pressure acts along the inward normal only on skin nodes
+    ctx = _context(scol, CASES)
+    f = L.node_force[ctx.skin.node_ids]
+    loaded = np.linalg.norm(f, axis=1) > 0
+    assert np.all(np.einsum("ij,ij->i", f[loaded], ctx.skin.normals[loaded]) < 0)
+    interior = np.setdiff1d(np.arange(len(L.node_force)), ctx.skin.node_ids)
+    assert np.all(L.node_force[interior] == 0)
+
+
+def test_unbalanced_brace_keeps_the_ratio(scol):
+    from plugins.loads.skin_brace import SkinThreePointBrace
+
+    L = SkinThreePointBrace(total_N=180.0, ratio=[2.0, 1.0, 1.0], balance="none").build(_context(scol, CASES))
+    f = np.array([p["force_N"] for p in L.info["pads"]])
+    assert np.allclose(f, [90.0, 45.0, 45.0])
+    for p in L.info["pads"]:
+        assert np.isclose(np.linalg.norm(p["resultant_N"]), p["force_N"])
+
+
+def test_force_file_round_trip_preserves_force_and_moment(scol, tmp_path):
+    from plugins.loads.force_file import ForceFile
+
+    L = scol.loads
+    ids = np.flatnonzero(np.linalg.norm(L.node_force, axis=1) > 0)
+    pts, frc = scol.tissue.mesh.nodes[ids], L.node_force[ids]
+    np.savez(tmp_path / "f.npz", points=pts, forces=frc)
+    np.savetxt(tmp_path / "f.csv", np.column_stack([pts * 1e3, frc]), delimiter=",", header="x,y,z,fx,fy,fz",
+               comments="")
+    ctx = _context(scol, tmp_path)
+    X = scol.tissue.mesh.nodes
+    o = scol.com[scol.bone_names.index("pelvis")]
+    for kw in ({"path": "f.npz"}, {"path": "f.csv", "units": "mm"}):
+        L2 = ForceFile(**kw).build(ctx)
+        assert np.allclose(L2.node_force, L.node_force, atol=1e-9)
+        assert np.allclose(L2.total_force(), L.total_force(), atol=1e-9)
+        assert np.allclose(L2.total_moment(o, X), L.total_moment(o, X), atol=1e-9)
+    np.savez(tmp_path / "far.npz", points=pts + [0.0, 0.0, 0.05], forces=frc)
+    with pytest.raises(ValueError, match="farther than"):
+        ForceFile(path="far.npz").build(ctx)
+    with pytest.raises(ValueError, match="does not exist"):
+        ForceFile(path="nope.npz").build(ctx)
+
+
+def test_transfer_preserves_total_force(scol):
+    from plugins.loads.transfer import transfer_forces
+
+    healthy = et.build(et.load_case(CASES / "healthy.toml", overrides=COARSE + ["load.scenario=none", "load.options={}"]))
+    ids = np.flatnonzero(np.linalg.norm(scol.loads.node_force, axis=1) > 0)
+    ctx = _context(healthy, CASES)
+    src_skin = scol.tissue.mesh.nodes[skin_nodes_and_normals(scol.tissue.mesh)[0]]
+    f = transfer_forces(scol.tissue.mesh.nodes[ids], scol.loads.node_force[ids], src_skin, scol.bone_names, scol.com,
+                        ctx.skin.points, healthy.bone_names, healthy.com)
+    assert np.allclose(f.sum(axis=0), scol.loads.node_force.sum(axis=0), atol=1e-9)
+    # each pad lands at the same anatomical place: the loaded area's mean level and side agree
+    from exutorso.skinmap import skin_coordinates
+
+    for sub, pts, ff, ring in ((scol, scol.tissue.mesh.nodes[ids], scol.loads.node_force[ids], src_skin),
+                               (healthy, ctx.skin.points, f, ctx.skin.points)):
+        lv, ang = skin_coordinates(pts, sub.bone_names, sub.com, skin_points=ring)
+        right = ff[:, 0] > 0  # the main pad pushes +X
+        w = np.linalg.norm(ff[right], axis=1)
+        sub.main_level = float(np.sum(lv[right] * w) / w.sum())
+    assert abs(scol.main_level - healthy.main_level) < 0.5
+
+
+def test_skin_scenarios_need_tissue():
+    with pytest.raises(et.CaseError, match="tissue"):
+        et.build(et.load_case(CASES / "scoliosis.toml", overrides=["tissue.enabled=false"]))
