@@ -45,7 +45,7 @@ def engine_of(model: Model, backend: str | None = None):
     return registry.create("engine", name, opts, "[solve]")
 
 
-def sensitivity(model: Model, eq: Equilibrium, params: list[str] | None = None, mode: str | None = None,
+def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None, mode: str | None = None,
                 check_fd: bool | None = None, validate: bool | None = None, backend: str | None = None
                 ) -> dict[str, Any]:
     """Implicit sensitivity matrix ``S = dz/dxi`` at an equilibrium, with its analysis
@@ -240,7 +240,7 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
                **{f"equilibrium.{k}": v for k, v in eq.timings.items()}, "analyse": t_an}
     sens = None
     if case.data["sensitivity"]["enabled"]:
-        sens = sensitivity(model, eq)
+        sens = sensitivities(model, eq)
         timings["sensitivity"] = sens["timings_s"]["sensitivity_step"]
         if "validation" in sens:
             timings["validation"] = sens["timings_s"]["validation"]

@@ -15,7 +15,12 @@ from .contracts import KINDS
 def _run(args) -> int:
     from .api import run
 
-    case = load_case(args.case, overrides=args.set)
+    extra = []
+    if args.check_fd:
+        extra += ["sensitivity.enabled=true", "sensitivity.check_fd=true"]
+    if args.validate:
+        extra += ["sensitivity.enabled=true", "sensitivity.validate=true"]
+    case = load_case(args.case, overrides=args.set + extra)
     r = run(case, out_dir=args.out)
     s = r.summary
     print(f"case      {args.case}  ->  {args.out}")
@@ -30,7 +35,21 @@ def _run(args) -> int:
     v = s["solver"]
     print(f"solver    {v['backend']}: converged={v['converged']} newton={v['newton_iterations']} "
           f"residual={v['residual_norm']:.2e}")
+    if "sensitivity" in s:
+        sen = s["sensitivity"]
+        print(f"sens.     ranking {', '.join(sen['ranking'][:6])} ...; uniform tolerance "
+              f"{sen['tolerance_pct']['uniform_max']:.1f} % (5 mm max), {sen['tolerance_pct']['uniform_rmse']:.1f} % (RMSE); "
+              f"step {sen['timings_s']['sensitivity_step']:.2f} s")
+        if isinstance(sen["fd_check"], dict):
+            print(f"fd check  {'passed' if sen['fd_check']['passed'] else 'FAILED'} "
+                  f"({len(sen['fd_check']['params'])} parameters, {sen['fd_check']['time_s']:.1f} s)")
+        if "validation_max_rel_error" in sen:
+            print("validate  " + ", ".join(f"{100 * float(k):g} %: {100 * v:.2f} %"
+                                           for k, v in sen["validation_max_rel_error"].items()))
     print(f"time      {s['timings_s']['total']:.2f} s")
+    if "sensitivity" in s and isinstance(s["sensitivity"]["fd_check"], dict) and not s["sensitivity"]["fd_check"]["passed"]:
+        print("error: the finite-difference check of the sensitivities failed; see result.json", file=sys.stderr)
+        return 3
     if not v["converged"]:
         print("error: the static solve did not converge; see result.json", file=sys.stderr)
         return 2
@@ -62,6 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out", required=True, help="result directory")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a case value, e.g. params.kv_gamma=1.1 (repeatable)")
+    r.add_argument("--check-fd", action="store_true",
+                   help="check the implicit sensitivities against central FD of the full solve")
+    r.add_argument("--validate", action="store_true",
+                   help="the paper's Fig. 4 validation: re-solve at 1 %% and 10 %% changes of each parameter")
     r.set_defaults(func=_run)
     c = sub.add_parser("case", help="print the resolved case (every default filled in)")
     c.add_argument("case")

@@ -163,13 +163,17 @@ def _pardiso(K: sp.csr_matrix, cache: dict | None = None):
     A.data = np.ascontiguousarray(A.data, dtype=np.float64)
     # default iparm (iparm[0] = 0): nested-dissection (METIS) ordering, 1e-8 pivot
     # perturbation, iterative refinement when pivots were perturbed
+    reused = False
     if cache is not None and "ps" in cache and _same_pattern(cache, A):
         ps = cache["ps"]
         ps.set_phase(22)  # numerical factorisation only: reuse the ordering and symbolic analysis
-        ps._call_pardiso(A, np.zeros((A.shape[0], 1)))
-        ps.factorized_A = A
-        cache["reused"] = True
-    else:
+        try:
+            ps._call_pardiso(A, np.zeros((A.shape[0], 1)))  # pypardiso internal (0.4.x)
+            ps.factorized_A = A
+            reused = cache["reused"] = True
+        except AttributeError:  # another pypardiso version: full factorisation below
+            pass
+    if not reused:
         if cache is not None and "ps" in cache:
             cache.pop("ps").free_memory(everything=True)
         ps = _pardiso_solver()

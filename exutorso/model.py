@@ -158,7 +158,15 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     tm: dict[str, float] = {}
     t0 = time.perf_counter()
     if t["skin"]:
-        skin = meshing.load_skin(case.base_dir / t["skin"], t["skin_units"], subject=subject)
+        path = case.base_dir / t["skin"]
+        skin = meshing.load_skin(path, t["skin_units"], subject=subject)
+        bones = np.concatenate([b.mesh.vertices for b in subject.bones])
+        ratio = np.ptp(skin.vertices, axis=0) / np.ptp(bones, axis=0)
+        if np.any(ratio > 3.0):
+            raise CaseError(
+                f"{case.path}: tissue.skin {path}: the skin is {ratio.max():.0f} times larger than the skeleton "
+                f"along an axis (read in {t['skin_units']!r}); check tissue.skin_units"
+            )
     elif subject.skin is not None:
         skin = subject.skin
     else:

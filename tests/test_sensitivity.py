@@ -61,7 +61,7 @@ def test_feature_jacobian_is_fd(coarse, rng):
 def test_implicit_S_matches_fd_of_the_full_solve(coarse):
     """Central FD of complete nonlinear re-solves, with the error bound from the solver residuals."""
     model, eq = coarse
-    res = et.api.sensitivity(model, eq, params=["kv_gamma", "kv_beta", "kr_alpha", "ks_z", "mu", "lambda"],
+    res = et.sensitivities(model, eq, params=["kv_gamma", "kv_beta", "kr_alpha", "ks_z", "mu", "lambda"],
                              check_fd=True)
     fd = res["fd_check"]
     assert fd["passed"], fd
@@ -74,7 +74,7 @@ def test_implicit_S_matches_fd_of_the_full_solve(coarse):
 def test_validation_small_and_large_steps(coarse):
     """Fig. 4: the linear prediction is good at 1 % and within 10 % at 10 %."""
     model, eq = coarse
-    res = et.api.sensitivity(model, eq, params=["kv_gamma", "mu", "kv_x"], validate=True)
+    res = et.sensitivities(model, eq, params=["kv_gamma", "mu", "kv_x"], validate=True)
     errs = {(r["param"], r["step"]): r["max_rel_error"] for r in res["validation"]}
     for (name, step), e in errs.items():
         assert e < (0.01 if step == 0.01 else 0.1), (name, step, e)

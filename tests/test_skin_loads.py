@@ -107,3 +107,21 @@ def test_transfer_preserves_total_force(scol):
 def test_skin_scenarios_need_tissue():
     with pytest.raises(et.CaseError, match="tissue"):
         et.build(et.load_case(CASES / "scoliosis.toml", overrides=["tissue.enabled=false"]))
+
+
+def test_user_skin_mesh(tmp_path):
+    """A skin given as a mesh file (here the synthetic skin exported to PLY in mm) is meshed the same way."""
+    from exutorso import anatomy
+    from exutorso.mesh import synthetic_skin
+
+    skin = synthetic_skin(anatomy.generate("scoliosis"))
+    skin.apply_scale(1e3).export(tmp_path / "skin.ply")
+    case = et.load_case(CASES / "scoliosis.toml", overrides=COARSE + [f"tissue.skin={tmp_path / 'skin.ply'}",
+                                                                      "tissue.skin_units=mm"])
+    m = et.build(case)
+    q = m.tissue.mesh.quality
+    assert q["n_inverted"] == 0 and q["n_degenerate"] == 0 and q["min_radius_ratio"] >= 0.1
+    assert abs(q["skin_volume"] - skin.volume * 1e-9) < 1e-9
+    bad = et.load_case(CASES / "scoliosis.toml", overrides=COARSE + [f"tissue.skin={tmp_path / 'skin.ply'}"])
+    with pytest.raises(et.CaseError, match="skin_units"):
+        et.build(bad)  # read as metres, the skin is 1000 times too large

@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 import exudyn as exu
 from exudyn.utilities import InertiaSphere, ObjectGenericODE2, NodePoint, NodePointGround
@@ -245,7 +246,8 @@ class ExudynResidual:
 
 
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
-                max_halvings: int = 12, max_growth: float = 10.0) -> dict:
+                max_halvings: int = 12, max_growth: float = 10.0, max_load_steps: int = 200,
+                reuse: bool = False) -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
@@ -255,13 +257,22 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       Exudyn's own Newton assembles, restricted to the free coordinates, factorised by
       :func:`exutorso.linalg.factorize` (``linear_solver``);
     * load steps: ``settings.load_steps`` equal steps of the load factor; a step that
-      fails (iteration limit, no residual decrease, non-finite values) is retried with a
-      quarter of the increment (as Exudyn's ``adaptiveStep``), down to ``1e-8``;
+      fails (iteration limit, failed backtracking, non-finite values) is retried with a
+      quarter of the increment and the increment doubles again after a success (as
+      Exudyn's ``adaptiveStep``), down to ``1e-8`` and at most ``max_load_steps`` attempts;
     * convergence per load step, as Exudyn's Newton (``weightTolerancePerCoordinate``
       off, ``adaptInitialResidual`` on): ``|r_free| <= abs_tol`` or
       ``|r_free| <= rel_tol r_ref`` (2-norm; ``r_ref`` = the larger of the residual at the
       start of the step and after its first iteration), at most
       ``settings.max_iterations`` iterations per step;
+    * linear systems (``reuse``): GMRES on the current tangent, preconditioned with the
+      last factorisation, to a relative residual ``eta = min(1e-3, |r|/r_ref)`` (an
+      inexact Newton method with a superlinear forcing term), tried only once the
+      residual contracts (``|r| <= 0.1 |r|_previous``) and not again in a load step
+      after it fell short, restricted to as many
+      iterations as one new factorisation would cost (measured factorisation time over
+      measured preconditioner time); when it does not get there, the tangent is
+      factorised anew. Without ``reuse`` every iteration factorises;
     * safeguard: backtracking on the residual norm (halving, up to ``max_halvings``
       times) when a step gives a non-finite residual or one more than ``max_growth``
       times the current one. The full Newton step is otherwise taken, as in Exudyn:
@@ -283,7 +294,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     free = np.setdiff1d(np.arange(n), asm.fixed_dofs())
     res = ExudynResidual(system)
     q = system.q()  # the initial state (InitializeSolver reset it)
-    tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0}
+    tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
     lsolver = linalg.Solver(linear_solver)  # reuses the ordering/analysis across iterations
     solvers_used: dict[str, int] = {}
     skipped: dict[str, str] = {}
@@ -295,12 +306,37 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         e = float(np.linalg.norm(r[free]))
         return e if np.isfinite(e) else np.inf
 
+    prev = {"F": None, "t_fact": 0.0, "t_apply": 0.0}
+    kry = {"solves": 0, "iterations": 0, "refused": 0}
+
+    def krylov(K, rhs, eta):
+        """``K dq = rhs`` by GMRES preconditioned with the last factorisation, within the
+        time one new factorisation would take; ``None`` if it does not reach ``eta``."""
+        F = prev["F"]
+        budget = int(max(2, min(60, prev["t_fact"] / max(prev["t_apply"], 1e-6))))
+        count = [0]
+
+        def cb(_):
+            count[0] += 1
+
+        t0 = time.perf_counter()
+        M = spla.LinearOperator(K.shape, matvec=F.solve, dtype=float)
+        x, _ = spla.gmres(K, rhs, x0=F.solve(rhs), M=M, rtol=eta, atol=0.0, restart=budget, maxiter=1,
+                          callback=cb, callback_type="pr_norm")
+        tm["krylov_s"] += time.perf_counter() - t0
+        kry["iterations"] += count[0]
+        ok = np.linalg.norm(K @ x - rhs) <= eta * np.linalg.norm(rhs)
+        kry["solves" if ok else "refused"] += 1
+        return x if ok else None
+
     def load_step(q0, t):
         """Newton at load factor t from q0: (ok, q, iterations, residual, why)."""
         nonlocal factorizations, halvings
         qk = q0.copy()
         r = res(qk, t)
         e = e_ref = norm(r)
+        e_prev = np.inf
+        refused = False
         it = 0
         while True:
             if it == 1:
@@ -313,21 +349,28 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 return False, qk, it, e, f"{it} iterations without convergence (residual {e:.3e})"
             t0 = time.perf_counter()
             K = system.tangent(qk, t)[free][:, free]
-            t1 = time.perf_counter()
-            try:
-                F = lsolver.factorize(K)
-            except linalg.LinalgError as err:
-                return False, qk, it, e, f"tangent not factorisable: {err}"
-            t2 = time.perf_counter()
-            dq = F.solve(r[free])
-            F.release()
-            t3 = time.perf_counter()
-            tm["tangent_s"] += t1 - t0
-            tm["factorize_s"] += t2 - t1
-            tm["linear_solve_s"] += t3 - t2
-            factorizations += 1
-            solvers_used[F.solver] = solvers_used.get(F.solver, 0) + 1
-            skipped.update({k: v for k, v in F.info["skipped"]})
+            tm["tangent_s"] += time.perf_counter() - t0
+            dq = None
+            # reuse only in the contracting phase (the tangent then changes little) and not
+            # again in this load step once GMRES fell short
+            if reuse and prev["F"] is not None and not refused and e <= 0.1 * e_prev:
+                dq = krylov(K, r[free], min(1e-3, max(1e-11, e / e_ref)))
+                refused = dq is None
+            if dq is None:
+                t1 = time.perf_counter()
+                try:
+                    F = lsolver.factorize(K)
+                except linalg.LinalgError as err:
+                    return False, qk, it, e, f"tangent not factorisable: {err}"
+                t2 = time.perf_counter()
+                dq = F.solve(r[free])
+                t3 = time.perf_counter()
+                tm["factorize_s"] += t2 - t1
+                tm["linear_solve_s"] += t3 - t2
+                factorizations += 1
+                solvers_used[F.solver] = solvers_used.get(F.solver, 0) + 1
+                skipped.update({k: v for k, v in F.info["skipped"]})
+                prev.update(F=F, t_fact=t2 - t1, t_apply=t3 - t2)
             alpha = 1.0
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
@@ -341,10 +384,11 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             else:
                 return False, qk, it, e, (f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
                                           f"after {max_halvings} halvings")
-            qk, r, e = qn, rn, en
+            qk, r, e, e_prev = qn, rn, en, e
             it += 1
 
-    t_done, dt = 0.0, 1.0 / max(1, settings.load_steps)
+    dt_max = 1.0 / max(1, settings.load_steps)
+    t_done, dt = 0.0, dt_max
     ok = True
     while t_done < 1.0 - 1e-12:
         t = min(1.0, t_done + dt)
@@ -353,11 +397,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good})
         if good:
             q, t_done = q_new, t
+            dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
             continue
-        dt *= 0.25
-        if dt < 1e-8:
+        dt *= 0.25  # Exudyn: adaptiveStepDecrease
+        if dt < 1e-8 or len(steps) >= max_load_steps:
             ok = False
-            message = f"load factor {t:.6g}: {why}; step size below 1e-8, stopped at load factor {t_done:.6g}"
+            limit = "step size below 1e-8" if dt < 1e-8 else f"{len(steps)} load-step attempts"
+            message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
             break
 
     # write the state back into Exudyn: coordinates, time, support multipliers
@@ -388,6 +434,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         "factorizations": factorizations, "line_search_halvings": halvings, "message": message,
         "residual_ode2": r[:n], "steps": steps,
         "linear_solver": {"requested": linear_solver, "used": solvers_used, "skipped": skipped},
+        "krylov": {"reuse": reuse, "accepted": kry["solves"], "refused": kry["refused"],
+                   "gmres_iterations": kry["iterations"]},
         "timings": {**tm, "residual_s": t_res, "residual_calls": res.calls},
     }
 
@@ -404,14 +452,21 @@ class ExudynEngine:
       ``EigenSparse`` (Eigen's SparseLU; ~10-40x slower factorisations on torso meshes);
     * ``linear_solver``: for ``newton = "fast"``: ``"auto"`` or a solver name of
       :mod:`exutorso.linalg` (``pardiso``, ``cholmod``, ``superlu``, ...); a missing
-      optional solver falls back (recorded in ``Equilibrium.engine["linear_solver"]``).
+      optional solver falls back (recorded in ``Equilibrium.engine["linear_solver"]``);
+    * ``reuse_factorization``: for ``newton = "fast"``: ``false`` (default): factorise
+      every iteration (plain Newton); ``true``: solve a Newton system by GMRES
+      preconditioned with the last factorised tangent when that is cheaper than a new
+      factorisation (``Equilibrium.engine["krylov"]``). Measured on the scoliosis case:
+      about 10 % faster at 20k tets, no gain at 100k (the tangent changes too much from
+      one iteration to the next), hence off by default.
     """
 
     name = "exudyn"
     version = "0.2.0"
-    options = {"threads": 1, "newton": "fast", "linear_solver": "auto"}
+    options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": False}
 
-    def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto"):
+    def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
+                 reuse_factorization: bool = False):
         from exutorso import linalg
 
         if threads < 1:
@@ -424,6 +479,7 @@ class ExudynEngine:
         self.threads = threads
         self.newton = newton
         self.linear_solver = linear_solver
+        self.reuse_factorization = bool(reuse_factorization)
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:
         return ExudynSystem(model, settings or SolveSettings(), self.threads)
@@ -438,11 +494,11 @@ class ExudynEngine:
         timings: dict = {}
         t0 = time.perf_counter()
         if self.newton == "fast":
-            out = newton_fast(system, settings, self.linear_solver)
+            out = newton_fast(system, settings, self.linear_solver, reuse=self.reuse_factorization)
             t_solve = time.perf_counter() - t0
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
-            extra.update({k: out[k] for k in ("linear_solver", "load_factor", "message", "steps",
+            extra.update({k: out[k] for k in ("linear_solver", "krylov", "load_factor", "message", "steps",
                                               "factorizations", "line_search_halvings")})
             timings = {f"newton_{k}": v for k, v in out["timings"].items()}
         else:

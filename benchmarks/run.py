@@ -1,0 +1,329 @@
+"""Benchmarks of the fast path on the shipped scoliosis case (see benchmarks/README.md).
+
+    .venv/bin/python benchmarks/run.py                       # default mesh + 50k + 100k tets
+    .venv/bin/python benchmarks/run.py --sizes 20000 50000 100000 150000
+    .venv/bin/python benchmarks/run.py --quick               # default mesh only, no FD baseline
+
+Every mesh size runs in a fresh worker subprocess (so the peak memory is per size);
+the parent prints one table and writes it as JSON to benchmarks/results/latest.json.
+Nothing here asserts a time: the targets are reported, not tested.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CASE = ROOT / "cases" / "scoliosis.toml"
+# the full model with the skin brace (already the shipped default; kept explicit)
+BASE_OVERRIDES = ["tissue.enabled=true", "load.scenario=three_point_brace"]
+
+
+# ------------------------------------------------------------------ worker
+def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), ts
+
+
+def worker(args) -> dict:
+    """Measure one mesh size; returns a JSON-able dict (one line on stdout)."""
+    import exudyn
+    import exutorso as et
+    from exutorso import linalg
+    from exutorso.api import engine_of, sensitivities as sensitivity
+    from exutorso.assembly import RxyzAssembly
+    from exutorso.equilibrium import SolveSettings, feature_points
+
+    overrides = BASE_OVERRIDES + list(args.set) + ([f"tissue.n_tets={args.n_tets}"] if args.n_tets else [])
+    case = et.load_case(args.case, overrides=overrides)
+    default_mesh = args.default_mesh
+    out: dict = {"n_tets_requested": case.data["tissue"]["n_tets"], "overrides": overrides,
+                 "loadavg_start": os.getloadavg()}
+
+    t0 = time.perf_counter()
+    model = et.build(case)
+    out["build_s"] = time.perf_counter() - t0
+    out["n_tets"] = int(model.tissue.elements.n_tets) if model.tissue is not None else 0
+    out["n_dof"] = int(model.n_dof)
+    out["n_free_dof"] = int(model.n_dof - model.n_fixed)
+    settings = SolveSettings.from_case(case)
+    engine = engine_of(model)
+    out["engine_options"] = {"newton": engine.newton, "linear_solver": engine.linear_solver}
+
+    # equilibrium (median of repeats; the last one is kept)
+    eqs = []
+    med, ts = _median_time(lambda: eqs.append(et.solve(model)), args.repeats)
+    eq = eqs[-1]
+    if not eq.converged:
+        out["error"] = f"equilibrium did not converge: {eq.engine.get('message', '')}"
+    tm = eq.timings
+    out.update({
+        "equilibrium_s": statistics.median([e.timings["solve_s"] for e in eqs]),
+        "equilibrium_wall_s": med, "equilibrium_repeats": len(ts),
+        "converged": bool(eq.converged), "newton_iterations": int(eq.newton_iterations),
+        "residual_norm": float(eq.residual_norm),
+        "linear_solver_used": eq.engine.get("linear_solver", {}).get("used", {}),
+        "linear_solver_skipped": eq.engine.get("linear_solver", {}).get("skipped", {}),
+        "newton_phases_s": {k: tm[k] for k in tm if k.startswith("newton_")},
+    })
+    out["time_per_iteration_s"] = out["equilibrium_s"] / max(1, eq.newton_iterations)
+
+    # one factorisation of the same matrix (the free tangent at the equilibrium)
+    asm = RxyzAssembly(model)
+    free = np.setdiff1d(np.arange(asm.ndof), asm.fixed_dofs())
+    t0 = time.perf_counter()
+    K = asm.hessian(eq.q)[free][:, free].tocsr()
+    out["tangent_assembly_s"] = time.perf_counter() - t0
+    used = list(out["linear_solver_used"]) or ["auto"]
+    main = used[0] if used[0] in linalg.SOLVERS else "auto"
+    fact, fts = _median_time(lambda: linalg.factorize(K, main).release(), args.fact_repeats)
+    out["factorization"] = {"solver": main, "median_s": fact, "runs_s": fts}
+    out["iteration_over_factorization"] = out["time_per_iteration_s"] / fact
+
+    # candidate solvers on the same matrix
+    if not args.no_solver_table:
+        rng = np.random.default_rng(0)
+        B = rng.standard_normal((K.shape[0], 20))
+        table = {}
+        for name, why in linalg.available().items():
+            if why is not None:
+                table[name] = {"unavailable": why}
+                continue
+            if name == "dense" and K.shape[0] > 4000:
+                table[name] = {"skipped": "n > 4000"}
+                continue
+            if name == "superlu_colamd" and K.shape[0] > 30000:
+                table[name] = {"skipped": "n > 30000 (minutes)"}
+                continue
+            reps = args.fact_repeats if name == "pardiso" else 1
+            Fs = []
+            tf, runs = _median_time(lambda: Fs.append(linalg.factorize(K, name)), reps)
+            F = Fs[-1]
+            t0 = time.perf_counter()
+            X = F.solve(B)
+            t20 = time.perf_counter() - t0
+            res = float(np.linalg.norm(K @ X - B) / np.linalg.norm(B))
+            table[name] = {"ran": F.solver, "factorize_s": tf, "runs_s": runs, "solve_20rhs_s": t20,
+                           "rel_residual": res}
+            for f in Fs:
+                f.release()
+        out["solvers"] = table
+    del K
+
+    # sensitivity step: 20 grouped parameters (the case's [sensitivity] table, mode grouped)
+    sens = sensitivity(model, eq, params=None, mode="grouped", check_fd=False, validate=False)
+    out["n_params"] = len(sens["S"].params)
+    out["sensitivity_s"] = sens["timings_s"]["sensitivity_step"]
+    out["sensitivity_phases_s"] = {k: v for k, v in sens["timings_s"].items() if k != "sensitivity_step"}
+    out["sensitivity_over_equilibrium"] = out["sensitivity_s"] / out["equilibrium_s"]
+
+    if default_mesh and not args.no_case:
+        # the whole case as `exutorso run` does it (build, equilibrium, S, SVD, tolerances)
+        case_s = et.load_case(args.case, overrides=BASE_OVERRIDES + list(args.set)
+                              + ["sensitivity.enabled=true", "sensitivity.check_fd=false",
+                                 "sensitivity.validate=false"])
+        t0 = time.perf_counter()
+        run = et.run(case_s)
+        out["whole_case_s"] = time.perf_counter() - t0
+        out["whole_case_timings_s"] = {k: run.summary["timings_s"][k] for k in
+                                       ("build", "equilibrium.solve_s", "analyse", "sensitivity", "total")
+                                       if k in run.summary["timings_s"]}
+
+    if default_mesh and not args.no_fd:
+        # Exudyn's own baseline: forward differences of complete solves
+        from exudyn.processing import ComputeSensitivities
+
+        S_imp = sens["S"].S  # (432, 20)
+        names = list(sens["S"].params)
+        xi0 = {n: float(case.data["params"].get(n, 1.0)) for n in names}
+        fd_solves = {"n": 0, "failed": 0}
+
+        def parameter_function(pdict):
+            p = {k: float(v) for k, v in pdict.items() if k in xi0}
+            m = model.with_params(p)
+            e = et.solve(m)
+            fd_solves["n"] += 1
+            fd_solves["failed"] += int(not e.converged)
+            return feature_points(m, e.position, e.rotation).ravel()
+
+        t0 = time.perf_counter()
+        _, _, _, S_fd = ComputeSensitivities(parameter_function,
+                                             {n: (xi0[n], args.fd_rel_step, 0) for n in names},
+                                             showProgress=False)
+        t_fd = time.perf_counter() - t0
+        S_fd = np.asarray(S_fd).T  # ComputeSensitivities returns (nParams, nOutputs)
+        scale = np.abs(S_imp).max(axis=0)
+        out["fd"] = {
+            "method": f"exudyn.processing.ComputeSensitivities, forward differences, relStep={args.fd_rel_step:g}",
+            "solves": fd_solves["n"], "failed_solves": fd_solves["failed"], "time_s": t_fd,
+            "fd_over_implicit": t_fd / out["sensitivity_s"],
+            "max_rel_diff": float(np.abs(S_fd - S_imp).max() / np.abs(S_imp).max()),
+            "max_rel_diff_per_column": float((np.abs(S_fd - S_imp).max(axis=0) / np.where(scale > 0, scale, 1)).max()),
+            "shape": list(S_fd.shape),
+        }
+
+    if default_mesh and args.exudyn_reference:
+        # Exudyn's own Newton (mbs.SolveStatic, EigenSparse) on the same model, for reference
+        from plugins.engines.exudyn_engine import ExudynEngine
+
+        e2 = ExudynEngine(newton="exudyn").solve(model, settings)
+        out["exudyn_solvestatic"] = {
+            "equilibrium_s": e2.timings["solve_s"], "newton_iterations": e2.newton_iterations,
+            "converged": e2.converged,
+            "max_abs_dq_vs_fast": float(np.abs(e2.q - eq.q).max()),
+        }
+
+    out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    out["loadavg_end"] = os.getloadavg()
+    out["exudyn_version"] = exudyn.__version__
+    return out
+
+
+# ------------------------------------------------------------------ parent
+def _fmt(v, f="{:.3g}"):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f.format(v)
+    return str(v)
+
+
+def print_table(rows: list[dict], summary: dict) -> None:
+    cols = [("n_tets", "n_tets", "{}"), ("n_dof", "n_dof", "{}"), ("build_s", "build s", "{:.1f}"),
+            ("equilibrium_s", "equil s", "{:.2f}"), ("newton_iterations", "its", "{}"),
+            ("time_per_iteration_s", "s/it", "{:.3f}"), ("fact_s", "fact s", "{:.3f}"),
+            ("iteration_over_factorization", "it/fact", "{:.2f}"), ("sensitivity_s", "sens s", "{:.2f}"),
+            ("sensitivity_over_equilibrium", "sens/eq", "{:.3f}"), ("peak_rss_MiB", "peak MiB", "{:.0f}")]
+    table = []
+    for r in rows:
+        r = dict(r)
+        r["fact_s"] = r.get("factorization", {}).get("median_s")
+        table.append([_fmt(r.get(k), f) for k, _, f in cols])
+    heads = [h for _, h, _ in cols]
+    w = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(heads)]
+    print("  ".join(h.rjust(w[i]) for i, h in enumerate(heads)))
+    for t in table:
+        print("  ".join(c.rjust(w[i]) for i, c in enumerate(t)))
+    print()
+    for r in rows:
+        if "solvers" in r:
+            print(f"linear solvers on the equilibrium tangent, n_tets={r['n_tets']} (n={r['n_free_dof']}): "
+                  + "; ".join(f"{k} {v['factorize_s']:.3f} s" if "factorize_s" in v else f"{k}: {next(iter(v.values()))}"
+                              for k, v in r["solvers"].items()))
+    for r in rows:
+        if "whole_case_s" in r:
+            print(f"whole case at the default mesh (build + equilibrium + S + SVD + tolerances): "
+                  f"{r['whole_case_s']:.1f} s  {r['whole_case_timings_s']}")
+        if "fd" in r:
+            f = r["fd"]
+            print(f"FD baseline ({f['method']}): {f['solves']} solves, {f['time_s']:.1f} s; implicit "
+                  f"{r['sensitivity_s']:.2f} s; FD/implicit = {f['fd_over_implicit']:.0f}x; "
+                  f"max rel diff {f['max_rel_diff']:.2e} (per column {f['max_rel_diff_per_column']:.2e})")
+        if "exudyn_solvestatic" in r:
+            x = r["exudyn_solvestatic"]
+            print(f"Exudyn mbs.SolveStatic (EigenSparse) at n_tets={r['n_tets']}: {x['equilibrium_s']:.1f} s, "
+                  f"{x['newton_iterations']} its; fast/SolveStatic = {r['equilibrium_s'] / x['equilibrium_s']:.3f}; "
+                  f"max |dq| {x['max_abs_dq_vs_fast']:.1e}")
+    for k, v in summary.items():
+        print(f"{k}: {v}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=None,
+                    help="requested tissue.n_tets per run (default: the case's default, 50000, 100000)")
+    ap.add_argument("--quick", action="store_true", help="default mesh only; no FD baseline, no SolveStatic reference")
+    ap.add_argument("--case", default=str(CASE))
+    ap.add_argument("--set", action="append", default=[], help="extra case override (repeatable)")
+    ap.add_argument("--repeats", type=int, default=None, help="equilibrium repeats at the default mesh (median)")
+    ap.add_argument("--fact-repeats", type=int, default=3, help="repeats of one factorisation (median)")
+    ap.add_argument("--fd-rel-step", type=float, default=1e-5)
+    ap.add_argument("--no-fd", action="store_true")
+    ap.add_argument("--no-case", action="store_true", help="skip the whole-case timing")
+    ap.add_argument("--no-solver-table", action="store_true")
+    ap.add_argument("--exudyn-reference", action=argparse.BooleanOptionalAction, default=None,
+                    help="also time mbs.SolveStatic at the default mesh (default: on unless --quick)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "latest.json"))
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--n-tets", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--default-mesh", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+
+    if args.worker:
+        args.repeats = args.repeats or 1
+        res = worker(args)
+        print("RESULT " + json.dumps(res, default=float))
+        return 0
+
+    sys.path.insert(0, str(ROOT))
+    import exutorso as et
+
+    default_n = int(et.load_case(args.case, overrides=BASE_OVERRIDES + args.set).data["tissue"]["n_tets"])
+    sizes = args.sizes or ([default_n] if args.quick else [default_n, 50000, 100000])
+    if args.quick:
+        args.no_fd = True
+    ref = (not args.quick) if args.exudyn_reference is None else args.exudyn_reference
+    rows, t_all = [], time.perf_counter()
+    for n in sizes:
+        is_default = n == default_n
+        cmd = [sys.executable, __file__, "--worker", "--n-tets", str(n), "--case", args.case,
+               "--fact-repeats", str(args.fact_repeats), "--fd-rel-step", str(args.fd_rel_step),
+               "--repeats", str(args.repeats or (3 if is_default else 1))]
+        cmd += [f"--set={s}" for s in args.set]
+        cmd += ["--default-mesh"] if is_default else []
+        cmd += ["--no-fd"] if args.no_fd else []
+        cmd += ["--no-case"] if args.no_case else []
+        cmd += ["--no-solver-table"] if args.no_solver_table else []
+        cmd += ["--exudyn-reference"] if (ref and is_default) else ["--no-exudyn-reference"]
+        print(f"[benchmarks] n_tets={n} ...", file=sys.stderr, flush=True)
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+        if p.returncode != 0 or not line:
+            rows.append({"n_tets": n, "error": (p.stderr or p.stdout)[-2000:]})
+            print(f"[benchmarks] n_tets={n} failed:\n{p.stderr[-2000:]}", file=sys.stderr)
+            continue
+        rows.append(json.loads(line[0][7:]))
+    ok = [r for r in rows if "equilibrium_s" in r]
+    summary: dict = {}
+    if len(ok) >= 2:
+        nt = np.array([r["n_tets"] for r in ok], float)
+        for key, name in (("equilibrium_s", "growth exponent equilibrium time ~ n_tets^k"),
+                          ("sensitivity_s", "growth exponent sensitivity time ~ n_tets^k"),
+                          ("peak_rss_MiB", "growth exponent peak memory ~ n_tets^k")):
+            y = np.array([r[key] for r in ok], float)
+            summary[name] = round(float(np.polyfit(np.log(nt), np.log(y), 1)[0]), 3)
+        y = np.array([r["factorization"]["median_s"] for r in ok], float)
+        summary["growth exponent one factorisation ~ n_tets^k"] = round(float(np.polyfit(np.log(nt), np.log(y), 1)[0]), 3)
+    summary["peak memory"] = "ru_maxrss of each size's fresh worker process (RSS high-water mark, MiB)"
+    summary["repeats"] = ("equilibrium: median of 3 at the default mesh, 1 otherwise; one factorisation: "
+                          f"median of {args.fact_repeats}; FD baseline, whole case, sensitivity: 1 run")
+    summary["machine"] = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python {platform.python_version()}"
+    summary["benchmark wall time s"] = round(time.perf_counter() - t_all, 1)
+    print_table(ok, summary)
+    for r in rows:
+        if "error" in r:
+            print(f"n_tets={r['n_tets']}: ERROR {r['error'][-500:]}")
+    outp = Path(args.out)
+    outp.parent.mkdir(parents=True, exist_ok=True)
+    outp.write_text(json.dumps({"rows": rows, "summary": summary, "argv": sys.argv[1:]}, indent=1, default=float))
+    print(f"[benchmarks] wrote {outp}", file=sys.stderr)
+    return 0 if all("error" not in r for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,255 @@
+"""The fast path: sparse solvers of exutorso.linalg on real torso tangents, and the
+Python-driven Newton loop of the Exudyn backend against Exudyn's own SolveStatic.
+
+Coarse mesh (tissue.n_tets = 2500, ~1.4k dof). No timings are asserted."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import exutorso as et
+from exutorso import linalg
+from exutorso.assembly import RxyzAssembly
+from exutorso.equilibrium import SolveSettings
+from plugins.engines.exudyn_engine import ExudynEngine
+
+CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis.toml"
+OVERRIDES = ["tissue.enabled=true", "load.scenario=three_point_brace", "tissue.n_tets=2500"]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return et.build(et.load_case(CASE, overrides=OVERRIDES))
+
+
+@pytest.fixture(scope="module")
+def settings(model):
+    return SolveSettings.from_case(model.case)
+
+
+@pytest.fixture(scope="module")
+def eq_fast(model, settings):
+    return ExudynEngine(newton="fast").solve(model, settings)
+
+
+@pytest.fixture(scope="module")
+def eq_exudyn(model, settings):
+    return ExudynEngine(newton="exudyn").solve(model, settings)
+
+
+@pytest.fixture(scope="module")
+def tangent(model, eq_fast):
+    """The free-coordinate tangent at the loaded equilibrium, and the free indices."""
+    asm = RxyzAssembly(model)
+    free = np.setdiff1d(np.arange(asm.ndof), asm.fixed_dofs())
+    return asm.hessian(eq_fast.q)[free][:, free].tocsr(), free
+
+
+@pytest.fixture
+def no_optional(monkeypatch):
+    """Simulate a machine without the optional solvers."""
+    monkeypatch.setattr(linalg, "DISABLED", {"pardiso", "cholmod"})
+
+
+AVAILABLE = [s for s, why in linalg.available().items() if why is None]
+
+
+# ------------------------------------------------------------------ linalg
+@pytest.fixture(scope="module")
+def dense_reference(tangent):
+    """Right-hand sides, their dense LAPACK solutions and a tolerance from cond_1(K)."""
+    K, _ = tangent
+    n = K.shape[0]
+    rng = np.random.default_rng(1)
+    B = rng.standard_normal((n, 5))
+    Kd = K.toarray()
+    Kinv = np.linalg.inv(Kd)
+    X = Kinv @ B
+    cond = np.abs(Kd).sum(axis=0).max() * np.abs(Kinv).sum(axis=0).max()
+    return B, X, 1e3 * np.finfo(float).eps * cond  # backward-stable solvers: error ~ eps * cond
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_solver_matches_dense(tangent, dense_reference, name):
+    K, _ = tangent
+    B, X_ref, tol = dense_reference
+    F = linalg.factorize(K, name)
+    assert F.solver == name and F.info["skipped"] == []
+    x, X = F.solve(B[:, 0]), F.solve(B)
+    assert x.shape == (K.shape[0],) and X.shape == B.shape
+    assert np.linalg.norm(x - X_ref[:, 0]) <= tol * np.linalg.norm(X_ref[:, 0])
+    assert np.linalg.norm(X - X_ref) <= tol * np.linalg.norm(X_ref)
+
+
+@pytest.mark.parametrize("name", [s for s in AVAILABLE if s in ("pardiso", "cholmod")])
+def test_solver_reuses_analysis(tangent, name):
+    K, _ = tangent
+    b = np.ones(K.shape[0])
+    S = linalg.Solver(name)
+    F1 = S.factorize(K)
+    x1 = F1.solve(b)
+    K2 = (K * 1.5).tocsr()  # same pattern, other values
+    F2 = S.factorize(K2)
+    assert not F1.info["reused_analysis"] and F2.info["reused_analysis"]
+    np.testing.assert_allclose(F2.solve(b), x1 / 1.5, rtol=1e-8, atol=1e-14 * np.abs(x1).max())
+    S.close()
+
+
+def test_auto_falls_back_when_optional_missing(tangent, no_optional):
+    K, _ = tangent
+    b = np.ones(K.shape[0])
+    for requested in ("auto", "pardiso", "cholmod"):
+        F = linalg.factorize(K, requested)
+        assert F.solver == "superlu"
+        assert F.info["requested"] == requested
+        reasons = dict(F.info["skipped"])
+        assert set(reasons) == {"pardiso", "cholmod"}
+        assert all("disabled" in r for r in reasons.values())
+        np.testing.assert_allclose(K @ F.solve(b), b, atol=1e-8)
+
+
+def test_missing_package_reason(monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name in ("pypardiso", "sksparse") else real(name, *a))
+    why = linalg.why_unavailable("pardiso")
+    assert why is not None and "pypardiso" in why and "not installed" in why
+    assert linalg.why_unavailable("superlu") is None
+
+
+def test_failed_solver_falls_through():
+    """An indefinite matrix: CHOLMOD (positive definite only) must hand over, not crash."""
+    K = sp.diags([2.0, -1.0, 3.0, 1.0]).tocsr()
+    b = np.array([1.0, 2.0, 3.0, 4.0])
+    F = linalg.factorize(K, "cholmod")
+    np.testing.assert_allclose(F.solve(b), b / K.diagonal())
+    if linalg.why_unavailable("cholmod") is None:
+        assert F.solver != "cholmod" and "failed" in dict(F.info["skipped"])["cholmod"]
+
+
+def test_linalg_errors():
+    with pytest.raises(ValueError, match="linear solver 'umfpack'"):
+        linalg.factorize(sp.identity(3), "umfpack")
+    with pytest.raises(ValueError, match="square"):
+        linalg.factorize(sp.csr_matrix(np.ones((2, 3))))
+    with pytest.raises(linalg.LinalgError, match="no solver"):
+        linalg.factorize(sp.csr_matrix((3, 3)), "superlu")
+    F = linalg.factorize(sp.identity(3))
+    with pytest.raises(ValueError, match="rows"):
+        F.solve(np.ones(4))
+
+
+def test_sensitivity_factorize_uses_linalg(tangent):
+    from exutorso.sensitivity import factorize
+
+    K, _ = tangent
+    F = factorize(K)
+    assert F.info["solver"] == next(s for s in linalg.AUTO_ORDER if s in AVAILABLE)
+    b = np.ones(K.shape[0])
+    np.testing.assert_allclose(K @ F.solve(b), b, atol=1e-8)
+
+
+# ------------------------------------------------------------- fast Newton
+def _bound(model, tangent, eq_a, eq_b):
+    """Bound on |q_a - q_b| from the residuals the two solves left: each solution is
+    within |K^-1 r| of the exact equilibrium (r = the gradient on the free dofs), both
+    bounded by the solvers' tolerances; factor 2 for the linearisation."""
+    K, free = tangent
+    F = linalg.factorize(K)
+    e = sum(np.abs(F.solve(np.asarray(eq.engine["gradient"])[free])) for eq in (eq_a, eq_b))
+    return 2 * e + 1e-13, K, free
+
+
+def test_fast_newton_matches_solvestatic(model, tangent, eq_fast, eq_exudyn, settings):
+    for eq in (eq_fast, eq_exudyn):
+        assert eq.converged
+        # both stopped by the same criterion on Exudyn's residual
+        assert eq.residual_norm <= max(settings.abs_tol, 1e3 * settings.rel_tol)
+    assert eq_fast.engine["newton"] == "fast" and eq_exudyn.engine["newton"] == "exudyn"
+    assert sum(eq_fast.engine["linear_solver"]["used"].values()) == eq_fast.engine["factorizations"]
+    bq, K, free = _bound(model, tangent, eq_fast, eq_exudyn)
+    dq = np.abs(eq_fast.q - eq_exudyn.q)
+    assert np.all(dq[free] <= bq), float((dq[free] / bq).max())
+    assert np.all(dq[np.setdiff1d(np.arange(len(dq)), free)] <= 1e-14)  # supports: both exactly 0
+    # bone poses
+    bmax = float(bq.max())
+    np.testing.assert_allclose(eq_fast.position, eq_exudyn.position, rtol=0, atol=bmax)
+    np.testing.assert_allclose(eq_fast.rotation, eq_exudyn.rotation, rtol=0, atol=2 * bmax)
+    # tissue nodes: x = p + A r (|r| < 1 m) or free coordinates
+    np.testing.assert_allclose(eq_fast.nodes, eq_exudyn.nodes, rtol=0, atol=3 * bmax)
+    # Cobb angle: a function of the bone rotations (|d angle| <= 2 max |d rotation entry|)
+    ca = et.analyse(model, eq_fast)["cobb_deg"]
+    cb = et.analyse(model, eq_exudyn)["cobb_deg"]
+    assert abs(ca["loaded"] - cb["loaded"]) <= np.degrees(4 * bmax) + 1e-12
+    assert ca["loaded_end_vertebrae"] == cb["loaded_end_vertebrae"]
+    # reactions: the fixed rows of the gradient; they differ by K_cf dq_free at most
+    asm = RxyzAssembly(model)
+    fixed = asm.fixed_dofs()
+    Hc = asm.hessian(eq_fast.q)[fixed][:, free]
+    blam = np.abs(Hc) @ bq + 1e-9
+    ra = {(r["bone"], r["dof"]): r["value"] for r in eq_fast.reactions}
+    rb = {(r["bone"], r["dof"]): r["value"] for r in eq_exudyn.reactions}
+    assert ra.keys() == rb.keys() and len(ra) == len(fixed)
+    names = [(model.bone_names[d // 6], ["ux", "uy", "uz", "a", "b", "c"][d % 6]) for d in fixed]
+    for k, bl in zip(names, blam):
+        assert abs(ra[k] - rb[k]) <= bl, (k, ra[k], rb[k], bl)
+    # reactions balance the residual on the fixed rows: |r_ode2| includes them
+    assert np.all(np.isfinite(list(ra.values())))
+
+
+def test_fast_state_is_written_back_to_exudyn(eq_fast):
+    system = eq_fast.engine["system"]
+    q = np.array(system.mbs.systemData.GetODE2Coordinates())
+    np.testing.assert_array_equal(q, eq_fast.q)
+    r, _ = system.residual_and_jacobian(dense=False)
+    assert np.linalg.norm(r[: system.asm.ndof]) == pytest.approx(eq_fast.residual_norm, rel=1e-6, abs=1e-12)
+
+
+def test_fast_with_fallback_solver(model, settings, eq_fast, no_optional):
+    eq = ExudynEngine(newton="fast", linear_solver="pardiso").solve(model, settings)
+    assert eq.converged
+    ls = eq.engine["linear_solver"]
+    assert set(ls["used"]) == {"superlu"} and "pardiso" in ls["skipped"]
+    np.testing.assert_allclose(eq.q, eq_fast.q, rtol=0, atol=1e-9)
+
+
+def test_factorization_reuse_gives_the_same_equilibrium(model, settings, tangent, eq_fast):
+    """Plain Newton (a factorisation per iteration, the default) and the inexact Newton
+    that reuses the last factorisation as a GMRES preconditioner reach the same
+    equilibrium."""
+    assert eq_fast.engine["factorizations"] == eq_fast.newton_iterations
+    assert eq_fast.engine["krylov"]["accepted"] == 0
+    eq = ExudynEngine(newton="fast", reuse_factorization=True).solve(model, settings)
+    assert eq.converged
+    assert eq.engine["factorizations"] + eq.engine["krylov"]["accepted"] == eq.newton_iterations
+    bq, _, free = _bound(model, tangent, eq, eq_fast)
+    assert np.all(np.abs(eq.q - eq_fast.q)[free] <= bq)
+
+
+def test_nonconvergence_is_reported(model):
+    bad = SolveSettings(load_steps=1, max_iterations=0)
+    eq = ExudynEngine(newton="fast").solve(model, bad)
+    assert not eq.converged
+    assert "stopped at load factor 0" in eq.engine["message"]
+    assert eq.engine["load_factor"] == 0.0
+
+
+def test_engine_options_validated():
+    with pytest.raises(ValueError, match="newton"):
+        ExudynEngine(newton="scipy")
+    with pytest.raises(ValueError, match="linear_solver"):
+        ExudynEngine(linear_solver="mumps")
+
+
+def test_linearize_and_sensitivity_after_fast(model, eq_fast):
+    from exutorso.api import sensitivities as sensitivity
+
+    out = sensitivity(model, eq_fast, params=["kv_gamma", "mu"])
+    S = out["S"].S
+    assert S.shape == (3 * len(model.features.bone_index), 2) and np.all(np.isfinite(S))
+    assert np.abs(S).max() > 0
