@@ -4,7 +4,10 @@ tissue (the paper reports them within 3 % of each other).
     .venv/bin/python scripts/compare_materials.py cases/scoliosis.toml [--set key=value ...]
 
 Prints, per vertebra, the RMS corner displacement under the load for both materials and
-the relative difference, normalised by the largest vertebra displacement.
+the relative difference, normalised by the largest vertebra displacement. Both solves
+must converge: St. Venant-Kirchhoff softens in compression and has a limit point
+(under uniaxial compression at a stretch of 1/sqrt(3)), which the skin pads of the full
+brace can reach.
 """
 
 from __future__ import annotations
@@ -29,6 +32,10 @@ def main() -> None:
         model = et.api.build_model(case, subject=subject)
         subject = model.subject
         eq = et.solve(model)
+        if not eq.converged:
+            raise SystemExit(f"{mat}: the equilibrium did not converge ({eq.engine.get('message', '')}); "
+                             "nothing to compare (St. Venant-Kirchhoff loses stability in strong compression: "
+                             "try a smaller load, e.g. --set load.options.total_N=75)")
         a = et.analyse(model, eq)
         out[mat] = {"cobb": a["cobb_deg"]["loaded"], "converged": eq.converged,
                     "disp_mm": a["spine"]["vertebra_rms_corner_displacement_mm"],

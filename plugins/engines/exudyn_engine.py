@@ -375,8 +375,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
                 qn[free] += alpha * dq
-                rn = res(qn, t)
-                en = norm(rn)
+                try:
+                    rn = res(qn, t)
+                    en = norm(rn)
+                except exu.ModelError as err:  # the trial step inverted tissue elements: shorten it
+                    if "InvertedElementError" not in str(err):
+                        raise
+                    rn, en = None, np.inf
                 if en <= max_growth * e:
                     break
                 alpha *= 0.5
