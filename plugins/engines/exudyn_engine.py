@@ -66,22 +66,7 @@ class ExudynSystem:
             )
             self.bone_nodes.append(d["nodeNumber"])
 
-        calls = self.calls
-
-        def skel_force(mbs_, t, item, q, q_t):
-            t0 = time.perf_counter()
-            out = self.skeleton_force(np.asarray(q), t)
-            calls["force"] += 1
-            calls["force_s"] += time.perf_counter() - t0
-            return out
-
-        def skel_jac(mbs_, t, item, q, q_t, fODE2, fODE2_t):
-            t0 = time.perf_counter()
-            out = _container(self.skeleton_stiffness(np.asarray(q), t), fODE2)
-            calls["jacobian"] += 1
-            calls["jacobian_s"] += time.perf_counter() - t0
-            return out
-
+        skel_force, skel_jac = self._user_functions(self.skeleton_force, self.skeleton_stiffness)
         self.skeleton = mbs.AddObject(
             ObjectGenericODE2(nodeNumbers=self.bone_nodes, forceUserFunction=skel_force, jacobianUserFunction=skel_jac)
         )
@@ -92,20 +77,7 @@ class ExudynSystem:
             for i in model.tissue.free:
                 self.tissue_nodes.append(mbs.AddNode(NodePoint(referenceCoordinates=list(X[i]))))
 
-            def tis_force(mbs_, t, item, q, q_t):
-                t0 = time.perf_counter()
-                out = self.tissue_force(np.asarray(q), t)
-                calls["force"] += 1
-                calls["force_s"] += time.perf_counter() - t0
-                return out
-
-            def tis_jac(mbs_, t, item, q, q_t, fODE2, fODE2_t):
-                t0 = time.perf_counter()
-                out = _container(self.tissue_stiffness(np.asarray(q), t), fODE2)
-                calls["jacobian"] += 1
-                calls["jacobian_s"] += time.perf_counter() - t0
-                return out
-
+            tis_force, tis_jac = self._user_functions(self.tissue_force, self.tissue_stiffness)
             self.tissue = mbs.AddObject(
                 ObjectGenericODE2(
                     nodeNumbers=self.bone_nodes + self.tissue_nodes,
@@ -132,6 +104,28 @@ class ExudynSystem:
         )
         if idx != expected:
             raise RuntimeError("exudyn: unexpected ODE2 coordinate layout; the assembly cannot map coordinates")
+
+    def _user_functions(self, force, stiffness):
+        """Exudyn's force and sparse-Jacobian user functions for one GenericODE2 object,
+        timed and counted in ``self.calls``. Exudyn passes ``q`` as a list of the
+        object's coordinates; the Jacobian is ``fODE2 * stiffness`` (``fODE2 = -1`` in statics)."""
+        calls = self.calls
+
+        def uf_force(mbs_, t, item, q, q_t):
+            t0 = time.perf_counter()
+            out = force(np.asarray(q), t)
+            calls["force"] += 1
+            calls["force_s"] += time.perf_counter() - t0
+            return out
+
+        def uf_jacobian(mbs_, t, item, q, q_t, fODE2, fODE2_t):
+            t0 = time.perf_counter()
+            out = _container(stiffness(np.asarray(q), t), fODE2)
+            calls["jacobian"] += 1
+            calls["jacobian_s"] += time.perf_counter() - t0
+            return out
+
+        return uf_force, uf_jacobian
 
     # ------------------------------------------------ the user functions' physics
     # (the force and sparse-Jacobian user functions handed to Exudyn call exactly these;
