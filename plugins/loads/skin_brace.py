@@ -40,7 +40,7 @@ class SkinThreePointBrace:
         "apex": "",
         "side": "auto",
         "main_offset": 0.0,
-        "main_angle_deg": 20.0,
+        "main_angle_deg": 0.0,
         "main_size_m": [0.10, 0.12],
         "upper_level": 3.0,
         "upper_angle_deg": 0.0,
@@ -52,7 +52,7 @@ class SkinThreePointBrace:
     }
 
     def __init__(self, total_N=250.0, ratio=(2.0, 1.0, 1.0), apex="", side="auto", main_offset=0.0,
-                 main_angle_deg=20.0, main_size_m=(0.10, 0.12), upper_level=3.0, upper_angle_deg=0.0,
+                 main_angle_deg=0.0, main_size_m=(0.10, 0.12), upper_level=3.0, upper_angle_deg=0.0,
                  upper_size_m=(0.08, 0.10), lower_level=15.0, lower_angle_deg=0.0, lower_size_m=(0.10, 0.12),
                  balance="lateral"):
         if total_N < 0:
