@@ -75,7 +75,7 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
     out: dict[str, Any] = {"S": S, "analysis": ana, "parameterisation": par,
                            "timings_s": {"linearize": t1 - t0, "factorize_and_solve": t2 - t1,
                                          "sensitivity_step": t2 - t0, **S.timings}}
-    solve_fn = lambda m, s: engine.solve(m, s)  # noqa: E731
+    solve_fn = engine.solve
     if check_fd:
         out["fd_check"] = sen.fd_check(model, S, solve_fn, settings, engine.linearize, par,
                                        rel_step=cfg.get("fd_rel_step", 1e-3))

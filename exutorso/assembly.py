@@ -338,10 +338,11 @@ class RxyzAssembly:
             g = g + self.tissue_force(q) - self.node_load_force(q)
         return g
 
-    def hessian(self, q) -> sp.csr_matrix:
-        """``(ndof, ndof)`` exact tangent of the potential (symmetric)."""
-        Kb = (self.joints_stiffness(q) + self.bone_load_stiffness(q)).tocoo()
+    def hessian(self, q, t: float = 1.0) -> sp.csr_matrix:
+        """``(ndof, ndof)`` exact tangent of the potential (symmetric), with the dead loads
+        scaled by the load factor ``t``."""
+        Kb = (self.joints_stiffness(q) + t * self.bone_load_stiffness(q)).tocoo()
         K = sp.csr_matrix((Kb.data, (Kb.row, Kb.col)), shape=(self.ndof, self.ndof))
         if self.model.tissue is not None:
-            K = K + self.tissue_stiffness(q) + self.node_load_stiffness(q)
+            K = K + self.tissue_stiffness(q) + t * self.node_load_stiffness(q)
         return K.tocsr()

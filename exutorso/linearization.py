@@ -56,7 +56,6 @@ def dgradient_dparams(model, asm: RxyzAssembly, q: np.ndarray, par: Parameterisa
     components a ratio multiplies (the stiffness is a product of ratios and defaults)."""
     xi = current_ratios(model, par)
     D = asm.joints_force_dk(q)  # (nj, 12, 6)
-    nj = len(model.joints)
     # scale: dk[j,c]/dxi_p = k[j,c] / xi_p for members of p
     Bc = par.B.tocoo()
     G = np.zeros((asm.ndof, par.n))
@@ -70,7 +69,6 @@ def dgradient_dparams(model, asm: RxyzAssembly, q: np.ndarray, par: Parameterisa
         for t, (f, val) in enumerate(((fm, model.mu), (fl, model.lam))):
             for p in np.flatnonzero(par.T[t]):
                 G[:, p] += f * (val / xi[p])
-    del nj
     return G
 
 

@@ -152,13 +152,9 @@ class ExudynSystem:
 
     def tangent(self, q: np.ndarray, t: float) -> sp.csr_matrix:
         """``(ndof, ndof)`` tangent ``K = -d(f_ext t - f_int)/dq`` at load factor ``t``:
-        the sum of the two user-function Jacobians that Exudyn's Newton would assemble."""
-        asm = self.asm
-        Kb = self.skeleton_stiffness(q[: asm.nbd], t).tocoo()
-        K = sp.csr_matrix((Kb.data, (Kb.row, Kb.col)), shape=(asm.ndof, asm.ndof))
-        if self.model.tissue is not None:
-            K = K + self.tissue_stiffness(q, t)
-        return K.tocsr()
+        the sum of the two user-function Jacobians that Exudyn's Newton would assemble
+        (:meth:`skeleton_stiffness` and :meth:`tissue_stiffness` are its two parts)."""
+        return self.asm.hessian(q, t)
 
     def ae_indices(self) -> np.ndarray:
         """``(n_constraints,)`` index of each support constraint's multiplier in Exudyn's AE vector."""
