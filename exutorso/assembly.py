@@ -346,3 +346,135 @@ class RxyzAssembly:
         if self.model.tissue is not None:
             K = K + self.tissue_stiffness(q) + t * self.node_load_stiffness(q)
         return K.tocsr()
+
+
+class FreeTangent:
+    """The free-coordinate tangent ``hessian(q, t)[free][:, free]`` of a
+    :class:`RxyzAssembly`, assembled directly into one fixed CSR pattern.
+
+    ``RxyzAssembly.hessian`` forms ``T^T K_x T`` by two sparse products and the Newton
+    loop then drops the support rows and columns by fancy indexing; both sort and copy
+    millions of entries per iteration. Here the pattern of the free tangent and, for
+    every contribution, the position of each of its entries in that pattern are computed
+    once, so an assembly is a batched evaluation plus one ``bincount``:
+
+    * tissue node pairs ``(r, c)`` sharing a tetrahedron carry the ``3 x 3`` block
+      ``K_rc`` of ``K_x``; with ``B_r = dx_r/dq`` (``I`` on a free node, the ``3 x 6``
+      rigid map ``[I, -[A r]_x G]`` of its bone on an attached node) the pair adds
+      ``B_r^T K_rc B_c`` (free-free ``3 x 3``, bone-free ``6 x 3``, free-bone ``3 x 6``,
+      bone-bone ``6 x 6``);
+    * the bone-bone block (``6 nb`` square: joints, dead loads on bones, and the
+      geometric terms of the tissue and skin loads) is kept dense in the pattern.
+
+    ``free`` are the coordinates not fixed by the supports. The returned matrices share
+    ``indices``/``indptr`` (the same arrays on every call: linear solvers detect the
+    unchanged pattern by identity) and own their ``data``.
+    """
+
+    def __init__(self, asm: RxyzAssembly):
+        self.asm = asm
+        n, nbd = asm.ndof, asm.nbd
+        self.free = np.setdiff1d(np.arange(n), asm.fixed_dofs())
+        fmap = np.full(n, -1, dtype=np.int64)
+        fmap[self.free] = np.arange(len(self.free))
+        self.n = nf = len(self.free)
+        rows, cols = [], []
+        # bone-bone block, dense, row-major
+        rb, cb = np.divmod(np.arange(nbd * nbd), nbd)
+        rows.append(rb)
+        cols.append(cb)
+        self._tissue = asm.model.tissue is not None
+        self._Ke = None  # element stiffness buffer, reused
+        if self._tissue:
+            tis = asm.model.tissue
+            el = tis.elements
+            nn = el.n_nodes
+            t = el.tets
+            key = np.repeat(t, 4, axis=1).ravel() * nn + np.tile(t, (1, 4)).ravel()   # (e, a, b)
+            uniq, inv = np.unique(key, return_inverse=True)
+            pr, pc = np.divmod(uniq, nn)
+            i3 = np.arange(3)
+            # element entry (e, a, i, b, k) -> pair block entry 9 p + 3 i + k
+            pair = inv.reshape(-1, 4, 4)
+            self._pair_scatter = (9 * pair[:, :, None, :, None] + 3 * i3[None, None, :, None, None]
+                                  + i3[None, None, None, None, :]).ravel()
+            self._n_pairs = len(uniq)
+            att = np.full(nn, -1, dtype=np.int64)
+            att[asm.t_att] = np.arange(len(asm.t_att))
+            fidx = np.full(nn, -1, dtype=np.int64)
+            fidx[asm.t_free] = np.arange(asm.nf)
+            ar, ac = att[pr] >= 0, att[pc] >= 0
+            self._groups = {}
+            for name, m in (("ff", ~ar & ~ac), ("af", ar & ~ac), ("fa", ~ar & ac), ("aa", ar & ac)):
+                p = np.flatnonzero(m)
+                # dof indices of each side: (len(p), 3) for a free node, (len(p), 6) for a bone
+                dr = (6 * asm.t_bone[att[pr[p]]][:, None] + np.arange(6) if name[0] == "a"
+                      else nbd + 3 * fidx[pr[p]][:, None] + i3)
+                dc = (6 * asm.t_bone[att[pc[p]]][:, None] + np.arange(6) if name[1] == "a"
+                      else nbd + 3 * fidx[pc[p]][:, None] + i3)
+                self._groups[name] = (p, att[pr[p]], att[pc[p]])
+                if name == "aa":  # summed into the dense bone block first
+                    self._aa_index = (dr[:, :, None] * nbd + dc[:, None, :]).ravel()
+                    continue
+                rows.append(np.broadcast_to(dr[:, :, None], (len(p), dr.shape[1], dc.shape[1])).ravel())
+                cols.append(np.broadcast_to(dc[:, None, :], (len(p), dr.shape[1], dc.shape[1])).ravel())
+        r = fmap[np.concatenate(rows)]
+        c = fmap[np.concatenate(cols)]
+        keep = (r >= 0) & (c >= 0)
+        key = r[keep] * nf + c[keep]
+        uniq, inv = np.unique(key, return_inverse=True)
+        pos = np.full(len(r), -1, dtype=np.int64)
+        pos[keep] = inv
+        self._keep = keep
+        self._pos = inv
+        self._nnz = len(uniq)
+        ur, uc = np.divmod(uniq, nf)
+        self.indptr = np.zeros(nf + 1, dtype=np.int32)
+        np.cumsum(np.bincount(ur, minlength=nf), out=self.indptr[1:])
+        self.indices = uc.astype(np.int32)
+
+    def _rigid_maps(self, q) -> np.ndarray:
+        """``(n_att, 3, 6)`` ``dx/dq_bone`` of the attached nodes."""
+        asm = self.asm
+        qb = np.asarray(q)[: asm.nbd].reshape(asm.nb, 6)
+        ang = qb[asm.t_bone, 3:]
+        Ar = _mv(rxyz(ang), asm.t_r)
+        B = np.zeros((len(asm.t_att), 3, 6))
+        B[:, :, :3] = np.eye(3)
+        B[:, :, 3:] = -skew(Ar) @ rxyz_G(ang)
+        return B
+
+    def __call__(self, q, t: float = 1.0) -> sp.csr_matrix:
+        """``(n_free, n_free)`` CSR, equal to ``asm.hessian(q, t)[free][:, free]`` to rounding."""
+        asm, nbd = self.asm, self.asm.nbd
+        D = (asm.joints_stiffness(q) + t * asm.bone_load_stiffness(q)).toarray()
+        parts = [D.ravel()]
+        if self._tissue:
+            m = asm.model
+            el = m.tissue.elements
+            x = asm.tissue_positions(q)
+            if self._Ke is None:
+                self._Ke = np.empty((el.n_tets, 12, 12))
+            Ke = el.element_stiffness(x, m.mu, m.lam, out=self._Ke)
+            Kp = np.bincount(self._pair_scatter, weights=Ke.ravel(), minlength=9 * self._n_pairs)
+            Kp = Kp.reshape(-1, 3, 3)
+            B = self._rigid_maps(q)
+            p, a, _ = self._groups["ff"]
+            ff = Kp[p]
+            p, a, _ = self._groups["af"]
+            af = np.swapaxes(B[a], 1, 2) @ Kp[p]
+            p, _, b = self._groups["fa"]
+            fa = Kp[p] @ B[b]
+            p, a, b = self._groups["aa"]
+            aa = np.swapaxes(B[a], 1, 2) @ Kp[p] @ B[b]
+            D += np.bincount(self._aa_index, weights=aa.ravel(), minlength=nbd * nbd).reshape(nbd, nbd)
+            f = el.forces(x, m.mu, m.lam) - t * asm.node_f
+            geo = asm._tissue_geometric(f, q).tocoo()
+            np.add.at(D, (geo.row, geo.col), geo.data)
+            parts = [D.ravel(), ff.ravel(), af.ravel(), fa.ravel()]
+        vals = np.concatenate(parts)[self._keep]
+        data = np.bincount(self._pos, weights=vals, minlength=self._nnz)
+        K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        K.indices, K.indptr = self.indices, self.indptr  # (scipy wraps them in views)
+        K.has_sorted_indices = True
+        return K

@@ -50,6 +50,11 @@ AUTO_ORDER: tuple[str, ...] = ("pardiso", "cholmod", "superlu")
 #: Every solver name :func:`factorize` accepts (besides ``"auto"``).
 SOLVERS: tuple[str, ...] = ("pardiso", "cholmod", "superlu", "superlu_colamd", "dense")
 
+#: Factorisation precisions :class:`Solver` accepts. ``"single"`` (PARDISO only; the
+#: other solvers factorise in double precision) halves the factor's memory traffic and is
+#: meant for preconditioners: its solves are accurate to about ``1e-7 cond(K)``.
+PRECISIONS: tuple[str, ...] = ("double", "single")
+
 #: Names forced unavailable (tests simulate missing optional packages with this).
 DISABLED: set[str] = set()
 
@@ -157,32 +162,100 @@ def _same_pattern(cache: dict, A: sp.csr_matrix) -> bool:
             and np.array_equal(cache["indices"], A.indices))
 
 
-def _pardiso(K: sp.csr_matrix, cache: dict | None = None):
-    A = sp.triu(K, format="csr")
-    A.sort_indices()
-    A.data = np.ascontiguousarray(A.data, dtype=np.float64)
-    # default iparm (iparm[0] = 0): nested-dissection (METIS) ordering, 1e-8 pivot
+def _pardiso_call(ps, phase: int, A: sp.csr_matrix, ia: np.ndarray, ja: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """One call of MKL's ``pardiso`` on the handle of ``ps`` (a ``PyPardisoSolver``),
+    with the 1-based ``int32`` index arrays ``ia``/``ja`` of ``A`` converted once per
+    factorisation (pypardiso converts them, and compares ``A`` with the factorised
+    matrix, on every solve: ~10 % of a solve on the torso tangents). ``b``: ``(n,)`` or
+    ``(n, m)``; returns ``x`` of the same shape (``A.dtype``: float64, or float32 for a
+    single-precision factorisation)."""
+    import ctypes
+
+    bf = np.asfortranarray(b, dtype=A.dtype)
+    x = np.zeros_like(bf)
+    err = ctypes.c_int32(0)
+    i32 = ctypes.POINTER(ctypes.c_int32)
+    one = ctypes.c_int32(1)
+    ps._mkl_pardiso(
+        ps.pt.ctypes.data_as(ctypes.POINTER(ps._pt_type[0])), ctypes.byref(one), ctypes.byref(one),
+        ctypes.byref(ctypes.c_int32(ps.mtype)), ctypes.byref(ctypes.c_int32(phase)),
+        ctypes.byref(ctypes.c_int32(A.shape[0])), A.data.ctypes.data_as(ctypes.c_void_p),
+        ia.ctypes.data_as(i32), ja.ctypes.data_as(i32), ps.perm.ctypes.data_as(i32),
+        ctypes.byref(ctypes.c_int32(1 if bf.ndim == 1 else bf.shape[1])), ps.iparm.ctypes.data_as(i32),
+        ctypes.byref(ctypes.c_int32(int(ps.msglvl))), bf.ctypes.data_as(ctypes.c_void_p),
+        x.ctypes.data_as(ctypes.c_void_p), ctypes.byref(err))
+    if err.value != 0:
+        raise RuntimeError(f"pardiso phase {phase}: error {err.value}")
+    return np.ascontiguousarray(x)
+
+
+def _upper(K: sp.csr_matrix, cache: dict | None) -> sp.csr_matrix:
+    """The upper triangle of ``K`` (sorted CSR). With a cache, the selection of the
+    entries is kept for the next ``K`` with the same ``indices``/``indptr`` arrays (as
+    :class:`exutorso.assembly.FreeTangent` returns them)."""
+    held = cache.get("K_arrays") if cache is not None else None
+    if held is not None and held[0] is K.indices and held[1] is K.indptr:
+        sel, indices, indptr = cache["upper"]
+        return sp.csr_matrix((np.ascontiguousarray(K.data[sel], dtype=np.float64), indices, indptr), shape=K.shape)
+    if not K.has_sorted_indices:
+        K = K.sorted_indices()
+    rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+    sel = np.flatnonzero(K.indices >= rows)
+    indptr = np.zeros(K.shape[0] + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows[sel], minlength=K.shape[0]), out=indptr[1:])
+    A = sp.csr_matrix((np.ascontiguousarray(K.data[sel], dtype=np.float64), K.indices[sel], indptr), shape=K.shape)
+    first = A.indices[np.minimum(A.indptr[:-1], max(A.nnz - 1, 0))] if A.nnz else None
+    if A.nnz == 0 or np.any(np.diff(A.indptr) == 0) or np.any(first != np.arange(K.shape[0])):
+        # MKL PARDISO needs every diagonal entry in the pattern (an empty row crashes it)
+        raise ValueError("the sparsity pattern lacks diagonal entries (structurally singular for pardiso)")
+    if cache is not None:
+        cache.update(K_arrays=(K.indices, K.indptr), upper=(sel, A.indices, A.indptr))
+    return A
+
+
+def _pardiso_single(ps) -> None:
+    """Set the handle's parameters for a single-precision factorisation (``iparm[27] = 1``;
+    everything else as MKL's defaults for ``mtype = -2``: METIS ordering, 1e-8 pivot
+    perturbation, Bunch-Kaufman pivoting, no scaling or matching)."""
+    ps.iparm[:] = 0
+    ps.iparm[0] = 1    # parameters supplied
+    ps.iparm[1] = 2    # nested dissection (METIS)
+    ps.iparm[9] = 8    # pivot perturbation 1e-8
+    ps.iparm[20] = 1   # Bunch-Kaufman pivoting
+    ps.iparm[27] = 1   # single precision
+
+
+def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "double"):
+    A = _upper(K, cache)
+    single = precision == "single"
+    if single:  # PARDISO reads the matrix and right-hand sides in the factor's precision
+        A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
+    # double: default iparm (iparm[0] = 0): nested-dissection (METIS) ordering, 1e-8 pivot
     # perturbation, iterative refinement when pivots were perturbed
     reused = False
-    if cache is not None and "ps" in cache and _same_pattern(cache, A):
-        ps = cache["ps"]
-        ps.set_phase(22)  # numerical factorisation only: reuse the ordering and symbolic analysis
-        try:
-            ps._call_pardiso(A, np.zeros((A.shape[0], 1)))  # pypardiso internal (0.4.x)
-            ps.factorized_A = A
-            reused = cache["reused"] = True
-        except AttributeError:  # another pypardiso version: full factorisation below
-            pass
+    if cache is not None and "ps" in cache and cache.get("precision") == precision and _same_pattern(cache, A):
+        ps, ia, ja = cache["ps"], cache["ia"], cache["ja"]
+        _pardiso_call(ps, 22, A, ia, ja, np.zeros(A.shape[0], A.dtype))  # numerical factorisation only
+        reused = cache["reused"] = True
     if not reused:
         if cache is not None and "ps" in cache:
             cache.pop("ps").free_memory(everything=True)
         ps = _pardiso_solver()
-        ps.factorize(A)  # phase 12: analysis + numerical factorisation
+        if single:
+            _pardiso_single(ps)
+        ia = (A.indptr + 1).astype(np.int32)
+        ja = (A.indices + 1).astype(np.int32)
+        _pardiso_call(ps, 12, A, ia, ja, np.zeros(A.shape[0], A.dtype))  # analysis + numerical factorisation
         if cache is not None:
-            cache.update(ps=ps, indptr=A.indptr.copy(), indices=A.indices.copy(), reused=False)
+            cache.update(ps=ps, ia=ia, ja=ja, indptr=A.indptr.copy(), indices=A.indices.copy(), reused=False,
+                         precision=precision)
 
-    def solve(b):
-        return ps.solve(A, b)
+    if single:
+        def solve(b):
+            return _pardiso_call(ps, 33, A, ia, ja, np.asarray(b, dtype=np.float32)).astype(np.float64)
+    else:
+        def solve(b):
+            return _pardiso_call(ps, 33, A, ia, ja, b)
 
     def release():
         ps.free_memory(everything=True)
@@ -259,14 +332,17 @@ class Solver:
     ``info['reused_analysis']`` says whether the analysis was reused.
     """
 
-    def __init__(self, solver: str = "auto"):
+    def __init__(self, solver: str = "auto", precision: str = "double"):
         if solver != "auto" and solver not in SOLVERS:
             raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision {precision!r}; valid: " + ", ".join(repr(p) for p in PRECISIONS))
         self.solver = solver
+        self.precision = precision
         self._cache: dict[str, dict] = {}
 
     def factorize(self, K) -> Factorization:
-        return _factorize(K, self.solver, self._cache)
+        return _factorize(K, self.solver, self._cache, self.precision)
 
     def close(self) -> None:
         """Free the cached factorisations."""
@@ -282,10 +358,11 @@ class Solver:
             pass
 
 
-def _factorize(K, solver: str, caches: dict | None) -> Factorization:
+def _factorize(K, solver: str, caches: dict | None, precision: str = "double") -> Factorization:
     if solver != "auto" and solver not in SOLVERS:
         raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
-    K = sp.csr_matrix(K, dtype=float)
+    if not (sp.issparse(K) and K.format == "csr" and K.dtype == np.float64):
+        K = sp.csr_matrix(K, dtype=float)  # (a CSR float matrix is kept: its pattern arrays identify it)
     if K.shape[0] != K.shape[1]:
         raise ValueError(f"linalg.factorize: K must be square, got {K.shape}")
     n = K.shape[0]
@@ -299,7 +376,10 @@ def _factorize(K, solver: str, caches: dict | None) -> Factorization:
         cache = None if caches is None else caches.setdefault(name, {})
         t0 = time.perf_counter()
         try:
-            solve, release = _FACTOR[name](K, cache)
+            if name == "pardiso":
+                solve, release = _pardiso(K, cache, precision)
+            else:
+                solve, release = _FACTOR[name](K, cache)
         except Exception as e:  # a solver-specific failure: try the next one
             if cache is not None:
                 if "ps" in cache:
@@ -309,10 +389,46 @@ def _factorize(K, solver: str, caches: dict | None) -> Factorization:
             continue
         info = {"solver": name, "requested": solver, "n": n, "nnz": int(K.nnz),
                 "factorize_s": time.perf_counter() - t0, "skipped": skipped,
-                "reused_analysis": bool(cache.get("reused", False)) if cache is not None else False}
+                "reused_analysis": bool(cache.get("reused", False)) if cache is not None else False,
+                "precision": precision if name == "pardiso" else "double"}
         return Factorization(name, solve, n, info, release)
     raise LinalgError(f"linalg.factorize: no solver could factorise the {n} x {n} matrix: "
                       + "; ".join(r for _, r in skipped))
+
+
+def pcg(K, b: np.ndarray, precondition: Callable[[np.ndarray], np.ndarray], eta: float,
+        maxit: int) -> tuple[np.ndarray | None, int]:
+    """Preconditioned conjugate gradients for ``K x = b`` (``K`` symmetric, sparse or
+    anything with ``@``), ``precondition(r) ~ K^-1 r`` (e.g. the ``solve`` of a
+    factorisation of a nearby or a single-precision ``K``), from ``x0 = 0`` to
+    ``|K x - b| <= eta |b|`` (the recursively updated residual) in at most ``maxit``
+    iterations. Returns ``(x, iterations)``; ``x`` is ``None`` when it does not get
+    there, or when it meets non-positive curvature ``p^T K p <= 0`` (``K``, or the
+    preconditioner, is then not positive definite)."""
+    b = np.asarray(b, dtype=float)
+    x = np.zeros_like(b)
+    tol = eta * np.linalg.norm(b)
+    if tol == 0.0:
+        return (x, 0) if not np.any(b) else (None, 0)
+    r = b.copy()
+    z = precondition(r)
+    p = z.copy()
+    rz = r @ z
+    for k in range(1, maxit + 1):
+        Kp = K @ p
+        pKp = p @ Kp
+        if not (pKp > 0.0 and rz > 0.0):
+            return None, k
+        a = rz / pKp
+        x += a * p
+        r -= a * Kp
+        if np.linalg.norm(r) <= tol:
+            return x, k
+        z = precondition(r)
+        rz, rz_old = r @ z, rz
+        p *= rz / rz_old
+        p += z
+    return None, maxit
 
 
 def solve(K, b: np.ndarray, solver: str = "auto") -> np.ndarray:

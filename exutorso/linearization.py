@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .assembly import RxyzAssembly
+from .assembly import FreeTangent, RxyzAssembly
 from .params import Parameterisation
 from .rotations import rxyz, rxyz_G, skew
 
@@ -87,12 +87,14 @@ def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((blk.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * len(b), asm.ndof))
 
 
-def rxyz_linearization(model, q: np.ndarray, par: Parameterisation) -> Linearization:
-    """The linearization of an equilibrium ``q`` in Rxyz coordinates."""
-    asm = RxyzAssembly(model)
-    fixed = asm.fixed_dofs()
-    free = np.setdiff1d(np.arange(asm.ndof), fixed)
-    K = asm.hessian(q)[free][:, free].tocsr()
+def rxyz_linearization(model, q: np.ndarray, par: Parameterisation, tangent=None) -> Linearization:
+    """The linearization of an equilibrium ``q`` in Rxyz coordinates. ``tangent``: a
+    :class:`~exutorso.assembly.FreeTangent` of this model to reuse (else one is built)."""
+    asm = tangent.asm if tangent is not None else RxyzAssembly(model)
+    if tangent is None:
+        tangent = FreeTangent(asm)
+    free = tangent.free
+    K = tangent(q, 1.0)
     G = dgradient_dparams(model, asm, q, par)[free]
     Z = feature_jacobian(model, asm, q)[:, free].tocsr()
     return Linearization(K=K, G=G, Z=Z, free=free)

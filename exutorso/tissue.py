@@ -56,6 +56,10 @@ __all__ = ["InvertedElementError", "TetElements"]
 _DEGENERATE_REL = 1e-12
 
 
+#: Elements per block in :meth:`TetElements.element_stiffness`.
+ELEMENT_BLOCK = 2048
+
+
 class InvertedElementError(ValueError):
     """A deformed configuration has elements with ``det F <= 0``.
 
@@ -287,23 +291,35 @@ class TetElements:
             self._assemble_vector(self._VG @ np.swapaxes(dP_dlam, 1, 2)),
         )
 
-    def element_stiffness(self, x: np.ndarray, mu: float, lam: float) -> np.ndarray:
+    def element_stiffness(self, x: np.ndarray, mu: float, lam: float, out: np.ndarray | None = None) -> np.ndarray:
         """``(n_tets, 12, 12)`` element stiffness matrices ``V G_aJ C_iJkL G_bL`` [N/m], local dof ``3a + i``.
 
         Built from the material's ``tangent`` ``(n_tets, 3, 3, 3, 3)`` by two batched
         matrix products (first over ``J``, then over ``L``; measured faster than one
-        optimised ``einsum``), then symmetrised so that ``Ke == Ke^T`` exactly.
+        optimised ``einsum``), then symmetrised so that ``Ke == Ke^T`` exactly. The
+        elements are processed in blocks of :data:`ELEMENT_BLOCK` so that the
+        intermediates stay in the CPU caches (measured 2x faster at 100k tets than whole
+        arrays). ``out``: an ``(n_tets, 12, 12)`` float array to write into (reused
+        buffers save the page faults of fresh large arrays).
         """
         F = self._F_checked(x)
         n = self.n_tets
-        C = self.material.tangent(F, mu, lam)                           # (n, i, J, k, L)
-        Ct = C.transpose(0, 2, 1, 3, 4).reshape(n, 3, 27)               # (n, J, ikL)
-        A = (self._VG @ Ct).reshape(n, 36, 3)                           # (n, aik, L)
-        B = A @ self._GT                                                # (n, aik, b)
-        Ke = B.reshape(n, 4, 3, 3, 4).transpose(0, 1, 2, 4, 3).reshape(n, 12, 12)
-        Ke += np.swapaxes(Ke, 1, 2)
-        Ke *= 0.5
-        return Ke
+        if out is None:
+            out = np.empty((n, 12, 12))
+        elif out.shape != (n, 12, 12) or out.dtype != np.float64:
+            raise ValueError(f"out must be a float64 array of shape ({n}, 12, 12), got {out.dtype} {out.shape}")
+        for s in range(0, n, ELEMENT_BLOCK):
+            e = slice(s, min(n, s + ELEMENT_BLOCK))
+            m = e.stop - e.start
+            C = self.material.tangent(F[e], mu, lam)                        # (m, i, J, k, L)
+            Ct = C.transpose(0, 2, 1, 3, 4).reshape(m, 3, 27)               # (m, J, ikL)
+            A = (self._VG[e] @ Ct).reshape(m, 36, 3)                        # (m, aik, L)
+            B = A @ self._GT[e]                                             # (m, aik, b)
+            Ke = B.reshape(m, 4, 3, 3, 4).transpose(0, 1, 2, 4, 3).reshape(m, 12, 12)
+            o = out[e]
+            np.add(Ke, np.swapaxes(Ke, 1, 2), out=o)
+            o *= 0.5
+        return out
 
     def stiffness(self, x: np.ndarray, mu: float, lam: float) -> sp.csr_matrix:
         """``(3n, 3n)`` tangent stiffness ``d2E/dx2`` [N/m] as CSR, dof order ``3*node + axis``, symmetric.

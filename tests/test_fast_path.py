@@ -100,6 +100,74 @@ def test_solver_reuses_analysis(tangent, name):
     S.close()
 
 
+@pytest.mark.parametrize("name", [s for s in AVAILABLE if s != "dense"])
+def test_single_precision_factor(tangent, dense_reference, name):
+    """A single-precision PARDISO factor solves to about eps_32 * cond (a preconditioner);
+    the other solvers ignore the request and say so (``info['precision']``)."""
+    K, _ = tangent
+    B, X_ref, tol = dense_reference
+    S = linalg.Solver(name, "single")
+    F = S.factorize(K)
+    x = F.solve(B[:, 0])
+    assert x.dtype == np.float64 and x.shape == (K.shape[0],)
+    err = np.linalg.norm(x - X_ref[:, 0]) / np.linalg.norm(X_ref[:, 0])
+    if name == "pardiso":
+        assert F.info["precision"] == "single"
+        eps32 = float(np.finfo(np.float32).eps)
+        assert err <= tol / np.finfo(float).eps * eps32  # the same bound, in single precision
+        assert err > 1e3 * np.finfo(float).eps  # and really not a double-precision solve
+    else:
+        assert F.info["precision"] == "double" and err <= tol
+    S.close()
+
+
+def test_solver_rejects_bad_precision():
+    with pytest.raises(ValueError, match="precision 'half'; valid: 'double', 'single'"):
+        linalg.Solver("auto", "half")
+
+
+def test_pardiso_pattern_cache_follows_the_values():
+    """Matrices sharing their index arrays reuse the cached upper-triangle selection; new
+    values, or a new pattern, must still give the right solutions."""
+    if "pardiso" not in AVAILABLE:
+        pytest.skip("pardiso not installed")
+    rng = np.random.default_rng(3)
+    n = 60
+    A = sp.random(n, n, density=0.1, random_state=4)
+    K = (A @ A.T + sp.identity(n) * n).tocsr()
+    K.sort_indices()
+    b = rng.standard_normal(n)
+    S = linalg.Solver("pardiso")
+    for scale in (1.0, 2.0, 5.0):
+        Ks = sp.csr_matrix((K.data * scale, K.indices, K.indptr), shape=K.shape)  # shared arrays
+        np.testing.assert_allclose(Ks @ S.factorize(Ks).solve(b), b, rtol=0, atol=1e-10 * np.abs(b).max())
+    K2 = (K + sp.diags(np.ones(n - 2), 2) + sp.diags(np.ones(n - 2), -2)).tocsr()  # another pattern
+    np.testing.assert_allclose(K2 @ S.factorize(K2).solve(b), b, rtol=0, atol=1e-10 * np.abs(b).max())
+    S.close()
+
+
+def test_pcg(tangent):
+    """PCG converges to eta with an exact, a single-precision and a lagged (scaled)
+    preconditioner, and refuses an indefinite matrix."""
+    K, _ = tangent
+    b = np.random.default_rng(5).standard_normal(K.shape[0])
+    S = linalg.Solver("auto", "single")
+    F = S.factorize(K)
+    for eta in (1e-4, 1e-10):
+        x, its = linalg.pcg(K, b, F.solve, eta, 50)
+        assert x is not None and np.linalg.norm(K @ x - b) <= 1.01 * eta * np.linalg.norm(b)
+    # the preconditioner of a stiffer matrix: still converges, in more iterations
+    x, its_lag = linalg.pcg((K * 0.8 + sp.diags(K.diagonal() * 0.2)).tocsr(), b, F.solve, 1e-8, 200)
+    assert x is not None and its_lag > 1
+    x, its = linalg.pcg(K, b, F.solve, 1e-14, 1)
+    assert x is None and its == 1  # not there in one iteration
+    D = sp.diags([1.0, -1.0, 2.0]).tocsr()
+    assert linalg.pcg(D, np.ones(3), lambda r: r, 1e-8, 10)[0] is None
+    x, its = linalg.pcg(K, np.zeros(K.shape[0]), F.solve, 1e-8, 10)
+    assert its == 0 and not np.any(x)
+    S.close()
+
+
 def test_auto_falls_back_when_optional_missing(tangent, no_optional):
     K, _ = tangent
     b = np.ones(K.shape[0])
@@ -218,17 +286,49 @@ def test_fast_with_fallback_solver(model, settings, eq_fast, no_optional):
     np.testing.assert_allclose(eq.q, eq_fast.q, rtol=0, atol=1e-9)
 
 
-def test_factorization_reuse_gives_the_same_equilibrium(model, settings, tangent, eq_fast):
-    """Plain Newton (a factorisation per iteration, the default) and the inexact Newton
-    that reuses the last factorisation as a GMRES preconditioner reach the same
-    equilibrium."""
-    assert eq_fast.engine["factorizations"] == eq_fast.newton_iterations
-    assert eq_fast.engine["krylov"]["accepted"] == 0
-    eq = ExudynEngine(newton="fast", reuse_factorization=True).solve(model, settings)
-    assert eq.converged
-    assert eq.engine["factorizations"] + eq.engine["krylov"]["accepted"] == eq.newton_iterations
-    bq, _, free = _bound(model, tangent, eq, eq_fast)
-    assert np.all(np.abs(eq.q - eq_fast.q)[free] <= bq)
+@pytest.fixture(scope="module")
+def eq_direct(model, settings):
+    return ExudynEngine(newton="fast", reuse_factorization=False).solve(model, settings)
+
+
+def test_inexact_newton_gives_the_same_equilibrium(model, settings, tangent, eq_fast, eq_direct):
+    """The default inexact Newton (every step by PCG preconditioned with a lagged
+    single-precision factorisation) and plain Newton (a double factorisation and a direct
+    solve per iteration) reach the same equilibrium, within both solvers' residuals."""
+    kd, kf = eq_direct.engine["krylov"], eq_fast.engine["krylov"]
+    assert eq_direct.converged and eq_fast.converged
+    assert eq_direct.engine["factorizations"] == eq_direct.newton_iterations and kd["accepted"] == 0
+    assert kf["reuse"] and kf["accepted"] == eq_fast.newton_iterations and kf["direct_solves"] == 0
+    assert kf["refused"] <= eq_fast.engine["factorizations"] < eq_fast.newton_iterations
+    if "pardiso" in AVAILABLE:
+        assert kf["factor_precision"] == "single"
+    bq, _, free = _bound(model, tangent, eq_fast, eq_direct)
+    assert np.all(np.abs(eq_fast.q - eq_direct.q)[free] <= bq)
+
+
+def test_double_precision_preconditioner(model, settings, tangent, eq_direct):
+    eq = ExudynEngine(factor_precision="double").solve(model, settings)
+    assert eq.converged and eq.engine["krylov"]["factor_precision"] == "double"
+    bq, _, free = _bound(model, tangent, eq, eq_direct)
+    assert np.all(np.abs(eq.q - eq_direct.q)[free] <= bq)
+
+
+def test_inexact_newton_falls_back_when_pcg_fails(model, settings, tangent, eq_direct, monkeypatch):
+    """When PCG never converges (as on an indefinite tangent), the single-precision factor
+    is replaced by a double one and the steps are its direct solves: plain Newton."""
+    monkeypatch.setattr(linalg, "pcg", lambda K, b, precondition, eta, maxit: (None, 1))
+    eq = ExudynEngine().solve(model, settings)
+    k = eq.engine["krylov"]
+    assert eq.converged and k["accepted"] == 0 and k["direct_solves"] == eq.newton_iterations
+    if "pardiso" in AVAILABLE:
+        assert k["factor_precision"] == "double (single fell short)"
+    bq, _, free = _bound(model, tangent, eq, eq_direct)
+    assert np.all(np.abs(eq.q - eq_direct.q)[free] <= bq)
+
+
+def test_engine_rejects_bad_precision():
+    with pytest.raises(ValueError, match="factor_precision = 'half'; valid: 'double', 'single'"):
+        ExudynEngine(factor_precision="half")
 
 
 def test_nonconvergence_is_reported(model):

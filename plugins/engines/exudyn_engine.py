@@ -28,13 +28,12 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 import exudyn as exu
 from exudyn.utilities import InertiaSphere, ObjectGenericODE2, NodePoint, NodePointGround
 from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 
-from exutorso.assembly import RxyzAssembly
+from exutorso.assembly import FreeTangent, RxyzAssembly
 from exutorso.equilibrium import Equilibrium, SolveSettings
 from exutorso.linearization import Linearization, rxyz_linearization
 
@@ -54,6 +53,7 @@ class ExudynSystem:
         self.SC = exu.SystemContainer()
         self.mbs = mbs = self.SC.AddSystem()
         self.calls = {"force": 0, "jacobian": 0, "force_s": 0.0, "jacobian_s": 0.0}
+        self._free_tangent = None
 
         self.bone_nodes = []
         for c in model.com:
@@ -156,6 +156,15 @@ class ExudynSystem:
         (:meth:`skeleton_stiffness` and :meth:`tissue_stiffness` are its two parts)."""
         return self.asm.hessian(q, t)
 
+    @property
+    def free_tangent(self) -> FreeTangent:
+        """The tangent on the free coordinates (supports eliminated), ``free_tangent(q, t)``:
+        :meth:`tangent` ``[free][:, free]`` assembled directly into a fixed pattern
+        (:class:`exutorso.assembly.FreeTangent`; built on first use)."""
+        if self._free_tangent is None:
+            self._free_tangent = FreeTangent(self.asm)
+        return self._free_tangent
+
     def ae_indices(self) -> np.ndarray:
         """``(n_constraints,)`` index of each support constraint's multiplier in Exudyn's AE vector."""
         return np.array([self.mbs.systemData.GetObjectLTGAE(o)[0] for o, _, _ in self.constraints], dtype=int)
@@ -235,17 +244,22 @@ class ExudynResidual:
         self.solver.FinalizeSolver(self.mbs, self.system.settings)
 
 
+#: Largest relative residual of an inexact Newton step (``reuse``): a PCG iteration costs
+#: a few percent of a Newton iteration on the torso, so the linear solves are kept tight.
+ETA_MAX = 1e-4
+
+
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
                 max_halvings: int = 12, max_growth: float = 10.0, max_load_steps: int = 200,
-                reuse: bool = False) -> dict:
+                reuse: bool = True, factor_precision: str = "single") -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
       (the supports are linear coordinate constraints ``q_fixed = 0``; they are
       eliminated, so their multipliers never enter the free rows);
-    * tangent: :meth:`ExudynSystem.tangent`, the same sparse user-function Jacobians
-      Exudyn's own Newton assembles, restricted to the free coordinates, factorised by
-      :func:`exutorso.linalg.factorize` (``linear_solver``);
+    * tangent: :attr:`ExudynSystem.free_tangent`, the same sparse user-function
+      Jacobians Exudyn's own Newton assembles (:meth:`ExudynSystem.tangent`), restricted
+      to the free coordinates and assembled into one fixed pattern;
     * load steps: ``settings.load_steps`` equal steps of the load factor; a step that
       fails (iteration limit, failed backtracking, non-finite values) is retried with a
       quarter of the increment and the increment doubles again after a success (as
@@ -255,14 +269,21 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       ``|r_free| <= rel_tol r_ref`` (2-norm; ``r_ref`` = the larger of the residual at the
       start of the step and after its first iteration), at most
       ``settings.max_iterations`` iterations per step;
-    * linear systems (``reuse``): GMRES on the current tangent, preconditioned with the
-      last factorisation, to a relative residual ``eta = min(1e-3, |r|/r_ref)`` (an
-      inexact Newton method with a superlinear forcing term), tried only once the
-      residual contracts (``|r| <= 0.1 |r|_previous``) and not again in a load step
-      after it fell short, restricted to as many
-      iterations as one new factorisation would cost (measured factorisation time over
-      measured preconditioner time); when it does not get there, the tangent is
-      factorised anew. Without ``reuse`` every iteration factorises;
+    * linear systems, ``reuse = True`` (default): an inexact Newton method. The step
+      solves ``K dq = -r`` with the current tangent by conjugate gradients
+      (:func:`exutorso.linalg.pcg`) preconditioned with a factorisation of an earlier
+      tangent (:class:`exutorso.linalg.Solver` with ``linear_solver``, in
+      ``factor_precision``; single-precision PARDISO factorises about 2x and solves
+      about 3x faster than double on the torso tangents), to the relative residual
+      ``eta`` (Eisenstat-Walker choice 2, at most :data:`ETA_MAX`, no tighter than the
+      convergence tolerance needs), within as many iterations as one factorisation
+      costs (measured times). The tangent is factorised anew when there is no
+      factorisation yet, when PCG did not get there, or when it cost more than half a
+      factorisation (the preconditioner only ages); a single-precision factor that
+      falls short even on its own tangent is replaced by a double one for the rest of
+      the solve, and when PCG fails on a fresh double factor (``K`` not positive
+      definite) the step is the direct solve with it. ``reuse = False``: plain Newton,
+      every iteration factorises (double) and solves directly;
     * safeguard: backtracking on the residual norm (halving, up to ``max_halvings``
       times) when a step gives a non-finite residual or one more than ``max_growth``
       times the current one. The full Newton step is otherwise taken, as in Exudyn:
@@ -283,9 +304,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     n = asm.ndof
     free = np.setdiff1d(np.arange(n), asm.fixed_dofs())
     res = ExudynResidual(system)
+    tangent = system.free_tangent
+    if not np.array_equal(tangent.free, free):
+        raise RuntimeError("exudyn: free coordinates of the tangent and of the Newton loop differ")
     q = system.q()  # the initial state (InitializeSolver reset it)
     tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
-    lsolver = linalg.Solver(linear_solver)  # reuses the ordering/analysis across iterations
+    precision = factor_precision if reuse else "double"
+    lsolver = linalg.Solver(linear_solver, precision)  # reuses the ordering/analysis across iterations
     solvers_used: dict[str, int] = {}
     skipped: dict[str, str] = {}
     iterations, factorizations, halvings = 0, 0, 0
@@ -296,37 +321,81 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         e = float(np.linalg.norm(r[free]))
         return e if np.isfinite(e) else np.inf
 
-    prev = {"F": None, "t_fact": 0.0, "t_apply": 0.0}
-    kry = {"solves": 0, "iterations": 0, "refused": 0}
+    prev = {"F": None, "t_fact": 0.0, "t_it": 0.0, "aged": True}
+    kry = {"solves": 0, "iterations": 0, "refused": 0, "precision": precision, "direct": 0}
 
-    def krylov(K, rhs, eta):
-        """``K dq = rhs`` by GMRES preconditioned with the last factorisation, within the
-        time one new factorisation would take; ``None`` if it does not reach ``eta``."""
-        F = prev["F"]
-        budget = int(max(2, min(60, prev["t_fact"] / max(prev["t_apply"], 1e-6))))
-        count = [0]
+    def factorize(K):
+        t1 = time.perf_counter()
+        F = lsolver.factorize(K)
+        dt = time.perf_counter() - t1
+        tm["factorize_s"] += dt
+        nonlocal factorizations
+        factorizations += 1
+        solvers_used[F.solver] = solvers_used.get(F.solver, 0) + 1
+        skipped.update({k: v for k, v in F.info["skipped"]})
+        prev.update(F=F, t_fact=dt, aged=False)
+        if not kry["precision"].endswith("fell short)"):
+            kry["precision"] = F.info["precision"]
+        return F
 
-        def cb(_):
-            count[0] += 1
-
+    def krylov(K, rhs, eta, fresh):
+        """PCG with the current factorisation, within the time one new factorisation
+        takes (``fresh``: ``F`` is of this ``K``); ``None`` if it does not converge there."""
+        budget = (int(min(200, max(4 if fresh else 2, prev["t_fact"] / prev["t_it"]))) if prev["t_it"] > 0
+                  else 50)
         t0 = time.perf_counter()
-        M = spla.LinearOperator(K.shape, matvec=F.solve, dtype=float)
-        x, _ = spla.gmres(K, rhs, x0=F.solve(rhs), M=M, rtol=eta, atol=0.0, restart=budget, maxiter=1,
-                          callback=cb, callback_type="pr_norm")
-        tm["krylov_s"] += time.perf_counter() - t0
-        kry["iterations"] += count[0]
-        ok = np.linalg.norm(K @ x - rhs) <= eta * np.linalg.norm(rhs)
-        kry["solves" if ok else "refused"] += 1
-        return x if ok else None
+        x, its = linalg.pcg(K, rhs, prev["F"].solve, eta, budget)
+        dt = time.perf_counter() - t0
+        tm["krylov_s"] += dt
+        prev["t_it"] = dt / max(its, 1)
+        kry["iterations"] += its
+        kry["solves" if x is not None else "refused"] += 1
+        # the preconditioner only ages: once it costs half a factorisation, refactorise
+        prev["aged"] = x is None or dt > 0.5 * prev["t_fact"]
+        return x
+
+    def newton_step(K, rhs, eta):
+        """The Newton step ``K^-1 rhs``: ``(dq, why)``, ``dq = None`` if ``K`` could not be
+        factorised (``why``)."""
+        nonlocal lsolver
+        try:
+            if not reuse:
+                F = factorize(K)
+                t0 = time.perf_counter()
+                dq = F.solve(rhs)
+                tm["linear_solve_s"] += time.perf_counter() - t0
+                return dq, ""
+            if prev["F"] is not None and not prev["aged"]:
+                dq = krylov(K, rhs, eta, fresh=False)
+                if dq is not None:
+                    return dq, ""
+            factorize(K)
+            dq = krylov(K, rhs, eta, fresh=True)
+            if dq is None and lsolver.precision == "single":
+                # not a good enough preconditioner in single precision: double from here on
+                lsolver.close()
+                lsolver = linalg.Solver(linear_solver, "double")
+                kry["precision"] = "double (single fell short)"
+                factorize(K)
+                dq = krylov(K, rhs, eta, fresh=True)
+            if dq is None:  # K not positive definite: the exact solve with its LDL^T
+                kry["direct"] += 1
+                t0 = time.perf_counter()
+                F = prev["F"] if lsolver.precision == "double" else linalg.factorize(K, linear_solver)
+                dq = F.solve(rhs)
+                tm["linear_solve_s"] += time.perf_counter() - t0
+            return dq, ""
+        except linalg.LinalgError as err:
+            return None, f"tangent not factorisable: {err}"
 
     def load_step(q0, t):
         """Newton at load factor t from q0: (ok, q, iterations, residual, why)."""
-        nonlocal factorizations, halvings
+        nonlocal halvings
         qk = q0.copy()
         r = res(qk, t)
         e = e_ref = norm(r)
         e_prev = np.inf
-        refused = False
+        eta = ETA_MAX
         it = 0
         while True:
             if it == 1:
@@ -338,29 +407,17 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             if it >= settings.max_iterations:
                 return False, qk, it, e, f"{it} iterations without convergence (residual {e:.3e})"
             t0 = time.perf_counter()
-            K = system.tangent(qk, t)[free][:, free]
+            K = tangent(qk, t)
             tm["tangent_s"] += time.perf_counter() - t0
-            dq = None
-            # reuse only in the contracting phase (the tangent then changes little) and not
-            # again in this load step once GMRES fell short
-            if reuse and prev["F"] is not None and not refused and e <= 0.1 * e_prev:
-                dq = krylov(K, r[free], min(1e-3, max(1e-11, e / e_ref)))
-                refused = dq is None
+            # inexact Newton: Eisenstat-Walker forcing term (choice 2, safeguarded), at most
+            # ETA_MAX, and no tighter than reaching the convergence tolerance needs
+            if it > 0:
+                eta_ew = 0.9 * (e / e_prev) ** 2
+                eta = min(ETA_MAX, max(eta_ew, 0.9 * eta**2 if 0.9 * eta**2 > 0.1 else 0.0))
+            tol = max(settings.abs_tol, settings.rel_tol * e_ref)
+            dq, why = newton_step(K, r[free], max(1e-12, min(ETA_MAX, max(eta, 0.5 * tol / e))))
             if dq is None:
-                t1 = time.perf_counter()
-                try:
-                    F = lsolver.factorize(K)
-                except linalg.LinalgError as err:
-                    return False, qk, it, e, f"tangent not factorisable: {err}"
-                t2 = time.perf_counter()
-                dq = F.solve(r[free])
-                t3 = time.perf_counter()
-                tm["factorize_s"] += t2 - t1
-                tm["linear_solve_s"] += t3 - t2
-                factorizations += 1
-                solvers_used[F.solver] = solvers_used.get(F.solver, 0) + 1
-                skipped.update({k: v for k, v in F.info["skipped"]})
-                prev.update(F=F, t_fact=t2 - t1, t_apply=t3 - t2)
+                return False, qk, it, e, why
             alpha = 1.0
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
@@ -430,7 +487,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         "residual_ode2": r[:n], "steps": steps,
         "linear_solver": {"requested": linear_solver, "used": solvers_used, "skipped": skipped},
         "krylov": {"reuse": reuse, "accepted": kry["solves"], "refused": kry["refused"],
-                   "gmres_iterations": kry["iterations"]},
+                   "pcg_iterations": kry["iterations"], "factor_precision": kry["precision"],
+                   "direct_solves": kry["direct"]},
         "timings": {**tm, "residual_s": t_res, "residual_calls": res.calls},
     }
 
@@ -448,20 +506,25 @@ class ExudynEngine:
     * ``linear_solver``: for ``newton = "fast"``: ``"auto"`` or a solver name of
       :mod:`exutorso.linalg` (``pardiso``, ``cholmod``, ``superlu``, ...); a missing
       optional solver falls back (recorded in ``Equilibrium.engine["linear_solver"]``);
-    * ``reuse_factorization``: for ``newton = "fast"``: ``false`` (default): factorise
-      every iteration (plain Newton); ``true``: solve a Newton system by GMRES
-      preconditioned with the last factorised tangent when that is cheaper than a new
-      factorisation (``Equilibrium.engine["krylov"]``). Measured on the scoliosis case:
-      about 10 % faster at 20k tets, no gain at 100k (the tangent changes too much from
-      one iteration to the next), hence off by default.
+    * ``reuse_factorization``: for ``newton = "fast"``: ``true`` (default): inexact
+      Newton, each step by conjugate gradients on the current tangent preconditioned
+      with a factorisation of an earlier one, refactorised only when that gets slow
+      (:func:`newton_fast`; ``Equilibrium.engine["krylov"]``); ``false``: plain Newton,
+      a factorisation per iteration. Both converge to the same tolerance on Exudyn's
+      residual; measured on the scoliosis case (``benchmarks/``): 2 instead of 11
+      factorisations at 100k tets;
+    * ``factor_precision``: ``"single"`` (default) or ``"double"``, the precision of the
+      preconditioner's factorisation (PARDISO only; the other solvers factorise in
+      double). The Newton steps themselves are computed in double precision either way.
     """
 
     name = "exudyn"
     version = "0.2.0"
-    options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": False}
+    options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
+               "factor_precision": "single"}
 
     def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
-                 reuse_factorization: bool = False):
+                 reuse_factorization: bool = True, factor_precision: str = "single"):
         from exutorso import linalg
 
         if threads < 1:
@@ -475,6 +538,10 @@ class ExudynEngine:
         self.newton = newton
         self.linear_solver = linear_solver
         self.reuse_factorization = bool(reuse_factorization)
+        if factor_precision not in linalg.PRECISIONS:
+            raise ValueError(f"exudyn engine: factor_precision = {factor_precision!r}; valid: "
+                             + ", ".join(repr(p) for p in linalg.PRECISIONS))
+        self.factor_precision = factor_precision
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:
         return ExudynSystem(model, settings or SolveSettings(), self.threads)
@@ -489,7 +556,8 @@ class ExudynEngine:
         timings: dict = {}
         t0 = time.perf_counter()
         if self.newton == "fast":
-            out = newton_fast(system, settings, self.linear_solver, reuse=self.reuse_factorization)
+            out = newton_fast(system, settings, self.linear_solver, reuse=self.reuse_factorization,
+                              factor_precision=self.factor_precision)
             t_solve = time.perf_counter() - t0
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
@@ -546,4 +614,6 @@ class ExudynEngine:
         densely); the supports' coordinate constraints are eliminated, which is the same
         as solving the KKT system of these linear constraints.
         """
-        return rxyz_linearization(model, eq.q, par)
+        system = eq.engine.get("system")
+        ft = system.free_tangent if isinstance(system, ExudynSystem) and system.model is model else None
+        return rxyz_linearization(model, eq.q, par, ft)
