@@ -63,7 +63,9 @@ def worker(args) -> dict:
     out["n_free_dof"] = int(model.n_dof - model.n_fixed)
     settings = SolveSettings.from_case(case)
     engine = engine_of(model)
-    out["engine_options"] = {"newton": engine.newton, "linear_solver": engine.linear_solver}
+    out["engine_options"] = {k: getattr(engine, k) for k in
+                             ("newton", "linear_solver", "reuse_factorization", "factor_precision")
+                             if hasattr(engine, k)}
 
     # equilibrium (median of repeats; the last one is kept)
     eqs = []
@@ -80,20 +82,51 @@ def worker(args) -> dict:
         "linear_solver_used": eq.engine.get("linear_solver", {}).get("used", {}),
         "linear_solver_skipped": eq.engine.get("linear_solver", {}).get("skipped", {}),
         "newton_phases_s": {k: tm[k] for k in tm if k.startswith("newton_")},
+        "factorizations": eq.engine.get("factorizations"),
+        "krylov": eq.engine.get("krylov"),
     })
     out["time_per_iteration_s"] = out["equilibrium_s"] / max(1, eq.newton_iterations)
 
-    # one factorisation of the same matrix (the free tangent at the equilibrium)
+    if args.plain and getattr(engine, "newton", None) == "fast":
+        # plain Newton on the same engine: a double factorisation and a direct solve per iteration
+        from plugins.engines.exudyn_engine import ExudynEngine
+
+        e1 = ExudynEngine(newton="fast", linear_solver=engine.linear_solver,
+                          reuse_factorization=False).solve(model, settings)
+        out["plain_newton"] = {
+            "equilibrium_s": e1.timings["solve_s"], "newton_iterations": e1.newton_iterations,
+            "factorizations": e1.engine["factorizations"], "converged": e1.converged,
+            "newton_phases_s": {k: v for k, v in e1.timings.items() if k.startswith("newton_")},
+            "max_abs_dq_vs_inexact": float(np.abs(e1.q - eq.q).max()),
+        }
+        out["plain_over_inexact"] = e1.timings["solve_s"] / out["equilibrium_s"]
+
+    # the free tangent at the equilibrium: the engine's assembly (FreeTangent) and the
+    # generic one (hessian restricted by fancy indexing), then one factorisation of it
     asm = RxyzAssembly(model)
     free = np.setdiff1d(np.arange(asm.ndof), asm.fixed_dofs())
+    system = eq.engine.get("system")
+    if hasattr(system, "free_tangent"):
+        ft = system.free_tangent
+        out["tangent_assembly_s"], runs = _median_time(lambda: ft(eq.q, 1.0), 3)
+        out["tangent_assembly_runs_s"] = runs
     t0 = time.perf_counter()
     K = asm.hessian(eq.q)[free][:, free].tocsr()
-    out["tangent_assembly_s"] = time.perf_counter() - t0
+    out["tangent_assembly_generic_s"] = time.perf_counter() - t0
     used = list(out["linear_solver_used"]) or ["auto"]
     main = used[0] if used[0] in linalg.SOLVERS else "auto"
     fact, fts = _median_time(lambda: linalg.factorize(K, main).release(), args.fact_repeats)
     out["factorization"] = {"solver": main, "median_s": fact, "runs_s": fts}
     out["iteration_over_factorization"] = out["time_per_iteration_s"] / fact
+
+    def single():
+        S = linalg.Solver(main, "single")
+        F = S.factorize(K)
+        out["factorization_single_precision"] = F.info["precision"]
+        S.close()
+
+    fs, fss = _median_time(single, args.fact_repeats)
+    out["factorization_single"] = {"solver": main, "median_s": fs, "runs_s": fss}
 
     # candidate solvers on the same matrix
     if not args.no_solver_table:
@@ -206,13 +239,19 @@ def _fmt(v, f="{:.3g}"):
 def print_table(rows: list[dict], summary: dict) -> None:
     cols = [("n_tets", "n_tets", "{}"), ("n_dof", "n_dof", "{}"), ("build_s", "build s", "{:.1f}"),
             ("equilibrium_s", "equil s", "{:.2f}"), ("newton_iterations", "its", "{}"),
+            ("factorizations", "facts", "{}"), ("pcg", "pcg its", "{}"),
             ("time_per_iteration_s", "s/it", "{:.3f}"), ("fact_s", "fact s", "{:.3f}"),
-            ("iteration_over_factorization", "it/fact", "{:.2f}"), ("sensitivity_s", "sens s", "{:.2f}"),
+            ("iteration_over_factorization", "it/fact", "{:.2f}"), ("fact1_s", "fact32 s", "{:.3f}"),
+            ("tangent_assembly_s", "tangent s", "{:.3f}"), ("plain_s", "plain s", "{:.2f}"),
+            ("plain_over_inexact", "plain/eq", "{:.2f}"), ("sensitivity_s", "sens s", "{:.2f}"),
             ("sensitivity_over_equilibrium", "sens/eq", "{:.3f}"), ("peak_rss_MiB", "peak MiB", "{:.0f}")]
     table = []
     for r in rows:
         r = dict(r)
         r["fact_s"] = r.get("factorization", {}).get("median_s")
+        r["fact1_s"] = r.get("factorization_single", {}).get("median_s")
+        r["pcg"] = (r.get("krylov") or {}).get("pcg_iterations")
+        r["plain_s"] = r.get("plain_newton", {}).get("equilibrium_s")
         table.append([_fmt(r.get(k), f) for k, _, f in cols])
     heads = [h for _, h, _ in cols]
     w = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(heads)]
@@ -256,6 +295,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-fd", action="store_true")
     ap.add_argument("--no-case", action="store_true", help="skip the whole-case timing")
     ap.add_argument("--no-solver-table", action="store_true")
+    ap.add_argument("--plain", action=argparse.BooleanOptionalAction, default=True,
+                    help="also time plain Newton (a factorisation per iteration) at every size")
     ap.add_argument("--exudyn-reference", action=argparse.BooleanOptionalAction, default=None,
                     help="also time mbs.SolveStatic at the default mesh (default: on unless --quick)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "latest.json"))
@@ -289,6 +330,7 @@ def main(argv=None) -> int:
         cmd += ["--no-fd"] if args.no_fd else []
         cmd += ["--no-case"] if args.no_case else []
         cmd += ["--no-solver-table"] if args.no_solver_table else []
+        cmd += [] if args.plain else ["--no-plain"]
         cmd += ["--exudyn-reference"] if (ref and is_default) else ["--no-exudyn-reference"]
         print(f"[benchmarks] n_tets={n} ...", file=sys.stderr, flush=True)
         p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
@@ -307,8 +349,14 @@ def main(argv=None) -> int:
                           ("peak_rss_MiB", "growth exponent peak memory ~ n_tets^k")):
             y = np.array([r[key] for r in ok], float)
             summary[name] = round(float(np.polyfit(np.log(nt), np.log(y), 1)[0]), 3)
-        y = np.array([r["factorization"]["median_s"] for r in ok], float)
-        summary["growth exponent one factorisation ~ n_tets^k"] = round(float(np.polyfit(np.log(nt), np.log(y), 1)[0]), 3)
+        for get, name in ((lambda r: r["factorization"]["median_s"], "one factorisation"),
+                          (lambda r: r["factorization_single"]["median_s"], "one single-precision factorisation"),
+                          (lambda r: r.get("tangent_assembly_s"), "one tangent assembly"),
+                          (lambda r: r.get("plain_newton", {}).get("equilibrium_s"), "plain-Newton equilibrium")):
+            y = [get(r) for r in ok]
+            if all(v is not None for v in y):
+                summary[f"growth exponent {name} ~ n_tets^k"] = round(
+                    float(np.polyfit(np.log(nt), np.log(np.array(y, float)), 1)[0]), 3)
     summary["peak memory"] = "ru_maxrss of each size's fresh worker process (RSS high-water mark, MiB)"
     summary["repeats"] = ("equilibrium: median of 3 at the default mesh, 1 otherwise; one factorisation: "
                           f"median of {args.fact_repeats}; FD baseline, whole case, sensitivity: 1 run")

@@ -86,6 +86,12 @@ class TissueMaterial(Plugin, Protocol):
     def stress_dparams(self, F: np.ndarray, mu: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
         """``(dP/dmu, dP/dlam)``, each ``(..., 3, 3)`` [-]."""
 
+    # Optional (not part of the protocol check): a closed-form element stiffness of linear
+    # tetrahedra, ``element_stiffness(F, grad_N, volumes, mu, lam) -> (m, 12, 12)`` equal to
+    # ``V G_aJ C_iJkL G_bL`` (local dof ``3a + i``), with F (m, 3, 3), grad_N (m, 4, 3)
+    # and volumes (m,). :class:`exutorso.tissue.TetElements` uses it when present and
+    # otherwise contracts ``tangent``.
+
 
 @runtime_checkable
 class LoadScenario(Plugin, Protocol):

@@ -294,7 +294,8 @@ class TetElements:
     def element_stiffness(self, x: np.ndarray, mu: float, lam: float, out: np.ndarray | None = None) -> np.ndarray:
         """``(n_tets, 12, 12)`` element stiffness matrices ``V G_aJ C_iJkL G_bL`` [N/m], local dof ``3a + i``.
 
-        Built from the material's ``tangent`` ``(n_tets, 3, 3, 3, 3)`` by two batched
+        The material's closed form (its optional ``element_stiffness``, e.g. Neo-Hookean)
+        when it has one; otherwise built from its ``tangent`` ``(n_tets, 3, 3, 3, 3)`` by two batched
         matrix products (first over ``J``, then over ``L``; measured faster than one
         optimised ``einsum``), then symmetrised so that ``Ke == Ke^T`` exactly. The
         elements are processed in blocks of :data:`ELEMENT_BLOCK` so that the
@@ -308,9 +309,13 @@ class TetElements:
             out = np.empty((n, 12, 12))
         elif out.shape != (n, 12, 12) or out.dtype != np.float64:
             raise ValueError(f"out must be a float64 array of shape ({n}, 12, 12), got {out.dtype} {out.shape}")
+        closed_form = getattr(self.material, "element_stiffness", None)
         for s in range(0, n, ELEMENT_BLOCK):
             e = slice(s, min(n, s + ELEMENT_BLOCK))
             m = e.stop - e.start
+            if closed_form is not None:
+                out[e] = closed_form(F[e], self.grad_N[e], self.rest_volumes[e], mu, lam)
+                continue
             C = self.material.tangent(F[e], mu, lam)                        # (m, i, J, k, L)
             Ct = C.transpose(0, 2, 1, 3, 4).reshape(m, 3, 27)               # (m, J, ikL)
             A = (self._VG[e] @ Ct).reshape(m, 36, 3)                        # (m, aik, L)

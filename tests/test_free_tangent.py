@@ -69,3 +69,35 @@ def test_element_stiffness_blocks_and_buffer(rng):
     np.testing.assert_array_equal(ref, whole)
     with pytest.raises(ValueError, match=r"out must be a float64 array of shape"):
         el.element_stiffness(x, model.mu, model.lam, out=np.empty((3, 12, 12)))
+
+
+def test_neo_hookean_closed_form_element_stiffness(rng):
+    """The Neo-Hookean closed form equals V G C G^T contracted from its tangent, is
+    exactly symmetric, and TetElements uses it (same result as the generic path)."""
+    from exutorso.tissue import TetElements
+    from plugins.materials.neo_hookean import NeoHookean
+
+    nh = NeoHookean()
+    n = 64
+    F = np.eye(3) + 0.2 * rng.standard_normal((n, 3, 3))
+    F[np.linalg.det(F) <= 0] = np.eye(3)
+    G = rng.standard_normal((n, 4, 3))
+    V = rng.random(n) + 0.1
+    K = nh.element_stiffness(F, G, V, 1.1e4, 4.3e4)
+    ref = np.einsum("n,naJ,niJkL,nbL->naibk", V, G, nh.tangent(F, 1.1e4, 4.3e4), G).reshape(n, 12, 12)
+    np.testing.assert_allclose(K, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    np.testing.assert_array_equal(K, np.swapaxes(K, 1, 2))
+
+    class Generic:  # the same material without the closed form
+        name, version = nh.name, nh.version
+
+        def tangent(self, F, mu, lam):
+            return nh.tangent(F, mu, lam)
+
+    model = et.build(et.load_case(CASE, overrides=["tissue.n_tets=2500"]))
+    el = model.tissue.elements
+    x = model.tissue.mesh.nodes + 1e-4 * np.sin(7.0 * model.tissue.mesh.nodes)
+    generic = TetElements(el.X, el.tets, Generic())
+    a = el.element_stiffness(x, model.mu, model.lam)
+    b = generic.element_stiffness(x, model.mu, model.lam)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())

@@ -122,6 +122,31 @@ class NeoHookean:
         C9[..., r, r] += mu                                             # mu d_ik d_JL
         return C9.reshape(C.shape)
 
+    def element_stiffness(self, F: np.ndarray, grad_N: np.ndarray, volumes: np.ndarray, mu: float,
+                          lam: float) -> np.ndarray:
+        """``(m, 12, 12)`` stiffness ``V G_aJ C_iJkL G_bL`` of linear tets [N/m], local dof ``3a + i``.
+
+        With ``H = G F^-1`` (``H_ai = G_aJ F^-1_Ji``) the tangent above contracts to
+
+            K_aibk = V (mu (G G^T)_ab d_ik + (mu - lam ln J) H_ak H_bi + lam H_ai H_bk)
+
+        (144 products per element instead of the 81-entry tangent and two contractions;
+        exactly symmetric). ``F`` ``(m, 3, 3)``, ``grad_N`` ``(m, 4, 3)`` [1/m],
+        ``volumes`` ``(m,)`` [m^3].
+        """
+        J, Finv = _det_inv(F, self.name)
+        G = np.asarray(grad_N, dtype=float)
+        m = G.shape[0]
+        H = G @ Finv                                                    # (m, a, i)
+        V = np.asarray(volumes, dtype=float)[:, None, None, None, None]
+        O = H[:, :, :, None, None] * H[:, None, None, :, :]            # H_ai H_bk
+        K = (lam * V) * O
+        K += (V * (mu - lam * np.log(J))[:, None, None, None, None]) * O.transpose(0, 1, 4, 3, 2)
+        GG = (mu * V[:, :, 0, 0, 0, None]) * (G @ np.swapaxes(G, 1, 2))  # (m, a, b)
+        for i in range(3):
+            K[:, :, i, :, i] += GG                                      # d_ik
+        return K.reshape(m, 12, 12)
+
     def stress_dparams(self, F: np.ndarray, mu: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
         """``(dP/dmu, dP/dlam) = (F - F^-T, ln(J) F^-T)``, each ``(..., 3, 3)`` [-]."""
         J, Finv = _det_inv(F, self.name)
