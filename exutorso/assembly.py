@@ -363,8 +363,12 @@ class FreeTangent:
       rigid map ``[I, -[A r]_x G]`` of its bone on an attached node) the pair adds
       ``B_r^T K_rc B_c`` (free-free ``3 x 3``, bone-free ``6 x 3``, free-bone ``3 x 6``,
       bone-bone ``6 x 6``);
-    * the bone-bone block (``6 nb`` square: joints, dead loads on bones, and the
-      geometric terms of the tissue and skin loads) is kept dense in the pattern.
+    * the bone-bone part (joints, dead loads on bones, and the geometric terms of the
+      tissue and skin loads) is summed densely (``6 nb`` square) and enters the pattern
+      as the ``6 x 6`` blocks of the bone pairs that interact: each bone with itself,
+      the joints' parent-child pairs and the pairs sharing a tetrahedron. (A dense bone
+      block in the pattern makes every bone a neighbour of every other one; the
+      fill-reducing ordering then does worse: measured 1.6x slower factorisations.)
 
     ``free`` are the coordinates not fixed by the supports. The returned matrices share
     ``indices``/``indptr`` (the same arrays on every call: linear solvers detect the
@@ -379,10 +383,11 @@ class FreeTangent:
         fmap[self.free] = np.arange(len(self.free))
         self.n = nf = len(self.free)
         rows, cols = [], []
-        # bone-bone block, dense, row-major
-        rb, cb = np.divmod(np.arange(nbd * nbd), nbd)
-        rows.append(rb)
-        cols.append(cb)
+        # bone pairs with a 6 x 6 block: each bone with itself (loads, geometric terms),
+        # the joints' parent-child pairs and the pairs sharing a tetrahedron (added below)
+        J = asm.model.joints
+        nb = asm.nb
+        bpairs = [np.arange(nb) * (nb + 1), J.parent * nb + J.child, J.child * nb + J.parent]
         self._tissue = asm.model.tissue is not None
         self._Ke = None  # element stiffness buffer, reused
         if self._tissue:
@@ -415,9 +420,19 @@ class FreeTangent:
                 self._groups[name] = (p, att[pr[p]], att[pc[p]])
                 if name == "aa":  # summed into the dense bone block first
                     self._aa_index = (dr[:, :, None] * nbd + dc[:, None, :]).ravel()
+                    bpairs.append(asm.t_bone[att[pr[p]]] * nb + asm.t_bone[att[pc[p]]])
                     continue
                 rows.append(np.broadcast_to(dr[:, :, None], (len(p), dr.shape[1], dc.shape[1])).ravel())
                 cols.append(np.broadcast_to(dc[:, None, :], (len(p), dr.shape[1], dc.shape[1])).ravel())
+        b1, b2 = np.divmod(np.unique(np.concatenate(bpairs)), nb)
+        i6 = np.arange(6)
+        rb = np.broadcast_to((6 * b1[:, None, None] + i6[None, :, None]), (len(b1), 6, 6)).ravel()
+        cb = np.broadcast_to((6 * b2[:, None, None] + i6[None, None, :]), (len(b1), 6, 6)).ravel()
+        self._bone_entries = rb * nbd + cb          # entries of the dense bone block in the pattern
+        self._bone_outside = np.ones(nbd * nbd, dtype=bool)
+        self._bone_outside[self._bone_entries] = False
+        rows.insert(0, rb)
+        cols.insert(0, cb)
         r = fmap[np.concatenate(rows)]
         c = fmap[np.concatenate(cols)]
         keep = (r >= 0) & (c >= 0)
@@ -448,7 +463,7 @@ class FreeTangent:
         """``(n_free, n_free)`` CSR, equal to ``asm.hessian(q, t)[free][:, free]`` to rounding."""
         asm, nbd = self.asm, self.asm.nbd
         D = (asm.joints_stiffness(q) + t * asm.bone_load_stiffness(q)).toarray()
-        parts = [D.ravel()]
+        parts = [D.ravel()[self._bone_entries]]
         if self._tissue:
             m = asm.model
             el = m.tissue.elements
@@ -471,7 +486,9 @@ class FreeTangent:
             f = el.forces(x, m.mu, m.lam) - t * asm.node_f
             geo = asm._tissue_geometric(f, q).tocoo()
             np.add.at(D, (geo.row, geo.col), geo.data)
-            parts = [D.ravel(), ff.ravel(), af.ravel(), fa.ravel()]
+            parts = [D.ravel()[self._bone_entries], ff.ravel(), af.ravel(), fa.ravel()]
+        if np.any(D.ravel()[self._bone_outside]):  # a coupling the pattern does not have: never dropped
+            raise RuntimeError("FreeTangent: bone-bone entries outside the pattern of interacting bone pairs")
         vals = np.concatenate(parts)[self._keep]
         data = np.bincount(self._pos, weights=vals, minlength=self._nnz)
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))

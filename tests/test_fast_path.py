@@ -353,3 +353,21 @@ def test_linearize_and_sensitivity_after_fast(model, eq_fast):
     S = out["S"].S
     assert S.shape == (3 * len(model.features.bone_index), 2) and np.all(np.isfinite(S))
     assert np.abs(S).max() > 0
+
+
+def test_solved_systems_are_freed():
+    """Exudyn keeps the user functions alive in C++; they must not keep the system (and
+    its tangent buffers) alive once its Equilibrium is gone (repeated solves: FD checks,
+    validation, scripted studies)."""
+    import gc
+    import weakref
+
+    model = et.build(et.load_case(CASE.with_name("bone_pads.toml")))
+    refs = []
+    for _ in range(2):
+        eq = ExudynEngine().solve(model, SolveSettings.from_case(model.case))
+        assert eq.converged
+        refs.append(weakref.ref(eq.engine["system"]))
+        del eq
+    gc.collect()
+    assert all(r() is None for r in refs)

@@ -25,6 +25,7 @@ Model in Exudyn 1.13.6 (see ``shared`` engine notes for the measurements behind 
 from __future__ import annotations
 
 import time
+import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -66,7 +67,7 @@ class ExudynSystem:
             )
             self.bone_nodes.append(d["nodeNumber"])
 
-        skel_force, skel_jac = self._user_functions(self.skeleton_force, self.skeleton_stiffness)
+        skel_force, skel_jac = self._user_functions("skeleton_force", "skeleton_stiffness")
         self.skeleton = mbs.AddObject(
             ObjectGenericODE2(nodeNumbers=self.bone_nodes, forceUserFunction=skel_force, jacobianUserFunction=skel_jac)
         )
@@ -77,7 +78,7 @@ class ExudynSystem:
             for i in model.tissue.free:
                 self.tissue_nodes.append(mbs.AddNode(NodePoint(referenceCoordinates=list(X[i]))))
 
-            tis_force, tis_jac = self._user_functions(self.tissue_force, self.tissue_stiffness)
+            tis_force, tis_jac = self._user_functions("tissue_force", "tissue_stiffness")
             self.tissue = mbs.AddObject(
                 ObjectGenericODE2(
                     nodeNumbers=self.bone_nodes + self.tissue_nodes,
@@ -105,22 +106,27 @@ class ExudynSystem:
         if idx != expected:
             raise RuntimeError("exudyn: unexpected ODE2 coordinate layout; the assembly cannot map coordinates")
 
-    def _user_functions(self, force, stiffness):
-        """Exudyn's force and sparse-Jacobian user functions for one GenericODE2 object,
-        timed and counted in ``self.calls``. Exudyn passes ``q`` as a list of the
-        object's coordinates; the Jacobian is ``fODE2 * stiffness`` (``fODE2 = -1`` in statics)."""
+    def _user_functions(self, force: str, stiffness: str):
+        """Exudyn's force and sparse-Jacobian user functions for one GenericODE2 object
+        (calling the methods named ``force`` and ``stiffness``), timed and counted in
+        ``self.calls``. Exudyn passes ``q`` as a list of the object's coordinates; the
+        Jacobian is ``fODE2 * stiffness`` (``fODE2 = -1`` in statics). The functions hold
+        the system by a weak reference: Exudyn keeps them alive in C++, where Python's
+        garbage collector cannot see the cycle back to the system (a strong reference
+        would keep every solved system in memory)."""
         calls = self.calls
+        ref = weakref.ref(self)
 
         def uf_force(mbs_, t, item, q, q_t):
             t0 = time.perf_counter()
-            out = force(np.asarray(q), t)
+            out = getattr(ref(), force)(np.asarray(q), t)
             calls["force"] += 1
             calls["force_s"] += time.perf_counter() - t0
             return out
 
         def uf_jacobian(mbs_, t, item, q, q_t, fODE2, fODE2_t):
             t0 = time.perf_counter()
-            out = _container(stiffness(np.asarray(q), t), fODE2)
+            out = _container(getattr(ref(), stiffness)(np.asarray(q), t), fODE2)
             calls["jacobian"] += 1
             calls["jacobian_s"] += time.perf_counter() - t0
             return out
