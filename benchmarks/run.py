@@ -102,7 +102,8 @@ def worker(args) -> dict:
         out["plain_over_inexact"] = e1.timings["solve_s"] / out["equilibrium_s"]
 
     # the free tangent at the equilibrium: the engine's assembly (FreeTangent) and the
-    # generic one (hessian restricted by fancy indexing), then one factorisation of it
+    # generic one (hessian restricted by fancy indexing), then factorisations of the
+    # engine's
     asm = RxyzAssembly(model)
     free = np.setdiff1d(np.arange(asm.ndof), asm.fixed_dofs())
     system = eq.engine.get("system")
@@ -113,6 +114,8 @@ def worker(args) -> dict:
     t0 = time.perf_counter()
     K = asm.hessian(eq.q)[free][:, free].tocsr()
     out["tangent_assembly_generic_s"] = time.perf_counter() - t0
+    if hasattr(system, "free_tangent"):
+        K = ft(eq.q, 1.0)  # the matrix (and pattern) the Newton loop factorises
     used = list(out["linear_solver_used"]) or ["auto"]
     main = used[0] if used[0] in linalg.SOLVERS else "auto"
     fact, fts = _median_time(lambda: linalg.factorize(K, main).release(), args.fact_repeats)
@@ -156,7 +159,7 @@ def worker(args) -> dict:
             for f in Fs:
                 f.release()
         out["solvers"] = table
-    del K
+    K = None  # freed before the sensitivity step
 
     # sensitivity step: 20 grouped parameters (the case's [sensitivity] table, mode grouped)
     sens = sensitivity(model, eq, params=None, mode="grouped", check_fd=False, validate=False)

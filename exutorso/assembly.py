@@ -235,14 +235,18 @@ class RxyzAssembly:
         x[self.t_att] = p[self.t_bone] + _mv(A[self.t_bone], self.t_r)
         return x
 
-    def _T(self, q) -> sp.csr_matrix:
+    def attachment_maps(self, q) -> np.ndarray:
+        """``(n_att, 3, 6)`` ``dx/dq_bone`` of the attached tissue nodes: ``[I, -[A r]_x G]``."""
         qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
         ang = qb[self.t_bone, 3:]
         Ar = _mv(rxyz(ang), self.t_r)
         blk = np.zeros((len(self.t_att), 3, 6))
         blk[:, :, :3] = np.eye(3)
         blk[:, :, 3:] = -skew(Ar) @ rxyz_G(ang)
-        data = np.concatenate([np.ones(self._T_nfree), blk.ravel()])
+        return blk
+
+    def _T(self, q) -> sp.csr_matrix:
+        data = np.concatenate([np.ones(self._T_nfree), self.attachment_maps(q).ravel()])
         return sp.csr_matrix((data, (self._T_rows, self._T_cols)), shape=(3 * self.nn, self.ndof))
 
     def _reduce(self, f_nodes, q) -> np.ndarray:
@@ -448,17 +452,6 @@ class FreeTangent:
         np.cumsum(np.bincount(ur, minlength=nf), out=self.indptr[1:])
         self.indices = uc.astype(np.int32)
 
-    def _rigid_maps(self, q) -> np.ndarray:
-        """``(n_att, 3, 6)`` ``dx/dq_bone`` of the attached nodes."""
-        asm = self.asm
-        qb = np.asarray(q)[: asm.nbd].reshape(asm.nb, 6)
-        ang = qb[asm.t_bone, 3:]
-        Ar = _mv(rxyz(ang), asm.t_r)
-        B = np.zeros((len(asm.t_att), 3, 6))
-        B[:, :, :3] = np.eye(3)
-        B[:, :, 3:] = -skew(Ar) @ rxyz_G(ang)
-        return B
-
     def __call__(self, q, t: float = 1.0) -> sp.csr_matrix:
         """``(n_free, n_free)`` CSR, equal to ``asm.hessian(q, t)[free][:, free]`` to rounding."""
         asm, nbd = self.asm, self.asm.nbd
@@ -473,7 +466,7 @@ class FreeTangent:
             Ke = el.element_stiffness(x, m.mu, m.lam, out=self._Ke)
             Kp = np.bincount(self._pair_scatter, weights=Ke.ravel(), minlength=9 * self._n_pairs)
             Kp = Kp.reshape(-1, 3, 3)
-            B = self._rigid_maps(q)
+            B = asm.attachment_maps(q)
             p, a, _ = self._groups["ff"]
             ff = Kp[p]
             p, a, _ = self._groups["af"]

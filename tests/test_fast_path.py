@@ -329,6 +329,25 @@ def test_inexact_newton_falls_back_when_pcg_fails(model, settings, tangent, eq_d
 def test_engine_rejects_bad_precision():
     with pytest.raises(ValueError, match="factor_precision = 'half'; valid: 'double', 'single'"):
         ExudynEngine(factor_precision="half")
+    with pytest.raises(ValueError, match="pcg_max_iterations = 1 must be an integer >= 2"):
+        ExudynEngine(pcg_max_iterations=1)
+
+
+def test_inexact_newton_decisions_do_not_depend_on_timing(model, settings, eq_fast):
+    """When to refactorise is decided by iteration counts, not by measured times: a
+    second solve takes the same path (and, up to threaded round-off, the same q)."""
+    eq = ExudynEngine().solve(model, settings)
+    assert eq.engine["factorizations"] == eq_fast.engine["factorizations"]
+    assert eq.engine["krylov"] == eq_fast.engine["krylov"]
+    assert eq.newton_iterations == eq_fast.newton_iterations
+    np.testing.assert_allclose(eq.q, eq_fast.q, rtol=0, atol=1e-12 * np.abs(eq_fast.q).max())
+
+
+def test_small_pcg_budget_refactorises_more(model, settings, tangent, eq_fast, eq_direct):
+    eq = ExudynEngine(pcg_max_iterations=4).solve(model, settings)
+    assert eq.converged and eq.engine["factorizations"] > eq_fast.engine["factorizations"]
+    bq, _, free = _bound(model, tangent, eq, eq_direct)
+    assert np.all(np.abs(eq.q - eq_direct.q)[free] <= bq)
 
 
 def test_nonconvergence_is_reported(model):

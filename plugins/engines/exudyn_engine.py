@@ -257,7 +257,7 @@ ETA_MAX = 1e-4
 
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
                 max_halvings: int = 12, max_growth: float = 10.0, max_load_steps: int = 200,
-                reuse: bool = True, factor_precision: str = "single") -> dict:
+                reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30) -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
@@ -282,10 +282,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       ``factor_precision``; single-precision PARDISO factorises about 2x and solves
       about 3x faster than double on the torso tangents), to the relative residual
       ``eta`` (Eisenstat-Walker choice 2, at most :data:`ETA_MAX`, no tighter than the
-      convergence tolerance needs), within as many iterations as one factorisation
-      costs (measured times). The tangent is factorised anew when there is no
-      factorisation yet, when PCG did not get there, or when it cost more than half a
-      factorisation (the preconditioner only ages); a single-precision factor that
+      convergence tolerance needs), in at most ``pcg_max_iterations`` iterations (the
+      default 30 is about the cost of one factorisation at every mesh size measured:
+      one factorisation costs 20-35 PCG iterations from 20k to 100k tets). The
+      tangent is factorised anew when there is no factorisation yet, when PCG did not
+      get there, or when it needed more than half the allowed iterations (the
+      preconditioner only ages). The rule counts iterations, not seconds, so a solve
+      is reproducible; a single-precision factor that
       falls short even on its own tangent is replaced by a double one for the rest of
       the solve, and when PCG fails on a fresh double factor (``K`` not positive
       definite) the step is the direct solve with it. ``reuse = False``: plain Newton,
@@ -327,7 +330,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         e = float(np.linalg.norm(r[free]))
         return e if np.isfinite(e) else np.inf
 
-    prev = {"F": None, "t_fact": 0.0, "t_it": 0.0, "aged": True}
+    prev = {"F": None, "aged": True}
     kry = {"solves": 0, "iterations": 0, "refused": 0, "precision": precision, "direct": 0}
 
     def factorize(K):
@@ -339,25 +342,22 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         factorizations += 1
         solvers_used[F.solver] = solvers_used.get(F.solver, 0) + 1
         skipped.update({k: v for k, v in F.info["skipped"]})
-        prev.update(F=F, t_fact=dt, aged=False)
+        prev.update(F=F, aged=False)
         if not kry["precision"].endswith("fell short)"):
             kry["precision"] = F.info["precision"]
         return F
 
-    def krylov(K, rhs, eta, fresh):
-        """PCG with the current factorisation, within the time one new factorisation
-        takes (``fresh``: ``F`` is of this ``K``); ``None`` if it does not converge there."""
-        budget = (int(min(200, max(4 if fresh else 2, prev["t_fact"] / prev["t_it"]))) if prev["t_it"] > 0
-                  else 50)
+    def krylov(K, rhs, eta):
+        """PCG with the current factorisation in at most ``pcg_max_iterations``;
+        ``None`` if it does not converge there."""
         t0 = time.perf_counter()
-        x, its = linalg.pcg(K, rhs, prev["F"].solve, eta, budget)
-        dt = time.perf_counter() - t0
-        tm["krylov_s"] += dt
-        prev["t_it"] = dt / max(its, 1)
+        x, its = linalg.pcg(K, rhs, prev["F"].solve, eta, pcg_max_iterations)
+        tm["krylov_s"] += time.perf_counter() - t0
         kry["iterations"] += its
         kry["solves" if x is not None else "refused"] += 1
-        # the preconditioner only ages: once it costs half a factorisation, refactorise
-        prev["aged"] = x is None or dt > 0.5 * prev["t_fact"]
+        # the preconditioner only ages: once a step needs more than half the iterations
+        # allowed, the next one factorises
+        prev["aged"] = x is None or its > pcg_max_iterations // 2
         return x
 
     def newton_step(K, rhs, eta):
@@ -372,18 +372,18 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 tm["linear_solve_s"] += time.perf_counter() - t0
                 return dq, ""
             if prev["F"] is not None and not prev["aged"]:
-                dq = krylov(K, rhs, eta, fresh=False)
+                dq = krylov(K, rhs, eta)
                 if dq is not None:
                     return dq, ""
             factorize(K)
-            dq = krylov(K, rhs, eta, fresh=True)
+            dq = krylov(K, rhs, eta)
             if dq is None and lsolver.precision == "single":
                 # not a good enough preconditioner in single precision: double from here on
                 lsolver.close()
                 lsolver = linalg.Solver(linear_solver, "double")
                 kry["precision"] = "double (single fell short)"
                 factorize(K)
-                dq = krylov(K, rhs, eta, fresh=True)
+                dq = krylov(K, rhs, eta)
             if dq is None:  # K not positive definite: the exact solve with its LDL^T
                 kry["direct"] += 1
                 t0 = time.perf_counter()
@@ -521,16 +521,19 @@ class ExudynEngine:
       factorisations at 100k tets;
     * ``factor_precision``: ``"single"`` (default) or ``"double"``, the precision of the
       preconditioner's factorisation (PARDISO only; the other solvers factorise in
-      double). The Newton steps themselves are computed in double precision either way.
+      double). The Newton steps themselves are computed in double precision either way;
+    * ``pcg_max_iterations``: PCG iterations allowed per Newton step before the tangent
+      is factorised anew (default 30; more than half of them also renews it).
     """
 
     name = "exudyn"
     version = "0.2.0"
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
-               "factor_precision": "single"}
+               "factor_precision": "single", "pcg_max_iterations": 30}
 
     def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
-                 reuse_factorization: bool = True, factor_precision: str = "single"):
+                 reuse_factorization: bool = True, factor_precision: str = "single",
+                 pcg_max_iterations: int = 30):
         from exutorso import linalg
 
         if threads < 1:
@@ -548,6 +551,9 @@ class ExudynEngine:
             raise ValueError(f"exudyn engine: factor_precision = {factor_precision!r}; valid: "
                              + ", ".join(repr(p) for p in linalg.PRECISIONS))
         self.factor_precision = factor_precision
+        if not isinstance(pcg_max_iterations, int) or isinstance(pcg_max_iterations, bool) or pcg_max_iterations < 2:
+            raise ValueError(f"exudyn engine: pcg_max_iterations = {pcg_max_iterations!r} must be an integer >= 2")
+        self.pcg_max_iterations = pcg_max_iterations
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:
         return ExudynSystem(model, settings or SolveSettings(), self.threads)
@@ -563,7 +569,8 @@ class ExudynEngine:
         t0 = time.perf_counter()
         if self.newton == "fast":
             out = newton_fast(system, settings, self.linear_solver, reuse=self.reuse_factorization,
-                              factor_precision=self.factor_precision)
+                              factor_precision=self.factor_precision,
+                              pcg_max_iterations=self.pcg_max_iterations)
             t_solve = time.perf_counter() - t0
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
