@@ -50,7 +50,9 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
                 ) -> dict[str, Any]:
     """Implicit sensitivity matrix ``S = dz/dxi`` at an equilibrium, with its analysis
     (ranking, SVD, tolerances) and, on request, the finite-difference check and the
-    Fig. 4 validation. Arguments default to the case's ``[sensitivity]`` table."""
+    Fig. 4 validation. Arguments default to the case's ``[sensitivity]`` table; the
+    engine backend is the one that computed ``eq`` (its coordinates are that backend's),
+    and a different ``backend`` is an error."""
     from . import sensitivity as sen
     from .params import parameterisation
 
@@ -59,7 +61,14 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
     subset = params if params is not None else (cfg.get("params") or None)
     check_fd = cfg.get("check_fd", False) if check_fd is None else check_fd
     validate = cfg.get("validate", False) if validate is None else validate
-    engine = engine_of(model, backend)
+    solved_by = eq.engine.get("backend")
+    if backend is not None and solved_by is not None and backend != solved_by:
+        raise ValueError(f"sensitivities: the equilibrium was computed by the {solved_by!r} backend, its "
+                         f"coordinates cannot be linearised by {backend!r}; pass backend={solved_by!r} or solve "
+                         f"with {backend!r}")
+    name = backend or solved_by
+    case_backend = model.case.data["solve"]["backend"] if model.case is not None else "exudyn"
+    engine = engine_of(model, None if name in (None, case_backend) else name)  # the case's options if its own
     settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
     par = parameterisation(model.joints.names, model.joints.types, mode, subset)
     if model.tissue is None:

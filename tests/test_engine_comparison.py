@@ -84,3 +84,14 @@ def test_sensitivity_matrices_agree(both):
     engine = et.api.engine_of(model, "reference")
     S2 = sensitivity_matrix(engine.linearize(model, ref, par), par).S
     assert np.abs(S1 - S2).max() < 1e-6 * np.abs(S1).max()
+
+
+def test_api_sensitivities_follow_the_backend_of_the_equilibrium(both):
+    """``et.sensitivities`` linearises with the backend that solved ``eq`` (the
+    coordinates are that backend's), and refuses another one."""
+    model, ex, ref, _, _, _ = both
+    S1 = et.sensitivities(model, ex, mode="grouped", check_fd=False, validate=False)["S"].S
+    S2 = et.sensitivities(model, ref, mode="grouped", check_fd=False, validate=False)["S"].S
+    assert np.abs(S1 - S2).max() < 1e-6 * np.abs(S1).max()
+    with pytest.raises(ValueError, match="computed by the 'reference' backend"):
+        et.sensitivities(model, ref, check_fd=False, validate=False, backend="exudyn")

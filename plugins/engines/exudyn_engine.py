@@ -615,7 +615,7 @@ class ExudynEngine:
                 "user_jacobian_s": system.calls["jacobian_s"],
                 **timings,
             },
-            engine={"system": system, "jacobian_calls": system.calls["jacobian"],
+            engine={"backend": self.name, "system": system, "jacobian_calls": system.calls["jacobian"],
                     "gradient": system.asm.gradient(q), **extra},
         )
 

@@ -672,6 +672,7 @@ class ReferenceEngine:
             residual_norm=float(np.linalg.norm(g_final[free])),
             timings=tm,
             engine={
+                "backend": self.name,
                 "residuals": history,
                 "step_lengths": alphas,
                 "step_norms": steps,
