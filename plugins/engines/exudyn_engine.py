@@ -527,7 +527,7 @@ class ExudynEngine:
     """
 
     name = "exudyn"
-    version = "0.2.0"
+    version = "0.3.0"
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
                "factor_precision": "single", "pcg_max_iterations": 30}
 

@@ -558,7 +558,7 @@ class ReferenceEngine:
     ``linear_solver`` in ``{"splu", "spsolve", "dense"}``."""
 
     name = "reference"
-    version = "0.1.0"
+    version = "0.1.1"
     options = {"line_search": True, "linear_solver": "splu"}
     _SOLVERS = ("splu", "spsolve", "dense")
 

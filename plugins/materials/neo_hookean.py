@@ -84,7 +84,7 @@ class NeoHookean:
     """
 
     name = "neo_hookean"
-    version = "0.1.0"
+    version = "0.2.0"
     options: dict = {}
 
     def __init__(self, **options):
