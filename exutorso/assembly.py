@@ -442,8 +442,6 @@ class FreeTangent:
         keep = (r >= 0) & (c >= 0)
         key = r[keep] * nf + c[keep]
         uniq, inv = np.unique(key, return_inverse=True)
-        pos = np.full(len(r), -1, dtype=np.int64)
-        pos[keep] = inv
         self._keep = keep
         self._pos = inv
         self._nnz = len(uniq)

@@ -279,8 +279,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       solves ``K dq = -r`` with the current tangent by conjugate gradients
       (:func:`exutorso.linalg.pcg`) preconditioned with a factorisation of an earlier
       tangent (:class:`exutorso.linalg.Solver` with ``linear_solver``, in
-      ``factor_precision``; single-precision PARDISO factorises about 2x and solves
-      about 3x faster than double on the torso tangents), to the relative residual
+      ``factor_precision``; single-precision PARDISO factorises about 1.5x and solves
+      about 3.7x faster than double at 100k tets), to the relative residual
       ``eta`` (Eisenstat-Walker choice 2, at most :data:`ETA_MAX`, no tighter than the
       convergence tolerance needs), in at most ``pcg_max_iterations`` iterations (the
       default 30 is about the cost of one factorisation at every mesh size measured:
@@ -377,18 +377,17 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                     return dq, ""
             factorize(K)
             dq = krylov(K, rhs, eta)
-            if dq is None and lsolver.precision == "single":
+            if dq is None and prev["F"].info["precision"] == "single":
                 # not a good enough preconditioner in single precision: double from here on
                 lsolver.close()
                 lsolver = linalg.Solver(linear_solver, "double")
                 kry["precision"] = "double (single fell short)"
                 factorize(K)
                 dq = krylov(K, rhs, eta)
-            if dq is None:  # K not positive definite: the exact solve with its LDL^T
+            if dq is None:  # K not positive definite: the exact solve with its (double) LDL^T
                 kry["direct"] += 1
                 t0 = time.perf_counter()
-                F = prev["F"] if lsolver.precision == "double" else linalg.factorize(K, linear_solver)
-                dq = F.solve(rhs)
+                dq = prev["F"].solve(rhs)
                 tm["linear_solve_s"] += time.perf_counter() - t0
             return dq, ""
         except linalg.LinalgError as err:
