@@ -38,10 +38,12 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
 
 
 def engine_of(model: Model, backend: str | None = None):
-    """The engine backend instance a model's case selects (or ``backend``)."""
+    """The engine backend instance a model's case selects (or ``backend``), with the
+    case's ``solve.options`` when it is the case's own backend."""
     case = model.case
-    name = backend or (case.data["solve"]["backend"] if case is not None else "exudyn")
-    opts = case.data["solve"]["options"] if (case is not None and backend is None) else {}
+    own = case.data["solve"]["backend"] if case is not None else "exudyn"
+    name = backend or own
+    opts = case.data["solve"]["options"] if (case is not None and name == own) else {}
     return registry.create("engine", name, opts, "[solve]")
 
 
@@ -66,9 +68,7 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
         raise ValueError(f"sensitivities: the equilibrium was computed by the {solved_by!r} backend, its "
                          f"coordinates cannot be linearised by {backend!r}; pass backend={solved_by!r} or solve "
                          f"with {backend!r}")
-    name = backend or solved_by
-    case_backend = model.case.data["solve"]["backend"] if model.case is not None else "exudyn"
-    engine = engine_of(model, None if name in (None, case_backend) else name)  # the case's options if its own
+    engine = engine_of(model, backend or solved_by)
     settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
     par = parameterisation(model.joints.names, model.joints.types, mode, subset)
     if model.tissue is None:
