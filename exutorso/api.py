@@ -34,7 +34,34 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
     """Static equilibrium of a model with the named engine backend (default: the case's)."""
     if settings is None:
         settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
-    return engine_of(model, backend).solve(model, settings)
+    engine = engine_of(model, backend)
+    if model.loads.contact is not None:  # a contact brace: put it on, straps adjusted to the target force
+        from .fitting import put_on
+
+        info = model.loads.info
+        target = info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
+        from dataclasses import replace as _replace
+
+        def one(m, q0):
+            return engine.solve(m, settings if q0 is None else _replace(settings, q0=q0, load_steps=1))
+
+        return put_on(model, one, target, retension=engine.name == "exudyn")
+    return engine.solve(model, settings)
+
+
+def fixed_field(model: Model, eq: Equilibrium, backend: str | None = None) -> tuple[Model, Equilibrium]:
+    """The paper's workflow after a contact solve: the torso under the brace's skin force
+    field as a fixed load (:func:`exutorso.fitting.fixed_field_model`) and its equilibrium,
+    solved from the contact equilibrium (one load step): the same state to the solver
+    tolerance, in the coordinates of a model without the brace."""
+    from .fitting import fixed_field_model, torso_coordinates
+
+    mf = fixed_field_model(model, eq)
+    settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
+    engine = engine_of(mf, backend or eq.engine.get("backend"))
+    if engine.name == "exudyn":
+        settings.q0, settings.load_steps = torso_coordinates(model, eq.q), 1
+    return mf, engine.solve(mf, settings)
 
 
 def engine_of(model: Model, backend: str | None = None):
@@ -70,6 +97,13 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
                          f"with {backend!r}")
     engine = engine_of(model, backend or solved_by)
     settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
+    if model.loads.contact is not None:
+        # the brace kept in contact (held where it is, its forces free to change): the contact
+        # tangent with the friction state of this equilibrium; see Engine.linearize
+        model.loads.contact.set_history(eq.engine["contact_history"])
+        if check_fd or validate:
+            raise ValueError("sensitivities: the finite-difference check and the validation re-solve the model; "
+                             "with sensitivity.brace = 'in_contact' they are not available (use 'fixed_forces')")
     par = parameterisation(model.joints.names, model.joints.types, mode, subset)
     if model.tissue is None:
         par = parameterisation(model.joints.names, model.joints.types, mode,
@@ -184,6 +218,18 @@ def _write_sensitivity(out: Path, model: Model, sens: dict[str, Any]) -> None:
         write_text(out / "validation.csv", "\n".join(rows) + "\n")
 
 
+def _write_brace(out: Path, model: Model, eq: Equilibrium) -> None:
+    """The brace's inner surface as designed (``brace_rest.ply``) and in place (``brace_loaded.ply``)."""
+    from .results import write_bytes
+
+    C = model.loads.contact
+    p, A = eq.engine["brace_pose"]
+    rest = C.shape.trimesh(1.0)
+    placed = C.shape.trimesh(1.0, poses=[(p[h], A[h], C.c0[h]) for h in (0, 1)])
+    write_bytes(out / "brace_rest.ply", rest.export(file_type="ply"))
+    write_bytes(out / "brace_loaded.ply", placed.export(file_type="ply"))
+
+
 @dataclass
 class Run:
     """A finished run: the model, its equilibrium and the summary written to result.json."""
@@ -242,6 +288,24 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
     model = build(case)
     t_build = time.perf_counter() - t0
     eq = solve(model)
+    contact = None
+    sens_model, sens_eq = model, eq
+    if model.loads.contact is not None:
+        from . import fitting
+
+        t0 = time.perf_counter()
+        st = fitting.contact_state(model, eq)
+        fp = eq.engine.get("contact_fixed_point", {})
+        contact = {**st["summary"], "converged": bool(eq.converged), "put_on": eq.engine.get("put_on", {}),
+                   "friction_rounds": fp.get("rounds", 0)}
+        mf, eq_f = fixed_field(model, eq)
+        dpos = float(np.abs(eq_f.position - eq.position).max())
+        contact["fixed_field"] = {"converged": bool(eq_f.converged), "newton_iterations": eq_f.newton_iterations,
+                                  "max_bone_position_difference_m": dpos,
+                                  "total_force_magnitude_N": float(np.linalg.norm(mf.loads.node_force, axis=1).sum())}
+        contact["time_s"] = time.perf_counter() - t0
+        if case.data["sensitivity"]["brace"] == "fixed_forces":
+            sens_model, sens_eq = mf, eq_f
     t0 = time.perf_counter()
     ana = analyse(model, eq)
     t_an = time.perf_counter() - t0
@@ -249,7 +313,7 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
                **{f"equilibrium.{k}": v for k, v in eq.timings.items()}, "analyse": t_an}
     sens = None
     if case.data["sensitivity"]["enabled"]:
-        sens = sensitivities(model, eq)
+        sens = sensitivities(sens_model, sens_eq)
         timings["sensitivity"] = sens["timings_s"]["sensitivity_step"]
         if "validation" in sens:
             timings["validation"] = sens["timings_s"]["validation"]
@@ -257,8 +321,13 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
             timings["fd_check"] = sens["fd_check"]["time_s"]
     timings["total"] = time.perf_counter() - t_all
     summary = _summary(model, eq, ana, timings)
+    if contact is not None:
+        summary["load"]["contact"] = contact
+        summary["load"]["total_N"] = contact["total_normal_N"]
+        summary["load"]["resultant_N"] = (-np.asarray(contact["net_force_on_brace_N"])).tolist()
     if sens is not None:
         summary["sensitivity"] = _sensitivity_summary(model, sens, timings)
+        summary["sensitivity"]["brace"] = case.data["sensitivity"]["brace"] if contact is not None else "none"
     out = None
     if out_dir is not None:
         out = Path(out_dir)
@@ -271,10 +340,13 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
         write_text(out / "case.resolved.toml", dumps_toml(case.data))
         if case.data["output"]["features"]:
             write_npz(out / "features.npz", **arrays)
-        if model.loads.node_force is not None:
-            nf = model.loads.node_force
+        field_model = mf if contact is not None else model
+        if field_model.loads.node_force is not None:
+            nf = field_model.loads.node_force
             ids = np.flatnonzero(np.linalg.norm(nf, axis=1) > 0)
-            write_npz(out / "skin_forces.npz", points=model.tissue.mesh.nodes[ids], forces=nf[ids])
+            write_npz(out / "skin_forces.npz", points=model.tissue.mesh.nodes[ids], forces=nf[ids], node_ids=ids)
+        if contact is not None:
+            _write_brace(out, model, eq)
         if sens is not None:
             _write_sensitivity(out, model, sens)
         write_json(out / "result.json", summary)

@@ -65,6 +65,9 @@ class RxyzAssembly:
         self.load_f = np.asarray(L.bone_force, float)
         if tis is not None:
             self._setup_tissue(tis)
+        self.contact = model.loads.contact
+        if self.contact is not None:
+            self._setup_contact(self.contact)
 
     # ------------------------------------------------------------------ bones
     def bone_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -230,7 +233,7 @@ class RxyzAssembly:
         """``(n_nodes, 3)`` current tissue node positions."""
         tis = self.model.tissue
         x = np.array(tis.mesh.nodes, dtype=float)
-        x[self.t_free] += np.asarray(q)[self.nbd :].reshape(self.nf, 3)
+        x[self.t_free] += np.asarray(q)[self.nbd : self.nbd + 3 * self.nf].reshape(self.nf, 3)
         p, A = self.bone_pose(q)
         x[self.t_att] = p[self.t_bone] + _mv(A[self.t_bone], self.t_r)
         return x
@@ -252,7 +255,7 @@ class RxyzAssembly:
     def _reduce(self, f_nodes, q) -> np.ndarray:
         """Generalized force ``T^T f`` for nodal forces ``(n_nodes, 3)``."""
         out = np.zeros(self.ndof)
-        out[self.nbd :] = f_nodes[self.t_free].ravel()
+        out[self.nbd : self.nbd + 3 * self.nf] = f_nodes[self.t_free].ravel()
         fa = f_nodes[self.t_att]
         qb = np.asarray(q)[: self.nbd].reshape(self.nb, 6)
         ang = qb[self.t_bone, 3:]
@@ -333,6 +336,19 @@ class RxyzAssembly:
         if self.model.tissue is not None:
             x = self.tissue_positions(q)
             e += self.tissue_energy(q) - float(np.sum(self.node_f * x))
+        if self.contact is not None:
+            e += self.contact_energy(q, 1.0)
+        return e
+
+    def potential(self, q, t: float = 1.0) -> float:
+        """Total potential at load factor ``t`` (dead loads scaled by ``t``, the contact brace
+        put on to ``t``) [J]; its gradient is Exudyn's negative residual."""
+        e = self.joints_energy(q) + t * self.bone_load_potential(q)
+        if self.model.tissue is not None:
+            x = self.tissue_positions(q)
+            e += self.tissue_energy(q) - t * float(np.sum(self.node_f * x))
+        if self.contact is not None:
+            e += self.contact_energy(q, t)
         return e
 
     def gradient(self, q) -> np.ndarray:
@@ -340,6 +356,8 @@ class RxyzAssembly:
         g = self._pad(self.joints_force(q) - self.bone_load_force(q))
         if self.model.tissue is not None:
             g = g + self.tissue_force(q) - self.node_load_force(q)
+        if self.contact is not None:
+            g = g + self.contact_force(q, 1.0)
         return g
 
     def hessian(self, q, t: float = 1.0) -> sp.csr_matrix:
@@ -349,7 +367,152 @@ class RxyzAssembly:
         K = sp.csr_matrix((Kb.data, (Kb.row, Kb.col)), shape=(self.ndof, self.ndof))
         if self.model.tissue is not None:
             K = K + self.tissue_stiffness(q) + t * self.node_load_stiffness(q)
+        if self.contact is not None:
+            K = K + self.contact_stiffness(q, t)
         return K.tocsr()
+
+    # ---------------------------------------------------------------- contact
+    def _setup_contact(self, C):
+        """Brace halves: 6 Rxyz coordinates each after the tissue nodes; contact pairs act
+        on (free skin node, half): 9 local coordinates."""
+        if self.model.tissue is None:
+            raise ValueError("a contact brace needs the soft tissue (tissue.enabled = true)")
+        self.brace0 = self.ndof
+        self.ndof += 12
+        fidx = np.full(len(self.model.tissue.mesh.nodes), -1, dtype=np.int64)
+        fidx[self.t_free] = np.arange(self.nf)
+        fn = fidx[C.pair_node]
+        if np.any(fn < 0):
+            raise ValueError("contact brace: a skin node in contact is attached to a bone; skin nodes must be free")
+        self.c_dofs = np.concatenate([self.nbd + 3 * fn[:, None] + np.arange(3),
+                                      self.brace0 + 6 * C.pair_half[:, None] + np.arange(6)], axis=1)  # (P, 9)
+
+    def brace_coordinates(self, q) -> np.ndarray:
+        """``(2, 6)`` Rxyz coordinates of the brace halves."""
+        return np.asarray(q)[self.brace0 : self.brace0 + 12].reshape(2, 6)
+
+    def brace_pose(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Reference points ``(2, 3)`` and rotations ``(2, 3, 3)`` of the brace halves."""
+        qb = self.brace_coordinates(q)
+        return self.contact.c0 + qb[:, :3], rxyz(qb[:, 3:])
+
+    def _pair_local(self, q) -> np.ndarray:
+        """``(P, 9)`` local coordinates of the contact pairs (node position, brace coordinates)."""
+        C = self.contact
+        X = self.model.tissue.mesh.nodes[C.pair_node]
+        ql = np.asarray(q)[self.c_dofs]
+        return np.concatenate([X + ql[:, :3], ql[:, 3:]], axis=1)
+
+    def _pair_gen_subset(self, loc, s, idx):
+        """:meth:`_pair_gen` of the pairs ``idx`` only."""
+        C = self.contact
+        sub = _PairView(C, idx)
+        return self._pair_gen(loc, s, sub)
+
+    def _pair_gen(self, loc, s, C=None):
+        """``(P, 9)`` gradient of the pair energies in their local coordinates (complex-step safe)."""
+        C = self.contact if C is None else C
+        x, qb = loc[:, :3], loc[:, 3:]
+        p = C.c0[C.pair_half] + qb[:, :3]
+        A, G = rxyz(qb[:, 3:]), rxyz_G(qb[:, 3:])
+        r = x - p
+        y = np.einsum("nji,nj->ni", A, r) + C.c0[C.pair_half]
+        Ag = _mv(A, C.pair_gradient(y, s))
+        return np.concatenate([Ag, -Ag, np.einsum("nji,nj->ni", G, np.cross(Ag, r))], axis=1)
+
+    def pair_points(self, q) -> np.ndarray:
+        """``(P, 3)`` brace-frame coordinates ``y`` of the contact pairs."""
+        C = self.contact
+        loc = self._pair_local(q)
+        p = C.c0[C.pair_half] + loc[:, 3:6]
+        A = rxyz(loc[:, 6:])
+        return np.einsum("nji,nj->ni", A, loc[:, :3] - p) + C.c0[C.pair_half]
+
+    def _link_gen(self, qb, s):
+        """Energy and ``(12,)`` gradient of the hinge, strap and positioning links in the
+        brace coordinates ``qb (12,)`` (complex-step safe)."""
+        C = self.contact
+        L = C.links
+        qb = qb.reshape(2, 6)
+        A, G = rxyz(qb[:, 3:]), rxyz_G(qb[:, 3:])
+        def point(body, X):
+            b = np.maximum(body, 0)
+            r = _mv(A[b], X - C.c0[b])
+            x = C.c0[b] + qb[b, :3] + r
+            return np.where((body >= 0)[:, None], x, X + 0 * r), r
+        xa, ra = point(L.body_a, L.X_a)
+        xb, rb = point(L.body_b, L.X_b)
+        W, f = L.energy_and_force(xa - xb, s)
+        g = np.zeros((2, 6), dtype=f.dtype)
+        for body, rr, sign in ((L.body_a, ra, 1.0), (L.body_b, rb, -1.0)):
+            for h in (0, 1):
+                m = body == h
+                if m.any():
+                    g[h, :3] += sign * f[m].sum(axis=0)
+                    g[h, 3:] += sign * G[h].T @ np.cross(rr[m], f[m]).sum(axis=0)
+        return W.sum(), g.ravel()
+
+    def contact_energy(self, q, s: float = 1.0) -> float:
+        """Energy of the contact pairs and the brace links [J]."""
+        C = self.contact
+        return float(C.pair_energy(self.pair_points(q), s).sum() + np.real(self._link_gen(self.brace_coordinates(q).ravel(), s)[0]))
+
+    def contact_force(self, q, s: float = 1.0) -> np.ndarray:
+        """``(ndof,)`` gradient of the contact and link energy."""
+        out = np.zeros(self.ndof)
+        ge = self._pair_gen(self._pair_local(q), s)
+        out += np.bincount(self.c_dofs.ravel(), weights=ge.ravel(), minlength=self.ndof)
+        out[self.brace0 : self.brace0 + 12] += self._link_gen(self.brace_coordinates(q).ravel(), s)[1]
+        return out
+
+    def contact_element_matrices(self, q, s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Exact Hessians (complex step): ``(P, 9, 9)`` of the pairs, ``(12, 12)`` of the links."""
+        loc = self._pair_local(q)
+        # an open pair without friction (psi <= 0, threshold 0) has no energy near its state:
+        # its Hessian is exactly zero
+        C = self.contact
+        psi, _ = C.level_set(self.pair_points(q), s)
+        on = np.flatnonzero((psi > 0) | (C.threshold > 0))
+        Ke = np.zeros((len(loc), 9, 9))
+        lc = loc[on].astype(complex)
+        for i in range(9):
+            li = lc.copy()
+            li[:, i] += 1j * H_CS
+            Ke[on, :, i] = self._pair_gen_subset(li, s, on).imag / H_CS
+        qb = self.brace_coordinates(q).ravel().astype(complex)
+        Kl = np.empty((12, 12))
+        for i in range(12):
+            qi = qb.copy()
+            qi[i] += 1j * H_CS
+            Kl[:, i] = self._link_gen(qi, s)[1].imag / H_CS
+        return Ke, Kl
+
+    def contact_entries(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rows and columns of the contact tangent's entries (in :meth:`contact_element_matrices` order)."""
+        d = self.c_dofs
+        bd = self.brace0 + np.arange(12)
+        rows = np.concatenate([np.repeat(d, 9, axis=1).ravel(), np.repeat(bd, 12)])
+        cols = np.concatenate([np.tile(d, (1, 9)).ravel(), np.tile(bd, 12)])
+        return rows, cols
+
+    def contact_stiffness(self, q, s: float = 1.0) -> sp.csr_matrix:
+        """``(ndof, ndof)`` exact tangent of the contact and link energy."""
+        Ke, Kl = self.contact_element_matrices(q, s)
+        rows, cols = self.contact_entries()
+        return sp.csr_matrix((np.concatenate([Ke.ravel(), Kl.ravel()]), (rows, cols)), shape=(self.ndof, self.ndof))
+
+
+class _PairView:
+    """The contact pairs ``idx`` of a :class:`exutorso.contact.BraceContact`, with the
+    attributes :meth:`RxyzAssembly._pair_gen` uses."""
+
+    def __init__(self, C, idx):
+        self.C, self.idx = C, idx
+        self.c0 = C.c0
+        self.pair_half = C.pair_half[idx]
+
+    def pair_gradient(self, y, s):
+        return self.C.pair_gradient(y, s, self.idx)
 
 
 class FreeTangent:
@@ -428,6 +591,7 @@ class FreeTangent:
                     continue
                 rows.append(np.broadcast_to(dr[:, :, None], (len(p), dr.shape[1], dc.shape[1])).ravel())
                 cols.append(np.broadcast_to(dc[:, None, :], (len(p), dr.shape[1], dc.shape[1])).ravel())
+        self._contact = asm.contact is not None
         b1, b2 = np.divmod(np.unique(np.concatenate(bpairs)), nb)
         i6 = np.arange(6)
         rb = np.broadcast_to((6 * b1[:, None, None] + i6[None, :, None]), (len(b1), 6, 6)).ravel()
@@ -437,6 +601,10 @@ class FreeTangent:
         self._bone_outside[self._bone_entries] = False
         rows.insert(0, rb)
         cols.insert(0, cb)
+        if self._contact:
+            cr, cc = asm.contact_entries()
+            rows.append(cr)
+            cols.append(cc)
         r = fmap[np.concatenate(rows)]
         c = fmap[np.concatenate(cols)]
         keep = (r >= 0) & (c >= 0)
@@ -478,6 +646,9 @@ class FreeTangent:
             geo = asm._tissue_geometric(f, q).tocoo()
             np.add.at(D, (geo.row, geo.col), geo.data)
             parts = [D.ravel()[self._bone_entries], ff.ravel(), af.ravel(), fa.ravel()]
+        if self._contact:
+            Ke, Kl = asm.contact_element_matrices(q, t)
+            parts += [Ke.ravel(), Kl.ravel()]
         if np.any(D.ravel()[self._bone_outside]):  # a coupling the pattern does not have: never dropped
             raise RuntimeError("FreeTangent: bone-bone entries outside the pattern of interacting bone pairs")
         vals = np.concatenate(parts)[self._keep]

@@ -74,6 +74,7 @@ SCHEMA: dict[str, Any] = {
         "validation_steps": [0.01, 0.1],
         "bound_mm": 5.0,
         "n_modes": 4,
+        "brace": "fixed_forces",
     },
     "output": {"features": True, "tissue_nodes": False},
 }
@@ -251,6 +252,10 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     sen = data["sensitivity"]
     if sen["mode"] not in ("grouped", "ungrouped"):
         raise CaseError(f"{where}: sensitivity.mode = {sen['mode']!r}; valid: 'grouped', 'ungrouped'")
+    if sen["brace"] not in ("fixed_forces", "in_contact"):
+        raise CaseError(f"{where}: sensitivity.brace = {sen['brace']!r}; valid: 'fixed_forces' (the brace's skin "
+                        "forces kept fixed, the paper's way), 'in_contact' (the brace held in place, its contact "
+                        "forces free to change)")
     if not 0 < sen["fd_rel_step"] < 0.5 or sen["bound_mm"] <= 0 or sen["n_modes"] < 1:
         raise CaseError(f"{where}: sensitivity.fd_rel_step must be in (0, 0.5), bound_mm > 0, n_modes >= 1")
     if any(not isinstance(v, (int, float)) or isinstance(v, bool) or v == 0 for v in sen["validation_steps"]):

@@ -20,6 +20,8 @@ class SolveSettings:
     abs_tol: float = 1e-9
     max_iterations: int = 30
     options: dict[str, Any] = field(default_factory=dict)
+    #: initial coordinates in the engine's own layout (a warm start), or None for the rest state
+    q0: Any = None
 
     @classmethod
     def from_case(cls, case) -> "SolveSettings":

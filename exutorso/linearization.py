@@ -95,6 +95,12 @@ def rxyz_linearization(model, q: np.ndarray, par: Parameterisation, tangent=None
         tangent = FreeTangent(asm)
     free = tangent.free
     K = tangent(q, 1.0)
+    if asm.contact is not None:
+        # a contact brace is held where it is (sensitivity.brace = "in_contact"): its coordinates
+        # are fixed, the contact pairs keep their stiffness on the skin nodes
+        keep = free < asm.brace0
+        free = free[keep]
+        K = K[keep][:, keep].tocsr()
     G = dgradient_dparams(model, asm, q, par)[free]
     Z = feature_jacobian(model, asm, q)[:, free].tocsr()
     return Linearization(K=K, G=G, Z=Z, free=free)

@@ -40,6 +40,8 @@ class LoadContext:
     skin       : SkinInfo or None (no soft tissue in the model)
     n_nodes    : number of tissue nodes (0 without tissue)
     base_dir   : folder of the case file, for scenarios that read files
+    skin_surface : the smooth skin surface (``trimesh.Trimesh``) the tissue mesh was built
+                   in, or None
     """
 
     subject: Subject
@@ -48,6 +50,7 @@ class LoadContext:
     skin: SkinInfo | None
     n_nodes: int
     base_dir: Any
+    skin_surface: Any = None
 
 
 @dataclass
@@ -62,6 +65,8 @@ class Loads:
     info         : JSON-able description (pads, totals) for the result file; ``total_N``
                    there, when given, is the scenario's total (the sum of the pads'
                    resultant magnitudes), else the sum of the force magnitudes is used
+    contact      : a :class:`exutorso.contact.BraceContact` (a brace in contact with the
+                   skin, solved by the engine with the model), or None
     """
 
     bone: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
@@ -70,6 +75,7 @@ class Loads:
     node_force: np.ndarray | None = None
     groups: dict[str, np.ndarray] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    contact: Any = None
 
     def total(self) -> float:
         """The scenario's total force [N] (see ``info``)."""

@@ -65,6 +65,7 @@ class Tissue:
     attached: np.ndarray
     attached_bone: np.ndarray
     attached_local: np.ndarray
+    skin: Any = None
 
 
 @dataclass
@@ -98,8 +99,9 @@ class Model:
 
     @property
     def n_dof(self) -> int:
-        """Unknowns before supports: 6 per bone plus 3 per free tissue node."""
-        return 6 * self.n_bones + (3 * len(self.tissue.free) if self.tissue is not None else 0)
+        """Unknowns before supports: 6 per bone, 3 per free tissue node, 6 per brace half."""
+        return (6 * self.n_bones + (3 * len(self.tissue.free) if self.tissue is not None else 0)
+                + (12 if self.loads.contact is not None else 0))
 
     @property
     def n_fixed(self) -> int:
@@ -194,6 +196,7 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
         attached=attached,
         attached_bone=tmesh.bone[attached],
         attached_local=tmesh.nodes[attached] - com[tmesh.bone[attached]],
+        skin=skin,
     )
     return tissue, tm
 
@@ -247,7 +250,8 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     scen = registry.create("load", data["load"]["scenario"], data["load"]["options"], f"{case.path} [load]")
     plugins["load"] = registry.describe(scen)
     t0 = time.perf_counter()
-    ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir)
+    ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir,
+                      skin_surface=tissue.skin if tissue is not None else None)
     try:
         loads = scen.build(ctx)
     except ValueError as exc:

@@ -62,6 +62,11 @@ def write_npz(path: Path, **arrays: np.ndarray) -> None:
     _atomic_write(Path(path), buf.getvalue())
 
 
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    _atomic_write(Path(path), data)
+
+
 def write_text(path: Path, text: str) -> None:
     _atomic_write(Path(path), text.encode())
 

@@ -87,6 +87,20 @@ class ExudynSystem:
                 )
             )
 
+        # the contact brace: two rigid halves (Rxyz nodes after the tissue nodes) and one more
+        # GenericODE2 for the contact pairs, hinge, straps and positioning springs
+        self.brace_nodes = []
+        if model.loads.contact is not None:
+            for c in model.loads.contact.c0:
+                d = mbs.CreateRigidBody(inertia=InertiaSphere(1.0, 0.05), referencePosition=list(c),
+                                        referenceRotationMatrix=np.eye(3), nodeType=exu.NodeType.RotationRxyz,
+                                        returnDict=True)
+                self.brace_nodes.append(d["nodeNumber"])
+            con_force, con_jac = self._user_functions("contact_force", "contact_stiffness")
+            self.contact = mbs.AddObject(ObjectGenericODE2(
+                nodeNumbers=self.bone_nodes + self.tissue_nodes + self.brace_nodes,
+                forceUserFunction=con_force, jacobianUserFunction=con_jac))
+
         ground = mbs.AddNode(NodePointGround(referenceCoordinates=[0, 0, 0]))
         mg = mbs.AddMarker(MarkerNodeCoordinate(nodeNumber=ground, coordinate=0))
         self.constraints = []  # (object, bone, coordinate index within the node)
@@ -99,10 +113,10 @@ class ExudynSystem:
         mbs.Assemble()
         self.settings = self._settings(settings, threads)
         # Exudyn's global ODE2 order must match the assembly's layout (checked once here)
-        idx = [mbs.GetNodeODE2Index(n) for n in self.bone_nodes + self.tissue_nodes]
-        expected = list(range(0, 6 * len(self.bone_nodes), 6)) + list(
-            range(6 * len(self.bone_nodes), asm.ndof, 3)
-        )
+        idx = [mbs.GetNodeODE2Index(n) for n in self.bone_nodes + self.tissue_nodes + self.brace_nodes]
+        nt = 6 * len(self.bone_nodes) + 3 * len(self.tissue_nodes)
+        expected = (list(range(0, 6 * len(self.bone_nodes), 6)) + list(range(6 * len(self.bone_nodes), nt, 3))
+                    + list(range(nt, asm.ndof, 6)))
         if idx != expected:
             raise RuntimeError("exudyn: unexpected ODE2 coordinate layout; the assembly cannot map coordinates")
 
@@ -149,12 +163,23 @@ class ExudynSystem:
     def tissue_force(self, q: np.ndarray, t: float) -> np.ndarray:
         """``(ndof,)`` RHS of the tissue object: ``t f_skin_loads - f_tissue``."""
         asm = self.asm
-        return t * asm.node_load_force(q) - asm.tissue_force(q)
+        nt = asm.nbd + 3 * asm.nf  # the tissue object's coordinates (bones, tissue nodes)
+        return (t * asm.node_load_force(q) - asm.tissue_force(q))[:nt]
 
     def tissue_stiffness(self, q: np.ndarray, t: float) -> sp.csr_matrix:
         """``(ndof, ndof)`` ``-d(tissue_force)/dq`` (sparse, symmetric)."""
         asm = self.asm
-        return asm.tissue_stiffness(q) + t * asm.node_load_stiffness(q)
+        K = asm.tissue_stiffness(q) + t * asm.node_load_stiffness(q)
+        nt = asm.nbd + 3 * asm.nf
+        return K[:nt, :nt] if K.shape[0] > nt else K
+
+    def contact_force(self, q: np.ndarray, t: float) -> np.ndarray:
+        """``(ndof,)`` RHS of the contact object: ``-d(contact energy)/dq`` at put-on factor ``t``."""
+        return -self.asm.contact_force(q, t)
+
+    def contact_stiffness(self, q: np.ndarray, t: float) -> sp.csr_matrix:
+        """``(ndof, ndof)`` ``-d(contact_force)/dq`` (sparse, symmetric)."""
+        return self.asm.contact_stiffness(q, t)
 
     def tangent(self, q: np.ndarray, t: float) -> sp.csr_matrix:
         """``(ndof, ndof)`` tangent ``K = -d(f_ext t - f_int)/dq`` at load factor ``t``:
@@ -317,6 +342,11 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     if not np.array_equal(tangent.free, free):
         raise RuntimeError("exudyn: free coordinates of the tangent and of the Newton loop differ")
     q = system.q()  # the initial state (InitializeSolver reset it)
+    if settings.q0 is not None:  # a warm start
+        if len(settings.q0) != n:
+            raise ValueError(f"exudyn: initial coordinates q0 have {len(settings.q0)} entries, the model has {n}")
+        q = np.array(settings.q0, dtype=float)
+    energy_search = asm.contact is not None
     tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
     precision = factor_precision if reuse else "double"
     lsolver = linalg.Solver(linear_solver, precision)  # reuses the ordering/analysis across iterations
@@ -424,6 +454,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             if dq is None:
                 return False, qk, it, e, why
             alpha = 1.0
+            if energy_search:  # contact: Armijo on the potential (each load step minimises it)
+                E0 = asm.potential(qk, t)
+                slope = -float(r[free] @ dq)  # d(potential)/d(alpha) at 0 (r = -gradient)
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
                 qn[free] += alpha * dq
@@ -434,16 +467,27 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                     if "InvertedElementError" not in str(err):
                         raise
                     rn, en = None, np.inf
-                if en <= max_growth * e:
+                if energy_search and np.isfinite(en):
+                    En = asm.potential(qn, t)
+                    # below rounding of the potential, a smaller residual decides
+                    if En <= E0 + 1e-4 * alpha * slope or (abs(En - E0) <= 1e-13 * max(abs(E0), 1.0) and en < e):
+                        break
+                elif not energy_search and en <= max_growth * e:
                     break
                 alpha *= 0.5
                 halvings += 1
             else:
                 return False, qk, it, e, (f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
-                                          f"after {max_halvings} halvings")
+                                          f"after {max_halvings} halvings" if not energy_search else
+                                          f"line search failed: no decrease of the potential along the Newton "
+                                          f"step after {max_halvings} halvings (residual {e:.3e})")
             qk, r, e, e_prev = qn, rn, en, e
             it += 1
 
+    contact = asm.contact
+    fixed_point: dict = {}
+    if contact is not None and not contact.continuing:  # a new put-on: anchors where the skin is, no friction
+        contact.reset(asm.pair_points(q))
     dt_max = 1.0 / max(1, settings.load_steps)
     t_done, dt = 0.0, dt_max
     ok = True
@@ -455,6 +499,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         if good:
             q, t_done = q_new, t
             dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
+            if contact is not None and t_done < 1.0 - 1e-12:
+                contact.update_history(asm.pair_points(q), t_done)
             continue
         dt *= 0.25  # Exudyn: adaptiveStepDecrease
         if dt < 1e-8 or len(steps) >= max_load_steps:
@@ -462,6 +508,11 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             limit = "step size below 1e-8" if dt < 1e-8 else f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
             break
+    if ok and contact is not None:
+        ok, q, fixed_point, why, its = coulomb_fixed_point(contact, asm, q, load_step, settings)
+        iterations += its
+        if not ok:
+            message = f"contact: {why}"
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
@@ -488,6 +539,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     sd.SetTime(t_done, exu.ConfigurationType.Current)
     return {
         "converged": ok, "q": q, "lambda": lam, "load_factor": t_done, "iterations": iterations,
+        "contact_fixed_point": fixed_point,
         "factorizations": factorizations, "line_search_halvings": halvings, "message": message,
         "residual_ode2": r[:n], "steps": steps,
         "linear_solver": {"requested": linear_solver, "used": solvers_used, "skipped": skipped},
@@ -496,6 +548,35 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                    "direct_solves": kry["direct"]},
         "timings": {**tm, "residual_s": t_res, "residual_calls": res.calls},
     }
+
+
+def coulomb_fixed_point(contact, asm, q, load_step, settings, max_rounds: int = 40, rel_tol: float = 1e-3):
+    """Coulomb friction as successive Tresca problems at the end of the put-on
+    (:mod:`exutorso.contact`): update the thresholds and anchors from ``q``, re-solve at load
+    factor 1 (``load_step(q, 1.0)``), until the thresholds change by less than ``rel_tol``
+    of the largest one and the anchors by less than 1 um; then one last solve with the
+    final history, so that ``q`` and the history agree. Returns ``(ok, q, record, why,
+    iterations)``."""
+    its = 0
+    record = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
+    for k in range(max_rounds):
+        ch = contact.update_history(asm.pair_points(q), 1.0)
+        record["threshold_change_N"].append(ch["threshold_change_N"])
+        record["anchor_change_m"].append(ch["anchor_change_m"])
+        good, q_new, it, e, why = load_step(q, 1.0)
+        its += it
+        record["rounds"] = k + 1
+        if not good:
+            return False, q, record, f"friction round {k + 1}: {why}", its
+        q = q_new
+        if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9 and \
+                ch["anchor_change_m"] <= 1e-6:
+            record["converged"] = True
+            return True, q, record, "", its
+    record["converged"] = False
+    return False, q, record, (f"friction did not settle in {max_rounds} rounds (threshold change "
+                              f"{record['threshold_change_N'][-1]:.3g} N, anchor change "
+                              f"{record['anchor_change_m'][-1]:.3g} m)"), its
 
 
 class ExudynEngine:
@@ -574,7 +655,7 @@ class ExudynEngine:
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
             extra.update({k: out[k] for k in ("linear_solver", "krylov", "load_factor", "message", "steps",
-                                              "factorizations", "line_search_halvings")})
+                                              "factorizations", "line_search_halvings", "contact_fixed_point")})
             timings = {f"newton_{k}": v for k, v in out["timings"].items()}
         else:
             message = ""
@@ -598,6 +679,10 @@ class ExudynEngine:
         ]
         p, A = system.asm.bone_pose(q)
         nodes = system.asm.tissue_positions(q) if model.tissue is not None else None
+        if model.loads.contact is not None:
+            bp, bA = system.asm.brace_pose(q)
+            extra.update({"brace_pose": (bp, bA), "contact_points": system.asm.pair_points(q),
+                          "contact_history": model.loads.contact.copy_history()})
         return Equilibrium(
             q=q,
             position=p,

@@ -1,0 +1,306 @@
+r"""Frictional contact of the skin with a rigid two-part brace, its hinge and its straps:
+the physics, in terms of points, shared by every engine backend (no engine imported).
+
+Bodies and coordinates
+----------------------
+The brace is two rigid halves (:class:`exutorso.brace.BraceShape`), each with a rest
+reference point ``c0`` and a pose ``(p, A)``; a material point at rest position ``X``
+is at ``x = p + A (X - c0)``; a spatial point ``x`` has brace-frame (rest) coordinates
+``y = A^T (x - p) + c0``. An engine supplies ``y`` of every contact pair and the
+current load factor ``s`` and maps the derivatives below to its own coordinates.
+
+Normal contact (penalty, regularised)
+-------------------------------------
+Pair ``i`` (skin node, half) with lumped skin area ``a_i``, level set
+``psi = rho - R(Y, phi)`` of the half's inner surface (penetration where ``psi > 0``):
+
+    W_n = a_i k_n Pi(psi),   Pi'(d) = d^2 / (2 eps)  (0 < d < eps),  d - eps / 2  (d >= eps)
+
+so the contact pressure ``k_n Pi'(psi)`` grows smoothly from zero (C^1 force, continuous
+tangent). ``k_n`` [Pa/m] is the compliance of the foam liner (default ``2e7``: a 5 mm
+liner of about 100 kPa compressive modulus), ``eps`` the regularisation depth.
+
+Friction (Coulomb, as a fixed point of Tresca problems)
+-------------------------------------------------------
+Within a load step the friction of pair ``i`` is the Tresca law with threshold ``L_i``
+(fixed in the step) and a stick penalty ``k_t``: with the tangential slip
+``s_t = P_a (y - y_a)`` (``y_a`` the anchor, ``P_a = I - n_a n_a^T`` the tangent plane at
+it),
+
+    f_t = -a_i k_t s_t                        for |s_t| <= (1 - b) s0,  s0 = L_i / (a_i k_t)  (stick)
+    f_t = -L_i s_t / |s_t|                    for |s_t| >= (1 + b) s0                      (slip)
+
+blended by a cubic in between (``b`` = :data:`BLEND`: the potential ``W_t`` is C^2),
+which is a potential: the step's problem stays a minimisation with a symmetric tangent
+(Newton, conjugate gradients and symmetric factorisations apply unchanged). After each
+converged load step :meth:`BraceContact.update_history` sets ``L_i = mu N_i`` from the
+current normal force, moves the anchor of a slipping pair back onto its slip cone
+(return mapping) and the plane to the current normal. At the end of the put-on the last
+step is repeated until the thresholds and anchors no longer change: the result satisfies
+Coulomb's law ``|f_t| <= mu N`` with stick or slip per pair (Panagiotopoulos' fixed-point
+treatment of Coulomb friction as successive Tresca problems). This was chosen over
+Exudyn's ``GeneralContact``, whose friction is regularised on relative velocity and gives
+no tangential resistance in a static solve (so a free brace body is singular there), and
+over a non-symmetric Coulomb tangent, which would rule out the symmetric linear solvers.
+
+Hinge, straps, positioning
+--------------------------
+* hinge: points on the anterior midline of both halves joined by springs ``k_h |d|^2 / 2``;
+* straps: across the posterior opening, each with the constant tension ``s T``
+  (potential ``s T |d|``): tightening the straps closes the brace onto the trunk;
+* positioning: each half held at three points by springs ``(1 - s) k_p |x - X|^2 / 2``
+  that vanish at the end of the put-on (they only keep the first load steps regular,
+  when the brace does not touch the skin yet). The pads are pushed in with ``s`` too.
+
+At the end (``s = 1``) the brace is a free body: skin forces, hinge and strap forces
+balance on it, and the net skin force on it is zero to the solver tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .brace import BraceShape
+
+
+def penalty(d, k: float, eps: float):
+    """``(Pi, Pi')`` of the regularised penalty at penetration ``d`` (complex-step safe)."""
+    dr = np.real(d)
+    lo = (dr > 0) & (dr < eps)
+    hi = dr >= eps
+    zero = 0.0 * d
+    P = np.where(lo, d ** 3 / (6 * eps), np.where(hi, d * d / 2 - eps * d / 2 + eps * eps / 6, zero))
+    dP = np.where(lo, d * d / (2 * eps), np.where(hi, d - eps / 2, zero))
+    return k * P, k * dP
+
+
+#: Half-width of the stick-slip blend of the friction law (in units of the stick limit).
+BLEND = 0.3
+
+
+def friction_profile(u):
+    """``(F(u), W(u))``: friction force and energy per (threshold x stick limit) at the
+    normalised tangential slip ``u >= 0`` (complex-step safe); see :meth:`BraceContact._friction`."""
+    a, b = 1.0 - BLEND, 1.0 + BLEND
+    ur = np.real(u)
+    h = b - a
+    x = (u - a) / h
+    # Hermite cubic from (F = a, F' = 1) at x = 0 to (F = 1, F' = 0) at x = 1 (derivatives in u)
+    h00, h10, h01 = 2 * x**3 - 3 * x**2 + 1, x**3 - 2 * x**2 + x, -2 * x**3 + 3 * x**2
+    Fb = h00 * a + h10 * h * 1.0 + h01 * 1.0
+    # its integral from a to u
+    i00 = h * (x**4 / 2 - x**3 + x)
+    i10 = h * h * (x**4 / 4 - 2 * x**3 / 3 + x**2 / 2)
+    i01 = h * (-x**4 / 2 + x**3)
+    Wb = a * a / 2 + i00 * a + i10 + i01
+    Wend = a * a / 2 + h * (0.5 * a) + h * h / 12 + h * 0.5  # Wb at x = 1
+    F = np.where(ur <= a, u, np.where(ur >= b, 1.0 + 0 * u, Fb))
+    W = np.where(ur <= a, u * u / 2, np.where(ur >= b, Wend + (u - b), Wb))
+    return F, W
+
+
+@dataclass
+class PointLink:
+    """Point-to-point links of the brace: ``body_a``/``body_b`` (0 or 1, ``-1`` = ground), rest
+    points ``X_a``, ``X_b`` (m, 3) [m], ``kind`` ``"spring"`` (``value`` = k [N/m], scaled by
+    ``scale(s)``) or ``"tension"`` (``value`` = T [N])."""
+
+    body_a: np.ndarray
+    body_b: np.ndarray
+    X_a: np.ndarray
+    X_b: np.ndarray
+    kind: np.ndarray  # 0 hinge spring, 1 strap tension, 2 positioning spring (fades)
+    value: np.ndarray
+    #: re-tensioning from this strap tension (the brace already on), or None (the put-on)
+    T_from: float | None = None
+
+    def energy_and_force(self, d, s: float):
+        """Energy ``(m,)`` and ``dW/dd`` ``(m, 3)`` of links with separation ``d = x_a - x_b``
+        (complex-step safe)."""
+        n2 = np.sum(d * d, axis=1)
+        n = np.sqrt(n2 + 1e-300)
+        hinge = self.kind == 0
+        strap = self.kind == 1
+        on = self.T_from is not None  # re-tensioning: no positioning, tension from T_from to value
+        k = np.where(hinge, self.value, np.where(strap, 0.0, 0.0 if on else (1.0 - s) * self.value))
+        T = np.where(strap, (self.T_from + s * (self.value - self.T_from)) if on else s * self.value, 0.0)
+        W = 0.5 * k * n2 + T * n
+        f = k[:, None] * d + (T / n)[:, None] * d
+        return W, f
+
+
+@dataclass
+class BraceContact:
+    """Contact pairs, penalty and friction parameters, links and friction history.
+
+    shape       : the brace
+    c0          : (2, 3) rest reference point of each half [m]
+    pair_node   : (P,) tissue-mesh node of each pair
+    pair_half   : (P,) half (0 left, 1 right)
+    pair_area   : (P,) lumped skin area [m^2]
+    k_n, eps, k_t, mu : normal penalty [Pa/m], regularisation depth [m], stick penalty [Pa/m],
+                  friction coefficient [-]
+    links       : :class:`PointLink` (hinge, straps, positioning)
+    strap_tension : tension of each strap at the end of the put-on [N]
+    anchor, normal_a, threshold : friction history (P, 3), (P, 3), (P,) [m, -, N]
+    """
+
+    shape: BraceShape
+    c0: np.ndarray
+    pair_node: np.ndarray
+    pair_half: np.ndarray
+    pair_area: np.ndarray
+    k_n: float
+    eps: float
+    k_t: float
+    mu: float
+    links: PointLink
+    strap_tension: float
+    anchor: np.ndarray = field(default=None)
+    normal_a: np.ndarray = field(default=None)
+    threshold: np.ndarray = field(default=None)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.anchor is None:
+            self.reset(None)
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.pair_node)
+
+    def reset(self, y0: np.ndarray | None) -> None:
+        """Clear the friction history (anchors at ``y0``, default the rest positions)."""
+        P = self.n_pairs
+        self.anchor = np.zeros((P, 3)) if y0 is None else np.array(y0, float)
+        self.normal_a = np.tile([0.0, 0.0, 1.0], (P, 1))
+        self.threshold = np.zeros(P)
+
+    @property
+    def continuing(self) -> bool:
+        """True while the straps are re-tensioned on a brace that is already on."""
+        return self.links.T_from is not None
+
+    def set_strap_tension(self, T: float) -> None:
+        """Tension of every strap at the end of the put-on [N]."""
+        self.strap_tension = float(T)
+        self.links.value = np.where(self.links.kind == 1, float(T), self.links.value)
+
+    def copy_history(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.anchor.copy(), self.normal_a.copy(), self.threshold.copy()
+
+    def set_history(self, h) -> None:
+        self.anchor, self.normal_a, self.threshold = (np.array(a) for a in h)
+
+    # ------------------------------------------------------------- pairs
+    def level_set(self, y, s: float, idx=None):
+        """``psi (P,)``, ``grad psi (P, 3)`` of every pair (or the pairs ``idx``) at brace-frame
+        points ``y (P, 3)``."""
+        psi = np.empty(len(y), dtype=np.result_type(y, float))
+        g = np.empty(y.shape, dtype=psi.dtype)
+        half = self.pair_half if idx is None else self.pair_half[idx]
+        sp = 1.0 if self.links.T_from is not None else s  # pads: pushed in during the put-on
+        for h, surf in enumerate(self.shape.halves):
+            m = half == h
+            psi[m], g[m] = surf.level_set(y[m], sp)
+        return psi, g
+
+    def pair_energy(self, y, s: float) -> np.ndarray:
+        """``(P,)`` contact energy of each pair [J]."""
+        psi, _ = self.level_set(y, s)
+        Pn, _ = penalty(psi, self.k_n, self.eps)
+        st = self._slip(y)
+        return self.pair_area * Pn + self._friction(st)[0]
+
+    def pair_gradient(self, y, s: float, idx=None) -> np.ndarray:
+        """``(P, 3)`` ``dW/dy`` of each pair [N] (complex-step safe). A pair that opens within a
+        load step keeps its (lagged) friction threshold until the next history update, which
+        sets it to ``mu N = 0``: at the Coulomb fixed point open pairs carry no force."""
+        sel = slice(None) if idx is None else idx
+        psi, g = self.level_set(y, s, idx)
+        _, dPn = penalty(psi, self.k_n, self.eps)
+        st = self._slip(y, sel)
+        _, coef = self._friction(st, sel)
+        return (self.pair_area[sel] * dPn)[:, None] * g + coef[:, None] * st
+
+    def _slip(self, y, sel=slice(None)):
+        d = y - self.anchor[sel]
+        n = self.normal_a[sel]
+        return d - np.sum(d * n, axis=1)[:, None] * n
+
+    def _friction(self, st, sel=slice(None)):
+        """Energy ``(P,)`` and ``coef`` with ``dW_t/dy = coef * s_t``: the friction force is
+        ``L F(u) s_t / |s_t|`` with ``u = |s_t| / s0``, ``F(u) = u`` (stick) up to ``1 - BLEND``,
+        ``F = 1`` (slip, exactly the threshold) from ``1 + BLEND``, and the cubic Hermite blend
+        in between, so the potential is C^2 (Newton keeps its convergence across the switch)."""
+        akt = self.pair_area[sel] * self.k_t
+        L = self.threshold[sel]
+        s0 = np.where(L > 0, L / akt, 1.0)
+        n = np.sqrt(np.sum(st * st, axis=1) + 1e-300)
+        u = n / s0
+        F, Wu = friction_profile(u)
+        W = L * s0 * Wu
+        coef = L * F / n
+        return W, coef
+
+    def forces(self, y, s: float = 1.0) -> dict[str, np.ndarray]:
+        """Per pair: normal force magnitude ``N (P,)`` [N], the force on the skin node in the
+        brace frame ``f (P, 3)`` [N] (``-dW/dy``), its normal and tangential parts, pressure
+        [Pa] and stick/slip state."""
+        psi, g = self.level_set(y, s)
+        _, dPn = penalty(psi, self.k_n, self.eps)
+        gn = np.linalg.norm(g, axis=1)
+        N = self.pair_area * dPn * gn
+        st = self._slip(y)
+        _, coef = self._friction(st)
+        ft = -coef[:, None] * st
+        fn = -(self.pair_area * dPn)[:, None] * g
+        akt = self.pair_area * self.k_t
+        slip = (np.linalg.norm(st, axis=1) >= (1 + BLEND) * self.threshold / akt * (1 - 1e-6)) & (self.threshold > 0)
+        return {"N": N, "f": fn + ft, "fn": fn, "ft": ft, "pressure": dPn * gn, "psi": psi,
+                "active": psi > 0, "slip": slip & (psi > 0), "normal": g / gn[:, None]}
+
+    def update_history(self, y, s: float = 1.0) -> dict[str, float]:
+        """After a converged load step: thresholds ``mu N``, return mapping of the anchors,
+        tangent planes at the current normals; returns the largest changes (threshold [N],
+        anchor [m]) for the fixed-point test."""
+        fr = self.forces(y, s)
+        L = self.mu * fr["N"]
+        n = fr["normal"]
+        d = y - self.anchor
+        st = d - np.sum(d * n, axis=1)[:, None] * n
+        ns = np.linalg.norm(st, axis=1)
+        s0 = (1 + BLEND) * L / (self.pair_area * self.k_t)  # where the force reaches the threshold
+        active = fr["active"]
+        new_anchor = self.anchor.copy()
+        slip = active & (ns > s0)
+        new_anchor[slip] = y[slip] - (s0[slip] / ns[slip])[:, None] * st[slip]
+        new_anchor[~active] = y[~active]
+        dL = float(np.max(np.abs(L - self.threshold))) if len(L) else 0.0
+        da = float(np.max(np.linalg.norm(new_anchor - self.anchor, axis=1)[active])) if active.any() else 0.0
+        self.anchor, self.normal_a, self.threshold = new_anchor, np.where(active[:, None], n, self.normal_a), L
+        return {"threshold_change_N": dL, "anchor_change_m": da, "max_threshold_N": float(L.max(initial=0.0))}
+
+    # ------------------------------------------------------------- summary
+    def summary(self, y, s: float, nodes_area: np.ndarray | None = None) -> dict[str, Any]:
+        """Totals of a contact state (for ``result.json``'s ``load.contact``)."""
+        fr = self.forces(y, s)
+        act = fr["active"]
+        area = float(self.pair_area[act].sum())
+        N = fr["N"]
+        tang = np.linalg.norm(fr["ft"], axis=1)
+        p = fr["pressure"][act]
+        return {
+            "total_normal_N": float(N.sum()),
+            "total_tangential_N": float(tang[act].sum()),
+            "contact_area_m2": area,
+            "peak_pressure_kPa": float(p.max(initial=0.0) * 1e-3),
+            "mean_pressure_kPa": float(N[act].sum() / area * 1e-3) if area > 0 else 0.0,
+            "n_active_nodes": int(len(np.unique(self.pair_node[act]))),
+            "slip_fraction": float(fr["slip"][act].mean()) if act.any() else 0.0,
+            "friction_coefficient": self.mu,
+            "strap_tension_N": self.strap_tension,
+        }
