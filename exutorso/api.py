@@ -45,7 +45,7 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
         def one(m, q0):
             return engine.solve(m, settings if q0 is None else _replace(settings, q0=q0, load_steps=1))
 
-        return put_on(model, one, target, retension=engine.name == "exudyn")
+        return put_on(model, one, target, retension=getattr(engine, "warm_start", False))
     return engine.solve(model, settings)
 
 

@@ -607,7 +607,9 @@ class ExudynEngine:
     """
 
     name = "exudyn"
-    version = "0.3.0"
+    version = "0.4.0"
+    #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
+    warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
                "factor_precision": "single", "pcg_max_iterations": 30}
 
