@@ -340,16 +340,21 @@ class RxyzAssembly:
             e += self.contact_energy(q, 1.0)
         return e
 
-    def potential(self, q, t: float = 1.0) -> float:
+    def potential(self, q, t: float = 1.0, scale: bool = False):
         """Total potential at load factor ``t`` (dead loads scaled by ``t``, the contact brace
-        put on to ``t``) [J]; its gradient is Exudyn's negative residual."""
-        e = self.joints_energy(q) + t * self.bone_load_potential(q)
+        put on to ``t``) [J]; its gradient is Exudyn's negative residual. ``scale = True``
+        returns ``(potential, sum of the magnitudes of its terms)``, the size of its rounding
+        errors relative to machine precision."""
+        parts = [self.joints_energy(q), t * self.bone_load_potential(q)]
         if self.model.tissue is not None:
             x = self.tissue_positions(q)
-            e += self.tissue_energy(q) - t * float(np.sum(self.node_f * x))
+            parts += [self.tissue_energy(q), -t * float(np.sum(self.node_f * x))]
         if self.contact is not None:
-            e += self.contact_energy(q, t)
-        return e
+            C = self.contact
+            parts += list(C.pair_energy(self.pair_points(q), t))
+            parts += list(np.real(self._link_gen(self.brace_coordinates(q).ravel(), t, terms=True)))
+        e = float(np.sum(parts))
+        return (e, float(np.sum(np.abs(parts)))) if scale else e
 
     def gradient(self, q) -> np.ndarray:
         """``(ndof,)`` ``d(potential)/dq = f_int - f_ext``; zero at equilibrium."""
@@ -428,7 +433,7 @@ class RxyzAssembly:
         A = rxyz(loc[:, 6:])
         return np.einsum("nji,nj->ni", A, loc[:, :3] - p) + C.c0[C.pair_half]
 
-    def _link_gen(self, qb, s):
+    def _link_gen(self, qb, s, terms: bool = False):
         """Energy and ``(12,)`` gradient of the hinge, strap and positioning links in the
         brace coordinates ``qb (12,)`` (complex-step safe)."""
         C = self.contact
@@ -443,6 +448,8 @@ class RxyzAssembly:
         xa, ra = point(L.body_a, L.X_a)
         xb, rb = point(L.body_b, L.X_b)
         W, f = L.energy_and_force(xa - xb, s)
+        if terms:
+            return W
         g = np.zeros((2, 6), dtype=f.dtype)
         for body, rr, sign in ((L.body_a, ra, 1.0), (L.body_b, rb, -1.0)):
             for h in (0, 1):

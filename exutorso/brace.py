@@ -323,6 +323,14 @@ def _arc_beyond(phi: np.ndarray, start: float, end: float) -> np.ndarray:
     return beyond
 
 
+def _window(Y: np.ndarray, lo: float, hi: float, taper: float) -> np.ndarray:
+    """1 inside ``[lo + taper, hi - taper]``, 0 outside ``[lo, hi]``, smoothstep in between."""
+    def step(x):
+        x = np.clip(x, 0.0, 1.0)
+        return x * x * (3 - 2 * x)
+    return step((Y - lo) / taper) * step((hi - Y) / taper)
+
+
 def _flare(dist: np.ndarray, flare_m: float) -> np.ndarray:
     """Outward flare [m] at arc or height distance ``dist`` [m] beyond an edge."""
     return flare_m * (np.maximum(dist, 0.0) / 0.03) ** 2
@@ -343,8 +351,9 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
                  inner_radius: np.ndarray | None = None) -> BraceShape:
     """A Boston-type brace around a skin surface (``trimesh``), see the module docstring.
 
-    ``inner_radius``: samples ``(ny, nphi)`` of the inner surface on the brace grid instead of
-    ``R_skin + liner_gap`` (a brace read from a file); pads then add to it.
+    ``inner_radius``: samples ``(ny, nphi)`` of the inner surface on the brace grid (a brace
+    read from a file) instead of ``R_skin + liner_gap``; where it lies inside ``R_skin +
+    liner_gap`` the difference is taken as its pads (pushed in with the put-on factor).
     """
     heights = vertebra_heights(bone_names, com)
     y_top, y_bot = level_height(trim_levels[0], heights), level_height(trim_levels[1], heights)
@@ -358,10 +367,16 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
     axis = Axis.fit(grid, pts)
     Rs = _skin_radius(skin, axis, grid)
     YY, PP = np.meshgrid(grid.Y, grid.phi, indexing="ij")
-    base0 = Rs + liner_gap if inner_radius is None else np.asarray(inner_radius, float)
+    base0 = Rs + liner_gap
+    pad_field = np.zeros_like(Rs)
+    if inner_radius is not None:
+        # a shell read from a file: where it reaches inside the skin plus the liner gap, that is
+        # its pads (pushed in during the put-on like the generated ones); elsewhere its surface
+        R_file = np.asarray(inner_radius, float)
+        pad_field = np.maximum(base0 - R_file, 0.0)
+        base0 = np.maximum(R_file, base0)
     # trims: flare above the top and below the bottom trim line
     base0 = base0 + _flare(YY - y_top, flare_m) + _flare(y_bot - YY, flare_m)
-    pad_field = np.zeros_like(Rs)
     info_pads = []
     for pad in pads:
         prof = pad_profile(YY, PP, Rs, pad, heights)
@@ -370,6 +385,8 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
         pad_field += pad.depth * prof
         info_pads.append({"pad": pad.name, "level": pad.level, "angle_deg": float(np.degrees(pad.angle)),
                           "size_m": list(pad.size), "depth_m": pad.depth})
+    # pads end at the trim lines (tapered over the last 1.5 cm inside the shell)
+    pad_field *= _window(YY, y_bot, y_top, 0.015)
     o = np.radians(opening_deg)
     oc = np.radians(opening_angle_deg)
     ant = oc + np.pi  # the hinge, opposite the opening
@@ -450,4 +467,25 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
     if np.any(R[hit] < Rs[hit] - 0.03):
         raise ValueError(f"brace mesh {path}: its inner surface lies more than 3 cm inside the skin; it does not "
                          "enclose the torso (check units, position and the trim levels)")
-    return np.where(np.isnan(R), Rs + 0.05, R)
+    return _fill_misses(R, grid, Rs, flare_m)
+
+
+def _fill_misses(R: np.ndarray, grid: Grid, Rs: np.ndarray, flare_m: float) -> np.ndarray:
+    """Continue a sampled shell smoothly where the rays missed it: rows with hits take the
+    nearest hit around the trunk plus the edge flare at that arc distance; rows without any
+    hit copy the nearest row with hits (the trim flares are added by :func:`design_brace`)."""
+    R = R.copy()
+    ok = ~np.isnan(R)
+    j = np.arange(grid.nphi)
+    for i in np.flatnonzero(ok.any(axis=1) & ~ok.all(axis=1)):
+        hits = np.flatnonzero(ok[i])
+        dj = (j[:, None] - hits[None, :]) % grid.nphi
+        dist = np.minimum(dj, grid.nphi - dj)
+        k = np.argmin(dist, axis=1)
+        miss = ~ok[i]
+        src = hits[k[miss]]
+        R[i, miss] = R[i, src] + _flare(dist[miss, k[miss]] * grid.dphi * Rs[i, miss], flare_m)
+    rows = np.flatnonzero(ok.any(axis=1))
+    for i in np.flatnonzero(~ok.any(axis=1)):
+        R[i] = R[rows[np.argmin(np.abs(rows - i))]]
+    return R

@@ -22,8 +22,8 @@ liner of about 100 kPa compressive modulus), ``eps`` the regularisation depth.
 
 Friction (Coulomb, as a fixed point of Tresca problems)
 -------------------------------------------------------
-Within a load step the friction of pair ``i`` is the Tresca law with threshold ``L_i``
-(fixed in the step) and a stick penalty ``k_t``: with the tangential slip
+Within a load step the friction of pair ``i`` is the Tresca law with threshold ``L_i`` and
+a stick penalty ``k_t``: with the tangential slip
 ``s_t = P_a (y - y_a)`` (``y_a`` the anchor, ``P_a = I - n_a n_a^T`` the tangent plane at
 it),
 
@@ -31,14 +31,16 @@ it),
     f_t = -L_i s_t / |s_t|                    for |s_t| >= (1 + b) s0                      (slip)
 
 blended by a cubic in between (``b`` = :data:`BLEND`: the potential ``W_t`` is C^2),
-which is a potential: the step's problem stays a minimisation with a symmetric tangent
-(Newton, conjugate gradients and symmetric factorisations apply unchanged). After each
-converged load step :meth:`BraceContact.update_history` sets ``L_i = mu N_i`` from the
-current normal force, moves the anchor of a slipping pair back onto its slip cone
-(return mapping) and the plane to the current normal. At the end of the put-on the last
-step is repeated until the thresholds and anchors no longer change: the result satisfies
-Coulomb's law ``|f_t| <= mu N`` with stick or slip per pair (Panagiotopoulos' fixed-point
-treatment of Coulomb friction as successive Tresca problems). This was chosen over
+which is a potential: for fixed thresholds the step's problem is a minimisation with a
+symmetric tangent (Newton, conjugate gradients and symmetric factorisations apply
+unchanged). Each load step is solved for a sequence of thresholds: after a solve,
+:meth:`BraceContact.update_thresholds` sets ``L_i = mu N_i`` from the normal forces (and
+the tangent planes to the current normals) and the step is solved again, from the same
+anchors, until the thresholds no longer change: the step's state then satisfies Coulomb's
+law ``|f_t| <= mu N`` with stick or slip per pair (Panagiotopoulos' treatment of Coulomb
+friction as a fixed point of Tresca problems). :meth:`BraceContact.return_map` then moves
+the anchor of every slipping pair onto its slip cone, which starts the next load step from
+the slipped state. This was chosen over
 Exudyn's ``GeneralContact``, whose friction is regularised on relative velocity and gives
 no tangential resistance in a static solve (so a free brace body is singular there), and
 over a non-symmetric Coulomb tangent, which would rule out the symmetric linear solvers.
@@ -263,26 +265,42 @@ class BraceContact:
         return {"N": N, "f": fn + ft, "fn": fn, "ft": ft, "pressure": dPn * gn, "psi": psi,
                 "active": psi > 0, "slip": slip & (psi > 0), "normal": g / gn[:, None]}
 
-    def update_history(self, y, s: float = 1.0) -> dict[str, float]:
-        """After a converged load step: thresholds ``mu N``, return mapping of the anchors,
-        tangent planes at the current normals; returns the largest changes (threshold [N],
-        anchor [m]) for the fixed-point test."""
+    def update_thresholds(self, y, s: float = 1.0) -> dict[str, float]:
+        """One Coulomb fixed-point update within a load step: thresholds ``L = mu N`` from the
+        normal forces at ``y`` and tangent planes at the current normals (anchors kept);
+        returns the largest threshold change [N] and the largest threshold."""
         fr = self.forces(y, s)
         L = self.mu * fr["N"]
-        n = fr["normal"]
+        active = fr["active"]
+        dL = float(np.max(np.abs(L - self.threshold))) if len(L) else 0.0
+        self.normal_a = np.where(active[:, None], fr["normal"], self.normal_a)
+        self.threshold = L
+        return {"threshold_change_N": dL, "max_threshold_N": float(L.max(initial=0.0))}
+
+    def return_map(self, y, s: float = 1.0) -> float:
+        """At the end of a load step: the anchor of a slipping pair moves onto its slip cone
+        (its force unchanged), an open pair's anchor follows its node; returns the largest
+        anchor move [m]."""
+        fr = self.forces(y, s)
+        n = self.normal_a
         d = y - self.anchor
         st = d - np.sum(d * n, axis=1)[:, None] * n
         ns = np.linalg.norm(st, axis=1)
-        s0 = (1 + BLEND) * L / (self.pair_area * self.k_t)  # where the force reaches the threshold
+        s0 = (1 + BLEND) * self.threshold / (self.pair_area * self.k_t)  # where the force reaches the threshold
         active = fr["active"]
         new_anchor = self.anchor.copy()
         slip = active & (ns > s0)
         new_anchor[slip] = y[slip] - (s0[slip] / ns[slip])[:, None] * st[slip]
         new_anchor[~active] = y[~active]
-        dL = float(np.max(np.abs(L - self.threshold))) if len(L) else 0.0
         da = float(np.max(np.linalg.norm(new_anchor - self.anchor, axis=1)[active])) if active.any() else 0.0
-        self.anchor, self.normal_a, self.threshold = new_anchor, np.where(active[:, None], n, self.normal_a), L
-        return {"threshold_change_N": dL, "anchor_change_m": da, "max_threshold_N": float(L.max(initial=0.0))}
+        self.anchor = new_anchor
+        return da
+
+    def update_history(self, y, s: float = 1.0) -> dict[str, float]:
+        """:meth:`update_thresholds` then :meth:`return_map` (both changes returned)."""
+        ch = self.update_thresholds(y, s)
+        ch["anchor_change_m"] = self.return_map(y, s)
+        return ch
 
     # ------------------------------------------------------------- summary
     def summary(self, y, s: float, nodes_area: np.ndarray | None = None) -> dict[str, Any]:

@@ -281,7 +281,7 @@ ETA_MAX = 1e-4
 
 
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
-                max_halvings: int = 12, max_growth: float = 10.0, max_load_steps: int = 200,
+                max_halvings: int = 30, max_growth: float = 10.0, max_load_steps: int = 200,
                 reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30) -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
@@ -455,7 +455,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 return False, qk, it, e, why
             alpha = 1.0
             if energy_search:  # contact: Armijo on the potential (each load step minimises it)
-                E0 = asm.potential(qk, t)
+                E0, E_scale = asm.potential(qk, t, scale=True)
                 slope = -float(r[free] @ dq)  # d(potential)/d(alpha) at 0 (r = -gradient)
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
@@ -470,7 +470,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 if energy_search and np.isfinite(en):
                     En = asm.potential(qn, t)
                     # below rounding of the potential, a smaller residual decides
-                    if En <= E0 + 1e-4 * alpha * slope or (abs(En - E0) <= 1e-13 * max(abs(E0), 1.0) and en < e):
+                    if En <= E0 + 1e-4 * alpha * slope or (abs(En - E0) <= 1e-13 * E_scale and en < e):
                         break
                 elif not energy_search and en <= max_growth * e:
                     break
@@ -485,7 +485,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             it += 1
 
     contact = asm.contact
-    fixed_point: dict = {}
+    fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
     if contact is not None and not contact.continuing:  # a new put-on: anchors where the skin is, no friction
         contact.reset(asm.pair_points(q))
     dt_max = 1.0 / max(1, settings.load_steps)
@@ -493,26 +493,25 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     ok = True
     while t_done < 1.0 - 1e-12:
         t = min(1.0, t_done + dt)
+        saved = contact.copy_history() if contact is not None else None
         good, q_new, it, e, why = load_step(q, t)
         iterations += it
         steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good})
+        if good and contact is not None:  # Coulomb friction: the step's thresholds to their fixed point
+            good, q_new, why, its = coulomb_fixed_point(contact, asm, q_new, t, load_step, fixed_point)
+            iterations += its
         if good:
             q, t_done = q_new, t
             dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
-            if contact is not None and t_done < 1.0 - 1e-12:
-                contact.update_history(asm.pair_points(q), t_done)
             continue
+        if saved is not None:  # a failed attempt leaves the friction history as it was
+            contact.set_history(saved)
         dt *= 0.25  # Exudyn: adaptiveStepDecrease
         if dt < 1e-8 or len(steps) >= max_load_steps:
             ok = False
             limit = "step size below 1e-8" if dt < 1e-8 else f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
             break
-    if ok and contact is not None:
-        ok, q, fixed_point, why, its = coulomb_fixed_point(contact, asm, q, load_step, settings)
-        iterations += its
-        if not ok:
-            message = f"contact: {why}"
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
@@ -550,33 +549,32 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     }
 
 
-def coulomb_fixed_point(contact, asm, q, load_step, settings, max_rounds: int = 40, rel_tol: float = 1e-3):
-    """Coulomb friction as successive Tresca problems at the end of the put-on
-    (:mod:`exutorso.contact`): update the thresholds and anchors from ``q``, re-solve at load
-    factor 1 (``load_step(q, 1.0)``), until the thresholds change by less than ``rel_tol``
-    of the largest one and the anchors by less than 1 um; then one last solve with the
-    final history, so that ``q`` and the history agree. Returns ``(ok, q, record, why,
-    iterations)``."""
+def coulomb_fixed_point(contact, asm, q, t, load_step, record, max_rounds: int = 40, rel_tol: float = 1e-3):
+    """Coulomb friction in one load step as successive Tresca problems (:mod:`exutorso.contact`):
+    from the step's solution ``q`` at load factor ``t``, set the thresholds to ``mu N`` and
+    solve the step again (``load_step(q, t)``, the anchors of the step kept) until the
+    thresholds change by less than ``rel_tol`` of the largest one (the thresholds ``q`` was
+    solved with are kept, so forces and state agree exactly); then the return mapping
+    of the anchors. Appends to ``record``; returns ``(ok, q, why, iterations)``."""
     its = 0
-    record = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
     for k in range(max_rounds):
-        ch = contact.update_history(asm.pair_points(q), 1.0)
+        solved_with = contact.copy_history()
+        ch = contact.update_thresholds(asm.pair_points(q), t)
         record["threshold_change_N"].append(ch["threshold_change_N"])
-        record["anchor_change_m"].append(ch["anchor_change_m"])
-        good, q_new, it, e, why = load_step(q, 1.0)
+        if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9:
+            contact.set_history(solved_with)  # keep the thresholds q was solved with (consistent forces)
+            break
+        good, q_new, it, e, why = load_step(q, t)
         its += it
-        record["rounds"] = k + 1
+        record["rounds"] += 1
         if not good:
-            return False, q, record, f"friction round {k + 1}: {why}", its
+            return False, q, f"friction round {k + 1} at load factor {t:.4g}: {why}", its
         q = q_new
-        if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9 and \
-                ch["anchor_change_m"] <= 1e-6:
-            record["converged"] = True
-            return True, q, record, "", its
-    record["converged"] = False
-    return False, q, record, (f"friction did not settle in {max_rounds} rounds (threshold change "
-                              f"{record['threshold_change_N'][-1]:.3g} N, anchor change "
-                              f"{record['anchor_change_m'][-1]:.3g} m)"), its
+    else:
+        return False, q, (f"friction did not settle in {max_rounds} rounds at load factor {t:.4g} (threshold "
+                          f"change {record['threshold_change_N'][-1]:.3g} N)"), its
+    record["anchor_change_m"].append(contact.return_map(asm.pair_points(q), t))
+    return True, q, "", its
 
 
 class ExudynEngine:

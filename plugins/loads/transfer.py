@@ -1,7 +1,9 @@
 """A brace force field carried from another subject's skin (the paper carries the
 scoliotic subject's brace field to the healthy subject, METHOD.md section 5).
 
-The source is another case file (``source_case``, relative to this case file, with
+When the source case has a contact brace, its field is that of the contact solution (the
+source is solved first, with its own engine backend). The source is another case file
+(``source_case``, relative to this case file, with
 ``source_overrides`` such as ``["tissue.n_tets=5000"]`` applied): its model is built (subject, tissue mesh, load scenario) and its nodal skin forces are
 carried to this model's skin through the anatomical correspondence of
 :mod:`exutorso.skinmap`: skin points correspond where their vertebral level and angle
@@ -45,6 +47,21 @@ def transfer_forces(src_pts, src_f, src_skin, src_names, src_com, dst_pts, dst_n
     return out
 
 
+def _contact_field(src, path):
+    """A source with a contact brace: its skin force field is the contact solution's, so the
+    source is solved here (put on to its target force with its case's engine backend, as
+    ``exutorso run`` does) and carried as a fixed field."""
+    from exutorso import api, fitting
+
+    eq = api.solve(src)
+    if not eq.converged:
+        raise ValueError(f"transfer: the contact brace of the source case {path} did not reach equilibrium "
+                         f"({eq.engine.get('message', '')})")
+    summary = fitting.contact_state(src, eq)["summary"]
+    return fitting.fixed_field_model(src, eq), {k: summary[k] for k in ("total_normal_N", "total_tangential_N",
+                                                                          "strap_tension_N", "peak_pressure_kPa")}
+
+
 class TransferredField:
     name = "transfer"
     version = "0.1.0"
@@ -66,6 +83,9 @@ class TransferredField:
             raise ValueError("transfer loads the skin: enable the soft tissue (tissue.enabled = true)")
         path = Path(context.base_dir) / self.source
         src = build_model(load_case(path, overrides=self.source_overrides + ["sensitivity.enabled=false"]))
+        solved = None
+        if src.loads.contact is not None:
+            src, solved = _contact_field(src, path)
         if src.tissue is None or src.loads.node_force is None:
             raise ValueError(f"transfer: the source case {path} has no skin forces (tissue off or a bone load)")
         nf = src.loads.node_force
@@ -88,6 +108,7 @@ class TransferredField:
             pads.append({"pad": name, "resultant_N": res.tolist(), "force_N": float(np.linalg.norm(res)),
                          "n_nodes": int(len(out_groups[name]))})
         info = {"source_case": str(path), "source_subject": src.subject.name, "pads": pads,
+                **({"source_contact": solved} if solved is not None else {}),
                 "total_N": float(sum(p["force_N"] for p in pads)), "source_total_N": src.loads.total(),
                 "source_resultant_N": src.loads.total_force().tolist()}
         return Loads(node_force=node_force, groups=out_groups, info=info)

@@ -1,0 +1,233 @@
+"""The contact brace: contact law against closed forms (a rigid plate pressed onto a block,
+stick and slip under a tangential pull), the exact contact tangent, the force balance on
+the brace, the target force, and a brace read from a mesh file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import exutorso as et
+from exutorso.analytic import chain_model
+from exutorso.assembly import RxyzAssembly
+from exutorso.brace import TWO_PI, Axis, BraceShape, Grid, RadialSurface, _ghost
+from exutorso.contact import BLEND, BraceContact, PointLink
+from exutorso.equilibrium import SolveSettings
+from exutorso.loads import Loads
+from exutorso.mesh import TetMesh
+from exutorso.model import Tissue
+from exutorso.registry import create
+from exutorso.tissue import TetElements
+from plugins.engines.exudyn_engine import ExudynEngine
+from plugins.materials.neo_hookean import NeoHookean
+
+# ------------------------------------------------------------------ a plate on a block
+R_BIG = 1.0e4  # radius of the (locally flat) brace surface [m]
+TOP = 0.05  # the block's top face x = TOP
+
+
+def _block_mesh(n: int = 4, size=(0.05, 0.1, 0.1)):
+    """A structured block [0, a] x [-b/2, b/2] x [-c/2, c/2] of 6 n^3 tets (Kuhn split)."""
+    a, b, c = size
+    g = np.stack(np.meshgrid(np.linspace(0, a, n + 1), np.linspace(-b / 2, b / 2, n + 1),
+                             np.linspace(-c / 2, c / 2, n + 1), indexing="ij"), -1).reshape(-1, 3)
+    idx = np.arange((n + 1) ** 3).reshape(n + 1, n + 1, n + 1)
+    tets = []
+    perms = [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]
+    for i in range(n):
+        for j in range(n):
+            for k in range(n):
+                for p in perms:
+                    v = [np.array([i, j, k])]
+                    for ax in p:
+                        w = v[-1].copy()
+                        w[ax] += 1
+                        v.append(w)
+                    tets.append([idx[tuple(x)] for x in v])
+    return g, np.array(tets)
+
+
+def _plate_model(T_normal: float, T_tangent: float, mu: float, k_spring: float = 2e4, E: float = 1e10):
+    """Bone 0 (fixed) carries the bottom of a stiff block; brace half 0 is a flat plate on the
+    block's top (x = TOP) pulled onto it with ``T_normal`` and along +Y with ``T_tangent``,
+    held by four springs ``k_spring`` at its rest position; half 1 is tied to ground."""
+    law = create("joint_law", "linear_axis_angle", {}, "test")
+    model = chain_model(np.array([[0.0, 0.0, 0.0], [0.0, 0.3, 0.0]]), np.array([[0.0, 0.15, 0.0]]),
+                        np.eye(3)[None], np.full((1, 6), 1e4), law)
+    X, tets = _block_mesh()
+    bone = np.where(X[:, 0] < 1e-12, 0, -1)
+    top = np.flatnonzero(np.abs(X[:, 0] - TOP) < 1e-12)
+    mesh = TetMesh(nodes=X, tets=tets, bone=bone, skin_faces=np.zeros((0, 3), int), quality={})
+    mat = NeoHookean()
+    el = TetElements(X, tets, mat)
+    mu_t, lam_t = E / 2.6, E * 0.3 / (1.3 * 0.4)
+    att = np.flatnonzero(bone >= 0)
+    tissue = Tissue(mesh=mesh, elements=el, material=mat, mu_bar=mu_t, lam_bar=lam_t, free=np.flatnonzero(bone < 0),
+                    attached=att, attached_bone=bone[att], attached_local=X[att] - model.com[0])
+    # a brace surface rho = R_BIG about the vertical axis x = TOP - R_BIG: locally the plane x = TOP
+    grid = Grid(-0.2, 0.02, 21, 120)
+    axis = Axis(grid, _ghost(np.tile([TOP - R_BIG, 0.0], (grid.ny, 1))))
+    base = np.full((grid.ny, grid.nphi), R_BIG)
+    halves = [RadialSurface.from_samples(grid, axis, base, 0 * base, n) for n in ("plate", "far")]
+    shape = BraceShape(halves=halves, half_ranges=[(-0.1, 0.1), (np.pi - 0.1, np.pi + 0.1)],
+                       hinge_points=np.zeros((0, 3)), strap_points=np.zeros((0, 2, 3)), y_range=(-0.1, 0.1))
+    c0 = np.array([[TOP, 0.0, 0.0], [TOP + 1.0, 0.0, 0.0]])  # the pulls act in the contact plane
+    far = 1.0e4
+    ba, bb, Xa, Xb, kind, val = [], [], [], [], [], []
+    def link(a, b, xa, xb, k, v):
+        ba.append(a), bb.append(b), Xa.append(xa), Xb.append(xb), kind.append(k), val.append(v)
+    link(0, -1, c0[0], c0[0] - [far, 0, 0], 1, T_normal)             # pressing
+    link(0, -1, c0[0], c0[0] + [0, far, 0], 1, T_tangent)            # tangential pull
+    for off in ([0, 0, 0.04], [0, 0, -0.04], [0, 0.04, 0], [0, -0.04, 0]):  # holding springs
+        link(0, -1, c0[0] + off, c0[0] + off, 0, k_spring)
+    for off in ([0, 0, 0.1], [0, 0.1, 0], [0.1, 0, 0]):              # the far half fixed
+        link(1, -1, c0[1] + off, c0[1] + off, 0, 1e6)
+    links = PointLink(np.array(ba), np.array(bb), np.array(Xa, float), np.array(Xb, float), np.array(kind),
+                      np.array(val, float))
+    area = 0.1 * 0.1 / len(top)  # uniform lumped areas summing to the top face
+    C = BraceContact(shape=shape, c0=c0, pair_node=top, pair_half=np.zeros(len(top), int),
+                     pair_area=np.full(len(top), area), k_n=2e7, eps=2e-4, k_t=2e7, mu=mu, links=links,
+                     strap_tension=T_normal)
+    model.tissue, model.mu, model.lam = tissue, mu_t, lam_t
+    model.loads = Loads(contact=C)
+    return model, 0.1 * 0.1
+
+
+def _solve_plate(model):
+    eq = ExudynEngine().solve(model, SolveSettings(load_steps=2, rel_tol=1e-10, abs_tol=1e-6))
+    assert eq.converged, eq.engine["message"]
+    C = model.loads.contact
+    C.set_history(eq.engine["contact_history"])
+    return eq, C.forces(eq.engine["contact_points"], 1.0), eq.engine["brace_pose"][0][0] - C.c0[0]
+
+
+def test_plate_normal_force_and_penetration_closed_form():
+    """Frictionless plate: sum of normal forces = the pull minus the holding springs, and the
+    uniform penetration solves T - 4 k d = A k_n (d - eps / 2)."""
+    T, k = 200.0, 2e4
+    model, A = _plate_model(T, 0.0, mu=0.0, k_spring=k)
+    eq, fr, u = _solve_plate(model)
+    C = model.loads.contact
+    d = (T + A * C.k_n * C.eps / 2) / (A * C.k_n + 4 * k)
+    assert fr["psi"].min() > C.eps  # beyond the regularisation: the closed form applies
+    assert np.allclose(fr["psi"], d, rtol=1e-3)  # the block is 1e5 x stiffer than the liner
+    assert fr["N"].sum() == pytest.approx(T - 4 * k * d, rel=1e-3)
+    assert -u[0] == pytest.approx(d, rel=1e-3)
+
+
+@pytest.mark.parametrize("ratio", [0.4, 1.6])
+def test_plate_stick_and_slip_under_a_tangential_pull(ratio):
+    """A tangential pull below mu N sticks (elastic stick displacement T_t / (4 k + A k_t));
+    above it the plate slides until the springs carry T_t - mu N."""
+    T, k, mu = 200.0, 2e4, 0.5
+    model, A = _plate_model(T, 0.0, mu=mu, k_spring=k)
+    N = _solve_plate(model)[1]["N"].sum()  # the normal force (the pull does not change it)
+    Tt = ratio * mu * N
+    model, A = _plate_model(T, Tt, mu=mu, k_spring=k)
+    eq, fr, u = _solve_plate(model)
+    C = model.loads.contact
+    assert fr["N"].sum() == pytest.approx(N, rel=1e-4)
+    ft = np.linalg.norm(fr["ft"], axis=1)
+    if ratio < 1:
+        assert not fr["slip"].any()
+        assert u[1] == pytest.approx(Tt / (4 * k + A * C.k_t), rel=1e-3)
+        assert ft.sum() < (1 - BLEND) * mu * N
+    else:
+        assert fr["slip"].all()
+        # Coulomb holds to the fixed-point tolerance of the thresholds (1e-3 of the largest)
+        assert ft.sum() == pytest.approx(mu * N, rel=1e-3)
+        assert u[1] == pytest.approx((Tt - mu * N) / (4 * k), rel=1e-3 / (ratio - 1) * 1.5)
+
+
+# ------------------------------------------------------------------ the torso in the brace
+COARSE = ["tissue.n_tets=2500", "sensitivity.enabled=false"]
+
+
+@pytest.fixture(scope="module")
+def brace_model():
+    case = et.load_case("cases/scoliosis.toml", overrides=COARSE)
+    return et.build(case)
+
+
+def test_contact_tangent_is_the_derivative_of_the_force(brace_model):
+    """Taylor test of the contact energy, force and tangent at a state with pairs in contact,
+    stick, blend and slip (remainders shrink as h^2 and h^3 without the tangent term)."""
+    model = brace_model
+    asm = RxyzAssembly(model)
+    C = model.loads.contact
+    rng = np.random.default_rng(3)
+    q = 2e-3 * rng.standard_normal(asm.ndof)
+    y = asm.pair_points(q)
+    C.reset(y - 1e-4 * rng.standard_normal(y.shape))
+    psi, _ = C.level_set(y, 0.8)
+    assert (psi > 0).sum() >= 5
+    C.threshold[:] = np.where(psi > 0, 0.02 * rng.random(C.n_pairs), 0.0)
+    C.normal_a[:] = rng.standard_normal(y.shape)
+    C.normal_a /= np.linalg.norm(C.normal_a, axis=1, keepdims=True)
+    e0, f0, K = asm.contact_energy(q, 0.8), asm.contact_force(q, 0.8), asm.contact_stiffness(q, 0.8)
+    d = rng.standard_normal(asm.ndof) * 1e-3
+    r1, r2 = [], []
+    for h in (1e-2, 5e-3, 2.5e-3):
+        r1.append(abs(asm.contact_energy(q + h * d, 0.8) - e0 - h * f0 @ d))
+        r2.append(np.linalg.norm(asm.contact_force(q + h * d, 0.8) - f0 - h * (K @ d)))
+    assert r1[0] / r1[1] == pytest.approx(4, rel=0.15) and r1[1] / r1[2] == pytest.approx(4, rel=0.15)
+    assert r2[0] / r2[1] > 3.3 and r2[1] / r2[2] > 3.3
+    assert abs(K - K.T).max() <= 1e-9 * abs(K).max()
+
+
+@pytest.fixture(scope="module")
+def brace_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("brace")
+    case = et.load_case("cases/scoliosis.toml", overrides=COARSE + ["output.tissue_nodes=true"])
+    return et.run(case, out_dir=out), out
+
+
+def test_brace_reaches_the_target_and_balances(brace_run):
+    r, out = brace_run
+    c = r.summary["load"]["contact"]
+    assert c["converged"] and c["put_on"]["reached"]
+    assert c["total_normal_N"] == pytest.approx(250.0, abs=0.5)
+    assert c["net_force_on_brace_norm_N"] < 1e-6 * c["total_normal_N"]
+    for key in ("total_normal_N", "total_tangential_N", "contact_area_m2", "peak_pressure_kPa", "mean_pressure_kPa",
+                "n_active_nodes", "slip_fraction", "net_force_on_brace_N", "strap_tension_N",
+                "friction_coefficient", "converged"):
+        assert key in c
+    assert 0 < c["slip_fraction"] <= 1 and c["n_active_nodes"] > 3
+    assert c["peak_pressure_kPa"] > c["mean_pressure_kPa"] > 0
+    # the fixed skin field reproduces the contact equilibrium
+    assert c["fixed_field"]["converged"] and c["fixed_field"]["max_bone_position_difference_m"] < 1e-8
+    res = json.loads((out / "result.json").read_text())
+    assert res["load"]["contact"]["strap_tension_N"] == pytest.approx(c["strap_tension_N"])
+    f = np.load(out / "skin_forces.npz")
+    assert np.abs(f["forces"].sum(axis=0)).max() < 1e-6  # the brace is a free body
+    assert (out / "brace_rest.ply").stat().st_size > 1000 and (out / "brace_loaded.ply").stat().st_size > 1000
+
+
+def test_brace_from_a_mesh_file_matches_the_generated_one(brace_run, tmp_path):
+    """The generated brace exported as an STL (mm) and read back gives the same solution."""
+    r, _ = brace_run
+    C = r.model.loads.contact
+    shell = C.shape.trimesh(1.0)
+    shell.vertices *= 1e3
+    shell.export(tmp_path / "brace.stl")
+    case = et.load_case("cases/scoliosis.toml", overrides=COARSE + [
+        f"load.options.mesh='{tmp_path / 'brace.stl'}'", "load.options.mesh_units='mm'"])
+    r2 = et.run(case)
+    c1, c2 = r.summary["load"]["contact"], r2.summary["load"]["contact"]
+    assert c2["converged"] and c2["total_normal_N"] == pytest.approx(250.0, abs=0.5)
+    assert c2["strap_tension_N"] == pytest.approx(c1["strap_tension_N"], rel=0.02)
+    assert r2.summary["cobb_deg"]["loaded"] == pytest.approx(r.summary["cobb_deg"]["loaded"], abs=0.05)
+    assert r2.summary["spine"]["max_vertebra_displacement_mm"] == pytest.approx(
+        r.summary["spine"]["max_vertebra_displacement_mm"], rel=0.02)
+
+
+def test_brace_mesh_with_wrong_units_is_refused(brace_run, tmp_path):
+    r, _ = brace_run
+    shell = r.model.loads.contact.shape.trimesh(1.0)
+    shell.export(tmp_path / "brace_m.stl")  # metres, read as mm
+    case = et.load_case("cases/scoliosis.toml", overrides=COARSE + [
+        f"load.options.mesh='{tmp_path / 'brace_m.stl'}'", "load.options.mesh_units='mm'"])
+    with pytest.raises(et.CaseError, match="units"):
+        et.build(case)
