@@ -222,6 +222,7 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
             "residual_norm": eq.residual_norm,
         },
         "reactions": eq.reactions,
+        "supports": _supports_summary(model),
         "timings_s": timings,
         "plugins": model.plugins,
     }
@@ -233,6 +234,15 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
         res["tissue"].update({"mu_pa": model.mu, "lambda_pa": model.lam})
     res["resolved_case"] = model.case.data if model.case is not None else {}
     return res
+
+
+def _supports_summary(model: Model) -> dict[str, Any]:
+    """The support variant and the fixed global axes per bone, for result.json."""
+    axes = "xyz"
+    fixed = {model.bone_names[s.bone]: {"translation": [axes[a] for a in s.translation],
+                                        "rotation": [axes[a] for a in s.rotation]} for s in model.supports}
+    variant = model.case.data["supports"]["variant"] if model.case is not None else ""
+    return {"variant": variant, "fixed": fixed}
 
 
 def run(case: Case, out_dir: str | Path | None = None) -> Run:

@@ -51,10 +51,10 @@ SCHEMA: dict[str, Any] = {
         "bone_sample_spacing": 0.0,
     },
     "params": {name: 1.0 for name in GROUPED},
-    "supports": {
-        "T1": {"translation": ["x", "z"], "rotation": []},
-        "pelvis": {"translation": ["x", "y", "z"], "rotation": ["y", "z"]},
-    },
+    # a support-set plugin (variant) and its options; any other key is a bone table
+    # {translation = [...], rotation = [...]} that replaces the variant's entry for that bone
+    "supports": {"variant": "paper", "options": {}},
+    "plugins": {"paths": []},
     "load": {"scenario": "bone_pads", "options": {}},
     "solve": {
         "backend": "exudyn",
@@ -84,7 +84,9 @@ _PLUGIN_SLOTS = {
     "material": ("tissue", "material"),
     "load": ("load", "scenario"),
     "engine": ("solve", "backend"),
+    "support": ("supports", "variant"),
 }
+_SUPPORT_KEYS = ("variant", "options")
 
 
 @dataclass
@@ -101,6 +103,12 @@ class Case:
     @property
     def base_dir(self) -> Path:
         return Path(self.data["base_dir"])
+
+    @property
+    def supports(self) -> dict[str, dict[str, list[str]]]:
+        """The fixed axes per bone: the ``supports.variant`` plugin's set, with the bone
+        tables written in the case replacing the variant's entry for their bone."""
+        return support_table(self.data, str(self.path or "<case>"))
 
     def __getitem__(self, key: str) -> Any:
         return self.data[key]
@@ -130,6 +138,8 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | dict[str, Any], 
     items = overrides.items() if isinstance(overrides, dict) else [_split(o, where) for o in overrides]
     for key, val in items:
         parts = key.split(".")
+        if parts[0] == "params" and len(parts) > 2:  # params."k.T7-T8.beta": the ratio's name has dots
+            parts = ["params", ".".join(parts[1:]).strip('"')]
         if not all(parts):
             raise CaseError(f"{where}: bad key {key!r} (expected a dotted key such as params.kv_gamma)")
         node = raw
@@ -185,9 +195,14 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
         elif dotted == "supports":
             val = given.get(key, {})
             if not isinstance(val, dict):
-                raise CaseError(f"{where}: supports must be a table of bones")
+                raise CaseError(f"{where}: supports must be a table (variant, options and bone tables)")
             out[key] = copy.deepcopy(default)
             out[key].update(copy.deepcopy(val))
+            if not isinstance(out[key]["variant"], str):
+                raise CaseError(f"{where}: supports.variant must be the name of a support plugin (str), "
+                                f"got {out[key]['variant']!r}")
+            if not isinstance(out[key]["options"], dict):
+                raise CaseError(f"{where}: supports.options must be a table")
         elif isinstance(default, dict) and dotted != "params":
             sub = given.get(key, {})
             if not isinstance(sub, dict):
@@ -212,24 +227,67 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
     return out
 
 
-def _validate_supports(sup: dict, where: str) -> None:
+def _validate_supports(sup: dict, where: str, prefix: str = "supports") -> None:
     for bone, spec in sup.items():
+        if prefix == "supports" and bone in _SUPPORT_KEYS:
+            continue
         if not isinstance(spec, dict):
-            raise CaseError(f"{where}: supports.{bone} must be a table with 'translation' and 'rotation'")
+            raise CaseError(f"{where}: {prefix}.{bone} must be a table with 'translation' and 'rotation'")
         for key in spec:
             if key not in ("translation", "rotation"):
-                raise CaseError(f"{where}: unknown key supports.{bone}.{key}; valid: ['rotation', 'translation']")
+                raise CaseError(f"{where}: unknown key {prefix}.{bone}.{key}; valid: ['rotation', 'translation']")
         spec.setdefault("translation", [])
         spec.setdefault("rotation", [])
         for key in ("translation", "rotation"):
             axes = spec[key]
             if not isinstance(axes, list) or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
-                raise CaseError(f"{where}: supports.{bone}.{key} = {axes!r}; give distinct axes from {list(AXES)}")
+                raise CaseError(f"{where}: {prefix}.{bone}.{key} = {axes!r}; give distinct axes from {list(AXES)}")
         if len(spec["rotation"]) == 1:
             raise CaseError(
-                f"{where}: supports.{bone}.rotation = {spec['rotation']!r}: fix no, two or three rotation axes "
+                f"{where}: {prefix}.{bone}.rotation = {spec['rotation']!r}: fix no, two or three rotation axes "
                 "(two fixed axes leave an exact hinge about the third global axis)"
             )
+
+
+def skeleton_bones() -> list[str]:
+    """Bone names of the torso skeleton, in which support sets are written."""
+    from .subject import RIBS, VERTEBRAE
+
+    return list(VERTEBRAE) + ["pelvis", "sternum"] + list(RIBS)
+
+
+def support_table(data: dict[str, Any], where: str) -> dict[str, dict[str, list[str]]]:
+    """Fixed axes per bone of a resolved case: the variant's set, then the case's bone tables."""
+    sup = data["supports"]
+    try:
+        plugin = registry.create("support", sup["variant"], sup["options"], f"{where} [supports]")
+        base = plugin.fixed(skeleton_bones())
+    except registry.PluginError as exc:
+        raise CaseError(str(exc)) from None
+    except ValueError as exc:
+        raise CaseError(f"{where}: supports.variant = {sup['variant']!r}: {exc}") from None
+    if not isinstance(base, dict):
+        raise CaseError(f"{where}: support plugin {sup['variant']!r} returned {type(base).__name__}, "
+                        "expected a table {bone: {translation, rotation}}")
+    base = copy.deepcopy(base)
+    _validate_supports(base, where, prefix=f"support plugin {sup['variant']!r}: bone")
+    base.update({b: copy.deepcopy(s) for b, s in sup.items() if b not in _SUPPORT_KEYS})
+    return base
+
+
+def _plugin_paths(data: dict[str, Any], where: str) -> None:
+    """Load the plugin folders named by ``plugins.paths`` (relative to the case's folder)."""
+    paths = data["plugins"]["paths"]
+    if any(not isinstance(p, str) for p in paths):
+        raise CaseError(f"{where}: plugins.paths must be a list of folder names (str), got {paths!r}")
+    for p in paths:
+        folder = Path(p).expanduser()
+        if not folder.is_absolute():
+            folder = Path(data["base_dir"]) / folder
+        try:
+            registry.load_path(folder, where=f"{where}: plugins.paths")
+        except registry.PluginError as exc:
+            raise CaseError(str(exc)) from None
 
 
 def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
@@ -238,6 +296,7 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     _validate_supports(data["supports"], where)
     if not data["base_dir"]:
         data["base_dir"] = str((path.parent if path else Path.cwd()).resolve())
+    _plugin_paths(data, where)
     t = data["tissue"]
     if t["young_pa"] <= 0 or not (-1.0 < t["poisson"] < 0.5):
         raise CaseError(f"{where}: tissue.young_pa must be > 0 and tissue.poisson in (-1, 0.5)")
@@ -263,6 +322,7 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
             data[table]["options"] = registry.resolve_options(kind, name, data[table]["options"], f"{where} [{table}]")
         except registry.PluginError as exc:
             raise CaseError(str(exc)) from None
+    support_table(data, where)  # the variant exists and gives a valid table
     return Case(data=data, path=path)
 
 

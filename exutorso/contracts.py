@@ -14,7 +14,7 @@ Conventions shared by all kinds (see also the README):
 * Batch axes first: points ``(n, 3)``, deformation gradients ``(..., 3, 3)``,
   joint displacements ``(n_joints, 6) = [dx, dy, dz, theta_x, theta_y, theta_z]``.
 
-Joint laws, tissue materials and load scenarios are pure physics: they never import the
+Joint laws, tissue materials, load scenarios and support sets are pure physics: they never import the
 engine. Only engine backends do.
 """
 
@@ -24,7 +24,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-KINDS = ("joint_law", "material", "load", "engine", "subject")
+KINDS = ("joint_law", "material", "load", "engine", "subject", "support")
 
 
 @runtime_checkable
@@ -34,6 +34,11 @@ class Plugin(Protocol):
     ``name`` is the key used in case files, ``version`` is recorded in every result,
     ``options`` maps each accepted option to its default (the type of the default is
     the type accepted; ``None`` means "any", float accepts int).
+
+    A plugin found in a plugin file (``--plugin-path``, the case key ``plugins.paths``,
+    ``EXUTORSO_PLUGIN_PATH``) also declares its ``kind`` (one of :data:`KINDS`); built-in
+    and entry-point plugins may. The first line of the class docstring (or an optional
+    ``description`` string) is the one-line description ``exutorso plugins`` shows.
     """
 
     name: ClassVar[str]
@@ -129,3 +134,18 @@ class EngineBackend(Plugin, Protocol):
     def linearize(self, model: Any, equilibrium: Any, parameterisation: Any) -> Any:
         """Return an :class:`exutorso.linearization.Linearization` (tangent, ``dg/dxi`` and
         ``dz/dx`` on the backend's free coordinates) at an equilibrium it computed."""
+
+
+@runtime_checkable
+class SupportSet(Plugin, Protocol):
+    """Which global degrees of freedom of which bones are fixed (the boundary conditions).
+
+    Supports are coordinate constraints on a bone's global translation axes and on its
+    rotation axes (``"x"``, ``"y"``, ``"z"``; X left, Y cranial, Z anterior). A rotation
+    fixes no, two or three axes (two fixed axes leave an exact hinge about the third). A
+    valid set removes every rigid motion of the whole skeleton (its constraints have
+    rank 6 on the rigid motions); see :func:`exutorso.testing.check_support`.
+    """
+
+    def fixed(self, bone_names: list[str]) -> dict[str, dict[str, list[str]]]:
+        """``{bone: {"translation": [axes], "rotation": [axes]}}`` for the bones it fixes."""

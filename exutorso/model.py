@@ -123,7 +123,7 @@ class Model:
 
 def _supports(case: Case, names: list[str]) -> list[Support]:
     out = []
-    for bone, spec in case.data["supports"].items():
+    for bone, spec in case.supports.items():
         if bone not in names:
             raise CaseError(f"{case.path}: supports.{bone}: no such bone; bones: {names}")
         if not spec["translation"] and not spec["rotation"]:
@@ -205,7 +205,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     plugins: dict[str, dict[str, str]] = {}
     t0 = time.perf_counter()
     src = registry.create("subject", data["subject"]["source"], data["subject"]["options"], f"{case.path} [subject]")
-    plugins["subject"] = registry.describe(src)
+    plugins["subject"] = registry.describe(src, "subject")
     if subject is None:
         try:
             subject = src.build(case.base_dir)
@@ -219,7 +219,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     joints = build_joints(subject)
     timings["joints_s"] = time.perf_counter() - t0
     law = registry.create("joint_law", data["joints"]["law"], data["joints"]["options"], f"{case.path} [joints]")
-    plugins["joint_law"] = registry.describe(law)
+    plugins["joint_law"] = registry.describe(law, "joint_law")
     try:
         mult = joint_ratio_matrix(data["params"], joints.names, joints.types)
     except KeyError as exc:
@@ -231,7 +231,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
         material = registry.create(
             "material", data["tissue"]["material"], data["tissue"]["options"], f"{case.path} [tissue]"
         )
-        plugins["material"] = registry.describe(material)
+        plugins["material"] = registry.describe(material, "material")
         tissue, tm = build_tissue(case, subject, material)
         timings.update({f"tissue_{k}": v for k, v in tm.items()})
         mu, lam = tissue.mu_bar * data["params"]["mu"], tissue.lam_bar * data["params"]["lambda"]
@@ -245,7 +245,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
         skin = SkinInfo(node_ids=ids, points=tissue.mesh.nodes[ids], normals=normals, areas=areas)
         n_nodes = len(tissue.mesh.nodes)
     scen = registry.create("load", data["load"]["scenario"], data["load"]["options"], f"{case.path} [load]")
-    plugins["load"] = registry.describe(scen)
+    plugins["load"] = registry.describe(scen, "load")
     t0 = time.perf_counter()
     ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir)
     try:
@@ -260,9 +260,11 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
                             f"expected ({n_nodes}, 3)")
     timings["loads_s"] = time.perf_counter() - t0
 
+    sup_cls = registry.get("support", data["supports"]["variant"])
+    plugins["support"] = registry.describe(sup_cls, "support")
+
     engine_cls = registry.get("engine", data["solve"]["backend"])
-    plugins["engine"] = {"name": engine_cls.name, "version": engine_cls.version,
-                         "class": f"{engine_cls.__module__}.{engine_cls.__qualname__}"}
+    plugins["engine"] = registry.describe(engine_cls, "engine")
 
     vidx = np.array([names.index(v) for v in VERTEBRAE])
     return Model(

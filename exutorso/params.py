@@ -8,6 +8,21 @@ constants) into 20 ratios (section 8):
   keep their own defaults), ``kr_*``: rib-vertebra, ``ks_*``: rib-sternum;
 * ``mu``, ``lambda``: the Lame constants of the soft tissue.
 
+Single joints, levels and regions are addressed with ``k.<selector>.<axis>`` keys, whose
+ratio multiplies the group ratio (one line of a case's ``[params]`` table):
+
+* ``<selector>``: a joint name (``T7-T8``, ``T5-rib_L5``), a joint type
+  (``thoracic``, ``lumbar``, ``rib_vertebra``, ``rib_sternum``), a region
+  (``intervertebral``, ``rib``, ``all``) or a spinal range ``<from>..<to>`` of
+  vertebrae (or ``pelvis``), meaning every intervertebral joint between them
+  (``T6..T10`` is T6-T7 ... T9-T10: a stiffer curve; ``L5..pelvis`` is L5-pelvis);
+* ``<axis>``: one of ``x y z alpha beta gamma``, or ``translation``, ``rotation``,
+  ``all``.
+
+For example ``"k.T6..T10.all" = 1.5`` stiffens the apical curve, ``"k.T8-T9.beta" =
+2.0`` one apical segment in lateral bending. The same keys may be sensitivity
+parameters (``sensitivity.params``).
+
 A :class:`Parameterisation` is a linear map from a parameter vector to the per-joint,
 per-axis stiffness multipliers and the two Lame multipliers. The grouped one has the 20
 names above; the ungrouped one has one ratio per joint and axis (``k.<joint>.<axis>``)
@@ -50,14 +65,62 @@ def group_of(joint_type: str, component: str) -> str:
     return f"{GROUP_PREFIX[joint_type]}_{component}"
 
 
+AXIS_GROUPS = {"translation": (0, 1, 2), "rotation": (3, 4, 5), "all": (0, 1, 2, 3, 4, 5)}
+REGIONS = {"intervertebral": ("thoracic", "lumbar"), "rib": ("rib_vertebra", "rib_sternum"),
+           "all": ("thoracic", "lumbar", "rib_vertebra", "rib_sternum")}
+SPINE = tuple(f"T{i}" for i in range(1, 13)) + tuple(f"L{i}" for i in range(1, 6)) + ("pelvis",)
+SELECTOR_HELP = ("'k.<selector>.<axis>' with a selector = a joint of this model, a joint type "
+                 "(thoracic, lumbar, rib_vertebra, rib_sternum), a region (intervertebral, rib, all) or a spinal "
+                 "range such as T6..T10, and an axis in x, y, z, alpha, beta, gamma, translation, rotation, all")
+
+
+def _spinal_range(sel: str, joint_names: list[str]) -> list[int] | None:
+    a, _, b = sel.partition("..")
+    if a not in SPINE or b not in SPINE or SPINE.index(a) >= SPINE.index(b):
+        return None
+    levels = SPINE[SPINE.index(a): SPINE.index(b) + 1]
+    names = {f"{u}-{lo}" for u, lo in zip(levels[:-1], levels[1:])}
+    return [j for j, n in enumerate(joint_names) if n in names]
+
+
+def select(key: str, joint_names: list[str], joint_types: list[str]) -> list[tuple[int, int]]:
+    """``[(joint, component)]`` that a ``k.<selector>.<axis>`` key multiplies.
+
+    Raises ``KeyError`` naming the key and what is valid.
+    """
+    parts = key.split(".", 1)
+    sel, _, axis = parts[1].rpartition(".") if len(parts) == 2 else ("", "", "")
+    if parts[0] != "k" or not sel:
+        raise KeyError(f"parameter {key!r}: ungrouped ratios are {SELECTOR_HELP}")
+    if axis in COMPONENTS:
+        comps: tuple[int, ...] = (COMPONENTS.index(axis),)
+    elif axis in AXIS_GROUPS:
+        comps = AXIS_GROUPS[axis]
+    else:
+        raise KeyError(f"parameter {key!r}: unknown axis {axis!r}; {SELECTOR_HELP}")
+    if sel in joint_names:
+        joints = [joint_names.index(sel)]
+    elif sel in GROUP_PREFIX or sel in REGIONS:
+        types = REGIONS.get(sel, (sel,))
+        joints = [j for j, t in enumerate(joint_types) if t in types]
+    elif ".." in sel:
+        joints = _spinal_range(sel, joint_names)
+        if joints is None:
+            raise KeyError(f"parameter {key!r}: {sel!r} is not a spinal range from a cranial to a caudal level "
+                           f"of {list(SPINE)}")
+    else:
+        raise KeyError(f"parameter {key!r}: {sel!r} selects no joint of this model; {SELECTOR_HELP}")
+    return [(j, c) for j in joints for c in comps]
+
+
 def joint_ratio_matrix(params: dict[str, float], joint_names: list[str], joint_types: list[str]) -> np.ndarray:
     """``(n_joints, 6)`` stiffness multipliers from a ratio dictionary.
 
     Keys: the 20 grouped names (applied to every joint of the group) and, optionally,
-    ungrouped ``k.<joint>.<axis>`` ratios, which multiply the group ratio.
+    ``k.<selector>.<axis>`` ratios of joints, levels and regions (see the module
+    docstring), which multiply the group ratio.
     Unknown keys raise ``KeyError`` naming the key and what is valid.
     """
-    jidx = {n: i for i, n in enumerate(joint_names)}
     m = np.ones((len(joint_names), 6))
     for key, val in params.items():
         if key in GROUPED:
@@ -69,15 +132,10 @@ def joint_ratio_matrix(params: dict[str, float], joint_names: list[str], joint_t
                 if GROUP_PREFIX[t] == pre:
                     m[j, c] *= val
         elif key.startswith("k."):
-            parts = key.split(".")
-            if len(parts) != 3 or parts[1] not in jidx or parts[2] not in COMPONENTS:
-                raise KeyError(
-                    f"parameter {key!r}: ungrouped ratios are 'k.<joint>.<axis>' with a joint of "
-                    f"this model and an axis in {COMPONENTS}"
-                )
-            m[jidx[parts[1]], COMPONENTS.index(parts[2])] *= val
+            for j, c in select(key, joint_names, joint_types):
+                m[j, c] *= val
         else:
-            raise KeyError(f"unknown parameter ratio {key!r}; valid: {list(GROUPED)} or 'k.<joint>.<axis>'")
+            raise KeyError(f"unknown parameter ratio {key!r}; valid: {list(GROUPED)} or {SELECTOR_HELP}")
     return m
 
 
@@ -88,7 +146,11 @@ def ungrouped_names(joint_names: list[str]) -> list[str]:
 def parameterisation(
     joint_names: list[str], joint_types: list[str], mode: str = "grouped", subset: list[str] | None = None
 ) -> Parameterisation:
-    """Build the grouped (20) or ungrouped (6 per joint + 2) parameterisation, optionally a subset."""
+    """Build the grouped (20) or ungrouped (6 per joint + 2) parameterisation, optionally a subset.
+
+    The subset may also name ``k.<selector>.<axis>`` keys outside the mode's set (a level,
+    a region); each is one more parameter, appended in the order given.
+    """
     nj = len(joint_names)
     if mode == "grouped":
         names = list(GROUPED)
@@ -97,23 +159,29 @@ def parameterisation(
     else:
         raise ValueError(f"parameterisation mode {mode!r}; valid: 'grouped', 'ungrouped'")
     if subset is not None:
-        unknown = [s for s in subset if s not in names]
+        extra = [s for s in subset if s not in names and s.startswith("k.")]
+        unknown = [s for s in subset if s not in names and not s.startswith("k.")]
         if unknown:
-            raise ValueError(f"parameters {unknown} are not in the {mode} set; valid: {names}")
-        names = [n for n in names if n in set(subset)]
+            raise ValueError(f"parameters {unknown} are not in the {mode} set; valid: {names} or {SELECTOR_HELP}")
+        for s_ in extra:
+            try:
+                select(s_, joint_names, joint_types)
+            except KeyError as exc:
+                raise ValueError(exc.args[0]) from None
+        names = [n for n in names if n in set(subset)] + list(dict.fromkeys(extra))
     rows, cols = [], []
     T = np.zeros((2, len(names)))
     for p, name in enumerate(names):
         if name in TISSUE_PARAMS:
             T[TISSUE_PARAMS.index(name), p] = 1.0
+        elif name.startswith("k."):
+            for j, c in select(name, joint_names, joint_types):
+                rows.append(6 * j + c), cols.append(p)
         elif mode == "grouped":
             pre, comp = name.split("_", 1)
             c = COMPONENTS.index(comp)
             for j, t in enumerate(joint_types):
                 if GROUP_PREFIX[t] == pre:
                     rows.append(6 * j + c), cols.append(p)
-        else:
-            _, jn, comp = name.split(".")
-            rows.append(6 * joint_names.index(jn) + COMPONENTS.index(comp)), cols.append(p)
     B = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6 * nj, len(names)))
     return Parameterisation(names=names, B=B, T=T)

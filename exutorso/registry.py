@@ -2,10 +2,18 @@
 
 Built-in plugins are declared in ``pyproject.toml`` under
 ``[project.entry-points."exutorso.<kind>"]`` exactly like third-party ones, and are
-found through :mod:`importlib.metadata`. A name declared twice (by two distributions,
-or by an entry point and :func:`register`) is an error; an unknown name lists the
-available ones. Each plugin class is validated against its protocol in
-:mod:`exutorso.contracts` when it is loaded.
+found through :mod:`importlib.metadata`. Plugin *files* are found too: every ``*.py``
+file (not starting with ``_``) in a folder named by ``--plugin-path``, by the case key
+``plugins.paths`` or by the environment variable ``EXUTORSO_PLUGIN_PATH`` (folders
+separated by ``os.pathsep``) is imported under a private module name, without changing
+``sys.path``; each class defined there with a ``kind`` class attribute is a plugin of
+that kind, named by its ``name``.
+
+A name declared twice (by two distributions, two files, or an entry point and a file or
+:func:`register`) is an error; an unknown name lists the available ones. Each plugin
+class is validated against its protocol in :mod:`exutorso.contracts` when it is loaded:
+class attributes, methods, and that each method accepts the contract's arguments. A
+failure names the plugin's origin (its file) and the missing member.
 
 Scripts may add plugins at run time with :func:`register` (for example a joint law
 defined in a notebook); they then go through the same validation.
@@ -13,10 +21,19 @@ defined in a notebook); they then go through the same validation.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
+import inspect
+import os
+import re
+import sys
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any
 
 from . import contracts
+
+ENV_VAR = "EXUTORSO_PLUGIN_PATH"
 
 _PROTOCOLS = {
     "joint_law": contracts.JointLaw,
@@ -24,6 +41,7 @@ _PROTOCOLS = {
     "load": contracts.LoadScenario,
     "engine": contracts.EngineBackend,
     "subject": contracts.SubjectSource,
+    "support": contracts.SupportSet,
 }
 _METHODS = {
     "joint_law": ("energy", "wrench", "tangent", "wrench_dk"),
@@ -31,10 +49,15 @@ _METHODS = {
     "load": ("build",),
     "engine": ("solve", "linearize"),
     "subject": ("build",),
+    "support": ("fixed",),
 }
 
 _runtime: dict[str, dict[str, type]] = {k: {} for k in contracts.KINDS}
 _cache: dict[str, dict[str, Any]] = {}
+#: plugins from plugin files: kind -> name -> (class, file)
+_files: dict[str, dict[str, tuple[type, Path]]] = {k: {} for k in contracts.KINDS}
+#: plugin folders already scanned -> the files loaded from each
+_folders: dict[Path, list[Path]] = {}
 
 
 class PluginError(LookupError):
@@ -61,27 +84,161 @@ def _declared(kind: str) -> dict[str, Any]:
     return found
 
 
-def validate(kind: str, cls: type) -> type:
-    """Check a plugin class against the contract of its kind; return it."""
+def _contract_arity(kind: str, method: str) -> list[str]:
+    """Names of the arguments (after self) of a contract method."""
+    sig = inspect.signature(getattr(_PROTOCOLS[kind], method))
+    return [p for p in sig.parameters if p != "self"]
+
+
+def validate(kind: str, cls: type, origin: str | None = None) -> type:
+    """Check a plugin class against the contract of its kind; return it.
+
+    ``origin`` (the plugin's file or entry point) is named in the error messages.
+    """
     _check_kind(kind)
+    label = f"{kind} plugin {getattr(cls, 'name', cls.__name__)!r}" + (f" ({origin})" if origin else "")
+    if not isinstance(cls, type):
+        raise PluginError(f"{label}: a plugin is a class, got {type(cls).__name__}")
     for attr in ("name", "version", "options"):
         if not hasattr(cls, attr):
-            raise PluginError(f"{kind} plugin {cls!r} lacks the class attribute {attr!r}")
+            raise PluginError(f"{label} lacks the class attribute {attr!r} required of every plugin")
+    if not isinstance(cls.name, str) or not cls.name:
+        raise PluginError(f"{label}: 'name' must be a non-empty string")
     if not isinstance(cls.options, dict):
-        raise PluginError(f"{kind} plugin {cls.name!r}: 'options' must be a dict of defaults")
+        raise PluginError(f"{label}: 'options' must be a dict of defaults")
+    declared = getattr(cls, "kind", kind)
+    if declared != kind:
+        raise PluginError(f"{label} declares kind {declared!r} but is registered as a {kind} plugin")
     for m in _METHODS[kind]:
-        if not callable(getattr(cls, m, None)):
-            raise PluginError(f"{kind} plugin {cls.name!r} lacks the method {m}() required by {kind}")
+        meth = getattr(cls, m, None)
+        want = _contract_arity(kind, m)
+        contract = f"{m}(self, {', '.join(want)})"
+        if not callable(meth):
+            raise PluginError(f"{label} lacks the method {m}() required by {kind}: {contract}")
+        try:
+            sig = inspect.signature(meth)
+        except (TypeError, ValueError):  # pragma: no cover - builtins without a signature
+            continue
+        try:
+            sig.bind(None, *want)
+        except TypeError:
+            raise PluginError(
+                f"{label}: method {m}{sig} does not match the {kind} contract {contract}"
+            ) from None
     return cls
 
 
 def register(kind: str, cls: type) -> type:
     """Register a plugin class at run time (usable as a decorator with functools.partial)."""
-    validate(kind, cls)
-    if cls.name in _declared(kind) or cls.name in _runtime[kind]:
-        raise PluginError(f"{kind} plugin {cls.name!r} is already registered")
+    validate(kind, cls, f"registered from {cls.__module__}")
+    _load_env_paths()
+    if cls.name in _declared(kind) or cls.name in _runtime[kind] or cls.name in _files[kind]:
+        raise PluginError(f"{kind} plugin {cls.name!r} is already registered ({origin(kind, cls.name)})")
     _runtime[kind][cls.name] = cls
     return cls
+
+
+def _module_name(path: Path) -> str:
+    digest = hashlib.sha1(str(path).encode()).hexdigest()[:10]
+    stem = re.sub(r"\W", "_", path.stem)
+    return f"exutorso_plugin_files.{stem}_{digest}"
+
+
+def _import_file(path: Path) -> Any:
+    """Import one plugin file under a private module name (``sys.path`` is not changed)."""
+    name = _module_name(path)
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise PluginError(f"plugin file {path}: cannot be imported as a Python module")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses and pickling look the module up here
+    try:
+        spec.loader.exec_module(module)
+    except Exception as exc:
+        sys.modules.pop(name, None)
+        raise PluginError(f"plugin file {path} failed to import: {type(exc).__name__}: {exc}") from exc
+    return module
+
+
+def _plugin_classes(module: Any, path: Path) -> list[tuple[str, type]]:
+    """``(kind, class)`` of every plugin class defined in a plugin file's module."""
+    found = []
+    for obj in vars(module).values():
+        if not isinstance(obj, type) or obj.__module__ != module.__name__:
+            continue
+        kind = getattr(obj, "kind", None)
+        if kind is None:
+            if all(hasattr(obj, a) for a in ("name", "version", "options")):
+                raise PluginError(f"plugin file {path}: class {obj.__name__} looks like a plugin but lacks the "
+                                  f"class attribute 'kind'; set kind to one of {list(contracts.KINDS)}")
+            continue
+        if kind not in contracts.KINDS:
+            raise PluginError(f"plugin file {path}: class {obj.__name__} declares kind {kind!r}; "
+                              f"valid kinds: {list(contracts.KINDS)}")
+        found.append((kind, obj))
+    return found
+
+
+def load_path(folder: str | Path, where: str = "--plugin-path") -> list[tuple[str, str]]:
+    """Import every plugin file of a folder and register its plugins; return ``[(kind, name)]``.
+
+    ``where`` says who named the folder, for the error messages. A folder already loaded is
+    not loaded again. The classes are validated against their contracts; a failure names
+    the file and the missing member.
+    """
+    folder = Path(folder).expanduser()
+    if not folder.is_dir():
+        raise PluginError(f"{where}: plugin folder {folder} does not exist or is not a folder")
+    folder = folder.resolve()
+    if folder in _folders:
+        return [(k, n) for k in contracts.KINDS for n, (_, f) in _files[k].items() if f in _folders[folder]]
+    out: list[tuple[str, str]] = []
+    loaded: list[Path] = []
+    for path in sorted(folder.glob("*.py")):
+        if path.name.startswith("_"):
+            continue
+        module = _import_file(path)
+        for kind, cls in _plugin_classes(module, path):
+            validate(kind, cls, f"file {path}")
+            if cls.name in _declared(kind) or cls.name in _runtime[kind] or cls.name in _files[kind]:
+                raise PluginError(f"plugin file {path}: {kind} plugin name {cls.name!r} is already taken "
+                                  f"({origin(kind, cls.name)})")
+            _files[kind][cls.name] = (cls, path)
+            out.append((kind, cls.name))
+        loaded.append(path)
+    _folders[folder] = loaded
+    return out
+
+
+def unload_path(folder: str | Path) -> None:
+    """Forget the plugins loaded from a folder (scripts and tests)."""
+    folder = Path(folder).expanduser().resolve()
+    files = _folders.pop(folder, [])
+    for kind in contracts.KINDS:
+        for name in [n for n, (_, f) in _files[kind].items() if f in files]:
+            del _files[kind][name]
+    for f in files:
+        sys.modules.pop(_module_name(f), None)
+
+
+def _load_env_paths() -> None:
+    for part in os.environ.get(ENV_VAR, "").split(os.pathsep):
+        if part.strip():
+            load_path(part.strip(), where=f"environment variable {ENV_VAR}")
+
+
+def origin(kind: str, name: str) -> str:
+    """Where a plugin comes from: its entry point, its file, or a run-time registration."""
+    if name in _runtime[kind]:
+        return f"registered from {_runtime[kind][name].__module__}"
+    if name in _files[kind]:
+        return f"file {_files[kind][name][1]}"
+    eps = _declared(kind)
+    if name in eps:
+        ep = eps[name]
+        dist = getattr(ep, "dist", None)
+        return f"entry point {ep.value}" + (f" ({dist.name} {dist.version})" if dist is not None else "")
+    raise PluginError(f"no {kind} plugin named {name!r}; available: {available(kind)}")
 
 
 def unregister(kind: str, name: str) -> None:
@@ -93,14 +250,18 @@ def unregister(kind: str, name: str) -> None:
 def available(kind: str) -> list[str]:
     """Sorted names of the plugins of a kind."""
     _check_kind(kind)
-    return sorted(set(_declared(kind)) | set(_runtime[kind]))
+    _load_env_paths()
+    return sorted(set(_declared(kind)) | set(_runtime[kind]) | set(_files[kind]))
 
 
 def get(kind: str, name: str) -> type:
     """The plugin class registered under ``name`` for ``kind``."""
     _check_kind(kind)
+    _load_env_paths()
     if name in _runtime[kind]:
         return _runtime[kind][name]
+    if name in _files[kind]:
+        return _files[kind][name][0]
     eps = _declared(kind)
     if name not in eps:
         raise PluginError(f"no {kind} plugin named {name!r}; available: {available(kind)}")
@@ -108,7 +269,7 @@ def get(kind: str, name: str) -> type:
         cls = eps[name].load()
     except Exception as exc:  # pragma: no cover - depends on a broken third-party plugin
         raise PluginError(f"{kind} plugin {name!r} ({eps[name].value}) failed to load: {exc}") from exc
-    validate(kind, cls)
+    validate(kind, cls, f"entry point {eps[name].value}")
     if cls.name != name:
         raise PluginError(f"{kind} plugin declared as {name!r} calls itself {cls.name!r}")
     return cls
@@ -152,7 +313,27 @@ def create(kind: str, name: str, options: dict[str, Any] | None = None, where: s
     return get(kind, name)(**opts)
 
 
-def describe(obj: Any) -> dict[str, str]:
-    """``{'name', 'version', 'class'}`` of a plugin instance, for result files."""
-    cls = type(obj)
-    return {"name": cls.name, "version": cls.version, "class": f"{cls.__module__}.{cls.__qualname__}"}
+def describe(obj: Any, kind: str | None = None) -> dict[str, str]:
+    """``{'name', 'version', 'class', 'origin'}`` of a plugin instance (or class), for result files.
+
+    ``origin`` (with ``kind``) is the entry point or the plugin file the class came from.
+    """
+    cls = obj if isinstance(obj, type) else type(obj)
+    out = {"name": cls.name, "version": cls.version, "class": f"{cls.__module__}.{cls.__qualname__}"}
+    kind = kind or getattr(cls, "kind", None)
+    if kind is not None:
+        try:
+            out["origin"] = origin(kind, cls.name)
+        except PluginError:
+            out["origin"] = f"module {cls.__module__}"
+    return out
+
+
+def description(cls: type) -> str:
+    """One-line description of a plugin class: ``description`` or its docstring's first line."""
+    text = (getattr(cls, "description", None) or cls.__doc__
+            or getattr(sys.modules.get(cls.__module__), "__doc__", None) or "")
+    for line in str(text).strip().splitlines():
+        if line.strip():
+            return line.strip()
+    return ""

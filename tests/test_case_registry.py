@@ -19,8 +19,9 @@ def test_defaults_are_filled(tmp_path):
     case = load_case(_write(tmp_path, 'name = "x"\n'))
     assert case.data["joints"]["law"] == "linear_axis_angle"
     assert set(case.data["params"]) == set(GROUPED) and all(v == 1.0 for v in case.data["params"].values())
-    assert case.data["supports"]["T1"] == {"translation": ["x", "z"], "rotation": []}
-    assert case.data["supports"]["pelvis"]["rotation"] == ["y", "z"]
+    assert case.data["supports"] == {"variant": "paper", "options": {}}
+    assert case.supports["T1"] == {"translation": ["x", "z"], "rotation": []}
+    assert case.supports["pelvis"]["rotation"] == ["y", "z"]
     assert case.data["load"]["options"]["total_N"] == 250.0  # plugin defaults filled in
     assert case.data["base_dir"] == str(tmp_path.resolve())
 
