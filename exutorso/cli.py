@@ -1,5 +1,6 @@
-"""Command line: ``exutorso run CASE --out DIR [--set key=value ...]``, ``exutorso plugins``,
-``exutorso case CASE`` (print the resolved case)."""
+"""Command line: ``exutorso run CASE --out DIR [--set key=value ...]``, ``exutorso plugins
+[--json]``, ``exutorso case CASE`` (print the resolved case). Every command takes
+``--plugin-path DIR`` (repeatable): folders of plugin files to load first."""
 
 from __future__ import annotations
 
@@ -56,14 +57,48 @@ def _run(args) -> int:
     return 0
 
 
-def _plugins(args) -> int:
-    out = {}
+def _plugin_rows() -> list[dict]:
+    rows = []
     for kind in KINDS:
-        out[kind] = {}
         for name in registry.available(kind):
             cls = registry.get(kind, name)
-            out[kind][name] = {"version": cls.version, "options": cls.options}
-    print(json.dumps(out, indent=2, default=str))
+            params = getattr(cls, "parameters", None) or {}
+            rows.append({"kind": kind, "name": name, "version": cls.version, "origin": registry.origin(kind, name),
+                         "description": registry.description(cls), "options": cls.options,
+                         "parameters": list(params)})
+    return rows
+
+
+def _short_origin(origin: str) -> str:
+    """``entry point mod:Cls (dist 1.0)`` -> ``dist 1.0``; files keep their path."""
+    if origin.startswith("entry point ") and origin.endswith(")") and " (" in origin:
+        return origin[origin.rindex(" (") + 2: -1]
+    return origin
+
+
+def _plugins(args) -> int:
+    if args.json:
+        out: dict = {kind: {} for kind in KINDS}
+        for r in _plugin_rows():
+            out[r["kind"]][r["name"]] = {"version": r["version"], "options": r["options"], "origin": r["origin"],
+                                         "description": r["description"], "parameters": r["parameters"]}
+        print(json.dumps(out, indent=2, default=str))
+        return 0
+    rows = _plugin_rows()
+    cols = ("kind", "name", "version", "origin", "description", "parameters")
+    cells = [[r["kind"], r["name"], r["version"], _short_origin(r["origin"]), r["description"],
+              ", ".join(r["parameters"]) or ("options: " + ", ".join(r["options"]) if r["options"] else "-")]
+             for r in rows]
+    width = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    width = [min(w, cap) for w, cap in zip(width, (10, 24, 8, 40, 56, 40))]
+
+    def fmt(row):
+        return "  ".join((v if len(v) <= w else v[: w - 3] + "...").ljust(w) for v, w in zip(row, width)).rstrip()
+
+    print(fmt(cols))
+    print(fmt(["-" * w for w in width]))
+    for row in cells:
+        print(fmt(row))
     return 0
 
 
@@ -75,8 +110,11 @@ def _case(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="exutorso", description=__doc__)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--plugin-path", action="append", default=[], metavar="DIR",
+                        help="a folder of plugin files (*.py) to load (repeatable)")
     sub = p.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("run", help="build, solve and analyse a case; write results to --out")
+    r = sub.add_parser("run", parents=[common], help="build, solve and analyse a case; write results to --out")
     r.add_argument("case")
     r.add_argument("--out", required=True, help="result directory")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -86,14 +124,18 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--validate", action="store_true",
                    help="the paper's Fig. 4 validation: re-solve at 1 %% and 10 %% changes of each parameter")
     r.set_defaults(func=_run)
-    c = sub.add_parser("case", help="print the resolved case (every default filled in)")
+    c = sub.add_parser("case", parents=[common], help="print the resolved case (every default filled in)")
     c.add_argument("case")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     c.set_defaults(func=_case)
-    pl = sub.add_parser("plugins", help="list the registered plugins with versions and options")
+    pl = sub.add_parser("plugins", parents=[common],
+                        help="list the registered plugins: kind, name, version, origin, description, parameters")
+    pl.add_argument("--json", action="store_true", help="machine-readable: versions, options, origins")
     pl.set_defaults(func=_plugins)
     args = p.parse_args(argv)
     try:
+        for folder in args.plugin_path:
+            registry.load_path(folder, where="--plugin-path")
         return args.func(args)
     except (CaseError, registry.PluginError, ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
