@@ -92,8 +92,13 @@ def _plugins(args) -> int:
     width = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
     width = [min(w, cap) for w, cap in zip(width, (10, 24, 8, 40, 56, 40))]
 
+    def cut(v, w, i):  # origins keep their end (the file name), other columns their start
+        if len(v) <= w:
+            return v
+        return "..." + v[len(v) - w + 3:] if cols[i] == "origin" else v[: w - 3] + "..."
+
     def fmt(row):
-        return "  ".join((v if len(v) <= w else v[: w - 3] + "...").ljust(w) for v, w in zip(row, width)).rstrip()
+        return "  ".join(cut(v, w, i).ljust(w) for i, (v, w) in enumerate(zip(row, width))).rstrip()
 
     print(fmt(cols))
     print(fmt(["-" * w for w in width]))
