@@ -70,10 +70,12 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
                          f"with {backend!r}")
     engine = engine_of(model, backend or solved_by)
     settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
-    par = parameterisation(model.joints.names, model.joints.types, mode, subset)
+    law_params = list(getattr(model.joint_law, "parameters", None) or {})
+    extra = cfg.get("extra_params") or None
+    par = parameterisation(model.joints.names, model.joints.types, mode, subset, law_params, extra)
     if model.tissue is None:
         par = parameterisation(model.joints.names, model.joints.types, mode,
-                               [n for n in par.names if n not in ("mu", "lambda")])
+                               [n for n in par.names if n not in ("mu", "lambda")], law_params)
     t0 = time.perf_counter()
     lin = engine.linearize(model, eq, par)
     t1 = time.perf_counter()

@@ -163,6 +163,17 @@ class RxyzAssembly:
         D = self.model.joint_law.wrench_dk(u, k)
         return np.einsum("nai,nac->nic", B, D)
 
+    def joints_force_dparams(self, q, names: list[str], k=None) -> np.ndarray:
+        """``(nj, 12, len(names))``: ``d (joint force in its 12 coordinates) / d theta`` for
+        the joint law's own parameters ``names`` (from its ``wrench_dparams``)."""
+        k = self.model.k if k is None else k
+        law = self.model.joint_law
+        qp, qc = self._split(q)
+        u, B = self._joint_B(qp, qc)
+        W = law.wrench_dparams(u, k)
+        cols = [list(law.parameters).index(n) for n in names]
+        return np.einsum("nai,nap->nip", B, W[:, :, cols])
+
     # ------------------------------------------------------------ bone loads
     def _load_gen(self, ang):
         """Angular part ``G^T ((A r) x F)`` of the generalized load, for angles ``(m, 3)``."""

@@ -68,6 +68,7 @@ SCHEMA: dict[str, Any] = {
         "enabled": False,
         "mode": "grouped",
         "params": [],
+        "extra_params": [],
         "check_fd": False,
         "fd_rel_step": 1e-3,
         "validate": False,
@@ -214,9 +215,10 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
                 raise CaseError(f"{where}: params must be a table")
             out[key] = dict(default)
             for pk, pv in sub.items():
-                if pk not in GROUPED and not pk.startswith("k."):
+                if pk not in GROUPED and not pk.startswith("k.") and not pk.startswith("law."):
                     raise CaseError(
-                        f"{where}: unknown parameter params.{pk}; valid: {list(GROUPED)} or 'k.<joint>.<axis>'"
+                        f"{where}: unknown parameter params.{pk}; valid: {list(GROUPED)}, 'k.<selector>.<axis>' "
+                        "or 'law.<parameter of the joint law>'"
                     )
                 pv = _check_type(1.0, pv, f"params.{pk}", where)
                 if pv <= 0:
@@ -314,8 +316,8 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
         raise CaseError(f"{where}: sensitivity.fd_rel_step must be in (0, 0.5), bound_mm > 0, n_modes >= 1")
     if any(not isinstance(v, (int, float)) or isinstance(v, bool) or v == 0 for v in sen["validation_steps"]):
         raise CaseError(f"{where}: sensitivity.validation_steps must be non-zero numbers (relative changes)")
-    if any(not isinstance(v, str) for v in sen["params"]):
-        raise CaseError(f"{where}: sensitivity.params must be a list of parameter names")
+    if any(not isinstance(v, str) for v in sen["params"] + sen["extra_params"]):
+        raise CaseError(f"{where}: sensitivity.params and extra_params must be lists of parameter names")
     for kind, (table, key) in _PLUGIN_SLOTS.items():
         name = data[table][key]
         try:

@@ -70,6 +70,21 @@ class JointLaw(Plugin, Protocol):
     def wrench_dk(self, u: np.ndarray, k: np.ndarray) -> np.ndarray:
         """``(n, 6, 6)`` with ``[j, a, c] = d wrench[j, a] / d k[j, c]``."""
 
+    # Optional (checked when ``parameters`` is non-empty): the law's own sensitivity
+    # parameters, beyond the stiffness ``k`` that every law receives.
+    #
+    # ``parameters: ClassVar[dict[str, dict]]`` maps each name to ``{"unit": str,
+    # "default": float, "range": [low, high], "description": str}``;
+    # ``param_values(self) -> dict[str, float]`` gives the instance's current values;
+    # ``with_param_values(self, **values) -> JointLaw`` a new instance with some changed;
+    # ``wrench_dparams(self, u, k) -> (n, 6, P)`` the derivative of the wrench by each
+    # parameter, in the order of ``parameters``.
+    #
+    # A case addresses them as ratios ``law.<name>`` (``[params]`` and
+    # ``sensitivity.params`` / ``extra_params``), which multiply the current value exactly
+    # as ``kv_*`` multiply the stiffness; the sensitivity layer assembles ``dg/dxi`` from
+    # ``wrench_dparams`` in every engine, so a new law needs no change elsewhere.
+
 
 @runtime_checkable
 class TissueMaterial(Plugin, Protocol):

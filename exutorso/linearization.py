@@ -64,12 +64,30 @@ def dgradient_dparams(model, asm: RxyzAssembly, q: np.ndarray, par: Parameterisa
         vals = D[j, :, c] * (model.k[j, c] / xi[p])[:, None]  # (nnz, 12)
         rows = asm.jdofs[j]  # (nnz, 12)
         np.add.at(G, (rows.ravel(), np.repeat(p, 12)), vals.ravel())
+    if par.law:
+        add_law_columns(model, G, par, xi, asm.jdofs, lambda names: asm.joints_force_dparams(q, names))
     if model.tissue is not None and np.any(par.T):
         fm, fl = asm.tissue_force_dparams(q)
         for t, (f, val) in enumerate(((fm, model.mu), (fl, model.lam))):
             for p in np.flatnonzero(par.T[t]):
                 G[:, p] += f * (val / xi[p])
     return G
+
+
+def add_law_columns(model, G: np.ndarray, par: Parameterisation, xi: np.ndarray, jdofs: np.ndarray,
+                    force_dparams) -> None:
+    """Add the columns of the joint law's own parameters to ``G`` (in place).
+
+    ``force_dparams(names) -> (nj, 12, len(names))`` is the engine's joint force derivative
+    by the parameters (its joint Jacobian applied to the law's ``wrench_dparams``); the
+    ratio ``xi`` multiplies the value ``theta``, so ``dtheta/dxi = theta / xi``.
+    """
+    cols = sorted(par.law)
+    names = [par.law[p] for p in cols]
+    F = force_dparams(names)  # (nj, 12, m)
+    values = model.joint_law.param_values()
+    for i, p in enumerate(cols):
+        np.add.at(G[:, p], jdofs.ravel(), (F[:, :, i] * (values[names[i]] / xi[p])).ravel())
 
 
 def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:

@@ -20,7 +20,7 @@ from .case import Case, CaseError
 from .features import FEATURE_BONES, FeatureLayout, obb_corners
 from .joints import JointSet, build_joints
 from .loads import LoadContext, Loads, SkinInfo
-from .params import joint_ratio_matrix
+from .params import joint_ratio_matrix, law_values
 from .subject import VERTEBRAE, Subject
 
 AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
@@ -110,6 +110,12 @@ class Model:
         base = dict(self.case.data["params"]) if self.case is not None else {}
         full = {**base, **params}
         m = joint_ratio_matrix(full, self.joints.names, self.joints.types)
+        law = self.joint_law
+        if any(k.startswith("law.") for k in full):
+            if self.case is not None:  # ratios apply to the case's law options, not to ratios applied before
+                j = self.case.data["joints"]
+                law = registry.create("joint_law", j["law"], j["options"], f"{self.case.path} [joints]")
+            law = law.with_param_values(**law_values(law, full))
         mu, lam = self.mu, self.lam
         if self.tissue is not None:
             mu, lam = self.tissue.mu_bar * full.get("mu", 1.0), self.tissue.lam_bar * full.get("lambda", 1.0)
@@ -118,7 +124,7 @@ class Model:
             data = copy.deepcopy(case.data)
             data["params"] = full
             case = Case(data=data, path=case.path)
-        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case)
+        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case, joint_law=law)
 
 
 def _supports(case: Case, names: list[str]) -> list[Support]:
@@ -222,8 +228,11 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     plugins["joint_law"] = registry.describe(law, "joint_law")
     try:
         mult = joint_ratio_matrix(data["params"], joints.names, joints.types)
+        lv = law_values(law, data["params"])
     except KeyError as exc:
         raise CaseError(f"{case.path}: {exc.args[0]}") from None
+    if lv:
+        law = law.with_param_values(**lv)
 
     tissue = None
     mu = lam = 0.0

@@ -23,6 +23,11 @@ For example ``"k.T6..T10.all" = 1.5`` stiffens the apical curve, ``"k.T8-T9.beta
 2.0`` one apical segment in lateral bending. The same keys may be sensitivity
 parameters (``sensitivity.params``).
 
+Plugins bring parameters of their own: a joint law's declared ``parameters`` are the
+ratios ``law.<name>`` (for example ``law.asymmetry_alpha`` of the bilinear law), which
+multiply the law's current value; they are not in the grouped 20 (the paper's default
+set) and join a sensitivity analysis through ``sensitivity.extra_params``.
+
 A :class:`Parameterisation` is a linear map from a parameter vector to the per-joint,
 per-axis stiffness multipliers and the two Lame multipliers. The grouped one has the 20
 names above; the ungrouped one has one ratio per joint and axis (``k.<joint>.<axis>``)
@@ -32,13 +37,14 @@ code serves all of them, since it only needs the map's matrix.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 
 from .joints import COMPONENTS, GROUP_PREFIX
 
+LAW_PREFIX = "law."
 GROUPED = tuple(f"{g}_{c}" for g in ("kv", "kr", "ks") for c in COMPONENTS) + ("mu", "lambda")
 TISSUE_PARAMS = ("mu", "lambda")
 
@@ -50,11 +56,13 @@ class Parameterisation:
     names : (p,) parameter names
     B     : (n_joints * 6, p) sparse 0/1 matrix: d(joint multiplier[j, c]) / d xi, row 6*j + c
     T     : (2, p) dense 0/1 matrix: d(mu, lambda multipliers) / d xi
+    law   : column -> name of the joint law's own parameter that the column's ratio multiplies
     """
 
     names: list[str]
     B: sp.csr_matrix
     T: np.ndarray
+    law: dict[int, str] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -134,9 +142,34 @@ def joint_ratio_matrix(params: dict[str, float], joint_names: list[str], joint_t
         elif key.startswith("k."):
             for j, c in select(key, joint_names, joint_types):
                 m[j, c] *= val
+        elif key.startswith(LAW_PREFIX):
+            continue  # the joint law's own parameters (see law_values)
         else:
             raise KeyError(f"unknown parameter ratio {key!r}; valid: {list(GROUPED)} or {SELECTOR_HELP}")
     return m
+
+
+def law_values(law, params: dict[str, float]) -> dict[str, float]:
+    """The joint law's own parameter values with the ``law.<name>`` ratios of ``params``
+    applied to ``law``'s current values; unknown names raise ``KeyError``."""
+    given = {k[len(LAW_PREFIX):]: v for k, v in params.items() if k.startswith(LAW_PREFIX)}
+    if not given:
+        return {}
+    declared = getattr(law, "parameters", None) or {}
+    unknown = sorted(set(given) - set(declared))
+    if unknown:
+        raise KeyError(f"parameters {[LAW_PREFIX + u for u in unknown]}: joint law {type(law).name!r} declares "
+                       f"{[LAW_PREFIX + d for d in declared] or 'no parameters'}")
+    cur = law.param_values()
+    out = {}
+    for name, ratio in given.items():
+        value = ratio * cur[name]
+        lo, hi = declared[name]["range"]
+        if not lo <= value <= hi:
+            raise KeyError(f"parameter {LAW_PREFIX + name} = {ratio} gives {value}, outside the valid range "
+                           f"[{lo}, {hi}] [{declared[name]['unit']}] of joint law {type(law).name!r}")
+        out[name] = value
+    return out
 
 
 def ungrouped_names(joint_names: list[str]) -> list[str]:
@@ -144,12 +177,15 @@ def ungrouped_names(joint_names: list[str]) -> list[str]:
 
 
 def parameterisation(
-    joint_names: list[str], joint_types: list[str], mode: str = "grouped", subset: list[str] | None = None
+    joint_names: list[str], joint_types: list[str], mode: str = "grouped", subset: list[str] | None = None,
+    law_params: list[str] | tuple[str, ...] = (), extra: list[str] | None = None,
 ) -> Parameterisation:
     """Build the grouped (20) or ungrouped (6 per joint + 2) parameterisation, optionally a subset.
 
     The subset may also name ``k.<selector>.<axis>`` keys outside the mode's set (a level,
-    a region); each is one more parameter, appended in the order given.
+    a region) and ``law.<name>`` ratios of the joint law's own parameters (``law_params``
+    are the names the law declares); each is one more parameter, appended in the order
+    given, as are the names of ``extra``.
     """
     nj = len(joint_names)
     if mode == "grouped":
@@ -158,21 +194,37 @@ def parameterisation(
         names = ungrouped_names(joint_names)
     else:
         raise ValueError(f"parameterisation mode {mode!r}; valid: 'grouped', 'ungrouped'")
-    if subset is not None:
-        extra = [s for s in subset if s not in names and s.startswith("k.")]
-        unknown = [s for s in subset if s not in names and not s.startswith("k.")]
+    law_names = [LAW_PREFIX + n for n in law_params]
+
+    def _extra(items: list[str]) -> list[str]:
+        out = [s for s in items if s not in names and (s.startswith("k.") or s.startswith(LAW_PREFIX))]
+        unknown = [s for s in items if s not in names and s not in out]
         if unknown:
-            raise ValueError(f"parameters {unknown} are not in the {mode} set; valid: {names} or {SELECTOR_HELP}")
-        for s_ in extra:
+            raise ValueError(f"parameters {unknown} are not in the {mode} set; valid: {names}, {SELECTOR_HELP}, "
+                             f"or the joint law's {law_names or 'parameters (it declares none)'}")
+        for s_ in out:
+            if s_.startswith(LAW_PREFIX):
+                if s_ not in law_names:
+                    raise ValueError(f"parameter {s_!r}: the joint law declares {law_names or 'no parameters'}")
+                continue
             try:
                 select(s_, joint_names, joint_types)
             except KeyError as exc:
                 raise ValueError(exc.args[0]) from None
-        names = [n for n in names if n in set(subset)] + list(dict.fromkeys(extra))
+        return out
+
+    if subset is not None:
+        more = _extra(subset)
+        names = [n for n in names if n in set(subset)] + list(dict.fromkeys(more))
+    if extra:
+        names += [n for n in dict.fromkeys(_extra(extra)) if n not in names]
     rows, cols = [], []
     T = np.zeros((2, len(names)))
+    law: dict[int, str] = {}
     for p, name in enumerate(names):
-        if name in TISSUE_PARAMS:
+        if name.startswith(LAW_PREFIX):
+            law[p] = name[len(LAW_PREFIX):]
+        elif name in TISSUE_PARAMS:
             T[TISSUE_PARAMS.index(name), p] = 1.0
         elif name.startswith("k."):
             for j, c in select(name, joint_names, joint_types):
@@ -184,4 +236,4 @@ def parameterisation(
                 if GROUP_PREFIX[t] == pre:
                     rows.append(6 * j + c), cols.append(p)
     B = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6 * nj, len(names)))
-    return Parameterisation(names=names, B=B, T=T)
+    return Parameterisation(names=names, B=B, T=T, law=law)

@@ -125,7 +125,36 @@ def validate(kind: str, cls: type, origin: str | None = None) -> type:
             raise PluginError(
                 f"{label}: method {m}{sig} does not match the {kind} contract {contract}"
             ) from None
+    _validate_parameters(kind, cls, label)
     return cls
+
+
+PARAMETER_FIELDS = ("unit", "default", "range", "description")
+_PARAMETER_METHODS = {"joint_law": ("param_values", "with_param_values", "wrench_dparams")}
+
+
+def _validate_parameters(kind: str, cls: type, label: str) -> None:
+    """A plugin's declared sensitivity parameters: fields, ranges and the methods that give
+    their values and derivatives."""
+    params = getattr(cls, "parameters", None)
+    if not params:
+        return
+    if not isinstance(params, dict):
+        raise PluginError(f"{label}: 'parameters' must be a dict name -> {{{', '.join(PARAMETER_FIELDS)}}}")
+    for pname, spec in params.items():
+        missing = [f for f in PARAMETER_FIELDS if not isinstance(spec, dict) or f not in spec]
+        if missing:
+            raise PluginError(f"{label}: parameter {pname!r} lacks {missing} (each parameter declares "
+                              f"{list(PARAMETER_FIELDS)})")
+        lo, hi = spec["range"]
+        if not lo <= spec["default"] <= hi:
+            raise PluginError(f"{label}: parameter {pname!r}: default {spec['default']} outside its range [{lo}, {hi}]")
+    if kind not in _PARAMETER_METHODS:
+        raise PluginError(f"{label}: declares parameters, but {kind} plugins have no parameter derivatives "
+                          f"(only {sorted(_PARAMETER_METHODS)} do)")
+    for m in _PARAMETER_METHODS[kind]:
+        if not callable(getattr(cls, m, None)):
+            raise PluginError(f"{label} declares parameters but lacks the method {m}()")
 
 
 def register(kind: str, cls: type) -> type:

@@ -131,11 +131,39 @@ def check_joint_law(law: Any, seed: int = 0, n: int = 8) -> None:
         dwk = (law.wrench(u, k + ek) - law.wrench(u, k - ek)) / (2 * hk)
         if not np.allclose(dwk, D[:, :, a], rtol=1e-5, atol=1e-8 * np.abs(D).max()):
             _fail(name, f"wrench_dk[:, :, {a}] is not dw/dk_{a} (max error {np.abs(dwk - D[:, :, a]).max():.3g})")
+    check_law_parameters(law, u, k)
     du = rng.normal(size=u.shape) * U_SCALE
     taylor_check(lambda x: law.energy(x, k), lambda x: np.sum(law.wrench(x, k) * du, axis=-1), u, du,
                  f"{name} (energy -> wrench)")
     taylor_check(lambda x: law.wrench(x, k), lambda x: np.einsum("nij,nj->ni", law.tangent(x, k), du), u, du,
                  f"{name} (wrench -> tangent)")
+
+
+def check_law_parameters(law: Any, u: np.ndarray, k: np.ndarray) -> None:
+    """The law's declared parameters: values within range and ``wrench_dparams`` against
+    central differences of the wrench in each (non-zero) parameter."""
+    params = getattr(law, "parameters", None) or {}
+    if not params:
+        return
+    name = f"joint law {type(law).name!r}"
+    vals = law.param_values()
+    if set(vals) != set(params):
+        _fail(name, f"param_values() gives {sorted(vals)}, it declares {sorted(params)}")
+    W = np.asarray(law.wrench_dparams(u, k))
+    if W.shape != u.shape + (len(params),):
+        _fail(name, f"wrench_dparams must be {u.shape + (len(params),)}, got {W.shape}")
+    for i, (p, spec) in enumerate(params.items()):
+        lo, hi = spec["range"]
+        v = vals[p]
+        if not lo <= v <= hi:
+            _fail(name, f"parameter {p} = {v} outside its range [{lo}, {hi}]")
+        h = 1e-6 * (abs(v) if v != 0 else max(hi - lo, 1e-12) * 1e-3)
+        if v - h < lo or v + h > hi:
+            continue
+        fd = (law.with_param_values(**{p: v + h}).wrench(u, k) - law.with_param_values(**{p: v - h}).wrench(u, k)) / (2 * h)
+        if not np.allclose(fd, W[:, :, i], rtol=1e-5, atol=1e-8 * max(np.abs(fd).max(), np.abs(W).max(), 1e-300)):
+            _fail(name, f"wrench_dparams[..., {i}] ({p}) differs from central differences by "
+                        f"{np.abs(fd - W[:, :, i]).max():.3g}")
 
 
 def check_joint_rigid_motion(law: Any, seed: int = 0) -> None:

@@ -508,7 +508,8 @@ class ReferenceSystem:
     # ------------------------------------------------------------------ parameters
     def gradient_dparams(self, s: State, par, xi: np.ndarray) -> np.ndarray:
         """``(ndof, p)`` ``dg/dxi``: joints from ``wrench_dk`` (``dk/dxi_p = k / xi_p`` for
-        the components ratio ``p`` multiplies), tissue from ``forces_dparams``."""
+        the components ratio ``p`` multiplies) and, for the joint law's own parameters,
+        ``wrench_dparams``; tissue from ``forces_dparams``."""
         m = self.model
         G = np.zeros((self.ndof, par.n))
         Bc = par.B.tocoo()
@@ -518,6 +519,15 @@ class ReferenceSystem:
             j, c, p = Bc.row // 6, Bc.row % 6, Bc.col
             vals = np.einsum("nai,na->ni", B[j], D[j, :, c]) * (m.k[j, c] / xi[p])[:, None]
             np.add.at(G, (self.jdofs[j].ravel(), np.repeat(p, 12)), vals.ravel())
+        if par.law and self.nj:
+            from exutorso.linearization import add_law_columns
+
+            def force_dparams(names):
+                u, B = self._joint_B(*self._gather(s))
+                W = m.joint_law.wrench_dparams(u, m.k)[:, :, [list(m.joint_law.parameters).index(n) for n in names]]
+                return np.einsum("nai,nap->nip", B, W)
+
+            add_law_columns(m, G, par, xi, self.jdofs, force_dparams)
         if m.tissue is not None and np.any(par.T):
             fm, fl = m.tissue.elements.forces_dparams(self.nodes(s), m.mu, m.lam)
             for row, (f, val) in enumerate(((fm, m.mu), (fl, m.lam))):

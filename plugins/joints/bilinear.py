@@ -9,23 +9,54 @@ extension stiffness about 17 % off their average (METHOD.md section 2), i.e. ``r
 on the flexion/extension axis. The energy is C1: the stiffness jumps at ``u = 0``, where
 the tangent takes the mean value (exact for the energy's one-sided second derivatives on
 either side).
+
+Sensitivity parameters: the six asymmetry ratios ``asymmetry_<axis>`` (``law.asymmetry_alpha``
+in a case), with ``d w_a / d r_a = k_a |u_a|``. As ratios they multiply the current value,
+so only the axes with a non-zero asymmetry have a sensitivity.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+AXES = ("x", "y", "z", "alpha", "beta", "gamma")
+
 
 class BilinearAsymmetric:
-    name = "bilinear_asymmetric"
-    version = "0.1.0"
-    options = {"asymmetry": [0.17, 0.0, 0.0, 0.0, 0.0, 0.0]}
+    """An asymmetric (bilinear) joint law: stiffness ``k (1 + r)`` for positive, ``k (1 - r)`` for negative displacement."""
 
-    def __init__(self, asymmetry=(0.17, 0.0, 0.0, 0.0, 0.0, 0.0)):
+    name = "bilinear_asymmetric"
+    version = "0.2.0"
+    options = {"asymmetry": [0.0, 0.0, 0.0, 0.17, 0.0, 0.0]}
+    parameters = {
+        f"asymmetry_{a}": {"unit": "-", "default": d, "range": [0.0, 0.99],
+                           "description": f"relative stiffness asymmetry on axis {a}"}
+        for a, d in zip(AXES, (0.0, 0.0, 0.0, 0.17, 0.0, 0.0))
+    }
+
+    def __init__(self, asymmetry=(0.0, 0.0, 0.0, 0.17, 0.0, 0.0)):
         r = np.asarray(asymmetry, dtype=float)
         if r.shape != (6,) or np.any(r < 0) or np.any(r >= 1):
             raise ValueError(f"bilinear_asymmetric: 'asymmetry' must be six numbers in [0, 1), got {asymmetry!r}")
         self.r = r
+
+    def param_values(self):
+        return {f"asymmetry_{a}": float(r) for a, r in zip(AXES, self.r)}
+
+    def with_param_values(self, **values):
+        vals = {**self.param_values(), **values}
+        unknown = sorted(set(values) - set(self.parameters))
+        if unknown:
+            raise ValueError(f"bilinear_asymmetric: unknown parameter(s) {unknown}; valid: {list(self.parameters)}")
+        return type(self)(asymmetry=[vals[f"asymmetry_{a}"] for a in AXES])
+
+    def wrench_dparams(self, u, k):
+        n = u.shape[0]
+        D = np.zeros((n, 6, 6), dtype=np.result_type(u, k))
+        idx = np.arange(6)
+        ur = np.real(u)
+        D[:, idx, idx] = k * np.where(ur > 0, 1.0, np.where(ur < 0, -1.0, 0.0)) * u
+        return D
 
     def _s(self, u):
         ur = np.real(u)

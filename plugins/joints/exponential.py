@@ -14,6 +14,9 @@ segments (a compliant neutral zone, then stiffening), and the tangent is ``2 k_a
 smooth (C-infinity, so C^2), which keeps Newton quadratic and the implicit
 sensitivities exact. ``wrench_dk = w / k`` because the energy is linear in ``k``.
 
+Sensitivity parameters: the six ``doubling_<axis>`` displacements (``law.doubling_beta``
+in a case), with ``d w / d u_2 = -(b / u_2) k (u cosh(b u) b - sinh(b u)) / b^2``.
+
 The defaults (2 mm, 0.05 rad = 2.9 deg) are illustrative: the stiffness doubles within
 a few degrees of segment rotation, as in motion-segment tests; calibrate them for a
 study.
@@ -24,6 +27,8 @@ from __future__ import annotations
 import numpy as np
 
 _ACOSH2 = float(np.arccosh(2.0))
+AXES = ("x", "y", "z", "alpha", "beta", "gamma")
+_DEFAULT = (2e-3, 2e-3, 2e-3, 0.05, 0.05, 0.05)
 
 
 class ExponentialStiffening:
@@ -32,9 +37,14 @@ class ExponentialStiffening:
     kind = "joint_law"
     name = "exponential_stiffening"
     version = "0.1.0"
-    options = {"doubling": [2e-3, 2e-3, 2e-3, 0.05, 0.05, 0.05]}
+    options = {"doubling": list(_DEFAULT)}
+    parameters = {
+        f"doubling_{a}": {"unit": "m" if i < 3 else "rad", "default": d, "range": [0.0, 1.0 if i < 3 else 3.0],
+                          "description": f"displacement at which the tangent on axis {a} doubles (0: linear)"}
+        for i, (a, d) in enumerate(zip(AXES, _DEFAULT))
+    }
 
-    def __init__(self, doubling=(2e-3, 2e-3, 2e-3, 0.05, 0.05, 0.05)):
+    def __init__(self, doubling=_DEFAULT):
         d = np.asarray(doubling, dtype=float)
         if d.shape != (6,) or not np.all(np.isfinite(d)) or np.any(d < 0):
             raise ValueError(f"exponential_stiffening: 'doubling' must be six numbers >= 0 [m, m, m, rad, rad, rad], "
@@ -43,6 +53,26 @@ class ExponentialStiffening:
         self.b = np.where(d > 0, _ACOSH2 / np.where(d > 0, d, 1.0), 0.0)
         self._nl = self.b > 0
         self._bs = np.where(self._nl, self.b, 1.0)
+
+    def param_values(self):
+        return {f"doubling_{a}": float(d) for a, d in zip(AXES, self.doubling)}
+
+    def with_param_values(self, **values):
+        unknown = sorted(set(values) - set(self.parameters))
+        if unknown:
+            raise ValueError(f"exponential_stiffening: unknown parameter(s) {unknown}; valid: {list(self.parameters)}")
+        vals = {**self.param_values(), **values}
+        return type(self)(doubling=[vals[f"doubling_{a}"] for a in AXES])
+
+    def wrench_dparams(self, u, k):
+        n = u.shape[0]
+        D = np.zeros((n, 6, 6), dtype=np.result_type(u, k))
+        idx = np.arange(6)
+        b, x = self._bs, self._bs * u
+        dw_db = k * (u * np.cosh(x) * b - np.sinh(x)) / b**2
+        db_dd = np.where(self._nl, -b / np.where(self._nl, self.doubling, 1.0), 0.0)
+        D[:, idx, idx] = np.where(self._nl, dw_db * db_dd, 0.0)
+        return D
 
     def energy(self, u, k):
         x = self._bs * u
