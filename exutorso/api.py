@@ -72,7 +72,8 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
     settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
     law_params = list(getattr(model.joint_law, "parameters", None) or {})
     extra = cfg.get("extra_params") or None
-    par = parameterisation(model.joints.names, model.joints.types, mode, subset, law_params, extra)
+    regions = list(getattr(model.tissue.elements, "region_names", [])) if model.tissue is not None else []
+    par = parameterisation(model.joints.names, model.joints.types, mode, subset, law_params, extra, regions)
     if model.tissue is None:
         par = parameterisation(model.joints.names, model.joints.types, mode,
                                [n for n in par.names if n not in ("mu", "lambda")], law_params)
@@ -234,6 +235,8 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
                              "n_free_nodes": int(len(model.tissue.free)), "mesh_quality": q})
         res["tissue"] = ana.get("tissue", {})
         res["tissue"].update({"mu_pa": model.mu, "lambda_pa": model.lam})
+        if hasattr(model.tissue.elements, "region_sizes"):
+            res["tissue"]["regions"] = model.tissue.elements.region_sizes()
     res["resolved_case"] = model.case.data if model.case is not None else {}
     return res
 

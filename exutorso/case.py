@@ -49,6 +49,9 @@ SCHEMA: dict[str, Any] = {
         "skin": "",
         "skin_units": "m",
         "bone_sample_spacing": 0.0,
+        # material regions by anatomy: name -> {material, options, young_pa, poisson,
+        # near_spine_m, levels} (see exutorso/regions.py)
+        "regions": {},
     },
     "params": {name: 1.0 for name in GROUPED},
     # a support-set plugin (variant) and its options; any other key is a bone table
@@ -78,7 +81,8 @@ SCHEMA: dict[str, Any] = {
     },
     "output": {"features": True, "tissue_nodes": False},
 }
-_FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options")}
+_FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options"),
+         ("tissue", "regions")}
 _PLUGIN_SLOTS = {
     "subject": ("subject", "source"),
     "joint_law": ("joints", "law"),
@@ -215,10 +219,10 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
                 raise CaseError(f"{where}: params must be a table")
             out[key] = dict(default)
             for pk, pv in sub.items():
-                if pk not in GROUPED and not pk.startswith("k.") and not pk.startswith("law."):
+                if pk not in GROUPED and not pk.startswith(("k.", "law.", "mu.", "lambda.")):
                     raise CaseError(
-                        f"{where}: unknown parameter params.{pk}; valid: {list(GROUPED)}, 'k.<selector>.<axis>' "
-                        "or 'law.<parameter of the joint law>'"
+                        f"{where}: unknown parameter params.{pk}; valid: {list(GROUPED)}, 'k.<selector>.<axis>', "
+                        "'law.<parameter of the joint law>' or 'mu.<tissue region>', 'lambda.<tissue region>'"
                     )
                 pv = _check_type(1.0, pv, f"params.{pk}", where)
                 if pv <= 0:
@@ -277,6 +281,49 @@ def support_table(data: dict[str, Any], where: str) -> dict[str, dict[str, list[
     return base
 
 
+def _validate_regions(data: dict[str, Any], where: str) -> None:
+    """``tissue.regions``: each a table of known keys and types, defaults filled in; the
+    ``mu.<region>`` / ``lambda.<region>`` parameter ratios name regions that exist."""
+    from .regions import REGION_KEYS, REST
+
+    regions = data["tissue"]["regions"]
+    for name, spec in regions.items():
+        w = f"tissue.regions.{name}"
+        if name == REST or not isinstance(spec, dict):
+            raise CaseError(f"{where}: {w} must be a table of {sorted(REGION_KEYS)} (and {REST!r} is reserved "
+                            "for the tets in no region)")
+        for key in spec:
+            if key not in REGION_KEYS:
+                raise CaseError(f"{where}: unknown key {w}.{key}; valid: {sorted(REGION_KEYS)}")
+        full = copy.deepcopy(REGION_KEYS)
+        full.update(spec)
+        for key in ("young_pa", "poisson", "near_spine_m"):
+            v = full[key]
+            if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)):
+                raise CaseError(f"{where}: {w}.{key} must be a number, got {v!r}")
+        if full["young_pa"] is not None and full["young_pa"] <= 0:
+            raise CaseError(f"{where}: {w}.young_pa must be > 0")
+        if full["poisson"] is not None and not -1.0 < full["poisson"] < 0.5:
+            raise CaseError(f"{where}: {w}.poisson must be in (-1, 0.5)")
+        if not isinstance(full["levels"], list) or not isinstance(full["material"], str) \
+                or not isinstance(full["options"], dict):
+            raise CaseError(f"{where}: {w}: levels is a list, material a plugin name, options a table")
+        if not full["near_spine_m"] and not full["levels"]:
+            raise CaseError(f"{where}: {w} selects the whole tissue; give near_spine_m and/or levels")
+        if full["material"]:
+            try:
+                full["options"] = registry.resolve_options("material", full["material"], full["options"],
+                                                           f"{where} [{w}]")
+            except registry.PluginError as exc:
+                raise CaseError(str(exc)) from None
+        regions[name] = full
+    names = set(regions) | {REST}
+    for pk in data["params"]:
+        if pk.startswith(("mu.", "lambda.")) and pk.split(".", 1)[1] not in names:
+            raise CaseError(f"{where}: params.{pk}: no tissue region {pk.split('.', 1)[1]!r}; regions: "
+                            f"{sorted(names)}")
+
+
 def _plugin_paths(data: dict[str, Any], where: str) -> None:
     """Load the plugin folders named by ``plugins.paths`` (relative to the case's folder)."""
     paths = data["plugins"]["paths"]
@@ -325,6 +372,7 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
         except registry.PluginError as exc:
             raise CaseError(str(exc)) from None
     support_table(data, where)  # the variant exists and gives a valid table
+    _validate_regions(data, where)
     return Case(data=data, path=path)
 
 

@@ -66,6 +66,9 @@ def dgradient_dparams(model, asm: RxyzAssembly, q: np.ndarray, par: Parameterisa
         np.add.at(G, (rows.ravel(), np.repeat(p, 12)), vals.ravel())
     if par.law:
         add_law_columns(model, G, par, xi, asm.jdofs, lambda names: asm.joints_force_dparams(q, names))
+    if par.region:
+        x = asm.tissue_positions(q)
+        add_region_columns(model, G, par, xi, lambda f: asm._reduce(f, q), x)
     if model.tissue is not None and np.any(par.T):
         fm, fl = asm.tissue_force_dparams(q)
         for t, (f, val) in enumerate(((fm, model.mu), (fl, model.lam))):
@@ -88,6 +91,19 @@ def add_law_columns(model, G: np.ndarray, par: Parameterisation, xi: np.ndarray,
     values = model.joint_law.param_values()
     for i, p in enumerate(cols):
         np.add.at(G[:, p], jdofs.ravel(), (F[:, :, i] * (values[names[i]] / xi[p])).ravel())
+
+
+def add_region_columns(model, G: np.ndarray, par: Parameterisation, xi: np.ndarray, reduce, x: np.ndarray) -> None:
+    """Add the columns of tissue-region Lame ratios ``mu.<r>``, ``lambda.<r>`` to ``G`` (in place).
+
+    ``reduce(f)`` maps nodal forces ``(n_nodes, 3)`` to the engine's coordinates; the ratio
+    multiplies the region's scale ``s``, so ``ds/dxi = s / xi``.
+    """
+    el = model.tissue.elements
+    for p, (r, which) in par.region.items():
+        reg = el.regions[el.region_names.index(r)]
+        s = reg.s_mu if which == "mu" else reg.s_lam
+        G[:, p] += reduce(el.forces_dscale(x, model.mu, model.lam, r, which)) * (s / xi[p])
 
 
 def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:

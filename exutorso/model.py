@@ -117,14 +117,24 @@ class Model:
                 law = registry.create("joint_law", j["law"], j["options"], f"{self.case.path} [joints]")
             law = law.with_param_values(**law_values(law, full))
         mu, lam = self.mu, self.lam
+        tissue = self.tissue
         if self.tissue is not None:
             mu, lam = self.tissue.mu_bar * full.get("mu", 1.0), self.tissue.lam_bar * full.get("lambda", 1.0)
+            if hasattr(tissue.elements, "with_scales") and self.case is not None:
+                from .regions import default_scales
+
+                t = self.case.data["tissue"]
+                scales = {}
+                for r in tissue.elements.region_names:
+                    s_mu, s_lam = default_scales(t, r, lame)
+                    scales[r] = (s_mu * full.get(f"mu.{r}", 1.0), s_lam * full.get(f"lambda.{r}", 1.0))
+                tissue = replace(tissue, elements=tissue.elements.with_scales(scales))
         case = self.case
         if case is not None:
             data = copy.deepcopy(case.data)
             data["params"] = full
             case = Case(data=data, path=case.path)
-        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case, joint_law=law)
+        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case, joint_law=law, tissue=tissue)
 
 
 def _supports(case: Case, names: list[str]) -> list[Support]:
@@ -153,6 +163,24 @@ def _features(subject: Subject, names: list[str], com: np.ndarray) -> FeatureLay
         bn += [name] * 8
         loc.append(c - com[b])
     return FeatureLayout(bone_index=np.array(bi), bone_name=np.array(bn), local=np.concatenate(loc))
+
+
+def _regional_elements(case: Case, subject: Subject, tmesh: Any, material: Any, com: np.ndarray) -> Any:
+    """Tet elements with material regions by anatomy (``tissue.regions``)."""
+    from .regions import RegionalTetElements, build_regions
+
+    t = case.data["tissue"]
+    centroids = tmesh.nodes[tmesh.tets].mean(axis=1)
+
+    def create(name, options, where):
+        return registry.create("material", name, options, f"{case.path} [{where}]")
+
+    try:
+        regions = build_regions(t["regions"], material, t["young_pa"], t["poisson"], centroids, subject.names, com,
+                                case.data["params"], create, lame, f"{case.path}: tissue.regions")
+    except ValueError as exc:
+        raise CaseError(str(exc)) from None
+    return RegionalTetElements(tmesh.nodes, tmesh.tets, material, regions)
 
 
 def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
@@ -185,11 +213,14 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones])
     tm["mesh_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    elements = TetElements(tmesh.nodes, tmesh.tets, material)
+    com = np.array([b.com for b in subject.bones])
+    if t["regions"]:
+        elements = _regional_elements(case, subject, tmesh, material, com)
+    else:
+        elements = TetElements(tmesh.nodes, tmesh.tets, material)
     tm["elements_s"] = time.perf_counter() - t0
     mu_bar, lam_bar = lame(t["young_pa"], t["poisson"])
     attached = np.flatnonzero(tmesh.bone >= 0)
-    com = np.array([b.com for b in subject.bones])
     tissue = Tissue(
         mesh=tmesh,
         elements=elements,

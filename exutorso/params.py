@@ -26,7 +26,9 @@ parameters (``sensitivity.params``).
 Plugins bring parameters of their own: a joint law's declared ``parameters`` are the
 ratios ``law.<name>`` (for example ``law.asymmetry_alpha`` of the bilinear law), which
 multiply the law's current value; they are not in the grouped 20 (the paper's default
-set) and join a sensitivity analysis through ``sensitivity.extra_params``.
+set) and join a sensitivity analysis through ``sensitivity.extra_params``. So do the
+Lame ratios of heterogeneous tissue regions, ``mu.<region>`` and ``lambda.<region>``
+(:mod:`exutorso.regions`).
 
 A :class:`Parameterisation` is a linear map from a parameter vector to the per-joint,
 per-axis stiffness multipliers and the two Lame multipliers. The grouped one has the 20
@@ -57,12 +59,14 @@ class Parameterisation:
     B     : (n_joints * 6, p) sparse 0/1 matrix: d(joint multiplier[j, c]) / d xi, row 6*j + c
     T     : (2, p) dense 0/1 matrix: d(mu, lambda multipliers) / d xi
     law   : column -> name of the joint law's own parameter that the column's ratio multiplies
+    region: column -> (tissue region, 'mu' or 'lambda') whose Lame scale the ratio multiplies
     """
 
     names: list[str]
     B: sp.csr_matrix
     T: np.ndarray
     law: dict[int, str] = field(default_factory=dict)
+    region: dict[int, tuple[str, str]] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -142,8 +146,8 @@ def joint_ratio_matrix(params: dict[str, float], joint_names: list[str], joint_t
         elif key.startswith("k."):
             for j, c in select(key, joint_names, joint_types):
                 m[j, c] *= val
-        elif key.startswith(LAW_PREFIX):
-            continue  # the joint law's own parameters (see law_values)
+        elif key.startswith((LAW_PREFIX, "mu.", "lambda.")):
+            continue  # the joint law's own parameters (law_values), tissue regions (exutorso.regions)
         else:
             raise KeyError(f"unknown parameter ratio {key!r}; valid: {list(GROUPED)} or {SELECTOR_HELP}")
     return m
@@ -179,13 +183,15 @@ def ungrouped_names(joint_names: list[str]) -> list[str]:
 def parameterisation(
     joint_names: list[str], joint_types: list[str], mode: str = "grouped", subset: list[str] | None = None,
     law_params: list[str] | tuple[str, ...] = (), extra: list[str] | None = None,
+    regions: list[str] | tuple[str, ...] = (),
 ) -> Parameterisation:
     """Build the grouped (20) or ungrouped (6 per joint + 2) parameterisation, optionally a subset.
 
     The subset may also name ``k.<selector>.<axis>`` keys outside the mode's set (a level,
     a region) and ``law.<name>`` ratios of the joint law's own parameters (``law_params``
     are the names the law declares); each is one more parameter, appended in the order
-    given, as are the names of ``extra``.
+    given, as are the names of ``extra``; and ``mu.<r>``, ``lambda.<r>`` of the tissue
+    ``regions``.
     """
     nj = len(joint_names)
     if mode == "grouped":
@@ -195,14 +201,19 @@ def parameterisation(
     else:
         raise ValueError(f"parameterisation mode {mode!r}; valid: 'grouped', 'ungrouped'")
     law_names = [LAW_PREFIX + n for n in law_params]
+    region_names = [f"{w}.{r}" for r in regions for w in TISSUE_PARAMS]
 
     def _extra(items: list[str]) -> list[str]:
-        out = [s for s in items if s not in names and (s.startswith("k.") or s.startswith(LAW_PREFIX))]
+        out = [s for s in items if s not in names and (s.startswith("k.") or s.startswith(LAW_PREFIX)
+                                                       or s in region_names)]
         unknown = [s for s in items if s not in names and s not in out]
         if unknown:
             raise ValueError(f"parameters {unknown} are not in the {mode} set; valid: {names}, {SELECTOR_HELP}, "
-                             f"or the joint law's {law_names or 'parameters (it declares none)'}")
+                             f"the joint law's {law_names or 'parameters (it declares none)'}, or the tissue "
+                             f"regions' {region_names or 'ratios (the tissue has no regions)'}")
         for s_ in out:
+            if s_ in region_names:
+                continue
             if s_.startswith(LAW_PREFIX):
                 if s_ not in law_names:
                     raise ValueError(f"parameter {s_!r}: the joint law declares {law_names or 'no parameters'}")
@@ -221,9 +232,13 @@ def parameterisation(
     rows, cols = [], []
     T = np.zeros((2, len(names)))
     law: dict[int, str] = {}
+    region: dict[int, tuple[str, str]] = {}
     for p, name in enumerate(names):
         if name.startswith(LAW_PREFIX):
             law[p] = name[len(LAW_PREFIX):]
+        elif name in region_names:
+            w, r = name.split(".", 1)
+            region[p] = (r, w)
         elif name in TISSUE_PARAMS:
             T[TISSUE_PARAMS.index(name), p] = 1.0
         elif name.startswith("k."):
@@ -236,4 +251,4 @@ def parameterisation(
                 if GROUP_PREFIX[t] == pre:
                     rows.append(6 * j + c), cols.append(p)
     B = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6 * nj, len(names)))
-    return Parameterisation(names=names, B=B, T=T, law=law)
+    return Parameterisation(names=names, B=B, T=T, law=law, region=region)

@@ -528,6 +528,10 @@ class ReferenceSystem:
                 return np.einsum("nai,nap->nip", B, W)
 
             add_law_columns(m, G, par, xi, self.jdofs, force_dparams)
+        if par.region:
+            from exutorso.linearization import add_region_columns
+
+            add_region_columns(m, G, par, xi, lambda f: self._reduce(s, f), self.nodes(s))
         if m.tissue is not None and np.any(par.T):
             fm, fl = m.tissue.elements.forces_dparams(self.nodes(s), m.mu, m.lam)
             for row, (f, val) in enumerate(((fm, m.mu), (fl, m.lam))):
