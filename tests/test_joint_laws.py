@@ -12,7 +12,7 @@ from exutorso.case import CaseError
 from exutorso.params import joint_ratio_matrix, parameterisation, select
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
-SMALL = ["sensitivity.enabled=false", "load.options.total_N=100.0"]
+SMALL = ["sensitivity.enabled=false", "load.options.total_N=100.0", "solve.load_steps=3"]
 
 
 def test_exponential_law_stiffens_and_reduces_to_linear():
