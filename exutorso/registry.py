@@ -119,8 +119,10 @@ def validate(kind: str, cls: type, origin: str | None = None) -> type:
             sig = inspect.signature(meth)
         except (TypeError, ValueError):  # pragma: no cover - builtins without a signature
             continue
+        raw = inspect.getattr_static(cls, m, None)
+        bound = isinstance(raw, (staticmethod, classmethod))  # no 'self' in the signature
         try:
-            sig.bind(None, *want)
+            sig.bind(*want) if bound else sig.bind(None, *want)
         except TypeError:
             raise PluginError(
                 f"{label}: method {m}{sig} does not match the {kind} contract {contract}"
