@@ -26,6 +26,14 @@ import numpy as np
 
 KINDS = ("joint_law", "material", "load", "engine", "subject", "support")
 
+#: The two parameters every tissue material has (the defaults of METHOD.md: E = 30 kPa, nu = 0.4).
+LAME_PARAMETERS = {
+    "mu": {"unit": "Pa", "default": 10714.285714285714, "range": [0.0, 1e9],
+           "description": "shear modulus (Lame's second constant), from tissue.young_pa and poisson"},
+    "lambda": {"unit": "Pa", "default": 42857.142857142855, "range": [0.0, 1e10],
+               "description": "Lame's first constant, from tissue.young_pa and poisson"},
+}
+
 
 @runtime_checkable
 class Plugin(Protocol):
@@ -106,6 +114,11 @@ class TissueMaterial(Plugin, Protocol):
     def stress_dparams(self, F: np.ndarray, mu: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
         """``(dP/dmu, dP/dlam)``, each ``(..., 3, 3)`` [-]."""
 
+    # Sensitivity parameters: ``parameters`` (class attribute, as for joint laws) names
+    # ``mu`` and ``lambda`` (:data:`LAME_PARAMETERS`); their derivatives are
+    # ``stress_dparams``. The values come from the case (``tissue.young_pa``, ``poisson``,
+    # the ratios ``mu``, ``lambda`` and per region ``mu.<region>``, ``lambda.<region>``).
+    #
     # Optional (not part of the protocol check): a closed-form element stiffness of linear
     # tetrahedra, ``element_stiffness(F, grad_N, volumes, mu, lam) -> (m, 12, 12)`` equal to
     # ``V G_aJ C_iJkL G_bL`` (local dof ``3a + i``), with F (m, 3, 3), grad_N (m, 4, 3)

@@ -132,7 +132,8 @@ def validate(kind: str, cls: type, origin: str | None = None) -> type:
 
 
 PARAMETER_FIELDS = ("unit", "default", "range", "description")
-_PARAMETER_METHODS = {"joint_law": ("param_values", "with_param_values", "wrench_dparams")}
+_PARAMETER_METHODS = {"joint_law": ("param_values", "with_param_values", "wrench_dparams"),
+                      "material": ("stress_dparams",)}
 
 
 def _validate_parameters(kind: str, cls: type, label: str) -> None:

@@ -211,6 +211,9 @@ def check_material(mat: Any, mu: float = 10.7e3, lam: float = 42.9e3, seed: int 
     from .analytic import random_frame
 
     name = f"material {type(mat).name!r}"
+    declared = getattr(mat, "parameters", None)
+    if declared and set(declared) != {"mu", "lambda"}:
+        _fail(name, f"a material's parameters are mu and lambda (stress_dparams), it declares {sorted(declared)}")
     rng = np.random.default_rng(seed)
     identity = np.broadcast_to(np.eye(3), (2, 3, 3)).copy()
     psi0, P0 = np.asarray(mat.energy_density(identity, mu, lam)), np.asarray(mat.stress(identity, mu, lam))

@@ -235,6 +235,24 @@ BROKEN = {
             def fixed(self, bone_names): return {}
     ''', "kind"),
     "import_error": ("import not_a_module_anywhere\n", "not_a_module_anywhere"),
+    "param_fields": ('''
+        from plugins.joints.bilinear import BilinearAsymmetric
+
+        class NoUnit(BilinearAsymmetric):
+            kind = "joint_law"
+            name = "tp_no_unit"
+            parameters = {"asymmetry_alpha": {"default": 0.17, "range": [0, 1], "description": "r"}}
+    ''', "unit"),
+    "param_method": ('''
+        from plugins.joints.linear import LinearAxisAngle
+
+        class NoDerivative(LinearAxisAngle):
+            kind = "joint_law"
+            name = "tp_no_derivative"
+            parameters = {"c": {"unit": "-", "default": 1.0, "range": [0, 2], "description": "c"}}
+            def param_values(self): return {"c": 1.0}
+            def with_param_values(self, **v): return self
+    ''', "wrench_dparams"),
 }
 
 

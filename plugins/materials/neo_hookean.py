@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from exutorso.contracts import LAME_PARAMETERS
+
 
 def _det_inv(F: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray]:
     """``J : (...)`` and ``F^-1 : (..., 3, 3)`` of ``F : (..., 3, 3)``; raise if ``J <= 0``."""
@@ -86,6 +88,7 @@ class NeoHookean:
     name = "neo_hookean"
     version = "0.2.0"
     options: dict = {}
+    parameters = LAME_PARAMETERS
 
     def __init__(self, **options):
         unknown = sorted(set(options) - set(self.options))

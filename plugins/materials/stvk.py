@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from exutorso.contracts import LAME_PARAMETERS
+
 from plugins.materials.neo_hookean import check_jacobian
 
 
@@ -62,6 +64,7 @@ class StVenantKirchhoff:
     name = "st_venant_kirchhoff"
     version = "0.1.0"
     options: dict = {}
+    parameters = LAME_PARAMETERS
 
     def __init__(self, **options):
         unknown = sorted(set(options) - set(self.options))
