@@ -4,12 +4,13 @@ A plugin author runs them on a new plugin; the project's tests run them over eve
 registered plugin (entry points, plugin files, run-time registrations), so a plugin is
 tested the moment it is registered::
 
-    import pytest
-    from exutorso import registry, testing
+    from exutorso import testing
 
-    @pytest.mark.parametrize("name", registry.available("joint_law"))
+    @testing.parametrize("joint_law")        # every registered joint law, by name
     def test_joint_law_contract(name):
         testing.check_joint_law(testing.instance("joint_law", name))
+
+    testing.check_plugin("joint_law", "my_law")   # or all the model-free checks of one plugin
 
 What is checked, per kind:
 
@@ -86,6 +87,30 @@ def taylor_check(f: Callable, df: Callable, x: np.ndarray, dx: np.ndarray, what:
         _fail(what, f"Taylor remainder does not fall as h^2 (slopes {np.round(slopes, 2).tolist()}, "
                     f"remainders {r.tolist()}): the derivative does not match the function")
     return slopes
+
+
+def parametrize(kind: str):
+    """``pytest.mark.parametrize("name", <every registered plugin of kind>)``, ids = names."""
+    import pytest
+
+    names = registry.available(kind)
+    return pytest.mark.parametrize("name", names, ids=names)
+
+
+def check_plugin(kind: str, name: str) -> None:
+    """Every check of a plugin's contract that needs no model (joint laws, materials,
+    supports); loads need a model (:func:`check_load`, :func:`check_load_balance`)."""
+    obj = instance(kind, name)
+    if kind == "joint_law":
+        check_joint_law(obj)
+        check_joint_rigid_motion(obj)
+    elif kind == "material":
+        check_material(obj)
+    elif kind == "support":
+        check_support(obj)
+    else:
+        raise ValueError(f"check_plugin: {kind} plugins need a model; use check_load / check_load_balance, "
+                         "or solve a case with the engine")
 
 
 # ------------------------------------------------------------------ joint laws

@@ -8,21 +8,19 @@ import exutorso as et
 from exutorso import registry, testing
 
 
-@pytest.mark.parametrize("name", registry.available("joint_law"))
+@testing.parametrize("joint_law")
 def test_joint_law_contract(name):
-    law = testing.instance("joint_law", name)
-    testing.check_joint_law(law)
-    testing.check_joint_rigid_motion(law)
+    testing.check_plugin("joint_law", name)
 
 
-@pytest.mark.parametrize("name", registry.available("material"))
+@testing.parametrize("material")
 def test_material_contract(name):
-    testing.check_material(testing.instance("material", name))
+    testing.check_plugin("material", name)
 
 
-@pytest.mark.parametrize("name", registry.available("support"))
+@testing.parametrize("support")
 def test_support_contract(name):
-    testing.check_support(testing.instance("support", name))
+    testing.check_plugin("support", name)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +48,7 @@ def _load_options(name, model, tmp_path):
     return None
 
 
-@pytest.mark.parametrize("name", registry.available("load"))
+@testing.parametrize("load")
 def test_load_contract_and_balance(name, coarse, tmp_path):
     case, base = coarse
     opts = _load_options(name, base, tmp_path)
