@@ -104,10 +104,13 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
         if check_fd or validate:
             raise ValueError("sensitivities: the finite-difference check and the validation re-solve the model; "
                              "with sensitivity.brace = 'in_contact' they are not available (use 'fixed_forces')")
-    par = parameterisation(model.joints.names, model.joints.types, mode, subset)
+    law_params = list(getattr(model.joint_law, "parameters", None) or {})
+    extra = cfg.get("extra_params") or None
+    regions = list(getattr(model.tissue.elements, "region_names", [])) if model.tissue is not None else []
+    par = parameterisation(model.joints.names, model.joints.types, mode, subset, law_params, extra, regions)
     if model.tissue is None:
         par = parameterisation(model.joints.names, model.joints.types, mode,
-                               [n for n in par.names if n not in ("mu", "lambda")])
+                               [n for n in par.names if n not in ("mu", "lambda")], law_params)
     t0 = time.perf_counter()
     lin = engine.linearize(model, eq, par)
     t1 = time.perf_counter()
@@ -268,6 +271,7 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
             "residual_norm": eq.residual_norm,
         },
         "reactions": eq.reactions,
+        "supports": _supports_summary(model),
         "timings_s": timings,
         "plugins": model.plugins,
     }
@@ -277,8 +281,19 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
                              "n_free_nodes": int(len(model.tissue.free)), "mesh_quality": q})
         res["tissue"] = ana.get("tissue", {})
         res["tissue"].update({"mu_pa": model.mu, "lambda_pa": model.lam})
+        if hasattr(model.tissue.elements, "region_sizes"):
+            res["tissue"]["regions"] = model.tissue.elements.region_sizes()
     res["resolved_case"] = model.case.data if model.case is not None else {}
     return res
+
+
+def _supports_summary(model: Model) -> dict[str, Any]:
+    """The support variant and the fixed global axes per bone, for result.json."""
+    axes = "xyz"
+    fixed = {model.bone_names[s.bone]: {"translation": [axes[a] for a in s.translation],
+                                        "rotation": [axes[a] for a in s.rotation]} for s in model.supports}
+    variant = model.case.data["supports"]["variant"] if model.case is not None else ""
+    return {"variant": variant, "fixed": fixed}
 
 
 def run(case: Case, out_dir: str | Path | None = None) -> Run:

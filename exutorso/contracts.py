@@ -14,7 +14,7 @@ Conventions shared by all kinds (see also the README):
 * Batch axes first: points ``(n, 3)``, deformation gradients ``(..., 3, 3)``,
   joint displacements ``(n_joints, 6) = [dx, dy, dz, theta_x, theta_y, theta_z]``.
 
-Joint laws, tissue materials and load scenarios are pure physics: they never import the
+Joint laws, tissue materials, load scenarios and support sets are pure physics: they never import the
 engine. Only engine backends do.
 """
 
@@ -24,7 +24,15 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-KINDS = ("joint_law", "material", "load", "engine", "subject")
+KINDS = ("joint_law", "material", "load", "engine", "subject", "support")
+
+#: The two parameters every tissue material has (the defaults of METHOD.md: E = 30 kPa, nu = 0.4).
+LAME_PARAMETERS = {
+    "mu": {"unit": "Pa", "default": 10714.285714285714, "range": [0.0, 1e9],
+           "description": "shear modulus (Lame's second constant), from tissue.young_pa and poisson"},
+    "lambda": {"unit": "Pa", "default": 42857.142857142855, "range": [0.0, 1e10],
+               "description": "Lame's first constant, from tissue.young_pa and poisson"},
+}
 
 
 @runtime_checkable
@@ -34,6 +42,11 @@ class Plugin(Protocol):
     ``name`` is the key used in case files, ``version`` is recorded in every result,
     ``options`` maps each accepted option to its default (the type of the default is
     the type accepted; ``None`` means "any", float accepts int).
+
+    A plugin found in a plugin file (``--plugin-path``, the case key ``plugins.paths``,
+    ``EXUTORSO_PLUGIN_PATH``) also declares its ``kind`` (one of :data:`KINDS`); built-in
+    and entry-point plugins may. The first line of the class docstring (or an optional
+    ``description`` string) is the one-line description ``exutorso plugins`` shows.
     """
 
     name: ClassVar[str]
@@ -65,6 +78,21 @@ class JointLaw(Plugin, Protocol):
     def wrench_dk(self, u: np.ndarray, k: np.ndarray) -> np.ndarray:
         """``(n, 6, 6)`` with ``[j, a, c] = d wrench[j, a] / d k[j, c]``."""
 
+    # Optional (checked when ``parameters`` is non-empty): the law's own sensitivity
+    # parameters, beyond the stiffness ``k`` that every law receives.
+    #
+    # ``parameters: ClassVar[dict[str, dict]]`` maps each name to ``{"unit": str,
+    # "default": float, "range": [low, high], "description": str}``;
+    # ``param_values(self) -> dict[str, float]`` gives the instance's current values;
+    # ``with_param_values(self, **values) -> JointLaw`` a new instance with some changed;
+    # ``wrench_dparams(self, u, k) -> (n, 6, P)`` the derivative of the wrench by each
+    # parameter, in the order of ``parameters``.
+    #
+    # A case addresses them as ratios ``law.<name>`` (``[params]`` and
+    # ``sensitivity.params`` / ``extra_params``), which multiply the current value exactly
+    # as ``kv_*`` multiply the stiffness; the sensitivity layer assembles ``dg/dxi`` from
+    # ``wrench_dparams`` in every engine, so a new law needs no change elsewhere.
+
 
 @runtime_checkable
 class TissueMaterial(Plugin, Protocol):
@@ -86,6 +114,11 @@ class TissueMaterial(Plugin, Protocol):
     def stress_dparams(self, F: np.ndarray, mu: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
         """``(dP/dmu, dP/dlam)``, each ``(..., 3, 3)`` [-]."""
 
+    # Sensitivity parameters: ``parameters`` (class attribute, as for joint laws) names
+    # ``mu`` and ``lambda`` (:data:`LAME_PARAMETERS`); their derivatives are
+    # ``stress_dparams``. The values come from the case (``tissue.young_pa``, ``poisson``,
+    # the ratios ``mu``, ``lambda`` and per region ``mu.<region>``, ``lambda.<region>``).
+    #
     # Optional (not part of the protocol check): a closed-form element stiffness of linear
     # tetrahedra, ``element_stiffness(F, grad_N, volumes, mu, lam) -> (m, 12, 12)`` equal to
     # ``V G_aJ C_iJkL G_bL`` (local dof ``3a + i``), with F (m, 3, 3), grad_N (m, 4, 3)
@@ -129,3 +162,18 @@ class EngineBackend(Plugin, Protocol):
     def linearize(self, model: Any, equilibrium: Any, parameterisation: Any) -> Any:
         """Return an :class:`exutorso.linearization.Linearization` (tangent, ``dg/dxi`` and
         ``dz/dx`` on the backend's free coordinates) at an equilibrium it computed."""
+
+
+@runtime_checkable
+class SupportSet(Plugin, Protocol):
+    """Which global degrees of freedom of which bones are fixed (the boundary conditions).
+
+    Supports are coordinate constraints on a bone's global translation axes and on its
+    rotation axes (``"x"``, ``"y"``, ``"z"``; X left, Y cranial, Z anterior). A rotation
+    fixes no, two or three axes (two fixed axes leave an exact hinge about the third). A
+    valid set removes every rigid motion of the whole skeleton (its constraints have
+    rank 6 on the rigid motions); see :func:`exutorso.testing.check_support`.
+    """
+
+    def fixed(self, bone_names: list[str]) -> dict[str, dict[str, list[str]]]:
+        """``{bone: {"translation": [axes], "rotation": [axes]}}`` for the bones it fixes."""

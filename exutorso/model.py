@@ -20,7 +20,7 @@ from .case import Case, CaseError
 from .features import FEATURE_BONES, FeatureLayout, obb_corners
 from .joints import JointSet, build_joints
 from .loads import LoadContext, Loads, SkinInfo
-from .params import joint_ratio_matrix
+from .params import joint_ratio_matrix, law_values
 from .subject import VERTEBRAE, Subject
 
 AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
@@ -112,20 +112,36 @@ class Model:
         base = dict(self.case.data["params"]) if self.case is not None else {}
         full = {**base, **params}
         m = joint_ratio_matrix(full, self.joints.names, self.joints.types)
+        law = self.joint_law
+        if any(k.startswith("law.") for k in full):
+            if self.case is not None:  # ratios apply to the case's law options, not to ratios applied before
+                j = self.case.data["joints"]
+                law = registry.create("joint_law", j["law"], j["options"], f"{self.case.path} [joints]")
+            law = law.with_param_values(**law_values(law, full))
         mu, lam = self.mu, self.lam
+        tissue = self.tissue
         if self.tissue is not None:
             mu, lam = self.tissue.mu_bar * full.get("mu", 1.0), self.tissue.lam_bar * full.get("lambda", 1.0)
+            if hasattr(tissue.elements, "with_scales") and self.case is not None:
+                from .regions import default_scales
+
+                t = self.case.data["tissue"]
+                scales = {}
+                for r in tissue.elements.region_names:
+                    s_mu, s_lam = default_scales(t, r, lame)
+                    scales[r] = (s_mu * full.get(f"mu.{r}", 1.0), s_lam * full.get(f"lambda.{r}", 1.0))
+                tissue = replace(tissue, elements=tissue.elements.with_scales(scales))
         case = self.case
         if case is not None:
             data = copy.deepcopy(case.data)
             data["params"] = full
             case = Case(data=data, path=case.path)
-        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case)
+        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case, joint_law=law, tissue=tissue)
 
 
 def _supports(case: Case, names: list[str]) -> list[Support]:
     out = []
-    for bone, spec in case.data["supports"].items():
+    for bone, spec in case.supports.items():
         if bone not in names:
             raise CaseError(f"{case.path}: supports.{bone}: no such bone; bones: {names}")
         if not spec["translation"] and not spec["rotation"]:
@@ -149,6 +165,24 @@ def _features(subject: Subject, names: list[str], com: np.ndarray) -> FeatureLay
         bn += [name] * 8
         loc.append(c - com[b])
     return FeatureLayout(bone_index=np.array(bi), bone_name=np.array(bn), local=np.concatenate(loc))
+
+
+def _regional_elements(case: Case, subject: Subject, tmesh: Any, material: Any, com: np.ndarray) -> Any:
+    """Tet elements with material regions by anatomy (``tissue.regions``)."""
+    from .regions import RegionalTetElements, build_regions
+
+    t = case.data["tissue"]
+    centroids = tmesh.nodes[tmesh.tets].mean(axis=1)
+
+    def create(name, options, where):
+        return registry.create("material", name, options, f"{case.path} [{where}]")
+
+    try:
+        regions = build_regions(t["regions"], material, t["young_pa"], t["poisson"], centroids, subject.names, com,
+                                case.data["params"], create, lame, f"{case.path}: tissue.regions")
+    except ValueError as exc:
+        raise CaseError(str(exc)) from None
+    return RegionalTetElements(tmesh.nodes, tmesh.tets, material, regions)
 
 
 def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
@@ -181,11 +215,14 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones])
     tm["mesh_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    elements = TetElements(tmesh.nodes, tmesh.tets, material)
+    com = np.array([b.com for b in subject.bones])
+    if t["regions"]:
+        elements = _regional_elements(case, subject, tmesh, material, com)
+    else:
+        elements = TetElements(tmesh.nodes, tmesh.tets, material)
     tm["elements_s"] = time.perf_counter() - t0
     mu_bar, lam_bar = lame(t["young_pa"], t["poisson"])
     attached = np.flatnonzero(tmesh.bone >= 0)
-    com = np.array([b.com for b in subject.bones])
     tissue = Tissue(
         mesh=tmesh,
         elements=elements,
@@ -208,7 +245,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     plugins: dict[str, dict[str, str]] = {}
     t0 = time.perf_counter()
     src = registry.create("subject", data["subject"]["source"], data["subject"]["options"], f"{case.path} [subject]")
-    plugins["subject"] = registry.describe(src)
+    plugins["subject"] = registry.describe(src, "subject")
     if subject is None:
         try:
             subject = src.build(case.base_dir)
@@ -222,11 +259,14 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     joints = build_joints(subject)
     timings["joints_s"] = time.perf_counter() - t0
     law = registry.create("joint_law", data["joints"]["law"], data["joints"]["options"], f"{case.path} [joints]")
-    plugins["joint_law"] = registry.describe(law)
+    plugins["joint_law"] = registry.describe(law, "joint_law")
     try:
         mult = joint_ratio_matrix(data["params"], joints.names, joints.types)
+        lv = law_values(law, data["params"])
     except KeyError as exc:
         raise CaseError(f"{case.path}: {exc.args[0]}") from None
+    if lv:
+        law = law.with_param_values(**lv)
 
     tissue = None
     mu = lam = 0.0
@@ -234,7 +274,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
         material = registry.create(
             "material", data["tissue"]["material"], data["tissue"]["options"], f"{case.path} [tissue]"
         )
-        plugins["material"] = registry.describe(material)
+        plugins["material"] = registry.describe(material, "material")
         tissue, tm = build_tissue(case, subject, material)
         timings.update({f"tissue_{k}": v for k, v in tm.items()})
         mu, lam = tissue.mu_bar * data["params"]["mu"], tissue.lam_bar * data["params"]["lambda"]
@@ -248,7 +288,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
         skin = SkinInfo(node_ids=ids, points=tissue.mesh.nodes[ids], normals=normals, areas=areas)
         n_nodes = len(tissue.mesh.nodes)
     scen = registry.create("load", data["load"]["scenario"], data["load"]["options"], f"{case.path} [load]")
-    plugins["load"] = registry.describe(scen)
+    plugins["load"] = registry.describe(scen, "load")
     t0 = time.perf_counter()
     ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir,
                       skin_surface=tissue.skin if tissue is not None else None)
@@ -264,9 +304,11 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
                             f"expected ({n_nodes}, 3)")
     timings["loads_s"] = time.perf_counter() - t0
 
+    sup_cls = registry.get("support", data["supports"]["variant"])
+    plugins["support"] = registry.describe(sup_cls, "support")
+
     engine_cls = registry.get("engine", data["solve"]["backend"])
-    plugins["engine"] = {"name": engine_cls.name, "version": engine_cls.version,
-                         "class": f"{engine_cls.__module__}.{engine_cls.__qualname__}"}
+    plugins["engine"] = registry.describe(engine_cls, "engine")
 
     vidx = np.array([names.index(v) for v in VERTEBRAE])
     return Model(
