@@ -22,6 +22,8 @@ from . import __version__, registry
 from .case import Case, dumps_toml
 from .equilibrium import Equilibrium, SolveSettings, feature_points, rest_state, spine_angles
 from .model import Model, build_model  # noqa: F401  (build_model: reuse a subject)
+from .report import progress, write_report, write_vtk
+from .report.geometry import solver_history, write_geometry
 from .results import write_json, write_npz, write_text
 
 
@@ -179,8 +181,10 @@ def _write_sensitivity(out: Path, model: Model, sens: dict[str, Any]) -> None:
     lines += [f"{p},{100 * t['max'][p]:.6g},{100 * t['rmse'][p]:.6g}" for p in S.params]
     write_text(out / "tolerances.csv", "\n".join(lines) + "\n")
     if "validation" in sens:
-        rows = ["param,step,max_rel_error"] + [f"{r['param']},{r['step']:g},{r['max_rel_error']:.6g}"
-                                               for r in sens["validation"]]
+        verts = list(sens["validation"][0]["per_vertebra"]) if sens["validation"] else []
+        rows = [",".join(["param,step,max_rel_error"] + [f"rel_error_{v}" for v in verts])]
+        rows += [",".join([f"{r['param']},{r['step']:g},{r['max_rel_error']:.6g}"]
+                          + [f"{r['per_vertebra'][v]:.6g}" for v in verts]) for r in sens["validation"]]
         write_text(out / "validation.csv", "\n".join(rows) + "\n")
 
 
@@ -220,6 +224,7 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
             "converged": eq.converged,
             "newton_iterations": eq.newton_iterations,
             "residual_norm": eq.residual_norm,
+            "load_steps": solver_history(eq),
         },
         "reactions": eq.reactions,
         "timings_s": timings,
@@ -239,7 +244,8 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
     """Build, solve, analyse and (with ``out_dir``) write the result files."""
     t_all = time.perf_counter()
     t0 = time.perf_counter()
-    model = build(case)
+    with progress.stage("building the model (subject, tissue mesh, loads)"):
+        model = build(case)
     t_build = time.perf_counter() - t0
     eq = solve(model)
     t0 = time.perf_counter()
@@ -249,7 +255,8 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
                **{f"equilibrium.{k}": v for k, v in eq.timings.items()}, "analyse": t_an}
     sens = None
     if case.data["sensitivity"]["enabled"]:
-        sens = sensitivities(model, eq)
+        with progress.stage("sensitivities"):
+            sens = sensitivities(model, eq)
         timings["sensitivity"] = sens["timings_s"]["sensitivity_step"]
         if "validation" in sens:
             timings["validation"] = sens["timings_s"]["validation"]
@@ -278,4 +285,11 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
         if sens is not None:
             _write_sensitivity(out, model, sens)
         write_json(out / "result.json", summary)
+        write_geometry(out, model, eq)
+        if case.data["output"]["report"]:
+            with progress.stage("report.html and figures"):
+                write_report([out])
+        if case.data["output"]["vtk"]:
+            with progress.stage("ParaView files (vtk/)"):
+                write_vtk(out)
     return Run(model=model, equilibrium=eq, summary=summary, out_dir=out)

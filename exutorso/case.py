@@ -75,7 +75,7 @@ SCHEMA: dict[str, Any] = {
         "bound_mm": 5.0,
         "n_modes": 4,
     },
-    "output": {"features": True, "tissue_nodes": False},
+    "output": {"features": True, "tissue_nodes": False, "report": True, "vtk": False},
 }
 _FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options")}
 _PLUGIN_SLOTS = {

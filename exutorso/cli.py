@@ -1,21 +1,36 @@
-"""Command line: ``exutorso run CASE --out DIR [--set key=value ...]``, ``exutorso plugins``,
-``exutorso case CASE`` (print the resolved case)."""
+"""Command line: ``exutorso run CASE --out DIR [--set key=value ...] [--vtk]``,
+``exutorso report DIR [DIR ...]`` (rebuild a run's report, or compare runs, without
+re-solving), ``exutorso plugins``, ``exutorso case CASE`` (print the resolved case).
+``--quiet`` / ``--verbose`` on ``run`` and ``report``: progress bars (on a terminal only)
+and the summary off, or the log and the timings on."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
+from pathlib import Path
 
 from . import registry
 from .case import CaseError, dumps_toml, load_case
 from .contracts import KINDS
 
 
+def _feedback(args) -> None:
+    from .report import progress
+
+    level = progress.QUIET if args.quiet else progress.VERBOSE if args.verbose else progress.NORMAL
+    progress.set_level(level)
+    if args.verbose:
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+
 def _run(args) -> int:
     from .api import run
 
-    extra = []
+    _feedback(args)
+    extra = ["output.vtk=true"] if args.vtk else []
     if args.check_fd:
         extra += ["sensitivity.enabled=true", "sensitivity.check_fd=true"]
     if args.validate:
@@ -23,6 +38,8 @@ def _run(args) -> int:
     case = load_case(args.case, overrides=args.set + extra)
     r = run(case, out_dir=args.out)
     s = r.summary
+    if args.quiet:
+        return _exit_code(s)
     print(f"case      {args.case}  ->  {args.out}")
     print(f"model     {s['model']['n_bodies']} bodies, {s['model']['n_joints']} joints, "
           f"{s['model']['n_dof']} dof" + (f", {s['model']['n_tets']} tets" if "n_tets" in s["model"] else ""))
@@ -47,12 +64,41 @@ def _run(args) -> int:
             print("validate  " + ", ".join(f"{100 * float(k):g} %: {100 * v:.2f} %"
                                            for k, v in sen["validation_max_rel_error"].items()))
     print(f"time      {s['timings_s']['total']:.2f} s")
+    if args.verbose:
+        for k, t in s["timings_s"].items():
+            print(f"  {k:38s} {t:10.3f}")
+    if case.data["output"]["report"]:
+        print(f"report    {args.out}/report.html")
+    if case.data["output"]["vtk"]:
+        print(f"paraview  {args.out}/vtk/run.pvd")
+    return _exit_code(s)
+
+
+def _exit_code(s: dict) -> int:
+    v = s["solver"]
     if "sensitivity" in s and isinstance(s["sensitivity"]["fd_check"], dict) and not s["sensitivity"]["fd_check"]["passed"]:
         print("error: the finite-difference check of the sensitivities failed; see result.json", file=sys.stderr)
         return 3
     if not v["converged"]:
         print("error: the static solve did not converge; see result.json", file=sys.stderr)
         return 2
+    return 0
+
+
+def _report(args) -> int:
+    from .report import write_report, write_vtk
+
+    _feedback(args)
+    if args.out is not None and len(args.dirs) == 1 and args.out.is_dir():
+        raise ValueError(f"report --out {args.out}: a folder; give the path of the .html file to write")
+    path = write_report(args.dirs, out=args.out)
+    if not args.quiet:
+        print(f"report    {path}")
+    if args.vtk:
+        for d in args.dirs:
+            pvd = write_vtk(d)
+            if not args.quiet:
+                print(f"paraview  {pvd}")
     return 0
 
 
@@ -76,7 +122,11 @@ def _case(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="exutorso", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("run", help="build, solve and analyse a case; write results to --out")
+    fb = argparse.ArgumentParser(add_help=False)
+    g = fb.add_mutually_exclusive_group()
+    g.add_argument("--quiet", "-q", action="store_true", help="no progress bars and no summary (errors only)")
+    g.add_argument("--verbose", "-v", action="store_true", help="also the log and the timings of every phase")
+    r = sub.add_parser("run", parents=[fb], help="build, solve and analyse a case; write results to --out")
     r.add_argument("case")
     r.add_argument("--out", required=True, help="result directory")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -85,7 +135,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="check the implicit sensitivities against central FD of the full solve")
     r.add_argument("--validate", action="store_true",
                    help="the paper's Fig. 4 validation: re-solve at 1 %% and 10 %% changes of each parameter")
+    r.add_argument("--vtk", action="store_true", help="also write ParaView files (DIR/vtk/run.pvd); "
+                   "same as --set output.vtk=true")
     r.set_defaults(func=_run)
+    rp = sub.add_parser("report", parents=[fb], help="rebuild the report of a run folder, or compare several, "
+                        "from their files (no solve)")
+    rp.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="run folders (written by exutorso run)")
+    rp.add_argument("--out", type=Path, default=None, help="the HTML file to write (default: DIR/report.html for "
+                    "one folder, report_<a>_vs_<b>.html here for several)")
+    rp.add_argument("--vtk", action="store_true", help="also write each folder's ParaView files (DIR/vtk/)")
+    rp.set_defaults(func=_report)
     c = sub.add_parser("case", help="print the resolved case (every default filled in)")
     c.add_argument("case")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from .linearization import Linearization
+from .report import progress
 from .params import Parameterisation
 
 
@@ -176,7 +177,7 @@ def fd_check(model, sens: Sensitivity, solve, settings, linearize, par: Paramete
     names = par.names if which is None else which
     out: dict[str, Any] = {"rel_step": rel_step, "params": {}, "passed": True}
     t0 = time.perf_counter()
-    for name in names:
+    for name in progress.iterate(names, "finite-difference check", unit="param"):
         p = par.names.index(name)
         h = rel_step * xi0[p]
         z, e = {}, {}
@@ -216,7 +217,8 @@ def validate(model, eq0, sens: Sensitivity, solve, settings, steps=(0.01, 0.1)) 
     """Fig. 4: relative error of the linear prediction for each parameter and step.
 
     Error per vertebra: RMS over its corners of ``|dz_true - S dxi|``, normalised by the
-    largest per-vertebra RMS displacement under the brace.
+    largest per-vertebra RMS displacement under the brace. Each row:
+    ``{'param', 'step', 'max_rel_error', 'per_vertebra': {vertebra: relative error}}``.
     """
     from .equilibrium import feature_points, rest_state
 
@@ -230,12 +232,14 @@ def validate(model, eq0, sens: Sensitivity, solve, settings, steps=(0.01, 0.1)) 
     rows = []
     par_names = sens.params
     given = model.case.data["params"] if model.case is not None else {}
-    for p, name in enumerate(par_names):
+    for p, name in enumerate(progress.iterate(par_names, "validation (Fig. 4)", unit="param")):
         xi = float(given.get(name, 1.0))
         for step in steps:
             _, _, z = _solve_z(model, {name: xi * (1 + step)}, solve, settings)
             pred = z0 + (sens.S[:, p] * xi * step).reshape(-1, 3)
             e = np.linalg.norm(z - pred, axis=1)
-            per = [np.sqrt(np.mean(e[bones == b] ** 2)) for b in dict.fromkeys(bones[vert])]
-            rows.append({"param": name, "step": step, "max_rel_error": float(max(per) / norm)})
+            names = list(dict.fromkeys(bones[vert]))
+            per = [np.sqrt(np.mean(e[bones == b] ** 2)) for b in names]
+            rows.append({"param": name, "step": step, "max_rel_error": float(max(per) / norm),
+                         "per_vertebra": {str(b): float(v / norm) for b, v in zip(names, per)}})
     return rows

@@ -37,6 +37,7 @@ from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 from exutorso.assembly import FreeTangent, RxyzAssembly
 from exutorso.equilibrium import Equilibrium, SolveSettings
 from exutorso.linearization import Linearization, rxyz_linearization
+from exutorso.report import progress
 
 
 def _container(K: sp.spmatrix, factor: float) -> "exu.MatrixContainer":
@@ -324,6 +325,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     skipped: dict[str, str] = {}
     iterations, factorizations, halvings = 0, 0, 0
     steps: list[dict] = []
+    history: list[float] = []  # residual norm of each Newton iterate of the current load step [N, N*m]
     message = ""
 
     def norm(r):
@@ -400,6 +402,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         r = res(qk, t)
         e = e_ref = norm(r)
         e_prev = np.inf
+        history.clear()
+        history.append(e)
         eta = ETA_MAX
         it = 0
         while True:
@@ -442,16 +446,20 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 return False, qk, it, e, (f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
                                           f"after {max_halvings} halvings")
             qk, r, e, e_prev = qn, rn, en, e
+            history.append(e)
             it += 1
 
     dt_max = 1.0 / max(1, settings.load_steps)
     t_done, dt = 0.0, dt_max
     ok = True
+    bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
     while t_done < 1.0 - 1e-12:
         t = min(1.0, t_done + dt)
         good, q_new, it, e, why = load_step(q, t)
         iterations += it
-        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good})
+        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
+                      "residual_history": list(history)})
+        bar.update(t_done if not good else t, it, e)
         if good:
             q, t_done = q_new, t
             dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
@@ -462,6 +470,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             limit = "step size below 1e-8" if dt < 1e-8 else f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
             break
+    bar.close()
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()

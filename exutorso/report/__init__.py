@@ -1,0 +1,28 @@
+"""Results a modeller can look at, built from the files of a run folder.
+
+    rundata.py   read a run folder (result.json, features.npz, geometry.npz, ...)
+    geometry.py  write geometry.npz: bone and skin surfaces, tissue mesh, poses
+    figures.py   the paper's Figs. 3-6, the pressure field, Table 2, convergence (matplotlib)
+    html.py      the self-contained report.html of one run or a comparison of runs
+    vtk.py       ParaView export via meshio (.vtu files and a .pvd collection)
+    progress.py  progress bars on a terminal
+
+``exutorso report DIR [DIR ...]`` and :func:`write_report` rebuild a report without
+re-solving. Importing this package is cheap; matplotlib and meshio load on use.
+"""
+
+from __future__ import annotations
+
+
+def write_report(dirs, out=None, figures_dir=None):
+    """Write the HTML report of one run folder or the comparison of several (see :mod:`.html`)."""
+    from .html import write_report as _write
+
+    return _write(dirs, out=out, figures_dir=figures_dir)
+
+
+def write_vtk(run_dir, out_dir=None):
+    """Write the ParaView files of a run folder (see :mod:`.vtk`)."""
+    from .vtk import write_vtk as _write
+
+    return _write(run_dir, out_dir=out_dir)

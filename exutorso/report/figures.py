@@ -1,0 +1,476 @@
+"""The figures of a run or of runs side by side (matplotlib, headless: ``Figure`` objects
+on the Agg canvas, never pyplot), each written as PNG and SVG.
+
+    spine        Fig. 3: skeleton and skin at rest and in the brace, seen from the back;
+                 vertebrae coloured by displacement, Cobb end plates and angle marked
+    pressure     skin pressure of the brace on the unwrapped skin, and the brace shell
+                 (or the pad totals); for a skeleton-only run the bone forces
+    validation   Fig. 4: linearisation error per vertebra, 1 % and 10 % changes (log colours)
+    displacement Fig. 5: per-vertebra displacement for a 100 % change of the top parameters
+    modes        Fig. 6: the first four right singular vectors scaled by their singular value
+    tolerances   Table 2 as a chart: sensitivity-based tolerances, log scale, 100 % marked
+    convergence  Newton residual per iteration, per load step
+
+Every function takes a list of :class:`~.rundata.RunData` (one panel column per run, so
+``exutorso report runs/scoliosis runs/healthy`` draws the subjects side by side) and
+returns a ``Figure``, or ``None`` when no run holds the data it needs. Views from the
+back: the subject's left is on the left of the picture (global X points to the
+subject's left, Y cranially, Z anteriorly).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.collections import PolyCollection
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.figure import Figure
+
+from .rundata import VERTEBRAE, RunData, loaded_bone_vertices
+
+BONE_GREY = np.array([0.86, 0.84, 0.78])
+DISP_CMAP = "viridis"
+PRESSURE_CMAP = "magma_r"
+N_TOP = 6
+
+
+def _fig(n_cols: int, n_rows: int = 1, w: float = 4.2, h: float = 4.2) -> Figure:
+    return Figure(figsize=(w * n_cols, h * n_rows), layout="constrained")
+
+
+def _back_view(ax, title: str) -> None:
+    """Axes in mm, seen from the back (subject's left on the left)."""
+    ax.set_aspect("equal")
+    ax.invert_xaxis()
+    ax.set_xlabel("X [mm]   (<- subject's left | right ->)")
+    ax.set_ylabel("Y [mm] (cranial)")
+    ax.set_title(title, fontsize=10)
+
+
+def _shade(faces_xyz: np.ndarray) -> np.ndarray:
+    """Lambert factor of each triangle seen along +Z (from the back)."""
+    n = np.cross(faces_xyz[:, 1] - faces_xyz[:, 0], faces_xyz[:, 2] - faces_xyz[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-30
+    return 0.45 + 0.55 * np.abs(n[:, 2])
+
+
+def _draw_mesh(ax, V: np.ndarray, F: np.ndarray, colors: np.ndarray, alpha: float = 1.0, zorder: int = 2) -> None:
+    """Triangles ``V[F]`` projected on X-Y, painted back to front as seen from behind
+    (largest Z first), shaded; ``colors`` (n_faces, 3)."""
+    tri = V[F]
+    order = np.argsort(-tri[:, :, 2].mean(axis=1))
+    tri = tri[order]
+    rgb = np.clip(colors[order] * _shade(tri)[:, None], 0, 1)
+    pc = PolyCollection(1e3 * tri[:, :, :2], facecolors=np.c_[rgb, np.full(len(rgb), alpha)],
+                        edgecolors="none", zorder=zorder, rasterized=True)
+    ax.add_collection(pc)
+
+
+def _skin_surface(geo: dict, loaded: bool) -> tuple[np.ndarray, np.ndarray] | None:
+    if "skin_faces" in geo:
+        return (geo["nodes_loaded"] if loaded else geo["nodes_rest"]), geo["skin_faces"]
+    if "skin_vertices" in geo:
+        return geo["skin_vertices"], geo["skin_faces_surface"]
+    return None
+
+
+def _vertebra_names(geo: dict) -> list[str]:
+    return [str(geo["bone_names"][i]) for i in geo["vertebra_index"]]
+
+
+def _cobb_lines(ax, run: RunData, loaded: bool) -> None:
+    """The end plates that define the Cobb angle, extended, and the angle."""
+    geo = run.geometry
+    cobb = run.result.get("cobb_deg", {})
+    key = "loaded" if loaded else "rest"
+    ends = cobb.get(f"{key}_end_vertebrae")
+    if not ends or cobb.get(key) is None:
+        return
+    names = _vertebra_names(geo)
+    pos = geo["position"] if loaded else geo["com_rest"]
+    for name, plate in zip(ends, ("endplate_sup", "endplate_inf")):
+        if name not in names:
+            continue
+        j = names.index(name)
+        b = int(geo["vertebra_index"][j])
+        n = geo[plate][j]
+        if loaded:
+            n = geo["rotation"][b] @ n
+        d = np.array([n[1], -n[0]])
+        d /= np.linalg.norm(d) + 1e-30
+        c = pos[b, :2]
+        seg = 1e3 * np.array([c - 0.09 * d, c + 0.09 * d])
+        ax.plot(seg[:, 0], seg[:, 1], color="crimson", lw=1.6, zorder=5)
+        ax.annotate(name, 1e3 * (c + 0.095 * d), color="crimson", fontsize=8, zorder=6, ha="center", va="center")
+    ax.text(0.03, 0.97, f"Cobb {cobb[key]:.1f}\N{DEGREE SIGN} ({ends[0]}-{ends[1]})", transform=ax.transAxes,
+            ha="left", va="top", fontsize=10, color="crimson", fontweight="bold", zorder=7,
+            bbox=dict(facecolor="white", alpha=0.8, edgecolor="none"))
+
+
+def fig_spine(runs: list[RunData]) -> Figure | None:
+    """Fig. 3: each run at rest and in the brace, from the back."""
+    runs = [r for r in runs if r.geometry is not None]
+    if not runs:
+        return None
+    fig = _fig(2 * len(runs), w=3.6, h=5.4)
+    axes = fig.subplots(1, 2 * len(runs), sharey=True, squeeze=False)[0]
+    cmap = colormaps[DISP_CMAP]
+    for k, run in enumerate(runs):
+        geo = run.geometry
+        disp = run.result.get("spine", {}).get("vertebra_rms_corner_displacement_mm", {})
+        vmax = max(disp.values()) if disp else 1.0
+        norm = Normalize(0.0, vmax)
+        owner = geo["bone_vertex_bone"][geo["bone_faces"][:, 0]]
+        names = geo["bone_names"]
+        for col, loaded in enumerate((False, True)):
+            ax = axes[2 * k + col]
+            skin = _skin_surface(geo, loaded)
+            if skin is not None:
+                _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.18,
+                           zorder=1)
+            V = loaded_bone_vertices(geo) if loaded else geo["bone_vertices"]
+            colors = np.tile(BONE_GREY, (len(owner), 1))
+            if loaded:
+                for b, name in enumerate(names):
+                    if str(name) in disp:
+                        colors[owner == b] = cmap(norm(disp[str(name)]))[:3]
+            _draw_mesh(ax, V, geo["bone_faces"], colors)
+            _cobb_lines(ax, run, loaded)
+            _back_view(ax, f"{run.label}: {'in the brace' if loaded else 'at rest'}")
+            ax.autoscale_view()
+            if col == 1:
+                sm = _scalar_mappable(cmap, norm)
+                fig.colorbar(sm, ax=ax, shrink=0.6, label="vertebra displacement [mm] (RMS of box corners)")
+            if k > 0 or col > 0:
+                ax.set_ylabel("")
+    fig.suptitle("Spine and torso from the back (Fig. 3)", fontsize=11)
+    return fig
+
+
+def _scalar_mappable(cmap, norm):
+    from matplotlib.cm import ScalarMappable
+
+    sm = ScalarMappable(norm=norm, cmap=cmap)
+    sm.set_array([])
+    return sm
+
+
+def skin_pressure(run: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(nodes_rest (n, 3) [m], skin_faces (f, 3), pressure (n,) [kPa])``: the nodal skin
+    force divided by the node's share (a third) of its skin triangles' rest area."""
+    geo, sf = run.geometry, run.skin_forces
+    if geo is None or sf is None or "skin_faces" not in geo or len(sf["points"]) == 0:
+        return None
+    from scipy.spatial import cKDTree
+
+    X, F = geo["nodes_rest"], geo["skin_faces"]
+    tri = X[F]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    node_area = np.bincount(F.ravel(), weights=np.repeat(area / 3, 3), minlength=len(X))
+    dist, idx = cKDTree(X).query(sf["points"])
+    if dist.max() > 1e-9:
+        raise ValueError(f"{run.path}/skin_forces.npz: {int((dist > 1e-9).sum())} force points are not tissue "
+                         f"nodes of geometry.npz (farthest {dist.max():.3g} m); the files are from different runs")
+    p = np.zeros(len(X))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p[idx] = np.where(node_area[idx] > 0, np.linalg.norm(sf["forces"], axis=1) / node_area[idx], 0.0)
+    return X, F, 1e-3 * p
+
+
+def _unwrap(X: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(n, 2): angle around the torso axis [deg] (0 at the back, +90 at the subject's left)
+    and height [mm]."""
+    th = np.degrees(np.arctan2(X[:, 0] - centre[0], -(X[:, 2] - centre[2])))
+    return np.c_[th, 1e3 * X[:, 1]]
+
+
+def _contact_lines(c: dict) -> list[str]:
+    def f(k, scale=1.0, fmt=".1f"):
+        v = c.get(k)
+        return "-" if not isinstance(v, (int, float)) else format(scale * v, fmt)
+
+    return [f"normal force      {f('total_normal_N')} N", f"tangential force  {f('total_tangential_N')} N",
+            f"contact area      {f('contact_area_m2', 1e4, '.0f')} cm2",
+            f"peak pressure     {f('peak_pressure_kPa')} kPa", f"mean pressure     {f('mean_pressure_kPa')} kPa",
+            f"active nodes      {c.get('n_active_nodes', '-')}", f"slip fraction     {f('slip_fraction', 1, '.2f')}",
+            f"strap tension     {f('strap_tension_N')} N", f"friction coeff.   {f('friction_coefficient', 1, '.2f')}",
+            f"converged         {c.get('converged', '-')}"]
+
+
+def _pad_totals(ax, run: RunData) -> None:
+    """Bars of the pad forces, each with its peak pressure and area."""
+    load = run.result.get("load", {})
+    pads = load.get("pads", [])
+    names = [f"{p.get('pad', '?')}\n({p.get('side') or ', '.join(p.get('bones', []))})" for p in pads]
+    forces = [float(p.get("force_N", 0.0)) for p in pads]
+    y = np.arange(len(pads))
+    ax.barh(y, forces, color="tab:orange")
+    for i, p in enumerate(pads):
+        txt = []
+        if "peak_pressure_kPa" in p:
+            txt.append(f"peak {p['peak_pressure_kPa']:.1f} kPa")
+        if "area_m2" in p:
+            txt.append(f"{1e4 * p['area_m2']:.0f} cm\N{SUPERSCRIPT TWO}")
+        ax.text(forces[i] * 0.03, i, f"{forces[i]:.1f} N" + ("\n" + ", ".join(txt) if txt else ""),
+                va="center", fontsize=8)
+    ax.set_yticks(y, names, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("pad force [N]")
+    ax.set_title(f"{run.label}: pad totals, {load.get('total_N', float('nan')):.0f} N in all", fontsize=10)
+
+
+def fig_pressure(runs: list[RunData]) -> Figure | None:
+    """The brace's skin pressure field (unwrapped skin) and the brace shell or the pad
+    totals; for a skeleton-only run, the pad forces on the bones."""
+    runs = [r for r in runs if r.geometry is not None]
+    if not runs:
+        return None
+    fig = _fig(2 * len(runs), w=4.4, h=5.0)
+    axes = fig.subplots(1, 2 * len(runs), squeeze=False)[0]
+    for k, run in enumerate(runs):
+        a_map, a_side = axes[2 * k], axes[2 * k + 1]
+        geo = run.geometry
+        sp = skin_pressure(run)
+        if sp is not None:
+            X, F, p = sp
+            centre = geo["com_rest"][geo["vertebra_index"]].mean(axis=0)
+            uv = _unwrap(X, centre)
+            span = np.ptp(uv[F, 0], axis=1)
+            keep = span < 180.0  # triangles across the seam at the front
+            vmax = max(p.max(), 1e-9)
+            a_map.tripcolor(uv[:, 0], uv[:, 1], F[keep], p, shading="gouraud", cmap=PRESSURE_CMAP,
+                            vmin=0.0, vmax=vmax, rasterized=True)
+            sm = _scalar_mappable(colormaps[PRESSURE_CMAP], Normalize(0.0, vmax))
+            fig.colorbar(sm, ax=a_map, shrink=0.7, label="skin pressure [kPa]")
+            for pad in run.result.get("load", {}).get("pads", []):
+                if "centre" in pad:
+                    c = _unwrap(np.array([pad["centre"]]), centre)[0]
+                    a_map.annotate(f"{pad['pad']} {pad['force_N']:.0f} N", c + [0, 70], fontsize=8,
+                                   ha="center", va="bottom", bbox=dict(facecolor="white", alpha=0.8, lw=0))
+            a_map.set_xlim(180, -180)
+            a_map.set_xticks([180, 90, 0, -90, -180], ["front", "left", "back", "right", "front"])
+            a_map.set_ylabel("Y [mm] (cranial)")
+            a_map.set_title(f"{run.label}: skin pressure (unwrapped)", fontsize=10)
+        else:
+            _draw_mesh(a_map, geo["bone_vertices"], geo["bone_faces"],
+                       np.tile(BONE_GREY, (len(geo["bone_faces"]), 1)))
+            P, Fo = 1e3 * geo["load_point"], geo["load_force"]
+            if len(P):
+                a_map.quiver(P[:, 0] - 0.5 * Fo[:, 0], P[:, 1] - 0.5 * Fo[:, 1], Fo[:, 0], Fo[:, 1],
+                             angles="xy", scale_units="xy", scale=2.0, color="tab:red", width=0.012, zorder=5)
+            _back_view(a_map, f"{run.label}: pad forces on the bones\n(arrow length: 0.5 mm per N)")
+            a_map.autoscale_view()
+        if run.brace:
+            _draw_brace(a_side, run)
+        else:
+            _pad_totals(a_side, run)
+    fig.suptitle("Brace load on the torso", fontsize=11)
+    return fig
+
+
+def _draw_brace(ax, run: RunData) -> None:
+    """The brace shell (loaded if present, else at rest) over the skin, from the back, with
+    the contact totals written below."""
+    geo = run.geometry
+    skin = _skin_surface(geo, True)
+    if skin is not None:
+        _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.5, zorder=1)
+    mesh = run.brace.get("loaded", run.brace.get("rest"))
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+    _draw_mesh(ax, V, F, np.tile([0.25, 0.45, 0.85], (len(F), 1)), alpha=0.55, zorder=3)
+    _back_view(ax, f"{run.label}: brace shell ({'loaded' if 'loaded' in run.brace else 'rest'})")
+    ax.autoscale_view()
+    c = run.result.get("load", {}).get("contact") or {}
+    if c:
+        ax.text(0.02, 0.02, "\n".join(_contact_lines(c)), transform=ax.transAxes, ha="left", va="bottom",
+                fontsize=7, family="monospace", zorder=8, bbox=dict(facecolor="white", alpha=0.85, lw=0))
+
+
+def _validation_matrix(run: RunData, step: float, params: list[str]) -> np.ndarray | None:
+    rows = {r["param"]: r for r in run.validation or [] if abs(r["step"] - step) < 1e-12 and r.get("per_vertebra")}
+    if not rows:
+        return None
+    verts = [v for v in VERTEBRAE if v in next(iter(rows.values()))["per_vertebra"]]
+    M = np.full((len(params), len(verts)), np.nan)
+    for i, p in enumerate(params):
+        if p in rows:
+            M[i] = [rows[p]["per_vertebra"][v] for v in verts]
+    return M
+
+
+def _top_params(run: RunData, n: int = N_TOP) -> list[str]:
+    sens = run.result.get("sensitivity", {})
+    ranking = sens.get("ranking") or []
+    return list(ranking[:n])
+
+
+def fig_validation(runs: list[RunData]) -> Figure | None:
+    """Fig. 4: relative linearisation error per vertebra (log colours) for the most
+    sensitive parameters, for each validation step."""
+    runs = [r for r in runs if r.validation and any(x.get("per_vertebra") for x in r.validation)]
+    if not runs:
+        return None
+    steps = sorted({r["step"] for run in runs for r in run.validation})
+    allv = [v for run in runs for r in run.validation for v in r["per_vertebra"].values() if v > 0]
+    norm = LogNorm(max(min(allv), 1e-6), max(allv))
+    fig = _fig(len(steps) * len(runs), w=4.6, h=3.0)
+    axes = fig.subplots(1, len(steps) * len(runs), squeeze=False)[0]
+    im = None
+    for k, run in enumerate(runs):
+        validated = list(dict.fromkeys(r["param"] for r in run.validation))
+        params = [p for p in _top_params(run, len(validated)) if p in validated][:N_TOP] or validated[:N_TOP]
+        for j, step in enumerate(steps):
+            ax = axes[k * len(steps) + j]
+            M = _validation_matrix(run, step, params)
+            if M is None:
+                ax.axis("off")
+                continue
+            im = ax.imshow(np.where(M > 0, M, np.nan), norm=norm, cmap="magma", aspect="auto")
+            ax.set_yticks(range(len(params)), params)
+            ax.set_xticks(range(M.shape[1]), VERTEBRAE[: M.shape[1]], rotation=90, fontsize=7)
+            ax.set_title(f"{run.label}: {100 * step:g} % change", fontsize=10)
+    if im is not None:
+        fig.colorbar(im, ax=list(axes), shrink=0.8, label="error / max vertebra displacement [-]")
+    fig.suptitle("Linearisation error per vertebra (Fig. 4)", fontsize=11)
+    return fig
+
+
+def fig_displacement(runs: list[RunData]) -> Figure | None:
+    """Fig. 5: per-vertebra RMS displacement for a 100 % change of each top parameter."""
+    runs = [r for r in runs if r.sensitivity is not None]
+    if not runs:
+        return None
+    fig = _fig(len(runs), w=5.2, h=3.6)
+    axes = fig.subplots(1, len(runs), sharey=True, squeeze=False)[0]
+    for ax, run in zip(axes, runs):
+        s = run.sensitivity
+        params = [str(p) for p in s["params"]]
+        bones = [str(b) for b in s["per_bone_names"]]
+        top = [p for p in _top_params(run) if p in params]
+        x = np.arange(len(bones))
+        for p in top:
+            ax.plot(x, 1e3 * s["per_bone_rms"][:, params.index(p)], marker="o", ms=3, label=p)
+        ax.set_xticks(x, bones, rotation=90, fontsize=8)
+        ax.set_ylabel("RMS displacement of box corners [mm]")
+        ax.set_title(f"{run.label}", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, title="100 % change of", title_fontsize=8)
+    fig.suptitle("Per-vertebra displacement for a 100 % parameter change (Fig. 5)", fontsize=11)
+    return fig
+
+
+def fig_modes(runs: list[RunData], n_modes: int = 4) -> Figure | None:
+    """Fig. 6: the first right singular vectors scaled by their singular value, RMS per corner."""
+    runs = [r for r in runs if r.sensitivity is not None]
+    if not runs:
+        return None
+    k = min(n_modes, min(r.sensitivity["modes_scaled"].shape[1] for r in runs))
+    fig = _fig(len(runs), k, w=6.0, h=1.9)
+    axes = fig.subplots(k, len(runs), sharex="col", squeeze=False)
+    for c, run in enumerate(runs):
+        s = run.sensitivity
+        params = [str(p) for p in s["params"]]
+        for j in range(k):
+            ax = axes[j, c]
+            v = 1e3 * s["modes_scaled"][:, j]
+            ax.bar(range(len(params)), v, color=np.where(v >= 0, "tab:blue", "tab:orange"))
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_ylabel(f"mode {j + 1} [mm]", fontsize=8)
+            if j == 0:
+                ax.set_title(f"{run.label}", fontsize=10)
+        axes[-1, c].set_xticks(range(len(params)), params, rotation=90, fontsize=8)
+    fig.suptitle("First right singular vectors x singular value / sqrt(n corners) (Fig. 6)", fontsize=11)
+    return fig
+
+
+def fig_tolerances(runs: list[RunData]) -> Figure | None:
+    """Table 2 as a chart: sensitivity-based tolerances [%] (5 mm max and RMSE), log scale,
+    the linear-regime limit (100 %) marked."""
+    runs = [r for r in runs if r.tolerances]
+    if not runs:
+        return None
+    fig = _fig(len(runs), w=4.6, h=6.0)
+    axes = fig.subplots(1, len(runs), sharex=True, squeeze=False)[0]
+    for ax, run in zip(axes, runs):
+        rows = run.tolerances
+        names = [r["param"] if r["param"] != "all" else "all (uniform)" for r in rows]
+        y = np.arange(len(rows))
+        ax.barh(y - 0.2, [r["max_5mm_pct"] for r in rows], height=0.4, label="5 mm max", color="tab:blue")
+        ax.barh(y + 0.2, [r["rmse_5mm_pct"] for r in rows], height=0.4, label="5 mm RMSE", color="tab:green")
+        ax.set_xscale("log")
+        ax.axvline(100.0, color="crimson", ls="--", lw=1.2)
+        ax.text(100.0, -0.9, " linear-regime limit (100 %)", color="crimson", fontsize=8, va="bottom")
+        ax.set_yticks(y, names, fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlabel("tolerance on the parameter [%]")
+        ax.set_title(run.label, fontsize=10)
+        ax.grid(axis="x", which="both", alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle("Parameter tolerances for a 5 mm bound (Table 2)", fontsize=11)
+    return fig
+
+
+def fig_convergence(runs: list[RunData]) -> Figure | None:
+    """Newton residual norm per iteration, each load step in its own colour."""
+    runs = [r for r in runs if r.result.get("solver", {}).get("load_steps")]
+    if not runs:
+        return None
+    fig = _fig(len(runs), w=4.8, h=3.2)
+    axes = fig.subplots(1, len(runs), squeeze=False)[0]
+    for ax, run in zip(axes, runs):
+        start = 0
+        for i, st in enumerate(run.result["solver"]["load_steps"]):
+            h = [v for v in st.get("residual_history", []) if v is not None and v > 0]
+            if not h:
+                continue
+            it = np.arange(start, start + len(h))
+            ax.semilogy(it, h, marker="o", ms=3, label=f"step {i + 1}: load {st['load_factor']:.2f}"
+                        + ("" if st.get("converged", True) else " (cut back)"))
+            start += len(h)
+        tol = run.result.get("resolved_case", {}).get("solve", {}).get("abs_tol")
+        if tol:
+            ax.axhline(tol, color="grey", ls=":", lw=1)
+            ax.text(0, tol, " abs_tol", color="grey", fontsize=7, va="bottom")
+        ax.set_xlabel("Newton iterate (all load steps)")
+        ax.set_ylabel("residual norm [N, N m]")
+        ax.set_title(run.label, fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle("Solver convergence", fontsize=11)
+    return fig
+
+
+FIGURES = {
+    "spine": ("Fig. 3: spine and torso from the back", fig_spine),
+    "pressure": ("Brace load: skin pressure and the brace or pad totals", fig_pressure),
+    "validation": ("Fig. 4: linearisation error per vertebra", fig_validation),
+    "displacement": ("Fig. 5: per-vertebra displacement for a 100 % change", fig_displacement),
+    "modes": ("Fig. 6: scaled right singular vectors", fig_modes),
+    "tolerances": ("Table 2: parameter tolerances", fig_tolerances),
+    "convergence": ("Solver convergence", fig_convergence),
+}
+
+
+def render_all(runs: list[RunData], out_dir: str | Path, dpi: int = 110) -> dict[str, dict]:
+    """Render every figure the runs have data for into ``out_dir`` as ``<key>.png`` and
+    ``<key>.svg``; ``{key: {'title', 'png', 'svg'}}`` in the order of :data:`FIGURES`
+    (figures without data are left out)."""
+    from ..results import _atomic_write
+    import io
+
+    out = Path(out_dir)
+    done: dict[str, dict] = {}
+    for key, (title, fn) in FIGURES.items():
+        fig = fn(runs)
+        if fig is None:
+            continue
+        paths = {}
+        for fmt in ("png", "svg"):
+            buf = io.BytesIO()
+            fig.savefig(buf, format=fmt, dpi=dpi, metadata={"Date": None} if fmt == "svg" else None)
+            paths[fmt] = out / f"{key}.{fmt}"
+            _atomic_write(paths[fmt], buf.getvalue())
+        done[key] = {"title": title, **paths}
+    return done
