@@ -58,8 +58,12 @@ def _shade(faces_xyz: np.ndarray) -> np.ndarray:
 
 def _draw_mesh(ax, V: np.ndarray, F: np.ndarray, colors: np.ndarray, alpha: float = 1.0, zorder: int = 2) -> None:
     """Triangles ``V[F]`` projected on X-Y, painted back to front as seen from behind
-    (largest Z first), shaded; ``colors`` (n_faces, 3)."""
+    (largest Z first), shaded; ``colors`` (n_faces, 3). Triangles that face away from the
+    viewer are left out (hidden on a closed, outward-oriented surface)."""
     tri = V[F]
+    n_z = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2]
+    front = n_z <= 0.0  # outward normal towards -Z: faces the viewer behind the subject
+    tri, colors = tri[front], colors[front]
     order = np.argsort(-tri[:, :, 2].mean(axis=1))
     tri = tri[order]
     rgb = np.clip(colors[order] * _shade(tri)[:, None], 0, 1)
@@ -128,7 +132,7 @@ def fig_spine(runs: list[RunData]) -> Figure | None:
             ax = axes[2 * k + col]
             skin = _skin_surface(geo, loaded)
             if skin is not None:
-                _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.18,
+                _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.32,
                            zorder=1)
             V = loaded_bone_vertices(geo) if loaded else geo["bone_vertices"]
             colors = np.tile(BONE_GREY, (len(owner), 1))

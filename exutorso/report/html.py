@@ -168,7 +168,12 @@ def _load(run: RunData) -> str:
         keys = ["total_normal_N", "total_tangential_N", "contact_area_m2", "peak_pressure_kPa", "mean_pressure_kPa",
                 "n_active_nodes", "slip_fraction", "net_force_on_brace_N", "strap_tension_N", "friction_coefficient",
                 "converged"]
-        rows = [[k, c[k] if not isinstance(c[k], list) else ", ".join(f"{v:.3g}" for v in c[k])] for k in keys if k in c]
+        def fmt(v):
+            if isinstance(v, list):
+                return ", ".join(f"{x:.4g}" for x in v)
+            return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+        rows = [[k, fmt(c[k])] for k in keys if k in c]
         return "<h3>Brace contact totals</h3>" + _table(rows, ["quantity", "value"])
     pads = load.get("pads", [])
     rows = []

@@ -1,0 +1,404 @@
+"""The run report: figures, report.html (also in a real headless Chromium), the
+``exutorso report`` command, the ParaView export, progress feedback.
+
+One coarse scoliosis run (3000 tets, validation of three parameters, VTK on) and one
+skeleton-only run are computed once per session; the brace-contact path is tested on a
+copy of the scoliosis folder with a synthetic brace shell and contact block."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import exutorso as et
+from exutorso.cli import main
+from exutorso.report import progress
+from exutorso.report.figures import FIGURES
+from exutorso.report.rundata import VERTEBRAE, read_run
+
+from chromium_page import Page, find_chromium
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+VALIDATED = ["kv_beta", "mu", "kv_gamma", "kv_alpha", "lambda", "kv_x"]
+
+
+@pytest.fixture(scope="session")
+def scoliosis_run(tmp_path_factory) -> Path:
+    """Coarse scoliosis run with the sensitivities of the six usually top-ranked parameters,
+    their Fig. 4 validation and the ParaView export."""
+    out = tmp_path_factory.mktemp("scoliosis")
+    case = et.load_case(CASES / "scoliosis.toml", overrides=[
+        "tissue.n_tets=3000", "sensitivity.validate=true", f"sensitivity.params={json.dumps(VALIDATED)}",
+        "output.vtk=true"])
+    et.run(case, out_dir=out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def bone_pads_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bone_pads")
+    et.run(et.load_case(CASES / "bone_pads.toml"), out_dir=out)
+    return out
+
+
+def _png(path: Path) -> np.ndarray:
+    from matplotlib.image import imread
+
+    img = imread(path)
+    assert img.ndim == 3 and img.shape[2] in (3, 4), path
+    return img[:, :, :3]
+
+
+def _share_near(img: np.ndarray, rgb, tol: float = 0.08) -> float:
+    """Share of pixels within ``tol`` (per channel) of the colour ``rgb`` (0..1)."""
+    return float(np.mean(np.all(np.abs(img - np.asarray(rgb)) < tol, axis=2)))
+
+
+def _share_cmap(img: np.ndarray, cmap: str, lo: float, hi: float, tol: float = 0.04) -> float:
+    """Share of pixels close to the colour map ``cmap`` between ``lo`` and ``hi``."""
+    from matplotlib import colormaps
+
+    from scipy.spatial import cKDTree
+
+    cols = colormaps[cmap](np.linspace(lo, hi, 64))[:, :3]
+    d, _ = cKDTree(cols).query(img.reshape(-1, 3), p=np.inf, distance_upper_bound=tol)
+    return float(np.mean(np.isfinite(d)))
+
+
+# ---------------------------------------------------------------- figures
+def test_every_figure_is_written_as_png_and_svg(scoliosis_run):
+    figs = scoliosis_run / "figures"
+    for key in FIGURES:
+        for fmt in ("png", "svg"):
+            f = figs / f"{key}.{fmt}"
+            assert f.is_file(), f
+            assert 10_000 < f.stat().st_size < 3_000_000, (f, f.stat().st_size)
+        img = _png(figs / f"{key}.png")
+        assert img.shape[0] > 300 and img.shape[1] > 400
+        assert (figs / f"{key}.svg").read_text().lstrip().startswith("<?xml")
+
+
+def test_spine_figure_shows_a_coloured_spine_and_the_cobb_lines(scoliosis_run):
+    img = _png(scoliosis_run / "figures" / "spine.png")
+    right = img[:, img.shape[1] // 2:]  # the loaded panel and its colour bar
+    left = img[:, : img.shape[1] // 2]
+    # vertebrae in the brace coloured by displacement (viridis), beyond the colour bar alone
+    assert _share_cmap(right, "viridis", 0.0, 1.0) > 0.02
+    # the rest panel has bone-grey vertebrae and no viridis spine
+    assert _share_cmap(left, "viridis", 0.1, 0.9) < 0.2 * _share_cmap(right, "viridis", 0.1, 0.9)
+    assert _share_near(left, (0.86, 0.84, 0.78), 0.12) > 0.01
+    # the Cobb end plates and label in crimson on both panels
+    for half in (left, right):
+        assert _share_near(half, (0.863, 0.078, 0.235), 0.12) > 1e-4
+
+
+def test_pressure_figure_shows_the_pads(scoliosis_run, bone_pads_run):
+    img = _png(scoliosis_run / "figures" / "pressure.png")
+    # the dark end of the pressure colour map: the pad centres
+    assert _share_cmap(img[:, : img.shape[1] // 2], "magma_r", 0.45, 0.85) > 0.002
+    # pad totals as orange bars
+    assert _share_near(img, (1.0, 0.498, 0.055), 0.05) > 0.02
+    # skeleton-only: no skin pressure, force arrows in red on the bones
+    img = _png(bone_pads_run / "figures" / "pressure.png")
+    assert _share_cmap(img, "magma_r", 0.45, 0.85) < 1e-4
+    assert _share_near(img, (0.839, 0.153, 0.157), 0.08) > 1e-4
+
+
+def test_tolerance_chart_has_bars_and_the_linear_regime_line(scoliosis_run):
+    img = _png(scoliosis_run / "figures" / "tolerances.png")
+    assert _share_near(img, (0.122, 0.467, 0.706), 0.05) > 0.01  # 5 mm max bars
+    assert _share_near(img, (0.173, 0.627, 0.173), 0.05) > 0.01  # 5 mm RMSE bars
+    assert _share_near(img, (0.863, 0.078, 0.235), 0.1) > 1e-4   # 100 % line
+
+
+def test_fig4_uses_the_per_vertebra_validation_errors(scoliosis_run):
+    rows = list(csv.DictReader((scoliosis_run / "validation.csv").read_text().splitlines()))
+    assert list(rows[0])[:3] == ["param", "step", "max_rel_error"]
+    assert [c[len("rel_error_"):] for c in list(rows[0])[3:]] == VERTEBRAE
+    assert {r["param"] for r in rows} == set(VALIDATED)
+    for r in rows:
+        per = [float(r[f"rel_error_{v}"]) for v in VERTEBRAE]
+        assert np.isclose(max(per), float(r["max_rel_error"]), rtol=1e-5)
+        assert min(per) >= 0.0
+    ten = [float(r["max_rel_error"]) for r in rows if float(r["step"]) == 0.1]
+    one = [float(r["max_rel_error"]) for r in rows if float(r["step"]) == 0.01]
+    assert max(ten) < 0.1 and max(one) < max(ten)  # the paper: under 10 % for 10 % changes
+    img = _png(scoliosis_run / "figures" / "validation.png")
+    assert _share_cmap(img, "magma", 0.0, 1.0) > 0.05
+
+
+def test_load_steps_and_their_residual_history_are_in_result_json(scoliosis_run):
+    res = json.loads((scoliosis_run / "result.json").read_text())
+    steps = res["solver"]["load_steps"]
+    assert len(steps) >= res["resolved_case"]["solve"]["load_steps"]
+    assert steps[-1]["load_factor"] == 1.0 and steps[-1]["converged"]
+    assert sum(s["iterations"] for s in steps) == res["solver"]["newton_iterations"]
+    for s in steps:
+        assert len(s["residual_history"]) == s["iterations"] + 1
+        assert s["residual_history"][-1] == pytest.approx(s["residual"])
+    assert steps[-1]["residual_history"][0] > 1e3 * steps[-1]["residual_history"][-1]
+
+
+# ---------------------------------------------------------------- html
+def test_report_html_is_self_contained(scoliosis_run):
+    page = (scoliosis_run / "report.html").read_text()
+    res = json.loads((scoliosis_run / "result.json").read_text())
+    assert "http://" not in page and "https://" not in page and "<script" not in page
+    srcs = page.split('src="')[1:]
+    assert len(srcs) == len(FIGURES) and all(s.startswith("data:image/png;base64,") for s in srcs)
+    c = res["cobb_deg"]
+    assert f"Cobb angle {c['rest']:.1f} deg at rest, {c['loaded']:.1f} deg in the brace" in page
+    for section in ("Mesh quality", "Solver convergence", "Brace pad totals", "Ranking", "Tolerances for a 5 mm",
+                    "Finite-difference check", "Validation (Fig. 4)", "Timings", "Provenance", "[sensitivity]"):
+        assert section in page, section
+    assert res["plugins"]["engine"]["version"] in page
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    binary = find_chromium()
+    if binary is None:
+        if progress.in_ci():
+            pytest.fail("Chromium is not installed (scripts/setup.sh installs the Debian package 'chromium')")
+        pytest.skip("no Chromium on PATH (bash scripts/setup.sh installs it)")
+    return binary
+
+
+def test_report_in_headless_chromium(scoliosis_run, chromium, tmp_path):
+    res = json.loads((scoliosis_run / "result.json").read_text())
+    with Page(chromium) as page:
+        page.open(scoliosis_run / "report.html")
+        images = page.evaluate("Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth])")
+        text = page.evaluate("document.body.innerText")
+        cobb_visible = page.evaluate("(() => { const r = document.getElementById('cobb').getBoundingClientRect();"
+                                     " return r.width > 0 && r.height > 0 && r.top < window.innerHeight; })()")
+        box = page.evaluate("(() => { const r = document.querySelector('#fig-spine img').getBoundingClientRect();"
+                            " return [r.left + window.scrollX, r.top + window.scrollY, r.width, r.height]; })()")
+        shot = page.screenshot(tmp_path / "report.png")
+        errors = list(page.errors)
+    assert errors == []
+    assert len(images) == len(FIGURES)
+    assert all(ok and width > 300 for _, ok, width in images), images
+    c = res["cobb_deg"]
+    assert f"Cobb angle {c['rest']:.1f} deg at rest, {c['loaded']:.1f} deg in the brace" in text
+    assert f"{c['rest']:.2f} deg ({'-'.join(c['rest_end_vertebrae'])})" in text
+    assert cobb_visible
+    img = _png(shot)
+    assert img.shape[0] > 3000  # the full page, every figure below the summary
+    x, y, w, h = (int(round(v)) for v in box)
+    assert w > 300 and h > 300
+    spine = img[y:y + h, x:x + w]
+    assert _share_cmap(spine, "viridis", 0.0, 1.0) > 0.01  # the coloured spine is on screen (~2 %)
+    assert _share_cmap(img[:y], "viridis", 0.0, 1.0) < 1e-3  # above it: the summary, no figure
+    keep = os.environ.get("EXUTORSO_KEEP_SCREENSHOT")
+    if keep:
+        shutil.copy(shot, keep)
+
+
+def test_chromium_check_catches_a_broken_image(chromium, tmp_path):
+    """The browser check itself can fail: a missing image and a console error are seen."""
+    (tmp_path / "bad.html").write_text('<!DOCTYPE html><html><body><p>Cobb</p><img alt="x" src="missing.png">'
+                                       '<script>console.error("boom")</script></body></html>')
+    with Page(chromium) as page:
+        page.open(tmp_path / "bad.html")
+        images = page.evaluate("Array.from(document.images).map(i => [i.complete, i.naturalWidth])")
+        errors = list(page.errors)
+    assert images == [[True, 0]]
+    assert any("boom" in e for e in errors) and any("load failed" in e or "missing" in e for e in errors)
+
+
+# ---------------------------------------------------------------- exutorso report
+def test_report_command_rebuilds_without_solving(scoliosis_run, tmp_path, monkeypatch, capsys):
+    import exutorso.api
+
+    def no(*a, **k):
+        raise AssertionError("exutorso report must not build or solve")
+
+    monkeypatch.setattr(exutorso.api, "build", no)
+    monkeypatch.setattr(exutorso.api, "solve", no)
+    d = tmp_path / "run"
+    shutil.copytree(scoliosis_run, d)
+    (d / "report.html").unlink()
+    shutil.rmtree(d / "figures")
+    assert main(["report", str(d)]) == 0
+    assert (d / "report.html").is_file() and (d / "figures" / "spine.png").is_file()
+    assert f"report    {d / 'report.html'}" in capsys.readouterr().out
+
+
+def test_report_compares_runs_side_by_side(scoliosis_run, bone_pads_run, tmp_path):
+    out = tmp_path / "cmp.html"
+    assert main(["report", str(scoliosis_run), str(bone_pads_run), "--out", str(out), "-q"]) == 0
+    page = out.read_text()
+    for d in (scoliosis_run, bone_pads_run):
+        c = json.loads((d / "result.json").read_text())["cobb_deg"]
+        assert f"Cobb angle {c['rest']:.1f} deg at rest" in page
+    single = _png(scoliosis_run / "figures" / "spine.png")
+    both = _png(tmp_path / "cmp_figures" / "spine.png")
+    assert both.shape[1] > 1.8 * single.shape[1]  # two runs, two panels each
+
+
+def test_report_of_a_folder_without_results_is_a_clear_error(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert f"{tmp_path} holds no result.json" in capsys.readouterr().err
+    (tmp_path / "result.json").write_text("{not json")
+    assert main(["report", str(tmp_path)]) == 2
+    assert "result.json: not valid JSON" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- ParaView
+def test_vtk_files_round_trip_through_meshio(scoliosis_run):
+    import meshio
+
+    vtk = scoliosis_run / "vtk"
+    geo = read_run(scoliosis_run).geometry
+    pvd = (vtk / "run.pvd").read_text()
+    for part in ("tissue", "skin", "bones"):
+        for stage in ("rest", "loaded"):
+            assert f'file="{part}_{stage}.vtu"' in pvd
+    rest, loaded = meshio.read(vtk / "tissue_rest.vtu"), meshio.read(vtk / "tissue_loaded.vtu")
+    assert np.array_equal(loaded.cells_dict["tetra"], geo["tets"])
+    assert np.allclose(loaded.point_data["displacement"], geo["nodes_loaded"] - geo["nodes_rest"])
+    assert np.allclose(rest.point_data["displacement"], 0.0)
+    for name, ncomp in (("principal_stretch", 3), ("cauchy_stress", 9), ("von_mises_stress", 1)):
+        v = np.asarray(loaded.cell_data[name][0])
+        assert v.shape[0] == len(geo["tets"]) and (v.shape[1] if v.ndim > 1 else 1) == ncomp
+    assert np.allclose(rest.cell_data["principal_stretch"][0], 1.0)
+    assert np.allclose(rest.cell_data["von_mises_stress"][0], 0.0, atol=1e-6)  # F = I: no stress
+    lam = loaded.cell_data["principal_stretch"][0]
+    res = json.loads((scoliosis_run / "result.json").read_text())
+    assert lam.min() == pytest.approx(res["tissue"]["principal_stretch_min"], rel=1e-9)
+    assert lam.max() == pytest.approx(res["tissue"]["principal_stretch_max"], rel=1e-9)
+    assert loaded.cell_data["von_mises_stress"][0].max() > 100.0  # Pa: the brace strains the tissue
+    bones = meshio.read(vtk / "bones_loaded.vtu")
+    u = np.linalg.norm(bones.point_data["displacement"], axis=1)
+    assert 1e-3 < u.max() < 0.05
+    skin = meshio.read(vtk / "skin_loaded.vtu")
+    f = skin.point_data["force"]
+    assert np.allclose(f.sum(axis=0), res["load"]["resultant_N"], atol=1e-6)
+    assert skin.point_data["pressure_kPa"].max() > 1.0
+
+
+# ---------------------------------------------------------------- brace contact
+def _synthetic_contact_run(src: Path, dst: Path) -> dict:
+    import trimesh
+
+    shutil.copytree(src, dst)
+    for f in ("report.html",):
+        (dst / f).unlink()
+    shutil.rmtree(dst / "figures")
+    shutil.rmtree(dst / "vtk", ignore_errors=True)
+    geo = read_run(dst).geometry
+    X = geo["nodes_rest"][np.unique(geo["skin_faces"])]
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    shell = trimesh.creation.annulus(r_min=0.5 * (hi[0] - lo[0]) + 0.01, r_max=0.5 * (hi[0] - lo[0]) + 0.02,
+                                     height=0.5 * (hi[1] - lo[1]), sections=48)
+    shell.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+    shell.apply_translation([0.5 * (lo[0] + hi[0]), lo[1] + 0.6 * (hi[1] - lo[1]), 0.5 * (lo[2] + hi[2])])
+    shell.export(dst / "brace_rest.ply")
+    moved = shell.copy()
+    moved.apply_translation([0.002, 0.0, 0.0])
+    moved.export(dst / "brace_loaded.ply")
+    contact = {"total_normal_N": 231.5, "total_tangential_N": 41.25, "contact_area_m2": 0.0345,
+               "peak_pressure_kPa": 18.75, "mean_pressure_kPa": 6.5, "n_active_nodes": 123, "slip_fraction": 0.25,
+               "net_force_on_brace_N": [0.5, -1.0, 0.25], "strap_tension_N": 77.5, "friction_coefficient": 0.4,
+               "converged": True}
+    res = json.loads((dst / "result.json").read_text())
+    res["load"]["contact"] = contact
+    (dst / "result.json").write_text(json.dumps(res))
+    return contact
+
+
+def test_brace_shell_and_contact_totals(scoliosis_run, tmp_path, chromium):
+    import meshio
+
+    d = tmp_path / "contact"
+    contact = _synthetic_contact_run(scoliosis_run, d)
+    assert main(["report", str(d), "--vtk", "-q"]) == 0
+    img = _png(d / "figures" / "pressure.png")
+    right = img[:, img.shape[1] // 2:]
+    # the brace shell (blue, translucent over the skin) instead of the pad bars
+    blue = np.mean((right[:, :, 2] > right[:, :, 0] + 0.15) & (right[:, :, 2] > 0.5))
+    assert blue > 0.02
+    assert _share_near(right, (1.0, 0.498, 0.055), 0.05) < 1e-3
+    page = (d / "report.html").read_text()
+    assert "Brace contact totals" in page and "Brace pad totals" not in page
+    for key in ("total_normal_N", "strap_tension_N", "slip_fraction", "friction_coefficient"):
+        assert key in page
+    assert "231.5" in page and "77.5" in page and "41.25" in page
+    brace = meshio.read(d / "vtk" / "brace_loaded.vtu")
+    assert len(brace.cells_dict["triangle"]) > 0
+    assert 'file="brace_rest.vtu"' in (d / "vtk" / "run.pvd").read_text()
+    with Page(chromium) as p:
+        p.open(d / "report.html")
+        assert p.evaluate("Array.from(document.images).every(i => i.complete && i.naturalWidth > 0)")
+        assert "Brace contact totals" in p.evaluate("document.body.innerText")
+        assert p.errors == []
+
+
+# ---------------------------------------------------------------- progress
+def test_progress_is_silent_off_a_terminal_and_in_ci(monkeypatch):
+    class Tty:
+        def isatty(self):
+            return True
+
+        def write(self, s):
+            return len(s)
+
+        def flush(self):
+            pass
+
+    monkeypatch.setattr("sys.stderr", Tty())
+    monkeypatch.delenv("CI", raising=False)
+    progress.set_level(progress.NORMAL)
+    assert progress.enabled()
+    monkeypatch.setenv("CI", "true")
+    assert not progress.enabled()
+    monkeypatch.setenv("CI", "0")
+    assert progress.enabled()
+    progress.set_level(progress.QUIET)
+    try:
+        assert not progress.enabled()
+    finally:
+        progress.set_level(progress.NORMAL)
+    with pytest.raises(ValueError, match="progress level"):
+        progress.set_level(5)
+
+
+def test_progress_bars_draw_on_a_terminal(monkeypatch):
+    import io
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    err = Tty()
+    monkeypatch.setattr("sys.stderr", err)
+    monkeypatch.delenv("CI", raising=False)
+    bar = progress.LoadSteps()
+    bar.update(0.5, 4, 1e-3)
+    bar.update(1.0, 3, 1e-10)
+    bar.close()
+    with progress.stage("building the model"):
+        pass
+    assert list(progress.iterate(["a", "b"], "validation")) == ["a", "b"]
+    out = err.getvalue()
+    assert "100% of the load" in out and "newton 7" in out
+    assert "building the model: done in" in out and "validation" in out
+
+
+def test_cli_quiet_and_verbose(bone_pads_run, tmp_path, capsys):
+    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "q"), "--quiet",
+                 "--set", "output.report=false"]) == 0
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err == ""
+    assert not (tmp_path / "q" / "report.html").exists() and (tmp_path / "q" / "result.json").is_file()
+    assert main(["report", str(bone_pads_run), "--out", str(tmp_path / "v.html"), "--verbose"]) == 0
+    assert "report    " in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "x"), "--quiet", "--verbose"])
