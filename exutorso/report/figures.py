@@ -207,7 +207,8 @@ def _pad_totals(ax, run: RunData) -> None:
     """Bars of the pad forces, each with its peak pressure and area."""
     load = run.result.get("load", {})
     pads = load.get("pads", [])
-    names = [f"{p.get('pad', '?')}\n({p.get('side') or ', '.join(p.get('bones', []))})" for p in pads]
+    where = [p.get("side") or ", ".join(p.get("bones", [])) for p in pads]
+    names = [f"{p.get('pad', '?')}" + (f"\n({w})" if w else "") for p, w in zip(pads, where)]
     forces = [float(p.get("force_N", 0.0)) for p in pads]
     y = np.arange(len(pads))
     ax.barh(y, forces, color="tab:orange")
@@ -249,7 +250,7 @@ def fig_pressure(runs: list[RunData]) -> Figure | None:
             sm = _scalar_mappable(colormaps[PRESSURE_CMAP], Normalize(0.0, vmax))
             fig.colorbar(sm, ax=a_map, shrink=0.7, label="skin pressure [kPa]")
             for pad in run.result.get("load", {}).get("pads", []):
-                if "centre" in pad:
+                if "centre" in pad:  # a transferred field has no pad centres to label
                     c = _unwrap(np.array([pad["centre"]]), centre)[0]
                     a_map.annotate(f"{pad['pad']} {pad['force_N']:.0f} N", c + [0, 70], fontsize=8,
                                    ha="center", va="bottom", bbox=dict(facecolor="white", alpha=0.8, lw=0))

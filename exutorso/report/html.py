@@ -64,8 +64,10 @@ def _num(x: Any, fmt: str = ".3g") -> str:
         return "-"
     if isinstance(x, bool):
         return str(x)
-    if isinstance(x, (int, float)):
-        return format(x, fmt)
+    if isinstance(x, int):
+        return str(x)
+    if isinstance(x, float):
+        return f"{x:.0f}" if 1e3 <= abs(x) < 1e7 else format(x, fmt)
     return _e(x)
 
 
