@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 
 from .linearization import Linearization
-from .report import progress
 from .params import Parameterisation
+from .report import progress
 
 
 @dataclass

@@ -226,7 +226,7 @@ def test_report_command_rebuilds_without_solving(scoliosis_run, tmp_path, monkey
     shutil.copytree(scoliosis_run, d)
     (d / "report.html").unlink()
     shutil.rmtree(d / "figures")
-    assert main(["report", str(d)]) == 0
+    assert main(["report", str(d), "--verbose"]) == 0
     assert (d / "report.html").is_file() and (d / "figures" / "spine.png").is_file()
     assert f"report    {d / 'report.html'}" in capsys.readouterr().out
 
@@ -392,13 +392,38 @@ def test_progress_bars_draw_on_a_terminal(monkeypatch):
     assert "building the model: done in" in out and "validation" in out
 
 
-def test_cli_quiet_and_verbose(bone_pads_run, tmp_path, capsys):
+def test_cli_quiet_and_verbose(tmp_path, capsys):
     assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "q"), "--quiet",
                  "--set", "output.report=false"]) == 0
     cap = capsys.readouterr()
     assert cap.out == "" and cap.err == ""
     assert not (tmp_path / "q" / "report.html").exists() and (tmp_path / "q" / "result.json").is_file()
-    assert main(["report", str(bone_pads_run), "--out", str(tmp_path / "v.html"), "--verbose"]) == 0
-    assert "report    " in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "x"), "--quiet", "--verbose"])
+
+
+def test_report_shows_the_finite_difference_outcome(scoliosis_run):
+    from exutorso.report.html import render_html
+
+    run = read_run(scoliosis_run)
+    assert "not run (sensitivity.check_fd = false)" in render_html([run], {})
+    run.result["sensitivity"]["fd_check"] = {
+        "rel_step": 1e-3, "time_s": 12.5, "passed": False,
+        "params": {"mu": {"max_abs_error": 3e-6, "bound": 1e-6, "max_abs_S": 2e-3, "passed": False},
+                   "kv_x": {"max_abs_error": 1e-9, "bound": 1e-8, "max_abs_S": 5e-4, "passed": True}}}
+    page = render_html([run], {})
+    assert '<span class="bad">FAILED</span>: 2 parameters' in page
+    assert "<td>passed</td>" in page and "<td>FAILED</td>" in page
+
+
+def test_solver_history_of_both_backends():
+    from types import SimpleNamespace
+
+    from exutorso.report.geometry import solver_history
+
+    ref = SimpleNamespace(engine={"residuals": [[10.0, 1e-3, 1e-11], [5.0, 1e-12]]}, converged=True,
+                          newton_iterations=3, residual_norm=1e-12)
+    h = solver_history(ref)
+    assert [s["load_factor"] for s in h] == [0.5, 1.0] and [s["iterations"] for s in h] == [2, 1]
+    assert h[1]["residual_history"] == [5.0, 1e-12] and all(s["converged"] for s in h)
+    assert solver_history(SimpleNamespace(engine={}, converged=True, newton_iterations=0, residual_norm=0.0)) == []
