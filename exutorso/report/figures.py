@@ -320,7 +320,7 @@ def fig_validation(runs: list[RunData]) -> Figure | None:
     steps = sorted({r["step"] for run in runs for r in run.validation})
     allv = [v for run in runs for r in run.validation for v in r["per_vertebra"].values() if v > 0]
     norm = LogNorm(max(min(allv), 1e-6), max(allv))
-    fig = _fig(len(steps) * len(runs), w=4.6, h=3.0)
+    fig = _fig(len(steps) * len(runs), w=4.6, h=3.4)
     axes = fig.subplots(1, len(steps) * len(runs), squeeze=False)[0]
     im = None
     for k, run in enumerate(runs):
@@ -337,7 +337,7 @@ def fig_validation(runs: list[RunData]) -> Figure | None:
             ax.set_xticks(range(M.shape[1]), VERTEBRAE[: M.shape[1]], rotation=90, fontsize=7)
             ax.set_title(f"{run.label}: {100 * step:g} % change", fontsize=10)
     if im is not None:
-        fig.colorbar(im, ax=list(axes), shrink=0.8, label="error / max vertebra displacement [-]")
+        fig.colorbar(im, ax=list(axes), shrink=0.9, label="error / max displacement [-]")
     fig.suptitle("Linearisation error per vertebra (Fig. 4)", fontsize=11)
     return fig
 
