@@ -393,11 +393,20 @@ def test_progress_bars_draw_on_a_terminal(monkeypatch):
 
 
 def test_cli_quiet_and_verbose(tmp_path, capsys):
-    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "q"), "--quiet",
+    import meshio
+
+    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "q"), "--quiet", "--vtk",
                  "--set", "output.report=false"]) == 0
     cap = capsys.readouterr()
     assert cap.out == "" and cap.err == ""
     assert not (tmp_path / "q" / "report.html").exists() and (tmp_path / "q" / "result.json").is_file()
+    # skeleton only: bones and the point loads on them, no tissue
+    vtk = tmp_path / "q" / "vtk"
+    assert sorted(p.name for p in vtk.glob("*.vtu")) == ["bone_loads_loaded.vtu", "bone_loads_rest.vtu",
+                                                         "bones_loaded.vtu", "bones_rest.vtu"]
+    loads = meshio.read(vtk / "bone_loads_loaded.vtu")
+    res = json.loads((tmp_path / "q" / "result.json").read_text())
+    assert np.allclose(loads.point_data["force"].sum(axis=0), res["load"]["resultant_N"], atol=1e-9)
     with pytest.raises(SystemExit):
         main(["run", str(CASES / "bone_pads.toml"), "--out", str(tmp_path / "x"), "--quiet", "--verbose"])
 
