@@ -223,7 +223,7 @@ def _pad_totals(ax, run: RunData) -> None:
     ax.set_yticks(y, names, fontsize=8)
     ax.invert_yaxis()
     ax.set_xlabel("pad force [N]")
-    ax.set_title(f"{run.label}: pad totals, {load.get('total_N', float('nan')):.0f} N in all", fontsize=10)
+    ax.set_title(f"{run.label}:\npad totals, {load.get('total_N', float('nan')):.0f} N in all", fontsize=10)
 
 
 def fig_pressure(runs: list[RunData]) -> Figure | None:
