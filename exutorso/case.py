@@ -80,7 +80,7 @@ SCHEMA: dict[str, Any] = {
         "n_modes": 4,
         "brace": "fixed_forces",
     },
-    "output": {"features": True, "tissue_nodes": False},
+    "output": {"features": True, "tissue_nodes": False, "report": True, "vtk": False},
 }
 _FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options"),
          ("tissue", "regions")}

@@ -37,6 +37,7 @@ from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 from exutorso.assembly import FreeTangent, RxyzAssembly
 from exutorso.equilibrium import Equilibrium, SolveSettings
 from exutorso.linearization import Linearization, rxyz_linearization
+from exutorso.report import progress
 
 
 def _container(K: sp.spmatrix, factor: float) -> "exu.MatrixContainer":
@@ -354,6 +355,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     skipped: dict[str, str] = {}
     iterations, factorizations, halvings = 0, 0, 0
     steps: list[dict] = []
+    history: list[float] = []  # residual norm of each Newton iterate of the current load step [N, N*m]
     message = ""
 
     def norm(r):
@@ -430,6 +432,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         r = res(qk, t)
         e = e_ref = norm(r)
         e_prev = np.inf
+        history.clear()
+        history.append(e)
         eta = ETA_MAX
         it = 0
         while True:
@@ -482,6 +486,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                                           f"line search failed: no decrease of the potential along the Newton "
                                           f"step after {max_halvings} halvings (residual {e:.3e})")
             qk, r, e, e_prev = qn, rn, en, e
+            history.append(e)
             it += 1
 
     contact = asm.contact
@@ -491,15 +496,18 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     dt_max = 1.0 / max(1, settings.load_steps)
     t_done, dt = 0.0, dt_max
     ok = True
+    bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
     while t_done < 1.0 - 1e-12:
         t = min(1.0, t_done + dt)
         saved = contact.copy_history() if contact is not None else None
         good, q_new, it, e, why = load_step(q, t)
         iterations += it
-        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good})
+        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
+                      "residual_history": list(history)})
         if good and contact is not None:  # Coulomb friction: the step's thresholds to their fixed point
             good, q_new, why, its = coulomb_fixed_point(contact, asm, q_new, t, load_step, fixed_point)
             iterations += its
+        bar.update(t_done if not good else t, it, e)
         if good:
             q, t_done = q_new, t
             dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
@@ -512,6 +520,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             limit = "step size below 1e-8" if dt < 1e-8 else f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
             break
+    bar.close()
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
