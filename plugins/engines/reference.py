@@ -151,6 +151,7 @@ __all__ = [
 
 H_TRANS = 1e-3  # m, FD step of the joint geometric term in translation (B is affine there)
 H_ROT = 1e-5  # rad, FD step of the joint geometric term in rotation
+H_Y = 1e-7  # m, FD step of the contact pairs' and links' second derivatives
 _SERIES = 0.03  # rad, below: series for the Jr^-1 coefficient
 _AXES = "xyz"
 
@@ -243,11 +244,14 @@ def _exp_geometric(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 @dataclass
 class State:
     """A configuration: bone positions ``pos (nb, 3)`` [m], rotations ``rot (nb, 3, 3)``,
-    free tissue node positions ``xf (n_free, 3)`` [m]."""
+    free tissue node positions ``xf (n_free, 3)`` [m] and, with a contact brace, the
+    reference points ``bp (2, 3)`` [m] and rotations ``bR (2, 3, 3)`` of its halves."""
 
     pos: np.ndarray
     rot: np.ndarray
     xf: np.ndarray
+    bp: np.ndarray | None = None
+    bR: np.ndarray | None = None
 
 
 def joint_displacements(model, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -273,6 +277,21 @@ class ReferenceSystem:
         tis = model.tissue
         self.nf = len(tis.free) if tis is not None else 0
         self.ndof = self.nbd + 3 * self.nf
+        self.nt = self.ndof  # end of the torso increments
+        self.contact = C = model.loads.contact
+        if C is not None:
+            if tis is None:
+                raise ValueError("reference engine: a contact brace needs the soft tissue (tissue.enabled = true)")
+            self.ndof += 12  # two brace halves (du, dphi) after the tissue nodes
+            fidx = np.full(len(tis.mesh.nodes), -1, dtype=int)
+            fidx[np.asarray(tis.free, dtype=int)] = np.arange(self.nf)
+            self.c_free = fidx[C.pair_node]
+            if np.any(self.c_free < 0):
+                raise ValueError("reference engine: a skin node of the contact brace is attached to a bone; "
+                                 "contact nodes must be free tissue nodes")
+            # increments of each pair: node (3), half (6)
+            self.c_dofs = np.concatenate([self.nbd + 3 * self.c_free[:, None] + np.arange(3),
+                                          self.nt + 6 * C.pair_half[:, None] + np.arange(6)], axis=1)
         J = model.joints
         self.nj = len(J)
         self.jdofs = np.concatenate([6 * J.parent[:, None] + np.arange(6), 6 * J.child[:, None] + np.arange(6)], 1)
@@ -336,23 +355,53 @@ class ReferenceSystem:
     def rest_state(self) -> State:
         m = self.model
         xf = self.X[self.t_free].copy() if self.nf else np.zeros((0, 3))
-        return State(m.com.copy(), np.broadcast_to(np.eye(3), (self.nb, 3, 3)).copy(), xf)
+        bp, bR = (self.contact.c0.copy(), np.tile(np.eye(3), (2, 1, 1))) if self.contact is not None else (None, None)
+        return State(m.com.copy(), np.broadcast_to(np.eye(3), (self.nb, 3, 3)).copy(), xf, bp, bR)
 
-    def state_from(self, position, rotation, nodes=None) -> State:
-        """A state from bone poses and (all) tissue node positions."""
+    def state_from(self, position, rotation, nodes=None, brace_pose=None) -> State:
+        """A state from bone poses, (all) tissue node positions and, with a contact brace,
+        the pose ``(p (2, 3), R (2, 3, 3))`` of its halves."""
         xf = np.asarray(nodes, float)[self.t_free].copy() if self.nf else np.zeros((0, 3))
-        return State(np.array(position, float), np.array(rotation, float), xf)
+        bp = bR = None
+        if self.contact is not None:
+            if brace_pose is None:
+                raise ValueError("reference engine: a state of a contact model needs the brace pose")
+            bp, bR = (np.array(a, float) for a in brace_pose)
+        return State(np.array(position, float), np.array(rotation, float), xf, bp, bR)
+
+    def state_from_coordinates(self, q) -> State:
+        """The state of reported coordinates ``q`` (:meth:`coordinates`; a warm start)."""
+        q = np.asarray(q, float)
+        if q.shape != (self.ndof,):
+            raise ValueError(f"reference engine: initial coordinates q0 have shape {q.shape}, the model has "
+                             f"{self.ndof} coordinates (6 per bone, 3 per free tissue node"
+                             + (", 12 for the brace)" if self.contact is not None else ")"))
+        qb = q[: self.nbd].reshape(self.nb, 6)
+        xf = self.X[self.t_free] + q[self.nbd : self.nt].reshape(self.nf, 3) if self.nf else np.zeros((0, 3))
+        bp = bR = None
+        if self.contact is not None:
+            qc = q[self.nt :].reshape(2, 6)
+            bp, bR = self.contact.c0 + qc[:, :3], exp_so3(qc[:, 3:])
+        return State(self.model.com + qb[:, :3], exp_so3(qb[:, 3:]), xf, bp, bR)
 
     def retract(self, s: State, delta: np.ndarray) -> State:
         """``s (+) delta`` (module docstring); ``delta : (ndof,)``."""
         db = delta[: self.nbd].reshape(self.nb, 6)
-        return State(s.pos + db[:, :3], exp_so3(db[:, 3:]) @ s.rot, s.xf + delta[self.nbd :].reshape(self.nf, 3))
+        bp = bR = None
+        if self.contact is not None:
+            dc = delta[self.nt :].reshape(2, 6)
+            bp, bR = s.bp + dc[:, :3], exp_so3(dc[:, 3:]) @ s.bR
+        return State(s.pos + db[:, :3], exp_so3(db[:, 3:]) @ s.rot,
+                     s.xf + delta[self.nbd : self.nt].reshape(self.nf, 3), bp, bR)
 
     def coordinates(self, s: State) -> np.ndarray:
         """``(ndof,)`` reported coordinates ``[p - com, Log(R)]`` per bone, ``x - X`` per free node."""
         qb = np.concatenate([s.pos - self.model.com, log_so3(s.rot)], axis=1).ravel()
         qn = (s.xf - self.X[self.t_free]).ravel() if self.nf else np.zeros(0)
-        return np.concatenate([qb, qn])
+        if self.contact is None:
+            return np.concatenate([qb, qn])
+        qc = np.concatenate([s.bp - self.contact.c0, log_so3(s.bR)], axis=1).ravel()
+        return np.concatenate([qb, qn, qc])
 
     def nodes(self, s: State) -> np.ndarray:
         """``(n_nodes, 3)`` all tissue node positions [m]."""
@@ -427,7 +476,7 @@ class ReferenceSystem:
     def _reduce(self, s: State, f: np.ndarray) -> np.ndarray:
         """``T^T f`` for nodal forces ``f : (n_nodes, 3)``."""
         out = np.zeros(self.ndof)
-        out[self.nbd :] = f[self.t_free].ravel()
+        out[self.nbd : self.nt] = f[self.t_free].ravel()
         fa = f[self.t_att]
         mom = np.cross(_mv(s.rot[self.t_bone], self.t_r), fa)
         for a in range(3):
@@ -442,6 +491,137 @@ class ReferenceSystem:
         cols = np.broadcast_to((base[:, None] + np.arange(3))[:, None, :], blocks.shape)
         return sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(self.ndof, self.ndof))
 
+    # ------------------------------------------------------------------ contact brace
+    def pair_points(self, s: State) -> np.ndarray:
+        """``(P, 3)`` brace-frame points ``y = R_h^T (x - p_h) + c0_h`` of the contact pairs."""
+        C = self.contact
+        h = C.pair_half
+        r = s.xf[self.c_free] - s.bp[h]
+        return np.einsum("nji,nj->ni", s.bR[h], r) + C.c0[h]
+
+    def _link_points(self, s: State, body, X):
+        """Spatial points ``(m, 3)`` and levers ``a = R_h (X - c0_h)`` of link ends on
+        ``body`` (0, 1, or -1 = ground: ``x = X``, ``a = 0``)."""
+        C = self.contact
+        on = body >= 0
+        b = np.where(on, body, 0)
+        a = np.where(on[:, None], _mv(s.bR[b], X - C.c0[b]), 0.0)
+        return np.where(on[:, None], s.bp[b] + a, X), a
+
+    def _links(self, s: State, t: float):
+        """Energy ``(m,)``, force ``f = dW/dd (m, 3)`` and levers of the links, ``d = x_a - x_b``."""
+        L = self.contact.links
+        xa, aa = self._link_points(s, L.body_a, L.X_a)
+        xb, ab = self._link_points(s, L.body_b, L.X_b)
+        W, f = L.energy_and_force(xa - xb, t)
+        return xa - xb, W, f, aa, ab
+
+    def contact_energy(self, s: State, t: float) -> float:
+        """Energy of the contact pairs (with the current friction history) and the links [J]."""
+        C = self.contact
+        _, W, _, _, _ = self._links(s, t)
+        return float(np.sum(C.pair_energy(self.pair_points(s), t)) + np.sum(W))
+
+    def contact_gradient(self, s: State, t: float) -> np.ndarray:
+        """``(ndof,)`` gradient of :meth:`contact_energy` in the increments.
+
+        Pair: ``dy = R^T (dx - dp + [r]x dphi)``, ``r = x - p``; with the spatial force
+        ``f = R dW/dy``: ``g_x = f``, ``g_p = -f``, ``g_phi = f x r``. Link end on a half:
+        ``dx = dp + dphi x a``: ``g_p = +-f``, ``g_phi = +-(a x f)``.
+        """
+        C = self.contact
+        g = np.zeros(self.ndof)
+        h = C.pair_half
+        y = self.pair_points(s)
+        f = _mv(s.bR[h], C.pair_gradient(y, t))
+        r = s.xf[self.c_free] - s.bp[h]
+        ge = np.concatenate([f, -f, np.cross(f, r)], axis=1)
+        g += np.bincount(self.c_dofs.ravel(), ge.ravel(), minlength=self.ndof)
+        L = C.links
+        _, _, fl, aa, ab = self._links(s, t)
+        for body, a, sgn in ((L.body_a, aa, 1.0), (L.body_b, ab, -1.0)):
+            for k in (0, 1):
+                m = body == k
+                if m.any():
+                    i = self.nt + 6 * k
+                    g[i : i + 3] += sgn * fl[m].sum(axis=0)
+                    g[i + 3 : i + 6] += sgn * np.cross(a[m], fl[m]).sum(axis=0)
+        return g
+
+    def pair_hessians_y(self, y: np.ndarray, t: float) -> np.ndarray:
+        """``(P, 3, 3)`` ``d2W/dy2`` of every pair: central differences of ``dW/dy``
+        (``h`` = :data:`H_Y`), symmetrised. ``W`` is C^2 in ``y`` except where the penalty's
+        second derivative has a kink (``psi = 0``, ``eps``): there the error is O(h) within
+        ``h`` of the kink (relative ``h / eps = 5e-4`` at the default depth), elsewhere
+        O(h^2) truncation and ``eps_mach |y| / h ~ 1e-9`` relative round-off."""
+        C = self.contact
+        Hy = np.empty((len(y), 3, 3))
+        for a in range(3):
+            e = np.zeros(3)
+            e[a] = H_Y
+            Hy[:, :, a] = (C.pair_gradient(y + e, t) - C.pair_gradient(y - e, t)) / (2 * H_Y)
+        return 0.5 * (Hy + _T(Hy))
+
+    def contact_element_matrices(self, s: State, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Pair tangents ``(P, 9, 9)`` in ``[dx, dp, dphi]`` and the links' ``(12, 12)`` in the
+        brace increments: the Hessian of the pulled-back energy (module docstring).
+
+        Pair: ``J = R^T [I, -I, [r]x]`` and ``H = J^T Hy J`` plus the second-order terms of
+        ``y`` along the retraction, ``R^T (-[dphi]x (dx - dp) + 1/2 [dphi]x^2 r)``, contracted
+        with ``dW/dy``: blocks ``[f]x`` (phi-x), ``-[f]x`` (phi-p) and
+        ``1/2 (r f^T + f r^T) - (f . r) I`` (phi-phi). Link: ``K = d2W/dd2`` by central
+        differences of ``dW/dd`` (exact for the springs, which are linear), ``J = [I, -[a]x]``
+        per end, and the geometric term of each end as for a dead force.
+        """
+        C = self.contact
+        h = C.pair_half
+        y = self.pair_points(s)
+        R = s.bR[h]
+        f = _mv(R, C.pair_gradient(y, t))
+        r = s.xf[self.c_free] - s.bp[h]
+        Hx = R @ self.pair_hessians_y(y, t) @ _T(R)  # spatial
+        Jr = np.concatenate([np.broadcast_to(np.eye(3), r.shape + (3,)), -np.broadcast_to(np.eye(3), r.shape + (3,)),
+                             hat(r)], axis=2)  # (P, 3, 9): R^T dropped (Hx is spatial)
+        Ke = _T(Jr) @ Hx @ Jr
+        F = hat(f)
+        Ke[:, 6:, 0:3] += F
+        Ke[:, 0:3, 6:] -= F
+        Ke[:, 6:, 3:6] -= F
+        Ke[:, 3:6, 6:] += F
+        Ke[:, 6:, 6:] += _exp_geometric(r, f)
+        Ke = 0.5 * (Ke + _T(Ke))
+        # links
+        L = C.links
+        d, _, fl, aa, ab = self._links(s, t)
+        Kd = np.empty((len(d), 3, 3))
+        for a in range(3):
+            e = np.zeros(3)
+            e[a] = H_Y
+            Kd[:, :, a] = (L.energy_and_force(d + e, t)[1] - L.energy_and_force(d - e, t)[1]) / (2 * H_Y)
+        Kd = 0.5 * (Kd + _T(Kd))
+        J = np.zeros((len(d), 3, 12))
+        for body, a, sgn in ((L.body_a, aa, 1.0), (L.body_b, ab, -1.0)):
+            for k in (0, 1):
+                m = body == k
+                J[m, :, 6 * k : 6 * k + 3] += sgn * np.eye(3)
+                J[m, :, 6 * k + 3 : 6 * k + 6] += -sgn * hat(a[m])
+        Kl = np.einsum("nai,nab,nbj->ij", J, Kd, J)
+        for body, a, sgn in ((L.body_a, aa, 1.0), (L.body_b, ab, -1.0)):
+            for k in (0, 1):
+                m = body == k
+                if m.any():
+                    Kl[6 * k + 3 : 6 * k + 6, 6 * k + 3 : 6 * k + 6] += _exp_geometric(a[m], sgn * fl[m]).sum(axis=0)
+        return Ke, 0.5 * (Kl + Kl.T)
+
+    def contact_stiffness(self, s: State, t: float) -> sp.csr_matrix:
+        """``(ndof, ndof)`` tangent of the contact and link energy."""
+        Ke, Kl = self.contact_element_matrices(s, t)
+        d = self.c_dofs
+        bd = self.nt + np.arange(12)
+        rows = np.concatenate([np.repeat(d, 9, axis=1).ravel(), np.repeat(bd, 12)])
+        cols = np.concatenate([np.tile(d, (1, 9)).ravel(), np.tile(bd, 12)])
+        return sp.csr_matrix((np.concatenate([Ke.ravel(), Kl.ravel()]), (rows, cols)), shape=(self.ndof, self.ndof))
+
     # ------------------------------------------------------------------ totals
     def energy(self, s: State, t: float = 1.0) -> float:
         """Total potential ``Pi`` [J] at load factor ``t``."""
@@ -453,6 +633,8 @@ class ReferenceSystem:
         if m.tissue is not None:
             x = self.nodes(s)
             e += m.tissue.elements.energy(x, m.mu, m.lam) - t * float(np.sum(self.node_f * x))
+        if self.contact is not None:
+            e += self.contact_energy(s, t)
         return e
 
     def gradient(self, s: State, t: float = 1.0) -> np.ndarray:
@@ -473,6 +655,8 @@ class ReferenceSystem:
             x = self.nodes(s)
             f = m.tissue.elements.forces(x, m.mu, m.lam) - t * self.node_f
             g += self._reduce(s, f)
+        if self.contact is not None:
+            g += self.contact_gradient(s, t)
         return g
 
     def hessian(self, s: State, t: float = 1.0) -> sp.csr_matrix:
@@ -495,6 +679,8 @@ class ReferenceSystem:
             parts.append((T.T @ el.stiffness(x, m.mu, m.lam) @ T).tocsr())
             v = _mv(s.rot[self.t_bone], self.t_r)
             parts.append(self._bone_blocks(self.t_bone, _exp_geometric(v, f[self.t_att])))
+        if self.contact is not None:
+            parts.append(self.contact_stiffness(s, t))
         K = sp.csr_matrix((self.ndof, self.ndof))
         for p in parts:
             K = K + p
@@ -542,7 +728,8 @@ def _state_of(system: ReferenceSystem, eq: Equilibrium) -> State:
     st = eq.engine.get("state") if isinstance(eq.engine, dict) else None
     if isinstance(st, State):
         return st
-    return system.state_from(eq.position, eq.rotation, eq.nodes)
+    bp = eq.engine.get("brace_pose") if isinstance(eq.engine, dict) else None
+    return system.state_from(eq.position, eq.rotation, eq.nodes, bp if system.contact is not None else None)
 
 
 def tangent_free(model, eq: Equilibrium) -> tuple[sp.csr_matrix, np.ndarray]:
@@ -558,7 +745,9 @@ class ReferenceEngine:
     ``linear_solver`` in ``{"splu", "spsolve", "dense"}``."""
 
     name = "reference"
-    version = "0.1.1"
+    version = "0.2.0"
+    #: ``SolveSettings.q0`` (a warm start in this engine's reported coordinates) is honoured
+    warm_start = True
     options = {"line_search": True, "linear_solver": "splu"}
     _SOLVERS = ("splu", "spsolve", "dense")
 
@@ -594,64 +783,31 @@ class ReferenceEngine:
         tm = {"assemble_s": 0.0, "linear_solve_s": 0.0, "line_search_s": 0.0}
         t0 = time.perf_counter()
         sysm = self.build(model)
-        s = sysm.rest_state()
+        s = sysm.rest_state() if settings.q0 is None else sysm.state_from_coordinates(settings.q0)
         tm["engine_build_s"] = time.perf_counter() - t0
         free = sysm.free
         t_solve = time.perf_counter()
-        history: list[list[float]] = []
-        alphas: list[list[float]] = []
-        steps: list[list[float]] = []
+        log = {"residuals": [], "step_lengths": [], "step_norms": []}
         iters, ok, message, t_done = 0, True, "", 0.0
-        g = None
+        contact = sysm.contact
+        fixed_point: dict = {}
+        if contact is not None and not contact.continuing:  # a new put-on: anchors at the skin, no friction
+            contact.reset(sysm.pair_points(s))
         for step in range(1, settings.load_steps + 1):
             t = step / settings.load_steps
-            ta = time.perf_counter()
-            g = sysm.gradient(s, t)
-            tm["assemble_s"] += time.perf_counter() - ta
-            r = float(np.linalg.norm(g[free]))
-            r_first = r
-            hist, alph, stp = [r], [], []
-            history.append(hist)
-            alphas.append(alph)
-            steps.append(stp)
-            it = 0
-            while not (r <= settings.abs_tol or r <= settings.rel_tol * r_first):
-                if it >= settings.max_iterations:
-                    ok, message = False, f"load step {step}: no convergence in {it} iterations (residual {r:.3e})"
-                    break
-                if not np.isfinite(r):
-                    ok, message = False, f"load step {step}: non-finite residual"
-                    break
-                ta = time.perf_counter()
-                K = sysm.tangent_free(s, t)
-                tm["assemble_s"] += time.perf_counter() - ta
-                ta = time.perf_counter()
-                try:
-                    dF = self._solve_linear(K, -g[free])
-                except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
-                    ok, message = False, f"load step {step}: linear solve failed ({exc})"
-                    break
-                tm["linear_solve_s"] += time.perf_counter() - ta
-                if not np.all(np.isfinite(dF)):
-                    ok, message = False, f"load step {step}: singular tangent (non-finite Newton step)"
-                    break
-                delta = np.zeros(sysm.ndof)
-                delta[free] = dF
-                ta = time.perf_counter()
-                accepted = self._line_search(sysm, s, t, g, r, delta)
-                tm["line_search_s"] += time.perf_counter() - ta
-                it += 1
-                if accepted is None:
-                    ok, message = False, f"load step {step}: line search found no acceptable step (residual {r:.3e})"
-                    break
-                s, g, r, alpha = accepted
-                hist.append(r)
-                alph.append(alpha)
-                stp.append(float(np.linalg.norm(alpha * dF)))
+            ok, s, it, why = self._load_step(sysm, s, t, settings, tm, log)
             iters += it
             if not ok:
+                message = f"load step {step}: {why}"
                 break
             t_done = t
+            if contact is not None and t < 1.0:
+                contact.update_history(sysm.pair_points(s), t)
+        if ok and contact is not None:
+            ok, s, fixed_point, why, it = self._coulomb(sysm, s, settings, tm, log)
+            iters += it
+            if not ok:
+                message = f"contact: {why}"
         tm["solve_s"] = time.perf_counter() - t_solve
 
         ta = time.perf_counter()
@@ -661,6 +817,10 @@ class ReferenceEngine:
             {"bone": model.bone_names[b], "dof": ["ux", "uy", "uz", "mx", "my", "mz"][c], "value": float(g_final[6 * b + c])}
             for b, c in sysm.reaction_dofs()
         ]
+        extra = {}
+        if contact is not None:
+            extra = {"brace_pose": (s.bp.copy(), s.bR.copy()), "contact_points": sysm.pair_points(s),
+                     "contact_history": contact.copy_history(), "contact_fixed_point": fixed_point}
         return Equilibrium(
             q=sysm.coordinates(s),
             position=s.pos.copy(),
@@ -673,21 +833,96 @@ class ReferenceEngine:
             timings=tm,
             engine={
                 "backend": self.name,
-                "residuals": history,
-                "step_lengths": alphas,
-                "step_norms": steps,
+                **log,
                 "load_factor": t_done,
                 "message": message,
                 "gradient": g_final,
                 "free": free,
                 "state": s,
                 "system": sysm,
+                **extra,
             },
         )
 
+    def _load_step(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict):
+        """Newton iterations at load factor ``t`` from ``s``: ``(ok, state, iterations, why)``."""
+        free = sysm.free
+        ta = time.perf_counter()
+        g = sysm.gradient(s, t)
+        tm["assemble_s"] += time.perf_counter() - ta
+        r = float(np.linalg.norm(g[free]))
+        r_first = r
+        hist, alph, stp = [r], [], []
+        log["residuals"].append(hist)
+        log["step_lengths"].append(alph)
+        log["step_norms"].append(stp)
+        it = 0
+        while not (r <= settings.abs_tol or r <= settings.rel_tol * r_first):
+            if it >= settings.max_iterations:
+                return False, s, it, f"no convergence in {it} iterations (residual {r:.3e})"
+            if not np.isfinite(r):
+                return False, s, it, "non-finite residual"
+            ta = time.perf_counter()
+            K = sysm.tangent_free(s, t)
+            tm["assemble_s"] += time.perf_counter() - ta
+            ta = time.perf_counter()
+            try:
+                dF = self._solve_linear(K, -g[free])
+            except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
+                return False, s, it, f"linear solve failed ({exc})"
+            tm["linear_solve_s"] += time.perf_counter() - ta
+            if not np.all(np.isfinite(dF)):
+                return False, s, it, "singular tangent (non-finite Newton step)"
+            delta = np.zeros(sysm.ndof)
+            delta[free] = dF
+            ta = time.perf_counter()
+            accepted = self._line_search(sysm, s, t, g, r, delta)
+            tm["line_search_s"] += time.perf_counter() - ta
+            it += 1
+            if accepted is None:
+                return False, s, it, f"line search found no acceptable step (residual {r:.3e})"
+            s, g, r, alpha = accepted
+            hist.append(r)
+            alph.append(alpha)
+            stp.append(float(np.linalg.norm(alpha * dF)))
+        return True, s, it, ""
+
+    def _coulomb(self, sysm: ReferenceSystem, s: State, settings: SolveSettings, tm: dict, log: dict,
+                 max_rounds: int = 40, rel_tol: float = 1e-3):
+        """Coulomb friction as successive Tresca problems at the end of the put-on
+        (:mod:`exutorso.contact`): set the thresholds and anchors from the state, solve at
+        load factor 1 again, until the thresholds change by at most ``rel_tol`` of the
+        largest (plus 1 nN) and the anchors by at most 1 um; the last solve used the final
+        history. Returns ``(ok, state, record, why, iterations)``."""
+        contact = sysm.contact
+        record = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": [], "converged": False}
+        its = 0
+        for k in range(1, max_rounds + 1):
+            ch = contact.update_history(sysm.pair_points(s), 1.0)
+            record["threshold_change_N"].append(ch["threshold_change_N"])
+            record["anchor_change_m"].append(ch["anchor_change_m"])
+            ok, s, it, why = self._load_step(sysm, s, 1.0, settings, tm, log)
+            its += it
+            record["rounds"] = k
+            if not ok:
+                return False, s, record, f"friction round {k}: {why}", its
+            settled_L = ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9
+            if settled_L and ch["anchor_change_m"] <= 1e-6:
+                record["converged"] = True
+                return True, s, record, "", its
+        return False, s, record, (f"friction did not settle in {max_rounds} rounds (threshold change "
+                                  f"{record['threshold_change_N'][-1]:.3g} N, anchor change "
+                                  f"{record['anchor_change_m'][-1]:.3g} m)"), its
+
     def _line_search(self, sysm: ReferenceSystem, s: State, t: float, g: np.ndarray, r: float, delta: np.ndarray):
-        """``(state, gradient, residual, alpha)`` of an acceptable step, or None."""
+        """``(state, gradient, residual, alpha)`` of an acceptable step, or None.
+
+        With a contact brace only the potential decides (Armijo; below the rounding of the
+        potential a smaller residual): a load step of the put-on minimises it, and a
+        decrease of the residual alone can step over the contact's narrow regularisation
+        zones to a far point of the same residual."""
         slope = float(g @ delta)
+        contact = sysm.contact is not None
         E0 = None
         alpha = 1.0
         for _ in range(31):
@@ -697,13 +932,14 @@ class ReferenceEngine:
                 r1 = float(np.linalg.norm(g1[sysm.free]))
                 if not np.isfinite(r1):
                     raise FloatingPointError
-                if not self.line_search or r1 < r:
+                if not self.line_search or (r1 < r and not contact):
                     return s1, g1, r1, alpha
-                if slope < 0:
+                if slope < 0 or contact:
                     if E0 is None:
                         E0 = sysm.energy(s, t)
                     E1 = sysm.energy(s1, t)
-                    if np.isfinite(E1) and E1 <= E0 + 1e-4 * alpha * slope:
+                    if np.isfinite(E1) and (E1 <= E0 + 1e-4 * alpha * slope
+                                            or (contact and abs(E1 - E0) <= 1e-13 * max(abs(E0), 1.0) and r1 < r)):
                         return s1, g1, r1, alpha
             except (InvertedElementError, FloatingPointError):
                 pass
@@ -712,12 +948,23 @@ class ReferenceEngine:
 
     def linearize(self, model, eq: Equilibrium, par):
         """:class:`exutorso.linearization.Linearization` on the free increments at ``eq``:
-        tangent ``K``, ``dg/dxi`` and ``dz/ddelta`` (rotations as global increments)."""
+        tangent ``K``, ``dg/dxi`` and ``dz/ddelta`` (rotations as global increments).
+
+        With a contact brace, the brace is held where it is (``sensitivity.brace =
+        "in_contact"``): its increments are eliminated, the contact pairs keep their
+        stiffness on the skin nodes (with the friction history the contact model holds,
+        which the caller sets to the equilibrium's)."""
         from exutorso.linearization import Linearization, current_ratios
 
         system = ReferenceSystem(model)
         s = _state_of(system, eq)
         f = system.free
+        if system.contact is not None:
+            f = f[f < system.nt]
+            K = system.hessian(s)[f][:, f].tocsr()
+            G = system.gradient_dparams(s, par, current_ratios(model, par))[f]
+            Z = system.feature_jacobian(s)[:, f].tocsr()
+            return Linearization(K=K, G=G, Z=Z, free=f)
         K = system.tangent_free(s)
         G = system.gradient_dparams(s, par, current_ratios(model, par))[f]
         Z = system.feature_jacobian(s)[:, f].tocsr()
