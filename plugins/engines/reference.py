@@ -151,7 +151,7 @@ __all__ = [
 
 H_TRANS = 1e-3  # m, FD step of the joint geometric term in translation (B is affine there)
 H_ROT = 1e-5  # rad, FD step of the joint geometric term in rotation
-H_Y = 1e-7  # m, FD step of the contact pairs' and links' second derivatives
+H_CS = 1e-30  # complex step of the contact pairs' and links' second derivatives (no cancellation)
 _SERIES = 0.03  # rad, below: series for the Jr^-1 coefficient
 _AXES = "xyz"
 
@@ -549,17 +549,21 @@ class ReferenceSystem:
         return g
 
     def pair_hessians_y(self, y: np.ndarray, t: float) -> np.ndarray:
-        """``(P, 3, 3)`` ``d2W/dy2`` of every pair: central differences of ``dW/dy``
-        (``h`` = :data:`H_Y`), symmetrised. ``W`` is C^2 in ``y`` except where the penalty's
-        second derivative has a kink (``psi = 0``, ``eps``): there the error is O(h) within
-        ``h`` of the kink (relative ``h / eps = 5e-4`` at the default depth), elsewhere
-        O(h^2) truncation and ``eps_mach |y| / h ~ 1e-9`` relative round-off."""
+        """``(P, 3, 3)`` ``d2W/dy2`` of every pair: the complex step of ``dW/dy`` in ``y``
+        (step :data:`H_CS`), symmetrised; exact to rounding, one-sided at the kinks of the
+        second derivatives (``psi = 0``, ``psi = eps``, the ends of the stick-slip blend).
+
+        Central differences were tried first: with a small friction threshold the
+        stick-slip blend is only micrometres wide (``s0 = mu N / (a k_t)``), and a step of
+        0.1 um then gave errors of a few per cent in the tangent of such pairs (measured at
+        the shipped case's equilibrium), enough to move the sensitivities at 1e-4."""
         C = self.contact
         Hy = np.empty((len(y), 3, 3))
+        yc = np.asarray(y, complex)
         for a in range(3):
-            e = np.zeros(3)
-            e[a] = H_Y
-            Hy[:, :, a] = (C.pair_gradient(y + e, t) - C.pair_gradient(y - e, t)) / (2 * H_Y)
+            yi = yc.copy()
+            yi[:, a] += 1j * H_CS
+            Hy[:, :, a] = C.pair_gradient(yi, t).imag / H_CS
         return 0.5 * (Hy + _T(Hy))
 
     def contact_element_matrices(self, s: State, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -569,8 +573,8 @@ class ReferenceSystem:
         Pair: ``J = R^T [I, -I, [r]x]`` and ``H = J^T Hy J`` plus the second-order terms of
         ``y`` along the retraction, ``R^T (-[dphi]x (dx - dp) + 1/2 [dphi]x^2 r)``, contracted
         with ``dW/dy``: blocks ``[f]x`` (phi-x), ``-[f]x`` (phi-p) and
-        ``1/2 (r f^T + f r^T) - (f . r) I`` (phi-phi). Link: ``K = d2W/dd2`` by central
-        differences of ``dW/dd`` (exact for the springs, which are linear), ``J = [I, -[a]x]``
+        ``1/2 (r f^T + f r^T) - (f . r) I`` (phi-phi). Link: ``K = d2W/dd2`` by the complex
+        step of ``dW/dd``, ``J = [I, -[a]x]``
         per end, and the geometric term of each end as for a dead force.
         """
         C = self.contact
@@ -594,10 +598,11 @@ class ReferenceSystem:
         L = C.links
         d, _, fl, aa, ab = self._links(s, t)
         Kd = np.empty((len(d), 3, 3))
+        dc = np.asarray(d, complex)
         for a in range(3):
-            e = np.zeros(3)
-            e[a] = H_Y
-            Kd[:, :, a] = (L.energy_and_force(d + e, t)[1] - L.energy_and_force(d - e, t)[1]) / (2 * H_Y)
+            di = dc.copy()
+            di[:, a] += 1j * H_CS
+            Kd[:, :, a] = L.energy_and_force(di, t)[1].imag / H_CS
         Kd = 0.5 * (Kd + _T(Kd))
         J = np.zeros((len(d), 3, 12))
         for body, a, sgn in ((L.body_a, aa, 1.0), (L.body_b, ab, -1.0)):
