@@ -21,7 +21,7 @@ import scipy.sparse.linalg as spla
 
 import exutorso as et
 from exutorso import fitting
-from exutorso.equilibrium import feature_points
+from exutorso.equilibrium import SolveSettings, feature_points
 from exutorso.linearization import rxyz_linearization
 from exutorso.params import parameterisation
 from exutorso.sensitivity import sensitivity_matrix
@@ -136,6 +136,9 @@ def _compare(model):
     ref = et.solve(model, backend="reference")
     assert ex.converged and ref.converged, (ex.engine.get("message"), ref.engine.get("message"))
     e = _solution_error(model, ex) + _solution_error(model, ref)
+    # plus 1e-12 m of round-off (about 1e4 machine epsilons of the 0.5 m coordinates: the
+    # residual is a cancellation of forces about 1e11 times larger than its tolerance, over tens
+    # of Newton iterations and history updates); at the default tolerances e is ~1e-15 m
     tol_x = 10 * e + 1e-12
     assert np.abs(ex.position - ref.position).max() <= tol_x
     assert np.abs(ex.nodes - ref.nodes).max() <= 2 * tol_x  # attached nodes: (1 + lever < 0.5 m) x pose error
@@ -149,13 +152,13 @@ def _compare(model):
     tol_N = C.k_n * sx["contact_area_m2"] * 3 * tol_x + 1e-9
     assert abs(sx["total_normal_N"] - sr["total_normal_N"]) <= tol_N
     assert abs(sx["total_tangential_N"] - sr["total_tangential_N"]) <= tol_N + C.k_t * sx["contact_area_m2"] * 3 * tol_x
-    # the net skin force on the brace is the residual of its translation rows (hinge and
-    # straps act between the halves, the positioning springs are off at the end): at most
-    # the residual norm of each solve
+    # the net skin force on the brace is the sum of the residuals of the two halves'
+    # translation rows (hinge and straps act between the halves, the positioning springs are
+    # off at the end): at most sqrt(2) x the residual norm of each solve
     for s_, eq in ((sx, ex), (sr, ref)):
-        assert s_["net_force_on_brace_norm_N"] <= eq.residual_norm + 1e-9
+        assert s_["net_force_on_brace_norm_N"] <= np.sqrt(2) * eq.residual_norm + 1e-12
     assert np.abs(np.subtract(sx["net_force_on_brace_N"], sr["net_force_on_brace_N"])).max() <= \
-        ex.residual_norm + ref.residual_norm + 1e-9
+        np.sqrt(2) * (ex.residual_norm + ref.residual_norm) + 1e-12
     # Cobb: endplate directions from OBB corners rigid with the bones (corner error <= 2 tol_x);
     # an angle error of at most 2 * 2 tol_x over the shortest lever, taken as 1 cm (endplates
     # are 3-5 cm wide)
@@ -166,9 +169,14 @@ def _compare(model):
     return ex, ref
 
 
-def test_engines_agree_fixed_tension(fixed_tension):
+@pytest.fixture(scope="module")
+def fixed_tension_solutions(fixed_tension):
+    return _compare(fixed_tension)
+
+
+def test_engines_agree_fixed_tension(fixed_tension, fixed_tension_solutions):
     model = fixed_tension
-    ex, ref = _compare(model)
+    ex, ref = fixed_tension_solutions
     assert ref.engine["contact_fixed_point"]["converged"]
     assert ref.engine["contact_fixed_point"]["rounds"] == ex.engine["contact_fixed_point"]["rounds"]
     # the brace held in place: the sensitivity matrices of both backends agree (S = dz/dxi
@@ -196,21 +204,21 @@ def test_engines_agree_target_force():
     assert np.allclose(tx, tr, rtol=1e-6)
 
 
-def test_warm_start_is_the_state(fixed_tension):
+def test_warm_start_is_the_state(fixed_tension, fixed_tension_solutions):
     """``SolveSettings.q0`` in the reference coordinates: a converged solution restarted from
     its own coordinates (brace on, friction history kept) is already converged."""
     model = fixed_tension
-    ref = et.solve(model, backend="reference")
+    _, ref = fixed_tension_solutions
     C = model.loads.contact
     C.set_history(ref.engine["contact_history"])
     C.links.T_from = C.strap_tension
     try:
-        from exutorso.equilibrium import SolveSettings
-
         again = ReferenceEngine().solve(model, SolveSettings(q0=ref.q, load_steps=1))
     finally:
         C.links.T_from = None
     assert again.converged
+    assert again.engine["contact_fixed_point"]["rounds"] == 1
+    assert again.newton_iterations <= 2
     assert np.abs(again.position - ref.position).max() < 1e-9
     with pytest.raises(ValueError, match="q0 have shape"):
         ReferenceEngine().solve(model, SolveSettings(q0=ref.q[:-1]))

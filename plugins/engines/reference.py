@@ -14,6 +14,7 @@ Bone ``b`` has the position ``p_b`` of its centre of mass [m] and the rotation m
 * per bone (6 entries): ``du_b`` [m] and the *global* (spatial) incremental rotation
   vector ``dphi_b`` [rad];
 * per free tissue node (3 entries, order of ``model.tissue.free``): ``dx_n`` [m];
+* with a contact brace, per half (6 entries): ``dp_h`` [m], ``dphi_h`` [rad] (see below);
 
 and is applied by the retraction (Lie-group update)
 
@@ -87,6 +88,31 @@ Newton's method with ``H`` converges quadratically.
   ``v = R_b r_n``. Dead point forces on bones contribute ``g = [-F, -(v x F)]`` and
   ``G_b = -sum (1/2 (v F^T + F v^T) - (F . v) I)``.
 
+Contact brace
+-------------
+With a contact brace (``model.loads.contact``, :mod:`exutorso.contact`) the state also
+holds the two rigid halves: reference point ``p_h`` and rotation ``R_h`` (``R_h = I``,
+``p_h = c0_h`` at rest), with 6 increments each ``(dp_h, dphi_h)`` (global rotation
+increment) appended after the tissue nodes and retracted as the bones
+(``R_h <- Exp(dphi_h) R_h``); reported coordinates ``[p_h - c0_h, Log(R_h)]``. A material
+point ``X`` of half ``h`` is at ``p_h + R_h (X - c0_h)``; a skin node ``x`` of pair ``i``
+has the brace-frame point ``y_i = R_h^T (x - p_h) + c0_h``. The potential gains the
+pair energies ``W_i(y_i)`` and the link energies ``W_l(x_a - x_b)`` at the put-on factor
+``s = t`` (the physics, from :class:`exutorso.contact.BraceContact`); the kinematics,
+the gradient and the tangent here are this backend's own (see
+:meth:`ReferenceSystem.contact_gradient` and :meth:`ReferenceSystem.contact_element_matrices`):
+``g`` by the chain rule, ``H`` the Hessian of the pulled-back energy, with the physics'
+second derivatives in ``y`` (``d`` for the links) by the complex step.
+
+The put-on: the friction history is reset at the start (anchors where the skin nodes are,
+no thresholds) unless the straps are being re-tensioned on a brace already on
+(``contact.continuing``); after each converged load step below 1 the history is updated
+(thresholds ``mu N``, return mapping of the anchors); at load factor 1 the Coulomb fixed
+point alternates history updates and Newton solves until the thresholds change by at most
+1e-3 of the largest and the anchors by at most 1 um. Each load step minimises the
+potential, so the line search is the Armijo test on the potential only.
+``SolveSettings.q0`` (reported coordinates) is a warm start.
+
 Supports
 --------
 A support fixes global translation axes and global rotation-increment components of a
@@ -116,7 +142,8 @@ free increments, mixed N and N*m; "first" = at the start of the load step), at m
 ``max_iterations`` per step. Linear solves with SciPy (``splu`` or ``spsolve``, or
 ``dense``). Backtracking line search (halving, at most 30 times): a step is accepted when
 the energy decreases by the Armijo condition (``c = 1e-4``, if the step is a descent
-direction) or the residual norm decreases; an element inversion
+direction) or the residual norm decreases (with a contact brace: the Armijo condition only,
+or a smaller residual where the potentials agree to 1e-13 relative); an element inversion
 (:class:`exutorso.tissue.InvertedElementError`) or a non-finite value also halves the
 step. Without the line search the full step is taken unless it inverts an element. A
 step that fails (no acceptable step length, singular tangent, or ``max_iterations``)
@@ -266,8 +293,9 @@ def joint_displacements(model, position: np.ndarray, rotation: np.ndarray) -> np
 class ReferenceSystem:
     """Potential, gradient and tangent of a model in the reference engine's increments.
 
-    ``ndof = 6 n_bones + 3 n_free``; ``free`` / ``fixed`` index the increments kept and
-    eliminated by the supports (see the module docstring).
+    ``ndof = 6 n_bones + 3 n_free`` (``nt``, the torso), plus 12 with a contact brace;
+    ``free`` / ``fixed`` index the increments kept and eliminated by the supports (see the
+    module docstring).
     """
 
     def __init__(self, model):
