@@ -61,7 +61,7 @@ def fixed_field(model: Model, eq: Equilibrium, backend: str | None = None) -> tu
     mf = fixed_field_model(model, eq)
     settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
     engine = engine_of(mf, backend or eq.engine.get("backend"))
-    if engine.name == "exudyn":
+    if getattr(engine, "warm_start", False):
         settings.q0, settings.load_steps = torso_coordinates(model, eq.q), 1
     return mf, engine.solve(mf, settings)
 

@@ -45,6 +45,12 @@ def _run(args) -> int:
     print(f"model     {s['model']['n_bodies']} bodies, {s['model']['n_joints']} joints, "
           f"{s['model']['n_dof']} dof" + (f", {s['model']['n_tets']} tets" if "n_tets" in s["model"] else ""))
     print(f"load      {s['load']['total_N']:.1f} N ({case.data['load']['scenario']})")
+    if "contact" in s["load"]:
+        b = s["load"]["contact"]
+        print(f"brace     total normal {b['total_normal_N']:.1f} N, tangential {b['total_tangential_N']:.1f} N, "
+              f"strap tension {b['strap_tension_N']:.1f} N, peak pressure {b['peak_pressure_kPa']:.1f} kPa, "
+              f"{b['n_active_nodes']} skin nodes in contact ({100 * b['slip_fraction']:.0f} % slipping), "
+              f"{len(b['put_on'].get('solves', []))} put-on solves")
     c = s["cobb_deg"]
     print(f"cobb      rest {c['rest']:.2f} deg ({'-'.join(c['rest_end_vertebrae'])}), "
           f"loaded {c['loaded']:.2f} deg ({'-'.join(c['loaded_end_vertebrae'])})")

@@ -169,6 +169,7 @@ class BraceContact:
     def __post_init__(self):
         if self.anchor is None:
             self.reset(None)
+        self.initial_tension = float(self.strap_tension)
 
     @property
     def n_pairs(self) -> int:

@@ -90,7 +90,7 @@ def put_on(model, solve: Callable, target_N: float | None, tol_N: float = 0.5, m
                         "newton_iterations": eq.newton_iterations})
         return eq, N
 
-    T0 = C.strap_tension
+    T0 = C.initial_tension  # the case's tension, not one a previous fit left behind
     eq, N0 = evaluate(T0)
     if target_N is not None and eq.converged:
         Ta, Na = T0, N0

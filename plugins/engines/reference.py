@@ -837,24 +837,20 @@ class ReferenceEngine:
         log = {"residuals": [], "step_lengths": [], "step_norms": []}
         iters, ok, message, t_done = 0, True, "", 0.0
         contact = sysm.contact
-        fixed_point: dict = {}
+        fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
         if contact is not None and not contact.continuing:  # a new put-on: anchors at the skin, no friction
             contact.reset(sysm.pair_points(s))
         for step in range(1, settings.load_steps + 1):
             t = step / settings.load_steps
             ok, s, it, why = self._load_step(sysm, s, t, settings, tm, log)
             iters += it
+            if ok and contact is not None:
+                ok, s, why, it = self._coulomb(sysm, s, t, settings, tm, log, fixed_point)
+                iters += it
             if not ok:
                 message = f"load step {step}: {why}"
                 break
             t_done = t
-            if contact is not None and t < 1.0:
-                contact.update_history(sysm.pair_points(s), t)
-        if ok and contact is not None:
-            ok, s, fixed_point, why, it = self._coulomb(sysm, s, settings, tm, log)
-            iters += it
-            if not ok:
-                message = f"contact: {why}"
         tm["solve_s"] = time.perf_counter() - t_solve
 
         ta = time.perf_counter()
@@ -934,32 +930,30 @@ class ReferenceEngine:
             stp.append(float(np.linalg.norm(alpha * dF)))
         return True, s, it, ""
 
-    def _coulomb(self, sysm: ReferenceSystem, s: State, settings: SolveSettings, tm: dict, log: dict,
-                 max_rounds: int = 40, rel_tol: float = 1e-3):
-        """Coulomb friction as successive Tresca problems at the end of the put-on
-        (:mod:`exutorso.contact`): set the thresholds and anchors from the state, solve at
-        load factor 1 again, until the thresholds change by at most ``rel_tol`` of the
-        largest (plus 1 nN) and the anchors by at most 1 um; the last solve used the final
-        history. Returns ``(ok, state, record, why, iterations)``."""
+    def _coulomb(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict,
+                 record: dict, max_rounds: int = 40, rel_tol: float = 1e-3):
+        """Coulomb friction in the load step at ``t`` as successive Tresca problems
+        (:mod:`exutorso.contact`): with the step's anchors kept, set the thresholds to ``mu N``
+        of the state and solve the step again, until they change by at most ``rel_tol`` of the
+        largest (plus 1 nN); the thresholds the state was solved with are then kept and the
+        anchors return-mapped. Returns ``(ok, state, why, iterations)``."""
         contact = sysm.contact
-        record = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": [], "converged": False}
         its = 0
         for k in range(1, max_rounds + 1):
-            ch = contact.update_history(sysm.pair_points(s), 1.0)
+            before = contact.copy_history()
+            ch = contact.update_thresholds(sysm.pair_points(s), t)
             record["threshold_change_N"].append(ch["threshold_change_N"])
-            record["anchor_change_m"].append(ch["anchor_change_m"])
-            ok, s, it, why = self._load_step(sysm, s, 1.0, settings, tm, log)
+            if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9:
+                contact.set_history(before)
+                record["anchor_change_m"].append(contact.return_map(sysm.pair_points(s), t))
+                return True, s, "", its
+            ok, s, it, why = self._load_step(sysm, s, t, settings, tm, log)
             its += it
-            record["rounds"] = k
+            record["rounds"] += 1
             if not ok:
-                return False, s, record, f"friction round {k}: {why}", its
-            settled_L = ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9
-            if settled_L and ch["anchor_change_m"] <= 1e-6:
-                record["converged"] = True
-                return True, s, record, "", its
-        return False, s, record, (f"friction did not settle in {max_rounds} rounds (threshold change "
-                                  f"{record['threshold_change_N'][-1]:.3g} N, anchor change "
-                                  f"{record['anchor_change_m'][-1]:.3g} m)"), its
+                return False, s, f"friction round {k}: {why}", its
+        return False, s, (f"friction did not settle in {max_rounds} rounds (threshold change "
+                          f"{record['threshold_change_N'][-1]:.3g} N)"), its
 
     def _line_search(self, sysm: ReferenceSystem, s: State, t: float, g: np.ndarray, r: float, delta: np.ndarray):
         """``(state, gradient, residual, alpha)`` of an acceptable step, or None.
