@@ -177,7 +177,7 @@ def fixed_tension_solutions(fixed_tension):
 def test_engines_agree_fixed_tension(fixed_tension, fixed_tension_solutions):
     model = fixed_tension
     ex, ref = fixed_tension_solutions
-    assert ref.engine["contact_fixed_point"]["converged"]
+    assert ref.converged and ex.converged
     assert ref.engine["contact_fixed_point"]["rounds"] == ex.engine["contact_fixed_point"]["rounds"]
     # the brace held in place: the sensitivity matrices of both backends agree (S = dz/dxi
     # does not depend on the coordinates)
@@ -217,7 +217,7 @@ def test_warm_start_is_the_state(fixed_tension, fixed_tension_solutions):
     finally:
         C.links.T_from = None
     assert again.converged
-    assert again.engine["contact_fixed_point"]["rounds"] == 1
+    assert again.engine["contact_fixed_point"]["rounds"] == 0  # the thresholds are already settled
     assert again.newton_iterations <= 2
     assert np.abs(again.position - ref.position).max() < 1e-9
     with pytest.raises(ValueError, match="q0 have shape"):
