@@ -186,6 +186,10 @@ _COMMON: dict[str, Any] = {
 DEFAULTS: dict[str, dict[str, Any]] = {
     "scoliosis": dict(_COMMON),
     "healthy": dict(_COMMON, cobb_deg=3.0, axial_rotation_deg=1.0),
+    # Lenke 5 type: a single main thoracolumbar/lumbar curve T10-L3 (apex T12/L1), convex to
+    # the left as most such curves are [K], no compensatory lumbar curve below it
+    "lenke5": dict(_COMMON, upper_end="T10", apex="T12/L1", lower_end="L3", lumbar_apex="L4", lumbar_end="L5",
+                   lumbar_ratio=0.0, convex_side="left"),
 }
 """Generator parameters per preset (every key may be overridden in :func:`generate`)."""
 
@@ -513,7 +517,8 @@ def _vertebra_local(i: int, W, D, H, ws, wi, scale) -> tuple[list[trimesh.Trimes
 def generate(preset: str = "scoliosis", **overrides: Any) -> Subject:
     """Build a synthetic standing adolescent torso skeleton.
 
-    preset    : 'scoliosis' (Lenke 1, Cobb 32 deg, AAR 12 deg) or 'healthy' (3 deg, 1 deg)
+    preset    : 'scoliosis' (Lenke 1, Cobb 32 deg, AAR 12 deg), 'healthy' (3 deg, 1 deg) or
+                'lenke5' (a thoracolumbar/lumbar main curve T10-L3, Cobb 32 deg, convex left)
     overrides : any key of ``DEFAULTS[preset]`` (None keeps the preset's value)
     Returns a :class:`~exutorso.subject.Subject` with 41 bones, endplates, frames, rib
     heads, ``skin=None`` and ``meta`` (parameters and measured numbers).

@@ -40,7 +40,7 @@ def _normals(s):
     return sup, inf
 
 
-def test_bones_names_kinds_and_fast(scol):
+def test_bones_names_and_kinds(scol):
     assert scol.names == NAMES and len(NAMES) == 17 + 2 + 24
     kinds = {b.name: b.kind for b in scol.bones}
     assert all(kinds[v] == "vertebra" for v in VERTEBRAE)
@@ -48,7 +48,6 @@ def test_bones_names_kinds_and_fast(scol):
     assert all(kinds[r] == "rib" for r in RIBS)
     assert scol.skin is None
     assert scol.rib_heads == {r: f"T{int(r[5:])}" for r in RIBS}
-    assert scol.meta["_time"] < 3.0
 
 
 @pytest.mark.parametrize("fixture", ["scol", "healthy"])

@@ -231,3 +231,30 @@ def test_brace_mesh_with_wrong_units_is_refused(brace_run, tmp_path):
         f"load.options.mesh='{tmp_path / 'brace_m.stl'}'", "load.options.mesh_units='mm'"])
     with pytest.raises(et.CaseError, match="units"):
         et.build(case)
+
+
+@pytest.mark.parametrize("preset, apex_range, convex, kind", [
+    ("scoliosis", (8, 9), "right", "thoracic"),
+    ("lenke5", (12, 13), "left", "thoracolumbar/lumbar"),
+])
+def test_default_brace_follows_the_curve(preset, apex_range, convex, kind):
+    """The default design puts the main pad on the convex side at the apex of the main curve
+    and the counter pads on the concave side above and below it, inside the trim lines."""
+    from exutorso import anatomy
+    from exutorso.loads import LoadContext
+    from plugins.loads.contact_brace import ContactBrace
+
+    sub = anatomy.generate(preset)
+    ctx = LoadContext(subject=sub, bone_names=sub.names, com=np.array([b.com for b in sub.bones]), skin=None,
+                      n_nodes=0, base_dir=".")
+    plugin = ContactBrace()
+    pads, curve = plugin.design(ctx)
+    main, upper, lower = pads
+    assert curve["type"] == kind and curve["convex_side"] == convex
+    assert apex_range[0] <= main.level <= apex_range[1]
+    lateral = 0.0 if convex == "left" else np.pi
+    assert abs(np.angle(np.exp(1j * (main.angle - lateral)))) == pytest.approx(np.radians(20))
+    for p in (upper, lower):
+        assert abs(np.angle(np.exp(1j * (p.angle - (np.pi - lateral))))) < 1e-12  # concave side, lateral
+    t0, t1 = plugin.o["trim_levels"]
+    assert t0 < upper.level < main.level < lower.level < t1
