@@ -319,21 +319,24 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
         fp = eq.engine.get("contact_fixed_point", {})
         contact = {**st["summary"], "converged": bool(eq.converged), "put_on": eq.engine.get("put_on", {}),
                    "friction_rounds": fp.get("rounds", 0)}
-        mf, eq_f = fixed_field(model, eq)
-        dpos = float(np.abs(eq_f.position - eq.position).max())
-        contact["fixed_field"] = {"converged": bool(eq_f.converged), "newton_iterations": eq_f.newton_iterations,
-                                  "max_bone_position_difference_m": dpos,
-                                  "total_force_magnitude_N": float(np.linalg.norm(mf.loads.node_force, axis=1).sum())}
+        mf = None
+        if eq.converged:  # the paper's workflow: the contact field as a fixed load
+            mf, eq_f = fixed_field(model, eq)
+            dpos = float(np.abs(eq_f.position - eq.position).max())
+            contact["fixed_field"] = {"converged": bool(eq_f.converged), "newton_iterations": eq_f.newton_iterations,
+                                      "max_bone_position_difference_m": dpos,
+                                      "total_force_magnitude_N": float(np.linalg.norm(mf.loads.node_force,
+                                                                                      axis=1).sum())}
+            if case.data["sensitivity"]["brace"] == "fixed_forces":
+                sens_model, sens_eq = mf, eq_f
         contact["time_s"] = time.perf_counter() - t0
-        if case.data["sensitivity"]["brace"] == "fixed_forces":
-            sens_model, sens_eq = mf, eq_f
     t0 = time.perf_counter()
     ana = analyse(model, eq)
     t_an = time.perf_counter() - t0
     timings = {"build": t_build, **{f"build.{k}": v for k, v in model.timings.items()},
                **{f"equilibrium.{k}": v for k, v in eq.timings.items()}, "analyse": t_an}
     sens = None
-    if case.data["sensitivity"]["enabled"]:
+    if case.data["sensitivity"]["enabled"] and (contact is None or eq.converged):
         with progress.stage("sensitivities"):
             sens = sensitivities(sens_model, sens_eq)
         timings["sensitivity"] = sens["timings_s"]["sensitivity_step"]
@@ -363,7 +366,7 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
         if case.data["output"]["features"]:
             write_npz(out / "features.npz", **arrays)
         field_model = mf if contact is not None else model
-        if field_model.loads.node_force is not None:
+        if field_model is not None and field_model.loads.node_force is not None:
             nf = field_model.loads.node_force
             ids = np.flatnonzero(np.linalg.norm(nf, axis=1) > 0)
             write_npz(out / "skin_forces.npz", points=model.tissue.mesh.nodes[ids], forces=nf[ids], node_ids=ids)

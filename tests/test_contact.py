@@ -258,3 +258,56 @@ def test_default_brace_follows_the_curve(preset, apex_range, convex, kind):
         assert abs(np.angle(np.exp(1j * (p.angle - (np.pi - lateral))))) < 1e-12  # concave side, lateral
     t0, t1 = plugin.o["trim_levels"]
     assert t0 < upper.level < main.level < lower.level < t1
+
+
+def _held_brace_fd_errors(model, eq, h):
+    """Relative max errors of S (brace held, sensitivity.brace = "in_contact") against
+    central differences of the full nonlinear solve of that problem: the brace pose fixed,
+    the friction state of the equilibrium kept, every other coordinate free."""
+    import scipy.sparse.linalg as spla
+
+    from exutorso.assembly import FreeTangent
+    from exutorso.equilibrium import feature_points
+
+    C = model.loads.contact
+    C.set_history(eq.engine["contact_history"])
+    sens = et.sensitivities(model, eq, params=["mu", "kv_gamma", "kv_beta"], check_fd=False, validate=False)
+    S = sens["S"]
+
+    def held_solve(m):
+        asm = RxyzAssembly(m)
+        ft = FreeTangent(asm)
+        keep = ft.free < asm.brace0
+        free = ft.free[keep]
+        q = eq.q.copy()
+        for _ in range(30):
+            g = asm.gradient(q)[free]
+            if np.linalg.norm(g) < 1e-9:
+                break
+            q[free] -= spla.spsolve(ft(q, 1.0)[keep][:, keep].tocsc(), g)
+        else:
+            raise AssertionError("held-brace Newton did not converge")
+        p, A = asm.bone_pose(q)
+        return feature_points(m, p, A).ravel()
+
+    err = {}
+    for j, name in enumerate(S.params):
+        C.set_history(eq.engine["contact_history"])
+        fd = (held_solve(model.with_params({name: 1 + h})) - held_solve(model.with_params({name: 1 - h}))) / (2 * h)
+        err[name] = float(np.abs(fd - S.S[:, j]).max() / np.abs(S.S[:, j]).max())
+    return err
+
+
+def test_in_contact_sensitivities_against_finite_differences(brace_run):
+    """Frictionless contact: the held-brace sensitivities match central differences of the
+    full solve to O(h^2). With friction the contact law is C^1 only at the ends of its
+    stick-slip blend, so the differences converge to S more slowly (measured at 2500 tets,
+    mu: 1.8e-2, 5.0e-3, 1.8e-3 for h = 1e-2, 1e-3, 1e-4): checked at h = 1e-4 to 0.5 %."""
+    case = et.load_case("cases/scoliosis.toml", overrides=COARSE + ["load.options.friction=0.0"])
+    m0 = et.build(case)
+    e0 = et.solve(m0)
+    assert e0.converged
+    assert max(_held_brace_fd_errors(m0, e0, 1e-3).values()) < 1e-5
+    r, _ = brace_run
+    err = _held_brace_fd_errors(r.model, r.equilibrium, 1e-4)
+    assert max(err.values()) < 5e-3, err
