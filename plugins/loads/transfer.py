@@ -109,6 +109,9 @@ class TransferredField:
                          "n_nodes": int(len(out_groups[name]))})
         info = {"source_case": str(path), "source_subject": src.subject.name, "pads": pads,
                 **({"source_contact": solved} if solved is not None else {}),
-                "total_N": float(sum(p["force_N"] for p in pads)), "source_total_N": src.loads.total(),
+                # a contact field is self-equilibrated (the brace is a free body): its total is the
+                # sum of the nodal force magnitudes, not of the (vanishing) resultants
+                "total_N": (float(np.linalg.norm(node_force, axis=1).sum()) if solved is not None
+                            else float(sum(p["force_N"] for p in pads))), "source_total_N": src.loads.total(),
                 "source_resultant_N": src.loads.total_force().tolist()}
         return Loads(node_force=node_force, groups=out_groups, info=info)
