@@ -23,6 +23,7 @@ from .case import Case, dumps_toml
 from .equilibrium import Equilibrium, SolveSettings, feature_points, rest_state, spine_angles
 from .model import Model, build_model  # noqa: F401  (build_model: reuse a subject)
 from .results import write_json, write_npz, write_text
+from .rundir import RunDirectory
 
 
 def build(case: Case) -> Model:
@@ -34,6 +35,9 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
     """Static equilibrium of a model with the named engine backend (default: the case's)."""
     if settings is None:
         settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
+    from .diagnosis import check_supports
+
+    check_supports(model, f"{model.case.path if model.case is not None else '<model>'}: [supports]")
     return engine_of(model, backend).solve(model, settings)
 
 
@@ -184,6 +188,41 @@ def _write_sensitivity(out: Path, model: Model, sens: dict[str, Any]) -> None:
         write_text(out / "validation.csv", "\n".join(rows) + "\n")
 
 
+def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, Any]:
+    """``solver.status``, ``reason``, ``message``, ``load_factor_reached``,
+    ``adaptive_recoveries``, ``history`` (per Newton iteration) and, for a failed solve,
+    the diagnosis (``stability``, ``worst_elements``, ``material_stability``, and
+    ``diagnosis``: the readable paragraph the command line prints)."""
+    from .diagnosis import failure_message
+
+    e = eq.engine
+    out: dict[str, Any] = {
+        "status": e.get("status", "converged" if eq.converged else "failed"),
+        "reason": e.get("reason", "" if eq.converged else "unknown"),
+        "message": e.get("message", ""),
+        "load_factor_reached": e.get("load_factor", 1.0 if eq.converged else None),
+        "adaptive_recoveries": e.get("adaptive_recoveries", 0),
+        "history": e.get("history", []),
+    }
+    if not eq.converged:
+        for k in ("stability", "worst_elements", "material_stability"):
+            if k in e:
+                out[k] = e[k]
+        out["diagnosis"] = failure_message({**out, "total_N": total_N})
+    return out
+
+
+def _failed_summary(res: dict[str, Any], model: Model) -> dict[str, Any]:
+    """A run that did not reach equilibrium reports no loaded quantities: only the rest
+    Cobb angle, the solver's diagnosis and where the last state is."""
+    c = res["cobb_deg"]
+    res["cobb_deg"] = {"rest": c["rest"], "rest_end_vertebrae": c["rest_end_vertebrae"]}
+    for k in ("spine", "reactions", "tissue"):
+        res.pop(k, None)
+    res["failed_state"] = "failed_state.npz (the last equilibrium on the load path, not a result)"
+    return res
+
+
 @dataclass
 class Run:
     """A finished run: the model, its equilibrium and the summary written to result.json."""
@@ -220,6 +259,7 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
             "converged": eq.converged,
             "newton_iterations": eq.newton_iterations,
             "residual_norm": eq.residual_norm,
+            **solver_outcome(eq, L.total()),
         },
         "reactions": eq.reactions,
         "timings_s": timings,
@@ -235,8 +275,25 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
     return res
 
 
-def run(case: Case, out_dir: str | Path | None = None) -> Run:
-    """Build, solve, analyse and (with ``out_dir``) write the result files."""
+def run(case: Case, out_dir: str | Path | None = None, overwrite: bool = False) -> Run:
+    """Build, solve, analyse and (with ``out_dir``) write the result files.
+
+    The folder is written as a whole (:class:`exutorso.rundir.RunDirectory`): an existing
+    non-empty ``out_dir`` is refused before any work unless ``overwrite`` (then replaced
+    entirely), a second run into the same folder is refused while the first holds it, and
+    an error or interruption leaves nothing behind. A solve that did not reach
+    equilibrium writes ``result.json`` (``solver.status = "failed"``, no loaded
+    quantities) and ``failed_state.npz`` instead of ``features.npz``."""
+    if out_dir is None:
+        return _run_into(case, None)
+    with RunDirectory(out_dir, overwrite) as stage:
+        r = _run_into(case, stage)
+    r.out_dir = Path(out_dir)
+    return r
+
+
+def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
+    """:func:`run` writing into ``out_dir`` directly (the staging folder)."""
     t_all = time.perf_counter()
     t0 = time.perf_counter()
     model = build(case)
@@ -248,7 +305,7 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
     timings = {"build": t_build, **{f"build.{k}": v for k, v in model.timings.items()},
                **{f"equilibrium.{k}": v for k, v in eq.timings.items()}, "analyse": t_an}
     sens = None
-    if case.data["sensitivity"]["enabled"]:
+    if case.data["sensitivity"]["enabled"] and eq.converged:
         sens = sensitivities(model, eq)
         timings["sensitivity"] = sens["timings_s"]["sensitivity_step"]
         if "validation" in sens:
@@ -259,6 +316,8 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
     summary = _summary(model, eq, ana, timings)
     if sens is not None:
         summary["sensitivity"] = _sensitivity_summary(model, sens, timings)
+    if not eq.converged:
+        summary = _failed_summary(summary, model)
     out = None
     if out_dir is not None:
         out = Path(out_dir)
@@ -269,7 +328,13 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
             arrays["nodes_loaded"] = eq.nodes
             arrays["tets"] = model.tissue.mesh.tets
         write_text(out / "case.resolved.toml", dumps_toml(case.data))
-        if case.data["output"]["features"]:
+        if not eq.converged:
+            write_npz(out / "failed_state.npz", q=eq.q, load_factor=np.float64(summary["solver"]["load_factor_reached"]
+                                                                               or 0.0),
+                      z_rest=ana["z_rest"], z_last_equilibrium=ana["z_loaded"], bone=arrays["bone"],
+                      **({"nodes_last_equilibrium": eq.nodes} if eq.nodes is not None else {}),
+                      residual_history=np.array([h["residual"] for h in summary["solver"]["history"]]))
+        elif case.data["output"]["features"]:
             write_npz(out / "features.npz", **arrays)
         if model.loads.node_force is not None:
             nf = model.loads.node_force

@@ -4,9 +4,13 @@
                           plugins (name, version), the resolved case
 ``DIR/features.npz``      ``z_rest``, ``z_loaded`` (n_corners, 3) [m], ``bone`` (n_corners,)
 ``DIR/case.resolved.toml`` the case with every default filled in (re-runnable as it is)
+``DIR/failed_state.npz``  instead of ``features.npz`` when the solve did not reach
+                          equilibrium: the last equilibrium on the load path (``q``,
+                          ``load_factor``, ``z_last_equilibrium``), not a result
 
 Each file is first written to a temporary file in ``DIR`` and then renamed, so a file
-is either complete or absent; a failed run leaves no result file behind.
+is either complete or absent; a failed run leaves no result file behind. The folder as a
+whole is written through :class:`exutorso.rundir.RunDirectory` (staged, then renamed).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import io
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -56,10 +61,20 @@ def write_json(path: Path, obj: dict) -> None:
     _atomic_write(Path(path), (json.dumps(_jsonable(obj), indent=2) + "\n").encode())
 
 
-def write_npz(path: Path, **arrays: np.ndarray) -> None:
+def npz_bytes(**arrays: np.ndarray) -> bytes:
+    """The bytes of an ``.npz`` (as :func:`numpy.savez`, readable by :func:`numpy.load`)
+    with fixed member timestamps, so the same arrays give the same file bit for bit."""
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    _atomic_write(Path(path), buf.getvalue())
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, a in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def write_npz(path: Path, **arrays: np.ndarray) -> None:
+    _atomic_write(Path(path), npz_bytes(**arrays))
 
 
 def write_text(path: Path, text: str) -> None:

@@ -37,6 +37,7 @@ from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 from exutorso.assembly import FreeTangent, RxyzAssembly
 from exutorso.equilibrium import Equilibrium, SolveSettings
 from exutorso.linearization import Linearization, rxyz_linearization
+from exutorso.rundir import check_interrupted
 
 
 def _container(K: sp.spmatrix, factor: float) -> "exu.MatrixContainer":
@@ -255,9 +256,22 @@ class ExudynResidual:
 ETA_MAX = 1e-4
 
 
+#: Failure detection of :func:`newton_fast`: a load step stagnates when its residual has not
+#: fallen below half its best value over the last ``STALL_WINDOW`` iterations; the steps
+#: shrink when ``SHRINK_COUNT`` consecutive iterations needed a line-search factor of at
+#: most ``SHRINK_ALPHA``; the load path stops after ``MAX_CUTS`` consecutive cuts of the
+#: load increment at one load factor (a limit point, not a hard step). Reference: the
+#: StVK limit point at 36 % of 250 N took 758 iterations to give up before these checks.
+STALL_WINDOW = 6
+SHRINK_ALPHA = 1.0 / 16.0
+SHRINK_COUNT = 3
+MAX_CUTS = 5
+
+
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
                 max_halvings: int = 12, max_growth: float = 10.0, max_load_steps: int = 200,
-                reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30) -> dict:
+                reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30,
+                max_cuts: int = MAX_CUTS) -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
@@ -299,15 +313,27 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       after a load increment the residual of the torso typically grows 3-4x in the
       first iteration before converging quadratically, and a monotone residual
       decrease test would reject those good steps (measured: 142 instead of 15
-      iterations at the default mesh).
+      iterations at the default mesh);
+    * failure, detected early: a load step fails on stagnation (no halving of the
+      residual in :data:`STALL_WINDOW` iterations), on shrinking steps
+      (:data:`SHRINK_COUNT` line-search factors <= :data:`SHRINK_ALPHA` in a row), on
+      element inversion (every backtracking trial inverts tets), on a tangent that does
+      not factorise or a non-finite residual; the load path fails after ``max_cuts``
+      consecutive cuts at one load factor. A failed solve is diagnosed at its last
+      equilibrium (:func:`exutorso.diagnosis.stability`: the tangent's eigenvalue nearest
+      zero against the one at rest, and its mode; :func:`exutorso.diagnosis.worst_elements`).
 
     The converged coordinates, the load factor and the support multipliers (recovered
     from the residual rows of the fixed coordinates) are written back into Exudyn's
     current state. Returns a dict with ``converged``, ``q`` ``(ndof,)``, ``load_factor``,
     ``iterations``, ``message``, ``linear_solver`` (what ran, what was skipped) and
-    per-phase ``timings`` [s].
+    per-phase ``timings`` [s]; and the diagnosis: ``status`` (``"converged"`` or
+    ``"failed"``), ``reason`` (a code of :data:`exutorso.diagnosis.CAUSES`, ``""`` when
+    converged), ``history`` (one record per Newton iteration: load factor, iteration,
+    residual, line-search factor), ``adaptive_recoveries`` (cut load steps that then
+    converged), ``stability`` and ``worst_elements`` (failed solves).
     """
-    from exutorso import linalg
+    from exutorso import diagnosis, linalg
 
     asm = system.asm
     n = asm.ndof
@@ -324,6 +350,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     skipped: dict[str, str] = {}
     iterations, factorizations, halvings = 0, 0, 0
     steps: list[dict] = []
+    history: list[dict] = []
+    failure = {"reason": "", "inverted": None, "refused": ""}
     message = ""
 
     def norm(r):
@@ -402,15 +430,29 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         e_prev = np.inf
         eta = ETA_MAX
         it = 0
+        errs = [e]
+        short = 0
+        history.append({"load_factor": t, "iteration": 0, "residual": e, "step_length": None})
+
+        def fail(reason, why):
+            failure["reason"] = reason
+            return False, qk, it, e, why
+
         while True:
             if it == 1:
                 e_ref = max(e_ref, e)
             if e <= settings.abs_tol or e <= settings.rel_tol * e_ref:
                 return True, qk, it, e, ""
             if not np.isfinite(e):
-                return False, qk, it, e, "non-finite residual"
+                return fail("non_finite", "non-finite residual")
             if it >= settings.max_iterations:
-                return False, qk, it, e, f"{it} iterations without convergence (residual {e:.3e})"
+                return fail("iteration_limit", f"{it} iterations without convergence (residual {e:.3e})")
+            if it >= STALL_WINDOW and e > 0.5 * min(errs[:-STALL_WINDOW]):
+                return fail("stagnation", f"the residual stagnates at {e:.3e} (no halving in the last "
+                                          f"{STALL_WINDOW} iterations, best {min(errs):.3e})")
+            if short >= SHRINK_COUNT:
+                return fail("shrinking_steps", f"{short} Newton steps in a row shortened to <= "
+                                               f"{SHRINK_ALPHA:g} by the line search (residual {e:.3e})")
             t0 = time.perf_counter()
             K = tangent(qk, t)
             tm["tangent_s"] += time.perf_counter() - t0
@@ -422,46 +464,96 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             tol = max(settings.abs_tol, settings.rel_tol * e_ref)
             dq, why = newton_step(K, r[free], max(1e-12, min(ETA_MAX, max(eta, 0.5 * tol / e))))
             if dq is None:
-                return False, qk, it, e, why
+                return fail("singular_tangent", why)
             alpha = 1.0
+            n_inverted = 0
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
                 qn[free] += alpha * dq
                 try:
                     rn = res(qn, t)
                     en = norm(rn)
-                except exu.ModelError as err:  # the trial step inverted tissue elements: shorten it
-                    if "InvertedElementError" not in str(err):
-                        raise
+                except exu.ModelError as err:  # the trial state is not admissible: shorten the step
+                    # (inverted tissue elements, or a plugin that refuses the state, e.g. a joint
+                    # rotation of 180 deg, whose rotation vector is undefined)
+                    check_interrupted()  # a Ctrl-C inside a user function arrives wrapped
                     rn, en = None, np.inf
+                    if "InvertedElementError" in str(err):
+                        n_inverted += 1
+                        if failure["inverted"] is None:
+                            failure["inverted"] = qn
+                    else:
+                        failure["refused"] = str(err).split("\n")[1] if "\n" in str(err) else str(err)
                 if en <= max_growth * e:
                     break
                 alpha *= 0.5
                 halvings += 1
             else:
-                return False, qk, it, e, (f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
-                                          f"after {max_halvings} halvings")
+                if n_inverted == max_halvings + 1:
+                    return fail("element_inversion", f"every trial step inverts tissue elements, down to "
+                                                     f"{alpha * 2:.2g} of the Newton step")
+                return fail("shrinking_steps", f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
+                                               f"after {max_halvings} halvings")
+            short = short + 1 if alpha <= SHRINK_ALPHA else 0
             qk, r, e, e_prev = qn, rn, en, e
+            errs.append(e)
             it += 1
+            history.append({"load_factor": t, "iteration": it, "residual": e, "step_length": alpha})
 
     dt_max = 1.0 / max(1, settings.load_steps)
     t_done, dt = 0.0, dt_max
     ok = True
+    cuts, recoveries = 0, 0
     while t_done < 1.0 - 1e-12:
         t = min(1.0, t_done + dt)
+        failure.update(reason="", inverted=None, refused="")
         good, q_new, it, e, why = load_step(q, t)
         iterations += it
-        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good})
+        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
+                      "reason": failure["reason"]})
         if good:
             q, t_done = q_new, t
+            recoveries += cuts > 0
+            cuts = 0
             dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
             continue
         dt *= 0.25  # Exudyn: adaptiveStepDecrease
-        if dt < 1e-8 or len(steps) >= max_load_steps:
+        cuts += 1
+        hard = failure["reason"] in ("singular_tangent", "non_finite")
+        tiny = dt < dt_max * 0.25**max_cuts
+        if tiny or len(steps) >= max_load_steps or cuts >= max_cuts or (hard and cuts >= 2):
             ok = False
-            limit = "step size below 1e-8" if dt < 1e-8 else f"{len(steps)} load-step attempts"
+            if tiny or cuts >= max_cuts:
+                limit = (f"the load increment fell to {4 * dt:.2g} (1/{dt_max / (4 * dt):.0f} of a load step) "
+                         f"after {len(steps)} attempts")
+            else:
+                limit = f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
             break
+    reason = failure["reason"] if not ok else ""
+    if not ok and len(steps) >= max_load_steps and cuts < max_cuts:
+        reason = "load_step_limit"
+    diag: dict = {}
+    if not ok:
+        t0 = time.perf_counter()
+        stab = diagnosis.stability(system.model, free, tangent(q, t_done), tangent(np.zeros(n), 0.0),
+                                   factorize=lambda A: linalg.factorize(A, linear_solver))
+        # a load path that ends where the tangent lost its definiteness is a limit point,
+        # whatever symptom (stagnation, shrinking steps, iteration limit) the last step showed
+        if reason in ("stagnation", "shrinking_steps", "iteration_limit") and stab.get("verdict") in (
+                "indefinite", "near_singular", "singular"):
+            reason = "limit_point"
+        probe = failure["inverted"] if reason == "element_inversion" and failure["inverted"] is not None else q
+        worst = (diagnosis.worst_elements(system.model, asm.tissue_positions(probe))
+                 if system.model.tissue is not None else [])
+        mat = (diagnosis.element_stability(system.model, asm.tissue_positions(q))
+               if system.model.tissue is not None else {})
+        if reason in ("stagnation", "shrinking_steps", "iteration_limit") and mat.get("ratio", 1.0) < 0.05:
+            reason = "material_limit_point"
+        if failure.get("refused"):
+            message += f" (trial states refused: {failure['refused'].strip()})"
+        diag = {"stability": stab, "worst_elements": worst, "material_stability": mat,
+                "diagnosis_s": time.perf_counter() - t0}
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
@@ -487,7 +579,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     sd.SetAECoordinates(lam, exu.ConfigurationType.Current)
     sd.SetTime(t_done, exu.ConfigurationType.Current)
     return {
-        "converged": ok, "q": q, "lambda": lam, "load_factor": t_done, "iterations": iterations,
+        "converged": ok, "status": "converged" if ok else "failed", "reason": reason, "history": history,
+        "adaptive_recoveries": recoveries, **diag,
+        "q": q, "lambda": lam, "load_factor": t_done, "iterations": iterations,
         "factorizations": factorizations, "line_search_halvings": halvings, "message": message,
         "residual_ode2": r[:n], "steps": steps,
         "linear_solver": {"requested": linear_solver, "used": solvers_used, "skipped": skipped},
@@ -574,7 +668,10 @@ class ExudynEngine:
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
             extra.update({k: out[k] for k in ("linear_solver", "krylov", "load_factor", "message", "steps",
-                                              "factorizations", "line_search_halvings")})
+                                              "factorizations", "line_search_halvings", "status", "reason",
+                                              "history", "adaptive_recoveries", "stability", "worst_elements",
+                                              "material_stability")
+                          if k in out})
             timings = {f"newton_{k}": v for k, v in out["timings"].items()}
         else:
             message = ""

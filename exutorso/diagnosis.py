@@ -1,0 +1,309 @@
+"""Why a static solve cannot, or did not, reach equilibrium.
+
+Three checks, each cheap next to the solve it explains:
+
+* :func:`free_rigid_modes` (before the solve): the supports must remove every rigid
+  motion of the whole torso. A global rigid motion of the skeleton, at rest and in the
+  engines' coordinates (bone displacement ``u_b`` and small rotation vector ``w``), is
+  ``u_b = a + w x (c_b - c_0)``, rotation ``w`` for every bone: six generalised vectors
+  ``R`` ``(6 n_bones, 6)``. The supports fix coordinates; a rigid motion ``R s`` that
+  leaves every fixed coordinate at zero (``s`` in the null space of ``R[fixed]``) costs
+  no energy in the joints nor in the tissue (which moves with the bones), so the
+  tangent is singular at every load. The null space is named in words ("translation
+  along y", "rotation about x through the pelvis").
+* :func:`tangent_modes` (after a failed load step): the eigenvalues of the tangent
+  nearest zero (shift-invert Lanczos, :func:`scipy.sparse.linalg.eigsh`). A negative one
+  means the tangent is indefinite (past a limit point or a bifurcation: the structure
+  has lost stability under the load); one small compared with the tangent at rest
+  means a limit point is near. The eigenvector names the bones or tissue nodes that
+  move most in that mode.
+* :func:`worst_elements` (any state): the tets with the smallest ``J = det F``, with
+  their centroids, for an inverted (``J <= 0``) or nearly collapsed mesh.
+
+:func:`failure_message` turns an engine's outcome into one readable paragraph.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+AXES = "xyz"
+DOF_NAMES = ("ux", "uy", "uz", "rx", "ry", "rz")
+
+
+def rigid_motions(model) -> np.ndarray:
+    """``(6 n_bones, 6)`` the six global rigid motions of the skeleton at rest (columns:
+    translation along x, y, z; rotation about x, y, z through the first support's bone,
+    or the first bone) in bone coordinates ``[u_b (3), w_b (3)]`` per bone."""
+    nb = model.n_bones
+    c0 = model.com[model.supports[0].bone] if model.supports else model.com[0]
+    R = np.zeros((nb, 6, 6))
+    for a in range(3):
+        R[:, a, a] = 1.0
+        w = np.zeros(3)
+        w[a] = 1.0
+        R[:, :3, 3 + a] = np.cross(w, model.com - c0)
+        R[:, 3 + a, 3 + a] = 1.0
+    return R.reshape(6 * nb, 6)
+
+
+def _fmt_vec(v: np.ndarray) -> str:
+    v = np.where(np.abs(v) < 1e-9, 0.0, v)
+    return "(" + ", ".join(f"{x:.3g}" for x in v) + ")"
+
+
+def _describe_motion(s: np.ndarray, c0: np.ndarray) -> str:
+    """A rigid motion ``[a, w]`` (translation of ``c0``, rotation vector) in words."""
+    a, w = s[:3], s[3:]
+    nw = np.linalg.norm(w)
+    if nw < 1e-9:
+        a = a / np.linalg.norm(a)
+        k = int(np.argmax(np.abs(a)))
+        return f"translation along {AXES[k]}" if abs(abs(a[k]) - 1) < 1e-9 else f"translation along {_fmt_vec(a)}"
+    a, w = a / nw, w / nw
+    p = c0 + np.cross(w, a)           # the point of the axis nearest c0: u(p) = (a.w) w
+    k = int(np.argmax(np.abs(w)))
+    axis = AXES[k] if abs(abs(w[k]) - 1) < 1e-9 else _fmt_vec(w)
+    slide = float(a @ w)
+    return (f"rotation about the {axis} axis through {_fmt_vec(1e3 * p)} mm"
+            + (f" with {1e3 * slide:.3g} mm/rad along it" if abs(slide) > 1e-9 else ""))
+
+
+def _rref(M: np.ndarray) -> np.ndarray:
+    """Reduced row echelon form of the rows of ``M`` (a sparse basis of their span)."""
+    M = M.copy()
+    r = 0
+    for c in range(M.shape[1]):
+        if r == len(M):
+            break
+        i = r + int(np.argmax(np.abs(M[r:, c])))
+        if abs(M[i, c]) < 1e-9:
+            continue
+        M[[r, i]] = M[[i, r]]
+        M[r] /= M[r, c]
+        for j in range(len(M)):
+            if j != r:
+                M[j] -= M[j, c] * M[r]
+        r += 1
+    return M
+
+
+def free_rigid_modes(model) -> list[str]:
+    """The global rigid motions that the supports leave free, in words (empty if none)."""
+    fixed = []
+    for s in model.supports:
+        fixed += [6 * s.bone + a for a in s.translation] + [6 * s.bone + 3 + a for a in s.rotation]
+    R = rigid_motions(model)
+    c0 = model.com[model.supports[0].bone] if model.supports else model.com[0]
+    if fixed:
+        _, sv, Vt = np.linalg.svd(R[np.array(fixed)], full_matrices=True)
+        rank = int(np.sum(sv > 1e-9 * max(1.0, sv.max())))
+        null = Vt[rank:]
+    else:
+        null = np.eye(6)
+    if not len(null):
+        return []
+    # translations first in the echelon form: a rotation row then has no translation
+    # component along the pivots, which names its axis point simply
+    return [_describe_motion(v, c0) for v in _rref(null[:, ::-1])[:, ::-1]]
+
+
+def check_supports(model, where: str = "supports") -> None:
+    """Raise ``ValueError`` naming the free rigid mode(s) if the supports leave any."""
+    modes = free_rigid_modes(model)
+    if modes:
+        fixed = {model.bone_names[s.bone]: {"translation": [AXES[a] for a in s.translation],
+                                            "rotation": [AXES[a] for a in s.rotation]} for s in model.supports}
+        raise ValueError(
+            f"{where}: the supports leave {len(modes)} rigid mode(s) of the whole torso free: "
+            f"{'; '.join(modes)}. The tangent is singular at every load (no equilibrium is determined). "
+            f"Supports given: {fixed or 'none'}; fix enough axes (the default fixes T1 translation x, z and "
+            "the pelvis translation x, y, z and rotation y, z)")
+
+
+def worst_elements(model, nodes: np.ndarray, k: int = 5) -> list[dict[str, Any]]:
+    """The ``k`` tets with the smallest ``J = det F`` at node positions ``nodes``
+    ``(n_nodes, 3)`` [m]: ``[{'element', 'J', 'centroid_mm'}]``."""
+    if model.tissue is None or nodes is None:
+        return []
+    el = model.tissue.elements
+    J = np.linalg.det(el.deformation_gradient(nodes))
+    J = np.where(np.isfinite(J), J, -np.inf)
+    idx = np.argsort(J)[:k]
+    cen = nodes[el.tets[idx]].mean(axis=1)
+    return [{"element": int(i), "J": float(J[i]), "centroid_mm": [round(1e3 * float(c), 1) for c in x]}
+            for i, x in zip(idx, cen)]
+
+
+def _deformation_eigenvalue(el, x: np.ndarray, mu: float, lam: float) -> np.ndarray:
+    """``(n_tets,)`` smallest eigenvalue of each element tangent on the complement of its
+    six rigid motions at ``x`` (translations and infinitesimal rotations ``w x x_a``)."""
+    K = el.element_stiffness(x, mu, lam)                       # (n, 12, 12)
+    xe = x[el.tets] - x[el.tets].mean(axis=1, keepdims=True)   # (n, 4, 3)
+    n = len(xe)
+    R = np.zeros((n, 4, 3, 6))
+    R[:, :, :, :3] = np.eye(3)
+    for a in range(3):
+        w = np.zeros(3)
+        w[a] = 1.0
+        R[:, :, :, 3 + a] = np.cross(w, xe)
+    Q, _ = np.linalg.qr(R.reshape(n, 12, 6), mode="complete")
+    Z = Q[:, :, 6:]                                             # (n, 12, 6) deformation modes
+    return np.linalg.eigvalsh(np.swapaxes(Z, 1, 2) @ K @ Z)[:, 0]
+
+
+def element_stability(model, nodes: np.ndarray, k: int = 3) -> dict[str, Any]:
+    """The tissue elements closest to a material instability at node positions ``nodes``:
+    the smallest eigenvalue of each element tangent ``(12, 12)`` on the complement of its
+    rigid motions, against its value at rest. A ratio near zero or below is a material
+    limit point (St. Venant-Kirchhoff softens in compression and loses stability at a
+    stretch of 1/sqrt(3)). ``{'ratio', 'elements': [{'element', 'ratio', 'min_stretch'}]}``."""
+    tis = model.tissue
+    if tis is None or nodes is None:
+        return {}
+    el = tis.elements
+    w1 = _deformation_eigenvalue(el, np.asarray(nodes, float), model.mu, model.lam)
+    w0 = _deformation_eigenvalue(el, np.asarray(tis.mesh.nodes, float), model.mu, model.lam)
+    ratio = w1 / np.where(w0 > 0, w0, np.inf)
+    idx = np.argsort(ratio)[:k]
+    lam = el.principal_stretches(nodes)[idx]
+    return {"ratio": float(ratio[idx[0]]),
+            "elements": [{"element": int(i), "ratio": float(ratio[i]), "min_stretch": float(lam[j].min())}
+                         for j, i in enumerate(idx)]}
+
+
+def _mode_description(model, free: np.ndarray, v: np.ndarray, k: int = 4) -> str:
+    """Where the mode ``v`` (on the free coordinates) is largest: bones and tissue nodes."""
+    full = np.zeros(int(free.max()) + 1 if len(free) else 0)
+    full[free] = v
+    nbd = 6 * model.n_bones
+    bone = full[:nbd].reshape(model.n_bones, 6)
+    mag = np.linalg.norm(bone, axis=1)
+    order = np.argsort(mag)[::-1][:k]
+    parts = [f"{model.bone_names[b]} ({DOF_NAMES[int(np.argmax(np.abs(bone[b])))]})" for b in order if mag[b] > 0]
+    tis = full[nbd:]
+    if tis.size:
+        tn = np.linalg.norm(tis.reshape(-1, 3), axis=1)
+        share = float(np.sum(tn**2) / max(np.sum(full**2), 1e-300))
+        parts.append(f"{100 * share:.0f} % of the mode in the tissue nodes")
+    return ", ".join(parts)
+
+
+def tangent_modes(K: sp.spmatrix, k: int = 1, factorize=None):
+    """``((k,), (n, k))`` eigenvalues of the symmetric ``K`` nearest zero, ascending, and
+    their vectors; ``None`` if the shift-invert iteration fails. ``factorize(A)`` returns
+    an object with ``solve(b)`` (default: :func:`exutorso.linalg.factorize`); the shift is
+    a small negative multiple of the largest diagonal entry, so a singular ``K`` still
+    factorises."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    from . import linalg
+
+    K = sp.csr_matrix(K)
+    n = K.shape[0]
+    if n <= 600:
+        w, V = np.linalg.eigh(K.toarray())
+        order = np.argsort(np.abs(w))[:k]
+        order = order[np.argsort(w[order])]
+        return w[order], V[:, order]
+    sigma = -1e-8 * (float(abs(K.diagonal()).max()) or 1.0)
+    try:
+        F = (factorize or linalg.factorize)((K - sigma * sp.identity(n, format="csr")).tocsr())
+        op = LinearOperator((n, n), matvec=F.solve, dtype=float)
+        w, V = eigsh(K, k=k, sigma=sigma, OPinv=op, which="LM", tol=1e-8, maxiter=500,
+                     v0=np.ones(n))
+    except Exception:  # noqa: BLE001  (ARPACK / factorisation failures: no diagnosis, not a crash)
+        return None
+    order = np.argsort(w)
+    return w[order], V[:, order]
+
+
+def stability(model, free: np.ndarray, K: sp.spmatrix, K0: sp.spmatrix | None, factorize=None) -> dict[str, Any]:
+    """The tangent's eigenvalue nearest zero at a state, against the one at rest:
+    ``{'lowest_eigenvalue', 'rest_eigenvalue', 'ratio', 'verdict', 'mode'}``."""
+    out: dict[str, Any] = {}
+    got = tangent_modes(K, 1, factorize)
+    if got is None:
+        return {"verdict": "singular", "mode": ""}
+    w, V = got
+    out["lowest_eigenvalue"] = float(w[0])
+    ratio = None
+    if K0 is not None:
+        g0 = tangent_modes(K0, 1, factorize)
+        if g0 is not None and g0[0][0] > 0:
+            out["rest_eigenvalue"] = float(g0[0][0])
+            ratio = float(w[0] / g0[0][0])
+            out["ratio"] = ratio
+    if w[0] <= 0:
+        out["verdict"] = "indefinite"
+    elif ratio is not None and ratio < 0.05:
+        out["verdict"] = "near_singular"
+    else:
+        out["verdict"] = "positive_definite"
+    out["mode"] = _mode_description(model, free, V[:, 0])
+    return out
+
+
+#: ``solver.reason`` codes and what a modeller can do about each.
+CAUSES = {
+    "limit_point": "the load is beyond what the model can carry: the tangent lost its positive definiteness "
+                   "(a limit point or buckling of the torso, as St. Venant-Kirchhoff tissue shows under "
+                   "compression). Lower the load, use a Neo-Hookean material, or stiffen the tissue",
+    "material_limit_point": "tissue elements reach the material's own stability limit (their tangent "
+                            "stiffness vanishes: St. Venant-Kirchhoff under strong compression, at a "
+                            "stretch of 1/sqrt(3) = 0.577). Use a Neo-Hookean material or lower the load",
+    "element_inversion": "tissue elements turn inside out under the load (det F <= 0): the load is too large or "
+                         "too concentrated for the mesh. Lower the load, enlarge the pads, or refine the mesh",
+    "stagnation": "the Newton iterations stopped reducing the residual: the tangent does not describe the "
+                  "residual (an inconsistent user plugin) or the load is near a limit point",
+    "shrinking_steps": "the line search had to shorten the Newton steps again and again: the tangent is "
+                       "far from the residual's slope (near a limit point, or inverting elements)",
+    "singular_tangent": "the tangent cannot be factorised: a free rigid mode (check the supports) or a "
+                        "mechanism in the joints or tissue",
+    "non_finite": "the residual became NaN or infinite: a plugin returned invalid values or the "
+                  "deformation blew up",
+    "load_step_limit": "too many load-step attempts: the load path is too hard for the step control; "
+                       "raise solve.load_steps or lower the load",
+    "iteration_limit": "a load step needed more than solve.max_iterations Newton iterations; raise it or "
+                       "solve.load_steps",
+}
+
+
+def failure_message(solver: dict[str, Any]) -> str:
+    """One paragraph: what failed, at which load factor, the residual history and the cause."""
+    lf = solver.get("load_factor_reached")
+    lines = [f"the static solve did not reach equilibrium ({solver.get('reason', 'unknown')}): "
+             f"{solver.get('message', '')}"]
+    if lf is not None:
+        total = solver.get("total_N")
+        at = f" ({lf * total:.1f} N of {total:.1f} N)" if total else ""
+        lines.append(f"  load factor reached: {lf:.4g}{at}")
+    hist = solver.get("history") or []
+    if hist:
+        last = [h for h in hist if h["load_factor"] == hist[-1]["load_factor"]]
+        lines.append("  residual history of the last attempt (load factor "
+                     f"{last[-1]['load_factor']:.4g}): "
+                     + " ".join(f"{h['residual']:.2e}" for h in last[-12:]))
+    stab = solver.get("stability") or {}
+    if "lowest_eigenvalue" in stab:
+        r = f" = {stab['ratio']:.3g} x its value at rest" if "ratio" in stab else ""
+        lines.append(f"  tangent at the last equilibrium: lowest eigenvalue {stab['lowest_eigenvalue']:.3e}{r} "
+                     f"({stab['verdict'].replace('_', ' ')}); mode: {stab.get('mode', '')}")
+    worst = solver.get("worst_elements") or []
+    if worst:
+        lines.append("  worst elements (det F): " + ", ".join(
+            f"#{w['element']} J={w['J']:.3g} at {w['centroid_mm']} mm" for w in worst[:3]))
+    mat = solver.get("material_stability") or {}
+    if mat.get("elements"):
+        lines.append("  least stable elements (element tangent / its value at rest): " + ", ".join(
+            f"#{w['element']} {w['ratio']:.3g} (min stretch {w['min_stretch']:.3f})" for w in mat["elements"]))
+    cause = CAUSES.get(solver.get("reason", ""))
+    if cause:
+        lines.append(f"  likely cause: {cause}")
+    if solver.get("adaptive_recoveries"):
+        lines.append(f"  (adaptive load stepping cut the load step {solver['adaptive_recoveries']} time(s) "
+                     "before giving up)")
+    return "\n".join(lines)

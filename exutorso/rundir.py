@@ -1,0 +1,139 @@
+"""A run's output folder, written as a whole or not at all.
+
+``with RunDirectory("runs/x", overwrite=False) as stage: ...`` gives a private staging
+folder ``runs/.x.partial-<pid>`` beside the target; the run writes every file there.
+On success the staging folder replaces ``runs/x`` in one rename (with ``overwrite``,
+the older run is first moved aside and then deleted, so old and new files never mix).
+On any error, Ctrl-C or SIGTERM the staging folder is deleted and ``runs/x`` (absent, or
+an older run) is left as it was: nothing that looks like a complete result appears.
+
+* An existing, non-empty ``runs/x`` is refused (:class:`OutputError`) before any work,
+  unless ``overwrite``.
+* Two runs into one folder cannot corrupt each other: the first holds an exclusive
+  ``fcntl`` lock on ``runs/.x.lock`` (released by the kernel if the process dies), the
+  second is refused at once, naming the first one's process id.
+* :func:`install_signal_handlers` turns SIGTERM (and SIGINT) into :class:`Interrupted`,
+  so the same clean-up runs; :data:`interrupted` records which signal arrived (Exudyn
+  wraps an exception raised inside a user function, so callers check it).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import shutil
+import signal
+from pathlib import Path
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be used (it holds an older run, or another run writes it)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """The run was stopped by a signal (``signal_name``: 'SIGINT' or 'SIGTERM')."""
+
+    def __init__(self, signal_name: str):
+        super().__init__(signal_name)
+        self.signal_name = signal_name
+
+
+#: The name of the signal that interrupted this process, or "" (set by the handlers).
+interrupted = {"signal": ""}
+
+
+def _handler(signum, frame):  # pragma: no cover - exercised through subprocess tests
+    name = signal.Signals(signum).name
+    interrupted["signal"] = name
+    raise Interrupted(name)
+
+
+def install_signal_handlers() -> None:
+    """SIGINT and SIGTERM raise :class:`Interrupted` (main thread only)."""
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+
+
+def check_interrupted() -> None:
+    """Raise :class:`Interrupted` if a signal arrived (its exception may have been wrapped)."""
+    if interrupted["signal"]:
+        raise Interrupted(interrupted["signal"])
+
+
+class RunDirectory:
+    """Context manager: the staging folder of a run into ``path`` (see the module docstring).
+
+    path      : the result folder
+    overwrite : replace an existing non-empty folder (as a whole) instead of refusing
+    """
+
+    def __init__(self, path: str | Path, overwrite: bool = False):
+        self.path = Path(path)
+        self.overwrite = overwrite
+        self.parent = self.path.resolve().parent
+        self.stage: Path | None = None
+        self._lock = None
+
+    def _acquire(self) -> None:
+        self.parent.mkdir(parents=True, exist_ok=True)
+        lock_path = self.parent / f".{self.path.name}.lock"
+        f = open(lock_path, "a+")
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            pid = f.read().strip() or "?"
+            f.close()
+            raise OutputError(f"{self.path}: another exutorso run (process {pid}) is writing to this folder; "
+                              "wait for it to finish or choose another --out") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        self._lock = f
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            fcntl.flock(self._lock.fileno(), fcntl.LOCK_UN)
+            self._lock.close()
+            self._lock = None
+
+    def __enter__(self) -> Path:
+        self._acquire()
+        try:
+            p = self.path
+            if p.exists() and not p.is_dir():
+                raise OutputError(f"{p} exists and is not a folder; choose another --out")
+            if p.is_dir() and any(p.iterdir()) and not self.overwrite:
+                what = "an older run (result.json)" if (p / "result.json").exists() else "files"
+                raise OutputError(f"{p} already holds {what}; pass --overwrite to replace the whole folder, "
+                                  "or choose another --out (old and new files are never mixed)")
+            # we hold the lock: any staging folder left beside the target is from a killed run
+            for old in self.parent.glob(f".{p.name}.partial-*"):
+                shutil.rmtree(old, ignore_errors=True)
+            self.stage = self.parent / f".{p.name}.partial-{os.getpid()}"
+            self.stage.mkdir()
+        except BaseException:
+            self._release()
+            raise
+        return self.stage
+
+    def commit(self) -> None:
+        """Move the staging folder into place (the older run, if any, is removed)."""
+        target = self.parent / self.path.name
+        aside = None
+        if target.exists():
+            aside = self.parent / f".{self.path.name}.old-{os.getpid()}"
+            os.replace(target, aside)
+        os.replace(self.stage, target)
+        if aside is not None:
+            shutil.rmtree(aside, ignore_errors=True)
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                self.commit()
+            elif self.stage is not None:
+                shutil.rmtree(self.stage, ignore_errors=True)
+        finally:
+            self._release()
