@@ -23,6 +23,7 @@ from typing import Any
 
 from . import registry
 from .params import GROUPED
+from .validation import closest
 
 AXES = ("x", "y", "z")
 
@@ -174,7 +175,8 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
     out: dict[str, Any] = {}
     for key in given:
         if key not in schema:
-            raise CaseError(f"{where}: unknown key {prefix + key!r}; valid keys here: {sorted(schema)}")
+            raise CaseError(f"{where}: unknown key {prefix + key!r}{closest(key, schema)}; "
+                            f"valid keys here: {sorted(schema)}")
     for key, default in schema.items():
         dotted = prefix + key
         if tuple(dotted.split(".")) in _FREE:
@@ -201,7 +203,8 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
             for pk, pv in sub.items():
                 if pk not in GROUPED and not pk.startswith("k."):
                     raise CaseError(
-                        f"{where}: unknown parameter params.{pk}; valid: {list(GROUPED)} or 'k.<joint>.<axis>'"
+                        f"{where}: unknown parameter params.{pk}{closest(pk, GROUPED)}; valid: {list(GROUPED)} "
+                        "or 'k.<joint>.<axis>'"
                     )
                 pv = _check_type(1.0, pv, f"params.{pk}", where)
                 if pv <= 0:
@@ -240,7 +243,9 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
         data["base_dir"] = str((path.parent if path else Path.cwd()).resolve())
     t = data["tissue"]
     if t["young_pa"] <= 0 or not (-1.0 < t["poisson"] < 0.5):
-        raise CaseError(f"{where}: tissue.young_pa must be > 0 and tissue.poisson in (-1, 0.5)")
+        raise CaseError(f"{where}: tissue.young_pa = {t['young_pa']!r} must be > 0 and tissue.poisson = "
+                        f"{t['poisson']!r} in (-1, 0.5): the Lame parameters mu = E / (2 (1 + nu)) > 0 and "
+                        "3 lambda + 2 mu > 0 (a positive shear and bulk modulus) need them")
     if t["n_tets"] < 100:
         raise CaseError(f"{where}: tissue.n_tets = {t['n_tets']} is too small (>= 100)")
     if t["skin_units"] not in ("m", "cm", "mm"):

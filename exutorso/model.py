@@ -155,6 +155,12 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     from .tissue import TetElements
 
     t = case.data["tissue"]
+    from .validation import check_memory
+
+    try:
+        check_memory(t["n_tets"], f"{case.path}")
+    except ValueError as exc:
+        raise CaseError(str(exc)) from None
     tm: dict[str, float] = {}
     t0 = time.perf_counter()
     if t["skin"]:

@@ -17,6 +17,7 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from . import contracts
+from .validation import closest
 
 _PROTOCOLS = {
     "joint_law": contracts.JointLaw,
@@ -125,7 +126,8 @@ def resolve_options(kind: str, name: str, given: dict[str, Any] | None, where: s
     for key, val in given.items():
         if key not in cls.options:
             raise PluginError(
-                f"{where}: unknown option {key!r} for {kind} plugin {name!r}; valid: {sorted(cls.options)}"
+                f"{where}: unknown option {key!r}{closest(key, cls.options)} for {kind} plugin {name!r}; "
+                f"valid: {sorted(cls.options)}"
             )
         default = cls.options[key]
         if default is not None and not _type_ok(default, val):

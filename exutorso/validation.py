@@ -1,0 +1,133 @@
+"""Input checks shared by the case parser, the model builder and the study runner.
+
+* :func:`closest` suggests the valid key nearest a misspelt one (``difflib``).
+* :func:`estimate_memory_mib` / :func:`check_memory`: the peak memory of a run from its
+  tet count, fitted to the benchmarks (``benchmarks/results/latest.json``: 805, 1359 and
+  2306 MiB peak RSS at 18.9k, 49.5k and 104k tets: 470 MiB + 18 kB per tet), with a
+  factor 1.5 for the sensitivity solves; a mesh that will not fit in the memory
+  available is refused before meshing.
+* :func:`validate_study`: a study names case parameters (``params.<name>`` ratios or any
+  numeric case key) with a range ``[low, high]`` (``low < high``) or a non-empty list of
+  values; unknown parameters get the closest valid name.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+from typing import Any, Iterable
+
+#: Peak-memory model of a run [MiB] = BASE + PER_TET * n_tets (see the module docstring).
+MEMORY_BASE_MIB = 470.0
+MEMORY_PER_TET_MIB = 0.0177
+MEMORY_SAFETY = 1.5
+
+
+def closest(key: str, valid: Iterable[str]) -> str:
+    """``" (did you mean 'x'?)"`` for the valid key closest to ``key``, or ``""``."""
+    m = difflib.get_close_matches(str(key), [str(v) for v in valid], n=1, cutoff=0.6)
+    return f" (did you mean {m[0]!r}?)" if m else ""
+
+
+def estimate_memory_mib(n_tets: int) -> float:
+    """Estimated peak memory [MiB] of a run with ``n_tets`` tetrahedra."""
+    return MEMORY_SAFETY * (MEMORY_BASE_MIB + MEMORY_PER_TET_MIB * n_tets)
+
+
+def available_memory_mib() -> float:
+    """Memory available to a new process [MiB] (``MemAvailable``; the physical memory
+    if /proc/meminfo cannot be read)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
+
+
+def check_memory(n_tets: int, where: str, available_mib: float | None = None) -> None:
+    """Refuse a mesh whose estimated peak memory exceeds the memory available."""
+    need = estimate_memory_mib(n_tets)
+    have = available_memory_mib() if available_mib is None else available_mib
+    if need > have:
+        fit = max(0, int((have / MEMORY_SAFETY - MEMORY_BASE_MIB) / MEMORY_PER_TET_MIB))
+        raise ValueError(f"{where}: tissue.n_tets = {n_tets} needs about {need / 1024:.1f} GiB "
+                         f"(estimated), but only {have / 1024:.1f} GiB are available; at most about "
+                         f"{fit} tets fit (the default is 20000)")
+
+
+class StudyError(ValueError):
+    """A study file is invalid."""
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def study_parameter_names(case_data: dict[str, Any]) -> list[str]:
+    """Every parameter a study may vary: ``params.<ratio>`` and every numeric case key
+    (dotted), plugin options included."""
+    out: list[str] = []
+
+    def walk(node: Any, prefix: str) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}{k}.")
+        elif _number(node):
+            out.append(prefix[:-1])
+
+    walk({k: v for k, v in case_data.items() if k not in ("resolved_case",)}, "")
+    return out
+
+
+def validate_study(study: dict[str, Any], case_data: dict[str, Any], where: str = "<study>") -> dict[str, Any]:
+    """Check a study's ``parameters`` table against a resolved case.
+
+    study     : ``{"parameters": {name: [low, high] | {"range": [low, high]} | {"values": [...]}}}``;
+                a bare name (``kv_gamma``) means ``params.kv_gamma``
+    case_data : the resolved case (:attr:`exutorso.case.Case.data`)
+    Returns ``{dotted name: {"range": (low, high)} | {"values": [...]}}``; raises
+    :class:`StudyError` naming the file, the parameter and what would be valid.
+    """
+    if not isinstance(study, dict):
+        raise StudyError(f"{where}: a study must be a table")
+    params = study.get("parameters")
+    if not isinstance(params, dict) or not params:
+        raise StudyError(f"{where}: give a non-empty [parameters] table, e.g. parameters.kv_gamma = [0.8, 1.2]")
+    valid = study_parameter_names(case_data)
+    ratios = [v for v in valid if v.startswith("params.")]
+    out: dict[str, Any] = {}
+    for name, spec in params.items():
+        dotted = name if "." in name else f"params.{name}"
+        if dotted not in valid and not dotted.startswith("params.k."):
+            short = [r.split(".", 1)[1] for r in ratios]
+            hint = closest(name, short + valid)
+            raise StudyError(f"{where}: unknown parameter {name!r}{hint}; valid: the ratios {short} "
+                             "or a numeric case key such as load.options.total_N")
+        if isinstance(spec, list):
+            spec = {"range": spec}
+        if not isinstance(spec, dict) or set(spec) - {"range", "values"} or len(spec) != 1:
+            raise StudyError(f"{where}: parameters.{name} must be [low, high], {{range = [low, high]}} or "
+                             f"{{values = [...]}}, got {spec!r}")
+        if "range" in spec:
+            r = spec["range"]
+            if not (isinstance(r, list) and len(r) == 2 and all(_number(x) for x in r)):
+                raise StudyError(f"{where}: parameters.{name} range {r!r} must be two finite numbers [low, high]")
+            if not r[0] < r[1]:
+                raise StudyError(f"{where}: parameters.{name} range {r!r} is empty (need low < high)")
+            if dotted.startswith("params.") and r[0] <= 0:
+                raise StudyError(f"{where}: parameters.{name} range {r!r}: a parameter ratio must stay > 0")
+            out[dotted] = {"range": (float(r[0]), float(r[1]))}
+        else:
+            v = spec["values"]
+            if not isinstance(v, list) or not v:
+                raise StudyError(f"{where}: parameters.{name} values {v!r} must be a non-empty list")
+            if not all(_number(x) for x in v):
+                raise StudyError(f"{where}: parameters.{name} values {v!r} must be finite numbers")
+            if dotted.startswith("params.") and min(v) <= 0:
+                raise StudyError(f"{where}: parameters.{name} values {v!r}: a parameter ratio must stay > 0")
+            out[dotted] = {"values": [float(x) for x in v]}
+    return out
