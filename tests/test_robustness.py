@@ -1,0 +1,273 @@
+"""Failed solves are diagnosed and leave no result-looking files; output folders are
+written as a whole, locked, refused when they hold a run; runs are reproducible; the
+case parser, the override syntax and the study validation hold as properties."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import exutorso as et
+from exutorso import diagnosis, validation
+from exutorso.case import CaseError, apply_overrides, case_from_dict, dumps_toml, load_case
+from exutorso.cli import main
+from exutorso.rundir import OutputError, RunDirectory
+
+ROOT = Path(__file__).resolve().parents[1]
+CASES = ROOT / "cases"
+EXE = [sys.executable, "-m", "exutorso.cli"]
+
+
+# ----------------------------------------------------------------- solver diagnosis
+def test_stvk_limit_point_is_diagnosed_fast(tmp_path, capsys):
+    """St. Venant-Kirchhoff tissue under the 250 N brace reaches its compressive limit
+    before the full load: exit 4 in well under 150 Newton iterations, the reason, the
+    load factor, the elements, and no loaded quantities."""
+    out = tmp_path / "stvk"
+    code = main(["run", str(CASES / "scoliosis.toml"), "--out", str(out), "--set", "tissue.n_tets=3000",
+                 "--set", "tissue.material=st_venant_kirchhoff", "--set", "sensitivity.enabled=false"])
+    err = capsys.readouterr().err
+    assert code == 4
+    res = json.loads((out / "result.json").read_text())
+    s = res["solver"]
+    assert s["status"] == "failed" and s["reason"] == "material_limit_point"
+    assert 0.2 < s["load_factor_reached"] < 0.95
+    assert s["newton_iterations"] < 150 and len(s["history"]) >= s["newton_iterations"]
+    assert s["material_stability"]["ratio"] < 0.05 and s["worst_elements"]
+    assert "loaded" not in res["cobb_deg"] and "spine" not in res and "reactions" not in res
+    assert not (out / "features.npz").exists()
+    with np.load(out / "failed_state.npz") as z:
+        assert float(z["load_factor"]) == pytest.approx(s["load_factor_reached"])
+        assert z["z_last_equilibrium"].shape == z["z_rest"].shape
+    for w in ("material_limit_point", "load factor reached", "St. Venant-Kirchhoff", "failed_state.npz"):
+        assert w in err
+
+
+def test_converged_run_reports_status_and_history(tmp_path):
+    r = et.run(et.load_case(CASES / "bone_pads.toml"), out_dir=tmp_path / "bp")
+    s = json.loads((tmp_path / "bp" / "result.json").read_text())["solver"]
+    assert s["status"] == "converged" and s["reason"] == "" and s["load_factor_reached"] == 1.0
+    assert s["history"][-1]["load_factor"] == 1.0 and s["history"][-1]["residual"] <= 1e-9
+    assert r.summary["cobb_deg"]["loaded"] > 0
+
+
+@pytest.mark.parametrize("supports, words", [
+    ({"T1": {"translation": [], "rotation": []}}, ["rotation about the x axis"]),
+    ({"pelvis": {"translation": ["x", "z"], "rotation": ["y", "z"]}}, ["translation along y"]),
+    ({"T1": {"translation": [], "rotation": []}, "pelvis": {"translation": [], "rotation": []}},
+     ["6 rigid mode"]),
+])
+def test_free_rigid_modes_named(supports, words):
+    model = et.build(case_from_dict({"supports": supports}))
+    with pytest.raises(ValueError) as e:
+        et.solve(model)
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_default_supports_leave_no_rigid_mode():
+    assert diagnosis.free_rigid_modes(et.build(case_from_dict({}))) == []
+
+
+def test_tangent_modes_finds_the_negative_eigenvalue():
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(3)
+    n = 800
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    w = np.linspace(1.0, 10.0, n)
+    w[17] = -0.05
+    K = sp.csr_matrix(Q @ np.diag(w) @ Q.T)
+    got, V = diagnosis.tangent_modes(K, 1)
+    assert got[0] == pytest.approx(-0.05, rel=1e-6)
+
+
+# ----------------------------------------------------------------- safe outputs
+def test_existing_run_refused_then_overwritten_whole(tmp_path, capsys):
+    out = tmp_path / "r"
+    args = ["run", str(CASES / "bone_pads.toml"), "--out", str(out), "--set", "load.options.total_N=50"]
+    assert main(args) == 0
+    (out / "stale.txt").write_text("from an older run")
+    assert main(args) == 5
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "stale.txt").exists()
+    assert main(args + ["--overwrite"]) == 0
+    assert not (out / "stale.txt").exists() and (out / "result.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".r.lock", "r"]
+
+
+def test_lock_refuses_a_second_writer(tmp_path):
+    with RunDirectory(tmp_path / "x") as stage:
+        (stage / "a").write_text("1")
+        with pytest.raises(OutputError, match="another exutorso run"):
+            RunDirectory(tmp_path / "x").__enter__()
+        assert not (tmp_path / "x").exists()
+    assert (tmp_path / "x" / "a").read_text() == "1"
+
+
+def test_error_inside_leaves_nothing(tmp_path):
+    with pytest.raises(RuntimeError):
+        with RunDirectory(tmp_path / "x") as stage:
+            (stage / "result.json").write_text("{}")
+            raise RuntimeError("boom")
+    assert [p.name for p in tmp_path.iterdir()] == [".x.lock"]
+
+
+def _wait_for(path: Path, timeout: float = 60.0) -> None:
+    t0 = time.time()
+    while not path.exists():
+        if time.time() - t0 > timeout:
+            raise TimeoutError(path)
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_interrupted_run_leaves_nothing_and_says_so(tmp_path, sig, code):
+    out = tmp_path / "r"
+    p = subprocess.Popen(EXE + ["run", str(CASES / "bone_pads.toml"), "--out", str(out), "--set",
+                                "solve.load_steps=400"], stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    _wait_for(tmp_path / ".r.lock")
+    time.sleep(1.5)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == code, err
+    assert f"interrupted by {signal.Signals(sig).name}" in err and "nothing was written" in err
+    assert "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob(".r.partial-*"))
+
+
+def test_concurrent_runs_do_not_mix(tmp_path):
+    out = tmp_path / "r"
+    cmd = EXE + ["run", str(CASES / "bone_pads.toml"), "--out", str(out)]
+    a = subprocess.Popen(cmd + ["--set", "solve.load_steps=40"], stderr=subprocess.PIPE, text=True)
+    _wait_for(tmp_path / ".r.lock")
+    time.sleep(0.5)
+    b = subprocess.run(cmd + ["--set", "load.options.total_N=10"], capture_output=True, text=True, timeout=120)
+    a.communicate(timeout=300)
+    assert a.returncode == 0
+    assert b.returncode == 5 and "another exutorso run" in b.stderr
+    res = json.loads((out / "result.json").read_text())
+    assert res["resolved_case"]["solve"]["load_steps"] == 40 and res["load"]["total_N"] == 250.0
+
+
+def test_bit_for_bit_reproducible(tmp_path):
+    case = load_case(CASES / "scoliosis.toml", overrides=["tissue.n_tets=2000", "sensitivity.enabled=false"])
+    et.run(case, out_dir=tmp_path / "a")
+    et.run(case, out_dir=tmp_path / "b")
+    for name in ("features.npz", "case.resolved.toml", "skin_forces.npz"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    def numbers(node):  # everything but the wall-clock times
+        if isinstance(node, dict):
+            return {k: numbers(v) for k, v in node.items() if not (k.startswith("timings") or k.endswith("_s"))}
+        return node
+
+    ra, rb = (numbers(json.loads((tmp_path / d / "result.json").read_text())) for d in "ab")
+    assert json.dumps(ra, sort_keys=True) == json.dumps(rb, sort_keys=True)
+
+
+# ----------------------------------------------------------------- properties
+KEY = st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True)
+SCALAR = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=False, allow_infinity=False, width=64),
+                   st.booleans(), st.text(st.characters(codec="utf-8", exclude_categories=("Cs", "Cc")),
+                                          max_size=12))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.dictionaries(KEY, SCALAR, min_size=1, max_size=4))
+def test_plugin_options_round_trip_through_toml(opts):
+    """Any scalar plugin options survive dumps_toml -> tomllib unchanged."""
+    import tomllib
+
+    data = {"subject": {"options": opts}}
+    assert tomllib.loads(dumps_toml(data)) == data
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.01, 100.0), st.sampled_from(["kv_gamma", "kr_x", "ks_beta", "mu", "lambda"]),
+       st.integers(1, 50), st.floats(0.0, 5000.0))
+def test_override_syntax_sets_values(ratio, name, steps, total):
+    case = case_from_dict({}, overrides={f"params.{name}": ratio, "solve.load_steps": steps,
+                                         "load.options.total_N": total})
+    assert case.data["params"][name] == ratio and case.data["solve"]["load_steps"] == steps
+    again = case_from_dict({}, overrides=None).with_overrides(
+        [f"params.{name}={ratio!r}", f"solve.load_steps={steps}", f"load.options.total_N={total!r}"])
+    assert again.data == case.data
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.text(max_size=30))
+def test_override_garbage_is_a_case_error(text):
+    """Any string as an override either applies or raises CaseError, never anything else."""
+    try:
+        case_from_dict({}).with_overrides([text])
+    except CaseError:
+        pass
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.dictionaries(KEY, st.integers(0, 3), min_size=1, max_size=3))
+def test_unknown_keys_always_refused(extra):
+    extra = {k: v for k, v in extra.items() if k not in ("name", "description", "base_dir", "subject", "joints",
+                                                          "tissue", "params", "supports", "load", "solve",
+                                                          "sensitivity", "output")}
+    if not extra:
+        return
+    with pytest.raises(CaseError, match="unknown key"):
+        case_from_dict(extra)
+
+
+# ----------------------------------------------------------------- study validation
+_CASE_DATA = case_from_dict({}).data
+
+@pytest.fixture(scope="module")
+def case_data():
+    return case_from_dict({}).data
+
+
+def test_study_valid(case_data):
+    got = validation.validate_study({"parameters": {"kv_gamma": [0.8, 1.2], "load.options.total_N":
+                                                    {"values": [100, 250]}}}, case_data, "s.toml")
+    assert got == {"params.kv_gamma": {"range": (0.8, 1.2)}, "load.options.total_N": {"values": [100.0, 250.0]}}
+
+
+@pytest.mark.parametrize("params, words", [
+    ({"kv_gama": [0.8, 1.2]}, ["unknown parameter 'kv_gama'", "did you mean 'kv_gamma'"]),
+    ({"kv_gamma": [1.2, 0.8]}, ["empty", "low < high"]),
+    ({"kv_gamma": [1.0, 1.0]}, ["empty"]),
+    ({"kv_gamma": {"values": []}}, ["non-empty list"]),
+    ({"mu": [-1.0, 1.0]}, ["ratio must stay > 0"]),
+    ({"kv_gamma": [0.8]}, ["two finite numbers"]),
+    ({}, ["non-empty [parameters]"]),
+])
+def test_study_invalid(case_data, params, words):
+    with pytest.raises(validation.StudyError) as e:
+        validation.validate_study({"parameters": params}, case_data, "s.toml")
+    assert "s.toml" in str(e.value)
+    for w in words:
+        assert w in str(e.value)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.floats(allow_nan=True, allow_infinity=True), st.floats(allow_nan=True, allow_infinity=True))
+def test_study_range_property(lo, hi):
+    data = _CASE_DATA
+    spec = {"parameters": {"load.options.total_N": [lo, hi]}}
+    ok = np.isfinite(lo) and np.isfinite(hi) and lo < hi
+    if ok:
+        assert validation.validate_study(spec, data)["load.options.total_N"]["range"] == (lo, hi)
+    else:
+        with pytest.raises(validation.StudyError):
+            validation.validate_study(spec, data)
+
+
+def test_memory_estimate_refuses_and_suggests():
+    with pytest.raises(ValueError, match="at most about"):
+        validation.check_memory(10**7, "c.toml", available_mib=4096)
+    validation.check_memory(20000, "c.toml", available_mib=4096)
