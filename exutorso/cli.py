@@ -19,7 +19,8 @@ import traceback
 from . import registry
 from .case import CaseError, dumps_toml, load_case
 from .contracts import KINDS
-from .rundir import Interrupted, OutputError, install_signal_handlers, interrupted
+from .diagnosis import NoEquilibrium
+from .rundir import Interrupted, OutputError, install_signal_handlers, interrupted, restore_signal_handlers
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_FD_CHECK, EXIT_NO_EQUILIBRIUM, EXIT_OUTPUT = 0, 1, 2, 3, 4, 5
 EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
@@ -69,7 +70,12 @@ def _run(args) -> int:
                                            for k, v in sen["validation_max_rel_error"].items()))
     print(f"time      {s['timings_s']['total']:.2f} s")
     if "sensitivity" in s and isinstance(s["sensitivity"]["fd_check"], dict) and not s["sensitivity"]["fd_check"]["passed"]:
-        print("error: the finite-difference check of the sensitivities failed; see result.json", file=sys.stderr)
+        bad = {k: v for k, v in s["sensitivity"]["fd_check"]["params"].items() if not v["passed"]}
+        print("error: the finite-difference check of the sensitivities failed for " + ", ".join(
+            f"{k} (error {1e3 * v['max_abs_error']:.3g} mm per unit ratio > bound {1e3 * v['bound']:.3g})"
+            for k, v in bad.items()) + "; the implicit S disagrees with finite differences of the full solve "
+            "beyond the measured solver and truncation errors: an inconsistent tangent or parameter derivative "
+            "of a plugin, or a solve near a limit point; see sensitivity.fd_check in result.json", file=sys.stderr)
         return EXIT_FD_CHECK
     return EXIT_OK
 
@@ -117,13 +123,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--verbose", action="store_true", help="show the traceback of an error")
     args = p.parse_args(argv)
     verbose = getattr(args, "verbose", False)
-    install_signal_handlers()
+    previous = install_signal_handlers()
     try:
         return args.func(args)
     except BaseException as exc:  # noqa: BLE001 - every error ends in one message and an exit code
         if verbose:
             traceback.print_exc()
         return _report(exc, args)
+    finally:
+        restore_signal_handlers(previous)
 
 
 def _stage(tb) -> str:
@@ -148,6 +156,9 @@ def _report(exc: BaseException, args) -> int:
         return EXIT_SIGNAL.get(sig, 130)
     if isinstance(exc, SystemExit):
         raise exc
+    if isinstance(exc, NoEquilibrium):
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NO_EQUILIBRIUM
     if isinstance(exc, OutputError):
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_OUTPUT

@@ -31,6 +31,10 @@ import numpy as np
 import scipy.sparse as sp
 
 AXES = "xyz"
+
+
+class NoEquilibrium(RuntimeError):
+    """A solve that a computation depends on did not reach equilibrium."""
 DOF_NAMES = ("ux", "uy", "uz", "rx", "ry", "rz")
 
 

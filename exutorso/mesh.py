@@ -241,6 +241,16 @@ def _check_closed(mesh: trimesh.Trimesh, what: str) -> None:
         raise ValueError(f"{what}: triangle winding is not consistent; fix the normals (trimesh.repair.fix_winding)")
 
 
+def _check_not_self_intersecting(mesh: trimesh.Trimesh, what: str) -> None:
+    from .validation import self_intersections
+
+    bad = self_intersections(mesh.vertices, mesh.faces)
+    if bad:
+        raise ValueError(f"{what}: the surface intersects itself (faces {', '.join(f'{i} and {j}' for i, j in bad)}"
+                         f"{' ...' if len(bad) >= 5 else ''}); a skin must be one closed surface that does not "
+                         "cross itself. Repair it (e.g. a boolean union of the overlapping parts) first.")
+
+
 def bones_outside(skin: trimesh.Trimesh, subject, margin: float = 0.0) -> dict[str, int]:
     """Bones of ``subject`` not strictly inside ``skin``: name -> number of its mesh vertices that
     lie outside the skin or closer than ``margin`` [m] to it (margin checked against a dense
@@ -526,6 +536,7 @@ def load_skin(path: str | Path, units: str = "m", *, subject=None, margin: float
         raise ValueError(f"load_skin({path}): file holds no triangles")
     mesh.apply_scale(factors[units])
     _check_closed(mesh, f"load_skin({path})")
+    _check_not_self_intersecting(mesh, f"load_skin({path})")
     if mesh.volume < 0:
         log.info("load_skin(%s): normals point inward, inverting", path)
         mesh.invert()

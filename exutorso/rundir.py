@@ -48,10 +48,19 @@ def _handler(signum, frame):  # pragma: no cover - exercised through subprocess 
     raise Interrupted(name)
 
 
-def install_signal_handlers() -> None:
-    """SIGINT and SIGTERM raise :class:`Interrupted` (main thread only)."""
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+def install_signal_handlers() -> dict:
+    """SIGINT and SIGTERM raise :class:`Interrupted` (main thread only); returns the
+    previous handlers (for :func:`restore_signal_handlers`)."""
+    interrupted["signal"] = ""
+    try:
+        return {sig: signal.signal(sig, _handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread: signals stay with the caller
+        return {}
+
+
+def restore_signal_handlers(previous: dict) -> None:
+    for sig, h in previous.items():
+        signal.signal(sig, h)
 
 
 def check_interrupted() -> None:
@@ -132,6 +141,11 @@ class RunDirectory:
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
             if exc_type is None:
+                try:
+                    check_interrupted()  # a signal whose exception was swallowed: still no result
+                except BaseException:
+                    shutil.rmtree(self.stage, ignore_errors=True)
+                    raise
                 self.commit()
             elif self.stage is not None:
                 shutil.rmtree(self.stage, ignore_errors=True)

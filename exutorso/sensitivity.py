@@ -149,7 +149,12 @@ def _solve_z(model, params: dict[str, float], solve, settings):
     m = model.with_params(params)
     eq = solve(m, settings)
     if not eq.converged:
-        raise RuntimeError(f"re-solve with {params} did not converge (residual {eq.residual_norm:.3e})")
+        from .diagnosis import NoEquilibrium
+
+        raise NoEquilibrium(f"re-solve with {params} (finite-difference check / validation) did not converge "
+                            f"(residual {eq.residual_norm:.3e}, {eq.engine.get('reason', '')}: "
+                            f"{eq.engine.get('message', '')}); a smaller sensitivity.fd_rel_step or "
+                            "validation_steps may stay on the equilibrium branch")
     return m, eq, feature_points(m, eq.position, eq.rotation)
 
 

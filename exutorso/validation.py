@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import difflib
 import math
+
+import numpy as np
 import os
 from typing import Any, Iterable
 
@@ -131,3 +133,46 @@ def validate_study(study: dict[str, Any], case_data: dict[str, Any], where: str 
                 raise StudyError(f"{where}: parameters.{name} values {v!r}: a parameter ratio must stay > 0")
             out[dotted] = {"values": [float(x) for x in v]}
     return out
+
+
+def _segments_cross(o, d, v0, v1, v2, eps=1e-9):
+    """Möller-Trumbore for segments ``o + t d``, ``0 < t < 1``, against triangles (all ``(n, 3)``)."""
+    e1, e2 = v1 - v0, v2 - v0
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > eps * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(d, axis=1)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    sv = o - v0
+    u = np.einsum("ij,ij->i", sv, p) * inv
+    q = np.cross(sv, e1)
+    v = np.einsum("ij,ij->i", d, q) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9) & (t < 1 - 1e-9)
+
+
+def self_intersections(vertices, faces, limit: int = 5) -> list[tuple[int, int]]:
+    """Pairs of faces ``(i, j)`` of a triangle surface that cross each other (an edge of
+    one passes through the other), at most ``limit``; empty for a surface without
+    self-intersections. Candidate pairs are the faces whose bounding spheres overlap
+    (a k-d tree of centroids); faces sharing a vertex are not tested (coplanar overlaps
+    are not detected)."""
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, dtype=float)
+    F = np.asarray(faces, dtype=int)
+    T = V[F]                                                    # (n, 3, 3)
+    c = T.mean(axis=1)
+    r = np.linalg.norm(T - c[:, None], axis=2).max(axis=1)
+    pairs = cKDTree(c).query_pairs(2.0 * float(r.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return []
+    i, j = pairs[:, 0], pairs[:, 1]
+    near = np.linalg.norm(c[i] - c[j], axis=1) <= r[i] + r[j]
+    share = (F[i][:, :, None] == F[j][:, None, :]).any(axis=(1, 2))
+    i, j = i[near & ~share], j[near & ~share]
+    hit = np.zeros(len(i), dtype=bool)
+    for a, b in ((i, j), (j, i)):
+        for k in range(3):
+            o, d = T[a, k], T[a, (k + 1) % 3] - T[a, k]
+            hit |= _segments_cross(o, d, T[b, 0], T[b, 1], T[b, 2])
+    return [(int(x), int(y)) for x, y in zip(i[hit][:limit], j[hit][:limit])]

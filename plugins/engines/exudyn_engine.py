@@ -439,6 +439,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             return False, qk, it, e, why
 
         while True:
+            check_interrupted()  # a signal whose exception was swallowed (e.g. in a __del__)
             if it == 1:
                 e_ref = max(e_ref, e)
             if e <= settings.abs_tol or e <= settings.rel_tol * e_ref:
