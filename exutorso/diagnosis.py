@@ -142,39 +142,47 @@ def worst_elements(model, nodes: np.ndarray, k: int = 5) -> list[dict[str, Any]]
             for i, x in zip(idx, cen)]
 
 
-def _deformation_eigenvalue(el, x: np.ndarray, mu: float, lam: float) -> np.ndarray:
-    """``(n_tets,)`` smallest eigenvalue of each element tangent on the complement of its
-    six rigid motions at ``x`` (translations and infinitesimal rotations ``w x x_a``)."""
-    K = el.element_stiffness(x, mu, lam)                       # (n, 12, 12)
-    xe = x[el.tets] - x[el.tets].mean(axis=1, keepdims=True)   # (n, 4, 3)
-    n = len(xe)
-    R = np.zeros((n, 4, 3, 6))
-    R[:, :, :, :3] = np.eye(3)
-    for a in range(3):
-        w = np.zeros(3)
-        w[a] = 1.0
-        R[:, :, :, 3 + a] = np.cross(w, xe)
-    Q, _ = np.linalg.qr(R.reshape(n, 12, 6), mode="complete")
-    Z = Q[:, :, 6:]                                             # (n, 12, 6) deformation modes
-    return np.linalg.eigvalsh(np.swapaxes(Z, 1, 2) @ K @ Z)[:, 0]
+def _directions(n: int = 64) -> np.ndarray:
+    """``(n, 3)`` unit vectors spread over a hemisphere (Fibonacci lattice); ``Q(-n) = Q(n)``."""
+    k = np.arange(n) + 0.5
+    z = k / n
+    r = np.sqrt(1 - z**2)
+    phi = np.pi * (1 + 5**0.5) * k
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def ellipticity(material, F: np.ndarray, mu: float, lam: float, n_dir: int = 64) -> np.ndarray:
+    """``(m,)`` the smallest eigenvalue of the acoustic tensor
+    ``Q_ik(N) = A_iJkL N_J N_L`` (``A = dP/dF``) over ``n_dir`` reference directions ``N``,
+    for deformation gradients ``F`` ``(m, 3, 3)`` [Pa]. Positive: the material is strongly
+    elliptic (rank-one convex) there; zero or negative: it has lost material stability (a
+    localised mode exists; St. Venant-Kirchhoff does in compression, Neo-Hookean never)."""
+    out = np.empty(len(F))
+    N = _directions(n_dir)
+    for s0 in range(0, len(F), 2048):
+        A = material.tangent(F[s0:s0 + 2048], mu, lam)                 # (b, 3, 3, 3, 3)
+        Q = np.einsum("biJkL,nJ,nL->bnik", A, N, N)
+        out[s0:s0 + 2048] = np.linalg.eigvalsh(0.5 * (Q + np.swapaxes(Q, 2, 3)))[..., 0].min(axis=1)
+    return out
 
 
 def element_stability(model, nodes: np.ndarray, k: int = 3) -> dict[str, Any]:
     """The tissue elements closest to a material instability at node positions ``nodes``:
-    the smallest eigenvalue of each element tangent ``(12, 12)`` on the complement of its
-    rigid motions, against its value at rest. A ratio near zero or below is a material
-    limit point (St. Venant-Kirchhoff softens in compression and loses stability at a
-    stretch of 1/sqrt(3)). ``{'ratio', 'elements': [{'element', 'ratio', 'min_stretch'}]}``."""
+    :func:`ellipticity` of each element's deformation against its value at rest (``mu``
+    for an isotropic material). A ratio at or below zero is a material limit point
+    (St. Venant-Kirchhoff in compression below a stretch of about 1/sqrt(3)).
+    ``{'ratio', 'n_unstable', 'elements': [{'element', 'ratio', 'min_stretch'}]}``."""
     tis = model.tissue
     if tis is None or nodes is None:
         return {}
     el = tis.elements
-    w1 = _deformation_eigenvalue(el, np.asarray(nodes, float), model.mu, model.lam)
-    w0 = _deformation_eigenvalue(el, np.asarray(tis.mesh.nodes, float), model.mu, model.lam)
-    ratio = w1 / np.where(w0 > 0, w0, np.inf)
+    F = el.deformation_gradient(np.asarray(nodes, float))
+    w1 = ellipticity(tis.material, F, model.mu, model.lam)
+    w0 = ellipticity(tis.material, np.eye(3)[None], model.mu, model.lam)[0]
+    ratio = w1 / w0
     idx = np.argsort(ratio)[:k]
-    lam = el.principal_stretches(nodes)[idx]
-    return {"ratio": float(ratio[idx[0]]),
+    lam = np.linalg.svd(F[idx], compute_uv=False)
+    return {"ratio": float(ratio[idx[0]]), "n_unstable": int(np.sum(ratio <= 0)),
             "elements": [{"element": int(i), "ratio": float(ratio[i]), "min_stretch": float(lam[j].min())}
                          for j, i in enumerate(idx)]}
 
@@ -253,9 +261,9 @@ def stability(model, free: np.ndarray, K: sp.spmatrix, K0: sp.spmatrix | None, f
 
 #: ``solver.reason`` codes and what a modeller can do about each.
 CAUSES = {
-    "limit_point": "the load is beyond what the model can carry: the tangent lost its positive definiteness "
-                   "(a limit point or buckling of the torso, as St. Venant-Kirchhoff tissue shows under "
-                   "compression). Lower the load, use a Neo-Hookean material, or stiffen the tissue",
+    "limit_point": "the load is beyond what the model can carry: the tangent stiffness at the last "
+                   "equilibrium is (nearly) singular or indefinite, a limit point or buckling of the torso "
+                   "under this load. Lower the load, spread it over larger pads, or stiffen the tissue",
     "material_limit_point": "tissue elements reach the material's own stability limit (their tangent "
                             "stiffness vanishes: St. Venant-Kirchhoff under strong compression, at a "
                             "stretch of 1/sqrt(3) = 0.577). Use a Neo-Hookean material or lower the load",
@@ -302,7 +310,8 @@ def failure_message(solver: dict[str, Any]) -> str:
             f"#{w['element']} J={w['J']:.3g} at {w['centroid_mm']} mm" for w in worst[:3]))
     mat = solver.get("material_stability") or {}
     if mat.get("elements"):
-        lines.append("  least stable elements (element tangent / its value at rest): " + ", ".join(
+        lines.append(f"  material stability (acoustic tensor / its value at rest): {mat.get('n_unstable', 0)} "
+                     "element(s) lost it; least stable: " + ", ".join(
             f"#{w['element']} {w['ratio']:.3g} (min stretch {w['min_stretch']:.3f})" for w in mat["elements"]))
     cause = CAUSES.get(solver.get("reason", ""))
     if cause:

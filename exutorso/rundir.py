@@ -79,13 +79,14 @@ class RunDirectory:
     def __init__(self, path: str | Path, overwrite: bool = False):
         self.path = Path(path)
         self.overwrite = overwrite
+        self.name = self.path.resolve().name      # (also for "." or "runs/x/")
         self.parent = self.path.resolve().parent
         self.stage: Path | None = None
         self._lock = None
 
     def _acquire(self) -> None:
         self.parent.mkdir(parents=True, exist_ok=True)
-        lock_path = self.parent / f".{self.path.name}.lock"
+        lock_path = self.parent / f".{self.name}.lock"
         f = open(lock_path, "a+")
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -110,12 +111,12 @@ class RunDirectory:
     def __enter__(self) -> Path:
         self._acquire()
         try:
-            p = self.path
+            p = self.parent / self.name
             if p.exists() and not p.is_dir():
-                raise OutputError(f"{p} exists and is not a folder; choose another --out")
+                raise OutputError(f"{self.path} exists and is not a folder; choose another --out")
             if p.is_dir() and any(p.iterdir()) and not self.overwrite:
                 what = "an older run (result.json)" if (p / "result.json").exists() else "files"
-                raise OutputError(f"{p} already holds {what}; pass --overwrite to replace the whole folder, "
+                raise OutputError(f"{self.path} already holds {what}; pass --overwrite to replace the whole folder, "
                                   "or choose another --out (old and new files are never mixed)")
             # we hold the lock: any staging folder left beside the target is from a killed run
             for old in self.parent.glob(f".{p.name}.partial-*"):
@@ -129,10 +130,10 @@ class RunDirectory:
 
     def commit(self) -> None:
         """Move the staging folder into place (the older run, if any, is removed)."""
-        target = self.parent / self.path.name
+        target = self.parent / self.name
         aside = None
         if target.exists():
-            aside = self.parent / f".{self.path.name}.old-{os.getpid()}"
+            aside = self.parent / f".{self.name}.old-{os.getpid()}"
             os.replace(target, aside)
         os.replace(self.stage, target)
         if aside is not None:

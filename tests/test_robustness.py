@@ -271,3 +271,14 @@ def test_memory_estimate_refuses_and_suggests():
     with pytest.raises(ValueError, match="at most about"):
         validation.check_memory(10**7, "c.toml", available_mib=4096)
     validation.check_memory(20000, "c.toml", available_mib=4096)
+
+
+def test_adaptive_load_stepping_recovers_and_says_so(tmp_path, capsys):
+    """With T1 free laterally the skeleton is a soft cantilever: the full load steps fail,
+    reduced ones converge, and the run says that it recovered."""
+    out = tmp_path / "r"
+    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(out), "--set",
+                 'supports.T1.translation=["z"]']) == 0
+    s = json.loads((out / "result.json").read_text())["solver"]
+    assert s["status"] == "converged" and s["adaptive_recoveries"] > 0 and s["load_factor_reached"] == 1.0
+    assert "reduced load step(s) recovered" in capsys.readouterr().out

@@ -256,13 +256,14 @@ class ExudynResidual:
 ETA_MAX = 1e-4
 
 
-#: Failure detection of :func:`newton_fast`: a load step stagnates when its residual has not
-#: fallen below half its best value over the last ``STALL_WINDOW`` iterations; the steps
+#: Failure detection of :func:`newton_fast`: a load step stagnates when the best residual of
+#: its last ``STALL_WINDOW`` iterations is not below half the best one before them (an
+#: oscillating residual that still makes progress goes on); the steps
 #: shrink when ``SHRINK_COUNT`` consecutive iterations needed a line-search factor of at
 #: most ``SHRINK_ALPHA``; the load path stops after ``MAX_CUTS`` consecutive cuts of the
 #: load increment at one load factor (a limit point, not a hard step). Reference: the
 #: StVK limit point at 36 % of 250 N took 758 iterations to give up before these checks.
-STALL_WINDOW = 6
+STALL_WINDOW = 10
 SHRINK_ALPHA = 1.0 / 16.0
 SHRINK_COUNT = 3
 MAX_CUTS = 5
@@ -314,7 +315,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       first iteration before converging quadratically, and a monotone residual
       decrease test would reject those good steps (measured: 142 instead of 15
       iterations at the default mesh);
-    * failure, detected early: a load step fails on stagnation (no halving of the
+    * failure, detected early: a load step fails on stagnation (no halving of the best
       residual in :data:`STALL_WINDOW` iterations), on shrinking steps
       (:data:`SHRINK_COUNT` line-search factors <= :data:`SHRINK_ALPHA` in a row), on
       element inversion (every backtracking trial inverts tets), on a tangent that does
@@ -351,7 +352,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     iterations, factorizations, halvings = 0, 0, 0
     steps: list[dict] = []
     history: list[dict] = []
-    failure = {"reason": "", "inverted": None, "refused": ""}
+    failure = {"reason": "", "inverted": None, "refused": "", "n_inverted": 0}
     message = ""
 
     def norm(r):
@@ -448,9 +449,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 return fail("non_finite", "non-finite residual")
             if it >= settings.max_iterations:
                 return fail("iteration_limit", f"{it} iterations without convergence (residual {e:.3e})")
-            if it >= STALL_WINDOW and e > 0.5 * min(errs[:-STALL_WINDOW]):
-                return fail("stagnation", f"the residual stagnates at {e:.3e} (no halving in the last "
-                                          f"{STALL_WINDOW} iterations, best {min(errs):.3e})")
+            if it >= STALL_WINDOW and min(errs[-STALL_WINDOW:]) > 0.5 * min(errs[:-STALL_WINDOW]):
+                return fail("stagnation", f"the residual stagnates at {e:.3e} (its best value did not halve "
+                                          f"in the last {STALL_WINDOW} iterations: {min(errs):.3e})")
             if short >= SHRINK_COUNT:
                 return fail("shrinking_steps", f"{short} Newton steps in a row shortened to <= "
                                                f"{SHRINK_ALPHA:g} by the line search (residual {e:.3e})")
@@ -481,6 +482,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                     rn, en = None, np.inf
                     if "InvertedElementError" in str(err):
                         n_inverted += 1
+                        failure["n_inverted"] += 1
                         if failure["inverted"] is None:
                             failure["inverted"] = qn
                     else:
@@ -506,8 +508,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     ok = True
     cuts, recoveries = 0, 0
     while t_done < 1.0 - 1e-12:
-        t = min(1.0, t_done + dt)
-        failure.update(reason="", inverted=None, refused="")
+        t = 1.0 if t_done + dt > 1.0 - 1e-12 else t_done + dt  # (the last step ends exactly at 1)
+        failure.update(reason="", inverted=None, refused="", n_inverted=0)
         good, q_new, it, e, why = load_step(q, t)
         iterations += it
         steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
@@ -544,6 +546,10 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         if reason in ("stagnation", "shrinking_steps", "iteration_limit") and stab.get("verdict") in (
                 "indefinite", "near_singular", "singular"):
             reason = "limit_point"
+        if reason in ("stagnation", "shrinking_steps", "iteration_limit", "limit_point") and failure["n_inverted"]:
+            # the last attempt kept running into inverted elements: that is what stops it
+            reason = "element_inversion"
+            message += f" ({failure['n_inverted']} trial steps of the last attempt inverted tissue elements)"
         probe = failure["inverted"] if reason == "element_inversion" and failure["inverted"] is not None else q
         worst = (diagnosis.worst_elements(system.model, asm.tissue_positions(probe))
                  if system.model.tissue is not None else [])
