@@ -151,7 +151,12 @@ def _report(exc: BaseException, args) -> int:
     if isinstance(exc, KeyboardInterrupt) or sig:
         sig = sig or "SIGINT"
         out = getattr(args, "out", None)
-        where = f"; nothing was written to {out} (an older run there is untouched)" if out else ""
+        where = ""
+        if out:
+            from pathlib import Path
+
+            where = f"; nothing was written to {out}" + (" (the older run there is untouched)"
+                                                         if Path(out).exists() else "")
         print(f"interrupted by {sig} while {_stage(exc.__traceback__)}{where}", file=sys.stderr)
         return EXIT_SIGNAL.get(sig, 130)
     if isinstance(exc, SystemExit):

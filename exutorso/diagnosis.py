@@ -183,7 +183,8 @@ def element_stability(model, nodes: np.ndarray, k: int = 3) -> dict[str, Any]:
     idx = np.argsort(ratio)[:k]
     lam = np.linalg.svd(F[idx], compute_uv=False)
     return {"ratio": float(ratio[idx[0]]), "n_unstable": int(np.sum(ratio <= 0)),
-            "elements": [{"element": int(i), "ratio": float(ratio[i]), "min_stretch": float(lam[j].min())}
+            "elements": [{"element": int(i), "ratio": float(ratio[i]), "min_stretch": float(lam[j].min()),
+                          "max_stretch": float(lam[j].max()), "J": float(np.prod(lam[j]))}
                          for j, i in enumerate(idx)]}
 
 
@@ -264,9 +265,10 @@ CAUSES = {
     "limit_point": "the load is beyond what the model can carry: the tangent stiffness at the last "
                    "equilibrium is (nearly) singular or indefinite, a limit point or buckling of the torso "
                    "under this load. Lower the load, spread it over larger pads, or stiffen the tissue",
-    "material_limit_point": "tissue elements reach the material's own stability limit (their tangent "
-                            "stiffness vanishes: St. Venant-Kirchhoff under strong compression, at a "
-                            "stretch of 1/sqrt(3) = 0.577). Use a Neo-Hookean material or lower the load",
+    "material_limit_point": "tissue elements lose material stability (their acoustic tensor is no longer "
+                            "positive definite): St. Venant-Kirchhoff does in strong compression, a "
+                            "compressible Neo-Hookean under extreme volume change. Use a Neo-Hookean "
+                            "material, lower the load or spread it over larger pads",
     "element_inversion": "tissue elements turn inside out under the load (det F <= 0): the load is too large or "
                          "too concentrated for the mesh. Lower the load, enlarge the pads, or refine the mesh",
     "stagnation": "the Newton iterations stopped reducing the residual: the tangent does not describe the "
@@ -306,13 +308,16 @@ def failure_message(solver: dict[str, Any]) -> str:
                      f"({stab['verdict'].replace('_', ' ')}); mode: {stab.get('mode', '')}")
     worst = solver.get("worst_elements") or []
     if worst:
-        lines.append("  worst elements (det F): " + ", ".join(
+        where = ("in the first rejected trial step" if solver.get("reason") == "element_inversion"
+                 else "at the last equilibrium")
+        lines.append(f"  worst elements (det F) {where}: " + ", ".join(
             f"#{w['element']} J={w['J']:.3g} at {w['centroid_mm']} mm" for w in worst[:3]))
     mat = solver.get("material_stability") or {}
     if mat.get("elements"):
         lines.append(f"  material stability (acoustic tensor / its value at rest): {mat.get('n_unstable', 0)} "
                      "element(s) lost it; least stable: " + ", ".join(
-            f"#{w['element']} {w['ratio']:.3g} (min stretch {w['min_stretch']:.3f})" for w in mat["elements"]))
+            f"#{w['element']} {w['ratio']:.3g} (stretches {w['min_stretch']:.2f}-{w['max_stretch']:.2f}, "
+            f"J={w['J']:.2f})" for w in mat["elements"]))
     cause = CAUSES.get(solver.get("reason", ""))
     if cause:
         lines.append(f"  likely cause: {cause}")

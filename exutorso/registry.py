@@ -42,6 +42,10 @@ class PluginError(LookupError):
     """A plugin could not be found, loaded or validated."""
 
 
+class PluginOptionError(PluginError, ValueError):
+    """A plugin refused an option value (a :class:`ValueError` too, as the plugin raised)."""
+
+
 def _check_kind(kind: str) -> None:
     if kind not in _PROTOCOLS:
         raise PluginError(f"unknown plugin kind {kind!r}; kinds are {list(contracts.KINDS)}")
@@ -104,7 +108,8 @@ def get(kind: str, name: str) -> type:
         return _runtime[kind][name]
     eps = _declared(kind)
     if name not in eps:
-        raise PluginError(f"no {kind} plugin named {name!r}; available: {available(kind)}")
+        raise PluginError(f"no {kind} plugin named {name!r}{closest(name, available(kind))}; "
+                          f"available: {available(kind)}")
     try:
         cls = eps[name].load()
     except Exception as exc:  # pragma: no cover - depends on a broken third-party plugin
@@ -151,7 +156,10 @@ def _type_ok(default: Any, val: Any) -> bool:
 def create(kind: str, name: str, options: dict[str, Any] | None = None, where: str = "<script>") -> Any:
     """Instantiate a plugin with validated options."""
     opts = resolve_options(kind, name, options, where)
-    return get(kind, name)(**opts)
+    try:
+        return get(kind, name)(**opts)
+    except ValueError as exc:  # an option value the plugin refuses: say where it came from
+        raise PluginOptionError(f"{where}: {exc}") from None
 
 
 def describe(obj: Any) -> dict[str, str]:

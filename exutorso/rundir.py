@@ -59,8 +59,13 @@ def install_signal_handlers() -> dict:
 
 
 def restore_signal_handlers(previous: dict) -> None:
+    """Put the handlers back; a signal that arrives now, after the run ended, is ignored
+    (the run's outcome is already decided and reported)."""
     for sig, h in previous.items():
-        signal.signal(sig, h)
+        try:
+            signal.signal(sig, h)
+        except Interrupted:
+            signal.signal(sig, h)
 
 
 def check_interrupted() -> None:
