@@ -274,11 +274,10 @@ def test_memory_estimate_refuses_and_suggests():
 
 
 def test_adaptive_load_stepping_recovers_and_says_so(tmp_path, capsys):
-    """With T1 free laterally the skeleton is a soft cantilever: the full load steps fail,
-    reduced ones converge, and the run says that it recovered."""
+    """The brace in one load step fails, reduced steps converge, and the run says that it
+    recovered."""
     out = tmp_path / "r"
-    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(out), "--set",
-                 'supports.T1.translation=["z"]']) == 0
+    assert main(["run", str(CASES / "bone_pads.toml"), "--out", str(out), "--set", "solve.load_steps=1"]) == 0
     s = json.loads((out / "result.json").read_text())["solver"]
     assert s["status"] == "converged" and s["adaptive_recoveries"] > 0 and s["load_factor_reached"] == 1.0
     assert "reduced load step(s) recovered" in capsys.readouterr().out

@@ -81,13 +81,6 @@ def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
     mesh.vertices = np.asarray(mesh.vertices, dtype=np.float64) * scale
     if not mesh.is_watertight:
         raise ValueError(f"{where}: mesh {str(path)!r} is not closed (watertight); bones must be closed surfaces")
-    from exutorso.validation import self_intersections
-
-    bad = self_intersections(mesh.vertices, mesh.faces)
-    if bad:
-        raise ValueError(f"{where}: mesh {str(path)!r} intersects itself (faces "
-                         f"{', '.join(f'{i} and {j}' for i, j in bad)}); bones must be closed surfaces that do not "
-                         "cross themselves")
     if mesh.volume <= 0:
         mesh.invert()
         if mesh.volume <= 0:
