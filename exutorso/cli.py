@@ -3,7 +3,15 @@
 re-solving), ``exutorso plugins [--json]``, ``exutorso case CASE`` (print the resolved
 case). ``--quiet`` / ``--verbose`` on ``run`` and ``report``: progress bars (on a terminal
 only) and the summary off, or the log and the timings on. Every command takes
-``--plugin-path DIR`` (repeatable): folders of plugin files to load first."""
+``--plugin-path DIR`` (repeatable): folders of plugin files to load first.
+
+Exit codes: 0 success; 1 an internal error (a bug: ``--verbose`` shows the traceback);
+2 invalid input (case file, override, option, mesh or data file); 3 the finite-difference
+check of the sensitivities failed; 4 the static solve did not reach equilibrium
+(``result.json`` says why, ``failed_state.npz`` holds the last state); 5 the output folder
+cannot be used (it holds an older run and ``--overwrite`` was not given, or another run
+is writing it); 130 / 143 interrupted by SIGINT (Ctrl-C) / SIGTERM (nothing written).
+"""
 
 from __future__ import annotations
 
@@ -11,11 +19,17 @@ import argparse
 import json
 import logging
 import sys
+import traceback
 from pathlib import Path
 
 from . import registry
 from .case import CaseError, dumps_toml, load_case
 from .contracts import KINDS
+from .diagnosis import NoEquilibrium
+from .rundir import Interrupted, OutputError, install_signal_handlers, interrupted, restore_signal_handlers
+
+EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_FD_CHECK, EXIT_NO_EQUILIBRIUM, EXIT_OUTPUT = 0, 1, 2, 3, 4, 5
+EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
 
 
 def _feedback(args) -> None:
@@ -37,7 +51,7 @@ def _run(args) -> int:
     if args.validate:
         extra += ["sensitivity.enabled=true", "sensitivity.validate=true"]
     case = load_case(args.case, overrides=args.set + extra)
-    r = run(case, out_dir=args.out)
+    r = run(case, out_dir=args.out, overwrite=args.overwrite)
     s = r.summary
     if args.quiet:
         return _exit_code(s)
@@ -45,6 +59,13 @@ def _run(args) -> int:
     print(f"model     {s['model']['n_bodies']} bodies, {s['model']['n_joints']} joints, "
           f"{s['model']['n_dof']} dof" + (f", {s['model']['n_tets']} tets" if "n_tets" in s["model"] else ""))
     print(f"load      {s['load']['total_N']:.1f} N ({case.data['load']['scenario']})")
+    v = s["solver"]
+    if v["status"] != "converged":
+        print(f"solver    {v['backend']}: FAILED after {v['newton_iterations']} Newton iterations, "
+              f"{s['timings_s']['total']:.1f} s")
+        print(f"error: {v['diagnosis']}\n  the last state is in {args.out}/failed_state.npz (not a result); "
+              "result.json holds no loaded quantities", file=sys.stderr)
+        return EXIT_NO_EQUILIBRIUM
     if "contact" in s["load"]:
         b = s["load"]["contact"]
         print(f"brace     total normal {b['total_normal_N']:.1f} N, tangential {b['total_tangential_N']:.1f} N, "
@@ -56,9 +77,10 @@ def _run(args) -> int:
           f"loaded {c['loaded']:.2f} deg ({'-'.join(c['loaded_end_vertebrae'])})")
     print(f"spine     max vertebra displacement {s['spine']['max_vertebra_displacement_mm']:.2f} mm "
           f"({s['spine']['max_vertebra_displacement_at']})")
-    v = s["solver"]
     print(f"solver    {v['backend']}: converged={v['converged']} newton={v['newton_iterations']} "
           f"residual={v['residual_norm']:.2e}")
+    if v.get("adaptive_recoveries"):
+        print(f"          adaptive load stepping: {v['adaptive_recoveries']} reduced load step(s) recovered")
     if "sensitivity" in s:
         sen = s["sensitivity"]
         print(f"sens.     ranking {', '.join(sen['ranking'][:6])} ...; uniform tolerance "
@@ -84,12 +106,14 @@ def _run(args) -> int:
 def _exit_code(s: dict) -> int:
     v = s["solver"]
     if "sensitivity" in s and isinstance(s["sensitivity"]["fd_check"], dict) and not s["sensitivity"]["fd_check"]["passed"]:
-        print("error: the finite-difference check of the sensitivities failed; see result.json", file=sys.stderr)
-        return 3
-    if not v["converged"]:
-        print("error: the static solve did not converge; see result.json", file=sys.stderr)
-        return 2
-    return 0
+        bad = {k: v for k, v in s["sensitivity"]["fd_check"]["params"].items() if not v["passed"]}
+        print("error: the finite-difference check of the sensitivities failed for " + ", ".join(
+            f"{k} (error {1e3 * v['max_abs_error']:.3g} mm per unit ratio > bound {1e3 * v['bound']:.3g})"
+            for k, v in bad.items()) + "; the implicit S disagrees with finite differences of the full solve "
+            "beyond the measured solver and truncation errors: an inconsistent tangent or parameter derivative "
+            "of a plugin, or a solve near a limit point; see sensitivity.fd_check in result.json", file=sys.stderr)
+        return EXIT_FD_CHECK
+    return EXIT_OK
 
 
 def _report(args) -> int:
@@ -186,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the paper's Fig. 4 validation: re-solve at 1 %% and 10 %% changes of each parameter")
     r.add_argument("--vtk", action="store_true", help="also write ParaView files (DIR/vtk/run.pvd); "
                    "same as --set output.vtk=true")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace an existing result folder as a whole (default: refuse)")
     r.set_defaults(func=_run)
     rp = sub.add_parser("report", parents=[common, fb], help="rebuild the report of a run folder, or compare "
                         "several, from their files (no solve)")
@@ -202,14 +228,61 @@ def main(argv: list[str] | None = None) -> int:
                         help="list the registered plugins: kind, name, version, origin, description, parameters")
     pl.add_argument("--json", action="store_true", help="machine-readable: versions, options, origins")
     pl.set_defaults(func=_plugins)
+    p.add_argument("--verbose", action="store_true", help="show the traceback of an error")
     args = p.parse_args(argv)
+    verbose = getattr(args, "verbose", False)
+    previous = install_signal_handlers()
     try:
         for folder in args.plugin_path:
             registry.load_path(folder, where="--plugin-path")
         return args.func(args)
-    except (CaseError, registry.PluginError, ValueError, FileNotFoundError) as exc:
+    except BaseException as exc:  # noqa: BLE001 - every error ends in one message and an exit code
+        if verbose:
+            traceback.print_exc()
+        return _report(exc, args)
+    finally:
+        restore_signal_handlers(previous)
+
+
+def _stage(tb) -> str:
+    """The run stage a traceback was in (the innermost exutorso.api step)."""
+    names = {"build": "building the model", "solve": "solving", "analyse": "analysing",
+             "sensitivities": "computing sensitivities", "_write_sensitivity": "writing results",
+             "write_json": "writing results", "write_npz": "writing results", "write_text": "writing results"}
+    stage = "starting"
+    for frame, _ in traceback.walk_tb(tb):
+        stage = names.get(frame.f_code.co_name, stage)
+    return stage
+
+
+def _report(exc: BaseException, args) -> int:
+    """One line (or paragraph) on stderr for an error, and its exit code."""
+    sig = exc.signal_name if isinstance(exc, Interrupted) else interrupted["signal"]
+    if isinstance(exc, KeyboardInterrupt) or sig:
+        sig = sig or "SIGINT"
+        out = getattr(args, "out", None)
+        where = ""
+        if out:
+            from pathlib import Path
+
+            where = f"; nothing was written to {out}" + (" (the older run there is untouched)"
+                                                         if Path(out).exists() else "")
+        print(f"interrupted by {sig} while {_stage(exc.__traceback__)}{where}", file=sys.stderr)
+        return EXIT_SIGNAL.get(sig, 130)
+    if isinstance(exc, SystemExit):
+        raise exc
+    if isinstance(exc, NoEquilibrium):
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_NO_EQUILIBRIUM
+    if isinstance(exc, OutputError):
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_OUTPUT
+    if isinstance(exc, (CaseError, registry.PluginError, ValueError, FileNotFoundError)):
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    print(f"error: internal error {type(exc).__name__}: {exc} (run with --verbose for the traceback)",
+          file=sys.stderr)
+    return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

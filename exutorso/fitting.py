@@ -113,6 +113,8 @@ def put_on(model, solve: Callable, target_N: float | None, tol_N: float = 0.5, m
                            "reached": bool(reached), "time_s": time.perf_counter() - t0}
     if target_N is not None and not reached:
         eq.converged = False
+        if eq.engine.get("status", "converged") == "converged":
+            eq.engine.update(status="failed", reason="target_force_not_reached")
         eq.engine["message"] = (eq.engine.get("message", "") + f"; put-on: the target total normal force "
                                 f"{target_N:g} N was not reached in {len(history)} solves (last "
                                 f"{history[-1]['total_normal_N']:.4g} N at {history[-1]['strap_tension_N']:.4g} N "

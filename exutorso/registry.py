@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from . import contracts
+from .validation import closest
 
 ENV_VAR = "EXUTORSO_PLUGIN_PATH"
 
@@ -62,6 +63,10 @@ _folders: dict[Path, list[Path]] = {}
 
 class PluginError(LookupError):
     """A plugin could not be found, loaded or validated."""
+
+
+class PluginOptionError(PluginError, ValueError):
+    """A plugin refused an option value (a :class:`ValueError` too, as the plugin raised)."""
 
 
 def _check_kind(kind: str) -> None:
@@ -296,7 +301,8 @@ def get(kind: str, name: str) -> type:
         return _files[kind][name][0]
     eps = _declared(kind)
     if name not in eps:
-        raise PluginError(f"no {kind} plugin named {name!r}; available: {available(kind)}")
+        raise PluginError(f"no {kind} plugin named {name!r}{closest(name, available(kind))}; "
+                          f"available: {available(kind)}")
     try:
         cls = eps[name].load()
     except Exception as exc:  # pragma: no cover - depends on a broken third-party plugin
@@ -318,7 +324,8 @@ def resolve_options(kind: str, name: str, given: dict[str, Any] | None, where: s
     for key, val in given.items():
         if key not in cls.options:
             raise PluginError(
-                f"{where}: unknown option {key!r} for {kind} plugin {name!r}; valid: {sorted(cls.options)}"
+                f"{where}: unknown option {key!r}{closest(key, cls.options)} for {kind} plugin {name!r}; "
+                f"valid: {sorted(cls.options)}"
             )
         default = cls.options[key]
         if default is not None and not _type_ok(default, val):
@@ -342,7 +349,10 @@ def _type_ok(default: Any, val: Any) -> bool:
 def create(kind: str, name: str, options: dict[str, Any] | None = None, where: str = "<script>") -> Any:
     """Instantiate a plugin with validated options."""
     opts = resolve_options(kind, name, options, where)
-    return get(kind, name)(**opts)
+    try:
+        return get(kind, name)(**opts)
+    except ValueError as exc:  # an option value the plugin refuses: say where it came from
+        raise PluginOptionError(f"{where}: {exc}") from None
 
 
 def describe(obj: Any, kind: str | None = None) -> dict[str, str]:

@@ -38,6 +38,7 @@ from exutorso.assembly import FreeTangent, RxyzAssembly
 from exutorso.equilibrium import Equilibrium, SolveSettings
 from exutorso.linearization import Linearization, rxyz_linearization
 from exutorso.report import progress
+from exutorso.rundir import check_interrupted
 
 
 def _container(K: sp.spmatrix, factor: float) -> "exu.MatrixContainer":
@@ -281,9 +282,23 @@ class ExudynResidual:
 ETA_MAX = 1e-4
 
 
+#: Failure detection of :func:`newton_fast`: a load step stagnates when the best residual of
+#: its last ``STALL_WINDOW`` iterations is not below half the best one before them (an
+#: oscillating residual that still makes progress goes on); the steps
+#: shrink when ``SHRINK_COUNT`` consecutive iterations needed a line-search factor of at
+#: most ``SHRINK_ALPHA``; the load path stops after ``MAX_CUTS`` consecutive cuts of the
+#: load increment at one load factor (a limit point, not a hard step). Reference: the
+#: StVK limit point at 36 % of 250 N took 758 iterations to give up before these checks.
+STALL_WINDOW = 10
+SHRINK_ALPHA = 1.0 / 16.0
+SHRINK_COUNT = 3
+MAX_CUTS = 5
+
+
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
                 max_halvings: int = 30, max_growth: float = 10.0, max_load_steps: int = 200,
-                reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30) -> dict:
+                reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30,
+                max_cuts: int = MAX_CUTS) -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
@@ -325,15 +340,27 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       after a load increment the residual of the torso typically grows 3-4x in the
       first iteration before converging quadratically, and a monotone residual
       decrease test would reject those good steps (measured: 142 instead of 15
-      iterations at the default mesh).
+      iterations at the default mesh);
+    * failure, detected early: a load step fails on stagnation (no halving of the best
+      residual in :data:`STALL_WINDOW` iterations), on shrinking steps
+      (:data:`SHRINK_COUNT` line-search factors <= :data:`SHRINK_ALPHA` in a row), on
+      element inversion (every backtracking trial inverts tets), on a tangent that does
+      not factorise or a non-finite residual; the load path fails after ``max_cuts``
+      consecutive cuts at one load factor. A failed solve is diagnosed at its last
+      equilibrium (:func:`exutorso.diagnosis.stability`: the tangent's eigenvalue nearest
+      zero against the one at rest, and its mode; :func:`exutorso.diagnosis.worst_elements`).
 
     The converged coordinates, the load factor and the support multipliers (recovered
     from the residual rows of the fixed coordinates) are written back into Exudyn's
     current state. Returns a dict with ``converged``, ``q`` ``(ndof,)``, ``load_factor``,
     ``iterations``, ``message``, ``linear_solver`` (what ran, what was skipped) and
-    per-phase ``timings`` [s].
+    per-phase ``timings`` [s]; and the diagnosis: ``status`` (``"converged"`` or
+    ``"failed"``), ``reason`` (a code of :data:`exutorso.diagnosis.CAUSES`, ``""`` when
+    converged), ``history`` (one record per Newton iteration: load factor, iteration,
+    residual, line-search factor), ``adaptive_recoveries`` (cut load steps that then
+    converged), ``stability`` and ``worst_elements`` (failed solves).
     """
-    from exutorso import linalg
+    from exutorso import diagnosis, linalg
 
     asm = system.asm
     n = asm.ndof
@@ -355,7 +382,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     skipped: dict[str, str] = {}
     iterations, factorizations, halvings = 0, 0, 0
     steps: list[dict] = []
-    history: list[float] = []  # residual norm of each Newton iterate of the current load step [N, N*m]
+    history: list[dict] = []
+    failure = {"reason": "", "inverted": None, "refused": "", "n_inverted": 0}
+    step_residuals: list[float] = []  # residual norm of each Newton iterate of the current load step [N, N*m]
     message = ""
 
     def norm(r):
@@ -432,19 +461,34 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         r = res(qk, t)
         e = e_ref = norm(r)
         e_prev = np.inf
-        history.clear()
-        history.append(e)
+        step_residuals.clear()
+        step_residuals.append(e)
         eta = ETA_MAX
         it = 0
+        errs = [e]
+        short = 0
+        history.append({"load_factor": t, "iteration": 0, "residual": e, "step_length": None})
+
+        def fail(reason, why):
+            failure["reason"] = reason
+            return False, qk, it, e, why
+
         while True:
+            check_interrupted()  # a signal whose exception was swallowed (e.g. in a __del__)
             if it == 1:
                 e_ref = max(e_ref, e)
             if e <= settings.abs_tol or e <= settings.rel_tol * e_ref:
                 return True, qk, it, e, ""
             if not np.isfinite(e):
-                return False, qk, it, e, "non-finite residual"
+                return fail("non_finite", "non-finite residual")
             if it >= settings.max_iterations:
-                return False, qk, it, e, f"{it} iterations without convergence (residual {e:.3e})"
+                return fail("iteration_limit", f"{it} iterations without convergence (residual {e:.3e})")
+            if it >= STALL_WINDOW and min(errs[-STALL_WINDOW:]) > 0.5 * min(errs[:-STALL_WINDOW]):
+                return fail("stagnation", f"the residual stagnates at {e:.3e} (its best value did not halve "
+                                          f"in the last {STALL_WINDOW} iterations: {min(errs):.3e})")
+            if short >= SHRINK_COUNT:
+                return fail("shrinking_steps", f"{short} Newton steps in a row shortened to <= "
+                                               f"{SHRINK_ALPHA:g} by the line search (residual {e:.3e})")
             t0 = time.perf_counter()
             K = tangent(qk, t)
             tm["tangent_s"] += time.perf_counter() - t0
@@ -456,21 +500,30 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             tol = max(settings.abs_tol, settings.rel_tol * e_ref)
             dq, why = newton_step(K, r[free], max(1e-12, min(ETA_MAX, max(eta, 0.5 * tol / e))))
             if dq is None:
-                return False, qk, it, e, why
+                return fail("singular_tangent", why)
             alpha = 1.0
             if energy_search:  # contact: Armijo on the potential (each load step minimises it)
                 E0, E_scale = asm.potential(qk, t, scale=True)
                 slope = -float(r[free] @ dq)  # d(potential)/d(alpha) at 0 (r = -gradient)
+            n_inverted = 0
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
                 qn[free] += alpha * dq
                 try:
                     rn = res(qn, t)
                     en = norm(rn)
-                except exu.ModelError as err:  # the trial step inverted tissue elements: shorten it
-                    if "InvertedElementError" not in str(err):
-                        raise
+                except exu.ModelError as err:  # the trial state is not admissible: shorten the step
+                    # (inverted tissue elements, or a plugin that refuses the state, e.g. a joint
+                    # rotation of 180 deg, whose rotation vector is undefined)
+                    check_interrupted()  # a Ctrl-C inside a user function arrives wrapped
                     rn, en = None, np.inf
+                    if "InvertedElementError" in str(err):
+                        n_inverted += 1
+                        failure["n_inverted"] += 1
+                        if failure["inverted"] is None:
+                            failure["inverted"] = qn
+                    else:
+                        failure["refused"] = str(err).split("\n")[1] if "\n" in str(err) else str(err)
                 if energy_search and np.isfinite(en):
                     En = asm.potential(qn, t)
                     # below rounding of the potential, a smaller residual decides
@@ -481,13 +534,20 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 alpha *= 0.5
                 halvings += 1
             else:
-                return False, qk, it, e, (f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
-                                          f"after {max_halvings} halvings" if not energy_search else
-                                          f"line search failed: no decrease of the potential along the Newton "
-                                          f"step after {max_halvings} halvings (residual {e:.3e})")
+                if n_inverted == max_halvings + 1:
+                    return fail("element_inversion", f"every trial step inverts tissue elements, down to "
+                                                     f"{alpha * 2:.2g} of the Newton step")
+                if energy_search:
+                    return fail("shrinking_steps", f"line search failed: no decrease of the potential along the "
+                                                   f"Newton step after {max_halvings} halvings (residual {e:.3e})")
+                return fail("shrinking_steps", f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
+                                               f"after {max_halvings} halvings")
+            short = short + 1 if alpha <= SHRINK_ALPHA else 0
             qk, r, e, e_prev = qn, rn, en, e
-            history.append(e)
+            errs.append(e)
+            step_residuals.append(e)
             it += 1
+            history.append({"load_factor": t, "iteration": it, "residual": e, "step_length": alpha})
 
     contact = asm.contact
     fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
@@ -497,30 +557,69 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     t_done, dt = 0.0, dt_max
     ok = True
     bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
+    cuts, recoveries = 0, 0
     while t_done < 1.0 - 1e-12:
-        t = min(1.0, t_done + dt)
+        t = 1.0 if t_done + dt > 1.0 - 1e-12 else t_done + dt  # (the last step ends exactly at 1)
+        failure.update(reason="", inverted=None, refused="", n_inverted=0)
         saved = contact.copy_history() if contact is not None else None
         good, q_new, it, e, why = load_step(q, t)
         iterations += it
         steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
-                      "residual_history": list(history)})
+                      "reason": failure["reason"], "residual_history": list(step_residuals)})
         if good and contact is not None:  # Coulomb friction: the step's thresholds to their fixed point
             good, q_new, why, its = coulomb_fixed_point(contact, asm, q_new, t, load_step, fixed_point)
             iterations += its
         bar.update(t_done if not good else t, it, e)
         if good:
             q, t_done = q_new, t
+            recoveries += cuts > 0
+            cuts = 0
             dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
             continue
         if saved is not None:  # a failed attempt leaves the friction history as it was
             contact.set_history(saved)
         dt *= 0.25  # Exudyn: adaptiveStepDecrease
-        if dt < 1e-8 or len(steps) >= max_load_steps:
+        cuts += 1
+        hard = failure["reason"] in ("singular_tangent", "non_finite")
+        tiny = dt < dt_max * 0.25**max_cuts
+        if tiny or len(steps) >= max_load_steps or cuts >= max_cuts or (hard and cuts >= 2):
             ok = False
-            limit = "step size below 1e-8" if dt < 1e-8 else f"{len(steps)} load-step attempts"
+            if tiny or cuts >= max_cuts:
+                limit = (f"the load increment fell to {4 * dt:.2g} (1/{dt_max / (4 * dt):.0f} of a load step) "
+                         f"after {len(steps)} attempts")
+            else:
+                limit = f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
             break
     bar.close()
+    reason = failure["reason"] if not ok else ""
+    if not ok and len(steps) >= max_load_steps and cuts < max_cuts:
+        reason = "load_step_limit"
+    diag: dict = {}
+    if not ok:
+        t0 = time.perf_counter()
+        stab = diagnosis.stability(system.model, free, tangent(q, t_done), tangent(np.zeros(n), 0.0),
+                                   factorize=lambda A: linalg.factorize(A, linear_solver))
+        # a load path that ends where the tangent lost its definiteness is a limit point,
+        # whatever symptom (stagnation, shrinking steps, iteration limit) the last step showed
+        if reason in ("stagnation", "shrinking_steps", "iteration_limit") and stab.get("verdict") in (
+                "indefinite", "near_singular", "singular"):
+            reason = "limit_point"
+        if reason in ("stagnation", "shrinking_steps", "iteration_limit", "limit_point") and failure["n_inverted"]:
+            # the last attempt kept running into inverted elements: that is what stops it
+            reason = "element_inversion"
+            message += f" ({failure['n_inverted']} trial steps of the last attempt inverted tissue elements)"
+        probe = failure["inverted"] if reason == "element_inversion" and failure["inverted"] is not None else q
+        worst = (diagnosis.worst_elements(system.model, asm.tissue_positions(probe))
+                 if system.model.tissue is not None else [])
+        mat = (diagnosis.element_stability(system.model, asm.tissue_positions(q))
+               if system.model.tissue is not None else {})
+        if reason in ("stagnation", "shrinking_steps", "iteration_limit") and mat.get("ratio", 1.0) < 0.05:
+            reason = "material_limit_point"
+        if failure.get("refused"):
+            message += f" (trial states refused: {failure['refused'].strip()})"
+        diag = {"stability": stab, "worst_elements": worst, "material_stability": mat,
+                "diagnosis_s": time.perf_counter() - t0}
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
@@ -546,7 +645,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     sd.SetAECoordinates(lam, exu.ConfigurationType.Current)
     sd.SetTime(t_done, exu.ConfigurationType.Current)
     return {
-        "converged": ok, "q": q, "lambda": lam, "load_factor": t_done, "iterations": iterations,
+        "converged": ok, "status": "converged" if ok else "failed", "reason": reason, "history": history,
+        "adaptive_recoveries": recoveries, **diag,
+        "q": q, "lambda": lam, "load_factor": t_done, "iterations": iterations,
         "contact_fixed_point": fixed_point,
         "factorizations": factorizations, "line_search_halvings": halvings, "message": message,
         "residual_ode2": r[:n], "steps": steps,
@@ -664,7 +765,10 @@ class ExudynEngine:
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
             extra.update({k: out[k] for k in ("linear_solver", "krylov", "load_factor", "message", "steps",
-                                              "factorizations", "line_search_halvings", "contact_fixed_point")})
+                                              "factorizations", "line_search_halvings", "status", "reason",
+                                              "history", "adaptive_recoveries", "stability", "worst_elements",
+                                              "material_stability", "contact_fixed_point")
+                          if k in out})
             timings = {f"newton_{k}": v for k, v in out["timings"].items()}
         else:
             message = ""
