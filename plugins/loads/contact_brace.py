@@ -15,8 +15,9 @@ on the concave side, ``upper_offset`` levels above the upper end vertebra and
 
 Every design value is an option (``--set load.options.<key>=...``). ``total_N`` is the
 target total normal force: the strap tension is adjusted to reach it
-(``adjust = "strap_tension"``, a 1-D root find around the contact solve), or kept as given
-(``adjust = "none"``).
+(``adjust = "strap_tension"``, a 1-D root find around the contact solve, starting from
+``strap_tension_N``; its default of 70 N is about where the default design on the shipped
+subject lands, which saves re-tensioning solves), or kept as given (``adjust = "none"``).
 
 Friction coefficient: ``friction = 0.5`` by default. Measured coefficients of skin
 against prosthetic/orthotic liner materials and fabrics lie around 0.4-0.7 (Zhang and Mak
@@ -64,7 +65,7 @@ class ContactBrace:
     options = {
         "total_N": 250.0,
         "adjust": "strap_tension",
-        "strap_tension_N": 40.0,
+        "strap_tension_N": 70.0,
         "friction": 0.5,
         "mesh": "",
         "mesh_units": "mm",
