@@ -1,0 +1,338 @@
+r"""Mesh convergence of a case: the same case at several tissue mesh sizes, the observed
+order of convergence and a Richardson-extrapolated value of each quantity.
+
+Data path: case -> (``tissue.n_tets`` overridden per size) -> :func:`exutorso.run` ->
+``result.json`` quantities per mesh -> :func:`richardson` on the three finest meshes ->
+table.
+
+Mesh size. The meshes are not nested (each is generated afresh for its target
+``n_tets``), so the size is measured on each mesh: ``h = (V / n_tets)^(1/3)`` with ``V``
+the tissue volume at rest [m]. For a tet10 tissue the corner mesh is the same, so ``h``
+is the same.
+
+Order and extrapolation. For the three finest meshes ``h_1 > h_2 > h_3`` with values
+``f_1, f_2, f_3`` and the model ``f_i = f* + C h_i^p``, the order ``p`` solves
+
+    (f_1 - f_2) / (f_2 - f_3) = (h_1^p - h_2^p) / (h_2^p - h_3^p)
+
+(one equation in ``p``; for a constant refinement ratio ``r`` it is the classical
+``p = ln((f_1 - f_2)/(f_2 - f_3)) / ln r``), solved by Brent's method on
+``[P_MIN, P_MAX]``; then ``C = (f_2 - f_3) / (h_2^p - h_3^p)`` and ``f* = f_3 - C h_3^p``.
+The order cannot be estimated, and no extrapolated value is given, when
+
+* the two differences have opposite signs (an oscillating sequence),
+* one difference is zero and the other is not, or the ratio has no root on
+  ``[P_MIN, P_MAX]`` (for example a sequence that converges more slowly than
+  ``h^P_MIN`` or diverges),
+
+and the reason is stated. When both differences are zero the sequence is converged
+(``f* = f_3``, order undefined). The difference of each mesh from ``f*`` is relative
+for displacements and contact totals and absolute (degrees) for the Cobb angle.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from scipy.optimize import brentq
+
+__all__ = ["QUANTITIES", "Quantity", "richardson", "convergence_study", "format_table", "write_study"]
+
+P_MIN = 0.05
+P_MAX = 12.0
+
+
+@dataclass(frozen=True)
+class Quantity:
+    """A scalar of ``result.json`` followed across meshes.
+
+    key      : output name (column of the table)
+    path     : dotted path in result.json
+    relative : the difference from the extrapolation is relative (else absolute)
+    target   : the tolerance the case's default mesh must meet (relative or absolute), or None
+    unit     : unit of the value, for the table
+    """
+
+    key: str
+    path: str
+    relative: bool
+    target: float | None
+    unit: str
+
+
+QUANTITIES: tuple[Quantity, ...] = (
+    Quantity("max_vertebra_displacement_mm", "spine.max_vertebra_displacement_mm", True, 0.03, "mm"),
+    Quantity("cobb_loaded_deg", "cobb_deg.loaded", False, 0.5, "deg"),
+    Quantity("contact_total_normal_N", "load.contact.total_normal_N", True, None, "N"),
+    Quantity("contact_peak_pressure_kPa", "load.contact.peak_pressure_kPa", True, None, "kPa"),
+    Quantity("contact_area_m2", "load.contact.contact_area_m2", True, None, "m^2"),
+)
+
+
+def richardson(h: Sequence[float], f: Sequence[float]) -> dict[str, Any]:
+    """Observed order and Richardson extrapolation from three meshes.
+
+    Parameters
+    ----------
+    h : (3,) float - mesh sizes, any order, all distinct and > 0 [any length unit].
+    f : (3,) float - the quantity on those meshes.
+
+    Returns
+    -------
+    dict with ``order`` (float or None), ``extrapolated`` (float or None), ``status``
+    (``"ok"``, ``"converged"``, ``"oscillating"`` or ``"no_order"``) and ``reason`` (str,
+    empty when ``status == "ok"``).
+    """
+    h = np.asarray(h, dtype=float)
+    f = np.asarray(f, dtype=float)
+    if h.shape != (3,) or f.shape != (3,):
+        raise ValueError(f"richardson: need three mesh sizes and three values, got {h.shape} and {f.shape}")
+    if not (np.all(np.isfinite(h)) and np.all(h > 0)):
+        raise ValueError(f"richardson: mesh sizes must be finite and > 0, got {h.tolist()}")
+    if not np.all(np.isfinite(f)):
+        return {"order": None, "extrapolated": None, "status": "no_order",
+                "reason": f"non-finite value(s) {f.tolist()}"}
+    o = np.argsort(-h)
+    h, f = h[o], f[o]
+    if np.any(np.diff(h) >= 0):
+        raise ValueError(f"richardson: mesh sizes must be distinct, got {h.tolist()}")
+    d12, d23 = f[0] - f[1], f[1] - f[2]
+    scale = max(np.max(np.abs(f)), 1e-300)
+    tiny = 1e-13 * scale
+    if abs(d12) <= tiny and abs(d23) <= tiny:
+        return {"order": None, "extrapolated": float(f[2]), "status": "converged",
+                "reason": "the three values are equal"}
+    if abs(d23) <= tiny or abs(d12) <= tiny:
+        return {"order": None, "extrapolated": None, "status": "no_order",
+                "reason": "one of the two differences is zero and the other is not"}
+    if d12 * d23 < 0:
+        return {"order": None, "extrapolated": None, "status": "oscillating",
+                "reason": f"the differences change sign ({d12:+.4g}, {d23:+.4g}): oscillating sequence"}
+    ratio = d12 / d23
+
+    def g(p: float) -> float:
+        return (h[0] ** p - h[1] ** p) / (h[1] ** p - h[2] ** p) - ratio
+
+    g0, g1 = g(P_MIN), g(P_MAX)
+    if g0 * g1 > 0:
+        return {"order": None, "extrapolated": None, "status": "no_order",
+                "reason": f"the difference ratio {ratio:.4g} gives no order in [{P_MIN}, {P_MAX}] "
+                          "(converging too slowly, diverging, or not yet asymptotic)"}
+    p = float(brentq(g, P_MIN, P_MAX, xtol=1e-12, rtol=1e-12))
+    C = d23 / (h[1] ** p - h[2] ** p)
+    return {"order": p, "extrapolated": float(f[2] - C * h[2] ** p), "status": "ok", "reason": ""}
+
+
+def _lookup(result: dict, dotted: str) -> float | None:
+    node: Any = result
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    if node is None or isinstance(node, bool) or not isinstance(node, (int, float)):
+        return None
+    return float(node)
+
+
+@dataclass
+class MeshRun:
+    """One mesh of the study: requested and actual size, the quantities, run time."""
+
+    n_tets_requested: int
+    n_tets: int
+    n_nodes: int
+    n_dof: int
+    h_m: float
+    values: dict[str, float | None]
+    converged: bool
+    solve_s: float
+    total_s: float
+    is_default: bool = False
+
+
+@dataclass
+class Study:
+    """The convergence table of a case (:func:`convergence_study`)."""
+
+    case: str
+    element: str
+    default_n_tets: int
+    runs: list[MeshRun]
+    analysis: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def rows(self) -> list[dict[str, Any]]:
+        """One flat dict per mesh (the CSV rows), coarse to fine."""
+        out = []
+        for r in self.runs:
+            row: dict[str, Any] = {"n_tets_requested": r.n_tets_requested, "n_tets": r.n_tets,
+                                   "n_nodes": r.n_nodes, "n_dof": r.n_dof, "h_mm": 1e3 * r.h_m,
+                                   "default": r.is_default, "converged": r.converged,
+                                   "solve_s": r.solve_s, "total_s": r.total_s}
+            for q in QUANTITIES:
+                a = self.analysis.get(q.key)
+                if a is None:
+                    continue
+                row[q.key] = r.values[q.key]
+                diff = a["difference"].get(r.n_tets_requested)
+                row[f"{q.key}_diff{'_rel' if q.relative else ''}"] = diff
+            out.append(row)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"case": self.case, "element": self.element, "default_n_tets": self.default_n_tets,
+                "meshes": self.rows(),
+                "quantities": {k: {kk: vv for kk, vv in v.items() if kk != "difference"} | {
+                    "difference": {str(n): d for n, d in v["difference"].items()}}
+                    for k, v in self.analysis.items()}}
+
+
+def _analyse(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
+    fine = sorted(runs, key=lambda r: -r.h_m)
+    analysis: dict[str, dict[str, Any]] = {}
+    for q in QUANTITIES:
+        vals = [r.values[q.key] for r in runs]
+        if all(v is None for v in vals):
+            continue  # not in this case's results (e.g. no contact block)
+        used = [r for r in fine if r.values[q.key] is not None][-3:]
+        if len(used) < 3:
+            rich = {"order": None, "extrapolated": None, "status": "no_order",
+                    "reason": "fewer than three meshes have this quantity"}
+        else:
+            rich = richardson([r.h_m for r in used], [r.values[q.key] for r in used])
+        ref = rich["extrapolated"]
+        diff: dict[int, float | None] = {}
+        for r in runs:
+            v = r.values[q.key]
+            if ref is None or v is None:
+                diff[r.n_tets_requested] = None
+            elif q.relative:
+                diff[r.n_tets_requested] = (v - ref) / ref if ref != 0 else None
+            else:
+                diff[r.n_tets_requested] = v - ref
+        default = next((r for r in runs if r.is_default), None)
+        within = None
+        if q.target is not None and default is not None and diff.get(default.n_tets_requested) is not None:
+            within = bool(abs(diff[default.n_tets_requested]) <= q.target)
+        analysis[q.key] = {**rich, "unit": q.unit, "relative": q.relative, "target": q.target,
+                           "meshes_used": [r.n_tets_requested for r in used],
+                           "default_within_target": within, "difference": diff}
+    return analysis
+
+
+def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None = None,
+                      progress: Callable[[str], None] | None = None) -> Study:
+    """Run ``case`` (an :class:`exutorso.Case`) at the tissue mesh sizes ``sizes``
+    (target ``tissue.n_tets``, at least three distinct) and analyse the convergence.
+
+    The case's own ``tissue.n_tets`` (its default mesh) is run as well when it is not
+    among ``sizes``; it is marked ``is_default`` and enters the order and the
+    extrapolation only if it is among the three finest meshes. With ``out_dir`` each
+    mesh's run directory is written to ``out_dir/runs/n<N>``.
+    """
+    import exutorso as et
+
+    if not case.data["tissue"]["enabled"]:
+        raise ValueError(f"{case.path or '<case>'}: tissue.enabled = false: there is no tissue mesh to refine")
+    sizes = [int(s) for s in sizes]
+    if len(set(sizes)) < 3:
+        raise ValueError(f"convergence study: give at least three distinct mesh sizes, got {sizes}")
+    if min(sizes) < 100:
+        raise ValueError(f"convergence study: mesh sizes must be >= 100 tets, got {sizes}")
+    default = int(case.data["tissue"]["n_tets"])
+    todo = sorted(set(sizes) | {default})
+    runs = []
+    for n in todo:
+        c = case.with_overrides({"tissue.n_tets": n})
+        t0 = time.perf_counter()
+        run = et.run(c, out_dir=None if out_dir is None else Path(out_dir) / "runs" / f"n{n}")
+        total = time.perf_counter() - t0
+        s = run.summary
+        el = run.model.tissue.elements
+        volume = float(el.volume)
+        mr = MeshRun(n_tets_requested=n, n_tets=int(el.n_tets), n_nodes=int(el.n_nodes),
+                     n_dof=int(s["model"]["n_dof"]), h_m=(volume / el.n_tets) ** (1.0 / 3.0),
+                     values={q.key: _lookup(s, q.path) for q in QUANTITIES},
+                     converged=bool(run.equilibrium.converged),
+                     solve_s=float(run.equilibrium.timings.get("solve_s", math.nan)), total_s=total,
+                     is_default=(n == default))
+        if not mr.converged:
+            raise RuntimeError(f"convergence study: the equilibrium at tissue.n_tets = {n} did not converge "
+                               f"({run.equilibrium.engine.get('message', '')}); the study needs converged solves")
+        runs.append(mr)
+        if progress is not None:
+            progress(f"n_tets {n:>7d} -> {mr.n_tets} tets, {mr.n_dof} dof, h = {1e3 * mr.h_m:.2f} mm, "
+                     f"solve {mr.solve_s:.1f} s, total {total:.1f} s")
+    # the default mesh takes part in the extrapolation only if it was asked for
+    asked = [r for r in runs if r.n_tets_requested in sizes]
+    analysis = _analyse(asked)
+    extra = [r for r in runs if r.n_tets_requested not in sizes]
+    for r in extra:  # the default mesh, compared with the extrapolation of the others
+        for q in QUANTITIES:
+            a = analysis.get(q.key)
+            if a is None:
+                continue
+            v, ref = r.values[q.key], a["extrapolated"]
+            d = None if (v is None or ref is None) else ((v - ref) / ref if q.relative else v - ref)
+            a["difference"][r.n_tets_requested] = d
+            if q.target is not None and d is not None:
+                a["default_within_target"] = bool(abs(d) <= q.target)
+    return Study(case=str(case.data["name"]), element=str(case.data["tissue"].get("element", "tet4")),
+                 default_n_tets=default, runs=runs, analysis=analysis)
+
+
+def format_table(study: Study) -> str:
+    """A readable table of the study: one row per mesh, then order and extrapolation."""
+    qs = [q for q in QUANTITIES if q.key in study.analysis]
+    head = f"{'n_tets':>8} {'actual':>8} {'dof':>8} {'h mm':>6} {'solve s':>8}"
+    for q in qs:
+        head += f" | {q.key + ' [' + q.unit + ']':>34} {'diff':>8}"
+    lines = [f"case {study.case!r}, tissue element {study.element}, default mesh n_tets = {study.default_n_tets}",
+             head, "-" * len(head)]
+    for r in sorted(study.runs, key=lambda r: -r.h_m):
+        s = (f"{r.n_tets_requested:>8d} {r.n_tets:>8d} {r.n_dof:>8d} {1e3 * r.h_m:>6.2f} {r.solve_s:>8.2f}")
+        for q in qs:
+            v = r.values[q.key]
+            d = study.analysis[q.key]["difference"].get(r.n_tets_requested)
+            ds = "-" if d is None else (f"{100 * d:+.2f}%" if q.relative else f"{d:+.3f}")
+            s += f" | {'-' if v is None else f'{v:.6g}':>34} {ds:>8}"
+        lines.append(s + ("  <- default" if r.is_default else ""))
+    lines.append("")
+    for q in qs:
+        a = study.analysis[q.key]
+        ex = "-" if a["extrapolated"] is None else f"{a['extrapolated']:.6g} {q.unit}"
+        order = "cannot be estimated" if a["order"] is None else f"{a['order']:.2f}"
+        line = f"{q.key}: observed order {order}, extrapolated {ex} (meshes {a['meshes_used']})"
+        if a["reason"]:
+            line += f"; {a['reason']}"
+        if q.target is not None:
+            tol = f"{100 * q.target:g} %" if q.relative else f"{q.target:g} {q.unit}"
+            w = a["default_within_target"]
+            line += (f"; default mesh within {tol}: " + ("unknown (no extrapolation)" if w is None
+                                                          else ("yes" if w else "NO")))
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def write_study(study: Study, out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``convergence.csv`` (one row per mesh) and ``convergence.json`` (rows, orders,
+    extrapolations, targets) into ``out_dir``; returns both paths."""
+    import csv
+    import io
+
+    from .results import write_json, write_text
+
+    out = Path(out_dir)
+    rows = study.rows()
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: ("" if v is None else v) for k, v in row.items()})
+    write_text(out / "convergence.csv", buf.getvalue())
+    write_json(out / "convergence.json", study.to_dict())
+    return out / "convergence.csv", out / "convergence.json"

@@ -1,0 +1,48 @@
+"""Mesh convergence study of a case: the case at three or more tissue mesh sizes, the
+observed order of convergence and the Richardson-extrapolated value of the maximum
+vertebra displacement, the loaded Cobb angle and (when the case has a contact brace)
+the contact totals, and whether the case's default mesh is within 3 % / 0.5 deg of the
+extrapolation (see exutorso/convergence.py for the method).
+
+    .venv/bin/python scripts/convergence.py cases/scoliosis.toml --sizes 10000 20000 40000 80000 \\
+        --out runs/convergence --set sensitivity.enabled=false
+
+Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
+directory DIR/runs/n<N>; prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import exutorso as et
+from exutorso.convergence import convergence_study, format_table, write_study
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("case", help="case file (TOML)")
+    ap.add_argument("--sizes", type=int, nargs="+", required=True, metavar="N",
+                    help="target tissue.n_tets of the meshes (three or more)")
+    ap.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="case override (as for exutorso run), repeatable")
+    ap.add_argument("--keep-runs", action="store_true", help="also write each mesh's run directory")
+    args = ap.parse_args(argv)
+    try:
+        case = et.load_case(args.case, overrides=args.set)
+        study = convergence_study(case, args.sizes, out_dir=args.out if args.keep_runs else None,
+                                  progress=lambda m: print(m, flush=True))
+    except (et.CaseError, ValueError, RuntimeError) as exc:
+        print(f"convergence: {exc}", file=sys.stderr)
+        return 2
+    csv_path, json_path = write_study(study, args.out)
+    print()
+    print(format_table(study))
+    print(f"\nwrote {csv_path} and {json_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

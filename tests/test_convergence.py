@@ -1,0 +1,98 @@
+"""Mesh convergence study: the order/Richardson arithmetic on manufactured sequences and
+scripts/convergence.py end to end on a tiny mesh sequence of the scoliosis case."""
+
+from __future__ import annotations
+
+import csv
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exutorso.convergence import richardson
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("p", [0.7, 1.0, 2.0, 3.5])
+def test_richardson_recovers_order_and_limit_non_uniform_ratio(p):
+    h = np.array([0.031, 0.0197, 0.0123])        # refinement ratios 1.57 and 1.60
+    f = 4.2 - 1.3e2 * h**p
+    out = richardson(h, f)
+    assert out["status"] == "ok"
+    assert out["order"] == pytest.approx(p, rel=1e-9)
+    assert out["extrapolated"] == pytest.approx(4.2, rel=1e-9)
+
+
+def test_richardson_constant_ratio_matches_classical_formula():
+    h = np.array([4.0, 2.0, 1.0])
+    f = np.array([10.9, 10.3, 10.1])              # differences 0.6, 0.2: p = log2(3)
+    out = richardson(h[::-1], f[::-1])            # any order of the input
+    p = np.log(0.6 / 0.2) / np.log(2.0)
+    assert out["order"] == pytest.approx(p, rel=1e-10)
+    assert out["extrapolated"] == pytest.approx(10.1 - 0.2 / (2.0**p - 1.0), rel=1e-12)
+
+
+def test_richardson_refuses_oscillating_and_diverging_sequences():
+    h = [3.0, 2.0, 1.0]
+    osc = richardson(h, [1.0, 1.2, 1.1])
+    assert osc["status"] == "oscillating" and osc["order"] is None and osc["extrapolated"] is None
+    div = richardson(h, [1.0, 2.0, 4.0])           # differences grow: no positive order
+    assert div["status"] == "no_order" and div["order"] is None and div["extrapolated"] is None
+    flat = richardson(h, [2.5, 2.5, 2.5])
+    assert flat["status"] == "converged" and flat["extrapolated"] == 2.5 and flat["order"] is None
+    half = richardson(h, [2.0, 2.5, 2.5])
+    assert half["status"] == "no_order"
+
+
+def test_richardson_input_errors():
+    with pytest.raises(ValueError, match="three"):
+        richardson([1.0, 2.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="distinct"):
+        richardson([1.0, 1.0, 2.0], [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="> 0"):
+        richardson([1.0, 0.0, 2.0], [1.0, 2.0, 3.0])
+
+
+def _script(args, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["convergence.py", *args])
+    with pytest.raises(SystemExit) as exc:
+        runpy.run_path(str(ROOT / "scripts" / "convergence.py"), run_name="__main__")
+    return exc.value.code
+
+
+def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "conv"
+    code = _script([str(ROOT / "cases" / "scoliosis.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
+                    "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"], monkeypatch)
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "max_vertebra_displacement_mm" in text and "cobb_loaded_deg" in text
+    rows = list(csv.DictReader((out / "convergence.csv").read_text().splitlines()))
+    assert [int(r["n_tets_requested"]) for r in rows] == [2000, 3000, 4500]
+    assert [r["default"] for r in rows] == ["False", "True", "False"]
+    h = [float(r["h_mm"]) for r in rows]
+    assert h[0] > h[1] > h[2] > 0
+    assert all(int(r["n_tets"]) > 1000 for r in rows)
+    data = json.loads((out / "convergence.json").read_text())
+    q = data["quantities"]
+    assert set(q) == {"max_vertebra_displacement_mm", "cobb_loaded_deg"}   # no contact block in the pad case
+    for key in q:
+        a = q[key]
+        assert a["meshes_used"] == [2000, 3000, 4500]
+        if a["order"] is None:        # honest: no extrapolation, no verdict
+            assert a["extrapolated"] is None and a["default_within_target"] is None and a["reason"]
+        else:
+            assert a["default_within_target"] in (True, False)
+    disp = [float(r["max_vertebra_displacement_mm"]) for r in rows]
+    assert all(d > 0 for d in disp)
+
+
+def test_script_needs_three_sizes(tmp_path, monkeypatch, capsys):
+    code = _script([str(ROOT / "cases" / "scoliosis.toml"), "--sizes", "2000", "3000", "--out", str(tmp_path)],
+                   monkeypatch)
+    assert code == 2
+    assert "at least three distinct mesh sizes" in capsys.readouterr().err
