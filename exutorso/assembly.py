@@ -362,7 +362,7 @@ class FreeTangent:
     every contribution, the position of each of its entries in that pattern are computed
     once, so an assembly is a batched evaluation plus one ``bincount``:
 
-    * tissue node pairs ``(r, c)`` sharing a tetrahedron carry the ``3 x 3`` block
+    * tissue node pairs ``(r, c)`` sharing a tetrahedron (4 or 10 nodes) carry the ``3 x 3`` block
       ``K_rc`` of ``K_x``; with ``B_r = dx_r/dq`` (``I`` on a free node, the ``3 x 6``
       rigid map ``[I, -[A r]_x G]`` of its bone on an attached node) the pair adds
       ``B_r^T K_rc B_c`` (free-free ``3 x 3``, bone-free ``6 x 3``, free-bone ``3 x 6``,
@@ -399,12 +399,14 @@ class FreeTangent:
             el = tis.elements
             nn = el.n_nodes
             t = el.tets
-            key = np.repeat(t, 4, axis=1).ravel() * nn + np.tile(t, (1, 4)).ravel()   # (e, a, b)
+            k = t.shape[1]                                  # nodes per element (4: tet4, 10: tet10)
+            self._n_el_dof = 3 * k
+            key = np.repeat(t, k, axis=1).ravel() * nn + np.tile(t, (1, k)).ravel()   # (e, a, b)
             uniq, inv = np.unique(key, return_inverse=True)
             pr, pc = np.divmod(uniq, nn)
             i3 = np.arange(3)
             # element entry (e, a, i, b, k) -> pair block entry 9 p + 3 i + k
-            pair = inv.reshape(-1, 4, 4)
+            pair = inv.reshape(-1, k, k)
             self._pair_scatter = (9 * pair[:, :, None, :, None] + 3 * i3[None, None, :, None, None]
                                   + i3[None, None, None, None, :]).ravel()
             self._n_pairs = len(uniq)
@@ -460,7 +462,7 @@ class FreeTangent:
             el = m.tissue.elements
             x = asm.tissue_positions(q)
             if self._Ke is None:
-                self._Ke = np.empty((el.n_tets, 12, 12))
+                self._Ke = np.empty((el.n_tets, self._n_el_dof, self._n_el_dof))
             Ke = el.element_stiffness(x, m.mu, m.lam, out=self._Ke)
             Kp = np.bincount(self._pair_scatter, weights=Ke.ravel(), minlength=9 * self._n_pairs)
             Kp = Kp.reshape(-1, 3, 3)

@@ -46,6 +46,7 @@ SCHEMA: dict[str, Any] = {
         "young_pa": 30e3,
         "poisson": 0.4,
         "n_tets": 20000,
+        "element": "tet4",
         "skin": "",
         "skin_units": "m",
         "bone_sample_spacing": 0.0,
@@ -243,6 +244,8 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
         raise CaseError(f"{where}: tissue.young_pa must be > 0 and tissue.poisson in (-1, 0.5)")
     if t["n_tets"] < 100:
         raise CaseError(f"{where}: tissue.n_tets = {t['n_tets']} is too small (>= 100)")
+    if t["element"] not in ("tet4", "tet10"):
+        raise CaseError(f"{where}: tissue.element = {t['element']!r}; valid: 'tet4' (linear), 'tet10' (quadratic)")
     if t["skin_units"] not in ("m", "cm", "mm"):
         raise CaseError(f"{where}: tissue.skin_units must be 'm', 'cm' or 'mm'")
     s = data["solve"]

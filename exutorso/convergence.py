@@ -5,6 +5,10 @@ Data path: case -> (``tissue.n_tets`` overridden per size) -> :func:`exutorso.ru
 ``result.json`` quantities per mesh -> :func:`richardson` on the three finest meshes ->
 table.
 
+Cost. Per mesh the wall time of the equilibrium solve (``solve_s``), of the whole run
+(``total_s``: mesh, model, solve, analysis) and the CPU time of the run (``cpu_s``, all
+threads; on a shared machine the wall times depend on the load, the CPU time much less).
+
 Mesh size. The meshes are not nested (each is generated afresh for its target
 ``n_tets``), so the size is measured on each mesh: ``h = (V / n_tets)^(1/3)`` with ``V``
 the tissue volume at rest [m]. For a tet10 tissue the corner mesh is the same, so ``h``
@@ -152,6 +156,7 @@ class MeshRun:
     converged: bool
     solve_s: float
     total_s: float
+    cpu_s: float = math.nan
     is_default: bool = False
 
 
@@ -172,7 +177,7 @@ class Study:
             row: dict[str, Any] = {"n_tets_requested": r.n_tets_requested, "n_tets": r.n_tets,
                                    "n_nodes": r.n_nodes, "n_dof": r.n_dof, "h_mm": 1e3 * r.h_m,
                                    "default": r.is_default, "converged": r.converged,
-                                   "solve_s": r.solve_s, "total_s": r.total_s}
+                                   "solve_s": r.solve_s, "total_s": r.total_s, "cpu_s": r.cpu_s}
             for q in QUANTITIES:
                 a = self.analysis.get(q.key)
                 if a is None:
@@ -248,9 +253,9 @@ def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None 
     runs = []
     for n in todo:
         c = case.with_overrides({"tissue.n_tets": n})
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run = et.run(c, out_dir=None if out_dir is None else Path(out_dir) / "runs" / f"n{n}")
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
         s = run.summary
         el = run.model.tissue.elements
         volume = float(el.volume)
@@ -259,14 +264,14 @@ def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None 
                      values={q.key: _lookup(s, q.path) for q in QUANTITIES},
                      converged=bool(run.equilibrium.converged),
                      solve_s=float(run.equilibrium.timings.get("solve_s", math.nan)), total_s=total,
-                     is_default=(n == default))
+                     cpu_s=cpu, is_default=(n == default))
         if not mr.converged:
             raise RuntimeError(f"convergence study: the equilibrium at tissue.n_tets = {n} did not converge "
                                f"({run.equilibrium.engine.get('message', '')}); the study needs converged solves")
         runs.append(mr)
         if progress is not None:
             progress(f"n_tets {n:>7d} -> {mr.n_tets} tets, {mr.n_dof} dof, h = {1e3 * mr.h_m:.2f} mm, "
-                     f"solve {mr.solve_s:.1f} s, total {total:.1f} s")
+                     f"solve {mr.solve_s:.1f} s, total {total:.1f} s (CPU {cpu:.1f} s)")
     # the default mesh takes part in the extrapolation only if it was asked for
     asked = [r for r in runs if r.n_tets_requested in sizes]
     analysis = _analyse(asked)
@@ -288,13 +293,14 @@ def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None 
 def format_table(study: Study) -> str:
     """A readable table of the study: one row per mesh, then order and extrapolation."""
     qs = [q for q in QUANTITIES if q.key in study.analysis]
-    head = f"{'n_tets':>8} {'actual':>8} {'dof':>8} {'h mm':>6} {'solve s':>8}"
+    head = f"{'n_tets':>8} {'actual':>8} {'dof':>8} {'h mm':>6} {'solve s':>8} {'CPU s':>7}"
     for q in qs:
         head += f" | {q.key + ' [' + q.unit + ']':>34} {'diff':>8}"
     lines = [f"case {study.case!r}, tissue element {study.element}, default mesh n_tets = {study.default_n_tets}",
              head, "-" * len(head)]
     for r in sorted(study.runs, key=lambda r: -r.h_m):
-        s = (f"{r.n_tets_requested:>8d} {r.n_tets:>8d} {r.n_dof:>8d} {1e3 * r.h_m:>6.2f} {r.solve_s:>8.2f}")
+        s = (f"{r.n_tets_requested:>8d} {r.n_tets:>8d} {r.n_dof:>8d} {1e3 * r.h_m:>6.2f} {r.solve_s:>8.2f}"
+             f" {r.cpu_s:>7.1f}")
         for q in qs:
             v = r.values[q.key]
             d = study.analysis[q.key]["difference"].get(r.n_tets_requested)

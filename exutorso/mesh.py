@@ -1062,21 +1062,59 @@ def skin_nodes_and_normals(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray, np.nd
     """Skin nodes with outward unit normals and lumped areas.
 
     Returns node_ids (s,) int, normals (s, 3) [-] (area-weighted average of the adjacent skin
-    face normals, normalised), areas (s,) [m^2] (1/3 of the adjacent skin face areas; they sum
-    to the total skin-face area).
+    face normals, normalised), areas (s,) [m^2] that sum to the total skin-face area. For
+    3-node skin faces each corner gets 1/3 of the face area. For the 6-node faces of a
+    quadratic mesh (:func:`quadratic_mesh`) the lumped area of a node is the integral of its
+    quadratic shape function over the (flat) face: 0 at the corners and 1/3 of the face area
+    at each mid-edge node, so a pressure ``p`` sampled at the nodes gives the forces
+    ``p_a a_a`` of the degree-2 (edge-midpoint) quadrature of the face.
     """
     f = np.asarray(mesh.skin_faces, dtype=np.int64)
     x = np.asarray(mesh.nodes, dtype=float)
+    if f.ndim != 2 or f.shape[1] not in (3, 6):
+        raise ValueError(f"skin_nodes_and_normals: skin_faces must be (f, 3) or (f, 6), got {f.shape}")
     n2 = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])  # 2 * area * unit normal
     area = 0.5 * np.linalg.norm(n2, axis=1)
     ids = np.unique(f)
     nn = np.zeros((len(x), 3))
-    for k in range(3):
+    for k in range(f.shape[1]):
         np.add.at(nn, f[:, k], n2)
-    a = np.bincount(f.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
+    carriers = f[:, :3] if f.shape[1] == 3 else f[:, 3:]
+    a = np.bincount(carriers.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
     nn = nn[ids]
     nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-300)
     return ids, nn, a[ids]
+
+
+def quadratic_mesh(mesh: TetMesh) -> TetMesh:
+    """The 10-node (straight-sided) version of a linear tet mesh.
+
+    One new node at the midpoint of every mesh edge (numbered after the corner nodes);
+    ``tets`` becomes ``(m, 10)`` (corners, then the edges
+    :data:`exutorso.tissue.TET10_EDGES`), ``skin_faces`` ``(f, 6)`` (corners, then the
+    mid-edge nodes of the edges 0-1, 1-2, 2-0). A mid-edge node between two nodes of the
+    same bone is attached to that bone (the edge moves rigidly with it); every other new
+    node is free. ``quality`` is the corner mesh's, with ``element = "tet10"`` and
+    ``n_nodes_tet10``.
+    """
+    from .tissue import tet10_connectivity
+
+    n = mesh.n_nodes
+    tets10, edges = tet10_connectivity(mesh.tets, n)
+    keys = edges[:, 0] * n + edges[:, 1]                           # sorted (np.unique order)
+    f = np.asarray(mesh.skin_faces, dtype=np.int64)
+    fe = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]], axis=2)
+    fkey = fe[..., 0] * n + fe[..., 1]
+    pos = np.searchsorted(keys, fkey)
+    if np.any(pos >= len(keys)) or np.any(keys[np.minimum(pos, len(keys) - 1)] != fkey):
+        raise ValueError("quadratic_mesh: a skin face edge is not an edge of the tets (inconsistent TetMesh)")
+    b = mesh.bone
+    same = (b[edges[:, 0]] == b[edges[:, 1]]) & (b[edges[:, 0]] >= 0)
+    nodes = np.concatenate([mesh.nodes, 0.5 * (mesh.nodes[edges[:, 0]] + mesh.nodes[edges[:, 1]])])
+    bone = np.concatenate([b, np.where(same, b[edges[:, 0]], -1)]).astype(np.int64)
+    quality = dict(mesh.quality, element="tet10", n_nodes_tet10=int(len(nodes)))
+    return TetMesh(nodes=nodes, tets=tets10, bone=bone, skin_faces=np.concatenate([f, n + pos], axis=1),
+                   quality=quality, sample_node=mesh.sample_node)
 
 
 def mesh_subject(

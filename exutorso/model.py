@@ -46,8 +46,9 @@ class Support:
 class Tissue:
     """Soft tissue embedded around the bones.
 
-    mesh          : exutorso.mesh.TetMesh (nodes, tets, bone of each node or -1, skin faces, quality)
-    elements      : exutorso.tissue.TetElements (forces, stiffness)
+    mesh          : exutorso.mesh.TetMesh (nodes, tets, bone of each node or -1, skin faces, quality);
+                    10-node tets and 6-node skin faces with ``tissue.element = "tet10"``
+    elements      : exutorso.tissue.TetElements or Tet10Elements (forces, stiffness)
     material      : the material plugin instance
     mu_bar, lam_bar : default Lame constants [Pa]
     free          : (n_free,) indices of free nodes
@@ -150,9 +151,10 @@ def _features(subject: Subject, names: list[str], com: np.ndarray) -> FeatureLay
 
 
 def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
-    """Skin, tetrahedral mesh with bone samples as nodes, and the element set."""
+    """Skin, tetrahedral mesh with bone samples as nodes (plus mid-edge nodes for
+    ``tissue.element = "tet10"``), and the element set."""
     from . import mesh as meshing
-    from .tissue import TetElements
+    from .tissue import Tet10Elements, TetElements
 
     t = case.data["tissue"]
     tm: dict[str, float] = {}
@@ -177,9 +179,12 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     spacing = t["bone_sample_spacing"] or edge
     pts, bidx = meshing.sample_bones(subject, spacing)
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones])
+    if t["element"] == "tet10":  # mid-edge nodes; those between nodes of one bone move with it
+        tmesh = meshing.quadratic_mesh(tmesh)
     tm["mesh_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    elements = TetElements(tmesh.nodes, tmesh.tets, material)
+    element_cls = Tet10Elements if t["element"] == "tet10" else TetElements
+    elements = element_cls(tmesh.nodes, tmesh.tets, material)
     tm["elements_s"] = time.perf_counter() - t0
     mu_bar, lam_bar = lame(t["young_pa"], t["poisson"])
     attached = np.flatnonzero(tmesh.bone >= 0)

@@ -1,4 +1,7 @@
-r"""Soft tissue as linear tetrahedra (Tet4), total Lagrangian, engine-agnostic.
+r"""Soft tissue as linear (Tet4) or quadratic (Tet10) tetrahedra, total Lagrangian,
+engine-agnostic. The Tet4 element set is described here; :class:`Tet10Elements` (end of
+the module, ``tissue.element = "tet10"``) has the same interface, with 10 nodes per
+element and a 4-point Gauss rule.
 
 A tet with rest nodes ``X_0..X_3`` [m] and current nodes ``x_0..x_3`` [m] has the
 constant deformation gradient::
@@ -51,7 +54,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["InvertedElementError", "TetElements"]
+__all__ = ["InvertedElementError", "TetElements", "Tet10Elements", "element_pattern", "tet10_connectivity",
+           "tet10_shape"]
 
 _DEGENERATE_REL = 1e-12
 
@@ -107,6 +111,49 @@ def _inv3(A: np.ndarray, det: np.ndarray) -> np.ndarray:
     inv[..., 2, 1] = (b * g - a * h) * r
     inv[..., 2, 2] = (a * e - b * d) * r
     return inv
+
+
+def element_pattern(elements: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """CSR pattern of a ``(3n, 3n)`` element-assembled matrix and the scatter map of the
+    element matrices into its ``data``.
+
+    ``elements : (m, k) int`` node indices of ``m`` elements with ``k`` nodes each. The
+    node-level pattern (unique node pairs sharing an element) is built first; each node
+    pair is a dense 3x3 block, so within dof row ``3r + i`` the columns of node row ``r``
+    appear in order, each expanded to ``3c, 3c+1, 3c+2``. Returns ``(indptr, indices,
+    nnz, scatter)`` with ``scatter : (m * 3k * 3k,)`` the data position of element entry
+    ``Ke[e, 3a + i, 3b + c]`` in C order.
+    """
+    n, t = n_nodes, elements
+    m, k = t.shape
+    rows = np.repeat(t, k, axis=1).ravel()             # (m*k*k,) node a
+    cols = np.tile(t, (1, k)).ravel()                  # node b
+    key = rows * n + cols
+    uniq, inv = np.unique(key, return_inverse=True)
+    r = uniq // n
+    c = uniq % n
+    nptr = np.zeros(n + 1, dtype=np.intp)
+    np.cumsum(np.bincount(r, minlength=n), out=nptr[1:])
+    deg = np.diff(nptr)                                # node-row lengths
+    pos = np.arange(uniq.size) - nptr[r]               # position of pair in node row
+    # dof row 3r+i starts at 9*nptr[r] + 3*i*deg[r]; block (r, c) at +3*pos, + k
+    i3 = np.arange(3)
+    indptr = np.empty(3 * n + 1, dtype=np.intp)
+    indptr[:-1] = (9 * nptr[:-1, None] + 3 * i3[None, :] * deg[:, None]).ravel()
+    indptr[-1] = 9 * uniq.size
+    indices = np.empty(9 * uniq.size, dtype=np.intp)
+    # entries of pair p, component (i, k) sit at base[p] + 3*i*deg[r] + k
+    base = 9 * nptr[r] + 3 * pos
+    off = 3 * i3[:, None] * deg[r][:, None, None] + i3[None, :]      # (pairs, 3i, 3k)
+    indices[(base[:, None, None] + off).ravel()] = np.repeat(3 * c, 9) + np.tile(i3, 3 * uniq.size)
+    # element scatter: Ke[e, a, i, b, k] -> data[base[inv] + 3*i*deg[r] + k]
+    pair = inv.reshape(m, k, k)                        # [e, a, b]
+    scatter = (
+        base[pair][:, :, None, :, None]
+        + 3 * i3[None, None, :, None, None] * deg[t][:, :, None, None, None]
+        + i3[None, None, None, None, :]
+    )
+    return indptr, indices, int(9 * uniq.size), scatter.reshape(-1)
 
 
 class TetElements:
@@ -200,45 +247,9 @@ class TetElements:
 
     # ------------------------------------------------------------------ pattern
     def _build_pattern(self) -> None:
-        """CSR pattern of the (3n, 3n) stiffness and the element -> data scatter map.
-
-        The node-level pattern (unique node pairs sharing a tet) is built first; each
-        node pair is a dense 3x3 block, so within dof row ``3r + i`` the columns of node
-        row ``r`` appear in order, each expanded to ``3c, 3c+1, 3c+2``.
-        """
-        n, t = self.n_nodes, self.tets
-        rows = np.repeat(t, 4, axis=1).ravel()             # (n_tets*16,) node a
-        cols = np.tile(t, (1, 4)).ravel()                  # node b
-        key = rows * n + cols
-        uniq, inv = np.unique(key, return_inverse=True)
-        r = uniq // n
-        c = uniq % n
-        nptr = np.zeros(n + 1, dtype=np.intp)
-        np.cumsum(np.bincount(r, minlength=n), out=nptr[1:])
-        deg = np.diff(nptr)                                # node-row lengths
-        pos = np.arange(uniq.size) - nptr[r]               # position of pair in node row
-        # dof row 3r+i starts at 9*nptr[r] + 3*i*deg[r]; block (r, c) at +3*pos, + k
-        i3 = np.arange(3)
-        indptr = np.empty(3 * n + 1, dtype=np.intp)
-        indptr[:-1] = (9 * nptr[:-1, None] + 3 * i3[None, :] * deg[:, None]).ravel()
-        indptr[-1] = 9 * uniq.size
-        indices = np.empty(9 * uniq.size, dtype=np.intp)
-        # entries of pair p, component (i, k) sit at base[p] + 3*i*deg[r] + k
-        base = 9 * nptr[r] + 3 * pos
-        off = 3 * i3[:, None] * deg[r][:, None, None] + i3[None, :]      # (pairs, 3i, 3k)
-        indices[(base[:, None, None] + off).ravel()] = np.repeat(3 * c, 9) + np.tile(i3, 3 * uniq.size)
-        # element scatter: Ke[e, a, i, b, k] -> data[base[inv] + 3*i*deg[r] + k]
-        pair = inv.reshape(self.n_tets, 4, 4)              # [e, a, b]
-        ra = t                                             # node of a: (n_tets, 4)
-        scatter = (
-            base[pair][:, :, None, :, None]
-            + 3 * i3[None, None, :, None, None] * deg[ra][:, :, None, None, None]
-            + i3[None, None, None, None, :]
-        )
-        self._indptr = indptr
-        self._indices = indices
-        self._nnz = int(9 * uniq.size)
-        self._scatter = scatter.reshape(-1)
+        """CSR pattern of the (3n, 3n) stiffness and the element -> data scatter map
+        (:func:`element_pattern`)."""
+        self._indptr, self._indices, self._nnz, self._scatter = element_pattern(self.tets, self.n_nodes)
 
     # ------------------------------------------------------------------ kinematics
     def _check_x(self, x: np.ndarray) -> np.ndarray:
@@ -333,6 +344,225 @@ class TetElements:
         entries may be numerically zero. The matrix owns fresh ``data`` but shares its
         ``indices``/``indptr`` arrays with every other call (do not modify them in place).
         """
+        Ke = self.element_stiffness(x, mu, lam)
+        data = np.bincount(self._scatter, weights=Ke.reshape(-1), minlength=self._nnz)
+        N = 3 * self.n_nodes
+        K = sp.csr_matrix((data, self._indices, self._indptr), shape=(N, N))
+        K.has_sorted_indices = True
+        return K
+
+
+# ---------------------------------------------------------------------------------------------
+# quadratic tetrahedra
+# ---------------------------------------------------------------------------------------------
+
+#: Corner pairs of the mid-edge nodes 4..9 of a 10-node tet (VTK / Gmsh order).
+TET10_EDGES = np.array([[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]])
+
+#: Barycentric coordinates ``(4, 4)`` and weights ``(4,)`` (fractions of the element volume)
+#: of the 4-point Gauss rule for tetrahedra, exact for polynomials of degree 2.
+_QA, _QB = 0.5854101966249685, 0.1381966011250105
+TET10_QUAD_POINTS = np.full((4, 4), _QB) + np.eye(4) * (_QA - _QB)
+TET10_QUAD_WEIGHTS = np.full(4, 0.25)
+
+
+def tet10_shape(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Quadratic shape functions at barycentric points ``L : (q, 4)``.
+
+    ``N_a = L_a (2 L_a - 1)`` for the corners ``a = 0..3`` and ``N = 4 L_a L_b`` for the
+    mid-edge node of edge ``(a, b)`` (:data:`TET10_EDGES`). Returns ``N : (q, 10)`` and
+    ``dN/dL : (q, 10, 4)`` (derivatives in the four barycentric coordinates).
+    """
+    L = np.asarray(L, dtype=float)
+    q = L.shape[0]
+    N = np.empty((q, 10))
+    dN = np.zeros((q, 10, 4))
+    for a in range(4):
+        N[:, a] = L[:, a] * (2.0 * L[:, a] - 1.0)
+        dN[:, a, a] = 4.0 * L[:, a] - 1.0
+    for e, (a, b) in enumerate(TET10_EDGES):
+        N[:, 4 + e] = 4.0 * L[:, a] * L[:, b]
+        dN[:, 4 + e, a] = 4.0 * L[:, b]
+        dN[:, 4 + e, b] = 4.0 * L[:, a]
+    return N, dN
+
+
+def tet10_connectivity(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mid-edge nodes of a linear tet mesh.
+
+    ``tets : (m, 4) int`` corner connectivity over ``n_nodes`` nodes. Returns
+    ``(tets10, edges)``: ``tets10 : (m, 10) int`` (corners, then the mid-edge nodes of
+    :data:`TET10_EDGES`), and ``edges : (n_edges, 2) int`` the corner pair of each new node
+    ``n_nodes + k`` (each mesh edge once, sorted pair).
+    """
+    tets = np.asarray(tets, dtype=np.intp)
+    pairs = np.sort(tets[:, TET10_EDGES], axis=2)                # (m, 6, 2)
+    key = pairs[..., 0] * n_nodes + pairs[..., 1]
+    uniq, inv = np.unique(key.ravel(), return_inverse=True)
+    edges = np.stack(np.divmod(uniq, n_nodes), axis=1)
+    return np.concatenate([tets, n_nodes + inv.reshape(-1, 6)], axis=1), edges
+
+
+class Tet10Elements:
+    r"""Quadratic (10-node) tetrahedra with straight edges, sharing one hyperelastic material.
+
+    Nodes ``0..3`` are the corners and ``4..9`` the midpoints of the edges
+    :data:`TET10_EDGES` at rest. The rest geometry is affine (mid-edge nodes at the edge
+    midpoints, checked), so with the barycentric coordinates ``L`` of the element the
+    shape-function gradients are ``dN_a/dX = sum_c dN_a/dL_c G_c`` with ``G_c`` the
+    (constant) gradients of the linear tet (:class:`TetElements`). The displacement is
+    quadratic, ``F = sum_a x_a (x) dN_a/dX`` is linear in the element, and energy, forces
+    and stiffness are integrated with the 4-point Gauss rule (degree 2: exact for the
+    linear-elastic stiffness, whose integrand is quadratic)::
+
+        E_e       = V sum_q w_q Psi(F_q)
+        f_{a,i}   = V sum_q w_q P_iJ(F_q) dN_aJ(q)
+        K_{ai,bk} = V sum_q w_q dN_aJ(q) C_iJkL(F_q) dN_bL(q)
+
+    with ``P`` and ``C`` from the material's ``stress`` and ``tangent``. The interface is
+    that of :class:`TetElements` (``n_tets`` counts elements, ``tets`` is ``(m, 10)``,
+    element matrices are ``(m, 30, 30)``, local dof ``3a + i``); deformation gradients
+    and principal stretches are per quadrature point, ``(m, 4, ...)``. An element with
+    ``det F <= 0`` at any quadrature point raises :class:`InvertedElementError`.
+
+    Parameters
+    ----------
+    X : (n_nodes, 3) float - rest positions [m], mid-edge nodes included.
+    tets : (m, 10) int - connectivity; a negatively oriented element is reordered
+        (corners 1 and 2 and the matching mid-edge nodes swapped, indices in
+        :attr:`flipped`) or, with ``orient="raise"``, refused.
+    material : TissueMaterial.
+    """
+
+    n_element_nodes = 10
+
+    def __init__(self, X: np.ndarray, tets: np.ndarray, material, *, orient: str = "flip"):
+        X = np.asarray(X, dtype=float)
+        tets = np.asarray(tets)
+        if tets.ndim != 2 or tets.shape[1] != 10 or tets.shape[0] == 0:
+            raise ValueError(f"tets must have shape (n_tets, 10) with n_tets >= 1, got {tets.shape}")
+        if not np.issubdtype(tets.dtype, np.integer):
+            raise ValueError(f"tets must be integer node indices, got dtype {tets.dtype}")
+        if X.ndim != 2 or X.shape[1] != 3:
+            raise ValueError(f"X must have shape (n_nodes, 3), got {X.shape}")
+        bad = np.flatnonzero((tets < 0).any(1) | (tets >= X.shape[0]).any(1))
+        if bad.size:
+            raise ValueError(f"tet {int(bad[0])} has node index out of range [0, {X.shape[0]}): "
+                             f"{tets[bad[0]].tolist()} ({bad.size} such tet(s))")
+        # the corner tets carry the orientation, volume and degeneracy checks
+        lin = TetElements(X, tets[:, :4], material, orient=orient)
+        tets = tets.astype(np.intp, copy=True)
+        if lin.flipped.size:
+            tets[lin.flipped] = tets[lin.flipped][:, [0, 2, 1, 3, 6, 5, 4, 7, 9, 8]]
+        mid = 0.5 * (X[tets[:, TET10_EDGES[:, 0]]] + X[tets[:, TET10_EDGES[:, 1]]])      # (m, 6, 3)
+        err = np.linalg.norm(X[tets[:, 4:]] - mid, axis=2).max(axis=1)
+        edge = np.linalg.norm(X[tets[:, TET10_EDGES[:, 1]]] - X[tets[:, TET10_EDGES[:, 0]]], axis=2).min(axis=1)
+        off = np.flatnonzero(err > 1e-9 * np.maximum(edge, 1e-300))
+        if off.size:
+            e = int(off[0])
+            raise ValueError(f"tet {e} (nodes {tets[e].tolist()}): mid-edge node(s) off the edge midpoints by up "
+                             f"to {err[e]:.3e} m; Tet10Elements needs straight-sided elements "
+                             f"({off.size} such tet(s))")
+        self.material = material
+        self.X = X
+        self.tets = tets
+        self.flipped = lin.flipped
+        self.n_nodes = int(X.shape[0])
+        self.n_tets = int(tets.shape[0])
+        self.rest_volumes = lin.rest_volumes
+        self.volume = lin.volume
+        self.corner_grad = lin.grad_N                                         # (m, 4, 3)
+        _, dNdL = tet10_shape(TET10_QUAD_POINTS)                              # (q, 10, 4)
+        G = np.einsum("qac,ecJ->eqaJ", dNdL, lin.grad_N)                     # (m, q, 10, 3)
+        self.grad_N = G
+        wV = self.rest_volumes[:, None] * TET10_QUAD_WEIGHTS[None, :]         # (m, q)
+        self.quad_volumes = wV
+        self._wVG = wV[:, :, None, None] * G
+        self.dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(self.n_tets, 30)
+        self._indptr, self._indices, self._nnz, self._scatter = element_pattern(self.tets, self.n_nodes)
+
+    # ------------------------------------------------------------------ kinematics
+    def _check_x(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.n_nodes, 3):
+            raise ValueError(f"x must have shape ({self.n_nodes}, 3), got {x.shape}")
+        return x
+
+    def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
+        """``(n_tets, 4, 3, 3)`` deformation gradient at the quadrature points [-]."""
+        x = self._check_x(x)
+        return np.einsum("eai,eqaJ->eqiJ", x[self.tets], self.grad_N)
+
+    def _F_checked(self, x: np.ndarray) -> np.ndarray:
+        F = self.deformation_gradient(x)
+        J = _det3(F)
+        bad = ~(J > 0.0)
+        if np.any(bad):
+            raise InvertedElementError(np.flatnonzero(bad.any(axis=1)), np.nanmin(J), self.n_tets)
+        return F
+
+    def principal_stretches(self, x: np.ndarray) -> np.ndarray:
+        """``(n_tets * 4, 3)`` principal stretches at the quadrature points, ascending [-]."""
+        F = self.deformation_gradient(x).reshape(-1, 3, 3)
+        return np.linalg.svd(F, compute_uv=False)[:, ::-1]
+
+    # ------------------------------------------------------------------ energy and derivatives
+    def energy(self, x: np.ndarray, mu: float, lam: float) -> float:
+        """Total strain energy ``sum_e V_e sum_q w_q Psi(F_eq)`` [J]."""
+        F = self._F_checked(x)
+        return float(np.sum(self.quad_volumes * self.material.energy_density(F, mu, lam)))
+
+    def _assemble_vector(self, fe: np.ndarray) -> np.ndarray:
+        out = np.bincount(self.dofs.ravel(), weights=fe.reshape(-1), minlength=3 * self.n_nodes)
+        return out.reshape(self.n_nodes, 3)
+
+    def _nodal(self, P: np.ndarray) -> np.ndarray:
+        """Element vectors ``sum_q wV dN_aJ P_iJ`` of stresses ``(m, q, 3, 3)``, assembled."""
+        return self._assemble_vector(np.einsum("eqaJ,eqiJ->eai", self._wVG, P))
+
+    def forces(self, x: np.ndarray, mu: float, lam: float) -> np.ndarray:
+        """``(n_nodes, 3)`` internal nodal forces ``dE/dx`` [N]."""
+        F = self._F_checked(x)
+        return self._nodal(self.material.stress(F, mu, lam))
+
+    def forces_dparams(self, x: np.ndarray, mu: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(d forces/d mu, d forces/d lam)``, each ``(n_nodes, 3)`` [N/Pa]."""
+        F = self._F_checked(x)
+        dP_dmu, dP_dlam = self.material.stress_dparams(F, mu, lam)
+        return self._nodal(dP_dmu), self._nodal(dP_dlam)
+
+    def element_stiffness(self, x: np.ndarray, mu: float, lam: float, out: np.ndarray | None = None) -> np.ndarray:
+        """``(n_tets, 30, 30)`` element stiffness matrices [N/m], local dof ``3a + i``, symmetric.
+
+        Per quadrature point the material ``tangent`` is contracted with the gradients by
+        two batched matrix products (as in :meth:`TetElements.element_stiffness`), the
+        points are summed and the result symmetrised; blocks of
+        :data:`ELEMENT_BLOCK` / 4 elements keep the intermediates small.
+        """
+        F = self._F_checked(x)
+        n = self.n_tets
+        if out is None:
+            out = np.empty((n, 30, 30))
+        elif out.shape != (n, 30, 30) or out.dtype != np.float64:
+            raise ValueError(f"out must be a float64 array of shape ({n}, 30, 30), got {out.dtype} {out.shape}")
+        nq = TET10_QUAD_WEIGHTS.size
+        blk = max(1, ELEMENT_BLOCK // nq)
+        for s in range(0, n, blk):
+            e = slice(s, min(n, s + blk))
+            m = e.stop - e.start
+            C = self.material.tangent(F[e].reshape(m * nq, 3, 3), mu, lam)            # (mq, i, J, k, L)
+            Ct = C.transpose(0, 2, 1, 3, 4).reshape(m * nq, 3, 27)                     # (mq, J, ikL)
+            VG = self._wVG[e].reshape(m * nq, 10, 3)
+            A = (VG @ Ct).reshape(m * nq, 90, 3)                                       # (mq, aik, L)
+            B = A @ np.swapaxes(self.grad_N[e].reshape(m * nq, 10, 3), 1, 2)           # (mq, aik, b)
+            Ke = B.reshape(m, nq, 10, 3, 3, 10).sum(axis=1).transpose(0, 1, 2, 4, 3).reshape(m, 30, 30)
+            o = out[e]
+            np.add(Ke, np.swapaxes(Ke, 1, 2), out=o)
+            o *= 0.5
+        return out
+
+    def stiffness(self, x: np.ndarray, mu: float, lam: float) -> sp.csr_matrix:
+        """``(3n, 3n)`` tangent stiffness ``d2E/dx2`` [N/m] as CSR (see :meth:`TetElements.stiffness`)."""
         Ke = self.element_stiffness(x, mu, lam)
         data = np.bincount(self._scatter, weights=Ke.reshape(-1), minlength=self._nnz)
         N = 3 * self.n_nodes

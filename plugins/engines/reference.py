@@ -30,7 +30,9 @@ Total potential (load factor ``t``)
          - t sum_n f_n . x_n
 
 ``E_j`` from ``model.joint_law`` (``u_j = (d, theta)``), ``Psi`` through
-``model.tissue.elements`` in nodal coordinates, ``r_i = bone_point_i - com_b`` the
+``model.tissue.elements`` in nodal coordinates (linear or quadratic tets: the sum over
+elements is then a sum over their quadrature points; nothing here depends on the
+number of nodes per element), ``r_i = bone_point_i - com_b`` the
 material lever of a dead point force, ``f_n`` = ``loads.node_force`` (on every node; a
 force on an attached node acts on its bone). Attached tissue nodes sit exactly at
 ``x = p_b + R_b r`` (``r = tissue.attached_local``): no constraints, no multipliers.

@@ -1,0 +1,176 @@
+"""Tests of the quadratic tetrahedra :class:`exutorso.tissue.Tet10Elements`: shape
+functions, energy / force / stiffness by finite differences and a Taylor test, the patch
+test (a homogeneous deformation is reproduced exactly), and that a tet10 block is stiffer
+than its tet4 parent mesh in bending and converges to the same answer (a coarse cantilever)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse.linalg as spla
+
+from exutorso.tissue import TET10_QUAD_POINTS, Tet10Elements, TetElements, tet10_connectivity, tet10_shape
+from plugins.materials.neo_hookean import NeoHookean
+from plugins.materials.stvk import StVenantKirchhoff
+from tests.test_tissue import LAM, MU, cube_mesh
+
+MATERIALS = [NeoHookean, StVenantKirchhoff]
+
+
+def tet10_mesh(m=2, jitter=0.15, seed=0):
+    X4, t4 = cube_mesh(m, jitter, seed)
+    t10, edges = tet10_connectivity(t4, len(X4))
+    X = np.concatenate([X4, 0.5 * (X4[edges[:, 0]] + X4[edges[:, 1]])])
+    return X, t10, X4, t4
+
+
+def deformed(X, rng, scale=0.03):
+    """A smooth nonlinear deformation plus noise (keeps every element positive)."""
+    x = X.copy()
+    x[:, 0] += 0.2 * X[:, 0] * X[:, 1] + 0.1 * X[:, 2] ** 2
+    x[:, 1] += 0.05 * X[:, 2] - 0.1 * X[:, 0] ** 2
+    x += scale * 0.01 * rng.standard_normal(X.shape)
+    return x
+
+
+def test_shape_functions_partition_of_unity_and_nodal_values():
+    L = np.vstack([np.eye(4), 0.5 * (np.eye(4)[[0, 1, 0, 0, 1, 2]] + np.eye(4)[[1, 2, 2, 3, 3, 3]]), TET10_QUAD_POINTS])
+    N, dN = tet10_shape(L)
+    assert np.allclose(N.sum(1), 1.0, atol=1e-14)
+    assert np.allclose(N[:10], np.eye(10), atol=1e-14)           # Kronecker property at the 10 nodes
+    # d/dL of sum N along any tangent direction of the simplex (sum dL = 0) vanishes
+    assert np.allclose((dN.sum(1) @ np.array([1, -1, 0, 0.0])), 0.0, atol=1e-13)
+
+
+def test_connectivity_shares_edges():
+    X, t10, X4, t4 = tet10_mesh(2)
+    n_edges = len(X) - len(X4)
+    # Euler for a tet mesh of a ball: V - E + F - T = 1
+    faces = np.unique(np.sort(t4[:, [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]].reshape(-1, 3), 1), axis=0)
+    assert len(X4) - n_edges + len(faces) - len(t4) == 1
+    assert t10.shape == (len(t4), 10) and np.all(t10[:, 4:] >= len(X4))
+
+
+@pytest.mark.parametrize("mat", MATERIALS)
+def test_patch_test_homogeneous_deformation_exact(mat):
+    """x = A X + b: every quadrature point has F = A, interior nodal forces vanish, the
+    energy is V Psi(A), and the boundary forces equal the traction of P(A)."""
+    X, t10, _, _ = tet10_mesh(3, jitter=0.2)
+    el = Tet10Elements(X, t10, mat())
+    A = np.array([[1.05, 0.08, -0.02], [0.03, 0.97, 0.05], [-0.04, 0.02, 1.02]])
+    x = X @ A.T + np.array([0.01, -0.02, 0.03])
+    F = el.deformation_gradient(x)
+    assert np.allclose(F, A, atol=1e-13)
+    material = mat()
+    assert el.energy(x, MU, LAM) == pytest.approx(el.volume * float(material.energy_density(A, MU, LAM)), rel=1e-12)
+    f = el.forces(x, MU, LAM)
+    L = 0.1
+    interior = np.all((X > 1e-9) & (X < L - 1e-9), axis=1)
+    scale = np.abs(material.stress(A, MU, LAM)).max() * L**2
+    assert np.abs(f[interior]).max() <= 1e-11 * scale
+    # the resultant on the face x = L is the traction P(A) N integrated: P[:, 0] * L^2
+    face = np.abs(X[:, 0] - L) < 1e-12
+    assert np.allclose(f[face].sum(0), material.stress(A, MU, LAM)[:, 0] * L**2, rtol=1e-10, atol=1e-12 * scale)
+    assert np.allclose(f.sum(0), 0.0, atol=1e-11 * scale)
+
+
+@pytest.mark.parametrize("mat", MATERIALS)
+def test_energy_force_stiffness_finite_differences(mat, rng):
+    X, t10, _, _ = tet10_mesh(2)
+    el = Tet10Elements(X, t10, mat())
+    x = deformed(X, rng)
+    f = el.forces(x, MU, LAM)
+    K = el.stiffness(x, MU, LAM)
+    assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
+    h = 1e-7
+    for k in rng.choice(x.size, 12, replace=False):
+        e = np.zeros(x.size)
+        e[k] = h
+        e = e.reshape(x.shape)
+        dE = (el.energy(x + e, MU, LAM) - el.energy(x - e, MU, LAM)) / (2 * h)
+        assert dE == pytest.approx(f.ravel()[k], rel=1e-6, abs=1e-9 * np.abs(f).max())
+        df = (el.forces(x + e, MU, LAM) - el.forces(x - e, MU, LAM)).ravel() / (2 * h)
+        col = K[:, k].toarray().ravel()
+        assert np.abs(df - col).max() <= 1e-6 * np.abs(col).max()
+
+
+@pytest.mark.parametrize("mat", MATERIALS)
+def test_taylor_remainders(mat, rng):
+    """E(x + s d) - E - s f.d - s^2/2 d.K.d = O(s^3), f(x + s d) - f - s K d = O(s^2)."""
+    X, t10, _, _ = tet10_mesh(2)
+    el = Tet10Elements(X, t10, mat())
+    x = deformed(X, rng)
+    d = 1e-3 * rng.standard_normal(x.shape)
+    E0, f0, K0 = el.energy(x, MU, LAM), el.forces(x, MU, LAM).ravel(), el.stiffness(x, MU, LAM)
+    s = np.array([1.0, 0.5, 0.25, 0.125])
+    r1 = [abs(el.energy(x + si * d, MU, LAM) - E0 - si * f0 @ d.ravel() - 0.5 * si**2 * d.ravel() @ (K0 @ d.ravel()))
+          for si in s]
+    r2 = [np.linalg.norm(el.forces(x + si * d, MU, LAM).ravel() - f0 - si * (K0 @ d.ravel())) for si in s]
+    assert np.all(np.diff(np.log2(r1)) < -2.8)          # slope 3
+    assert np.all(np.diff(np.log2(r2)) < -1.9)          # slope 2
+
+
+def test_parameter_derivatives(rng):
+    X, t10, _, _ = tet10_mesh(2)
+    el = Tet10Elements(X, t10, NeoHookean())
+    x = deformed(X, rng)
+    fm, fl = el.forces_dparams(x, MU, LAM)
+    h = 1e-3 * MU
+    assert np.allclose(fm, (el.forces(x, MU + h, LAM) - el.forces(x, MU - h, LAM)) / (2 * h), rtol=1e-7, atol=1e-12)
+    assert np.allclose(fl, (el.forces(x, MU, LAM + h) - el.forces(x, MU, LAM - h)) / (2 * h), rtol=1e-7, atol=1e-12)
+
+
+def test_linear_stiffness_has_six_rigid_modes_and_contains_tet4():
+    """At rest the stiffness has exactly the 6 rigid-body modes in its kernel, and a
+    displacement linear in X (which both elements represent exactly) costs the same energy."""
+    X, t10, X4, t4 = tet10_mesh(2)
+    el = Tet10Elements(X, t10, NeoHookean())
+    K = el.stiffness(X, MU, LAM).toarray()
+    w = np.linalg.eigvalsh(K)
+    assert np.sum(np.abs(w) < 1e-8 * w.max()) == 6
+    lin = TetElements(X4, t4, NeoHookean())
+    G = np.array([[0.01, 0.02, 0.0], [0.0, -0.01, 0.03], [0.02, 0.0, 0.01]])
+    u10, u4 = (X @ G.T).ravel(), (X4 @ G.T).ravel()
+    K4 = lin.stiffness(X4, MU, LAM)
+    assert u10 @ K @ u10 == pytest.approx(u4 @ (K4 @ u4), rel=1e-12)
+
+
+def test_cantilever_quadratic_converges_faster_than_linear():
+    """A block 1 x 0.25 x 0.25 clamped at x = 0 under a shear load at x = 1 (small load,
+    linear regime): the tet10 tip deflection on a 8x2x2 grid is within 3 % of the tet10
+    answer on the 16x4x4 grid, the tet4 one on the 8x2x2 grid is far (shear locking)."""
+    def block(nx, ny, nz):
+        gx, gy, gz = np.linspace(0, 1, nx + 1), np.linspace(0, 0.25, ny + 1), np.linspace(0, 0.25, nz + 1)
+        X = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), -1).reshape(-1, 3)
+        idx = np.arange(len(X)).reshape(nx + 1, ny + 1, nz + 1)
+        c = np.stack([idx[:-1, :-1, :-1], idx[1:, :-1, :-1], idx[1:, 1:, :-1], idx[:-1, 1:, :-1],
+                      idx[:-1, :-1, 1:], idx[1:, :-1, 1:], idx[1:, 1:, 1:], idx[:-1, 1:, 1:]], -1).reshape(-1, 8)
+        from tests.test_tissue import KUHN
+        return X, c[:, KUHN].reshape(-1, 4)
+
+    def tip(X, tets, quadratic):
+        if quadratic:
+            t10, edges = tet10_connectivity(tets, len(X))
+            X = np.concatenate([X, 0.5 * (X[edges[:, 0]] + X[edges[:, 1]])])
+            el = Tet10Elements(X, t10, NeoHookean())
+        else:
+            el = TetElements(X, tets, NeoHookean())
+        K = el.stiffness(X, MU, LAM).tocsr()
+        fixed = np.flatnonzero(X[:, 0] < 1e-12)
+        end = np.flatnonzero(X[:, 0] > 1 - 1e-12)
+        fext = np.zeros(X.shape)
+        # a total shear force of 1 N spread equally over the end-face nodes of either mesh; the
+        # bending deflection is set by the resultant (the mean over the face is compared)
+        fext[end, 1] = 1.0 / len(end)
+        free = np.setdiff1d(np.arange(X.size), (3 * fixed[:, None] + np.arange(3)).ravel())
+        u = np.zeros(X.size)
+        u[free] = spla.spsolve(K[free][:, free].tocsc(), fext.ravel()[free])
+        return u.reshape(X.shape)[end, 1].mean()
+
+    X, t = block(8, 2, 2)
+    Xf, tf = block(16, 4, 4)
+    ref = tip(Xf, tf, True)
+    q = tip(X, t, True)
+    lin = tip(X, t, False)
+    assert abs(q / ref - 1) < 0.03
+    assert lin / ref < 0.8      # the linear tet is far too stiff in bending on this grid
