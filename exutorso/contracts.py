@@ -87,10 +87,11 @@ class TissueMaterial(Plugin, Protocol):
         """``(dP/dmu, dP/dlam)``, each ``(..., 3, 3)`` [-]."""
 
     # Optional (not part of the protocol check): a closed-form element stiffness of linear
-    # tetrahedra, ``element_stiffness(F, grad_N, volumes, mu, lam) -> (m, 12, 12)`` equal to
-    # ``V G_aJ C_iJkL G_bL`` (local dof ``3a + i``), with F (m, 3, 3), grad_N (m, 4, 3)
-    # and volumes (m,). :class:`exutorso.tissue.TetElements` uses it when present and
-    # otherwise contracts ``tangent``.
+    # tetrahedra, ``element_stiffness(F, grad_N, volumes, mu, lam) -> (m, 3k, 3k)`` equal to
+    # ``V G_aJ C_iJkL G_bL`` (local dof ``3a + i``), with F (m, 3, 3), grad_N (m, k, 3)
+    # and volumes (m,); k = 4 for linear tets, 10 for a quadrature point of a quadratic tet.
+    # :class:`exutorso.tissue.TetElements` and ``Tet10Elements`` use it when present and
+    # otherwise contract ``tangent``.
 
 
 @runtime_checkable

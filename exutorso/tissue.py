@@ -479,6 +479,7 @@ class Tet10Elements:
         self.quad_volumes = wV
         self._wVG = wV[:, :, None, None] * G
         self.dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(self.n_tets, 30)
+        self._closed_form = getattr(material, "element_stiffness", None)
         self._indptr, self._indices, self._nnz, self._scatter = element_pattern(self.tets, self.n_nodes)
 
     # ------------------------------------------------------------------ kinematics
@@ -491,7 +492,7 @@ class Tet10Elements:
     def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
         """``(n_tets, 4, 3, 3)`` deformation gradient at the quadrature points [-]."""
         x = self._check_x(x)
-        return np.einsum("eai,eqaJ->eqiJ", x[self.tets], self.grad_N)
+        return np.swapaxes(x[self.tets], 1, 2)[:, None] @ self.grad_N          # F_iJ = x_ai G_aJ
 
     def _F_checked(self, x: np.ndarray) -> np.ndarray:
         F = self.deformation_gradient(x)
@@ -518,7 +519,7 @@ class Tet10Elements:
 
     def _nodal(self, P: np.ndarray) -> np.ndarray:
         """Element vectors ``sum_q wV dN_aJ P_iJ`` of stresses ``(m, q, 3, 3)``, assembled."""
-        return self._assemble_vector(np.einsum("eqaJ,eqiJ->eai", self._wVG, P))
+        return self._assemble_vector((self._wVG @ np.swapaxes(P, -1, -2)).sum(axis=1))
 
     def forces(self, x: np.ndarray, mu: float, lam: float) -> np.ndarray:
         """``(n_nodes, 3)`` internal nodal forces ``dE/dx`` [N]."""
@@ -534,10 +535,12 @@ class Tet10Elements:
     def element_stiffness(self, x: np.ndarray, mu: float, lam: float, out: np.ndarray | None = None) -> np.ndarray:
         """``(n_tets, 30, 30)`` element stiffness matrices [N/m], local dof ``3a + i``, symmetric.
 
-        Per quadrature point the material ``tangent`` is contracted with the gradients by
-        two batched matrix products (as in :meth:`TetElements.element_stiffness`), the
-        points are summed and the result symmetrised; blocks of
-        :data:`ELEMENT_BLOCK` / 4 elements keep the intermediates small.
+        Per quadrature point ``wV dN_aJ C_iJkL dN_bL``: the material's closed form (its
+        optional ``element_stiffness``, called with the quadrature points as elements of
+        10 nodes) when it has one, otherwise its ``tangent`` contracted with the gradients
+        by two batched matrix products (as in :meth:`TetElements.element_stiffness`); the
+        points are summed and the result symmetrised. Blocks of :data:`ELEMENT_BLOCK` / 4
+        elements keep the intermediates small.
         """
         F = self._F_checked(x)
         n = self.n_tets
@@ -550,12 +553,17 @@ class Tet10Elements:
         for s in range(0, n, blk):
             e = slice(s, min(n, s + blk))
             m = e.stop - e.start
-            C = self.material.tangent(F[e].reshape(m * nq, 3, 3), mu, lam)            # (mq, i, J, k, L)
-            Ct = C.transpose(0, 2, 1, 3, 4).reshape(m * nq, 3, 27)                     # (mq, J, ikL)
-            VG = self._wVG[e].reshape(m * nq, 10, 3)
-            A = (VG @ Ct).reshape(m * nq, 90, 3)                                       # (mq, aik, L)
-            B = A @ np.swapaxes(self.grad_N[e].reshape(m * nq, 10, 3), 1, 2)           # (mq, aik, b)
-            Ke = B.reshape(m, nq, 10, 3, 3, 10).sum(axis=1).transpose(0, 1, 2, 4, 3).reshape(m, 30, 30)
+            Fq = F[e].reshape(m * nq, 3, 3)
+            Gq = self.grad_N[e].reshape(m * nq, 10, 3)
+            if self._closed_form is not None:
+                Ke = self._closed_form(Fq, Gq, self.quad_volumes[e].reshape(-1), mu, lam)
+                Ke = Ke.reshape(m, nq, 30, 30).sum(axis=1)
+            else:
+                C = self.material.tangent(Fq, mu, lam)                                # (mq, i, J, k, L)
+                Ct = C.transpose(0, 2, 1, 3, 4).reshape(m * nq, 3, 27)                 # (mq, J, ikL)
+                A = (self._wVG[e].reshape(m * nq, 10, 3) @ Ct).reshape(m * nq, 90, 3)  # (mq, aik, L)
+                B = A @ np.swapaxes(Gq, 1, 2)                                          # (mq, aik, b)
+                Ke = B.reshape(m, nq, 10, 3, 3, 10).sum(axis=1).transpose(0, 1, 2, 4, 3).reshape(m, 30, 30)
             o = out[e]
             np.add(Ke, np.swapaxes(Ke, 1, 2), out=o)
             o *= 0.5

@@ -174,3 +174,19 @@ def test_cantilever_quadratic_converges_faster_than_linear():
     lin = tip(X, t, False)
     assert abs(q / ref - 1) < 0.03
     assert lin / ref < 0.8      # the linear tet is far too stiff in bending on this grid
+
+
+def test_closed_form_stiffness_equals_tangent_contraction(rng):
+    """Neo-Hookean's closed-form element stiffness (per quadrature point) and the generic
+    contraction of its ``tangent`` give the same tet10 element matrices."""
+    X, t10, _, _ = tet10_mesh(2)
+    nh = NeoHookean()
+
+    class TangentOnly:                      # the same material without the closed form
+        name, version, options = "nh_tangent_only", "0", {}
+        energy_density, stress, tangent, stress_dparams = nh.energy_density, nh.stress, nh.tangent, nh.stress_dparams
+
+    x = deformed(X, rng)
+    a = Tet10Elements(X, t10, nh).element_stiffness(x, MU, LAM)
+    b = Tet10Elements(X, t10, TangentOnly()).element_stiffness(x, MU, LAM)
+    assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()

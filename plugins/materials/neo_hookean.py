@@ -124,14 +124,16 @@ class NeoHookean:
 
     def element_stiffness(self, F: np.ndarray, grad_N: np.ndarray, volumes: np.ndarray, mu: float,
                           lam: float) -> np.ndarray:
-        """``(m, 12, 12)`` stiffness ``V G_aJ C_iJkL G_bL`` of linear tets [N/m], local dof ``3a + i``.
+        """``(m, 12, 12)`` stiffness ``V G_aJ C_iJkL G_bL`` of linear tets [N/m], local dof ``3a + i``
+        (``(m, 3k, 3k)`` for ``k`` nodes: a quadrature point of a quadratic tet is passed as an
+        element of 10 nodes with its weighted volume).
 
         With ``H = G F^-1`` (``H_ai = G_aJ F^-1_Ji``) the tangent above contracts to
 
             K_aibk = V (mu (G G^T)_ab d_ik + (mu - lam ln J) H_ak H_bi + lam H_ai H_bk)
 
         (144 products per element instead of the 81-entry tangent and two contractions;
-        exactly symmetric). ``F`` ``(m, 3, 3)``, ``grad_N`` ``(m, 4, 3)`` [1/m],
+        exactly symmetric). ``F`` ``(m, 3, 3)``, ``grad_N`` ``(m, k, 3)`` [1/m],
         ``volumes`` ``(m,)`` [m^3].
         """
         J, Finv = _det_inv(F, self.name)
@@ -145,7 +147,7 @@ class NeoHookean:
         GG = (mu * V[:, :, 0, 0, 0, None]) * (G @ np.swapaxes(G, 1, 2))  # (m, a, b)
         for i in range(3):
             K[:, :, i, :, i] += GG                                      # d_ik
-        return K.reshape(m, 12, 12)
+        return K.reshape(m, 3 * G.shape[1], 3 * G.shape[1])
 
     def stress_dparams(self, F: np.ndarray, mu: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
         """``(dP/dmu, dP/dlam) = (F - F^-T, ln(J) F^-T)``, each ``(..., 3, 3)`` [-]."""
