@@ -1063,11 +1063,13 @@ def skin_nodes_and_normals(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray, np.nd
 
     Returns node_ids (s,) int, normals (s, 3) [-] (area-weighted average of the adjacent skin
     face normals, normalised), areas (s,) [m^2] that sum to the total skin-face area. For
-    3-node skin faces each corner gets 1/3 of the face area. For the 6-node faces of a
-    quadratic mesh (:func:`quadratic_mesh`) the lumped area of a node is the integral of its
-    quadratic shape function over the (flat) face: 0 at the corners and 1/3 of the face area
-    at each mid-edge node, so a pressure ``p`` sampled at the nodes gives the forces
-    ``p_a a_a`` of the degree-2 (edge-midpoint) quadrature of the face.
+    3-node skin faces each corner gets 1/3 of the face area. A 6-node face of a quadratic
+    mesh (:func:`quadratic_mesh`) is lumped as its four linear sub-triangles (corner,
+    mid, mid and the middle one): 1/12 of the face area to each corner and 1/4 to each
+    mid-edge node. (The integrals of the quadratic shape functions, 0 at the corners and
+    1/3 at the mid-edge nodes, leave the corner nodes unloaded; under the brace pads that
+    dimpled the skin: smallest principal stretch 0.08 against 0.49 with tet4 and 186
+    Newton iterations at 5k tets.)
     """
     f = np.asarray(mesh.skin_faces, dtype=np.int64)
     x = np.asarray(mesh.nodes, dtype=float)
@@ -1079,8 +1081,11 @@ def skin_nodes_and_normals(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray, np.nd
     nn = np.zeros((len(x), 3))
     for k in range(f.shape[1]):
         np.add.at(nn, f[:, k], n2)
-    carriers = f[:, :3] if f.shape[1] == 3 else f[:, 3:]
-    a = np.bincount(carriers.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
+    if f.shape[1] == 3:
+        a = np.bincount(f.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
+    else:
+        w = np.array([1, 1, 1, 3, 3, 3]) / 12.0
+        a = np.bincount(f.ravel(), weights=(area[:, None] * w).ravel(), minlength=len(x))
     nn = nn[ids]
     nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-300)
     return ids, nn, a[ids]

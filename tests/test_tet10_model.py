@@ -44,20 +44,23 @@ def test_quadratic_mesh_nodes_attachment_and_skin(model):
     att[tis.attached] = True
     np.testing.assert_array_equal(att, m.bone >= 0)
     np.testing.assert_allclose(tis.attached_local, m.nodes[tis.attached] - model.com[tis.attached_bone], atol=1e-15)
-    # skin: 6-node faces, areas at the mid-edge nodes only, summing to the skin area
+    # skin: 6-node faces lumped as 4 linear sub-triangles (corner 1/12, mid-edge 1/4 of each face)
     f = m.skin_faces
     assert f.shape[1] == 6
     ids, normals, areas = skin_nodes_and_normals(m)
     x = m.nodes
     total = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1).sum()
     assert areas.sum() == pytest.approx(total, rel=1e-12)
-    is_corner = ids < n_corner
-    assert np.all(areas[is_corner] == 0) and np.all(areas[~is_corner] > 0)
+    assert np.all(areas > 0)
+    a_face = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1)
+    lumped = np.zeros(len(x))
+    for k, wk in enumerate([1, 1, 1, 3, 3, 3]):
+        np.add.at(lumped, f[:, k], wk / 12.0 * a_face)
+    np.testing.assert_allclose(areas, lumped[ids], rtol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
-    # the pads load the mid-edge skin nodes and keep their total
-    nf = model.loads.node_force
-    assert np.abs(nf[:n_corner]).max() == 0.0
-    assert model.loads.magnitude_sum() > 0
+    # the pads load corner and mid-edge skin nodes
+    nf = np.linalg.norm(model.loads.node_force, axis=1)
+    assert nf[:n_corner].max() > 0 and nf[n_corner:].max() > 0
 
 
 def test_free_tangent_equals_restricted_hessian_tet10(model, rng):
