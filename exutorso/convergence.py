@@ -229,16 +229,36 @@ def _analyse(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
     return analysis
 
 
+def _mesh_record(path: Path, case_text: str) -> MeshRun | None:
+    """The :class:`MeshRun` stored in a run directory by an earlier study of the same case
+    (``case.resolved.toml`` identical), or None."""
+    import json
+
+    rec, toml = path / "convergence_mesh.json", path / "case.resolved.toml"
+    if not (rec.is_file() and toml.is_file() and (path / "result.json").is_file()):
+        return None
+    if toml.read_text() != case_text:
+        return None
+    return MeshRun(**json.loads(rec.read_text()))
+
+
 def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None = None,
-                      progress: Callable[[str], None] | None = None) -> Study:
+                      progress: Callable[[str], None] | None = None, reuse: bool = False) -> Study:
     """Run ``case`` (an :class:`exutorso.Case`) at the tissue mesh sizes ``sizes``
     (target ``tissue.n_tets``, at least three distinct) and analyse the convergence.
 
     The case's own ``tissue.n_tets`` (its default mesh) is run as well when it is not
     among ``sizes``; it is marked ``is_default`` and enters the order and the
     extrapolation only if it is among the three finest meshes. With ``out_dir`` each
-    mesh's run directory is written to ``out_dir/runs/n<N>``.
+    mesh's run directory is written to ``out_dir/runs/n<N>`` (with the mesh's row in
+    ``convergence_mesh.json``); with ``reuse`` as well, a mesh whose run directory holds
+    the same resolved case (``case.resolved.toml``) from an earlier study is read back
+    instead of solved again.
     """
+    from dataclasses import asdict
+
+    from .case import dumps_toml
+    from .results import write_json
     import exutorso as et
 
     if not case.data["tissue"]["enabled"]:
@@ -253,8 +273,15 @@ def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None 
     runs = []
     for n in todo:
         c = case.with_overrides({"tissue.n_tets": n})
+        run_dir = None if out_dir is None else Path(out_dir) / "runs" / f"n{n}"
+        old = _mesh_record(run_dir, dumps_toml(c.data)) if (reuse and run_dir is not None) else None
+        if old is not None:
+            runs.append(old)
+            if progress is not None:
+                progress(f"n_tets {n:>7d} -> {old.n_tets} tets: read from {run_dir}")
+            continue
         t0, c0 = time.perf_counter(), time.process_time()
-        run = et.run(c, out_dir=None if out_dir is None else Path(out_dir) / "runs" / f"n{n}")
+        run = et.run(c, out_dir=run_dir)
         total, cpu = time.perf_counter() - t0, time.process_time() - c0
         s = run.summary
         el = run.model.tissue.elements
@@ -269,6 +296,8 @@ def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None 
             raise RuntimeError(f"convergence study: the equilibrium at tissue.n_tets = {n} did not converge "
                                f"({run.equilibrium.engine.get('message', '')}); the study needs converged solves")
         runs.append(mr)
+        if run_dir is not None:
+            write_json(run_dir / "convergence_mesh.json", asdict(mr))
         if progress is not None:
             progress(f"n_tets {n:>7d} -> {mr.n_tets} tets, {mr.n_dof} dof, h = {1e3 * mr.h_m:.2f} mm, "
                      f"solve {mr.solve_s:.1f} s, total {total:.1f} s (CPU {cpu:.1f} s)")

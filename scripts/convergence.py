@@ -8,7 +8,8 @@ extrapolation (see exutorso/convergence.py for the method).
         --out runs/convergence --set sensitivity.enabled=false
 
 Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
-directory DIR/runs/n<N>; prints the table.
+directory DIR/runs/n<N>; prints the table. With --keep-runs --reuse a mesh already solved
+for the same resolved case in DIR/runs is read back (to add a finer mesh to a study).
 """
 
 from __future__ import annotations
@@ -29,11 +30,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="case override (as for exutorso run), repeatable")
     ap.add_argument("--keep-runs", action="store_true", help="also write each mesh's run directory")
+    ap.add_argument("--reuse", action="store_true",
+                    help="with --keep-runs: read back a mesh whose run directory holds the same resolved case")
     args = ap.parse_args(argv)
     try:
         case = et.load_case(args.case, overrides=args.set)
+        if args.reuse and not args.keep_runs:
+            raise ValueError("--reuse needs --keep-runs (the run directories are what is reused)")
         study = convergence_study(case, args.sizes, out_dir=args.out if args.keep_runs else None,
-                                  progress=lambda m: print(m, flush=True))
+                                  progress=lambda m: print(m, flush=True), reuse=args.reuse)
     except (et.CaseError, ValueError, RuntimeError) as exc:
         print(f"convergence: {exc}", file=sys.stderr)
         return 2

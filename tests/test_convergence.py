@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import exutorso as et
 from exutorso.convergence import richardson
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,10 +67,25 @@ def _script(args, monkeypatch):
 
 def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
     out = tmp_path / "conv"
-    code = _script([str(ROOT / "cases" / "scoliosis.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
-                    "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"], monkeypatch)
+    args = [str(ROOT / "cases" / "scoliosis.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
+            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--keep-runs"]
+    code = _script(args, monkeypatch)
     assert code == 0
     text = capsys.readouterr().out
+    assert (out / "runs" / "n4500" / "result.json").is_file()
+    first = (out / "convergence.csv").read_text()
+    # --reuse reads the three meshes back (nothing solved again) and gives the same table
+    assert _script(args + ["--reuse"], monkeypatch) == 0
+    assert capsys.readouterr().out.count("read from") == 3
+    assert (out / "convergence.csv").read_text() == first
+    # a run directory of another case (here another load) is not reused
+    from exutorso.case import dumps_toml
+    from exutorso.convergence import _mesh_record
+    other = et.load_case(ROOT / "cases" / "scoliosis.toml", overrides=[
+        "sensitivity.enabled=false", "tissue.n_tets=4500", "load.options.total_N=200.0"])
+    same = other.with_overrides({"load.options.total_N": 250.0})
+    assert _mesh_record(out / "runs" / "n4500", dumps_toml(other.data)) is None
+    assert _mesh_record(out / "runs" / "n4500", dumps_toml(same.data)) is not None
     assert "max_vertebra_displacement_mm" in text and "cobb_loaded_deg" in text
     rows = list(csv.DictReader((out / "convergence.csv").read_text().splitlines()))
     assert [int(r["n_tets_requested"]) for r in rows] == [2000, 3000, 4500]
