@@ -156,7 +156,38 @@ def element_pattern(elements: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.
     return indptr, indices, int(9 * uniq.size), scatter.reshape(-1)
 
 
-class TetElements:
+class _ElementSet:
+    """What both element sets share: the position check, the assembly of element vectors
+    (``self.dofs``) and of element matrices (``self.element_stiffness`` into the pattern of
+    :func:`element_pattern`)."""
+
+    def _check_x(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.n_nodes, 3):
+            raise ValueError(f"x must have shape ({self.n_nodes}, 3), got {x.shape}")
+        return x
+
+    def _assemble_vector(self, fe: np.ndarray) -> np.ndarray:
+        """Sum element vectors ``(n_tets, k, 3)`` into ``(n_nodes, 3)``."""
+        out = np.bincount(self.dofs.ravel(), weights=fe.reshape(-1), minlength=3 * self.n_nodes)
+        return out.reshape(self.n_nodes, 3)
+
+    def stiffness(self, x: np.ndarray, mu: float, lam: float) -> sp.csr_matrix:
+        """``(3n, 3n)`` tangent stiffness ``d2E/dx2`` [N/m] as CSR, dof order ``3*node + axis``, symmetric.
+
+        The pattern is fixed (all node pairs sharing a tet, each a dense 3x3 block);
+        entries may be numerically zero. The matrix owns fresh ``data`` but shares its
+        ``indices``/``indptr`` arrays with every other call (do not modify them in place).
+        """
+        Ke = self.element_stiffness(x, mu, lam)
+        data = np.bincount(self._scatter, weights=Ke.reshape(-1), minlength=self._nnz)
+        N = 3 * self.n_nodes
+        K = sp.csr_matrix((data, self._indices, self._indptr), shape=(N, N))
+        K.has_sorted_indices = True
+        return K
+
+
+class TetElements(_ElementSet):
     """A set of linear tetrahedra sharing one hyperelastic material.
 
     Parameters
@@ -252,12 +283,6 @@ class TetElements:
         self._indptr, self._indices, self._nnz, self._scatter = element_pattern(self.tets, self.n_nodes)
 
     # ------------------------------------------------------------------ kinematics
-    def _check_x(self, x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=float)
-        if x.shape != (self.n_nodes, 3):
-            raise ValueError(f"x must have shape ({self.n_nodes}, 3), got {x.shape}")
-        return x
-
     def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
         """``(n_tets, 3, 3)`` deformation gradient ``F = dx/dX`` [-] at positions ``x : (n_nodes, 3)`` [m]."""
         x = self._check_x(x)
@@ -281,11 +306,6 @@ class TetElements:
         """Total strain energy ``sum_e V_e Psi(F_e)`` [J] at ``x : (n_nodes, 3)`` [m]; ``mu``, ``lam`` [Pa]."""
         F = self._F_checked(x)
         return float(self.rest_volumes @ self.material.energy_density(F, mu, lam))
-
-    def _assemble_vector(self, fe: np.ndarray) -> np.ndarray:
-        """Sum element vectors ``(n_tets, 4, 3)`` into ``(n_nodes, 3)``."""
-        out = np.bincount(self.dofs.ravel(), weights=fe.reshape(-1), minlength=3 * self.n_nodes)
-        return out.reshape(self.n_nodes, 3)
 
     def forces(self, x: np.ndarray, mu: float, lam: float) -> np.ndarray:
         """``(n_nodes, 3)`` internal nodal forces ``dE/dx`` [N] (the residual sign: ``f_int - f_ext = 0``)."""
@@ -336,20 +356,6 @@ class TetElements:
             np.add(Ke, np.swapaxes(Ke, 1, 2), out=o)
             o *= 0.5
         return out
-
-    def stiffness(self, x: np.ndarray, mu: float, lam: float) -> sp.csr_matrix:
-        """``(3n, 3n)`` tangent stiffness ``d2E/dx2`` [N/m] as CSR, dof order ``3*node + axis``, symmetric.
-
-        The pattern is fixed (all node pairs sharing a tet, each a dense 3x3 block);
-        entries may be numerically zero. The matrix owns fresh ``data`` but shares its
-        ``indices``/``indptr`` arrays with every other call (do not modify them in place).
-        """
-        Ke = self.element_stiffness(x, mu, lam)
-        data = np.bincount(self._scatter, weights=Ke.reshape(-1), minlength=self._nnz)
-        N = 3 * self.n_nodes
-        K = sp.csr_matrix((data, self._indices, self._indptr), shape=(N, N))
-        K.has_sorted_indices = True
-        return K
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,7 +409,7 @@ def tet10_connectivity(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.n
     return np.concatenate([tets, n_nodes + inv.reshape(-1, 6)], axis=1), edges
 
 
-class Tet10Elements:
+class Tet10Elements(_ElementSet):
     r"""Quadratic (10-node) tetrahedra with straight edges, sharing one hyperelastic material.
 
     Nodes ``0..3`` are the corners and ``4..9`` the midpoints of the edges
@@ -483,12 +489,6 @@ class Tet10Elements:
         self._indptr, self._indices, self._nnz, self._scatter = element_pattern(self.tets, self.n_nodes)
 
     # ------------------------------------------------------------------ kinematics
-    def _check_x(self, x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=float)
-        if x.shape != (self.n_nodes, 3):
-            raise ValueError(f"x must have shape ({self.n_nodes}, 3), got {x.shape}")
-        return x
-
     def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
         """``(n_tets, 4, 3, 3)`` deformation gradient at the quadrature points [-]."""
         x = self._check_x(x)
@@ -512,10 +512,6 @@ class Tet10Elements:
         """Total strain energy ``sum_e V_e sum_q w_q Psi(F_eq)`` [J]."""
         F = self._F_checked(x)
         return float(np.sum(self.quad_volumes * self.material.energy_density(F, mu, lam)))
-
-    def _assemble_vector(self, fe: np.ndarray) -> np.ndarray:
-        out = np.bincount(self.dofs.ravel(), weights=fe.reshape(-1), minlength=3 * self.n_nodes)
-        return out.reshape(self.n_nodes, 3)
 
     def _nodal(self, P: np.ndarray) -> np.ndarray:
         """Element vectors ``sum_q wV dN_aJ P_iJ`` of stresses ``(m, q, 3, 3)``, assembled."""
@@ -568,12 +564,3 @@ class Tet10Elements:
             np.add(Ke, np.swapaxes(Ke, 1, 2), out=o)
             o *= 0.5
         return out
-
-    def stiffness(self, x: np.ndarray, mu: float, lam: float) -> sp.csr_matrix:
-        """``(3n, 3n)`` tangent stiffness ``d2E/dx2`` [N/m] as CSR (see :meth:`TetElements.stiffness`)."""
-        Ke = self.element_stiffness(x, mu, lam)
-        data = np.bincount(self._scatter, weights=Ke.reshape(-1), minlength=self._nnz)
-        N = 3 * self.n_nodes
-        K = sp.csr_matrix((data, self._indices, self._indptr), shape=(N, N))
-        K.has_sorted_indices = True
-        return K
