@@ -46,8 +46,9 @@ class Support:
 class Tissue:
     """Soft tissue embedded around the bones.
 
-    mesh          : exutorso.mesh.TetMesh (nodes, tets, bone of each node or -1, skin faces, quality)
-    elements      : exutorso.tissue.TetElements (forces, stiffness)
+    mesh          : exutorso.mesh.TetMesh (nodes, tets, bone of each node or -1, skin faces, quality);
+                    10-node tets and 6-node skin faces with ``tissue.element = "tet10"``
+    elements      : exutorso.tissue.TetElements or Tet10Elements (forces, stiffness)
     material      : the material plugin instance
     mu_bar, lam_bar : default Lame constants [Pa]
     free          : (n_free,) indices of free nodes
@@ -186,9 +187,10 @@ def _regional_elements(case: Case, subject: Subject, tmesh: Any, material: Any, 
 
 
 def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
-    """Skin, tetrahedral mesh with bone samples as nodes, and the element set."""
+    """Skin, tetrahedral mesh with bone samples as nodes (plus mid-edge nodes for
+    ``tissue.element = "tet10"``), and the element set."""
     from . import mesh as meshing
-    from .tissue import TetElements
+    from .tissue import Tet10Elements, TetElements
 
     t = case.data["tissue"]
     from .validation import check_memory
@@ -219,13 +221,19 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     spacing = t["bone_sample_spacing"] or edge
     pts, bidx = meshing.sample_bones(subject, spacing)
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones])
+    if t["element"] == "tet10":  # mid-edge nodes; those between nodes of one bone move with it
+        tmesh = meshing.quadratic_mesh(tmesh)
     tm["mesh_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     com = np.array([b.com for b in subject.bones])
     if t["regions"]:
+        if t["element"] != "tet4":
+            raise CaseError(f"{case.path}: tissue.regions work with tissue.element = 'tet4' only (got "
+                            f"{t['element']!r})")
         elements = _regional_elements(case, subject, tmesh, material, com)
     else:
-        elements = TetElements(tmesh.nodes, tmesh.tets, material)
+        element_cls = Tet10Elements if t["element"] == "tet10" else TetElements
+        elements = element_cls(tmesh.nodes, tmesh.tets, material)
     tm["elements_s"] = time.perf_counter() - t0
     mu_bar, lam_bar = lame(t["young_pa"], t["poisson"])
     attached = np.flatnonzero(tmesh.bone >= 0)
