@@ -1,4 +1,5 @@
-"""Benchmarks of the fast path on the shipped scoliosis case (see benchmarks/README.md).
+"""Benchmarks of the fast path on the scoliosis subject under the pad brace (cases/scoliosis_pads.toml,
+the shipped case before the contact brace; see benchmarks/README.md).
 
     .venv/bin/python benchmarks/run.py                       # default mesh + 50k + 100k tets
     .venv/bin/python benchmarks/run.py --sizes 20000 50000 100000 150000
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-CASE = ROOT / "cases" / "scoliosis.toml"
+CASE = ROOT / "cases" / "scoliosis_pads.toml"
 # the full model with the skin brace (already the shipped default; kept explicit)
 BASE_OVERRIDES = ["tissue.enabled=true", "load.scenario=three_point_brace"]
 

@@ -67,7 +67,7 @@ def _script(args, monkeypatch):
 
 def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
     out = tmp_path / "conv"
-    args = [str(ROOT / "cases" / "scoliosis.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
+    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
             "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--keep-runs"]
     code = _script(args, monkeypatch)
     assert code == 0
@@ -81,7 +81,7 @@ def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
     # a run directory of another case (here another load) is not reused
     from exutorso.case import dumps_toml
     from exutorso.convergence import _mesh_record
-    other = et.load_case(ROOT / "cases" / "scoliosis.toml", overrides=[
+    other = et.load_case(ROOT / "cases" / "scoliosis_pads.toml", overrides=[
         "sensitivity.enabled=false", "tissue.n_tets=4500", "load.options.total_N=200.0"])
     same = other.with_overrides({"load.options.total_N": 250.0})
     assert _mesh_record(out / "runs" / "n4500", dumps_toml(other.data)) is None
@@ -108,7 +108,7 @@ def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
 
 
 def test_script_needs_three_sizes(tmp_path, monkeypatch, capsys):
-    code = _script([str(ROOT / "cases" / "scoliosis.toml"), "--sizes", "2000", "3000", "--out", str(tmp_path)],
+    code = _script([str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "--out", str(tmp_path)],
                    monkeypatch)
     assert code == 2
     assert "at least three distinct mesh sizes" in capsys.readouterr().err

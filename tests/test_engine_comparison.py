@@ -23,7 +23,7 @@ CASES = Path(__file__).resolve().parents[1] / "cases"
 
 @pytest.fixture(scope="module")
 def both():
-    case = et.load_case(CASES / "scoliosis.toml",
+    case = et.load_case(CASES / "scoliosis_pads.toml",
                         overrides=["tissue.n_tets=2000", "sensitivity.enabled=false", "solve.abs_tol=1e-10"])
     model = et.build(case)
     ex = et.solve(model, backend="exudyn")

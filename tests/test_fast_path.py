@@ -18,7 +18,7 @@ from exutorso.assembly import RxyzAssembly
 from exutorso.equilibrium import SolveSettings
 from plugins.engines.exudyn_engine import ExudynEngine
 
-CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis.toml"
+CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
 OVERRIDES = ["tissue.enabled=true", "load.scenario=three_point_brace", "tissue.n_tets=2500"]
 
 

@@ -89,7 +89,7 @@ REGIONS = ["tissue.n_tets=2000", "sensitivity.enabled=false", "load.options.tota
 
 @pytest.mark.parametrize("backend", ["exudyn", "reference"])
 def test_region_ratios_are_fd_of_the_full_solve(backend):
-    case = et.load_case(CASES / "scoliosis.toml", overrides=REGIONS + [f"solve.backend={backend}"])
+    case = et.load_case(CASES / "scoliosis_pads.toml", overrides=REGIONS + [f"solve.backend={backend}"])
     model = et.build(case)
     sizes = model.tissue.elements.region_sizes()
     assert set(sizes) == {"rest", "paraspinal", "abdomen"} and all(v["n_tets"] > 0 for v in sizes.values())
@@ -119,7 +119,7 @@ def test_region_ratios_are_fd_of_the_full_solve(backend):
 ])
 def test_region_errors(override, match):
     with pytest.raises(CaseError, match=match):
-        et.load_case(CASES / "scoliosis.toml", overrides=["tissue.regions.a.near_spine_m=0.1", override])
+        et.load_case(CASES / "scoliosis_pads.toml", overrides=["tissue.regions.a.near_spine_m=0.1", override])
 
 
 def test_region_that_selects_nothing():

@@ -33,7 +33,7 @@ def scoliosis_run(tmp_path_factory) -> Path:
     """Coarse scoliosis run with the sensitivities of the six usually top-ranked parameters,
     their Fig. 4 validation and the ParaView export."""
     out = tmp_path_factory.mktemp("scoliosis")
-    case = et.load_case(CASES / "scoliosis.toml", overrides=[
+    case = et.load_case(CASES / "scoliosis_pads.toml", overrides=[
         "tissue.n_tets=3000", "sensitivity.validate=true", f"sensitivity.params={json.dumps(VALIDATED)}",
         "output.vtk=true"])
     et.run(case, out_dir=out)

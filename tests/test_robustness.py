@@ -31,7 +31,7 @@ def test_stvk_limit_point_is_diagnosed_fast(tmp_path, capsys):
     before the full load: exit 4 in well under 150 Newton iterations, the reason, the
     load factor, the elements, and no loaded quantities."""
     out = tmp_path / "stvk"
-    code = main(["run", str(CASES / "scoliosis.toml"), "--out", str(out), "--set", "tissue.n_tets=3000",
+    code = main(["run", str(CASES / "scoliosis_pads.toml"), "--out", str(out), "--set", "tissue.n_tets=3000",
                  "--set", "tissue.material=st_venant_kirchhoff", "--set", "sensitivity.enabled=false"])
     err = capsys.readouterr().err
     assert code == 4
@@ -158,7 +158,7 @@ def test_concurrent_runs_do_not_mix(tmp_path):
 
 
 def test_bit_for_bit_reproducible(tmp_path):
-    case = load_case(CASES / "scoliosis.toml", overrides=["tissue.n_tets=2000", "sensitivity.enabled=false"])
+    case = load_case(CASES / "scoliosis_pads.toml", overrides=["tissue.n_tets=2000", "sensitivity.enabled=false"])
     et.run(case, out_dir=tmp_path / "a")
     et.run(case, out_dir=tmp_path / "b")
     for name in ("features.npz", "case.resolved.toml", "skin_forces.npz"):

@@ -22,7 +22,7 @@ COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false", "solve.rel_tol=1e-1
 
 @pytest.fixture(scope="module")
 def coarse():
-    case = et.load_case(CASES / "scoliosis.toml", overrides=COARSE)
+    case = et.load_case(CASES / "scoliosis_pads.toml", overrides=COARSE)
     model = et.build(case)
     eq = et.solve(model)
     assert eq.converged

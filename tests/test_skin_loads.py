@@ -15,7 +15,7 @@ COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false"]
 
 @pytest.fixture(scope="module")
 def scol():
-    return et.build(et.load_case(CASES / "scoliosis.toml", overrides=COARSE))
+    return et.build(et.load_case(CASES / "scoliosis_pads.toml", overrides=COARSE))
 
 
 def _context(model, base_dir):
@@ -106,7 +106,7 @@ def test_transfer_preserves_total_force(scol):
 
 def test_skin_scenarios_need_tissue():
     with pytest.raises(et.CaseError, match="tissue"):
-        et.build(et.load_case(CASES / "scoliosis.toml", overrides=["tissue.enabled=false"]))
+        et.build(et.load_case(CASES / "scoliosis_pads.toml", overrides=["tissue.enabled=false"]))
 
 
 def test_user_skin_mesh(tmp_path):
@@ -116,12 +116,12 @@ def test_user_skin_mesh(tmp_path):
 
     skin = synthetic_skin(anatomy.generate("scoliosis"))
     skin.apply_scale(1e3).export(tmp_path / "skin.ply")
-    case = et.load_case(CASES / "scoliosis.toml", overrides=COARSE + [f"tissue.skin={tmp_path / 'skin.ply'}",
+    case = et.load_case(CASES / "scoliosis_pads.toml", overrides=COARSE + [f"tissue.skin={tmp_path / 'skin.ply'}",
                                                                       "tissue.skin_units=mm"])
     m = et.build(case)
     q = m.tissue.mesh.quality
     assert q["n_inverted"] == 0 and q["n_degenerate"] == 0 and q["min_radius_ratio"] >= 0.1
     assert abs(q["skin_volume"] - skin.volume * 1e-9) < 1e-9
-    bad = et.load_case(CASES / "scoliosis.toml", overrides=COARSE + [f"tissue.skin={tmp_path / 'skin.ply'}"])
+    bad = et.load_case(CASES / "scoliosis_pads.toml", overrides=COARSE + [f"tissue.skin={tmp_path / 'skin.ply'}"])
     with pytest.raises(et.CaseError, match="skin_units"):
         et.build(bad)  # read as metres, the skin is 1000 times too large

@@ -17,7 +17,7 @@ from exutorso.mesh import skin_nodes_and_normals
 from exutorso.tissue import TET10_EDGES, Tet10Elements
 from plugins.engines.reference import ReferenceSystem
 
-CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis.toml"
+CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
 COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false", "tissue.element=tet10"]
 
 
