@@ -14,8 +14,8 @@ The public API (see :mod:`exutorso.api`)::
 __version__ = "0.1.0"
 
 from .case import Case, CaseError, case_from_dict, load_case  # noqa: E402
-from .api import analyse, build, run, sensitivities, solve  # noqa: E402
+from .api import analyse, build, run, sensitivities, solve, study  # noqa: E402
 from .results import read_results  # noqa: E402
 
 __all__ = ["Case", "CaseError", "load_case", "case_from_dict", "build", "solve", "analyse", "sensitivities", "run",
-           "read_results", "__version__"]
+           "study", "read_results", "__version__"]

@@ -279,3 +279,22 @@ def run(case: Case, out_dir: str | Path | None = None) -> Run:
             _write_sensitivity(out, model, sens)
         write_json(out / "result.json", summary)
     return Run(model=model, equilibrium=eq, summary=summary, out_dir=out)
+
+
+def study(study, out_dir: str | Path, overrides: list[str] | None = None, scheduler: str | None = None,
+          n_workers: int | None = None, client=None, retry_failed: bool = False, progress: bool | None = None):
+    """Run (or resume) a study on Dask (:mod:`exutorso.study`): ``study`` is a study file,
+    a dictionary or a :class:`exutorso.study.Study`; ``scheduler`` the address of an
+    existing Dask scheduler (default: the study's, else a LocalCluster of ``n_workers``
+    processes) or ``client`` a ``dask.distributed.Client``. Returns a
+    :class:`exutorso.study.StudyResult` (records, analysis, summary, folder)."""
+    from .study import Study, load_study, run_study, study_from_dict
+
+    if isinstance(study, dict):
+        study = study_from_dict(study, overrides)
+    elif not isinstance(study, Study):
+        study = load_study(study, overrides)
+    elif overrides:
+        raise ValueError("study: overrides apply to a study file or dictionary, not to a validated Study")
+    return run_study(study, out_dir, scheduler=scheduler, n_workers=n_workers, client=client,
+                     retry_failed=retry_failed, progress=progress)

@@ -1,5 +1,5 @@
 """Command line: ``exutorso run CASE --out DIR [--set key=value ...]``, ``exutorso plugins``,
-``exutorso case CASE`` (print the resolved case)."""
+``exutorso case CASE`` (print the resolved case), ``exutorso study STUDY --out DIR``."""
 
 from __future__ import annotations
 
@@ -56,6 +56,26 @@ def _run(args) -> int:
     return 0
 
 
+def _study(args) -> int:
+    from .study import load_study, run_study
+    from .study.analysis import summary_lines
+
+    st = load_study(args.study, overrides=args.set)
+    res = run_study(st, args.out, scheduler=args.scheduler, n_workers=args.workers, retry_failed=args.retry_failed)
+    s = res.summary
+    c = s["counts"]
+    print(f"study     {args.study}  ->  {args.out}")
+    print(f"design    {st.design['kind']}: {c['runs']} runs ({c['run']} run now, {c['reused']} reused), "
+          f"{c['ok']} ok, {c['failed']} failed")
+    print(f"cluster   {s['cluster']['kind']} {s['cluster']['scheduler']}, {s['cluster']['n_workers']} workers")
+    for line in summary_lines(res.analysis):
+        print(line)
+    for f in s["failed"][:5]:
+        print(f"failed    {f['id']}: {f['error']}")
+    print(f"time      {s['timings_s']['total']:.2f} s")
+    return 0 if c["failed"] == 0 else 4
+
+
 def _plugins(args) -> int:
     out = {}
     for kind in KINDS:
@@ -90,6 +110,16 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("case")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     c.set_defaults(func=_case)
+    st = sub.add_parser("study", help="run (or resume) a study of many runs on Dask; write results to --out")
+    st.add_argument("study")
+    st.add_argument("--out", required=True, help="study directory (re-running it resumes)")
+    st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a study value, e.g. design.n=128 or set=['tissue.n_tets=4000'] (repeatable)")
+    st.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="address of an existing Dask scheduler (default: study.scheduler, else a LocalCluster)")
+    st.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one per core)")
+    st.add_argument("--retry-failed", action="store_true", help="re-run the runs recorded as failed")
+    st.set_defaults(func=_study)
     pl = sub.add_parser("plugins", help="list the registered plugins with versions and options")
     pl.set_defaults(func=_plugins)
     args = p.parse_args(argv)

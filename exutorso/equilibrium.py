@@ -13,13 +13,20 @@ from .subject import VERTEBRAE
 
 @dataclass
 class SolveSettings:
-    """Settings of a static solve (from the case's ``[solve]`` table)."""
+    """Settings of a static solve (from the case's ``[solve]`` table).
+
+    q0 : (ndof,) optional initial state (the engine's generalized coordinates, e.g.
+         ``Equilibrium.q`` of a nearby solve of the same model geometry): a warm start.
+         An engine that uses it starts its Newton loop there and tries the full load in
+         one step; ``None`` starts from rest.
+    """
 
     load_steps: int = 2
     rel_tol: float = 1e-10
     abs_tol: float = 1e-9
     max_iterations: int = 30
     options: dict[str, Any] = field(default_factory=dict)
+    q0: np.ndarray | None = None
 
     @classmethod
     def from_case(cls, case) -> "SolveSettings":

@@ -317,6 +317,10 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     if not np.array_equal(tangent.free, free):
         raise RuntimeError("exudyn: free coordinates of the tangent and of the Newton loop differ")
     q = system.q()  # the initial state (InitializeSolver reset it)
+    if settings.q0 is not None:  # a warm start (SolveSettings.q0)
+        if np.shape(settings.q0) != q.shape:
+            raise ValueError(f"exudyn: SolveSettings.q0 has shape {np.shape(settings.q0)}, the model has {q.shape}")
+        q = np.array(settings.q0, dtype=float)
     tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
     precision = factor_precision if reuse else "double"
     lsolver = linalg.Solver(linear_solver, precision)  # reuses the ordering/analysis across iterations
@@ -445,7 +449,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             it += 1
 
     dt_max = 1.0 / max(1, settings.load_steps)
-    t_done, dt = 0.0, dt_max
+    t_done, dt = 0.0, (1.0 if settings.q0 is not None else dt_max)  # warm start: the full load at once
     ok = True
     while t_done < 1.0 - 1e-12:
         t = min(1.0, t_done + dt)

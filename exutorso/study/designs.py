@@ -1,0 +1,169 @@
+"""Designs: a study's list of runs (tasks).
+
+A task is plain data (it travels to Dask workers): the resolved case of its *model*
+(subject, mesh, loads, ...; the part a worker builds once and keeps), the parameter ratios
+applied to that model by :meth:`exutorso.model.Model.with_params`, the design's values of
+the run (its columns in the study table) and whether sensitivities are computed. Its id
+is the run's index and a hash of all of that, so a resumed study reuses a finished run
+only when the run is the same.
+
+* ``grid``: ``[design.grid]`` maps dotted case keys (``"tissue.n_tets"``,
+  ``"load.options.total_N"``, ``"params.kv_beta"``) to lists of values; the runs are their
+  product (``itertools.product``, the last key fastest).
+* ``sample``: SALib designs over ``[design.params]`` (a bare name is a parameter ratio, a
+  dotted name any case key): ``method = "sobol"`` (Saltelli's scheme on a scrambled Sobol
+  sequence, ``n (D + 2)`` runs, or ``n (2 D + 2)`` with ``calc_second_order``),
+  ``"morris"`` (``n`` trajectories of ``D + 1`` runs on ``num_levels`` levels) or
+  ``"latin"`` (``n`` runs); with ``reference_sensitivity`` the base case is run once more
+  with its implicit sensitivities, for the local ranking of S beside the global indices.
+* ``tolerance_check``: the base run with sensitivities gives the tolerance boxes of
+  eq. 12 (uniform: the same half-width for every ratio) and eq. 13 (sensitivity-based: one
+  per ratio), each for the 5 mm bound per corner (``max``) and in RMS (``rmse``); each
+  mode's box is checked by full solves at ``n_corners`` of its corners (the two corners
+  where every ratio is up or every one down first, then random ones, or all ``2^N`` when
+  there are no more than ``n_corners``) and at ``n_interior`` uniform random points inside.
+  A ratio is kept above ``min_ratio`` of its nominal value (tolerances of several hundred
+  per cent would make it negative); runs where that clipped the box are marked.
+* ``cohort``: synthetic subjects, the product of ``[design.curve_types.<name>]`` (subject
+  options, e.g. ``preset = "lenke5"``) and ``cobb_deg``, each run with the base case's
+  load scenario and, with ``sensitivity``, its implicit sensitivities.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from typing import Any
+
+import numpy as np
+
+from .spec import Study, case_key
+
+
+def _task(index: int, group: str, case_data: dict, params: dict[str, float], values: dict[str, Any],
+          sensitivity: bool, warm_start: bool) -> dict[str, Any]:
+    body = json.dumps({"case": case_data, "params": params, "sensitivity": sensitivity}, sort_keys=True, default=str)
+    h = hashlib.sha1(body.encode()).hexdigest()[:10]
+    return {"id": f"{group}-{index:05d}-{h}", "index": index, "group": group, "case": case_data,
+            "params": dict(params), "values": values, "sensitivity": sensitivity, "warm_start": warm_start}
+
+
+def _split(study: Study, assignment: dict[str, Any]) -> tuple[dict, dict[str, float]]:
+    """(model case data, parameter ratios) of an assignment of case keys."""
+    model_keys = {k: v for k, v in assignment.items() if not k.startswith("params.")}
+    params = {k[len("params."):]: float(v) for k, v in assignment.items() if k.startswith("params.")}
+    case = study.case.with_overrides(model_keys) if model_keys else study.case
+    return case.data, params
+
+
+def _base(study: Study, index: int = 0) -> dict[str, Any]:
+    data = study.case.with_overrides({"sensitivity.enabled": True}).data
+    return _task(index, "base", data, {}, {}, True, False)
+
+
+def tasks(study: Study, base_record: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """The runs of a study. ``tolerance_check`` needs the record of its base run (with
+    sensitivities) for its boxes: without it only the base run is returned."""
+    d = study.design
+    warm = study.data["warm_start"]
+    kind = d["kind"]
+    if kind == "grid":
+        keys = list(d["grid"])
+        out = []
+        for i, combo in enumerate(itertools.product(*(d["grid"][k] for k in keys))):
+            assignment = {case_key(k): v for k, v in zip(keys, combo)}
+            data, params = _split(study, assignment)
+            out.append(_task(i, "grid", data, params, dict(zip(keys, combo)), False, warm))
+        return out
+    if kind == "sample":
+        names, X = sample_matrix(d)
+        out = [_base(study)] if d["reference_sensitivity"] else []
+        for i, row in enumerate(X):
+            assignment = {case_key(n): float(v) for n, v in zip(names, row)}
+            data, params = _split(study, assignment)
+            out.append(_task(i, "sample", data, params, dict(zip(names, map(float, row))), False, warm))
+        return out
+    if kind == "tolerance_check":
+        base = _base(study)
+        if base_record is None:
+            return [base]
+        return [base] + tolerance_tasks(study, base_record)
+    if kind == "cohort":
+        out = []
+        i = 0
+        for ct, opts in d["curve_types"].items():
+            for cobb in d["cobb_deg"]:
+                subj = {**study.case.data["subject"]["options"], **opts, "cobb_deg": float(cobb)}
+                data = study.case.with_overrides({"subject.options": subj,
+                                                  "sensitivity.enabled": bool(d["sensitivity"])}).data
+                out.append(_task(i, "subject", data, {}, {"curve_type": ct, "cobb_deg_target": float(cobb)},
+                                 bool(d["sensitivity"]), False))
+                i += 1
+        return out
+    raise ValueError(f"unknown design kind {kind!r}")  # pragma: no cover - validated
+
+
+def problem(d: dict[str, Any]) -> dict[str, Any]:
+    """SALib's problem dictionary of a sample design."""
+    names = list(d["params"])
+    return {"num_vars": len(names), "names": names, "bounds": [d["params"][n]["bounds"] for n in names],
+            "dists": [d["params"][n]["dist"] for n in names]}
+
+
+def sample_matrix(d: dict[str, Any]) -> tuple[list[str], np.ndarray]:
+    """(names, ``(n_runs, D)`` sample) of a sample design, by SALib."""
+    from SALib.sample import latin, morris
+    from SALib.sample import sobol as sobol_sample
+
+    prob = problem(d)
+    if d["method"] == "sobol":
+        X = sobol_sample.sample(prob, d["n"], calc_second_order=d["calc_second_order"], seed=d["seed"])
+    elif d["method"] == "morris":
+        if any(x != "unif" for x in prob["dists"]):
+            raise ValueError("design.method = 'morris' takes uniform ranges only (dist = 'unif')")
+        X = morris.sample({k: v for k, v in prob.items() if k != "dists"}, d["n"], num_levels=d["num_levels"],
+                          seed=d["seed"])
+    else:
+        X = latin.sample(prob, d["n"], seed=d["seed"])
+    return prob["names"], np.asarray(X, dtype=float)
+
+
+def tolerance_tasks(study: Study, base: dict[str, Any]) -> list[dict[str, Any]]:
+    """The box corners and interior points of every tolerance mode, from the base run's
+    record (its ``sensitivity.tolerance``)."""
+    d = study.design
+    if base.get("status") != "ok":
+        raise ValueError(f"tolerance_check: the base run failed ({base.get('error', '?')}); no tolerance boxes")
+    tol = base["sensitivity"]["tolerance"]
+    all_params = base["sensitivity"]["params"]
+    names = d["params"] or all_params
+    unknown = [p for p in names if p not in all_params]
+    if unknown:
+        raise ValueError(f"tolerance_check: design.params {unknown} are not sensitivity parameters of the base "
+                         f"case; valid: {all_params}")
+    nominal = {p: float(study.case.data["params"].get(p, 1.0)) for p in names}
+    rng = np.random.default_rng(d["seed"])
+    N = len(names)
+    if N <= 20 and 2**N <= d["n_corners"]:
+        corners = np.array(list(itertools.product([1.0, -1.0], repeat=N)))
+    else:
+        rest = rng.choice([-1.0, 1.0], size=(max(d["n_corners"] - 2, 0), N))
+        corners = np.vstack([np.ones((1, N)), -np.ones((1, N)), rest])[: d["n_corners"]]
+    interior = rng.uniform(-1.0, 1.0, size=(d["n_interior"], N))
+    out = []
+    i = 0
+    for mode in d["modes"]:
+        half = np.full(N, tol[mode]) if mode.startswith("uniform") else np.array([tol[mode][p] for p in names])
+        for point, pts in (("corner", corners), ("interior", interior)):
+            for s in pts:
+                r0 = np.array([nominal[p] for p in names])
+                ratio = r0 + s * half
+                lo = d["min_ratio"] * r0
+                clipped = bool(np.any(ratio < lo))
+                ratio = np.maximum(ratio, lo)
+                params = dict(zip(names, map(float, ratio)))
+                values = {"mode": mode, "point": point, "clipped": clipped, **params}
+                out.append(_task(i, "tolerance", study.case.data, params, values, False, study.data["warm_start"]))
+                i += 1
+    return out

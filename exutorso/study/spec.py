@@ -1,0 +1,236 @@
+"""Study files: TOML, validated strictly like case files.
+
+A study names a base case (a path relative to the study file), overrides of it, where it
+runs and a design::
+
+    name = "sobol"
+    base = "../cases/scoliosis.toml"
+    set = ["tissue.n_tets=4000"]       # --set style overrides of the base case
+    scheduler = ""                      # "" = a LocalCluster on this machine, or "tcp://host:8786"
+    n_workers = 0                       # LocalCluster workers (0 = one per core)
+    warm_start = true                   # start each parameter sample at the base equilibrium
+    [design]
+    kind = "sample"                     # grid | sample | tolerance_check | cohort
+    ...
+
+The design tables are described in :mod:`exutorso.study.designs`. Unknown keys and values
+of the wrong type are errors naming the key and the file; ``--set`` overrides
+(``design.n=128``) apply before validation, as for cases.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..case import Case, CaseError, apply_overrides, load_case
+
+
+class StudyError(CaseError):
+    """A study file or an override is invalid."""
+
+
+TOP = {"name": "", "description": "", "base": "", "set": [], "scheduler": "", "n_workers": 0,
+       "threads_per_worker": 1, "warm_start": True, "design": {}}
+DESIGNS = {
+    "grid": {"kind": "grid", "grid": {}},
+    "sample": {"kind": "sample", "method": "sobol", "n": 64, "seed": 0, "calc_second_order": False,
+               "num_levels": 4, "params": {}, "reference_sensitivity": True},
+    "tolerance_check": {"kind": "tolerance_check", "modes": ["uniform_max", "uniform_rmse", "max", "rmse"],
+                        "n_corners": 32, "n_interior": 16, "seed": 0, "min_ratio": 0.05, "params": []},
+    "cohort": {"kind": "cohort", "cobb_deg": [20.0, 30.0, 40.0], "curve_types": {}, "sensitivity": True},
+}
+METHODS = ("sobol", "morris", "latin")
+MODES = ("uniform_max", "uniform_rmse", "max", "rmse")
+DISTS = ("unif", "triang", "norm", "truncnorm", "lognorm")
+
+
+@dataclass
+class Study:
+    """A validated study: ``data`` (every default filled in), its file, and the base case
+    with the study's overrides applied (validated as a case)."""
+
+    data: dict[str, Any]
+    case: Case
+    path: Path | None = None
+
+    @property
+    def design(self) -> dict[str, Any]:
+        return self.data["design"]
+
+
+def _type_ok(default: Any, val: Any) -> bool:
+    if isinstance(default, bool):
+        return isinstance(val, bool)
+    if isinstance(default, float):
+        return isinstance(val, (int, float)) and not isinstance(val, bool)
+    if isinstance(default, int):
+        return isinstance(val, int) and not isinstance(val, bool)
+    if isinstance(default, str):
+        return isinstance(val, str)
+    if isinstance(default, list):
+        return isinstance(val, list)
+    if isinstance(default, dict):
+        return isinstance(val, dict)
+    return True
+
+
+def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
+    out = {}
+    for key in given:
+        if key not in schema:
+            raise StudyError(f"{where}: unknown key {prefix + key!r}; valid keys here: {sorted(schema)}")
+    for key, default in schema.items():
+        if key not in given:
+            out[key] = copy.deepcopy(default)
+            continue
+        val = given[key]
+        if not _type_ok(default, val):
+            raise StudyError(f"{where}: {prefix + key} must be {type(default).__name__}, got {val!r}")
+        out[key] = float(val) if isinstance(default, float) else copy.deepcopy(val)
+    return out
+
+
+def _param_spec(name: str, spec: Any, where: str) -> dict[str, Any]:
+    """``[lo, hi]`` or ``{bounds = [a, b], dist = "unif"}`` (SALib's distributions: the
+    bounds are lo/hi for unif, lo/hi/peak-fraction for triang, mean/sd for norm, ...)."""
+    key = f"design.params.{name}"
+    if isinstance(spec, list):
+        spec = {"bounds": spec}
+    if not isinstance(spec, dict):
+        raise StudyError(f"{where}: {key} must be [low, high] or a table with 'bounds' and 'dist'")
+    spec = _merge({"bounds": [], "dist": "unif"}, spec, key + ".", where)
+    b = spec["bounds"]
+    if spec["dist"] not in DISTS:
+        raise StudyError(f"{where}: {key}.dist = {spec['dist']!r}; valid: {list(DISTS)}")
+    need = 4 if spec["dist"] == "truncnorm" else 3 if spec["dist"] == "triang" else 2
+    if len(b) != need or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in b):
+        raise StudyError(f"{where}: {key}.bounds = {b!r}: {spec['dist']!r} takes {need} numbers")
+    if spec["dist"] in ("unif", "triang", "truncnorm") and not b[0] < b[1]:
+        raise StudyError(f"{where}: {key}.bounds = {b!r}: the lower bound must be below the upper")
+    if spec["dist"] in ("norm", "lognorm") and not b[1] > 0:
+        raise StudyError(f"{where}: {key}.bounds = {b!r}: the standard deviation must be > 0")
+    if spec["dist"] == "unif" and not name.count(".") and b[0] <= 0:
+        raise StudyError(f"{where}: {key}.bounds = {b!r}: parameter ratios must stay > 0")
+    spec["bounds"] = [float(v) for v in b]
+    return spec
+
+
+def case_key(name: str) -> str:
+    """A design parameter's case key: a bare name is a parameter ratio (``params.<name>``)."""
+    return name if "." in name else f"params.{name}"
+
+
+def _validate_design(d: dict[str, Any], case: Case, where: str) -> dict[str, Any]:
+    kind = d.get("kind")
+    if kind not in DESIGNS:
+        raise StudyError(f"{where}: design.kind = {kind!r}; valid: {list(DESIGNS)}")
+    d = _merge(DESIGNS[kind], d, "design.", where)
+    probe: dict[str, Any] = {}
+    if kind == "grid":
+        if not d["grid"]:
+            raise StudyError(f"{where}: design.grid is empty; give dotted case keys with lists of values, "
+                             "e.g. \"tissue.n_tets\" = [5000, 10000]")
+        for k, vals in d["grid"].items():
+            if not isinstance(vals, list) or not vals:
+                raise StudyError(f"{where}: design.grid.{k} must be a non-empty list of values")
+            for v in vals:
+                _probe(case, {case_key(k): v}, f"{where}: design.grid.{k} = {v!r}")
+    elif kind == "sample":
+        if d["method"] not in METHODS:
+            raise StudyError(f"{where}: design.method = {d['method']!r}; valid: {list(METHODS)}")
+        if d["n"] < 2:
+            raise StudyError(f"{where}: design.n = {d['n']} must be >= 2")
+        if d["method"] == "sobol" and d["n"] & (d["n"] - 1):
+            raise StudyError(f"{where}: design.n = {d['n']}: Saltelli's Sobol sequence needs a power of 2")
+        if not d["params"]:
+            raise StudyError(f"{where}: design.params is empty; give e.g. kv_beta = [0.5, 1.5]")
+        d["params"] = {k: _param_spec(k, v, where) for k, v in d["params"].items()}
+        for k, spec in d["params"].items():
+            if spec["dist"] == "unif":
+                probe[case_key(k)] = 0.5 * (spec["bounds"][0] + spec["bounds"][1])
+        _probe(case, probe, f"{where}: design.params")
+    elif kind == "tolerance_check":
+        bad = [m for m in d["modes"] if m not in MODES]
+        if bad or not d["modes"]:
+            raise StudyError(f"{where}: design.modes = {d['modes']!r}; valid entries: {list(MODES)}")
+        if d["n_corners"] < 0 or d["n_interior"] < 0 or d["n_corners"] + d["n_interior"] == 0:
+            raise StudyError(f"{where}: design.n_corners and n_interior must be >= 0, not both 0")
+        if not 0.0 < d["min_ratio"] < 1.0:
+            raise StudyError(f"{where}: design.min_ratio = {d['min_ratio']} must be in (0, 1)")
+    elif kind == "cohort":
+        if not d["curve_types"]:
+            raise StudyError(f"{where}: design.curve_types is empty; give e.g. [design.curve_types.lenke1] "
+                             "preset = \"scoliosis\"")
+        if not d["cobb_deg"] or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in d["cobb_deg"]):
+            raise StudyError(f"{where}: design.cobb_deg must be a non-empty list of angles [deg]")
+        if case.data["subject"]["source"] != "synthetic":
+            raise StudyError(f"{where}: a cohort generates synthetic subjects; the base case's subject.source "
+                             f"is {case.data['subject']['source']!r}")
+        for ct, opts in d["curve_types"].items():
+            if not isinstance(opts, dict):
+                raise StudyError(f"{where}: design.curve_types.{ct} must be a table of subject options")
+            for c in d["cobb_deg"]:
+                _probe(case, {"subject.options": {**case.data["subject"]["options"], **opts, "cobb_deg": float(c)}},
+                       f"{where}: design.curve_types.{ct} at cobb_deg = {c}")
+    return d
+
+
+def _probe(case: Case, overrides: dict[str, Any], where: str) -> Case:
+    try:
+        return case.with_overrides(overrides)
+    except CaseError as exc:
+        raise StudyError(f"{where}: {exc}") from None
+
+
+def validate_study(raw: dict[str, Any], where: str, path: Path | None = None) -> Study:
+    data = _merge(TOP, raw, "", where)
+    if not data["base"]:
+        raise StudyError(f"{where}: 'base' (the base case file, relative to the study file) is required")
+    if any(not isinstance(s, str) for s in data["set"]):
+        raise StudyError(f"{where}: 'set' must be a list of 'dotted.key=value' strings")
+    if data["n_workers"] < 0 or data["threads_per_worker"] < 1:
+        raise StudyError(f"{where}: n_workers must be >= 0 (0 = one per core) and threads_per_worker >= 1")
+    base = Path(data["base"])
+    if not base.is_absolute():
+        base = ((path.parent if path else Path.cwd()) / base).resolve()
+    data["base"] = str(base)
+    try:
+        case = load_case(base, overrides=data["set"])
+    except CaseError as exc:
+        raise StudyError(f"{where}: base case: {exc}") from None
+    if not isinstance(data["design"], dict) or not data["design"]:
+        raise StudyError(f"{where}: [design] is required (kind = {' | '.join(DESIGNS)})")
+    data["design"] = _validate_design(data["design"], case, where)
+    if not data["name"]:
+        data["name"] = path.stem if path else data["design"]["kind"]
+    return Study(data=data, case=case, path=path)
+
+
+def load_study(path: str | Path, overrides: list[str] | None = None) -> Study:
+    """Read, override (``--set`` style, e.g. ``design.n=128``) and validate a study file."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(f"study file {path} does not exist")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(f"{path}: not valid TOML: {exc}") from None
+    if overrides:
+        apply_overrides(raw, overrides, where=f"{path} (--set)")
+    return validate_study(raw, where=str(path), path=path)
+
+
+def study_from_dict(raw: dict[str, Any], overrides: list[str] | None = None, base_dir: str | Path | None = None
+                    ) -> Study:
+    """Validate a study given as a dictionary (``base`` relative to ``base_dir`` or the cwd)."""
+    raw = copy.deepcopy(raw)
+    if overrides:
+        apply_overrides(raw, overrides, where="<dict> (overrides)")
+    raw.setdefault("name", "study")
+    st = validate_study(raw, where="<dict>", path=Path(base_dir or Path.cwd()) / "study.toml")
+    st.path = None
+    return st

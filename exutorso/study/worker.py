@@ -1,0 +1,144 @@
+"""One run of a study, as executed on a Dask worker (or in-process).
+
+A worker keeps the models it built (at most :data:`CACHE_SIZE`, least recently used
+dropped), keyed by the part of the case that defines the model (subject, joints, tissue,
+supports, loads, solver and its own parameter ratios; not the sensitivity or output tables).
+With a model goes its equilibrium at the case's own parameter ratios, solved from rest
+once; every run with other ratios is ``model.with_params(ratios)`` solved from that
+equilibrium (``SolveSettings.q0``, with ``warm_start``), so a parameter sample costs
+the solve alone, without the subject generator, the mesher or the cold load steps.
+
+:func:`execute` never raises: a run that fails returns a record with ``status =
+"failed"`` and the error, and the study goes on.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import time
+import traceback
+from collections import OrderedDict
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+CACHE_SIZE = 2
+_MODELS: "OrderedDict[str, tuple[Any, Any, float]]" = OrderedDict()
+_NOT_MODEL = ("sensitivity", "output", "name", "description")
+
+
+def model_key(case_data: dict[str, Any]) -> str:
+    body = {k: v for k, v in case_data.items() if k not in _NOT_MODEL}
+    return hashlib.sha1(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _model(case_data: dict[str, Any]):
+    """(model at the case's own ratios, its equilibrium, build + solve seconds, reused)."""
+    from .. import api
+    from ..case import Case
+
+    key = model_key(case_data)
+    if key in _MODELS:
+        _MODELS.move_to_end(key)
+        m, eq, t = _MODELS[key]
+        return m, eq, t, True
+    t0 = time.perf_counter()
+    case = Case(data=case_data)
+    model = api.build(case)
+    eq = api.solve(model)
+    t = time.perf_counter() - t0
+    _MODELS[key] = (model, eq, t)
+    while len(_MODELS) > CACHE_SIZE:
+        _MODELS.popitem(last=False)
+    return model, eq, t, False
+
+
+def clear_cache() -> None:
+    _MODELS.clear()
+
+
+def _outputs(model, eq) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    from .. import api
+
+    ana = api.analyse(model, eq)
+    c, s = ana["cobb_deg"], ana["spine"]
+    out = {
+        "converged": bool(eq.converged),
+        "newton_iterations": int(eq.newton_iterations),
+        "residual_norm": float(eq.residual_norm),
+        "max_vertebra_displacement_mm": float(s["max_vertebra_displacement_mm"]),
+        "max_vertebra_displacement_at": s["max_vertebra_displacement_at"],
+        "cobb_rest_deg": float(c["rest"]),
+        "cobb_loaded_deg": float(c["loaded"]),
+        "correction_pct": float(100.0 * (c["rest"] - c["loaded"]) / c["rest"]) if c["rest"] > 0 else float("nan"),
+        "apical_vertebra": s["apical_vertebra_rest"],
+        "load_total_N": float(model.loads.total()),
+    }
+    return out, {"z_rest": ana["z_rest"], "z_loaded": ana["z_loaded"], "bone": model.features.bone_name.astype(str)}
+
+
+def _sensitivity(model, eq) -> dict[str, Any]:
+    from .. import api
+
+    sens = api.sensitivities(model, eq, check_fd=False, validate=False)
+    a = sens["analysis"]
+    t = a["tolerance"]
+    return {
+        "params": list(sens["S"].params),
+        "ranking": a["ranking"],
+        "column_norm_mm": {k: 1e3 * v for k, v in a["column_norm_m"].items()},
+        "tolerance": {"uniform_max": t["uniform_max"], "uniform_rmse": t["uniform_rmse"],
+                      "max": dict(t["max"]), "rmse": dict(t["rmse"])},
+        "time_s": sens["timings_s"]["sensitivity_step"],
+    }
+
+
+def execute(task: dict[str, Any]) -> dict[str, Any]:
+    """Run one task; the record (``status``, ``outputs``, ``timings_s``, ...) and, for a
+    successful run, its feature arrays under ``arrays``."""
+    from .. import api
+    from ..equilibrium import SolveSettings
+
+    t_all = time.perf_counter()
+    rec: dict[str, Any] = {"id": task["id"], "index": task["index"], "group": task["group"],
+                           "values": task["values"], "params": task["params"],
+                           "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    try:
+        model, eq0, t_model, reused = _model(task["case"])
+        rec["model_reused"] = reused
+        rec["timings_s"] = {"model": 0.0 if reused else t_model}
+        t0 = time.perf_counter()
+        if task["params"] and any(task["params"][k] != model.case.data["params"].get(k) for k in task["params"]):
+            m = model.with_params(task["params"])
+            settings = SolveSettings.from_case(m.case)
+            if task["warm_start"]:
+                settings = replace(settings, q0=eq0.q)
+            eq = api.engine_of(m).solve(m, settings)
+            rec["warm_start"] = bool(task["warm_start"])
+        else:
+            m, eq = model, eq0
+            rec["warm_start"] = False
+        rec["timings_s"]["solve"] = time.perf_counter() - t0 if m is not model else eq0.timings.get("solve_s", 0.0)
+        out, arrays = _outputs(m, eq)
+        rec["outputs"] = out
+        if not eq.converged:
+            raise RuntimeError(f"the static solve did not converge: {eq.engine.get('message', '')}".rstrip(": "))
+        if task["sensitivity"]:
+            case = task["case"]
+            m2 = m if m.case.data["sensitivity"] == case["sensitivity"] else replace(
+                m, case=type(m.case)(data={**m.case.data, "sensitivity": case["sensitivity"]}))
+            rec["sensitivity"] = _sensitivity(m2, eq)
+            rec["timings_s"]["sensitivity"] = rec["sensitivity"]["time_s"]
+        rec["status"] = "ok"
+        rec["error"] = ""
+        rec["arrays"] = arrays
+    except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
+        rec["status"] = "failed"
+        rec["error"] = f"{type(exc).__name__}: {exc}"
+        rec["traceback"] = traceback.format_exc(limit=6)
+    rec.setdefault("timings_s", {})["total"] = time.perf_counter() - t_all
+    return rec
