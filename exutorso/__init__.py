@@ -14,6 +14,7 @@ The public API (see :mod:`exutorso.api`)::
 __version__ = "0.1.0"
 
 from .case import Case, CaseError, case_from_dict, load_case  # noqa: E402
+from . import study as _study_package  # noqa: E402,F401  (loaded first: et.study below is the function)
 from .api import analyse, build, run, sensitivities, solve, study  # noqa: E402
 from .results import read_results  # noqa: E402
 

@@ -186,6 +186,11 @@ _COMMON: dict[str, Any] = {
 DEFAULTS: dict[str, dict[str, Any]] = {
     "scoliosis": dict(_COMMON),
     "healthy": dict(_COMMON, cobb_deg=3.0, axial_rotation_deg=1.0),
+    # Lenke 5 type: the main curve thoracolumbar/lumbar (T10-L3, apex L1, convex left, the
+    # common pattern of such curves), a compensating thoracic curve above it of half its
+    # Cobb angle (T1-T10) and no curve below it (L3 returns level towards L4-L5)
+    "lenke5": dict(_COMMON, upper_end="T10", apex="L1", lower_end="L3", lumbar_apex="L4", lumbar_end="L5",
+                   lumbar_ratio=0.0, lumbar_rotation_ratio=0.0, proximal_ratio=0.5, convex_side="left"),
 }
 """Generator parameters per preset (every key may be overridden in :func:`generate`)."""
 

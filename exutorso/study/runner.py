@@ -115,7 +115,7 @@ def _client(study: Study, scheduler: str | None, n_workers: int | None, client):
         return c, {"kind": "existing", "scheduler": address}, c.close
     n = n_workers or study.data["n_workers"] or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=study.data["threads_per_worker"], processes=True,
-                           dashboard_address=None)
+                           dashboard_address=":0")
     c = Client(cluster)
 
     def close():
@@ -125,12 +125,28 @@ def _client(study: Study, scheduler: str | None, n_workers: int | None, client):
     return c, {"kind": "LocalCluster", "scheduler": cluster.scheduler_address}, close
 
 
+def _placement(client, todo: list[dict[str, Any]]) -> list[list[str] | None]:
+    """Preferred worker per task: with at least as many models as workers, the runs of
+    one model go to one worker (built once there); otherwise anywhere (each worker builds
+    each model once)."""
+    from .worker import model_key
+
+    workers = sorted(client.scheduler_info().get("workers", {}))
+    keys = list(dict.fromkeys(model_key(t["case"]) for t in todo))
+    if len(workers) < 2 or len(keys) < len(workers):
+        return [None] * len(todo)
+    where = {k: [workers[i % len(workers)]] for i, k in enumerate(keys)}
+    return [where[model_key(t["case"])] for t in todo]
+
+
 def _submit(client, todo: list[dict[str, Any]], store: RecordStore, progress: _Progress) -> list[dict[str, Any]]:
     from dask.distributed import as_completed
 
     if not todo:
         return []
-    futures = client.map(execute, todo, key=[f"exutorso-run-{t['id']}" for t in todo], pure=False)
+    futures = [client.submit(execute, t, key=f"exutorso-run-{t['id']}", pure=False,
+                             **({"workers": w, "allow_other_workers": True} if w else {}))
+               for t, w in zip(todo, _placement(client, todo))]
     by_key = {f.key: t for f, t in zip(futures, todo)}
     done = []
     for fut in as_completed(futures):

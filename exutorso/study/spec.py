@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .. import registry
 from ..case import Case, CaseError, apply_overrides, load_case
 
 
@@ -174,8 +175,13 @@ def _validate_design(d: dict[str, Any], case: Case, where: str) -> dict[str, Any
             if not isinstance(opts, dict):
                 raise StudyError(f"{where}: design.curve_types.{ct} must be a table of subject options")
             for c in d["cobb_deg"]:
-                _probe(case, {"subject.options": {**case.data["subject"]["options"], **opts, "cobb_deg": float(c)}},
-                       f"{where}: design.curve_types.{ct} at cobb_deg = {c}")
+                what = f"{where}: design.curve_types.{ct} at cobb_deg = {c}"
+                sub = _probe(case, {"subject.options": {**case.data["subject"]["options"], **opts,
+                                                        "cobb_deg": float(c)}}, what)
+                try:  # the generator checks its values when created (cheap: nothing is built)
+                    registry.create("subject", "synthetic", sub.data["subject"]["options"], what)
+                except (ValueError, registry.PluginError) as exc:
+                    raise StudyError(f"{what}: {exc}") from None
     return d
 
 

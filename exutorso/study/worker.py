@@ -106,7 +106,7 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
     t_all = time.perf_counter()
     rec: dict[str, Any] = {"id": task["id"], "index": task["index"], "group": task["group"],
                            "values": task["values"], "params": task["params"],
-                           "worker": f"{socket.gethostname()}:{os.getpid()}"}
+                           "worker": f"{socket.gethostname()}:{os.getpid()}", "started_at": time.time()}
     try:
         model, eq0, t_model, reused = _model(task["case"])
         rec["model_reused"] = reused
@@ -141,4 +141,5 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
         rec["error"] = f"{type(exc).__name__}: {exc}"
         rec["traceback"] = traceback.format_exc(limit=6)
     rec.setdefault("timings_s", {})["total"] = time.perf_counter() - t_all
+    rec["finished_at"] = time.time()
     return rec
