@@ -349,3 +349,15 @@ def test_meshes_bad_files(tmp_path, scol):
         load_landmarks(_write(tmp_path, good.replace('rib_L3 = "T3"', 'rib_L3 = "C7"')))
     with pytest.raises(ValueError, match="landmarks"):
         MeshSubject(landmarks="")
+
+
+def test_lenke5_preset_main_curve_is_thoracolumbar_convex_left():
+    s = anatomy.generate("lenke5", cobb_deg=35.0)
+    sup, inf = _normals(s)
+    cobb, up, lo = cobb_angle(sup, inf, VERTEBRAE)
+    assert abs(cobb - 35.0) < 0.1 and (up, lo) == ("T10", "L3")
+    c = {v: s.bone(v).com for v in VERTEBRAE}
+    assert c["L1"][0] - 0.5 * (c[up][0] + c[lo][0]) > 0.005  # apex displaced to +X: convex left
+    # the compensating thoracic curve above it is half as large
+    tho = list(range(0, VERTEBRAE.index(up) + 1))
+    assert cobb_angle(sup[tho], inf[tho], [VERTEBRAE[i] for i in tho])[0] == pytest.approx(17.5, abs=0.5)

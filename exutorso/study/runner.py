@@ -227,6 +227,7 @@ def run_study(study: Study, out_dir: str | Path, scheduler: str | None = None, n
         "packages": _versions(),
         "study": study.data,
         "study_file": str(study.path) if study.path else "",
+        "plugins": next((r["plugins"] for r in records if r.get("plugins")), {}),
         "cluster": cluster,
         "counts": {"runs": len(records), "ok": n_ok, "failed": len(records) - n_ok, **counts},
         "failed": [{"id": r["id"], "error": r["error"]} for r in records if r["status"] != "ok"],

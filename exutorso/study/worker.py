@@ -110,6 +110,7 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
     try:
         model, eq0, t_model, reused = _model(task["case"])
         rec["model_reused"] = reused
+        rec["plugins"] = model.plugins
         rec["timings_s"] = {"model": 0.0 if reused else t_model}
         t0 = time.perf_counter()
         if task["params"] and any(task["params"][k] != model.case.data["params"].get(k) for k in task["params"]):

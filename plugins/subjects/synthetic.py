@@ -1,6 +1,6 @@
 """Subject source ``synthetic``: the procedural adolescent torso of :mod:`exutorso.anatomy`.
 
-Options (case file ``[subject.options]``): ``preset`` ('scoliosis' or 'healthy') and every
+Options (case file ``[subject.options]``): ``preset`` ('scoliosis': Lenke 1 type, 'lenke5': Lenke 5 type, or 'healthy') and every
 generator parameter of :data:`exutorso.anatomy.DEFAULTS`; ``None`` (the default) keeps the
 preset's value. Values are checked here, with the option name in the message.
 """
