@@ -99,6 +99,19 @@ def test_sobol_sample_on_two_workers_matches_serial_runs(client, tmp_path):
     assert (tmp_path / "sobol.csv").is_file() and json.loads((tmp_path / "study.json").read_text())["counts"]["ok"] == 9
 
 
+def test_morris_on_the_skeleton(client, tmp_path):
+    raw = {"base": BONE_PADS, "design": {"kind": "sample", "method": "morris", "n": 2, "num_levels": 4, "seed": 0,
+                                         "params": {"kv_beta": [0.8, 1.2], "kv_gamma": [0.8, 1.2]}}}
+    res = et.study(raw, tmp_path, client=client, progress=False)
+    assert res.counts["ok"] == 1 + 2 * 3
+    idx = res.analysis["outputs"]["max_vertebra_displacement_mm"]["indices"]
+    # mu* (mean |elementary effect|) orders the two ratios as the local ranking of S does
+    loc = res.analysis["local"]
+    assert min(idx[p]["mu_star"] for p in idx) > 0
+    assert sorted(idx, key=lambda p: -idx[p]["mu_star"]) == sorted(idx, key=lambda p: loc[p]["local_rank"])
+    assert (tmp_path / "morris.csv").read_text().startswith("output,param,mu,mu_star,mu_star_conf,sigma")
+
+
 def _grid_study(tmp_path: Path, values, key="load.options.upper_ribs"):
     p = tmp_path / "grid.toml"
     p.write_text(f'base = "{BONE_PADS}"\nn_workers = 1\n[design]\nkind = "grid"\n[design.grid]\n'
