@@ -4,7 +4,8 @@
   per-vertebra RMS corner displacement from rest and the loaded Cobb angle):
   Sobol first- and total-order indices ``S1``, ``ST`` with their bootstrap confidence
   intervals (``sobol``; Saltelli/Jansen estimators), Morris ``mu*`` and ``sigma``
-  (``morris``) or RBD-FAST first-order indices (``latin``), each parameter beside its
+  (``morris``) or RBD-FAST first-order indices (``latin``; ``M = min(10, n / 4 - 1)``
+  harmonics), each parameter beside its
   place in the local ranking of the base run's ``S`` (column norms, 1 = largest);
 * ``tolerance_check``: per tolerance mode, the largest feature change found at the box
   corners and inside it against the bound (``max`` modes: the largest corner
@@ -56,8 +57,6 @@ def _local(base, names: list[str]) -> dict[str, dict[str, Any]]:
 
 
 def _sample(study, records, rows) -> dict[str, Any]:
-    from SALib.analyze import morris, rbd_fast, sobol
-
     d = study.design
     prob = problem(d)
     names = prob["names"]
@@ -74,23 +73,36 @@ def _sample(study, records, rows) -> dict[str, Any]:
     res: dict[str, Any] = {}
     for y in OUTPUTS:
         Y = np.array([r[y] for r in smp], dtype=float)
-        if d["method"] == "sobol":
-            si = sobol.analyze(prob, Y, calc_second_order=d["calc_second_order"], num_resamples=200,
-                               conf_level=CONF_LEVEL, seed=d["seed"], print_to_console=False)
-            keys = ("S1", "S1_conf", "ST", "ST_conf")
-        elif d["method"] == "morris":
-            p2 = {k: v for k, v in prob.items() if k != "dists"}
-            si = morris.analyze(p2, X, Y, num_levels=d["num_levels"], num_resamples=200, conf_level=CONF_LEVEL,
-                                seed=d["seed"], print_to_console=False)
-            keys = ("mu", "mu_star", "mu_star_conf", "sigma")
-        else:
-            si = rbd_fast.analyze(prob, X, Y, M=10, num_resamples=200, conf_level=CONF_LEVEL, seed=d["seed"],
-                                  print_to_console=False)
-            keys = ("S1", "S1_conf")
-        res[y] = {"mean": float(Y.mean()), "std": float(Y.std(ddof=1)), "min": float(Y.min()), "max": float(Y.max()),
-                  "indices": {n: {k: float(np.asarray(si[k])[i]) for k in keys} for i, n in enumerate(names)}}
+        try:
+            res[y] = _indices(d, prob, X, Y)
+        except (ValueError, ZeroDivisionError, FloatingPointError, IndexError) as exc:
+            # e.g. RBD-FAST's bootstrap on too few runs: the runs stay, the indices are not given
+            res[y] = {"error": f"SALib {d['method']} analysis of {y} failed ({type(exc).__name__}: {exc}); "
+                               "more runs (design.n) are needed"}
     out["outputs"] = res
     return out
+
+
+def _indices(d, prob, X, Y) -> dict[str, Any]:
+    from SALib.analyze import morris, rbd_fast, sobol
+
+    names = prob["names"]
+    if d["method"] == "sobol":
+        si = sobol.analyze(prob, Y, calc_second_order=d["calc_second_order"], num_resamples=200,
+                           conf_level=CONF_LEVEL, seed=d["seed"], print_to_console=False)
+        keys = ("S1", "S1_conf", "ST", "ST_conf")
+    elif d["method"] == "morris":
+        p2 = {k: v for k, v in prob.items() if k != "dists"}
+        si = morris.analyze(p2, X, Y, num_levels=d["num_levels"], num_resamples=200, conf_level=CONF_LEVEL,
+                            seed=d["seed"], print_to_console=False)
+        keys = ("mu", "mu_star", "mu_star_conf", "sigma")
+    else:
+        # M harmonics (SALib's default 10); its bootstrap on half the runs needs n / 2 > 2 M
+        si = rbd_fast.analyze(prob, X, Y, M=min(10, max(1, len(Y) // 4 - 1)), num_resamples=200, conf_level=CONF_LEVEL, seed=d["seed"],
+                              print_to_console=False)
+        keys = ("S1", "S1_conf")
+    return {"mean": float(Y.mean()), "std": float(Y.std(ddof=1)), "min": float(Y.min()), "max": float(Y.max()),
+            "indices": {n: {k: float(np.asarray(si[k])[i]) for k in keys} for i, n in enumerate(names)}}
 
 
 def _tolerance(study, records, rows) -> dict[str, Any]:
@@ -199,7 +211,7 @@ def write(out: Path, study, ana: dict[str, Any]) -> None:
         name = {"sobol": "sobol.csv", "morris": "morris.csv", "latin": "rbd_fast.csv"}[ana["method"]]
         rows = []
         for y, res in ana["outputs"].items():
-            for p, idx in res["indices"].items():
+            for p, idx in res.get("indices", {}).items():
                 rows.append({"output": y, "param": p, **idx, **ana["local"].get(p, {})})
         write_text(out / name, _csv(rows))
     elif kind == "tolerance_check":
@@ -218,6 +230,9 @@ def summary_lines(ana: dict[str, Any]) -> list[str]:
         if "error" in ana:
             return [f"analysis  {ana['error']}"]
         for y, res in ana["outputs"].items():
+            if "error" in res:
+                lines.append(f"analysis  {res['error']}")
+                continue
             idx = res["indices"]
             key = "ST" if ana["method"] == "sobol" else "mu_star" if ana["method"] == "morris" else "S1"
             top = sorted(idx, key=lambda p: -idx[p][key])[:5]
