@@ -103,7 +103,10 @@ def scaling(case_file: Path, overrides: list[str], n_tets: int, samples: int, se
                   "runs_phase_s": res.summary["timings_s"]["runs"],
                   "steady_runs": len(steady), "steady_s": t_last - t_steady0,
                   "steady_runs_per_s": len(steady) / (t_last - t_steady0) if t_last > t_steady0 else float("nan"),
-                  "per_run_solve_s_median": statistics.median(r["timings_s"]["solve"] for r in recs)}
+                  "per_run_solve_s_median": statistics.median(r["timings_s"]["solve"] for r in recs),
+                  # CPU time over wall time of a run: 1 when the worker had a core to itself
+                  "per_run_cpu_over_wall_median": statistics.median(r["timings_s"]["cpu"] / r["timings_s"]["total"]
+                                                                    for r in recs)}
     out["speedup_wall"] = out[1]["runs_phase_s"] / out[2]["runs_phase_s"]
     out["speedup_steady"] = out[2]["steady_runs_per_s"] / out[1]["steady_runs_per_s"]
     return out
@@ -132,7 +135,8 @@ def main(argv=None) -> int:
         s = res["scaling"] = scaling(Path(a.case), a.set, a.scaling_tets, a.samples, a.seed)
         for n in (1, 2):
             print(f"{n} worker(s): {s[n]['runs']} runs in {s[n]['runs_phase_s']:.1f} s, steady "
-                  f"{s[n]['steady_runs_per_s']:.2f} runs/s")
+                  f"{s[n]['steady_runs_per_s']:.2f} runs/s, solve {s[n]['per_run_solve_s_median']:.2f} s per run, "
+                  f"CPU/wall {s[n]['per_run_cpu_over_wall_median']:.2f}")
         print(f"speed-up 2 vs 1 worker: {s['speedup_wall']:.2f} x (run phase), {s['speedup_steady']:.2f} x (steady)")
     res["loadavg_end"] = os.getloadavg()
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -103,7 +103,7 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
     from .. import api
     from ..equilibrium import SolveSettings
 
-    t_all = time.perf_counter()
+    t_all, cpu_all = time.perf_counter(), time.process_time()
     rec: dict[str, Any] = {"id": task["id"], "index": task["index"], "group": task["group"],
                            "values": task["values"], "params": task["params"],
                            "worker": f"{socket.gethostname()}:{os.getpid()}", "started_at": time.time()}
@@ -142,5 +142,6 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
         rec["error"] = f"{type(exc).__name__}: {exc}"
         rec["traceback"] = traceback.format_exc(limit=6)
     rec.setdefault("timings_s", {})["total"] = time.perf_counter() - t_all
+    rec["timings_s"]["cpu"] = time.process_time() - cpu_all  # this process's CPU time (BLAS threads included)
     rec["finished_at"] = time.time()
     return rec
