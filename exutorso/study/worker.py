@@ -123,7 +123,10 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
         else:
             m, eq = model, eq0
             rec["warm_start"] = False
-        rec["timings_s"]["solve"] = time.perf_counter() - t0 if m is not model else eq0.timings.get("solve_s", 0.0)
+        if m is not model:
+            rec["timings_s"]["solve"] = time.perf_counter() - t0
+        else:  # the model's own equilibrium: solved with the model (0 when it was kept from before)
+            rec["timings_s"]["solve"] = 0.0 if reused else eq0.timings.get("solve_s", 0.0)
         out, arrays = _outputs(m, eq)
         rec["outputs"] = out
         if not eq.converged:
