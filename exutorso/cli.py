@@ -1,7 +1,7 @@
 """Command line: ``exutorso run CASE --out DIR [--set key=value ...] [--vtk]``,
 ``exutorso report DIR [DIR ...]`` (rebuild a run's report, or compare runs, without
-re-solving), ``exutorso plugins [--json]``, ``exutorso case CASE`` (print the resolved
-case). ``--quiet`` / ``--verbose`` on ``run`` and ``report``: progress bars (on a terminal
+re-solving), ``exutorso study STUDY --out DIR`` (many runs on Dask), ``exutorso plugins
+[--json]``, ``exutorso case CASE`` (print the resolved case). ``--quiet`` / ``--verbose`` on ``run`` and ``report``: progress bars (on a terminal
 only) and the summary off, or the log and the timings on. Every command takes
 ``--plugin-path DIR`` (repeatable): folders of plugin files to load first.
 
@@ -116,7 +116,7 @@ def _exit_code(s: dict) -> int:
     return EXIT_OK
 
 
-def _report(args) -> int:
+def _report_cmd(args) -> int:
     from .report import write_report, write_vtk
 
     _feedback(args)
@@ -131,6 +131,26 @@ def _report(args) -> int:
             if not args.quiet:
                 print(f"paraview  {pvd}")
     return 0
+
+
+def _study(args) -> int:
+    from .study import load_study, run_study
+    from .study.analysis import summary_lines
+
+    st = load_study(args.study, overrides=args.set)
+    res = run_study(st, args.out, scheduler=args.scheduler, n_workers=args.workers, retry_failed=args.retry_failed)
+    s = res.summary
+    c = s["counts"]
+    print(f"study     {args.study}  ->  {args.out}")
+    print(f"design    {st.design['kind']}: {c['runs']} runs ({c['run']} run now, {c['reused']} reused), "
+          f"{c['ok']} ok, {c['failed']} failed")
+    print(f"cluster   {s['cluster']['kind']} {s['cluster']['scheduler']}, {s['cluster']['n_workers']} workers")
+    for line in summary_lines(res.analysis):
+        print(line)
+    for f in s["failed"][:5]:
+        print(f"failed    {f['id']}: {f['error']}")
+    print(f"time      {s['timings_s']['total']:.2f} s")
+    return 0 if c["failed"] == 0 else 4
 
 
 def _plugin_rows() -> list[dict]:
@@ -219,11 +239,21 @@ def main(argv: list[str] | None = None) -> int:
     rp.add_argument("--out", type=Path, default=None, help="the HTML file to write (default: DIR/report.html for "
                     "one folder, report_<a>_vs_<b>.html here for several)")
     rp.add_argument("--vtk", action="store_true", help="also write each folder's ParaView files (DIR/vtk/)")
-    rp.set_defaults(func=_report)
+    rp.set_defaults(func=_report_cmd)
     c = sub.add_parser("case", parents=[common], help="print the resolved case (every default filled in)")
     c.add_argument("case")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     c.set_defaults(func=_case)
+    st = sub.add_parser("study", parents=[common], help="run (or resume) a study of many runs on Dask; write results to --out")
+    st.add_argument("study")
+    st.add_argument("--out", required=True, help="study directory (re-running it resumes)")
+    st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a study value, e.g. design.n=128 or set=['tissue.n_tets=4000'] (repeatable)")
+    st.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="address of an existing Dask scheduler (default: study.scheduler, else a LocalCluster)")
+    st.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one per core)")
+    st.add_argument("--retry-failed", action="store_true", help="re-run the runs recorded as failed")
+    st.set_defaults(func=_study)
     pl = sub.add_parser("plugins", parents=[common],
                         help="list the registered plugins: kind, name, version, origin, description, parameters")
     pl.add_argument("--json", action="store_true", help="machine-readable: versions, options, origins")
@@ -239,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException as exc:  # noqa: BLE001 - every error ends in one message and an exit code
         if verbose:
             traceback.print_exc()
-        return _report(exc, args)
+        return _report_error(exc, args)
     finally:
         restore_signal_handlers(previous)
 
@@ -255,7 +285,7 @@ def _stage(tb) -> str:
     return stage
 
 
-def _report(exc: BaseException, args) -> int:
+def _report_error(exc: BaseException, args) -> int:
     """One line (or paragraph) on stderr for an error, and its exit code."""
     sig = exc.signal_name if isinstance(exc, Interrupted) else interrupted["signal"]
     if isinstance(exc, KeyboardInterrupt) or sig:

@@ -554,7 +554,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     if contact is not None and not contact.continuing:  # a new put-on: anchors where the skin is, no friction
         contact.reset(asm.pair_points(q))
     dt_max = 1.0 / max(1, settings.load_steps)
-    t_done, dt = 0.0, dt_max
+    t_done, dt = 0.0, (1.0 if settings.q0 is not None else dt_max)  # warm start: the full load at once
     ok = True
     bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
     cuts, recoveries = 0, 0
