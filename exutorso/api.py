@@ -416,6 +416,10 @@ def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
         summary["sensitivity"]["brace"] = case.data["sensitivity"]["brace"] if contact is not None else "none"
     if not eq.converged:
         summary = _failed_summary(summary, model)
+        if contact is not None:  # the totals of a state that is no equilibrium are no result
+            summary["load"]["contact"] = {k: contact[k] for k in ("converged", "put_on", "friction_rounds")}
+            summary["load"].pop("total_N", None)
+            summary["load"].pop("resultant_N", None)
     out = None
     if out_dir is not None:
         out = Path(out_dir)
@@ -439,11 +443,13 @@ def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
             nf = field_model.loads.node_force
             ids = np.flatnonzero(np.linalg.norm(nf, axis=1) > 0)
             write_npz(out / "skin_forces.npz", points=model.tissue.mesh.nodes[ids], forces=nf[ids], node_ids=ids)
-        if contact is not None:
+        if contact is not None and eq.converged:
             _write_brace(out, model, eq)
         if sens is not None:
             _write_sensitivity(out, model, sens)
         write_json(out / "result.json", summary)
+        if not eq.converged:  # no figures, report or geometry of a state that is no result
+            return Run(model=model, equilibrium=eq, summary=summary, out_dir=out)
         write_geometry(out, model, eq)
         if case.data["output"]["report"]:
             with progress.stage("report.html and figures"):

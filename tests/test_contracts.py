@@ -62,7 +62,7 @@ def test_load_contract_and_balance(name, coarse, tmp_path):
     ids, normals, areas = skin_nodes_and_normals(model.tissue.mesh)
     ctx = LoadContext(subject=model.subject, bone_names=model.bone_names, com=model.com,
                       skin=SkinInfo(ids, model.tissue.mesh.nodes[ids], normals, areas),
-                      n_nodes=len(model.tissue.mesh.nodes), base_dir=c.base_dir)
+                      n_nodes=len(model.tissue.mesh.nodes), base_dir=c.base_dir, skin_surface=model.tissue.skin)
     testing.check_load(testing.instance("load", name, c.data["load"]["options"]), ctx)
     testing.check_load_balance(model, et.solve(model))
 

@@ -83,11 +83,19 @@ def test_shipped_case_runs(tmp_path, name):
     r = et.run(et.load_case(CASES / f"{name}.toml", overrides=COARSE[name]), out_dir=tmp_path)
     res = json.loads((tmp_path / "result.json").read_text())
     assert res["model"]["n_bodies"] == 43 and res["model"]["n_joints"] == 61
-    assert res["model"]["n_dof"] == 6 * 43 + res["model"].get("n_free_nodes", 0) * 3
+    contact = "contact" in res["load"]  # a contact brace: its two halves add 12 coordinates
+    assert res["model"]["n_dof"] == 6 * 43 + res["model"].get("n_free_nodes", 0) * 3 + 12 * contact
     assert res["solver"]["converged"] is True
     assert res["solver"]["residual_norm"] < 1e-6
-    assert abs(res["load"]["total_N"] - 250.0) < 1e-9
-    assert np.allclose(res["load"]["resultant_N"][0], 0.0, atol=1e-9)  # the pads balance laterally
+    if contact:  # the straps are tightened until the skin carries the target normal force
+        assert abs(res["load"]["contact"]["total_normal_N"] - 250.0) <= 0.5
+        assert np.allclose(res["load"]["resultant_N"], 0.0, atol=1e-6)  # the brace is a free body
+    elif name == "healthy":  # the scoliosis brace's contact field, carried over
+        assert abs(res["load"]["source_contact"]["total_normal_N"] - 250.0) <= 0.5
+        assert np.allclose(res["load"]["resultant_N"], 0.0, atol=1e-6)
+    else:
+        assert abs(res["load"]["total_N"] - 250.0) < 1e-9
+        assert np.allclose(res["load"]["resultant_N"][0], 0.0, atol=1e-9)  # the pads balance laterally
     target = 3.0 if name == "healthy" else 32.0
     assert abs(res["cobb_deg"]["rest"] - target) < 1.0
     assert res["cobb_deg"]["loaded"] != res["cobb_deg"]["rest"]
