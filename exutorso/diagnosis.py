@@ -283,6 +283,12 @@ CAUSES = {
                        "raise solve.load_steps or lower the load",
     "iteration_limit": "a load step needed more than solve.max_iterations Newton iterations; raise it or "
                        "solve.load_steps",
+    "contact_not_settled": "the brace's friction thresholds kept changing (Coulomb's law as successive Tresca "
+                           "problems did not reach its fixed point): the brace slides without finding a place; "
+                           "lower load.options.friction, add load steps, or check the pads and trim lines",
+    "target_force_not_reached": "the strap tension could not be fitted to the target total normal force: the "
+                                "brace cannot press that hard with this shape (pads too shallow, too large a "
+                                "liner gap) or the put-on failed at some tension; see load.contact.put_on",
 }
 
 

@@ -569,6 +569,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         if good and contact is not None:  # Coulomb friction: the step's thresholds to their fixed point
             good, q_new, why, its = coulomb_fixed_point(contact, asm, q_new, t, load_step, fixed_point)
             iterations += its
+            if not good and "did not settle" in why:
+                failure["reason"] = "contact_not_settled"
         bar.update(t_done if not good else t, it, e)
         if good:
             q, t_done = q_new, t
