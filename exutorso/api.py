@@ -369,7 +369,11 @@ def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
     with progress.stage("building the model (subject, tissue mesh, loads)"):
         model = build(case)
     t_build = time.perf_counter() - t0
-    eq = solve(model)
+    if model.loads.contact is not None:
+        with progress.stage("putting the brace on (contact solves, strap tension fitted to the target force)"):
+            eq = solve(model)
+    else:
+        eq = solve(model)
     contact = None
     sens_model, sens_eq = model, eq
     if model.loads.contact is not None:

@@ -314,3 +314,28 @@ def test_in_contact_sensitivities_against_finite_differences(brace_run):
     fine_h = _held_brace_fd_errors(r.model, r.equilibrium, 1e-4)
     assert all(fine_h[p] < coarse_h[p] for p in fine_h), (coarse_h, fine_h)
     assert max(fine_h.values()) < 0.05, fine_h
+
+
+def test_a_brace_that_does_not_enclose_the_torso_is_refused(brace_run, tmp_path):
+    import trimesh
+
+    r, _ = brace_run
+    c = r.model.com[r.model.bone_names.index("T8")]
+    trimesh.creation.icosphere(radius=0.03).apply_translation(c).export(tmp_path / "ball.stl")
+    case = et.load_case("cases/scoliosis.toml", overrides=COARSE + [
+        f"load.options.mesh='{tmp_path / 'ball.stl'}'", "load.options.mesh_units='m'"])
+    with pytest.raises(et.CaseError, match="enclose the torso"):
+        et.build(case)
+
+
+def test_friction_that_does_not_settle_is_diagnosed(monkeypatch):
+    """A Coulomb fixed point allowed a single round cannot settle the plate's friction: the
+    solve fails with reason contact_not_settled instead of returning an unsettled state."""
+    import plugins.engines.exudyn_engine as ex
+
+    monkeypatch.setattr(ex.coulomb_fixed_point, "__defaults__", (1, 1e-3))
+    model, _ = _plate_model(200.0, 30.0, mu=0.5)
+    eq = ExudynEngine().solve(model, SolveSettings(load_steps=2, rel_tol=1e-10, abs_tol=1e-6))
+    assert not eq.converged
+    assert eq.engine["reason"] == "contact_not_settled"
+    assert "did not settle" in eq.engine["message"]
