@@ -310,7 +310,7 @@ def test_in_contact_sensitivities_against_finite_differences(brace_run):
     assert e0.converged
     assert max(_held_brace_fd_errors(m0, e0, 1e-3).values()) < 1e-5
     r, _ = brace_run
-    coarse_h = _held_brace_fd_errors(r.model, r.equilibrium, 1e-2)
+    coarse_h = _held_brace_fd_errors(r.model, r.equilibrium, 1e-3)
     fine_h = _held_brace_fd_errors(r.model, r.equilibrium, 1e-4)
     assert all(fine_h[p] < coarse_h[p] for p in fine_h), (coarse_h, fine_h)
     assert max(fine_h.values()) < 0.05, fine_h

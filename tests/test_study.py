@@ -20,7 +20,7 @@ from exutorso.study import StudyError, load_study, read_table, study_from_dict
 from exutorso.study.designs import tasks
 
 ROOT = Path(__file__).resolve().parents[1]
-SCOLIOSIS = str(ROOT / "cases" / "scoliosis.toml")
+SCOLIOSIS = str(ROOT / "cases" / "scoliosis_pads.toml")  # the runner machinery, on the fast pad case
 BONE_PADS = str(ROOT / "cases" / "bone_pads.toml")
 COARSE = ["tissue.n_tets=2500", "sensitivity.enabled=false"]
 EXE = str(Path(sys.executable).parent / "exutorso")

@@ -5,7 +5,8 @@ dropped), keyed by the part of the case that defines the model (subject, joints,
 supports, loads, solver and its own parameter ratios; not the sensitivity or output tables).
 With a model goes its equilibrium at the case's own parameter ratios, solved from rest
 once; every run with other ratios is ``model.with_params(ratios)`` solved from that
-equilibrium (``SolveSettings.q0``, with ``warm_start``), so a parameter sample costs
+equilibrium (``SolveSettings.q0``, with ``warm_start``; a contact brace is put on once per model and
+its skin field then held fixed), so a parameter sample costs
 the solve alone, without the subject generator, the mesher or the cold load steps.
 
 :func:`execute` never raises: a run that fails returns a record with ``status =
@@ -50,6 +51,11 @@ def _model(case_data: dict[str, Any]):
     case = Case(data=case_data)
     model = api.build(case)
     eq = api.solve(model)
+    if model.loads.contact is not None and eq.converged:
+        # a contact brace: put on once per model, then its skin field is the fixed load of every
+        # parameter sample (the paper's assumption, and the one the sensitivities S make), so a
+        # sample is a warm-started torso solve, not a new put-on along another friction path
+        model, eq = api.fixed_field(model, eq)
     t = time.perf_counter() - t0
     _MODELS[key] = (model, eq, t)
     while len(_MODELS) > CACHE_SIZE:
