@@ -6,6 +6,8 @@ and the report says what run option would produce it.
 
 from __future__ import annotations
 
+import re
+
 import csv
 import json
 from dataclasses import dataclass, field
@@ -51,7 +53,10 @@ class RunData:
     @property
     def label(self) -> str:
         """A short label: the case name, and the folder when it differs."""
-        return self.name if self.name == self.path.name else f"{self.name} ({self.path.name})"
+        folder = self.path.name
+        m = re.fullmatch(r"\.(.+)\.partial-\d+", folder)  # a run still in its staging folder
+        folder = m.group(1) if m else folder
+        return self.name if self.name == folder else f"{self.name} ({folder})"
 
 
 def _npz(path: Path) -> dict[str, np.ndarray] | None:
