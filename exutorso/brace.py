@@ -285,13 +285,19 @@ class BraceShape:
         return trimesh.util.concatenate(parts)
 
 
-def _skin_radius(skin, axis: Axis, grid: Grid) -> np.ndarray:
-    """``(ny, nphi)`` radius of the skin surface along rays from the axis [m]."""
+def _radial_rays(axis: Axis, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Origins on the axis and horizontal outward directions ``(ny * nphi, 3)`` of the grid's rays."""
     YY, PP = np.meshgrid(grid.Y, grid.phi, indexing="ij")
     cx, cz, _, _ = axis(YY.ravel())
     o = np.column_stack([cx, YY.ravel(), cz])
     d = np.column_stack([np.cos(PP.ravel()), np.zeros(PP.size), np.sin(PP.ravel())])
-    R = ray_radius(skin, o, d)
+    return o, d
+
+
+def _skin_radius(skin, axis: Axis, grid: Grid) -> np.ndarray:
+    """``(ny, nphi)`` radius of the skin surface along rays from the axis [m]."""
+    YY, _ = np.meshgrid(grid.Y, grid.phi, indexing="ij")
+    R = ray_radius(skin, *_radial_rays(axis, grid))
     if np.isnan(R).any():
         bad = np.isnan(R).reshape(YY.shape)
         rows = np.flatnonzero(bad.any(axis=1))
@@ -313,6 +319,37 @@ def ray_radius(mesh, origins: np.ndarray, directions: np.ndarray, largest: bool 
         first = np.unique(ray, return_index=True)[1]
         out[ray[first]] = dist[first]
     return out
+
+
+@dataclass
+class _Frame:
+    """The brace grid about a skin: grid and axis, the skin radius ``Rs (ny, nphi)``, the grid's
+    heights and angles ``YY``, ``PP``, and the trim heights [m]."""
+
+    grid: Grid
+    axis: Axis
+    Rs: np.ndarray
+    YY: np.ndarray
+    PP: np.ndarray
+    y_top: float
+    y_bot: float
+    heights: np.ndarray
+
+
+def _frame(skin, bone_names: list[str], com: np.ndarray, trim_levels, grid_dy: float, grid_nphi: int) -> _Frame:
+    """The grid of a brace between ``trim_levels`` (plus 5 cm) around ``skin``."""
+    heights = vertebra_heights(bone_names, com)
+    y_top, y_bot = level_height(trim_levels[0], heights), level_height(trim_levels[1], heights)
+    if not y_top > y_bot:
+        raise ValueError(f"brace: trim_levels = {list(trim_levels)} must be [top, bottom] with top above bottom")
+    margin = 0.05
+    pts = np.asarray(skin.vertices)
+    lo, hi = max(y_bot - margin, pts[:, 1].min() + 0.01), min(y_top + margin, pts[:, 1].max() - 0.01)
+    ny = int(np.ceil((hi - lo) / grid_dy)) + 1
+    grid = Grid(lo, (hi - lo) / (ny - 1), ny, grid_nphi)
+    axis = Axis.fit(grid, pts)
+    YY, PP = np.meshgrid(grid.Y, grid.phi, indexing="ij")
+    return _Frame(grid, axis, _skin_radius(skin, axis, grid), YY, PP, y_top, y_bot, heights)
 
 
 def _arc_beyond(phi: np.ndarray, start: float, end: float) -> np.ndarray:
@@ -355,18 +392,9 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
     read from a file) instead of ``R_skin + liner_gap``; where it lies inside ``R_skin +
     liner_gap`` the difference is taken as its pads (pushed in with the put-on factor).
     """
-    heights = vertebra_heights(bone_names, com)
-    y_top, y_bot = level_height(trim_levels[0], heights), level_height(trim_levels[1], heights)
-    if not y_top > y_bot:
-        raise ValueError(f"brace: trim_levels = {list(trim_levels)} must be [top, bottom] with top above bottom")
-    margin = 0.05
-    pts = np.asarray(skin.vertices)
-    lo, hi = max(y_bot - margin, pts[:, 1].min() + 0.01), min(y_top + margin, pts[:, 1].max() - 0.01)
-    ny = int(np.ceil((hi - lo) / grid_dy)) + 1
-    grid = Grid(lo, (hi - lo) / (ny - 1), ny, grid_nphi)
-    axis = Axis.fit(grid, pts)
-    Rs = _skin_radius(skin, axis, grid)
-    YY, PP = np.meshgrid(grid.Y, grid.phi, indexing="ij")
+    fr = _frame(skin, bone_names, com, trim_levels, grid_dy, grid_nphi)
+    grid, axis, Rs, YY, PP, y_top, y_bot, heights = (fr.grid, fr.axis, fr.Rs, fr.YY, fr.PP, fr.y_top, fr.y_bot,
+                                                     fr.heights)
     base0 = Rs + liner_gap
     pad_field = np.zeros_like(Rs)
     if inner_radius is not None:
@@ -444,20 +472,9 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
         raise ValueError(f"brace mesh {path}: its size is {ratio.max():.3g} times the skin's along an axis (read "
                          f"in {units!r}); check the brace units ('m' or 'mm')")
     mesh = trimesh.Trimesh(V, np.asarray(mesh.faces), process=False)
-    heights = vertebra_heights(bone_names, com)
-    y_top, y_bot = level_height(trim_levels[0], heights), level_height(trim_levels[1], heights)
-    pts = np.asarray(skin.vertices)
-    margin = 0.05
-    lo, hi = max(y_bot - margin, pts[:, 1].min() + 0.01), min(y_top + margin, pts[:, 1].max() - 0.01)
-    ny = int(np.ceil((hi - lo) / grid_dy)) + 1
-    grid = Grid(lo, (hi - lo) / (ny - 1), ny, grid_nphi)
-    axis = Axis.fit(grid, pts)
-    Rs = _skin_radius(skin, axis, grid)
-    YY, PP = np.meshgrid(grid.Y, grid.phi, indexing="ij")
-    cx, cz, _, _ = axis(YY.ravel())
-    o = np.column_stack([cx, YY.ravel(), cz])
-    d = np.column_stack([np.cos(PP.ravel()), np.zeros(PP.size), np.sin(PP.ravel())])
-    R = ray_radius(mesh, o, d).reshape(YY.shape)
+    fr = _frame(skin, bone_names, com, trim_levels, grid_dy, grid_nphi)
+    grid, Rs, YY, y_top, y_bot = fr.grid, fr.Rs, fr.YY, fr.y_top, fr.y_bot
+    R = ray_radius(mesh, *_radial_rays(fr.axis, grid)).reshape(YY.shape)
     inside = (YY <= y_top) & (YY >= y_bot)
     hit = ~np.isnan(R) & inside
     if hit.sum() < 0.3 * inside.sum():
