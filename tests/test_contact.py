@@ -280,13 +280,24 @@ def _held_brace_fd_errors(model, eq, h):
         keep = ft.free < asm.brace0
         free = ft.free[keep]
         q = eq.q.copy()
-        for _ in range(30):
+        hist = []
+        for _ in range(40):
             g = asm.gradient(q)[free]
-            if np.linalg.norm(g) < 1e-9:
+            hist.append(float(np.linalg.norm(g)))
+            if hist[-1] < 1e-9:
                 break
-            q[free] -= spla.spsolve(ft(q, 1.0)[keep][:, keep].tocsc(), g)
+            dq = spla.spsolve(ft(q, 1.0)[keep][:, keep].tocsc(), g)
+            a = 1.0  # backtracking on the potential (the held problem minimises it)
+            E0 = asm.potential(q, 1.0)
+            while a > 1e-4:
+                qn = q.copy()
+                qn[free] -= a * dq
+                if asm.potential(qn, 1.0) <= E0 - 1e-4 * a * float(g @ dq) or hist[-1] < 1e-6:
+                    break
+                a *= 0.5
+            q = qn
         else:
-            raise AssertionError("held-brace Newton did not converge")
+            raise AssertionError(f"held-brace Newton did not converge: {hist[-5:]}")
         p, A = asm.bone_pose(q)
         return feature_points(m, p, A).ravel()
 
