@@ -304,7 +304,7 @@ class BraceContact:
         return ch
 
     # ------------------------------------------------------------- summary
-    def summary(self, y, s: float, nodes_area: np.ndarray | None = None) -> dict[str, Any]:
+    def summary(self, y, s: float) -> dict[str, Any]:
         """Totals of a contact state (for ``result.json``'s ``load.contact``)."""
         fr = self.forces(y, s)
         act = fr["active"]
