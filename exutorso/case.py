@@ -389,15 +389,21 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     return Case(data=data, path=path)
 
 
+def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
+    """The table of a TOML file; ``error`` (naming the file as ``what``) when it is missing or
+    not valid TOML."""
+    if not path.is_file():
+        raise error(f"{what} {path} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
+
+
 def load_case(path: str | Path, overrides: list[str] | dict[str, Any] | None = None) -> Case:
     """Read, override and validate a case file."""
     path = Path(path)
-    if not path.is_file():
-        raise CaseError(f"case file {path} does not exist")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise CaseError(f"{path}: not valid TOML: {exc}") from None
+    raw = read_toml(path, "case file", CaseError)
     if overrides:
         apply_overrides(raw, overrides, where=f"{path} (--set)")
     return validate(raw, where=str(path), path=path)

@@ -328,7 +328,7 @@ def resolve_options(kind: str, name: str, given: dict[str, Any] | None, where: s
                 f"valid: {sorted(cls.options)}"
             )
         default = cls.options[key]
-        if default is not None and not _type_ok(default, val):
+        if default is not None and not type_ok(default, val):
             raise PluginError(
                 f"{where}: option {key!r} of {kind} plugin {name!r} must be {type(default).__name__}, got {val!r}"
             )
@@ -336,7 +336,9 @@ def resolve_options(kind: str, name: str, given: dict[str, Any] | None, where: s
     return out
 
 
-def _type_ok(default: Any, val: Any) -> bool:
+def type_ok(default: Any, val: Any) -> bool:
+    """Whether ``val`` may replace the default ``default`` of an option (a float accepts an
+    int, a bool is not a number)."""
     if isinstance(default, bool):
         return isinstance(val, bool)
     if isinstance(default, float):

@@ -21,13 +21,12 @@ of the wrong type are errors naming the key and the file; ``--set`` overrides
 from __future__ import annotations
 
 import copy
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .. import registry
-from ..case import Case, CaseError, apply_overrides, load_case
+from ..case import Case, CaseError, apply_overrides, load_case, read_toml
 
 
 class StudyError(CaseError):
@@ -63,22 +62,6 @@ class Study:
         return self.data["design"]
 
 
-def _type_ok(default: Any, val: Any) -> bool:
-    if isinstance(default, bool):
-        return isinstance(val, bool)
-    if isinstance(default, float):
-        return isinstance(val, (int, float)) and not isinstance(val, bool)
-    if isinstance(default, int):
-        return isinstance(val, int) and not isinstance(val, bool)
-    if isinstance(default, str):
-        return isinstance(val, str)
-    if isinstance(default, list):
-        return isinstance(val, list)
-    if isinstance(default, dict):
-        return isinstance(val, dict)
-    return True
-
-
 def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
     out = {}
     for key in given:
@@ -89,7 +72,7 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
             out[key] = copy.deepcopy(default)
             continue
         val = given[key]
-        if not _type_ok(default, val):
+        if default is not None and not registry.type_ok(default, val):
             raise StudyError(f"{where}: {prefix + key} must be {type(default).__name__}, got {val!r}")
         out[key] = float(val) if isinstance(default, float) else copy.deepcopy(val)
     return out
@@ -219,12 +202,7 @@ def validate_study(raw: dict[str, Any], where: str, path: Path | None = None) ->
 def load_study(path: str | Path, overrides: list[str] | None = None) -> Study:
     """Read, override (``--set`` style, e.g. ``design.n=128``) and validate a study file."""
     path = Path(path)
-    if not path.is_file():
-        raise StudyError(f"study file {path} does not exist")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(f"{path}: not valid TOML: {exc}") from None
+    raw = read_toml(path, "study file", StudyError)
     if overrides:
         apply_overrides(raw, overrides, where=f"{path} (--set)")
     return validate_study(raw, where=str(path), path=path)
