@@ -47,8 +47,8 @@ def worker(args) -> dict:
     import exutorso as et
     from exutorso import linalg
     from exutorso.api import engine_of, sensitivities as sensitivity
-    from exutorso.assembly import RxyzAssembly
-    from exutorso.equilibrium import SolveSettings, feature_points
+    from exutorso.mechanics.assembly import RxyzAssembly
+    from exutorso.solve.equilibrium import SolveSettings, feature_points
 
     overrides = BASE_OVERRIDES + list(args.set) + ([f"tissue.n_tets={args.n_tets}"] if args.n_tets else [])
     case = et.load_case(args.case, overrides=overrides)

@@ -35,8 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 import exutorso as et  # noqa: E402
 from exutorso.api import engine_of  # noqa: E402
-from exutorso.equilibrium import SolveSettings  # noqa: E402
-from exutorso.params import GROUPED  # noqa: E402
+from exutorso.solve.equilibrium import SolveSettings  # noqa: E402
+from exutorso.mechanics.params import GROUPED  # noqa: E402
 
 
 def per_sample(case_file: Path, overrides: list[str], repeats: int, seed: int) -> dict:

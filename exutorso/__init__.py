@@ -13,8 +13,48 @@ The public API (see :mod:`exutorso.api`)::
 
 __version__ = "0.1.0"
 
+import importlib as _importlib
+import importlib.abc as _abc
+import importlib.util as _util
+import sys as _sys
+
+# The package is laid out by layer (geometry, mechanics, solve, analysis, study, report,
+# and the face: case, model, api, cli). The modules that used to sit flat in the package
+# keep their old names: ``import exutorso.mesh`` is ``exutorso.geometry.mesh``, the same
+# module object, so scripts, pickles and plugins written against the old names work.
+MOVED_MODULES = {
+    "anatomy": "geometry.anatomy", "subject": "geometry.subject", "mesh": "geometry.mesh",
+    "refine": "geometry.refine", "skinmap": "geometry.skinmap", "features": "geometry.features",
+    "rotations": "mechanics.rotations", "joints": "mechanics.joints", "params": "mechanics.params",
+    "tissue": "mechanics.tissue", "regions": "mechanics.regions", "loads": "mechanics.loads",
+    "assembly": "mechanics.assembly", "contact": "mechanics.contact", "brace": "mechanics.brace",
+    "linalg": "solve.linalg", "equilibrium": "solve.equilibrium", "linearization": "solve.linearization",
+    "fitting": "solve.fitting", "diagnosis": "solve.diagnosis",
+    "sensitivity": "analysis.sensitivity", "convergence": "study.convergence",
+}
+
+
+class _MovedModuleFinder(_abc.MetaPathFinder, _abc.Loader):
+    """``exutorso.<old name>`` -> the module at its new place (see ``MOVED_MODULES``)."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        head, _, tail = fullname.partition(".")
+        if head == __name__ and tail in MOVED_MODULES:
+            return _util.spec_from_loader(fullname, self)
+        return None
+
+    def create_module(self, spec):
+        return _importlib.import_module(f"{__name__}.{MOVED_MODULES[spec.name.partition('.')[2]]}")
+
+    def exec_module(self, module):
+        pass
+
+
+if not any(isinstance(f, _MovedModuleFinder) for f in _sys.meta_path):
+    _sys.meta_path.append(_MovedModuleFinder())
+
 from .case import Case, CaseError, case_from_dict, load_case  # noqa: E402
-from . import study as _study_package  # noqa: E402,F401  (loaded first: et.study below is the function)
+from . import study as _study_package  # noqa: E402, F401  (loaded first: et.study below is the function)
 from .api import analyse, build, run, sensitivities, solve, study  # noqa: E402
 from .results import read_results  # noqa: E402
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .joints import JointSet
-from .loads import Loads
+from .mechanics.joints import JointSet
+from .mechanics.loads import Loads
 from .model import Model, Support
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import __version__, registry
 from .case import Case, dumps_toml
-from .equilibrium import Equilibrium, SolveSettings, feature_points, rest_state, spine_angles
+from .solve.equilibrium import Equilibrium, SolveSettings, feature_points, rest_state, spine_angles
 from .model import Model, build_model  # noqa: F401  (build_model: reuse a subject)
 from .report import progress, write_report, write_vtk
 from .report.geometry import solver_history, write_geometry
@@ -37,12 +37,12 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
     """Static equilibrium of a model with the named engine backend (default: the case's)."""
     if settings is None:
         settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
-    from .diagnosis import check_supports
+    from .solve.diagnosis import check_supports
 
     check_supports(model, f"{model.case.path if model.case is not None else '<model>'}: [supports]")
     engine = engine_of(model, backend)
     if model.loads.contact is not None:  # a contact brace: put it on, straps adjusted to the target force
-        from .fitting import put_on
+        from .solve.fitting import put_on
 
         info = model.loads.info
         target = info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
@@ -57,10 +57,10 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
 
 def fixed_field(model: Model, eq: Equilibrium, backend: str | None = None) -> tuple[Model, Equilibrium]:
     """The paper's workflow after a contact solve: the torso under the brace's skin force
-    field as a fixed load (:func:`exutorso.fitting.fixed_field_model`) and its equilibrium,
+    field as a fixed load (:func:`exutorso.solve.fitting.fixed_field_model`) and its equilibrium,
     solved from the contact equilibrium (one load step): the same state to the solver
     tolerance, in the coordinates of a model without the brace."""
-    from .fitting import fixed_field_model, torso_coordinates
+    from .solve.fitting import fixed_field_model, torso_coordinates
 
     mf = fixed_field_model(model, eq)
     settings = SolveSettings.from_case(model.case) if model.case is not None else SolveSettings()
@@ -88,8 +88,8 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
     Fig. 4 validation. Arguments default to the case's ``[sensitivity]`` table; the
     engine backend is the one that computed ``eq`` (its coordinates are that backend's),
     and a different ``backend`` is an error."""
-    from . import sensitivity as sen
-    from .params import parameterisation
+    from .analysis import sensitivity as sen
+    from .mechanics.params import parameterisation
 
     cfg = model.case.data["sensitivity"] if model.case is not None else {}
     mode = mode or cfg.get("mode", "grouped")
@@ -246,7 +246,7 @@ def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, A
     ``adaptive_recoveries``, ``history`` (per Newton iteration) and, for a failed solve,
     the diagnosis (``stability``, ``worst_elements``, ``material_stability``, and
     ``diagnosis``: the readable paragraph the command line prints)."""
-    from .diagnosis import failure_message
+    from .solve.diagnosis import failure_message
 
     e = eq.engine
     out: dict[str, Any] = {
@@ -377,7 +377,7 @@ def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
     contact = None
     sens_model, sens_eq = model, eq
     if model.loads.contact is not None:
-        from . import fitting
+        from .solve import fitting
 
         t0 = time.perf_counter()
         st = fitting.contact_state(model, eq)

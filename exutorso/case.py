@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from . import registry
-from .params import GROUPED
+from .mechanics.params import GROUPED
 from .validation import closest
 
 AXES = ("x", "y", "z")
@@ -52,7 +52,7 @@ SCHEMA: dict[str, Any] = {
         "skin_units": "m",
         "bone_sample_spacing": 0.0,
         # material regions by anatomy: name -> {material, options, young_pa, poisson,
-        # near_spine_m, levels} (see exutorso/regions.py)
+        # near_spine_m, levels} (see exutorso/mechanics/regions.py)
         "regions": {},
     },
     "params": {name: 1.0 for name in GROUPED},
@@ -262,7 +262,7 @@ def _validate_supports(sup: dict, where: str, prefix: str = "supports") -> None:
 
 def skeleton_bones() -> list[str]:
     """Bone names of the torso skeleton, in which support sets are written."""
-    from .subject import RIBS, VERTEBRAE
+    from .geometry.subject import RIBS, VERTEBRAE
 
     return list(VERTEBRAE) + ["pelvis", "sternum"] + list(RIBS)
 
@@ -289,7 +289,7 @@ def support_table(data: dict[str, Any], where: str) -> dict[str, dict[str, list[
 def _validate_regions(data: dict[str, Any], where: str) -> None:
     """``tissue.regions``: each a table of known keys and types, defaults filled in; the
     ``mu.<region>`` / ``lambda.<region>`` parameter ratios name regions that exist."""
-    from .regions import REGION_KEYS, REST
+    from .mechanics.regions import REGION_KEYS, REST
 
     regions = data["tissue"]["regions"]
     for name, spec in regions.items():

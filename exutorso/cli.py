@@ -25,7 +25,7 @@ from pathlib import Path
 from . import registry
 from .case import CaseError, dumps_toml, load_case
 from .contracts import KINDS
-from .diagnosis import NoEquilibrium
+from .solve.diagnosis import NoEquilibrium
 from .rundir import Interrupted, OutputError, install_signal_handlers, interrupted, restore_signal_handlers
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_FD_CHECK, EXIT_NO_EQUILIBRIUM, EXIT_OUTPUT = 0, 1, 2, 3, 4, 5

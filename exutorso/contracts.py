@@ -123,7 +123,7 @@ class TissueMaterial(Plugin, Protocol):
     # tetrahedra, ``element_stiffness(F, grad_N, volumes, mu, lam) -> (m, 3k, 3k)`` equal to
     # ``V G_aJ C_iJkL G_bL`` (local dof ``3a + i``), with F (m, 3, 3), grad_N (m, k, 3)
     # and volumes (m,); k = 4 for linear tets, 10 for a quadrature point of a quadratic tet.
-    # :class:`exutorso.tissue.TetElements` and ``Tet10Elements`` use it when present and
+    # :class:`exutorso.mechanics.tissue.TetElements` and ``Tet10Elements`` use it when present and
     # otherwise contract ``tangent``.
 
 
@@ -131,9 +131,9 @@ class TissueMaterial(Plugin, Protocol):
 class LoadScenario(Plugin, Protocol):
     """Fixed (dead) external loads: a brace, a file, nothing.
 
-    ``build`` receives a :class:`exutorso.loads.LoadContext` (the subject, the bones and,
+    ``build`` receives a :class:`exutorso.mechanics.loads.LoadContext` (the subject, the bones and,
     when the model has soft tissue, the skin nodes with their outward normals and
-    areas) and returns a :class:`exutorso.loads.Loads`.
+    areas) and returns a :class:`exutorso.mechanics.loads.Loads`.
     """
 
     def build(self, context: Any) -> Any:
@@ -145,7 +145,7 @@ class SubjectSource(Plugin, Protocol):
     """Where the rest geometry of a subject comes from (synthetic, user meshes)."""
 
     def build(self, base_dir: Any) -> Any:
-        """Return an :class:`exutorso.subject.Subject`; relative paths resolve against ``base_dir``."""
+        """Return an :class:`exutorso.geometry.subject.Subject`; relative paths resolve against ``base_dir``."""
 
 
 @runtime_checkable
@@ -153,7 +153,7 @@ class EngineBackend(Plugin, Protocol):
     """A static equilibrium solver for a :class:`exutorso.model.Model`."""
 
     def solve(self, model: Any, settings: Any) -> Any:
-        """Return an :class:`exutorso.equilibrium.Equilibrium` for the model under its loads.
+        """Return an :class:`exutorso.solve.equilibrium.Equilibrium` for the model under its loads.
 
         ``Equilibrium.q`` is in the backend's own coordinates; ``Equilibrium.engine["gradient"]``
         holds the gradient of the potential (the residual) at the solution in the same
@@ -161,7 +161,7 @@ class EngineBackend(Plugin, Protocol):
         """
 
     def linearize(self, model: Any, equilibrium: Any, parameterisation: Any) -> Any:
-        """Return an :class:`exutorso.linearization.Linearization` (tangent, ``dg/dxi`` and
+        """Return an :class:`exutorso.solve.linearization.Linearization` (tangent, ``dg/dxi`` and
         ``dz/dx`` on the backend's free coordinates) at an equilibrium it computed."""
 
 

@@ -17,11 +17,11 @@ import numpy as np
 
 from . import registry
 from .case import Case, CaseError
-from .features import FEATURE_BONES, FeatureLayout, obb_corners
-from .joints import JointSet, build_joints
-from .loads import LoadContext, Loads, SkinInfo
-from .params import joint_ratio_matrix, law_values
-from .subject import VERTEBRAE, Subject
+from .geometry.features import FEATURE_BONES, FeatureLayout, obb_corners
+from .mechanics.joints import JointSet, build_joints
+from .mechanics.loads import LoadContext, Loads, SkinInfo
+from .mechanics.params import joint_ratio_matrix, law_values
+from .geometry.subject import VERTEBRAE, Subject
 
 AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 
@@ -46,9 +46,9 @@ class Support:
 class Tissue:
     """Soft tissue embedded around the bones.
 
-    mesh          : exutorso.mesh.TetMesh (nodes, tets, bone of each node or -1, skin faces, quality);
+    mesh          : exutorso.geometry.mesh.TetMesh (nodes, tets, bone of each node or -1, skin faces, quality);
                     10-node tets and 6-node skin faces with ``tissue.element = "tet10"``
-    elements      : exutorso.tissue.TetElements or Tet10Elements (forces, stiffness)
+    elements      : exutorso.mechanics.tissue.TetElements or Tet10Elements (forces, stiffness)
     material      : the material plugin instance
     mu_bar, lam_bar : default Lame constants [Pa]
     free          : (n_free,) indices of free nodes
@@ -124,7 +124,7 @@ class Model:
         if self.tissue is not None:
             mu, lam = self.tissue.mu_bar * full.get("mu", 1.0), self.tissue.lam_bar * full.get("lambda", 1.0)
             if hasattr(tissue.elements, "with_scales") and self.case is not None:
-                from .regions import default_scales
+                from .mechanics.regions import default_scales
 
                 t = self.case.data["tissue"]
                 scales = {}
@@ -170,7 +170,7 @@ def _features(subject: Subject, names: list[str], com: np.ndarray) -> FeatureLay
 
 def _regional_elements(case: Case, subject: Subject, tmesh: Any, material: Any, com: np.ndarray) -> Any:
     """Tet elements with material regions by anatomy (``tissue.regions``)."""
-    from .regions import RegionalTetElements, build_regions
+    from .mechanics.regions import RegionalTetElements, build_regions
 
     t = case.data["tissue"]
     centroids = tmesh.nodes[tmesh.tets].mean(axis=1)
@@ -189,8 +189,8 @@ def _regional_elements(case: Case, subject: Subject, tmesh: Any, material: Any, 
 def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
     """Skin, tetrahedral mesh with bone samples as nodes (plus mid-edge nodes for
     ``tissue.element = "tet10"``), and the element set."""
-    from . import mesh as meshing
-    from .tissue import Tet10Elements, TetElements
+    from .geometry import mesh as meshing
+    from .mechanics.tissue import Tet10Elements, TetElements
 
     t = case.data["tissue"]
     from .validation import check_memory
@@ -296,7 +296,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     skin = None
     n_nodes = 0
     if tissue is not None:
-        from .mesh import skin_nodes_and_normals
+        from .geometry.mesh import skin_nodes_and_normals
 
         ids, normals, areas = skin_nodes_and_normals(tissue.mesh)
         skin = SkinInfo(node_ids=ids, points=tissue.mesh.nodes[ids], normals=normals, areas=areas)

@@ -197,8 +197,8 @@ def check_joint_rigid_motion(law: Any, seed: int = 0) -> None:
     from scipy.spatial.transform import Rotation
 
     from .analytic import chain_model, random_frame
-    from .assembly import RxyzAssembly
-    from .rotations import rxyz
+    from .mechanics.assembly import RxyzAssembly
+    from .mechanics.rotations import rxyz
 
     name = f"joint law {type(law).name!r}"
     rng = np.random.default_rng(seed)
@@ -337,12 +337,12 @@ def check_support(sup: Any, bone_names: list[str] | None = None, com: np.ndarray
 # ------------------------------------------------------------------ loads
 def check_load(scenario: Any, context: Any) -> Any:
     """The scenario builds loads of the documented shapes on ``context``; returns them."""
-    from .loads import Loads
+    from .mechanics.loads import Loads
 
     name = f"load scenario {type(scenario).name!r}"
     L = scenario.build(context)
     if not isinstance(L, Loads):
-        _fail(name, f"build() must return exutorso.loads.Loads, got {type(L).__name__}")
+        _fail(name, f"build() must return exutorso.mechanics.loads.Loads, got {type(L).__name__}")
     m = len(L.bone)
     if np.shape(L.bone_point) != (m, 3) or np.shape(L.bone_force) != (m, 3):
         _fail(name, f"bone_point and bone_force must be ({m}, 3), got {np.shape(L.bone_point)}, "

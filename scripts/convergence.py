@@ -2,7 +2,7 @@
 observed order of convergence and the Richardson-extrapolated value of the maximum
 vertebra displacement, the loaded Cobb angle and (when the case has a contact brace)
 the contact totals, and whether the case's default mesh is within 3 % / 0.5 deg of the
-extrapolation (see exutorso/convergence.py for the method).
+extrapolation (see exutorso/study/convergence.py for the method).
 
     .venv/bin/python scripts/convergence.py cases/scoliosis.toml --sizes 10000 20000 40000 80000 \\
         --out runs/convergence --set sensitivity.enabled=false
@@ -18,7 +18,7 @@ import argparse
 import sys
 
 import exutorso as et
-from exutorso.convergence import convergence_study, format_table, write_study
+from exutorso.study.convergence import convergence_study, format_table, write_study
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,8 +11,8 @@ import pytest
 import trimesh
 
 from exutorso import anatomy
-from exutorso.features import axial_rotation, cobb_angle, frontal_tilt, sagittal_angle
-from exutorso.subject import RIBS, VERTEBRAE
+from exutorso.geometry.features import axial_rotation, cobb_angle, frontal_tilt, sagittal_angle
+from exutorso.geometry.subject import RIBS, VERTEBRAE
 from plugins.subjects.meshes import MeshSubject, load_landmarks, write_example
 from plugins.subjects.synthetic import SyntheticSubject
 

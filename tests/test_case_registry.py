@@ -6,7 +6,7 @@ import pytest
 
 from exutorso import registry
 from exutorso.case import CaseError, case_from_dict, dumps_toml, load_case
-from exutorso.params import GROUPED
+from exutorso.mechanics.params import GROUPED
 
 
 def _write(tmp_path, text, name="c.toml"):

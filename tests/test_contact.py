@@ -11,15 +11,15 @@ import pytest
 
 import exutorso as et
 from exutorso.analytic import chain_model
-from exutorso.assembly import RxyzAssembly
-from exutorso.brace import TWO_PI, Axis, BraceShape, Grid, RadialSurface, _ghost
-from exutorso.contact import BLEND, BraceContact, PointLink
-from exutorso.equilibrium import SolveSettings
-from exutorso.loads import Loads
-from exutorso.mesh import TetMesh
+from exutorso.mechanics.assembly import RxyzAssembly
+from exutorso.mechanics.brace import TWO_PI, Axis, BraceShape, Grid, RadialSurface, _ghost
+from exutorso.mechanics.contact import BLEND, BraceContact, PointLink
+from exutorso.solve.equilibrium import SolveSettings
+from exutorso.mechanics.loads import Loads
+from exutorso.geometry.mesh import TetMesh
 from exutorso.model import Tissue
 from exutorso.registry import create
-from exutorso.tissue import TetElements
+from exutorso.mechanics.tissue import TetElements
 from plugins.engines.exudyn_engine import ExudynEngine
 from plugins.materials.neo_hookean import NeoHookean
 
@@ -241,7 +241,7 @@ def test_default_brace_follows_the_curve(preset, apex_range, convex, kind):
     """The default design puts the main pad on the convex side at the apex of the main curve
     and the counter pads on the concave side above and below it, inside the trim lines."""
     from exutorso import anatomy
-    from exutorso.loads import LoadContext
+    from exutorso.mechanics.loads import LoadContext
     from plugins.loads.contact_brace import ContactBrace
 
     sub = anatomy.generate(preset)
@@ -266,8 +266,8 @@ def _held_brace_fd_errors(model, eq, h):
     the friction state of the equilibrium kept, every other coordinate free."""
     import scipy.sparse.linalg as spla
 
-    from exutorso.assembly import FreeTangent
-    from exutorso.equilibrium import feature_points
+    from exutorso.mechanics.assembly import FreeTangent
+    from exutorso.solve.equilibrium import feature_points
 
     C = model.loads.contact
     C.set_history(eq.engine["contact_history"])

@@ -33,7 +33,7 @@ def coarse():
 
 def _load_options(name, model, tmp_path):
     if name == "force_file":  # a few pushes on skin nodes, read back from a file
-        from exutorso.mesh import skin_nodes_and_normals
+        from exutorso.geometry.mesh import skin_nodes_and_normals
 
         ids, normals, _ = skin_nodes_and_normals(model.tissue.mesh)
         pick = ids[:: max(1, len(ids) // 5)][:5]
@@ -56,8 +56,8 @@ def test_load_contract_and_balance(name, coarse, tmp_path):
         opts = dict(getattr(registry.get("load", name), "contract_options", {}))
     c = case.with_overrides({"load.scenario": name, "load.options": opts})
     model = et.api.build_model(c, subject=base.subject)
-    from exutorso.loads import LoadContext, SkinInfo
-    from exutorso.mesh import skin_nodes_and_normals
+    from exutorso.mechanics.loads import LoadContext, SkinInfo
+    from exutorso.geometry.mesh import skin_nodes_and_normals
 
     ids, normals, areas = skin_nodes_and_normals(model.tissue.mesh)
     ctx = LoadContext(subject=model.subject, bone_names=model.bone_names, com=model.com,

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import exutorso as et
-from exutorso.convergence import richardson
+from exutorso.study.convergence import richardson
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,7 +80,7 @@ def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
     assert (out / "convergence.csv").read_text() == first
     # a run directory of another case (here another load) is not reused
     from exutorso.case import dumps_toml
-    from exutorso.convergence import _mesh_record
+    from exutorso.study.convergence import _mesh_record
     other = et.load_case(ROOT / "cases" / "scoliosis_pads.toml", overrides=[
         "sensitivity.enabled=false", "tissue.n_tets=4500", "load.options.total_N=200.0"])
     same = other.with_overrides({"load.options.total_N": 250.0})

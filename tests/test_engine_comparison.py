@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 import exutorso as et
-from exutorso.equilibrium import feature_points
-from exutorso.linearization import rxyz_linearization
-from exutorso.params import parameterisation
-from exutorso.sensitivity import factorize, sensitivity_matrix
+from exutorso.solve.equilibrium import feature_points
+from exutorso.solve.linearization import rxyz_linearization
+from exutorso.mechanics.params import parameterisation
+from exutorso.analysis.sensitivity import factorize, sensitivity_matrix
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 

@@ -1,4 +1,4 @@
-"""The fast path: sparse solvers of exutorso.linalg on real torso tangents, and the
+"""The fast path: sparse solvers of exutorso.solve.linalg on real torso tangents, and the
 Python-driven Newton loop of the Exudyn backend against Exudyn's own SolveStatic.
 
 Coarse mesh (tissue.n_tets = 2500, ~1.4k dof). No timings are asserted."""
@@ -14,8 +14,8 @@ import scipy.sparse as sp
 
 import exutorso as et
 from exutorso import linalg
-from exutorso.assembly import RxyzAssembly
-from exutorso.equilibrium import SolveSettings
+from exutorso.mechanics.assembly import RxyzAssembly
+from exutorso.solve.equilibrium import SolveSettings
 from plugins.engines.exudyn_engine import ExudynEngine
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
@@ -213,7 +213,7 @@ def test_linalg_errors():
 
 
 def test_sensitivity_factorize_uses_linalg(tangent):
-    from exutorso.sensitivity import factorize
+    from exutorso.analysis.sensitivity import factorize
 
     K, _ = tangent
     F = factorize(K)

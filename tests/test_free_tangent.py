@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import exutorso as et
-from exutorso.assembly import FreeTangent, RxyzAssembly
+from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
 
@@ -74,7 +74,7 @@ def test_element_stiffness_blocks_and_buffer(rng):
 def test_neo_hookean_closed_form_element_stiffness(rng):
     """The Neo-Hookean closed form equals V G C G^T contracted from its tangent, is
     exactly symmetric, and TetElements uses it (same result as the generic path)."""
-    from exutorso.tissue import TetElements
+    from exutorso.mechanics.tissue import TetElements
     from plugins.materials.neo_hookean import NeoHookean
 
     nh = NeoHookean()

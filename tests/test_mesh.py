@@ -1,4 +1,4 @@
-"""Tests of exutorso.mesh on a stand-in skeleton (no dependency on exutorso.anatomy).
+"""Tests of exutorso.geometry.mesh on a stand-in skeleton (no dependency on exutorso.geometry.anatomy).
 
 The stand-in: 17 vertebrae (cylindrical body + a separate posterior block) along a gently
 S-curved, axially rotated line, a pelvis block, 12 tube ribs per side and a sternum plate,
@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from exutorso import mesh as M
-from exutorso.subject import RIBS, VERTEBRAE, Bone, Subject
+from exutorso.geometry.subject import RIBS, VERTEBRAE, Bone, Subject
 
 
 # ----------------------------------------------------------------------------------------------
@@ -58,7 +58,7 @@ def _rot_y(phi: float) -> np.ndarray:
 
 
 def stand_in_subject(shift: float = 0.02, rotation_deg: float = 8.0) -> Subject:
-    """A scoliotic stand-in skeleton: 41 bones named like exutorso.anatomy's."""
+    """A scoliotic stand-in skeleton: 41 bones named like exutorso.geometry.anatomy's."""
     n = len(VERTEBRAE)
     ys = np.linspace(0.44, 0.06, n)  # T1 (top) .. L5
     s = (ys - ys[-1]) / (ys[0] - ys[-1])  # 0 at L5, 1 at T1

@@ -56,7 +56,7 @@ PLUGINS = {
     ''',
     "my_load.py": '''
         import numpy as np
-        from exutorso.loads import Loads
+        from exutorso.mechanics.loads import Loads
 
         class ApexPush:
             """One lateral push on the T9 vertebra."""

@@ -21,10 +21,10 @@ import scipy.sparse.linalg as spla
 
 import exutorso as et
 from exutorso import fitting
-from exutorso.equilibrium import SolveSettings, feature_points
-from exutorso.linearization import rxyz_linearization
-from exutorso.params import parameterisation
-from exutorso.sensitivity import sensitivity_matrix
+from exutorso.solve.equilibrium import SolveSettings, feature_points
+from exutorso.solve.linearization import rxyz_linearization
+from exutorso.mechanics.params import parameterisation
+from exutorso.analysis.sensitivity import sensitivity_matrix
 from plugins.engines.reference import ReferenceEngine, ReferenceSystem
 
 CASES = Path(__file__).resolve().parents[1] / "cases"

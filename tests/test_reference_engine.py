@@ -25,12 +25,12 @@ import pytest
 
 from exutorso import registry
 from exutorso.analytic import chain_model, random_frame
-from exutorso.assembly import RxyzAssembly
-from exutorso.equilibrium import SolveSettings
-from exutorso.loads import Loads
+from exutorso.mechanics.assembly import RxyzAssembly
+from exutorso.solve.equilibrium import SolveSettings
+from exutorso.mechanics.loads import Loads
 from exutorso.model import Model, Support, Tissue
-from exutorso.tissue import TetElements
-from exutorso.joints import JointSet
+from exutorso.mechanics.tissue import TetElements
+from exutorso.mechanics.joints import JointSet
 from plugins.engines.reference import (
     ReferenceEngine,
     ReferenceSystem,
@@ -387,9 +387,9 @@ def test_linearization_sensitivities_agree_with_exudyn(rng):
     """S = -Z K^-1 dg/dxi does not depend on the coordinates: the reference engine's
     (global rotation increments) equals the Exudyn backend's (Rxyz angles), on the tissue
     model with corners on bone 1 and the ungrouped joint ratios plus mu and lambda."""
-    from exutorso.features import FeatureLayout
-    from exutorso.params import parameterisation
-    from exutorso.sensitivity import sensitivity_matrix
+    from exutorso.geometry.features import FeatureLayout
+    from exutorso.mechanics.params import parameterisation
+    from exutorso.analysis.sensitivity import sensitivity_matrix
 
     m = _tissue_model(rng)
     corners = np.array([[0.01, 0.0, 0.01], [-0.01, 0.005, 0.0], [0.0, 0.0, -0.02]])

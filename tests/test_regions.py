@@ -9,8 +9,8 @@ from scipy.spatial import Delaunay
 
 import exutorso as et
 from exutorso.case import CaseError
-from exutorso.regions import Region, RegionalTetElements
-from exutorso.tissue import TetElements
+from exutorso.mechanics.regions import Region, RegionalTetElements
+from exutorso.mechanics.tissue import TetElements
 from plugins.materials.neo_hookean import NeoHookean
 from plugins.materials.stvk import StVenantKirchhoff
 

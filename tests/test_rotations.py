@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from exutorso.rotations import expm_so3, jr_inv, log_so3, rxyz, rxyz_G, skew, vee
+from exutorso.mechanics.rotations import expm_so3, jr_inv, log_so3, rxyz, rxyz_G, skew, vee
 
 
 def test_log_inverts_exp(rng):

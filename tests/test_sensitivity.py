@@ -9,12 +9,12 @@ import pytest
 import exutorso as et
 from exutorso import registry
 from exutorso.analytic import chain_model, random_frame
-from exutorso.assembly import RxyzAssembly
-from exutorso.equilibrium import SolveSettings, feature_points
-from exutorso.features import FeatureLayout
-from exutorso.linearization import dgradient_dparams, feature_jacobian, rxyz_linearization
-from exutorso.params import parameterisation
-from exutorso.sensitivity import sensitivity_matrix, sensitivity_tolerance, tolerances, uniform_tolerance
+from exutorso.mechanics.assembly import RxyzAssembly
+from exutorso.solve.equilibrium import SolveSettings, feature_points
+from exutorso.geometry.features import FeatureLayout
+from exutorso.solve.linearization import dgradient_dparams, feature_jacobian, rxyz_linearization
+from exutorso.mechanics.params import parameterisation
+from exutorso.analysis.sensitivity import sensitivity_matrix, sensitivity_tolerance, tolerances, uniform_tolerance
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false", "solve.rel_tol=1e-10", "solve.abs_tol=1e-10"]

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import exutorso as et
-from exutorso.joints import JOINT_TYPES, TABLE1, build_joints
-from exutorso.subject import VERTEBRAE
+from exutorso.mechanics.joints import JOINT_TYPES, TABLE1, build_joints
+from exutorso.geometry.subject import VERTEBRAE
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 

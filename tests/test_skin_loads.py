@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import exutorso as et
-from exutorso.loads import LoadContext, SkinInfo
-from exutorso.mesh import skin_nodes_and_normals
+from exutorso.mechanics.loads import LoadContext, SkinInfo
+from exutorso.geometry.mesh import skin_nodes_and_normals
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false"]
@@ -93,7 +93,7 @@ def test_transfer_preserves_total_force(scol):
                         ctx.skin.points, healthy.bone_names, healthy.com)
     assert np.allclose(f.sum(axis=0), scol.loads.node_force.sum(axis=0), atol=1e-9)
     # each pad lands at the same anatomical place: the loaded area's mean level and side agree
-    from exutorso.skinmap import skin_coordinates
+    from exutorso.geometry.skinmap import skin_coordinates
 
     for sub, pts, ff, ring in ((scol, scol.tissue.mesh.nodes[ids], scol.loads.node_force[ids], src_skin),
                                (healthy, ctx.skin.points, f, ctx.skin.points)):
@@ -112,7 +112,7 @@ def test_skin_scenarios_need_tissue():
 def test_user_skin_mesh(tmp_path):
     """A skin given as a mesh file (here the synthetic skin exported to PLY in mm) is meshed the same way."""
     from exutorso import anatomy
-    from exutorso.mesh import synthetic_skin
+    from exutorso.geometry.mesh import synthetic_skin
 
     skin = synthetic_skin(anatomy.generate("scoliosis"))
     skin.apply_scale(1e3).export(tmp_path / "skin.ply")

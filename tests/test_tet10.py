@@ -1,4 +1,4 @@
-"""Tests of the quadratic tetrahedra :class:`exutorso.tissue.Tet10Elements`: shape
+"""Tests of the quadratic tetrahedra :class:`exutorso.mechanics.tissue.Tet10Elements`: shape
 functions, energy / force / stiffness by finite differences and a Taylor test, the patch
 test (a homogeneous deformation is reproduced exactly), and that a tet10 block is stiffer
 than its tet4 parent mesh in bending and converges to the same answer (a coarse cantilever)."""
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-from exutorso.tissue import TET10_QUAD_POINTS, Tet10Elements, TetElements, tet10_connectivity, tet10_shape
+from exutorso.mechanics.tissue import TET10_QUAD_POINTS, Tet10Elements, TetElements, tet10_connectivity, tet10_shape
 from plugins.materials.neo_hookean import NeoHookean
 from plugins.materials.stvk import StVenantKirchhoff
 from tests.test_tissue import LAM, MU, cube_mesh

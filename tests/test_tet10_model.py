@@ -12,9 +12,9 @@ import pytest
 import scipy.sparse.linalg as spla
 
 import exutorso as et
-from exutorso.assembly import FreeTangent, RxyzAssembly
-from exutorso.mesh import skin_nodes_and_normals
-from exutorso.tissue import TET10_EDGES, Tet10Elements
+from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
+from exutorso.geometry.mesh import skin_nodes_and_normals
+from exutorso.mechanics.tissue import TET10_EDGES, Tet10Elements
 from plugins.engines.reference import ReferenceSystem
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"

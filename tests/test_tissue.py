@@ -1,4 +1,4 @@
-"""Tests of the Tet4 total-Lagrangian element set :class:`exutorso.tissue.TetElements`."""
+"""Tests of the Tet4 total-Lagrangian element set :class:`exutorso.mechanics.tissue.TetElements`."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.spatial import Delaunay
 
-from exutorso.tissue import InvertedElementError, TetElements
+from exutorso.mechanics.tissue import InvertedElementError, TetElements
 from plugins.materials.neo_hookean import NeoHookean
 from plugins.materials.stvk import StVenantKirchhoff
 

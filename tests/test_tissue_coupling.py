@@ -6,11 +6,11 @@ import scipy.sparse.linalg as spla
 
 from exutorso import registry
 from exutorso.analytic import chain_model
-from exutorso.assembly import RxyzAssembly
-from exutorso.equilibrium import SolveSettings
-from exutorso.loads import Loads
+from exutorso.mechanics.assembly import RxyzAssembly
+from exutorso.solve.equilibrium import SolveSettings
+from exutorso.mechanics.loads import Loads
 from exutorso.model import Tissue, lame
-from exutorso.tissue import TetElements
+from exutorso.mechanics.tissue import TetElements
 
 
 def _block(n=4, size=0.04, origin=(0.0, 0.0, 0.0)):

@@ -31,7 +31,7 @@ from .rundata import RunData, loaded_bone_vertices, read_run
 def tissue_fields(run: RunData, loaded: bool) -> dict[str, np.ndarray]:
     """Cell fields of the tissue mesh at rest or in the brace (see the module docstring)."""
     from .. import registry
-    from ..tissue import TetElements
+    from ..mechanics.tissue import TetElements
 
     geo = run.geometry
     case = run.result.get("resolved_case", {}).get("tissue", {})

@@ -107,7 +107,7 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
     """Run one task; the record (``status``, ``outputs``, ``timings_s``, ...) and, for a
     successful run, its feature arrays under ``arrays``."""
     from .. import api
-    from ..equilibrium import SolveSettings
+    from ..solve.equilibrium import SolveSettings
 
     t_all, cpu_all = time.perf_counter(), time.process_time()
     rec: dict[str, Any] = {"id": task["id"], "index": task["index"], "group": task["group"],

@@ -8,7 +8,7 @@ Model in Exudyn 1.13.6 (see ``shared`` engine notes for the measurements behind 
 * the 61 joints (and the dead loads at bone points) are one ``ObjectGenericODE2`` on
   all bone nodes, whose force and sparse-Jacobian user functions evaluate the joint-law
   plugin with the paper's exact law (translation in the joint frame, axis-angle
-  rotation) and its exact tangent (:mod:`exutorso.assembly`). Exudyn's
+  rotation) and its exact tangent (:mod:`exutorso.mechanics.assembly`). Exudyn's
   ``ObjectConnectorRigidBodySpringDamper`` measures rotation with Tait-Bryan angles
   (non-intrinsic) or mixes translation into an SE(3) logarithm (intrinsic), and has a
   numerical, slightly unsymmetric Jacobian, so it is not used;
@@ -34,9 +34,9 @@ import exudyn as exu
 from exudyn.utilities import InertiaSphere, ObjectGenericODE2, NodePoint, NodePointGround
 from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 
-from exutorso.assembly import FreeTangent, RxyzAssembly
-from exutorso.equilibrium import Equilibrium, SolveSettings
-from exutorso.linearization import Linearization, rxyz_linearization
+from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
+from exutorso.solve.equilibrium import Equilibrium, SolveSettings
+from exutorso.solve.linearization import Linearization, rxyz_linearization
 from exutorso.report import progress
 from exutorso.rundir import check_interrupted
 
@@ -193,7 +193,7 @@ class ExudynSystem:
     def free_tangent(self) -> FreeTangent:
         """The tangent on the free coordinates (supports eliminated), ``free_tangent(q, t)``:
         :meth:`tangent` ``[free][:, free]`` assembled directly into a fixed pattern
-        (:class:`exutorso.assembly.FreeTangent`; built on first use)."""
+        (:class:`exutorso.mechanics.assembly.FreeTangent`; built on first use)."""
         if self._free_tangent is None:
             self._free_tangent = FreeTangent(self.asm)
         return self._free_tangent
@@ -318,8 +318,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       ``settings.max_iterations`` iterations per step;
     * linear systems, ``reuse = True`` (default): an inexact Newton method. The step
       solves ``K dq = -r`` with the current tangent by conjugate gradients
-      (:func:`exutorso.linalg.pcg`) preconditioned with a factorisation of an earlier
-      tangent (:class:`exutorso.linalg.Solver` with ``linear_solver``, in
+      (:func:`exutorso.solve.linalg.pcg`) preconditioned with a factorisation of an earlier
+      tangent (:class:`exutorso.solve.linalg.Solver` with ``linear_solver``, in
       ``factor_precision``; single-precision PARDISO factorises about 1.5x and solves
       about 3.7x faster than double at 100k tets), to the relative residual
       ``eta`` (Eisenstat-Walker choice 2, at most :data:`ETA_MAX`, no tighter than the
@@ -347,15 +347,15 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       element inversion (every backtracking trial inverts tets), on a tangent that does
       not factorise or a non-finite residual; the load path fails after ``max_cuts``
       consecutive cuts at one load factor. A failed solve is diagnosed at its last
-      equilibrium (:func:`exutorso.diagnosis.stability`: the tangent's eigenvalue nearest
-      zero against the one at rest, and its mode; :func:`exutorso.diagnosis.worst_elements`).
+      equilibrium (:func:`exutorso.solve.diagnosis.stability`: the tangent's eigenvalue nearest
+      zero against the one at rest, and its mode; :func:`exutorso.solve.diagnosis.worst_elements`).
 
     The converged coordinates, the load factor and the support multipliers (recovered
     from the residual rows of the fixed coordinates) are written back into Exudyn's
     current state. Returns a dict with ``converged``, ``q`` ``(ndof,)``, ``load_factor``,
     ``iterations``, ``message``, ``linear_solver`` (what ran, what was skipped) and
     per-phase ``timings`` [s]; and the diagnosis: ``status`` (``"converged"`` or
-    ``"failed"``), ``reason`` (a code of :data:`exutorso.diagnosis.CAUSES`, ``""`` when
+    ``"failed"``), ``reason`` (a code of :data:`exutorso.solve.diagnosis.CAUSES`, ``""`` when
     converged), ``history`` (one record per Newton iteration: load factor, iteration,
     residual, line-search factor), ``adaptive_recoveries`` (cut load steps that then
     converged), ``stability`` and ``worst_elements`` (failed solves).
@@ -662,7 +662,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
 
 
 def coulomb_fixed_point(contact, asm, q, t, load_step, record, max_rounds: int = 40, rel_tol: float = 1e-3):
-    """Coulomb friction in one load step as successive Tresca problems (:mod:`exutorso.contact`):
+    """Coulomb friction in one load step as successive Tresca problems (:mod:`exutorso.mechanics.contact`):
     from the step's solution ``q`` at load factor ``t``, set the thresholds to ``mu N`` and
     solve the step again (``load_step(q, t)``, the anchors of the step kept) until the
     thresholds change by less than ``rel_tol`` of the largest one (the thresholds ``q`` was
@@ -696,11 +696,11 @@ class ExudynEngine:
 
     * ``threads``: Exudyn's ``parallel.numberOfThreads`` (C++ object loops);
     * ``newton``: ``"fast"`` (default): a Newton loop driven from Python on Exudyn's
-      residual, with the user-function tangent factorised by :mod:`exutorso.linalg`
+      residual, with the user-function tangent factorised by :mod:`exutorso.solve.linalg`
       (:func:`newton_fast`); ``"exudyn"``: Exudyn's own ``mbs.SolveStatic`` with
       ``EigenSparse`` (Eigen's SparseLU; ~10-40x slower factorisations on torso meshes);
     * ``linear_solver``: for ``newton = "fast"``: ``"auto"`` or a solver name of
-      :mod:`exutorso.linalg` (``pardiso``, ``cholmod``, ``superlu``, ...); a missing
+      :mod:`exutorso.solve.linalg` (``pardiso``, ``cholmod``, ``superlu``, ...); a missing
       optional solver falls back (recorded in ``Equilibrium.engine["linear_solver"]``);
     * ``reuse_factorization``: for ``newton = "fast"``: ``true`` (default): inexact
       Newton, each step by conjugate gradients on the current tangent preconditioned

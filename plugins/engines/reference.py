@@ -92,7 +92,7 @@ Newton's method with ``H`` converges quadratically.
 
 Contact brace
 -------------
-With a contact brace (``model.loads.contact``, :mod:`exutorso.contact`) the state also
+With a contact brace (``model.loads.contact``, :mod:`exutorso.mechanics.contact`) the state also
 holds the two rigid halves: reference point ``p_h`` and rotation ``R_h`` (``R_h = I``,
 ``p_h = c0_h`` at rest), with 6 increments each ``(dp_h, dphi_h)`` (global rotation
 increment) appended after the tissue nodes and retracted as the bones
@@ -100,7 +100,7 @@ increment) appended after the tissue nodes and retracted as the bones
 point ``X`` of half ``h`` is at ``p_h + R_h (X - c0_h)``; a skin node ``x`` of pair ``i``
 has the brace-frame point ``y_i = R_h^T (x - p_h) + c0_h``. The potential gains the
 pair energies ``W_i(y_i)`` and the link energies ``W_l(x_a - x_b)`` at the put-on factor
-``s = t`` (the physics, from :class:`exutorso.contact.BraceContact`); the kinematics,
+``s = t`` (the physics, from :class:`exutorso.mechanics.contact.BraceContact`); the kinematics,
 the gradient and the tangent here are this backend's own (see
 :meth:`ReferenceSystem.contact_gradient` and :meth:`ReferenceSystem.contact_element_matrices`):
 ``g`` by the chain rule, ``H`` the Hessian of the pulled-back energy, with the physics'
@@ -146,7 +146,7 @@ free increments, mixed N and N*m; "first" = at the start of the load step), at m
 the energy decreases by the Armijo condition (``c = 1e-4``, if the step is a descent
 direction) or the residual norm decreases (with a contact brace: the Armijo condition only,
 or a smaller residual where the potentials agree to 1e-13 relative); an element inversion
-(:class:`exutorso.tissue.InvertedElementError`) or a non-finite value also halves the
+(:class:`exutorso.mechanics.tissue.InvertedElementError`) or a non-finite value also halves the
 step. Without the line search the full step is taken unless it inverts an element. A
 step that fails (no acceptable step length, singular tangent, or ``max_iterations``)
 ends the solve with ``converged=False`` at the last state, ``engine["load_factor"]``
@@ -163,8 +163,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from exutorso.equilibrium import Equilibrium, SolveSettings
-from exutorso.tissue import InvertedElementError
+from exutorso.solve.equilibrium import Equilibrium, SolveSettings
+from exutorso.mechanics.tissue import InvertedElementError
 
 __all__ = [
     "ReferenceEngine",
@@ -741,7 +741,7 @@ class ReferenceSystem:
             vals = np.einsum("nai,na->ni", B[j], D[j, :, c]) * (m.k[j, c] / xi[p])[:, None]
             np.add.at(G, (self.jdofs[j].ravel(), np.repeat(p, 12)), vals.ravel())
         if par.law and self.nj:
-            from exutorso.linearization import add_law_columns
+            from exutorso.solve.linearization import add_law_columns
 
             def force_dparams(names):
                 u, B = self._joint_B(*self._gather(s))
@@ -750,7 +750,7 @@ class ReferenceSystem:
 
             add_law_columns(m, G, par, xi, self.jdofs, force_dparams)
         if par.region:
-            from exutorso.linearization import add_region_columns
+            from exutorso.solve.linearization import add_region_columns
 
             add_region_columns(m, G, par, xi, lambda f: self._reduce(s, f), self.nodes(s))
         if m.tissue is not None and np.any(par.T):
@@ -935,7 +935,7 @@ class ReferenceEngine:
     def _coulomb(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict,
                  record: dict, max_rounds: int = 40, rel_tol: float = 1e-3):
         """Coulomb friction in the load step at ``t`` as successive Tresca problems
-        (:mod:`exutorso.contact`): with the step's anchors kept, set the thresholds to ``mu N``
+        (:mod:`exutorso.mechanics.contact`): with the step's anchors kept, set the thresholds to ``mu N``
         of the state and solve the step again, until they change by at most ``rel_tol`` of the
         largest (plus 1 nN); the thresholds the state was solved with are then kept and the
         anchors return-mapped. Returns ``(ok, state, why, iterations)``."""
@@ -990,14 +990,14 @@ class ReferenceEngine:
         return None
 
     def linearize(self, model, eq: Equilibrium, par):
-        """:class:`exutorso.linearization.Linearization` on the free increments at ``eq``:
+        """:class:`exutorso.solve.linearization.Linearization` on the free increments at ``eq``:
         tangent ``K``, ``dg/dxi`` and ``dz/ddelta`` (rotations as global increments).
 
         With a contact brace, the brace is held where it is (``sensitivity.brace =
         "in_contact"``): its increments are eliminated, the contact pairs keep their
         stiffness on the skin nodes (with the friction history the contact model holds,
         which the caller sets to the equilibrium's)."""
-        from exutorso.linearization import Linearization, current_ratios
+        from exutorso.solve.linearization import Linearization, current_ratios
 
         system = ReferenceSystem(model)
         s = _state_of(system, eq)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from exutorso.loads import LoadContext, Loads
+from exutorso.mechanics.loads import LoadContext, Loads
 
 
 def spine_curve_side(context: LoadContext) -> tuple[str, str]:

@@ -1,10 +1,10 @@
 """A Boston-type brace shell in frictional contact with the skin (the paper's brace, section
 2.6 and 4.1): the brace is a shape, its skin forces come out of the contact solve.
 
-The shell is generated from the subject's skin (:func:`exutorso.brace.design_brace`) or
+The shell is generated from the subject's skin (:func:`exutorso.mechanics.brace.design_brace`) or
 read from a mesh file (``mesh``), split into two rigid halves hinged at the front and
 closed by straps across the posterior opening; the contact law, friction and links are in
-:mod:`exutorso.contact`. The default design follows the subject's curve as an orthotist
+:mod:`exutorso.mechanics.contact`. The default design follows the subject's curve as an orthotist
 would: the main curve is the one of the largest Cobb angle at rest (thoracic or
 thoracolumbar/lumbar); the main pad sits on its convex side at its apex, turned
 ``main_angle_deg`` posteriorly from lateral (over the rib hump; Chou et al. 2012 found the
@@ -30,12 +30,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from exutorso.brace import Pad, design_brace, read_brace_radius
-from exutorso.contact import BraceContact, PointLink
-from exutorso.features import cobb_angle
-from exutorso.loads import LoadContext, Loads
-from exutorso.skinmap import skin_coordinates
-from exutorso.subject import VERTEBRAE
+from exutorso.mechanics.brace import Pad, design_brace, read_brace_radius
+from exutorso.mechanics.contact import BraceContact, PointLink
+from exutorso.geometry.features import cobb_angle
+from exutorso.mechanics.loads import LoadContext, Loads
+from exutorso.geometry.skinmap import skin_coordinates
+from exutorso.geometry.subject import VERTEBRAE
 
 
 def main_curve(context: LoadContext) -> dict:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from exutorso.loads import LoadContext, Loads
+from exutorso.mechanics.loads import LoadContext, Loads
 
 
 def read_force_field(path: Path, units: str = "m") -> tuple[np.ndarray, np.ndarray]:

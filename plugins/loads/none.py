@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from exutorso.loads import LoadContext, Loads
+from exutorso.mechanics.loads import LoadContext, Loads
 
 
 class NoLoad:

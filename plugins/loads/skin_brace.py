@@ -1,7 +1,7 @@
 """A 3-point brace as pressure pads on the skin (the paper's loading, METHOD.md section 5).
 
 Three pads placed in anatomical terms on the skin of the tissue mesh
-(:mod:`exutorso.skinmap`: vertebral level and angle around the trunk):
+(:mod:`exutorso.geometry.skinmap`: vertebral level and angle around the trunk):
 
 * main pad: at the apex of the main thoracic curve (``main_offset`` levels caudal),
   on its convex side, turned ``main_angle_deg`` from lateral towards posterior (over the
@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from exutorso.loads import LoadContext, Loads
-from exutorso.skinmap import mean_level_spacing, skin_coordinates
-from exutorso.subject import VERTEBRAE
+from exutorso.mechanics.loads import LoadContext, Loads
+from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
+from exutorso.geometry.subject import VERTEBRAE
 
 from .bone_pads import spine_curve_side
 

@@ -6,7 +6,7 @@ source is solved first, with its own engine backend). The source is another case
 (``source_case``, relative to this case file, with
 ``source_overrides`` such as ``["tissue.n_tets=5000"]`` applied): its model is built (subject, tissue mesh, load scenario) and its nodal skin forces are
 carried to this model's skin through the anatomical correspondence of
-:mod:`exutorso.skinmap`: skin points correspond where their vertebral level and angle
+:mod:`exutorso.geometry.skinmap`: skin points correspond where their vertebral level and angle
 around the trunk agree. In the embedding ``(level * h, R cos(angle), R sin(angle))``
 (``h`` the mean level height of this subject, ``R = radius_m``), each source force is
 split over its ``k`` nearest target skin nodes with inverse-distance weights that sum
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from exutorso.loads import LoadContext, Loads
-from exutorso.skinmap import mean_level_spacing, skin_coordinates
+from exutorso.mechanics.loads import LoadContext, Loads
+from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
 
 
 def embed(level: np.ndarray, angle: np.ndarray, h: float, radius: float) -> np.ndarray:
@@ -94,7 +94,7 @@ class TransferredField:
         rest = np.setdiff1d(np.flatnonzero(np.linalg.norm(nf, axis=1) > 0), covered)
         if len(rest):
             groups = {**groups, "other": rest}
-        from exutorso.mesh import skin_nodes_and_normals
+        from exutorso.geometry.mesh import skin_nodes_and_normals
 
         src_skin = src.tissue.mesh.nodes[skin_nodes_and_normals(src.tissue.mesh)[0]]
         node_force = np.zeros((context.n_nodes, 3))

@@ -28,7 +28,7 @@ it is made orthogonal to the axial direction in every case. Every mesh must be c
 Validation is strict: unknown keys, missing bones, unreadable or open meshes raise
 ``ValueError`` naming the file and the key.
 
-:func:`write_example` exports any :class:`~exutorso.subject.Subject` in this format (used
+:func:`write_example` exports any :class:`~exutorso.geometry.subject.Subject` in this format (used
 to build ``cases/user_meshes_example`` from the synthetic subject).
 """
 
@@ -41,7 +41,7 @@ from typing import Any, ClassVar
 import numpy as np
 import trimesh
 
-from exutorso.subject import RIBS, VERTEBRAE, Bone, Subject
+from exutorso.geometry.subject import RIBS, VERTEBRAE, Bone, Subject
 
 BONE_NAMES = tuple(VERTEBRAE) + ("pelvis", "sternum") + tuple(RIBS)
 _TOP_KEYS = {"units", "skin", "bones", "ribs"}

@@ -1,7 +1,7 @@
-"""Subject source ``synthetic``: the procedural adolescent torso of :mod:`exutorso.anatomy`.
+"""Subject source ``synthetic``: the procedural adolescent torso of :mod:`exutorso.geometry.anatomy`.
 
 Options (case file ``[subject.options]``): ``preset`` ('scoliosis': Lenke 1 type, 'lenke5': Lenke 5 type, or 'healthy') and every
-generator parameter of :data:`exutorso.anatomy.DEFAULTS`; ``None`` (the default) keeps the
+generator parameter of :data:`exutorso.geometry.anatomy.DEFAULTS`; ``None`` (the default) keeps the
 preset's value. Values are checked here, with the option name in the message.
 """
 
@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from exutorso import anatomy
-from exutorso.subject import Subject
+from exutorso.geometry.subject import Subject
 
 
 class SyntheticSubject:

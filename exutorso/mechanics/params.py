@@ -28,7 +28,7 @@ ratios ``law.<name>`` (for example ``law.asymmetry_alpha`` of the bilinear law),
 multiply the law's current value; they are not in the grouped 20 (the paper's default
 set) and join a sensitivity analysis through ``sensitivity.extra_params``. So do the
 Lame ratios of heterogeneous tissue regions, ``mu.<region>`` and ``lambda.<region>``
-(:mod:`exutorso.regions`).
+(:mod:`exutorso.mechanics.regions`).
 
 A :class:`Parameterisation` is a linear map from a parameter vector to the per-joint,
 per-axis stiffness multipliers and the two Lame multipliers. The grouped one has the 20
@@ -147,7 +147,7 @@ def joint_ratio_matrix(params: dict[str, float], joint_names: list[str], joint_t
             for j, c in select(key, joint_names, joint_types):
                 m[j, c] *= val
         elif key.startswith((LAW_PREFIX, "mu.", "lambda.")):
-            continue  # the joint law's own parameters (law_values), tissue regions (exutorso.regions)
+            continue  # the joint law's own parameters (law_values), tissue regions (exutorso.mechanics.regions)
         else:
             raise KeyError(f"unknown parameter ratio {key!r}; valid: {list(GROUPED)} or {SELECTOR_HELP}")
     return m

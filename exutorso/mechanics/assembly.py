@@ -521,7 +521,7 @@ class RxyzAssembly:
 
 
 class _PairView:
-    """The contact pairs ``idx`` of a :class:`exutorso.contact.BraceContact`, with the
+    """The contact pairs ``idx`` of a :class:`exutorso.mechanics.contact.BraceContact`, with the
     attributes :meth:`RxyzAssembly._pair_gen` uses."""
 
     def __init__(self, C, idx):

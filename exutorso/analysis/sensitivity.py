@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from .linearization import Linearization
-from .params import Parameterisation
-from .report import progress
+from ..solve.linearization import Linearization
+from ..mechanics.params import Parameterisation
+from ..report import progress
 
 
 @dataclass
@@ -46,8 +46,8 @@ class Sensitivity:
 def factorize(K):
     """Factorisation of the symmetric tangent ``K`` ``(n_free, n_free)``: an object with
     ``.solve(b)`` (``b`` ``(n_free,)`` or ``(n_free, p)``) and ``.info`` (which solver ran,
-    which were unavailable); :func:`exutorso.linalg.factorize` with ``"auto"``."""
-    from .linalg import factorize as _factorize
+    which were unavailable); :func:`exutorso.solve.linalg.factorize` with ``"auto"``."""
+    from ..solve.linalg import factorize as _factorize
 
     return _factorize(K, "auto")
 
@@ -145,12 +145,12 @@ def analyse(S: np.ndarray, params: list[str], bone_names: np.ndarray, bound: flo
 
 # --------------------------------------------------------- checks by re-solving
 def _solve_z(model, params: dict[str, float], solve, settings):
-    from .equilibrium import feature_points
+    from ..solve.equilibrium import feature_points
 
     m = model.with_params(params)
     eq = solve(m, settings)
     if not eq.converged:
-        from .diagnosis import NoEquilibrium
+        from ..solve.diagnosis import NoEquilibrium
 
         raise NoEquilibrium(f"re-solve with {params} (finite-difference check / validation) did not converge "
                             f"(residual {eq.residual_norm:.3e}, {eq.engine.get('reason', '')}: "
@@ -176,7 +176,7 @@ def fd_check(model, sens: Sensitivity, solve, settings, linearize, par: Paramete
     A parameter passes when ``max |D(h) - S|`` is within twice that bound. The report
     also gives the Richardson-extrapolated quotient's error (fourth order).
     """
-    from .linearization import current_ratios
+    from ..solve.linearization import current_ratios
 
     xi0 = current_ratios(model, par)
     names = par.names if which is None else which
@@ -212,7 +212,7 @@ def _residual_free(model, eq, lin: Linearization) -> np.ndarray:
     """Gradient of the potential at the solution, on the free coordinates (the residual)."""
     g = eq.engine.get("gradient")
     if g is None:
-        from .assembly import RxyzAssembly
+        from ..mechanics.assembly import RxyzAssembly
 
         g = RxyzAssembly(model).gradient(eq.q)
     return np.asarray(g)[lin.free]
@@ -225,7 +225,7 @@ def validate(model, eq0, sens: Sensitivity, solve, settings, steps=(0.01, 0.1)) 
     largest per-vertebra RMS displacement under the brace. Each row:
     ``{'param', 'step', 'max_rel_error', 'per_vertebra': {vertebra: relative error}}``.
     """
-    from .equilibrium import feature_points, rest_state
+    from ..solve.equilibrium import feature_points, rest_state
 
     rest = rest_state(model)
     z_rest = feature_points(model, rest.position, rest.rotation)

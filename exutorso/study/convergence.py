@@ -257,8 +257,8 @@ def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None 
     """
     from dataclasses import asdict
 
-    from .case import dumps_toml
-    from .results import write_json
+    from ..case import dumps_toml
+    from ..results import write_json
     import exutorso as et
 
     if not case.data["tissue"]["enabled"]:
@@ -359,7 +359,7 @@ def write_study(study: Study, out_dir: str | Path) -> tuple[Path, Path]:
     import csv
     import io
 
-    from .results import write_json, write_text
+    from ..results import write_json, write_text
 
     out = Path(out_dir)
     rows = study.rows()

@@ -208,7 +208,7 @@ def _mode_description(model, free: np.ndarray, v: np.ndarray, k: int = 4) -> str
 def tangent_modes(K: sp.spmatrix, k: int = 1, factorize=None):
     """``((k,), (n, k))`` eigenvalues of the symmetric ``K`` nearest zero, ascending, and
     their vectors; ``None`` if the shift-invert iteration fails. ``factorize(A)`` returns
-    an object with ``solve(b)`` (default: :func:`exutorso.linalg.factorize`); the shift is
+    an object with ``solve(b)`` (default: :func:`exutorso.solve.linalg.factorize`); the shift is
     a small negative multiple of the largest diagonal entry, so a singular ``K`` still
     factorises."""
     from scipy.sparse.linalg import LinearOperator, eigsh

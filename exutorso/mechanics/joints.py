@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from .subject import VERTEBRAE, Subject
+from ..geometry.subject import VERTEBRAE, Subject
 
 COMPONENTS = ("x", "y", "z", "alpha", "beta", "gamma")
 JOINT_TYPES = ("thoracic", "lumbar", "rib_vertebra", "rib_sternum")

@@ -52,6 +52,8 @@ stiffness 0.11 s; ~105k tets, forces 75 ms and stiffness 0.6 s (pattern build in
 from __future__ import annotations
 
 import numpy as np
+
+from ..geometry.mesh import TET10_EDGES, tet10_connectivity  # noqa: F401  (the tet10 numbering)
 import scipy.sparse as sp
 
 __all__ = ["InvertedElementError", "TetElements", "Tet10Elements", "element_pattern", "tet10_connectivity",
@@ -362,9 +364,6 @@ class TetElements(_ElementSet):
 # quadratic tetrahedra
 # ---------------------------------------------------------------------------------------------
 
-#: Corner pairs of the mid-edge nodes 4..9 of a 10-node tet (VTK / Gmsh order).
-TET10_EDGES = np.array([[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]])
-
 #: Barycentric coordinates ``(4, 4)`` and weights ``(4,)`` (fractions of the element volume)
 #: of the 4-point Gauss rule for tetrahedra, exact for polynomials of degree 2.
 _QA, _QB = 0.5854101966249685, 0.1381966011250105
@@ -391,22 +390,6 @@ def tet10_shape(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         dN[:, 4 + e, a] = 4.0 * L[:, b]
         dN[:, 4 + e, b] = 4.0 * L[:, a]
     return N, dN
-
-
-def tet10_connectivity(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mid-edge nodes of a linear tet mesh.
-
-    ``tets : (m, 4) int`` corner connectivity over ``n_nodes`` nodes. Returns
-    ``(tets10, edges)``: ``tets10 : (m, 10) int`` (corners, then the mid-edge nodes of
-    :data:`TET10_EDGES`), and ``edges : (n_edges, 2) int`` the corner pair of each new node
-    ``n_nodes + k`` (each mesh edge once, sorted pair).
-    """
-    tets = np.asarray(tets, dtype=np.intp)
-    pairs = np.sort(tets[:, TET10_EDGES], axis=2)                # (m, 6, 2)
-    key = pairs[..., 0] * n_nodes + pairs[..., 1]
-    uniq, inv = np.unique(key.ravel(), return_inverse=True)
-    edges = np.stack(np.divmod(uniq, n_nodes), axis=1)
-    return np.concatenate([tets, n_nodes + inv.reshape(-1, 6)], axis=1), edges
 
 
 class Tet10Elements(_ElementSet):

@@ -8,7 +8,7 @@ coordinate constraints), the implicit function theorem gives
 
 and the features follow with ``S = dz/dx dx/dxi`` (METHOD.md section 7). An engine
 backend provides the three pieces in its own coordinates as a :class:`Linearization`;
-:mod:`exutorso.sensitivity` combines them with one factorisation of ``K``.
+:mod:`exutorso.analysis.sensitivity` combines them with one factorisation of ``K``.
 
 Parameter derivatives are analytic: every joint energy is linear in its stiffness and
 the Neo-Hookean energy is linear in ``mu`` and ``lambda``, so each column of ``dg/dxi``
@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .assembly import FreeTangent, RxyzAssembly
-from .params import Parameterisation
-from .rotations import rxyz, rxyz_G, skew
+from ..mechanics.assembly import FreeTangent, RxyzAssembly
+from ..mechanics.params import Parameterisation
+from ..mechanics.rotations import rxyz, rxyz_G, skew
 
 
 @dataclass
@@ -123,7 +123,7 @@ def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:
 
 def rxyz_linearization(model, q: np.ndarray, par: Parameterisation, tangent=None) -> Linearization:
     """The linearization of an equilibrium ``q`` in Rxyz coordinates. ``tangent``: a
-    :class:`~exutorso.assembly.FreeTangent` of this model to reuse (else one is built)."""
+    :class:`~exutorso.mechanics.assembly.FreeTangent` of this model to reuse (else one is built)."""
     asm = tangent.asm if tangent is not None else RxyzAssembly(model)
     if tangent is None:
         tangent = FreeTangent(asm)

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from .features import axial_rotation, cobb_angle
-from .subject import VERTEBRAE
+from ..geometry.features import axial_rotation, cobb_angle
+from ..geometry.subject import VERTEBRAE
 
 
 @dataclass

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .subject import Subject
+from ..geometry.subject import Subject
 
 
 @dataclass
@@ -65,7 +65,7 @@ class Loads:
     info         : JSON-able description (pads, totals) for the result file; ``total_N``
                    there, when given, is the scenario's total (the sum of the pads'
                    resultant magnitudes), else the sum of the force magnitudes is used
-    contact      : a :class:`exutorso.contact.BraceContact` (a brace in contact with the
+    contact      : a :class:`exutorso.mechanics.contact.BraceContact` (a brace in contact with the
                    skin, solved by the engine with the model), or None
     """
 

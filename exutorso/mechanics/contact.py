@@ -3,7 +3,7 @@ the physics, in terms of points, shared by every engine backend (no engine impor
 
 Bodies and coordinates
 ----------------------
-The brace is two rigid halves (:class:`exutorso.brace.BraceShape`), each with a rest
+The brace is two rigid halves (:class:`exutorso.mechanics.brace.BraceShape`), each with a rest
 reference point ``c0`` and a pose ``(p, A)``; a material point at rest position ``X``
 is at ``x = p + A (X - c0)``; a spatial point ``x`` has brace-frame (rest) coordinates
 ``y = A^T (x - p) + c0``. An engine supplies ``y`` of every contact pair and the

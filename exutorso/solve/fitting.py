@@ -7,7 +7,7 @@ default parameters, and the resulting skin forces are then kept fixed for the se
 study. Here:
 
 1. :func:`put_on` solves the contact problem (one engine solve per strap tension: the put-on
-   from rest, see :mod:`exutorso.contact`) and adjusts the tension of the straps by a
+   from rest, see :mod:`exutorso.mechanics.contact`) and adjusts the tension of the straps by a
    secant iteration on the total normal force ``N(T)`` (monotone in ``T``) until
    ``|N - target| <= tol_N``;
 2. :func:`skin_field` returns the forces of the brace on the skin nodes at that
@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .loads import Loads
+from ..mechanics.loads import Loads
 
 
 def contact_state(model, eq) -> dict[str, Any]:

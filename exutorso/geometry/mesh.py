@@ -83,7 +83,7 @@ DEGENERATE_RADIUS_RATIO = 1e-3
 TETS_PER_EDGE_CUBE = 9.6
 """Calibration of :func:`edge_for_tets`: n_tets ~ TETS_PER_EDGE_CUBE * skin volume / h^3, with bone
 samples at spacing h. Measured 10.6-11.2 without ``bone_meshes`` and 8.1-9.0 with them (stand-in
-and exutorso.anatomy torsos, 5k-100k tets); 9.6 keeps both within about 15 %. An ideal BCC fill
+and exutorso.geometry.anatomy torsos, 5k-100k tets); 9.6 keeps both within about 15 %. An ideal BCC fill
 alone gives 12 / h^3."""
 
 _POISSON_FACTOR = 0.78  # Poisson-disk radius / target spacing (maximal 2-D packing -> mean edge ~ h)
@@ -242,7 +242,7 @@ def _check_closed(mesh: trimesh.Trimesh, what: str) -> None:
 
 
 def _check_not_self_intersecting(mesh: trimesh.Trimesh, what: str) -> None:
-    from .validation import self_intersections
+    from ..validation import self_intersections
 
     bad = self_intersections(mesh.vertices, mesh.faces)
     if bad:
@@ -1102,19 +1102,37 @@ def skin_nodes_and_normals(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray, np.nd
     return ids, nn, a[ids]
 
 
+#: Corner pairs of the mid-edge nodes 4..9 of a 10-node tet (VTK / Gmsh order).
+TET10_EDGES = np.array([[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]])
+
+
+def tet10_connectivity(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mid-edge nodes of a linear tet mesh.
+
+    ``tets : (m, 4) int`` corner connectivity over ``n_nodes`` nodes. Returns
+    ``(tets10, edges)``: ``tets10 : (m, 10) int`` (corners, then the mid-edge nodes of
+    :data:`TET10_EDGES`), and ``edges : (n_edges, 2) int`` the corner pair of each new node
+    ``n_nodes + k`` (each mesh edge once, sorted pair).
+    """
+    tets = np.asarray(tets, dtype=np.intp)
+    pairs = np.sort(tets[:, TET10_EDGES], axis=2)                # (m, 6, 2)
+    key = pairs[..., 0] * n_nodes + pairs[..., 1]
+    uniq, inv = np.unique(key.ravel(), return_inverse=True)
+    edges = np.stack(np.divmod(uniq, n_nodes), axis=1)
+    return np.concatenate([tets, n_nodes + inv.reshape(-1, 6)], axis=1), edges
+
+
 def quadratic_mesh(mesh: TetMesh) -> TetMesh:
     """The 10-node (straight-sided) version of a linear tet mesh.
 
     One new node at the midpoint of every mesh edge (numbered after the corner nodes);
     ``tets`` becomes ``(m, 10)`` (corners, then the edges
-    :data:`exutorso.tissue.TET10_EDGES`), ``skin_faces`` ``(f, 6)`` (corners, then the
+    :data:`TET10_EDGES`), ``skin_faces`` ``(f, 6)`` (corners, then the
     mid-edge nodes of the edges 0-1, 1-2, 2-0). A mid-edge node between two nodes of the
     same bone is attached to that bone (the edge moves rigidly with it); every other new
     node is free. ``quality`` is the corner mesh's, with ``element = "tet10"`` and
     ``n_nodes_tet10``.
     """
-    from .tissue import tet10_connectivity
-
     n = mesh.n_nodes
     tets10, edges = tet10_connectivity(mesh.tets, n)
     keys = edges[:, 0] * n + edges[:, 1]                           # sorted (np.unique order)

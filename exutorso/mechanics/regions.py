@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .subject import VERTEBRAE
+from ..geometry.subject import VERTEBRAE
 from .tissue import ELEMENT_BLOCK, TetElements
 
 SPINE_LEVELS = tuple(VERTEBRAE) + ("pelvis",)
@@ -80,7 +80,7 @@ class RegionalTetElements(TetElements):
     """Linear tetrahedra whose material and Lame constants differ by region.
 
     The geometry, the dof numbering and the sparsity pattern are those of
-    :class:`~exutorso.tissue.TetElements` for the whole mesh; only the material laws are
+    :class:`~exutorso.mechanics.tissue.TetElements` for the whole mesh; only the material laws are
     evaluated region by region. ``mu``, ``lam`` passed to every method are the tissue's;
     region ``r`` uses ``mu * s_mu_r`` and ``lam * s_lam_r``.
     """

@@ -1,6 +1,6 @@
 """Synthetic standing adolescent (about 14 years) torso skeleton from published anatomy.
 
-:func:`generate` builds a :class:`exutorso.subject.Subject` with 43 bones (T1..T12,
+:func:`generate` builds a :class:`exutorso.geometry.subject.Subject` with 43 bones (T1..T12,
 L1..L5, pelvis, sternum with costal cartilages, rib_L1..rib_L12, rib_R1..rib_R12) from
 numbers collected in ``/work/shared/notes/anatomy-and-braces.md`` (section 4; tags
 [V] read in a source, [A] abstract only, [K] general knowledge/assumption). Every number
@@ -29,7 +29,7 @@ With the defaults the T1-S1 arc length is about 0.43 m (notes 4.5: 40-45 cm).
 Sagittal profile (notes 4.3): thoracic kyphosis T4-T12 = ``kyphosis_deg`` (40; Mac-Thiong
 43, Voutsinas 38+-8, Bernhardt 36+-10 [A]); lumbar lordosis L1-S1 = ``lordosis_deg`` (48;
 Mac-Thiong 48.5 [A]). Both are measured like the Cobb angle on cranial endplate normals
-projected on the sagittal plane (:func:`exutorso.features.sagittal_angle`, superior
+projected on the sagittal plane (:func:`exutorso.geometry.features.sagittal_angle`, superior
 endplate of the upper vertebra against the inferior endplate of the lower one, or the
 S1 endplate). The curvature of each region is a smooth bump (zero at the ends, peaking at
 T7/T8 and L3/L4); the sacral slope is solved so that the centre of T1 lies
@@ -43,7 +43,7 @@ main thoracic curve ``upper_end`` T5 - ``apex`` T8/T9 - ``lower_end`` T12, conve
 ``lumbar_end`` L4 with apex ``lumbar_apex`` L2 (Lumbar Cobb = ``lumbar_ratio`` x main;
 Cobetto 2017: T 29-33, L 25-28 deg [V-abstract]) and a small proximal thoracic curve
 (``proximal_ratio``). The amplitude is solved (scipy ``brentq``) so that
-:func:`exutorso.features.cobb_angle` of the generated endplate normals equals ``cobb_deg``
+:func:`exutorso.geometry.features.cobb_angle` of the generated endplate normals equals ``cobb_deg``
 (to 1e-6 deg). The healthy preset uses the same shape at 3 deg (the paper's healthy
 subject has 3.2 deg at rest, METHOD.md section 5).
 
@@ -51,7 +51,7 @@ Axial rotation: vertebral rotation about the vertebra's own axial axis, PCHIP pr
 peaking at the apex, bodies rotated towards the convexity (so the ribs on the convex side
 move posteriorly: rib hump); the lumbar curve rotates the other way
 (``lumbar_rotation_ratio``). Its amplitude is solved so that the largest
-:func:`exutorso.features.axial_rotation` in the main curve equals ``axial_rotation_deg``
+:func:`exutorso.geometry.features.axial_rotation` in the main curve equals ``axial_rotation_deg``
 (12 deg; notes 4.6: 10-15 deg for a 30-40 deg curve [K], Cobetto 7-9 deg [A]).
 
 Optional frontal wedging (``wedge_fraction``, default 0): that fraction of the local
@@ -521,7 +521,7 @@ def generate(preset: str = "scoliosis", **overrides: Any) -> Subject:
     preset    : 'scoliosis' (Lenke 1, Cobb 32 deg, AAR 12 deg), 'healthy' (3 deg, 1 deg) or
                 'lenke5' (a thoracolumbar/lumbar main curve T10-L3, Cobb 32 deg, convex left)
     overrides : any key of ``DEFAULTS[preset]`` (None keeps the preset's value)
-    Returns a :class:`~exutorso.subject.Subject` with 41 bones, endplates, frames, rib
+    Returns a :class:`~exutorso.geometry.subject.Subject` with 41 bones, endplates, frames, rib
     heads, ``skin=None`` and ``meta`` (parameters and measured numbers).
     """
     p = _params(preset, overrides)
@@ -635,7 +635,7 @@ def generate(preset: str = "scoliosis", **overrides: Any) -> Subject:
     top_sup = c[0] + 0.5 * H[0] * axial[0]
     arc = float(sum(H) + sum(disc))
     meta = {
-        "generator": "exutorso.anatomy.generate",
+        "generator": "exutorso.geometry.anatomy.generate",
         "preset": preset,
         "params": {k: (v if not isinstance(v, np.generic) else v.item()) for k, v in p.items()},
         "units": "m, deg",

@@ -70,7 +70,7 @@ def why_unavailable(name: str) -> str | None:
     if name not in SOLVERS:
         raise ValueError(f"linear solver {name!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
     if name in DISABLED:
-        return f"{name} disabled (exutorso.linalg.DISABLED)"
+        return f"{name} disabled (exutorso.solve.linalg.DISABLED)"
     pkg = _PACKAGE.get(name)
     if pkg is not None and importlib.util.find_spec(pkg) is None:
         extra = " (pip install 'exutorso[fast]')" if name == "pardiso" else (
@@ -192,7 +192,7 @@ def _pardiso_call(ps, phase: int, A: sp.csr_matrix, ia: np.ndarray, ja: np.ndarr
 def _upper(K: sp.csr_matrix, cache: dict | None) -> sp.csr_matrix:
     """The upper triangle of ``K`` (sorted CSR). With a cache, the selection of the
     entries is kept for the next ``K`` with the same ``indices``/``indptr`` arrays (as
-    :class:`exutorso.assembly.FreeTangent` returns them)."""
+    :class:`exutorso.mechanics.assembly.FreeTangent` returns them)."""
     held = cache.get("K_arrays") if cache is not None else None
     if held is not None and held[0] is K.indices and held[1] is K.indptr:
         sel, indices, indptr = cache["upper"]

@@ -3,15 +3,15 @@ subject's skin or read from a mesh file, as smooth radial surfaces for contact.
 
 Data path: skin surface (trimesh) -> axis and radial samples ``R(Y, phi)`` -> brace
 design (liner gap, trim lines, posterior opening, pads, reliefs) -> two rigid halves
-(:class:`RadialSurface` each) -> :mod:`exutorso.contact`.
+(:class:`RadialSurface` each) -> :mod:`exutorso.mechanics.contact`.
 
 Geometry, in the brace's rest frame (the global rest frame of the subject):
 
 * the **axis** ``c(Y) = (c_x(Y), c_z(Y))`` is the smoothed centroid of the skin's
-  horizontal sections (:func:`exutorso.skinmap.ring_centres`);
+  horizontal sections (:func:`exutorso.geometry.skinmap.ring_centres`);
 * a point ``y`` has height ``Y = y_1``, radius ``rho = |(y_0, y_2) - c(Y)|`` and angle
   ``phi = atan2(y_2 - c_z, y_0 - c_x)`` about the axis, with the convention of
-  :mod:`exutorso.skinmap` (0 = left, pi/2 = anterior, pi = right, -pi/2 = posterior);
+  :mod:`exutorso.geometry.skinmap` (0 = left, pi/2 = anterior, pi = right, -pi/2 = posterior);
 * the inner surface of a half is ``rho = R(Y, phi)``, a tensor-product cubic B-spline
   (C^2) interpolating samples on a regular ``(Y, phi)`` grid (periodic in ``phi``), so
   ``psi(y) = rho - R(Y, phi)`` is a smooth level-set function: ``psi > 0`` is
@@ -26,7 +26,7 @@ surface **flares** outward (quadratically, ``flare_m`` at 3 cm beyond the edge),
 brace shells do, so contact fades smoothly at the edges instead of switching off.
 The shell opens posteriorly (``opening_deg`` wide, centred at ``opening_angle_deg``) and
 its two halves (left and right of the anterior midline) are separate rigid bodies
-joined at the front by a hinge and across the opening by straps (:mod:`exutorso.contact`).
+joined at the front by a hinge and across the opening by straps (:mod:`exutorso.mechanics.contact`).
 
 The pads are stored separately from the base surface (``R = R_base - s R_pads``) so
 that the contact solve can push them in gradually (load factor ``s``).
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 
-from .skinmap import level_height, ring_centres, vertebra_heights
+from ..geometry.skinmap import level_height, ring_centres, vertebra_heights
 
 TWO_PI = 2.0 * np.pi
 
