@@ -48,6 +48,9 @@ SCHEMA: dict[str, Any] = {
         "poisson": 0.4,
         "n_tets": 20000,
         "element": "tet4",
+        # uniform refinements of the generated mesh (each splits every tet into 8; nested
+        # meshes for convergence studies, see exutorso/refine.py)
+        "refine": 0,
         "skin": "",
         "skin_units": "m",
         "bone_sample_spacing": 0.0,
@@ -358,6 +361,9 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
                         "3 lambda + 2 mu > 0 (a positive shear and bulk modulus) need them")
     if t["n_tets"] < 100:
         raise CaseError(f"{where}: tissue.n_tets = {t['n_tets']} is too small (>= 100)")
+    if isinstance(t["refine"], bool) or not isinstance(t["refine"], int) or not 0 <= t["refine"] <= 4:
+        raise CaseError(f"{where}: tissue.refine = {t['refine']!r}; valid: an integer 0-4 (uniform refinements "
+                        "of the generated mesh, each one 8x the tets)")
     if t["element"] not in ("tet4", "tet10"):
         raise CaseError(f"{where}: tissue.element = {t['element']!r}; valid: 'tet4' (linear), 'tet10' (quadratic)")
     if t["skin_units"] not in ("m", "cm", "mm"):

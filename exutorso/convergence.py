@@ -1,16 +1,17 @@
 r"""Mesh convergence of a case: the same case at several tissue mesh sizes, the observed
 order of convergence and a Richardson-extrapolated value of each quantity.
 
-Data path: case -> (``tissue.n_tets`` overridden per size) -> :func:`exutorso.run` ->
-``result.json`` quantities per mesh -> :func:`richardson` on the three finest meshes ->
-table.
+Data path: case -> (``tissue.n_tets`` overridden per size, or ``tissue.refine`` per level
+of a nested sequence) -> :func:`exutorso.run` -> ``result.json`` quantities per mesh ->
+:func:`richardson` on the three finest meshes -> table.
 
 Cost. Per mesh the wall time of the equilibrium solve (``solve_s``), of the whole run
 (``total_s``: mesh, model, solve, analysis) and the CPU time of the run (``cpu_s``, all
 threads; on a shared machine the wall times depend on the load, the CPU time much less).
 
-Mesh size. The meshes are not nested (each is generated afresh for its target
-``n_tets``), so the size is measured on each mesh: ``h = (V / n_tets)^(1/3)`` with ``V``
+Mesh size. Meshes generated afresh for each target ``n_tets`` are not nested; a nested
+sequence is one mesh refined uniformly (:mod:`exutorso.refine`, ``h`` halves per level).
+Either way the size is measured on each mesh: ``h = (V / n_tets)^(1/3)`` with ``V``
 the tissue volume at rest [m]. For a tet10 tissue the corner mesh is the same, so ``h``
 is the same.
 
@@ -158,6 +159,13 @@ class MeshRun:
     total_s: float
     cpu_s: float = math.nan
     is_default: bool = False
+    refine: int = 0
+
+    @property
+    def key(self) -> int | str:
+        """The mesh's name in the tables: its requested ``n_tets``, and ``"<n>r<k>"`` for the
+        ``k``-th uniform refinement of that mesh."""
+        return self.n_tets_requested if self.refine == 0 else f"{self.n_tets_requested}r{self.refine}"
 
 
 @dataclass
@@ -169,12 +177,14 @@ class Study:
     default_n_tets: int
     runs: list[MeshRun]
     analysis: dict[str, dict[str, Any]] = field(default_factory=dict)
+    nested: dict[str, Any] | None = None
 
     def rows(self) -> list[dict[str, Any]]:
         """One flat dict per mesh (the CSV rows), coarse to fine."""
         out = []
         for r in self.runs:
-            row: dict[str, Any] = {"n_tets_requested": r.n_tets_requested, "n_tets": r.n_tets,
+            row: dict[str, Any] = {"mesh": r.key, "n_tets_requested": r.n_tets_requested, "refine": r.refine,
+                                   "n_tets": r.n_tets,
                                    "n_nodes": r.n_nodes, "n_dof": r.n_dof, "h_mm": 1e3 * r.h_m,
                                    "default": r.is_default, "converged": r.converged,
                                    "solve_s": r.solve_s, "total_s": r.total_s, "cpu_s": r.cpu_s}
@@ -183,14 +193,14 @@ class Study:
                 if a is None:
                     continue
                 row[q.key] = r.values[q.key]
-                diff = a["difference"].get(r.n_tets_requested)
+                diff = a["difference"].get(r.key)
                 row[f"{q.key}_diff{'_rel' if q.relative else ''}"] = diff
             out.append(row)
         return out
 
     def to_dict(self) -> dict[str, Any]:
         return {"case": self.case, "element": self.element, "default_n_tets": self.default_n_tets,
-                "meshes": self.rows(),
+                "nested": self.nested, "meshes": self.rows(),
                 "quantities": {k: {kk: vv for kk, vv in v.items() if kk != "difference"} | {
                     "difference": {str(n): d for n, d in v["difference"].items()}}
                     for k, v in self.analysis.items()}}
@@ -210,21 +220,21 @@ def _analyse(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
         else:
             rich = richardson([r.h_m for r in used], [r.values[q.key] for r in used])
         ref = rich["extrapolated"]
-        diff: dict[int, float | None] = {}
+        diff: dict[int | str, float | None] = {}
         for r in runs:
             v = r.values[q.key]
             if ref is None or v is None:
-                diff[r.n_tets_requested] = None
+                diff[r.key] = None
             elif q.relative:
-                diff[r.n_tets_requested] = (v - ref) / ref if ref != 0 else None
+                diff[r.key] = (v - ref) / ref if ref != 0 else None
             else:
-                diff[r.n_tets_requested] = v - ref
+                diff[r.key] = v - ref
         default = next((r for r in runs if r.is_default), None)
         within = None
-        if q.target is not None and default is not None and diff.get(default.n_tets_requested) is not None:
-            within = bool(abs(diff[default.n_tets_requested]) <= q.target)
+        if q.target is not None and default is not None and diff.get(default.key) is not None:
+            within = bool(abs(diff[default.key]) <= q.target)
         analysis[q.key] = {**rich, "unit": q.unit, "relative": q.relative, "target": q.target,
-                           "meshes_used": [r.n_tets_requested for r in used],
+                           "meshes_used": [r.key for r in used],
                            "default_within_target": within, "difference": diff}
     return analysis
 
@@ -242,97 +252,158 @@ def _mesh_record(path: Path, case_text: str) -> MeshRun | None:
     return MeshRun(**json.loads(rec.read_text()))
 
 
-def convergence_study(case, sizes: Sequence[int], *, out_dir: str | Path | None = None,
-                      progress: Callable[[str], None] | None = None, reuse: bool = False) -> Study:
-    """Run ``case`` (an :class:`exutorso.Case`) at the tissue mesh sizes ``sizes``
-    (target ``tissue.n_tets``, at least three distinct) and analyse the convergence.
-
-    The case's own ``tissue.n_tets`` (its default mesh) is run as well when it is not
-    among ``sizes``; it is marked ``is_default`` and enters the order and the
-    extrapolation only if it is among the three finest meshes. With ``out_dir`` each
-    mesh's run directory is written to ``out_dir/runs/n<N>`` (with the mesh's row in
-    ``convergence_mesh.json``); with ``reuse`` as well, a mesh whose run directory holds
-    the same resolved case (``case.resolved.toml``) from an earlier study is read back
-    instead of solved again.
-    """
+def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default: bool, run_dir: Path | None,
+                reuse: bool, progress: Callable[[str], None] | None) -> tuple[MeshRun, Any]:
+    """Run ``case`` on one mesh (``tissue.n_tets = n`` refined ``refine`` times); returns the
+    row and the run (None when read back from ``run_dir``)."""
     from dataclasses import asdict
 
     from .case import dumps_toml
     from .results import write_json
     import exutorso as et
 
-    if not case.data["tissue"]["enabled"]:
-        raise ValueError(f"{case.path or '<case>'}: tissue.enabled = false: there is no tissue mesh to refine")
-    sizes = [int(s) for s in sizes]
-    if len(set(sizes)) < 3:
-        raise ValueError(f"convergence study: give at least three distinct mesh sizes, got {sizes}")
-    if min(sizes) < 100:
-        raise ValueError(f"convergence study: mesh sizes must be >= 100 tets, got {sizes}")
-    default = int(case.data["tissue"]["n_tets"])
-    todo = sorted(set(sizes) | {default})
-    runs = []
-    for n in todo:
-        c = case.with_overrides({"tissue.n_tets": n})
-        run_dir = None if out_dir is None else Path(out_dir) / "runs" / f"n{n}"
-        old = _mesh_record(run_dir, dumps_toml(c.data)) if (reuse and run_dir is not None) else None
-        if old is not None:
-            runs.append(old)
-            if progress is not None:
-                progress(f"n_tets {n:>7d} -> {old.n_tets} tets: read from {run_dir}")
-            continue
-        t0, c0 = time.perf_counter(), time.process_time()
-        run = et.run(c, out_dir=run_dir)
-        total, cpu = time.perf_counter() - t0, time.process_time() - c0
-        s = run.summary
-        el = run.model.tissue.elements
-        volume = float(el.volume)
-        mr = MeshRun(n_tets_requested=n, n_tets=int(el.n_tets), n_nodes=int(el.n_nodes),
-                     n_dof=int(s["model"]["n_dof"]), h_m=(volume / el.n_tets) ** (1.0 / 3.0),
-                     values={q.key: _lookup(s, q.path) for q in QUANTITIES},
-                     converged=bool(run.equilibrium.converged),
-                     solve_s=float(run.equilibrium.timings.get("solve_s", math.nan)), total_s=total,
-                     cpu_s=cpu, is_default=(n == default))
-        if not mr.converged:
-            raise RuntimeError(f"convergence study: the equilibrium at tissue.n_tets = {n} did not converge "
-                               f"({run.equilibrium.engine.get('message', '')}); the study needs converged solves")
-        runs.append(mr)
-        if run_dir is not None:
-            write_json(run_dir / "convergence_mesh.json", asdict(mr))
+    c = case.with_overrides({"tissue.n_tets": n, "tissue.refine": refine, **overrides})
+    label = f"n_tets {n:>7d}" + (f" refined {refine}x" if refine else "")
+    old = _mesh_record(run_dir, dumps_toml(c.data)) if (reuse and run_dir is not None) else None
+    if old is not None:
+        old.is_default = is_default
         if progress is not None:
-            progress(f"n_tets {n:>7d} -> {mr.n_tets} tets, {mr.n_dof} dof, h = {1e3 * mr.h_m:.2f} mm, "
-                     f"solve {mr.solve_s:.1f} s, total {total:.1f} s (CPU {cpu:.1f} s)")
-    # the default mesh takes part in the extrapolation only if it was asked for
-    asked = [r for r in runs if r.n_tets_requested in sizes]
-    analysis = _analyse(asked)
-    extra = [r for r in runs if r.n_tets_requested not in sizes]
-    for r in extra:  # the default mesh, compared with the extrapolation of the others
+            progress(f"{label} -> {old.n_tets} tets: read from {run_dir}")
+        return old, None
+    t0, c0 = time.perf_counter(), time.process_time()
+    run = et.run(c, out_dir=run_dir)
+    total, cpu = time.perf_counter() - t0, time.process_time() - c0
+    s = run.summary
+    el = run.model.tissue.elements
+    volume = float(el.volume)
+    mr = MeshRun(n_tets_requested=n, n_tets=int(el.n_tets), n_nodes=int(el.n_nodes),
+                 n_dof=int(s["model"]["n_dof"]), h_m=(volume / el.n_tets) ** (1.0 / 3.0),
+                 values={q.key: _lookup(s, q.path) for q in QUANTITIES},
+                 converged=bool(run.equilibrium.converged),
+                 solve_s=float(run.equilibrium.timings.get("solve_s", math.nan)), total_s=total,
+                 cpu_s=cpu, is_default=is_default, refine=refine)
+    if not mr.converged:
+        raise RuntimeError(f"convergence study: the equilibrium at {label.strip()} did not converge "
+                           f"({run.equilibrium.engine.get('message', '')}); the study needs converged solves")
+    if run_dir is not None:
+        write_json(run_dir / "convergence_mesh.json", asdict(mr))
+    if progress is not None:
+        progress(f"{label} -> {mr.n_tets} tets, {mr.n_dof} dof, h = {1e3 * mr.h_m:.2f} mm, "
+                 f"solve {mr.solve_s:.1f} s, total {total:.1f} s (CPU {cpu:.1f} s)")
+    return mr, run
+
+
+def _compare_default(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]) -> None:
+    """Differences of the meshes outside the extrapolation (the default mesh) from it."""
+    for r in runs:
         for q in QUANTITIES:
             a = analysis.get(q.key)
             if a is None:
                 continue
             v, ref = r.values[q.key], a["extrapolated"]
             d = None if (v is None or ref is None) else ((v - ref) / ref if q.relative else v - ref)
-            a["difference"][r.n_tets_requested] = d
-            if q.target is not None and d is not None:
+            a["difference"][r.key] = d
+            if q.target is not None and d is not None and r.is_default:
                 a["default_within_target"] = bool(abs(d) <= q.target)
+
+
+def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int | None = None,
+                      levels: Sequence[int] = (0, 1, 2), out_dir: str | Path | None = None,
+                      progress: Callable[[str], None] | None = None, reuse: bool = False) -> Study:
+    """Run ``case`` (an :class:`exutorso.Case`) on a sequence of tissue meshes and analyse
+    the convergence.
+
+    Two kinds of sequence:
+
+    * ``sizes``: meshes generated afresh for each target ``tissue.n_tets`` (at least three
+      distinct sizes). They are not nested, so their answers also carry the scatter of
+      one mesh realisation against another.
+    * ``nested = N``: one mesh generated for ``tissue.n_tets = N`` and refined uniformly
+      ``levels`` times (each level 8x the tets, :mod:`exutorso.refine`): a nested
+      sequence ``h, h/2, h/4``. Its bone samples are those of the case's default mesh
+      (``tissue.bone_sample_spacing`` fixed to the default mesh's spacing unless the case
+      sets it), so every mesh of the sequence discretises the same tissue-bone
+      attachment as the default mesh, and the default mesh is compared with the
+      extrapolated limit of the sequence.
+
+    The case's own ``tissue.n_tets`` (its default mesh) is run as well; it is marked
+    ``is_default`` and, in the ``sizes`` mode, enters the order and the extrapolation only
+    if it is among the three finest asked-for meshes. With ``out_dir`` each mesh's run
+    directory is written to ``out_dir/runs/n<N>`` (``n<N>r<k>`` for refined meshes; with
+    the mesh's row in ``convergence_mesh.json``); with ``reuse`` as well, a mesh whose
+    run directory holds the same resolved case (``case.resolved.toml``) from an earlier
+    study is read back instead of solved again.
+    """
+    if not case.data["tissue"]["enabled"]:
+        raise ValueError(f"{case.path or '<case>'}: tissue.enabled = false: there is no tissue mesh to refine")
+    if (sizes is None) == (nested is None):
+        raise ValueError("convergence study: give either mesh sizes or a nested base mesh size, not both")
+    default = int(case.data["tissue"]["n_tets"])
+    if int(case.data["tissue"].get("refine", 0)):
+        raise ValueError(f"{case.path or '<case>'}: tissue.refine = {case.data['tissue']['refine']}: the study "
+                         "sets the refinement itself; run it on the case without tissue.refine")
+
+    def rdir(n: int, r: int = 0) -> Path | None:
+        return None if out_dir is None else Path(out_dir) / "runs" / (f"n{n}" + (f"r{r}" if r else ""))
+
+    nested_info = None
+    if sizes is not None:
+        sizes = [int(s) for s in sizes]
+        if len(set(sizes)) < 3:
+            raise ValueError(f"convergence study: give at least three distinct mesh sizes, got {sizes}")
+        if min(sizes) < 100:
+            raise ValueError(f"convergence study: mesh sizes must be >= 100 tets, got {sizes}")
+        runs = [_solve_mesh(case, n, 0, {}, n == default, rdir(n), reuse, progress)[0]
+                for n in sorted(set(sizes) | {default})]
+        asked = [r for r in runs if r.n_tets_requested in sizes]
+    else:
+        levels = sorted({int(k) for k in levels})
+        if len(levels) < 3 or levels[0] < 0 or levels[-1] > 4:
+            raise ValueError(f"convergence study: give at least three distinct refinement levels in 0-4, got "
+                             f"{list(levels)}")
+        if int(nested) < 100:
+            raise ValueError(f"convergence study: the nested base mesh needs >= 100 tets, got {nested}")
+        dflt, run = _solve_mesh(case, default, 0, {}, True, rdir(default), reuse, progress)
+        spacing = float(case.data["tissue"]["bone_sample_spacing"] or 0.0)
+        if not spacing:
+            from .mesh import edge_for_tets
+            if run is None:  # read back: the skin volume from the subject
+                from .model import build_model
+                run_model = build_model(case)
+                vol = float(run_model.tissue.skin.volume)
+            else:
+                vol = float(run.model.tissue.skin.volume)
+            spacing = edge_for_tets(vol, default)
+        over = {"tissue.bone_sample_spacing": spacing}
+        seq = [_solve_mesh(case, int(nested), k, over, False, rdir(int(nested), k), reuse, progress)[0]
+               for k in levels]
+        runs = [dflt, *seq]
+        asked = seq
+        nested_info = {"base_n_tets": int(nested), "levels": levels, "bone_sample_spacing_m": spacing}
+    analysis = _analyse(asked)
+    _compare_default(analysis, [r for r in runs if r not in asked])
     return Study(case=str(case.data["name"]), element=str(case.data["tissue"].get("element", "tet4")),
-                 default_n_tets=default, runs=runs, analysis=analysis)
+                 default_n_tets=default, runs=runs, analysis=analysis, nested=nested_info)
 
 
 def format_table(study: Study) -> str:
     """A readable table of the study: one row per mesh, then order and extrapolation."""
     qs = [q for q in QUANTITIES if q.key in study.analysis]
-    head = f"{'n_tets':>8} {'actual':>8} {'dof':>8} {'h mm':>6} {'solve s':>8} {'CPU s':>7}"
+    head = f"{'mesh':>9} {'actual':>8} {'dof':>8} {'h mm':>6} {'solve s':>8} {'CPU s':>7}"
     for q in qs:
         head += f" | {q.key + ' [' + q.unit + ']':>34} {'diff':>8}"
-    lines = [f"case {study.case!r}, tissue element {study.element}, default mesh n_tets = {study.default_n_tets}",
-             head, "-" * len(head)]
+    lines = [f"case {study.case!r}, tissue element {study.element}, default mesh n_tets = {study.default_n_tets}"]
+    if study.nested:
+        lines.append(f"nested sequence: the mesh for n_tets = {study.nested['base_n_tets']} refined "
+                     f"{study.nested['levels']} times (8x the tets each), bone samples at "
+                     f"{1e3 * study.nested['bone_sample_spacing_m']:.2f} mm as in the default mesh")
+    lines += [head, "-" * len(head)]
     for r in sorted(study.runs, key=lambda r: -r.h_m):
-        s = (f"{r.n_tets_requested:>8d} {r.n_tets:>8d} {r.n_dof:>8d} {1e3 * r.h_m:>6.2f} {r.solve_s:>8.2f}"
+        s = (f"{str(r.key):>9} {r.n_tets:>8d} {r.n_dof:>8d} {1e3 * r.h_m:>6.2f} {r.solve_s:>8.2f}"
              f" {r.cpu_s:>7.1f}")
         for q in qs:
             v = r.values[q.key]
-            d = study.analysis[q.key]["difference"].get(r.n_tets_requested)
+            d = study.analysis[q.key]["difference"].get(r.key)
             ds = "-" if d is None else (f"{100 * d:+.2f}%" if q.relative else f"{d:+.3f}")
             s += f" | {'-' if v is None else f'{v:.6g}':>34} {ds:>8}"
         lines.append(s + ("  <- default" if r.is_default else ""))

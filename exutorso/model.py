@@ -187,8 +187,8 @@ def _regional_elements(case: Case, subject: Subject, tmesh: Any, material: Any, 
 
 
 def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
-    """Skin, tetrahedral mesh with bone samples as nodes (plus mid-edge nodes for
-    ``tissue.element = "tet10"``), and the element set."""
+    """Skin, tetrahedral mesh with bone samples as nodes (refined ``tissue.refine`` times,
+    plus mid-edge nodes for ``tissue.element = "tet10"``), and the element set."""
     from . import mesh as meshing
     from .tissue import Tet10Elements, TetElements
 
@@ -196,7 +196,7 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     from .validation import check_memory
 
     try:
-        check_memory(t["n_tets"], f"{case.path}")
+        check_memory(t["n_tets"] * 8 ** t["refine"], f"{case.path}")
     except ValueError as exc:
         raise CaseError(str(exc)) from None
     tm: dict[str, float] = {}
@@ -221,6 +221,10 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     spacing = t["bone_sample_spacing"] or edge
     pts, bidx = meshing.sample_bones(subject, spacing)
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones])
+    if t["refine"]:  # nested refinement: every tet into 8, boundary nodes onto skin and bones
+        from .refine import refine
+
+        tmesh = refine(tmesh, t["refine"], skin=skin, bone_meshes=[b.mesh for b in subject.bones])
     if t["element"] == "tet10":  # mid-edge nodes; those between nodes of one bone move with it
         tmesh = meshing.quadratic_mesh(tmesh)
     tm["mesh_s"] = time.perf_counter() - t0

@@ -7,6 +7,12 @@ extrapolation (see exutorso/convergence.py for the method).
     .venv/bin/python scripts/convergence.py cases/scoliosis.toml --sizes 10000 20000 40000 80000 \\
         --out runs/convergence --set sensitivity.enabled=false
 
+A nested sequence (one mesh refined uniformly, h, h/2, h/4; the answer then converges
+as a power of h, which the scatter between meshes generated afresh hides):
+
+    .venv/bin/python scripts/convergence.py cases/scoliosis.toml --nested 4000 --levels 0 1 2 \\
+        --out runs/convergence_nested --set sensitivity.enabled=false --keep-runs
+
 Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
 directory DIR/runs/n<N>; prints the table. With --keep-runs --reuse a mesh already solved
 for the same resolved case in DIR/runs is read back (to add a finer mesh to a study).
@@ -24,8 +30,14 @@ from exutorso.convergence import convergence_study, format_table, write_study
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case", help="case file (TOML)")
-    ap.add_argument("--sizes", type=int, nargs="+", required=True, metavar="N",
-                    help="target tissue.n_tets of the meshes (three or more)")
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--sizes", type=int, nargs="+", metavar="N",
+                   help="target tissue.n_tets of meshes generated afresh (three or more)")
+    g.add_argument("--nested", type=int, metavar="N",
+                   help="a nested sequence: the mesh for tissue.n_tets = N refined uniformly --levels times, "
+                        "with the default mesh's bone samples")
+    ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2], metavar="K",
+                    help="refinement levels of the nested sequence (default 0 1 2; each level 8x the tets)")
     ap.add_argument("--out", required=True, metavar="DIR", help="output folder")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="case override (as for exutorso run), repeatable")
@@ -37,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         case = et.load_case(args.case, overrides=args.set)
         if args.reuse and not args.keep_runs:
             raise ValueError("--reuse needs --keep-runs (the run directories are what is reused)")
-        study = convergence_study(case, args.sizes, out_dir=args.out if args.keep_runs else None,
+        study = convergence_study(case, args.sizes, nested=args.nested, levels=args.levels, out_dir=args.out if args.keep_runs else None,
                                   progress=lambda m: print(m, flush=True), reuse=args.reuse)
     except (et.CaseError, ValueError, RuntimeError) as exc:
         print(f"convergence: {exc}", file=sys.stderr)
