@@ -44,10 +44,12 @@ class _MovedModuleFinder(_abc.MetaPathFinder, _abc.Loader):
         return None
 
     def create_module(self, spec):
-        return _importlib.import_module(f"{__name__}.{MOVED_MODULES[spec.name.partition('.')[2]]}")
+        module = _importlib.import_module(f"{__name__}.{MOVED_MODULES[spec.name.partition('.')[2]]}")
+        spec.loader_state = module.__spec__     # the import system puts the alias spec on the module
+        return module
 
     def exec_module(self, module):
-        pass
+        module.__spec__ = module.__spec__.loader_state  # its own spec back
 
 
 if not any(isinstance(f, _MovedModuleFinder) for f in _sys.meta_path):
