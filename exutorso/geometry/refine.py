@@ -104,7 +104,7 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     ``mesh.bone``'s indices) are the true surfaces; mid-edge nodes of skin and cavity
     edges are moved onto them (see the module docstring). Without them the new nodes stay
     at the edge midpoints. Returns the refined TetMesh (8x the tets, 4x the skin faces)."""
-    from .mesh import TetMesh, mesh_quality
+    from .tetmesh import TetMesh, mesh_quality
 
     t0 = time.perf_counter()
     tets = np.asarray(mesh.tets, dtype=np.int64)
@@ -163,7 +163,7 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     moved = np.flatnonzero(np.any(target != mid, axis=1))
     unsnapped = 0
     if len(moved):
-        from .mesh import _tet_geometry
+        from .tetmesh import _tet_geometry
 
         rho0 = _tet_geometry(xn, T)[1]
         floor = np.minimum(0.5 * rho0, rho0.min())       # a tet may not get worse than this
