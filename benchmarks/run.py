@@ -1,8 +1,8 @@
 """Benchmarks of the fast path on the scoliosis subject under the pad brace (cases/scoliosis_pads.toml,
 the shipped case before the contact brace; see benchmarks/README.md).
 
-    .venv/bin/python benchmarks/run.py                       # default mesh + 50k + 100k tets
-    .venv/bin/python benchmarks/run.py --sizes 20000 50000 100000 150000
+    .venv/bin/python benchmarks/run.py                       # default mesh, 50k, 100k, 200k, 400k tets
+    .venv/bin/python benchmarks/run.py --sizes 20000 50000 100000
     .venv/bin/python benchmarks/run.py --quick               # default mesh only, no FD baseline
 
 Every mesh size runs in a fresh worker subprocess (so the peak memory is per size);
@@ -59,6 +59,12 @@ def worker(args) -> dict:
     t0 = time.perf_counter()
     model = et.build(case)
     out["build_s"] = time.perf_counter() - t0
+    out["mesh_s"] = model.timings.get("tissue_mesh_s")
+    out["build_timings_s"] = dict(model.timings)
+    if model.tissue is not None:
+        q = model.tissue.mesh.quality
+        out["mesh_quality"] = {k: q[k] for k in ("min_radius_ratio", "median_radius_ratio", "min_dihedral_deg",
+                                                 "max_dihedral_deg") if k in q}
     out["n_tets"] = int(model.tissue.elements.n_tets) if model.tissue is not None else 0
     out["n_dof"] = int(model.n_dof)
     out["n_free_dof"] = int(model.n_dof - model.n_fixed)
@@ -87,8 +93,10 @@ def worker(args) -> dict:
         "krylov": eq.engine.get("krylov"),
     })
     out["time_per_iteration_s"] = out["equilibrium_s"] / max(1, eq.newton_iterations)
+    if out.get("mesh_s") is not None:
+        out["mesh_over_equilibrium"] = out["mesh_s"] / out["equilibrium_s"]
 
-    if args.plain and getattr(engine, "newton", None) == "fast":
+    if args.plain and out["n_tets"] <= args.plain_max_tets and getattr(engine, "newton", None) == "fast":
         # plain Newton on the same engine: a double factorisation and a direct solve per iteration
         from plugins.engines.exudyn_engine import ExudynEngine
 
@@ -133,7 +141,7 @@ def worker(args) -> dict:
     out["factorization_single"] = {"solver": main, "median_s": fs, "runs_s": fss}
 
     # candidate solvers on the same matrix
-    if not args.no_solver_table:
+    if not args.no_solver_table and out["n_tets"] <= args.solver_table_max_tets:
         rng = np.random.default_rng(0)
         B = rng.standard_normal((K.shape[0], 20))
         table = {}
@@ -167,7 +175,32 @@ def worker(args) -> dict:
     out["n_params"] = len(sens["S"].params)
     out["sensitivity_s"] = sens["timings_s"]["sensitivity_step"]
     out["sensitivity_phases_s"] = {k: v for k, v in sens["timings_s"].items() if k != "sensitivity_step"}
+    out["sensitivity_linear_solve"] = sens["linear_solve"]
     out["sensitivity_over_equilibrium"] = out["sensitivity_s"] / out["equilibrium_s"]
+    # the variants of the solve step on the same linearisation: a fresh double factorisation
+    # (the former default), block PCG at two tolerances with the held factor as the default
+    # step left it (refreshed on the equilibrium tangent if the default step did that:
+    # out["sensitivity_linear_solve"]["refactorized"])
+    from exutorso import sensitivity as sen_mod
+
+    lin, par, held = sens["S"].lin, sens["parameterisation"], eq.engine.get("preconditioner")
+    t_lin = sens["timings_s"]["linearize"]
+    variants = {}
+    S_direct = None
+    for name, method, tol in (("direct", "direct", None), ("pcg_1e-10", "pcg", 1e-10), ("pcg_1e-8", "pcg", 1e-8)):
+        if method == "pcg" and held is None:
+            variants[name] = {"unavailable": "no factorisation held by the equilibrium"}
+            continue
+        t0 = time.perf_counter()
+        Sv = sen_mod.sensitivity_matrix(lin, par, held, method, tol or sen_mod.PCG_REL_TOL)
+        dt = time.perf_counter() - t0
+        if S_direct is None:
+            S_direct = Sv.S
+        variants[name] = {"solve_s": dt, "step_s": t_lin + dt, "over_equilibrium": (t_lin + dt) / out["equilibrium_s"],
+                          "max_rel_diff_vs_direct": float(np.abs(Sv.S - S_direct).max() / np.abs(S_direct).max()),
+                          **Sv.info}
+    out["sensitivity_variants"] = variants
+    lin = par = held = None
 
     if default_mesh and not args.no_case:
         # the whole case as `exutorso run` does it (build, equilibrium, S, SVD, tolerances)
@@ -242,13 +275,15 @@ def _fmt(v, f="{:.3g}"):
 
 def print_table(rows: list[dict], summary: dict) -> None:
     cols = [("n_tets", "n_tets", "{}"), ("n_dof", "n_dof", "{}"), ("build_s", "build s", "{:.1f}"),
+            ("mesh_s", "mesh s", "{:.1f}"), ("mesh_over_equilibrium", "mesh/eq", "{:.2f}"),
             ("equilibrium_s", "equil s", "{:.2f}"), ("newton_iterations", "its", "{}"),
             ("factorizations", "facts", "{}"), ("pcg", "pcg its", "{}"),
             ("time_per_iteration_s", "s/it", "{:.3f}"), ("fact_s", "fact s", "{:.3f}"),
             ("iteration_over_factorization", "it/fact", "{:.2f}"), ("fact1_s", "fact32 s", "{:.3f}"),
             ("tangent_assembly_s", "tangent s", "{:.3f}"), ("plain_s", "plain s", "{:.2f}"),
             ("plain_over_inexact", "plain/eq", "{:.2f}"), ("sensitivity_s", "sens s", "{:.2f}"),
-            ("sensitivity_over_equilibrium", "sens/eq", "{:.3f}"), ("peak_rss_MiB", "peak MiB", "{:.0f}")]
+            ("sensitivity_over_equilibrium", "sens/eq", "{:.3f}"), ("sens_direct", "direct/eq", "{:.3f}"),
+            ("sens_pcg8", "pcg8/eq", "{:.3f}"), ("peak_rss_MiB", "peak MiB", "{:.0f}")]
     table = []
     for r in rows:
         r = dict(r)
@@ -256,6 +291,9 @@ def print_table(rows: list[dict], summary: dict) -> None:
         r["fact1_s"] = r.get("factorization_single", {}).get("median_s")
         r["pcg"] = (r.get("krylov") or {}).get("pcg_iterations")
         r["plain_s"] = r.get("plain_newton", {}).get("equilibrium_s")
+        sv = r.get("sensitivity_variants", {})
+        r["sens_direct"] = sv.get("direct", {}).get("over_equilibrium")
+        r["sens_pcg8"] = sv.get("pcg_1e-8", {}).get("over_equilibrium")
         table.append([_fmt(r.get(k), f) for k, _, f in cols])
     heads = [h for _, h, _ in cols]
     w = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(heads)]
@@ -300,7 +338,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-case", action="store_true", help="skip the whole-case timing")
     ap.add_argument("--no-solver-table", action="store_true")
     ap.add_argument("--plain", action=argparse.BooleanOptionalAction, default=True,
-                    help="also time plain Newton (a factorisation per iteration) at every size")
+                    help="also time plain Newton (a factorisation per iteration) up to --plain-max-tets")
+    ap.add_argument("--plain-max-tets", type=int, default=110000)
+    ap.add_argument("--solver-table-max-tets", type=int, default=110000,
+                    help="the table of every linear solver on the tangent up to this size (SuperLU takes minutes above)")
     ap.add_argument("--exudyn-reference", action=argparse.BooleanOptionalAction, default=None,
                     help="also time mbs.SolveStatic at the default mesh (default: on unless --quick)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "latest.json"))
@@ -319,7 +360,7 @@ def main(argv=None) -> int:
     import exutorso as et
 
     default_n = int(et.load_case(args.case, overrides=BASE_OVERRIDES + args.set).data["tissue"]["n_tets"])
-    sizes = args.sizes or ([default_n] if args.quick else [default_n, 50000, 100000])
+    sizes = args.sizes or ([default_n] if args.quick else [default_n, 50000, 100000, 200000, 400000])
     if args.quick:
         args.no_fd = True
     ref = (not args.quick) if args.exudyn_reference is None else args.exudyn_reference
@@ -328,7 +369,8 @@ def main(argv=None) -> int:
         is_default = n == default_n
         cmd = [sys.executable, __file__, "--worker", "--n-tets", str(n), "--case", args.case,
                "--fact-repeats", str(args.fact_repeats), "--fd-rel-step", str(args.fd_rel_step),
-               "--repeats", str(args.repeats or (3 if is_default else 1))]
+               "--repeats", str(args.repeats or (3 if is_default else 1)),
+               "--plain-max-tets", str(args.plain_max_tets), "--solver-table-max-tets", str(args.solver_table_max_tets)]
         cmd += [f"--set={s}" for s in args.set]
         cmd += ["--default-mesh"] if is_default else []
         cmd += ["--no-fd"] if args.no_fd else []
@@ -350,7 +392,8 @@ def main(argv=None) -> int:
         nt = np.array([r["n_tets"] for r in ok], float)
         for key, name in (("equilibrium_s", "growth exponent equilibrium time ~ n_tets^k"),
                           ("sensitivity_s", "growth exponent sensitivity time ~ n_tets^k"),
-                          ("peak_rss_MiB", "growth exponent peak memory ~ n_tets^k")):
+                          ("peak_rss_MiB", "growth exponent peak memory ~ n_tets^k"),
+                          ("mesh_s", "growth exponent meshing time ~ n_tets^k")):
             y = np.array([r[key] for r in ok], float)
             summary[name] = round(float(np.polyfit(np.log(nt), np.log(y), 1)[0]), 3)
         for get, name in ((lambda r: r["factorization"]["median_s"], "one factorisation"),
@@ -361,6 +404,12 @@ def main(argv=None) -> int:
             if all(v is not None for v in y):
                 summary[f"growth exponent {name} ~ n_tets^k"] = round(
                     float(np.polyfit(np.log(nt), np.log(np.array(y, float)), 1)[0]), 3)
+    base = [r for r in ok if r.get("n_tets_requested") == default_n]
+    for r in ok:
+        if base and r is not base[0]:
+            b = base[0]
+            summary[f"equilibrium exponent default mesh -> {r['n_tets']} tets"] = round(float(
+                np.log(r["equilibrium_s"] / b["equilibrium_s"]) / np.log(r["n_tets"] / b["n_tets"])), 3)
     summary["peak memory"] = "ru_maxrss of each size's fresh worker process (RSS high-water mark, MiB)"
     summary["repeats"] = ("equilibrium: median of 3 at the default mesh, 1 otherwise; one factorisation: "
                           f"median of {args.fact_repeats}; FD baseline, whole case, sensitivity: 1 run")

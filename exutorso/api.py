@@ -120,13 +120,16 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
     t0 = time.perf_counter()
     lin = engine.linearize(model, eq, par)
     t1 = time.perf_counter()
-    S = sen.sensitivity_matrix(lin, par)
+    S = sen.sensitivity_matrix(lin, par, eq.engine.get("preconditioner"), cfg.get("linear_solver", "auto"),
+                               cfg.get("pcg_rel_tol", sen.PCG_REL_TOL))
     t2 = time.perf_counter()
     bound = cfg.get("bound_mm", 5.0) * 1e-3
     ana = sen.analyse(S.S, par.names, model.features.bone_name, bound, cfg.get("n_modes", 4))
     out: dict[str, Any] = {"S": S, "analysis": ana, "parameterisation": par,
                            "timings_s": {"linearize": t1 - t0, "factorize_and_solve": t2 - t1,
-                                         "sensitivity_step": t2 - t0, **S.timings}}
+                                         "sensitivity_step": t2 - t0,
+                                         **S.timings},
+                           "linear_solve": S.info}
     solve_fn = engine.solve
     if check_fd:
         out["fd_check"] = sen.fd_check(model, S, solve_fn, settings, engine.linearize, par,
@@ -195,6 +198,7 @@ def _sensitivity_summary(model: Model, sens: dict[str, Any], timings: dict[str, 
             "rmse": {k: 100 * v for k, v in a["tolerance"]["rmse"].items()},
         },
         "timings_s": {**sens["timings_s"], "equilibrium": timings.get("equilibrium.solve_s", float("nan"))},
+        "linear_solve": sens.get("linear_solve", {}),
     }
     eq_t = timings.get("equilibrium.solve_s")
     if eq_t:
@@ -265,6 +269,36 @@ def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, A
     return out
 
 
+def linear_solver_record(eq: Equilibrium) -> dict[str, Any]:
+    """``solver.linear_solver`` of result.json: which linear solver the equilibrium's Newton
+    loop ran (``used``: name -> factorisations), what was requested, what was skipped and
+    why (``skipped``: name -> reason), the preconditioner's precision, and ``why``: one
+    sentence."""
+    from . import linalg
+
+    rec = dict(eq.engine.get("linear_solver") or {})
+    used = rec.get("used", {})
+    skipped = rec.get("skipped", {})
+    requested = rec.get("requested", "")
+    names = ", ".join(used) or "none"
+    if requested in ("auto", "") and any(u in linalg.SOLVERS for u in used):
+        before = [s for s in linalg.AUTO_ORDER if s in skipped]
+        why = f"{names}: the first of the automatic order ({', '.join(linalg.AUTO_ORDER)}) that ran"
+        if before:
+            why += "; " + "; ".join(f"{skipped[s]}" for s in before)
+    elif requested and requested in used:
+        why = f"{names}: requested (solve.options.linear_solver = {requested!r})"
+    elif requested:
+        why = f"{names}: {requested!r} was requested but " + "; ".join(skipped.values())
+    else:
+        why = f"{names}: the engine's own solver"
+    rec["why"] = why
+    kr = eq.engine.get("krylov") or {}
+    if "factor_precision" in kr:
+        rec["factor_precision"] = kr["factor_precision"]
+    return rec
+
+
 def _failed_summary(res: dict[str, Any], model: Model) -> dict[str, Any]:
     """A run that did not reach equilibrium reports no loaded quantities: only the rest
     Cobb angle, the solver's diagnosis and where the last state is."""
@@ -313,6 +347,7 @@ def _summary(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[s
             "newton_iterations": eq.newton_iterations,
             "residual_norm": eq.residual_norm,
             "load_steps": solver_history(eq),
+            "linear_solver": linear_solver_record(eq),
             **solver_outcome(eq, L.total()),
         },
         "reactions": eq.reactions,

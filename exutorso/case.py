@@ -81,6 +81,8 @@ SCHEMA: dict[str, Any] = {
         "bound_mm": 5.0,
         "n_modes": 4,
         "brace": "fixed_forces",
+        "linear_solver": "auto",
+        "pcg_rel_tol": 1e-10,
     },
     "output": {"features": True, "tissue_nodes": False, "report": True, "vtk": False},
 }
@@ -372,6 +374,13 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
         raise CaseError(f"{where}: sensitivity.brace = {sen['brace']!r}; valid: 'fixed_forces' (the brace's skin "
                         "forces kept fixed, the paper's way), 'in_contact' (the brace held in place, its contact "
                         "forces free to change)")
+    if sen["linear_solver"] not in ("auto", "pcg", "direct"):
+        raise CaseError(f"{where}: sensitivity.linear_solver = {sen['linear_solver']!r}; valid: 'auto' (PCG "
+                        "preconditioned with the equilibrium's last factorisation when there is one), 'pcg', "
+                        "'direct' (a fresh factorisation)")
+    if not (isinstance(sen["pcg_rel_tol"], (int, float)) and not isinstance(sen["pcg_rel_tol"], bool)
+            and 0 < sen["pcg_rel_tol"] < 1e-3):
+        raise CaseError(f"{where}: sensitivity.pcg_rel_tol = {sen['pcg_rel_tol']!r} must be a number in (0, 1e-3)")
     if not 0 < sen["fd_rel_step"] < 0.5 or sen["bound_mm"] <= 0 or sen["n_modes"] < 1:
         raise CaseError(f"{where}: sensitivity.fd_rel_step must be in (0, 0.5), bound_mm > 0, n_modes >= 1")
     if any(not isinstance(v, (int, float)) or isinstance(v, bool) or v == 0 for v in sen["validation_steps"]):

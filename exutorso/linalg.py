@@ -358,6 +358,50 @@ class Solver:
             pass
 
 
+class HeldFactor:
+    """The last factorisation of a :class:`Solver`, kept alive with the solver that holds
+    it (e.g. the Newton loop's last preconditioner, reused by the sensitivity solves).
+
+    solve(b) : as :meth:`Factorization.solve` (an approximate ``K^-1 b`` for a nearby ``K``)
+    n, info  : size and record of the factorisation (``info['precision']``: ``"single"``
+               or ``"double"``)
+    release(): frees it now (else with the object)."""
+
+    def __init__(self, solver: Solver, factor: Factorization):
+        self._solver = solver
+        self.factor = factor
+        self.n = factor.n
+        self.info = factor.info
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        if self._solver is None:
+            raise RuntimeError("linalg.HeldFactor: the factorisation was released")
+        return self.factor.solve(b)
+
+    def refactorize(self, K) -> "HeldFactor":
+        """Factorise ``K`` (same pattern: the solver's ordering and analysis are reused) in
+        the held factor's precision, in place of the held factorisation."""
+        if self._solver is None:
+            raise RuntimeError("linalg.HeldFactor: the factorisation was released")
+        self.factor = self._solver.factorize(K)
+        self.n, self.info = self.factor.n, self.factor.info
+        return self
+
+    def release(self) -> None:
+        if self._solver is not None:
+            self._solver.close()
+            self._solver = None
+
+    def __del__(self):
+        try:
+            self.release()
+        except Exception:
+            pass
+
+    def __repr__(self) -> str:
+        return f"HeldFactor({self.info.get('solver')}, {self.info.get('precision')}, n={self.n})"
+
+
 def _factorize(K, solver: str, caches: dict | None, precision: str = "double") -> Factorization:
     if solver != "auto" and solver not in SOLVERS:
         raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
@@ -438,3 +482,62 @@ def solve(K, b: np.ndarray, solver: str = "auto") -> np.ndarray:
         return F.solve(b)
     finally:
         F.release()
+
+
+def pcg_block(K, B: np.ndarray, precondition: Callable[[np.ndarray], np.ndarray], eta: float,
+              maxit: int, predict_limit: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Conjugate gradients for ``K X = B`` with many right-hand sides at once: ``B``
+    ``(n, m)``, one independent PCG per column (its own step lengths), the products
+    ``K @ P`` and the preconditioner applications ``precondition(R)`` (``(n, k)`` ->
+    ``(n, k)``, e.g. a factorisation's multi-right-hand-side ``solve``) done on all the
+    columns still running at once. Each column stops at ``|K x - b| <= eta |b|`` (``eta`` a
+    number or one per column; the
+    recursively updated residual), on non-positive curvature, or after ``maxit``
+    iterations. With ``predict_limit``, all columns stop after the second iteration when
+    the mean residual reduction per iteration so far predicts more than ``predict_limit``
+    iterations for one of them (the preconditioner is too poor to be worth keeping; the
+    rule counts iterations, not seconds, so the result is reproducible).
+    Returns ``(X, converged, iterations)``: ``X`` ``(n, m)``, ``converged``
+    ``(m,)`` bool (columns that did not converge hold their last iterate), and the
+    number of block iterations."""
+    B = np.asarray(B, dtype=float)
+    if B.ndim != 2:
+        raise ValueError(f"linalg.pcg_block: B must be (n, m), got shape {B.shape}")
+    n, m = B.shape
+    X = np.zeros_like(B)
+    tol = np.broadcast_to(np.asarray(eta, dtype=float), (m,)) * np.linalg.norm(B, axis=0)
+    done = tol == 0.0
+    ok = done & ~np.any(B, axis=0)
+    act = np.flatnonzero(~done)
+    if len(act) == 0:
+        return X, ok, 0
+    R = B[:, act].copy()
+    r0 = np.linalg.norm(R, axis=0)
+    Z = np.asarray(precondition(R)).reshape(R.shape)
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    it = 0
+    for it in range(1, maxit + 1):
+        KP = np.asarray(K @ P)
+        pKp = np.einsum("ij,ij->j", P, KP)
+        good = (pKp > 0.0) & (rz > 0.0)
+        a = np.where(good, rz / np.where(good, pKp, 1.0), 0.0)
+        X[:, act] += a * P
+        R -= a * KP
+        rn = np.linalg.norm(R, axis=0)
+        conv = good & (rn <= tol[act])
+        ok[act[conv]] = True
+        keep = good & ~conv
+        if not keep.any():
+            return X, ok, it
+        act, R, P, rz, r0 = act[keep], R[:, keep], P[:, keep], rz[keep], r0[keep]
+        if predict_limit is not None and it == 2:
+            rate = np.sqrt(rn[keep] / r0)  # mean reduction per iteration
+            need = np.where(rate < 1.0, 2 + np.log(tol[act] / rn[keep]) / np.log(np.maximum(rate, 1e-300)), np.inf)
+            if np.max(need) > predict_limit:
+                return X, ok, it
+        Z = np.asarray(precondition(np.ascontiguousarray(R))).reshape(R.shape)
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        P = Z + (rz_new / rz) * P
+        rz = rz_new
+    return X, ok, it

@@ -34,6 +34,8 @@ class Sensitivity:
     dx      : (n_free, p) ``dx/dxi`` on the free coordinates
     params  : (p,) names
     timings : seconds (factorisation, solves, assembly)
+    info    : how ``K^-1 G`` was solved: ``method`` ("pcg" or "direct"), ``pcg_iterations``,
+              ``preconditioner`` or ``solver``
     """
 
     S: np.ndarray
@@ -41,6 +43,7 @@ class Sensitivity:
     params: list[str]
     lin: Linearization
     timings: dict[str, float] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
 
 def factorize(K):
@@ -52,16 +55,105 @@ def factorize(K):
     return _factorize(K, "auto")
 
 
-def sensitivity_matrix(lin: Linearization, par: Parameterisation) -> Sensitivity:
+#: ``sensitivity.linear_solver`` values: ``"auto"`` (PCG with the equilibrium's last
+#: factorisation when there is one, else a direct solve), ``"pcg"`` (the same; an error
+#: without a held factorisation), ``"direct"`` (a fresh double-precision factorisation).
+LINEAR_SOLVERS: tuple[str, ...] = ("auto", "pcg", "direct")
+
+#: Default relative residual of each PCG column (``sensitivity.pcg_rel_tol``). At 1e-10
+#: the columns of ``S`` agree with the direct solve to ~1e-11 relative (measured on the
+#: scoliosis case: 3-4 iterations with the Newton loop's single-precision factor), far
+#: below the finite-difference check's truncation error (~rel_step^2 = 1e-6) and the
+#: 1e-6 of the engine comparison.
+PCG_REL_TOL = 1e-10
+
+#: PCG with the held (older) factorisation goes on only while its first two iterations
+#: predict at most this many; otherwise the tangent itself is factorised in its place
+#: (numerical phase only, the ordering reused) and PCG goes on from the iterates. A factor
+#: of an early Newton iterate may need 20+ iterations (measured at 5k tets), one of the
+#: equilibrium tangent 2-4; one such factorisation costs about 2-4 iterations (20
+#: right-hand sides each) from 5k to 100k tets.
+PCG_HELD_ITERATIONS = 6
+
+#: Iterations per column with the refreshed factorisation before the columns still
+#: unconverged are solved directly.
+PCG_MAX_ITERATIONS = 40
+
+
+def sensitivity_matrix(lin: Linearization, par: Parameterisation, precondition=None, method: str = "auto",
+                       rel_tol: float = PCG_REL_TOL, max_iterations: int = PCG_MAX_ITERATIONS) -> Sensitivity:
+    """``S = -Z K^-1 G`` for all parameters at once.
+
+    precondition : ``None`` or a factorisation of a tangent near ``lin.K`` (an object with
+                   ``.n`` and ``.solve(B)`` for ``B`` ``(n, p)``: the equilibrium's
+                   ``engine['preconditioner']``, the Newton loop's last factor, typically in
+                   single precision)
+    method       : ``"auto"``: with a usable ``precondition`` (same size as ``K``), the right-hand
+                   sides ``-G`` by block PCG (:func:`exutorso.linalg.pcg_block`) to
+                   ``|K dx + G| <= rel_tol |G|`` per column; columns that do not converge in
+                   ``max_iterations`` are solved with a fresh factorisation. Without one: one
+                   double-precision factorisation of ``K`` and ``p`` solves. ``"pcg"``: PCG
+                   required (``ValueError`` without a usable preconditioner); ``"direct"``: the
+                   factorisation always.
+    ``timings`` holds the phases, ``info`` what ran (``method``, ``pcg_iterations``)."""
+    from . import linalg
+
+    if method not in LINEAR_SOLVERS:
+        raise ValueError(f"sensitivity.linear_solver = {method!r}; valid: " + ", ".join(repr(m) for m in LINEAR_SOLVERS))
+    G = np.asarray(lin.G)
+    n = lin.K.shape[0]
+    usable = precondition is not None and getattr(precondition, "n", None) == n
+    if method == "pcg" and not usable:
+        why = "no factorisation held by the equilibrium" if precondition is None else (
+            f"the held factorisation is {precondition.n} x {precondition.n}, the tangent {n} x {n}")
+        raise ValueError(f"sensitivity.linear_solver = 'pcg': {why} (the Exudyn engine's fast Newton "
+                         "keeps its last one; use 'auto' or 'direct')")
+    tm: dict = {}
+    info: dict = {}
     t0 = time.perf_counter()
-    lu = factorize(lin.K)
-    t1 = time.perf_counter()
-    dx = -lu.solve(np.asarray(lin.G))
-    t2 = time.perf_counter()
+    if usable and method != "direct":
+        B = -G
+        limit = PCG_HELD_ITERATIONS if hasattr(precondition, "refactorize") else None
+        dx, ok, its = linalg.pcg_block(lin.K, B, precondition.solve, rel_tol, max_iterations, predict_limit=limit)
+        info.update(method="pcg", pcg_iterations=int(its), pcg_rel_tol=float(rel_tol),
+                    preconditioner=f"{precondition.info.get('solver')} ({precondition.info.get('precision')})")
+        if not ok.all() and hasattr(precondition, "refactorize"):
+            # the held factor is too far from K: factorise K in its place and go on from the
+            # current iterates (the remaining residual to the same absolute tolerance)
+            t1 = time.perf_counter()
+            precondition.refactorize(lin.K)
+            tm["refactorize_s"] = time.perf_counter() - t1
+            bad = np.flatnonzero(~ok)
+            R = B[:, bad] - lin.K @ dx[:, bad]
+            eta = rel_tol * np.linalg.norm(B[:, bad], axis=0) / np.maximum(np.linalg.norm(R, axis=0), 1e-300)
+            d2, ok2, its2 = linalg.pcg_block(lin.K, R, precondition.solve, np.minimum(eta, 1.0), max_iterations)
+            dx[:, bad] += d2
+            ok[bad] = ok2
+            info.update(refactorized=True, pcg_iterations_after=int(its2),
+                        pcg_iterations=int(its + its2))
+        t1 = time.perf_counter()
+        tm["pcg_s"] = t1 - t0
+        if not ok.all():  # the rest directly
+            lu = factorize(lin.K)
+            bad = np.flatnonzero(~ok)
+            dx[:, bad] = -lu.solve(G[:, bad])
+            tm["factorize_and_solve_s"] = time.perf_counter() - t1
+            info.update(method="pcg+direct", direct_columns=[par.names[i] for i in bad], solver=lu.solver)
+            lu.release()
+        t2 = time.perf_counter()
+        tm["solve_s"] = t2 - t0
+    else:
+        lu = factorize(lin.K)
+        t1 = time.perf_counter()
+        dx = -lu.solve(G)
+        t2 = time.perf_counter()
+        tm.update(factorize_s=t1 - t0, solve_s=t2 - t1)
+        info.update(method="direct", solver=lu.solver)
+        lu.release()
     S = lin.Z @ dx
     t3 = time.perf_counter()
-    return Sensitivity(S=np.asarray(S), dx=dx, params=list(par.names), lin=lin,
-                       timings={"factorize_s": t1 - t0, "solve_s": t2 - t1, "features_s": t3 - t2})
+    tm["features_s"] = t3 - t2
+    return Sensitivity(S=np.asarray(S), dx=dx, params=list(par.names), lin=lin, timings=tm, info=info)
 
 
 # ----------------------------------------------------------------- tolerances

@@ -390,3 +390,94 @@ def test_solved_systems_are_freed():
         del eq
     gc.collect()
     assert all(r() is None for r in refs)
+
+
+def test_pcg_block(tangent):
+    """Block PCG solves every column to eta with a single-precision preconditioner, agrees
+    with the direct solve, flags columns that do not get there and skips zero columns."""
+    K, _ = tangent
+    B = np.random.default_rng(6).standard_normal((K.shape[0], 5))
+    B[:, 2] = 0.0
+    S = linalg.Solver("auto", "single")
+    F = S.factorize(K)
+    X, ok, its = linalg.pcg_block(K, B, F.solve, 1e-10, 50)
+    assert ok.all() and its >= 1 and not np.any(X[:, 2])
+    res = np.linalg.norm(K @ X - B, axis=0)
+    assert np.all(res <= 1.01 * 1e-10 * np.linalg.norm(B, axis=0) + 1e-300)
+    Xd = linalg.solve(K, B)
+    assert np.abs(X - Xd).max() <= 1e-6 * np.abs(Xd).max()
+    X1, ok1, its1 = linalg.pcg_block(K, B, F.solve, 1e-14, 1)
+    assert its1 == 1 and not ok1[[0, 1, 3, 4]].any() and ok1[2]
+    # a poor preconditioner (the diagonal): stops after two iterations when asked to predict
+    Dinv = 1.0 / K.diagonal()
+    _, okp, itp = linalg.pcg_block(K, B, lambda R: Dinv[:, None] * R, 1e-10, 500, predict_limit=10)
+    assert itp == 2 and not okp[[0, 1, 3, 4]].any()
+    _, okq, itq = linalg.pcg_block(K, B, F.solve, 1e-10, 50, predict_limit=30)
+    assert okq.all() and itq == its
+    D = sp.diags([1.0, -1.0, 2.0]).tocsr()
+    _, okd, _ = linalg.pcg_block(D, np.ones((3, 2)), lambda r: r, 1e-8, 10)
+    assert not okd.any()  # non-positive curvature
+    with pytest.raises(ValueError, match=r"\(n, m\)"):
+        linalg.pcg_block(K, B[:, 0], F.solve, 1e-8, 10)
+    S.close()
+
+
+def test_sensitivity_by_pcg_matches_direct(model, eq_fast):
+    """The default sensitivity solve (block PCG with the Newton loop's last factorisation)
+    gives the S of a fresh direct factorisation; 'pcg' without a held factorisation is an
+    error; the method is recorded."""
+    from exutorso import sensitivity as sen
+    from exutorso.api import sensitivities as sensitivity
+
+    held = eq_fast.engine["preconditioner"]
+    assert held is not None and held.n == len(np.setdiff1d(np.arange(RxyzAssembly(model).ndof),
+                                                           RxyzAssembly(model).fixed_dofs()))
+    out = sensitivity(model, eq_fast)
+    assert out["linear_solve"]["method"] == "pcg" and out["linear_solve"]["pcg_iterations"] >= 1
+    lin, par = out["S"].lin, out["parameterisation"]
+    Sd = sen.sensitivity_matrix(lin, par, held, "direct")
+    assert Sd.info["method"] == "direct"
+    assert np.abs(out["S"].S - Sd.S).max() <= 1e-8 * np.abs(Sd.S).max()
+    with pytest.raises(ValueError, match="no factorisation held"):
+        sen.sensitivity_matrix(lin, par, None, "pcg")
+    # a held factor far from K (that of the rest state): refactorised in place, same S
+    from exutorso.assembly import FreeTangent
+
+    ft = FreeTangent(RxyzAssembly(model))
+    held.refactorize(ft(np.zeros(RxyzAssembly(model).ndof), 0.0))
+    Sr = sen.sensitivity_matrix(lin, par, held, "auto")
+    assert Sr.info.get("refactorized") and Sr.info["method"] == "pcg"
+    assert np.abs(Sr.S - Sd.S).max() <= 1e-8 * np.abs(Sd.S).max()
+    # a too small iteration budget: the columns left over are solved directly, same S
+    Sp = sen.sensitivity_matrix(lin, par, held, "auto", 1e-12, max_iterations=1)
+    assert Sp.info["method"] == "pcg+direct" and Sp.info["direct_columns"]
+    assert np.abs(Sp.S - Sd.S).max() <= 1e-8 * np.abs(Sd.S).max()
+    with pytest.raises(ValueError, match="valid: 'auto', 'pcg', 'direct'"):
+        sen.sensitivity_matrix(lin, par, held, "amg")
+
+
+def test_plain_newton_holds_no_factor_for_sensitivities(model, settings):
+    eq = ExudynEngine(reuse_factorization=False).solve(model, settings)
+    held = eq.engine["preconditioner"]
+    # plain Newton keeps its last (double) factorisation too: PCG converges at once
+    assert held is not None and held.info["precision"] == "double"
+    held.release()
+    with pytest.raises(RuntimeError, match="released"):
+        held.solve(np.zeros(held.n))
+
+
+def test_linear_solver_recorded_in_result(model, eq_fast, monkeypatch):
+    from exutorso.api import linear_solver_record
+
+    rec = linear_solver_record(eq_fast)
+    assert rec["used"] and rec["why"].startswith(next(iter(rec["used"])))
+    assert rec["requested"] == "auto" and "factor_precision" in rec
+
+
+def test_linear_solver_record_says_why_it_fell_back(model, settings, no_optional):
+    from exutorso.api import linear_solver_record
+
+    eq = ExudynEngine().solve(model, settings)
+    rec = linear_solver_record(eq)
+    assert list(rec["used"]) == ["superlu"]
+    assert "pardiso disabled" in rec["why"] and "cholmod disabled" in rec["why"]

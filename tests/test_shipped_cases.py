@@ -87,6 +87,8 @@ def test_shipped_case_runs(tmp_path, name):
     assert res["model"]["n_dof"] == 6 * 43 + res["model"].get("n_free_nodes", 0) * 3 + 12 * contact
     assert res["solver"]["converged"] is True
     assert res["solver"]["residual_norm"] < 1e-6
+    ls = res["solver"]["linear_solver"]  # which linear solver ran and why
+    assert ls["used"] and ls["why"].split(":")[0] == ", ".join(ls["used"])
     if contact:  # the straps are tightened until the skin carries the target normal force
         assert abs(res["load"]["contact"]["total_normal_N"] - 250.0) <= 0.5
         assert np.allclose(res["load"]["resultant_N"], 0.0, atol=1e-6)  # the brace is a free body

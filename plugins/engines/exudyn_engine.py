@@ -640,7 +640,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         system.mbs.systemData.SetAECoordinates(lam, exu.ConfigurationType.Current)
     r = res(q, t_done)
     t_res = res.seconds
-    lsolver.close()
+    held = None
+    if ok and prev["F"] is not None:
+        # the last factorisation stays alive with its solver (freed with the equilibrium):
+        # the preconditioner of the sensitivity solves (exutorso.sensitivity)
+        held = linalg.HeldFactor(lsolver, prev["F"])
+    else:
+        lsolver.close()
     res.finalize()
     sd = system.mbs.systemData
     sd.SetODE2Coordinates(q, exu.ConfigurationType.Current)
@@ -658,6 +664,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                    "pcg_iterations": kry["iterations"], "factor_precision": kry["precision"],
                    "direct_solves": kry["direct"]},
         "timings": {**tm, "residual_s": t_res, "residual_calls": res.calls},
+        "preconditioner": held,
     }
 
 
@@ -769,7 +776,7 @@ class ExudynEngine:
             extra.update({k: out[k] for k in ("linear_solver", "krylov", "load_factor", "message", "steps",
                                               "factorizations", "line_search_halvings", "status", "reason",
                                               "history", "adaptive_recoveries", "stability", "worst_elements",
-                                              "material_stability", "contact_fixed_point")
+                                              "material_stability", "contact_fixed_point", "preconditioner")
                           if k in out})
             timings = {f"newton_{k}": v for k, v in out["timings"].items()}
         else:
