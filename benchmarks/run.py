@@ -344,6 +344,7 @@ def main(argv=None) -> int:
                     help="the table of every linear solver on the tangent up to this size (SuperLU takes minutes above)")
     ap.add_argument("--exudyn-reference", action=argparse.BooleanOptionalAction, default=None,
                     help="also time mbs.SolveStatic at the default mesh (default: on unless --quick)")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes at a time (default 1)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "latest.json"))
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--n-tets", type=int, default=None, help=argparse.SUPPRESS)
@@ -365,6 +366,7 @@ def main(argv=None) -> int:
         args.no_fd = True
     ref = (not args.quick) if args.exudyn_reference is None else args.exudyn_reference
     rows, t_all = [], time.perf_counter()
+    cmds = {}
     for n in sizes:
         is_default = n == default_n
         cmd = [sys.executable, __file__, "--worker", "--n-tets", str(n), "--case", args.case,
@@ -378,14 +380,37 @@ def main(argv=None) -> int:
         cmd += ["--no-solver-table"] if args.no_solver_table else []
         cmd += [] if args.plain else ["--no-plain"]
         cmd += ["--exudyn-reference"] if (ref and is_default) else ["--no-exudyn-reference"]
-        print(f"[benchmarks] n_tets={n} ...", file=sys.stderr, flush=True)
-        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-        if p.returncode != 0 or not line:
-            rows.append({"n_tets": n, "error": (p.stderr or p.stdout)[-2000:]})
-            print(f"[benchmarks] n_tets={n} failed:\n{p.stderr[-2000:]}", file=sys.stderr)
-            continue
-        rows.append(json.loads(line[0][7:]))
+        cmds[n] = cmd
+    # --jobs 1 (default): one worker after the other; --jobs N: the largest size first, at most N
+    # workers at a time (they then compete for the cores: the JSON records which ran together)
+    pending = sorted(sizes, reverse=True) if args.jobs > 1 else list(sizes)
+    running: dict = {}
+    results: dict = {}
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            n = pending.pop(0)
+            print(f"[benchmarks] n_tets={n} ...", file=sys.stderr, flush=True)
+            running[n] = (subprocess.Popen(cmds[n], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                           text=True), sorted(running))
+        time.sleep(0.5)
+        for n, (p, alongside) in list(running.items()):
+            if p.poll() is None:
+                continue
+            stdout, stderr = p.communicate()
+            del running[n]
+            line = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
+            if p.returncode != 0 or not line:
+                results[n] = {"n_tets": n, "error": (stderr or stdout)[-2000:]}
+                print(f"[benchmarks] n_tets={n} failed:\n{stderr[-2000:]}", file=sys.stderr)
+                continue
+            results[n] = json.loads(line[0][7:])
+            results[n]["ran_alongside"] = alongside + sorted(running)
+            partial = Path(args.out).with_suffix(".partial.json")  # each size as soon as it is done
+            partial.parent.mkdir(parents=True, exist_ok=True)
+            partial.write_text(json.dumps({"rows": list(results.values()), "argv": sys.argv[1:]}, indent=1,
+                                          default=float))
+            print(f"[benchmarks] n_tets={n} done", file=sys.stderr, flush=True)
+    rows = [results[n] for n in sizes]
     ok = [r for r in rows if "equilibrium_s" in r]
     summary: dict = {}
     if len(ok) >= 2:
