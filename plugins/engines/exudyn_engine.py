@@ -721,6 +721,10 @@ class ExudynEngine:
       double). The Newton steps themselves are computed in double precision either way;
     * ``pcg_max_iterations``: PCG iterations allowed per Newton step before the tangent
       is factorised anew (default 30; more than half of them also renews it).
+
+    A converged fast Newton solve keeps its last factorisation with the equilibrium
+    (``Equilibrium.engine["preconditioner"]``, an :class:`exutorso.linalg.HeldFactor`,
+    freed with it): the preconditioner of the sensitivity solves.
     """
 
     name = "exudyn"
