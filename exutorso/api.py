@@ -243,7 +243,8 @@ def _write_brace(out: Path, model: Model, eq: Equilibrium) -> None:
 
 def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, Any]:
     """``solver.status``, ``reason``, ``message``, ``load_factor_reached``,
-    ``adaptive_recoveries``, ``history`` (per Newton iteration) and, for a failed solve,
+    ``adaptive_recoveries``, ``history`` (per Newton iteration), ``load_path`` (the
+    load-path monitor's record, :mod:`exutorso.loadpath`, when it probed) and, for a failed solve,
     the diagnosis (``stability``, ``worst_elements``, ``material_stability``, and
     ``diagnosis``: the readable paragraph the command line prints)."""
     from .diagnosis import failure_message
@@ -257,6 +258,8 @@ def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, A
         "adaptive_recoveries": e.get("adaptive_recoveries", 0),
         "history": e.get("history", []),
     }
+    if "load_path" in e:
+        out["load_path"] = e["load_path"]
     if not eq.converged:
         for k in ("stability", "worst_elements", "material_stability"):
             if k in e:

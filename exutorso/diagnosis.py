@@ -234,15 +234,62 @@ def tangent_modes(K: sp.spmatrix, k: int = 1, factorize=None):
     return w[order], V[:, order]
 
 
-def stability(model, free: np.ndarray, K: sp.spmatrix, K0: sp.spmatrix | None, factorize=None) -> dict[str, Any]:
-    """The tangent's eigenvalue nearest zero at a state, against the one at rest:
-    ``{'lowest_eigenvalue', 'rest_eigenvalue', 'ratio', 'verdict', 'mode'}``."""
-    out: dict[str, Any] = {}
+def lowest_mode(K: sp.spmatrix, factorize=None):
+    """``(w, v, n_negative)``: the lowest eigenvalue of the symmetric ``K`` and its vector,
+    and the number of negative eigenvalues (``None`` if the factorisation does not tell);
+    ``None`` if the iteration fails. The eigenvalue nearest zero (:func:`tangent_modes`)
+    is the lowest one only while ``K`` has no negative eigenvalue far from zero, so the
+    inertia of an ``L D L^T`` of ``K`` (Sylvester's law, :mod:`exutorso.linalg`) is
+    checked; if it counts negative eigenvalues that the nearest-zero search did not find,
+    shift-invert Lanczos is repeated about shifts 10, 100, ... times further below zero
+    until one is found."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    from . import linalg
+
+    K = sp.csr_matrix(K)
+    n = K.shape[0]
+    if n <= 600:
+        w, V = np.linalg.eigh(K.toarray())
+        return float(w[0]), V[:, 0], int(np.sum(w < 0))
     got = tangent_modes(K, 1, factorize)
     if got is None:
-        return {"verdict": "singular", "mode": ""}
+        return None
     w, V = got
+    fac = factorize or linalg.factorize
+    try:
+        inertia = fac(K).info.get("inertia")
+    except Exception:  # noqa: BLE001  (singular: the nearest-zero value stands)
+        inertia = None
+    neg = None if inertia is None else int(inertia["negative"])
+    if neg and w[0] > 0:
+        scale = max(abs(float(w[0])), 1e-12 * float(abs(K.diagonal()).max()))
+        for k in range(1, 13):
+            sigma = -scale * 10.0**k
+            try:
+                F = fac((K - sigma * sp.identity(n, format="csr")).tocsr())
+                op = LinearOperator((n, n), matvec=F.solve, dtype=float)
+                ws, Vs = eigsh(K, k=1, sigma=sigma, OPinv=op, which="LM", tol=1e-8, maxiter=500, v0=np.ones(n))
+            except Exception:  # noqa: BLE001
+                continue
+            if ws[0] < 0:
+                return float(ws[0]), Vs[:, 0], neg
+    return float(w[0]), V[:, 0], neg
+
+
+def stability(model, free: np.ndarray, K: sp.spmatrix, K0: sp.spmatrix | None, factorize=None) -> dict[str, Any]:
+    """The tangent's lowest eigenvalue at a state (:func:`lowest_mode`), against the one
+    at rest: ``{'lowest_eigenvalue', 'negative_eigenvalues', 'rest_eigenvalue', 'ratio',
+    'verdict', 'mode'}``."""
+    out: dict[str, Any] = {}
+    got = lowest_mode(K, factorize)
+    if got is None:
+        return {"verdict": "singular", "mode": ""}
+    w0, v0, neg = got
+    w, V = np.array([w0]), v0[:, None]
     out["lowest_eigenvalue"] = float(w[0])
+    if neg is not None:
+        out["negative_eigenvalues"] = neg
     ratio = None
     if K0 is not None:
         g0 = tangent_modes(K0, 1, factorize)
@@ -250,7 +297,7 @@ def stability(model, free: np.ndarray, K: sp.spmatrix, K0: sp.spmatrix | None, f
             out["rest_eigenvalue"] = float(g0[0][0])
             ratio = float(w[0] / g0[0][0])
             out["ratio"] = ratio
-    if w[0] <= 0:
+    if w[0] <= 0 or (neg or 0) > 0:
         out["verdict"] = "indefinite"
     elif ratio is not None and ratio < 0.05:
         out["verdict"] = "near_singular"
@@ -258,6 +305,31 @@ def stability(model, free: np.ndarray, K: sp.spmatrix, K0: sp.spmatrix | None, f
         out["verdict"] = "positive_definite"
     out["mode"] = _mode_description(model, free, V[:, 0])
     return out
+
+
+def classify(reason: str, stab: dict[str, Any], material: dict[str, Any], n_inverted: int = 0,
+             predicted: bool = False) -> str:
+    """The ``solver.reason`` of a failed load path from the symptom of its last load-step
+    attempt (``reason``: ``stagnation``, ``shrinking_steps``, ``iteration_limit``, ...), the
+    tangent's stability at the last equilibrium (:func:`stability`), the tissue's material
+    stability there (:func:`element_stability`), the number of trial steps of the last
+    attempt that inverted elements, and whether the load-path monitor
+    (:mod:`exutorso.loadpath`) stopped the path (``predicted``: its ``limit_point`` or
+    ``stagnation`` stands).
+
+    * a path that ends where the tangent lost its definiteness is a limit point, whatever
+      symptom the last step showed;
+    * a limit point where tissue elements lost material stability is a material limit point;
+    * an attempt that kept running into inverted elements (and no predicted limit) is
+      element inversion: that is what stops it."""
+    soft = ("stagnation", "shrinking_steps", "iteration_limit")
+    if reason in soft and stab.get("verdict") in ("indefinite", "near_singular", "singular"):
+        reason = "limit_point"
+    if not predicted and reason in soft + ("limit_point",) and n_inverted:
+        reason = "element_inversion"
+    if reason in soft + ("limit_point",) and material.get("ratio", 1.0) < 0.05:
+        reason = "material_limit_point"
+    return reason
 
 
 #: ``solver.reason`` codes and what a modeller can do about each.
@@ -307,11 +379,24 @@ def failure_message(solver: dict[str, Any]) -> str:
         lines.append("  residual history of the last attempt (load factor "
                      f"{last[-1]['load_factor']:.4g}): "
                      + " ".join(f"{h['residual']:.2e}" for h in last[-12:]))
+    path = solver.get("load_path") or {}
+    pts = [p for p in path.get("points", []) if p.get("stiffness_ratio") is not None]
+    if len(pts) >= 2:
+        shown = pts if len(pts) <= 6 else pts[:2] + pts[-4:]
+        lines.append("  stiffness along the load (Bergan's parameter, 1 at the start) at load factor: " + ", ".join(
+            f"{p['load_factor']:.4g}: {p['stiffness_ratio']:.3g}" for p in shown)
+            + (f"; extrapolated to zero at load factor {path['predicted_limit']:.4g}"
+               if path.get("predicted_limit") is not None else ""))
+    if path.get("failed_attempts"):
+        lines.append(f"  load steps that failed: {len(path['failed_attempts'])} (" + ", ".join(
+            f"{a['from']:.4g} -> {a['to']:.4g}" for a in path["failed_attempts"][-6:]) + ")")
     stab = solver.get("stability") or {}
     if "lowest_eigenvalue" in stab:
         r = f" = {stab['ratio']:.3g} x its value at rest" if "ratio" in stab else ""
+        nn = stab.get("negative_eigenvalues")
+        nn = f", {nn} negative eigenvalue(s)" if nn else ""
         lines.append(f"  tangent at the last equilibrium: lowest eigenvalue {stab['lowest_eigenvalue']:.3e}{r} "
-                     f"({stab['verdict'].replace('_', ' ')}); mode: {stab.get('mode', '')}")
+                     f"({stab['verdict'].replace('_', ' ')}{nn}); mode: {stab.get('mode', '')}")
     worst = solver.get("worst_elements") or []
     if worst:
         where = ("in the first rejected trial step" if solver.get("reason") == "element_inversion"

@@ -99,7 +99,12 @@ class Factorization:
 
     solve(b) : b ``(n,)`` or ``(n, m)`` -> x of the same shape with ``K x = b``
     solver   : name of the solver that ran
-    info     : {'solver', 'requested', 'n', 'nnz', 'factorize_s', 'skipped': [[name, reason], ...]}
+    info     : {'solver', 'requested', 'n', 'nnz', 'factorize_s', 'skipped': [[name, reason], ...],
+               'inertia'}; ``inertia`` is ``{'positive', 'negative'}`` (eigenvalue counts of
+               ``K``, Sylvester's law on the factor's ``D``) when the solver knows it: PARDISO
+               (``iparm[21]``, ``iparm[22]`` of its Bunch-Kaufman ``L D L^T``), CHOLMOD (a
+               Cholesky factor exists only for a positive definite ``K``) and ``dense``
+               (an LDL^T); ``None`` for SuperLU
     """
 
     def __init__(self, solver: str, solve: Callable[[np.ndarray], np.ndarray], n: int, info: dict[str, Any],
@@ -260,6 +265,8 @@ def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "doub
     def release():
         ps.free_memory(everything=True)
 
+    # the inertia of the factorised matrix (MKL reports it for mtype = -2 after phase 22)
+    solve.inertia = {"positive": int(ps.iparm[21]), "negative": int(ps.iparm[22])}
     return solve, (None if cache is not None else release)
 
 
@@ -283,6 +290,7 @@ def _cholmod(K: sp.csr_matrix, cache: dict | None = None):
     def solve(b):
         return F(b)
 
+    solve.inertia = {"positive": C.shape[0], "negative": 0}  # a Cholesky factor: positive definite
     return solve, None
 
 
@@ -295,8 +303,16 @@ def _superlu(K: sp.csr_matrix, cache: dict | None = None, permc: str = "MMD_AT_P
 
 
 def _dense(K: sp.csr_matrix, cache: dict | None = None):
-    lu = sla.lu_factor(K.toarray())
-    return (lambda b: sla.lu_solve(lu, b)), None
+    A = K.toarray()
+    lu = sla.lu_factor(A)
+
+    def solve(b):
+        return sla.lu_solve(lu, b)
+
+    if np.allclose(A, A.T, rtol=0.0, atol=1e-12 * max(float(np.abs(A).max()), 1e-300)):
+        d = np.linalg.eigvalsh(sla.ldl(A)[1])  # D of L D L^T (1x1 and 2x2 blocks): the inertia of A
+        solve.inertia = {"positive": int(np.sum(d > 0)), "negative": int(np.sum(d < 0))}
+    return solve, None
 
 
 _FACTOR = {
@@ -390,7 +406,8 @@ def _factorize(K, solver: str, caches: dict | None, precision: str = "double") -
         info = {"solver": name, "requested": solver, "n": n, "nnz": int(K.nnz),
                 "factorize_s": time.perf_counter() - t0, "skipped": skipped,
                 "reused_analysis": bool(cache.get("reused", False)) if cache is not None else False,
-                "precision": precision if name == "pardiso" else "double"}
+                "precision": precision if name == "pardiso" else "double",
+                "inertia": getattr(solve, "inertia", None)}
         return Factorization(name, solve, n, info, release)
     raise LinalgError(f"linalg.factorize: no solver could factorise the {n} x {n} matrix: "
                       + "; ".join(r for _, r in skipped))

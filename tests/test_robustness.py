@@ -223,6 +223,72 @@ def test_unknown_keys_always_refused(extra):
         case_from_dict(extra)
 
 
+NUMBER = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64), st.integers(-10**9, 10**9))
+ANY_VALUE = st.one_of(NUMBER, st.booleans(), st.text(max_size=8), st.lists(st.integers(0, 9), max_size=3))
+
+
+@settings(max_examples=60, deadline=None)
+@given(young=NUMBER, poisson=NUMBER, n_tets=ANY_VALUE, steps=ANY_VALUE, ratio=NUMBER)
+def test_case_file_parser_accepts_or_names_the_key(tmp_path_factory, young, poisson, n_tets, steps, ratio):
+    """A case file with any values of these keys is either accepted with exactly those
+    values or refused with a CaseError naming the file and the key (never another error)."""
+    import math
+    import tomllib
+
+    data = {"tissue": {"young_pa": young, "poisson": poisson, "n_tets": n_tets}, "solve": {"load_steps": steps},
+            "params": {"kv_gamma": ratio}}
+    try:
+        text = dumps_toml(data)
+        tomllib.loads(text)
+    except (ValueError, TypeError):  # a value TOML cannot hold (e.g. an integer beyond 64 bits)
+        return
+    path = tmp_path_factory.mktemp("case") / "c.toml"
+    path.write_text(text)
+    try:
+        case = load_case(path)
+    except CaseError as e:
+        assert str(path) in str(e)
+        assert any(k in str(e) for k in ("young_pa", "poisson", "n_tets", "load_steps", "kv_gamma", "memory",
+                                           "GiB")), str(e)
+        return
+    t = case.data["tissue"]
+    assert t["young_pa"] == young and t["poisson"] == poisson and t["n_tets"] == n_tets
+    assert case.data["solve"]["load_steps"] == steps and case.data["params"]["kv_gamma"] == ratio
+    assert young > 0 and -1 < poisson < 0.5 and math.isfinite(ratio) and ratio > 0
+
+
+@settings(max_examples=50, deadline=None)
+@given(name=st.sampled_from(["kv_gamma", "mu", "lambda", "kv_gama", "load.options.total_N", "tissue.young_pa",
+                             "nonsense.key"]),
+       lo=NUMBER, hi=NUMBER, n=st.integers(-3, 70), method=st.sampled_from(["sobol", "latin", "morris", "mc"]))
+def test_study_file_accepts_or_names_the_key(tmp_path_factory, name, lo, hi, n, method):
+    """A sample study file with any bounds, size and method is either accepted with those
+    bounds (low < high, ratios > 0) or refused with a StudyError naming the file (never
+    another error)."""
+    import tomllib
+
+    from exutorso.study.spec import StudyError, load_study
+
+    raw = {"base": str(CASES / "bone_pads.toml"), "design": {"kind": "sample", "method": method, "n": n,
+                                                              "params": {name: [lo, hi]}}}
+    try:
+        text = dumps_toml(raw)
+        tomllib.loads(text)
+    except (ValueError, TypeError):
+        return
+    path = tmp_path_factory.mktemp("study") / "s.toml"
+    path.write_text(text)
+    try:
+        study = load_study(path)
+    except StudyError as e:
+        assert str(path) in str(e)
+        return
+    b = study.design["params"][name]["bounds"]
+    assert b == [float(lo), float(hi)] and lo < hi and n >= 2
+    assert "." in name or lo > 0
+    assert method in ("sobol", "latin", "morris") and (method != "sobol" or n & (n - 1) == 0)
+
+
 # ----------------------------------------------------------------- study validation
 _CASE_DATA = case_from_dict({}).data
 

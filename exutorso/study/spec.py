@@ -27,6 +27,7 @@ from typing import Any
 
 from .. import registry
 from ..case import Case, CaseError, apply_overrides, load_case, read_toml
+from ..validation import closest
 
 
 class StudyError(CaseError):
@@ -66,7 +67,8 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
     out = {}
     for key in given:
         if key not in schema:
-            raise StudyError(f"{where}: unknown key {prefix + key!r}; valid keys here: {sorted(schema)}")
+            raise StudyError(f"{where}: unknown key {prefix + key!r}{closest(key, schema)}; valid keys here: "
+                             f"{sorted(schema)}")
     for key, default in schema.items():
         if key not in given:
             out[key] = copy.deepcopy(default)

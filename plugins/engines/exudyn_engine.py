@@ -34,6 +34,7 @@ import exudyn as exu
 from exudyn.utilities import InertiaSphere, ObjectGenericODE2, NodePoint, NodePointGround
 from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 
+from exutorso import loadpath
 from exutorso.assembly import FreeTangent, RxyzAssembly
 from exutorso.equilibrium import Equilibrium, SolveSettings
 from exutorso.linearization import Linearization, rxyz_linearization
@@ -289,7 +290,7 @@ ETA_MAX = 1e-4
 #: most ``SHRINK_ALPHA``; the load path stops after ``MAX_CUTS`` consecutive cuts of the
 #: load increment at one load factor (a limit point, not a hard step). Reference: the
 #: StVK limit point at 36 % of 250 N took 758 iterations to give up before these checks.
-STALL_WINDOW = 10
+STALL_WINDOW = loadpath.STALL_WINDOW
 SHRINK_ALPHA = 1.0 / 16.0
 SHRINK_COUNT = 3
 MAX_CUTS = 5
@@ -298,7 +299,7 @@ MAX_CUTS = 5
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
                 max_halvings: int = 30, max_growth: float = 10.0, max_load_steps: int = 200,
                 reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30,
-                max_cuts: int = MAX_CUTS) -> dict:
+                max_cuts: int = MAX_CUTS, path_monitor: str = "auto") -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
@@ -553,11 +554,36 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
     if contact is not None and not contact.continuing:  # a new put-on: anchors where the skin is, no friction
         contact.reset(asm.pair_points(q))
+    probe_solver = linalg.Solver(linear_solver, "double")  # its own factorisations (the loop keeps its own)
+
+    def path_probe(qp, tp, state):
+        """The stiffness along the load at an equilibrium (:func:`exutorso.loadpath.stiffness_probe`):
+        the free tangent and the load derivative ``dr/dt`` (a central difference of the residual in
+        the load factor: exact for dead loads, which enter linearly)."""
+        held = None
+        if state is not None:  # the friction state of that point
+            held = contact.copy_history()
+            contact.set_history(state)
+        try:
+            h = 1e-4
+            lo, hi = max(0.0, tp - h), tp + h
+            f = (res(qp, hi)[free] - res(qp, lo)[free]) / (hi - lo)
+            t1 = time.perf_counter()
+            K = tangent(qp, tp)
+            tm["tangent_s"] += time.perf_counter() - t1
+            return loadpath.stiffness_probe(K, f, probe_solver.factorize)
+        finally:
+            if held is not None:
+                contact.set_history(held)
+
+    monitor = loadpath.LoadPathMonitor(path_probe, always=path_monitor == "always")
+    monitor.start(q, 0.0, contact.copy_history() if contact is not None else None)
     dt_max = 1.0 / max(1, settings.load_steps)
     t_done, dt = 0.0, (1.0 if settings.q0 is not None else dt_max)  # warm start: the full load at once
     ok = True
     bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
     cuts, recoveries = 0, 0
+    verdict = None
     while t_done < 1.0 - 1e-12:
         t = 1.0 if t_done + dt > 1.0 - 1e-12 else t_done + dt  # (the last step ends exactly at 1)
         failure.update(reason="", inverted=None, refused="", n_inverted=0)
@@ -573,6 +599,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 failure["reason"] = "contact_not_settled"
         bar.update(t_done if not good else t, it, e)
         if good:
+            verdict = None if path_monitor == "off" else monitor.accepted(q_new, t, t - t_done)
+            if verdict:  # an unstable equilibrium: stop at the last stable one
+                if saved is not None:
+                    contact.set_history(saved)
+                ok = False
+                message = f"load factor {t:.6g}: {verdict[1]}; stopped at load factor {t_done:.6g}"
+                break
             q, t_done = q_new, t
             recoveries += cuts > 0
             cuts = 0
@@ -584,17 +617,24 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         cuts += 1
         hard = failure["reason"] in ("singular_tangent", "non_finite")
         tiny = dt < dt_max * 0.25**max_cuts
-        if tiny or len(steps) >= max_load_steps or cuts >= max_cuts or (hard and cuts >= 2):
+        # can smaller steps still lead to the full load? (a limit point ahead, no progress)
+        verdict = None if hard or path_monitor == "off" else monitor.verdict(q, t_done, t, dt)
+        if verdict or tiny or len(steps) >= max_load_steps or cuts >= max_cuts or (hard and cuts >= 2):
             ok = False
-            if tiny or cuts >= max_cuts:
+            if verdict:
+                limit = verdict[1]
+            elif tiny or cuts >= max_cuts:
                 limit = (f"the load increment fell to {4 * dt:.2g} (1/{dt_max / (4 * dt):.0f} of a load step) "
                          f"after {len(steps)} attempts")
             else:
                 limit = f"{len(steps)} load-step attempts"
-            message = f"load factor {t:.6g}: {why}; {limit}, stopped at load factor {t_done:.6g}"
+            message = f"load factor {t:.6g}: {why}; {limit}; stopped at load factor {t_done:.6g}"
             break
     bar.close()
+    probe_solver.close()
     reason = failure["reason"] if not ok else ""
+    if verdict:
+        reason = verdict[0]
     if not ok and len(steps) >= max_load_steps and cuts < max_cuts:
         reason = "load_step_limit"
     diag: dict = {}
@@ -602,26 +642,20 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         t0 = time.perf_counter()
         stab = diagnosis.stability(system.model, free, tangent(q, t_done), tangent(np.zeros(n), 0.0),
                                    factorize=lambda A: linalg.factorize(A, linear_solver))
-        # a load path that ends where the tangent lost its definiteness is a limit point,
-        # whatever symptom (stagnation, shrinking steps, iteration limit) the last step showed
-        if reason in ("stagnation", "shrinking_steps", "iteration_limit") and stab.get("verdict") in (
-                "indefinite", "near_singular", "singular"):
-            reason = "limit_point"
-        if reason in ("stagnation", "shrinking_steps", "iteration_limit", "limit_point") and failure["n_inverted"]:
-            # the last attempt kept running into inverted elements: that is what stops it
-            reason = "element_inversion"
-            message += f" ({failure['n_inverted']} trial steps of the last attempt inverted tissue elements)"
-        probe = failure["inverted"] if reason == "element_inversion" and failure["inverted"] is not None else q
-        worst = (diagnosis.worst_elements(system.model, asm.tissue_positions(probe))
-                 if system.model.tissue is not None else [])
+        worst_at = failure["inverted"] if failure["inverted"] is not None else q
         mat = (diagnosis.element_stability(system.model, asm.tissue_positions(q))
                if system.model.tissue is not None else {})
-        if reason in ("stagnation", "shrinking_steps", "iteration_limit") and mat.get("ratio", 1.0) < 0.05:
-            reason = "material_limit_point"
+        reason = diagnosis.classify(reason, stab, mat, failure["n_inverted"], predicted=bool(verdict))
+        if failure["n_inverted"] and reason in ("element_inversion", "limit_point"):
+            message += f" ({failure['n_inverted']} trial steps of the last attempt inverted tissue elements)"
+        worst = (diagnosis.worst_elements(system.model, asm.tissue_positions(
+            worst_at if reason == "element_inversion" else q)) if system.model.tissue is not None else [])
         if failure.get("refused"):
             message += f" (trial states refused: {failure['refused'].strip()})"
         diag = {"stability": stab, "worst_elements": worst, "material_stability": mat,
                 "diagnosis_s": time.perf_counter() - t0}
+    if monitor.points or path_monitor == "always":
+        diag["load_path"] = monitor.record()
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
@@ -713,19 +747,27 @@ class ExudynEngine:
       preconditioner's factorisation (PARDISO only; the other solvers factorise in
       double). The Newton steps themselves are computed in double precision either way;
     * ``pcg_max_iterations``: PCG iterations allowed per Newton step before the tangent
-      is factorised anew (default 30; more than half of them also renews it).
+      is factorised anew (default 30; more than half of them also renews it);
+    * ``path_monitor``: for ``newton = "fast"``: the limit-point / hopeless-path predictor
+      of adaptive load stepping (:mod:`exutorso.loadpath`). ``"auto"`` (default): it
+      starts probing the path's stiffness at the first failed load step and stops the
+      path when smaller steps cannot reach the full load; ``"always"``: it also probes
+      every accepted step of a path that goes well (a record of the stiffness along the
+      whole path, ``solver.load_path``; one factorisation per load step more);
+      ``"off"``: the step control of Exudyn's ``adaptiveStep`` alone (cut, at most
+      ``MAX_CUTS`` times in a row).
     """
 
     name = "exudyn"
-    version = "0.4.0"
+    version = "0.5.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
     warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
-               "factor_precision": "single", "pcg_max_iterations": 30}
+               "factor_precision": "single", "pcg_max_iterations": 30, "path_monitor": "auto"}
 
     def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
                  reuse_factorization: bool = True, factor_precision: str = "single",
-                 pcg_max_iterations: int = 30):
+                 pcg_max_iterations: int = 30, path_monitor: str = "auto"):
         from exutorso import linalg
 
         if threads < 1:
@@ -746,6 +788,9 @@ class ExudynEngine:
         if not isinstance(pcg_max_iterations, int) or isinstance(pcg_max_iterations, bool) or pcg_max_iterations < 2:
             raise ValueError(f"exudyn engine: pcg_max_iterations = {pcg_max_iterations!r} must be an integer >= 2")
         self.pcg_max_iterations = pcg_max_iterations
+        if path_monitor not in ("auto", "always", "off"):
+            raise ValueError(f"exudyn engine: path_monitor = {path_monitor!r}; valid: 'auto', 'always', 'off'")
+        self.path_monitor = path_monitor
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:
         return ExudynSystem(model, settings or SolveSettings(), self.threads)
@@ -762,14 +807,14 @@ class ExudynEngine:
         if self.newton == "fast":
             out = newton_fast(system, settings, self.linear_solver, reuse=self.reuse_factorization,
                               factor_precision=self.factor_precision,
-                              pcg_max_iterations=self.pcg_max_iterations)
+                              pcg_max_iterations=self.pcg_max_iterations, path_monitor=self.path_monitor)
             t_solve = time.perf_counter() - t0
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
             extra.update({k: out[k] for k in ("linear_solver", "krylov", "load_factor", "message", "steps",
                                               "factorizations", "line_search_halvings", "status", "reason",
                                               "history", "adaptive_recoveries", "stability", "worst_elements",
-                                              "material_stability", "contact_fixed_point")
+                                              "material_stability", "contact_fixed_point", "load_path")
                           if k in out})
             timings = {f"newton_{k}": v for k, v in out["timings"].items()}
         else:

@@ -836,24 +836,38 @@ class ReferenceEngine:
         tm["engine_build_s"] = time.perf_counter() - t0
         free = sysm.free
         t_solve = time.perf_counter()
-        log = {"residuals": [], "step_lengths": [], "step_norms": []}
+        log = {"residuals": [], "step_lengths": [], "step_norms": [], "history": [], "reason": ""}
         iters, ok, message, t_done = 0, True, "", 0.0
         contact = sysm.contact
         fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
         if contact is not None and not contact.continuing:  # a new put-on: anchors at the skin, no friction
             contact.reset(sysm.pair_points(s))
+        first = (s, contact.copy_history() if contact is not None else None)
+        accepted = [(s, 0.0)]  # the last two equilibria of the path (for the load-path diagnosis)
         for step in range(1, settings.load_steps + 1):
             t = step / settings.load_steps
-            ok, s, it, why = self._load_step(sysm, s, t, settings, tm, log)
+            saved = contact.copy_history() if contact is not None else None
+            ok, s_new, it, why = self._load_step(sysm, s, t, settings, tm, log)
             iters += it
             if ok and contact is not None:
-                ok, s, why, it = self._coulomb(sysm, s, t, settings, tm, log, fixed_point)
+                ok, s_new, why, it = self._coulomb(sysm, s_new, t, settings, tm, log, fixed_point)
                 iters += it
-            if not ok:
-                message = f"load step {step}: {why}"
+                if not ok and "did not settle" in why:
+                    log["reason"] = "contact_not_settled"
+            if not ok:  # the solve ends at the last equilibrium of the path (not the failed iterate)
+                message = f"load step {step}: {why}; stopped at load factor {t_done:.6g}"
+                if saved is not None:
+                    contact.set_history(saved)
                 break
-            t_done = t
+            s, t_done = s_new, t
+            accepted = [accepted[-1], (s, t)]
         tm["solve_s"] = time.perf_counter() - t_solve
+        diag: dict = {}
+        if not ok:
+            t0 = time.perf_counter()
+            diag = self._diagnose(sysm, first, accepted, t, log["reason"] or "iteration_limit", log)
+            message += diag.pop("message")
+            tm["diagnosis_s"] = time.perf_counter() - t0
 
         ta = time.perf_counter()
         g_final = sysm.gradient(s, 1.0)  # the residual at the full load (reactions)
@@ -881,6 +895,11 @@ class ReferenceEngine:
                 **log,
                 "load_factor": t_done,
                 "message": message,
+                "status": "converged" if ok else "failed",
+                "reason": "" if ok else diag.pop("reason"),
+                "history": log["history"],
+                "adaptive_recoveries": 0,
+                **diag,
                 "gradient": g_final,
                 "free": free,
                 "state": s,
@@ -889,8 +908,59 @@ class ReferenceEngine:
             },
         )
 
+    def _diagnose(self, sysm: ReferenceSystem, first, accepted, t_try: float, symptom: str, log: dict) -> dict:
+        """Why the load path stopped (the same diagnosis as the Exudyn backend's, on this
+        engine's tangent): the tangent's lowest eigenvalue at the last equilibrium against
+        rest, the worst and the least stable elements, the stiffness along the load on the
+        path's first and last two equilibria (:mod:`exutorso.loadpath`), and the reason."""
+        from exutorso import diagnosis, loadpath
+
+        model = sysm.model
+        contact = sysm.contact
+
+        def probe(s, t, state):
+            held = None
+            if state is not None:
+                held = contact.copy_history()
+                contact.set_history(state)
+            try:
+                h = 1e-4
+                lo, hi = max(0.0, t - h), t + h
+                f = -(sysm.gradient(s, hi)[sysm.free] - sysm.gradient(s, lo)[sysm.free]) / (hi - lo)
+                return loadpath.stiffness_probe(sysm.tangent_free(s, t), f, diagnosis_factorize)
+            finally:
+                if held is not None:
+                    contact.set_history(held)
+
+        from exutorso import linalg
+
+        def diagnosis_factorize(K):
+            return linalg.factorize(K)
+
+        monitor = loadpath.LoadPathMonitor(probe)
+        monitor.start(first[0], 0.0, first[1])
+        monitor.active = True
+        monitor._probe(first[0], 0.0, first[1])
+        for st, tp in accepted:
+            if tp > 0.0:
+                monitor._probe(st, tp)
+        s_done, t_done = accepted[-1]
+        found = monitor.limit(t_done, t_try)
+        K = sysm.tangent_free(s_done, t_done)
+        K0 = sysm.tangent_free(first[0], 0.0)
+        stab = diagnosis.stability(model, sysm.free, K, K0, diagnosis_factorize)
+        nodes = sysm.nodes(s_done) if model.tissue is not None else None
+        mat = diagnosis.element_stability(model, nodes) if nodes is not None else {}
+        reason = diagnosis.classify(found[0] if found else symptom, stab, mat, 0, predicted=bool(found))
+        worst = diagnosis.worst_elements(model, nodes) if nodes is not None else []
+        return {"reason": reason, "message": f" ({found[1]})" if found else "", "stability": stab,
+                "worst_elements": worst, "material_stability": mat, "load_path": monitor.record()}
+
     def _load_step(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict):
-        """Newton iterations at load factor ``t`` from ``s``: ``(ok, state, iterations, why)``."""
+        """Newton iterations at load factor ``t`` from ``s``: ``(ok, state, iterations, why)``;
+        ``log["reason"]`` gets the failure's code (:data:`exutorso.diagnosis.CAUSES`)."""
+        from exutorso.loadpath import STALL_WINDOW
+
         free = sysm.free
         ta = time.perf_counter()
         g = sysm.gradient(s, t)
@@ -901,12 +971,21 @@ class ReferenceEngine:
         log["residuals"].append(hist)
         log["step_lengths"].append(alph)
         log["step_norms"].append(stp)
+        log["history"].append({"load_factor": t, "iteration": 0, "residual": r, "step_length": None})
         it = 0
+
+        def fail(reason, why):
+            log["reason"] = reason
+            return False, s, it, why
+
         while not (r <= settings.abs_tol or r <= settings.rel_tol * r_first):
             if it >= settings.max_iterations:
-                return False, s, it, f"no convergence in {it} iterations (residual {r:.3e})"
+                return fail("iteration_limit", f"no convergence in {it} iterations (residual {r:.3e})")
             if not np.isfinite(r):
-                return False, s, it, "non-finite residual"
+                return fail("non_finite", "non-finite residual")
+            if it >= STALL_WINDOW and min(hist[-STALL_WINDOW:]) > 0.5 * min(hist[:-STALL_WINDOW]):
+                return fail("stagnation", f"the residual stagnates at {r:.3e} (its best value did not halve in the "
+                                          f"last {STALL_WINDOW} iterations: {min(hist):.3e})")
             ta = time.perf_counter()
             K = sysm.tangent_free(s, t)
             tm["assemble_s"] += time.perf_counter() - ta
@@ -914,10 +993,10 @@ class ReferenceEngine:
             try:
                 dF = self._solve_linear(K, -g[free])
             except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
-                return False, s, it, f"linear solve failed ({exc})"
+                return fail("singular_tangent", f"linear solve failed ({exc})")
             tm["linear_solve_s"] += time.perf_counter() - ta
             if not np.all(np.isfinite(dF)):
-                return False, s, it, "singular tangent (non-finite Newton step)"
+                return fail("singular_tangent", "singular tangent (non-finite Newton step)")
             delta = np.zeros(sysm.ndof)
             delta[free] = dF
             ta = time.perf_counter()
@@ -925,8 +1004,9 @@ class ReferenceEngine:
             tm["line_search_s"] += time.perf_counter() - ta
             it += 1
             if accepted is None:
-                return False, s, it, f"line search found no acceptable step (residual {r:.3e})"
+                return fail("shrinking_steps", f"line search found no acceptable step (residual {r:.3e})")
             s, g, r, alpha = accepted
+            log["history"].append({"load_factor": t, "iteration": it, "residual": r, "step_length": alpha})
             hist.append(r)
             alph.append(alpha)
             stp.append(float(np.linalg.norm(alpha * dF)))

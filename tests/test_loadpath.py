@@ -1,0 +1,151 @@
+"""The load-path monitor (limit-point / hopeless-path predictor, exutorso.loadpath), the
+inertia of the linear solvers' factorisations and the lowest tangent mode, on problems
+with known answers; and on the pad torso, a hopeless load stopped early."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from exutorso import diagnosis, linalg, loadpath
+from exutorso.cli import main
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+
+
+class Spring:
+    """One degree of freedom, ``r(u, t) = t P - f(u)``: a softening spring
+    ``f = k u (1 - u / (2 u_c))`` has its limit point at ``u_c``, load ``P* = k u_c / 2``;
+    a stiffening one ``f = k (u + u^3 / u_c^2)`` has none."""
+
+    def __init__(self, P, k=100.0, u_c=0.1, soft=True):
+        self.P, self.k, self.u_c, self.soft = P, k, u_c, soft
+
+    def stiffness(self, u):
+        return self.k * (1 - u / self.u_c) if self.soft else self.k * (1 + 3 * u**2 / self.u_c**2)
+
+    def equilibrium(self, t):
+        if self.soft:  # the stable root
+            a = self.k / (2 * self.u_c)
+            disc = self.k**2 - 4 * a * t * self.P
+            return None if disc < 0 else (self.k - np.sqrt(disc)) / (2 * a)
+        return float(np.roots([self.k / self.u_c**2, 0.0, self.k, -t * self.P])[-1].real)
+
+    def probe(self, u, t, state):
+        K = sp.csr_matrix([[self.stiffness(u)]])
+        return loadpath.stiffness_probe(K, np.array([self.P]), lambda A: linalg.factorize(A, "dense"))
+
+
+def test_stiffness_probe_of_a_spring():
+    s = Spring(P=10.0)
+    p = s.probe(0.05, 0.5, None)
+    assert p["k"] == pytest.approx(s.stiffness(0.05)) and p["negative"] == 0
+    assert s.probe(0.12, 0.5, None)["negative"] == 1 and s.probe(0.12, 0.5, None)["work"] < 0
+
+
+def test_limit_point_far_below_the_load_is_predicted():
+    """A spring whose limit load is 1/4 of the load asked for: the monitor, started at the
+    first failure, predicts the limit from the falling stiffness and stops the path."""
+    s = Spring(P=20.0)  # limit at t* = 5 / 20 = 0.25
+    mon = loadpath.LoadPathMonitor(s.probe)
+    mon.start(0.0, 0.0)
+    t_done, dt = 0.0, 0.5
+    verdict, attempts = None, 0
+    while verdict is None and attempts < 40:
+        attempts += 1
+        t = t_done + dt
+        u = s.equilibrium(t)
+        if u is None:  # no equilibrium: the attempt fails, the step is cut
+            dt *= 0.25
+            verdict = mon.verdict(s.equilibrium(t_done), t_done, t, dt)
+        else:
+            verdict = mon.accepted(u, t, dt)
+            t_done, dt = t, min(0.5, 2 * dt)
+    assert verdict is not None and verdict[0] == "limit_point", verdict
+    assert attempts <= 8
+    star = mon.predicted_limit()
+    assert star is not None and 0.2 < star < 0.3 and t_done < 0.25
+
+
+def test_a_stiffening_path_is_never_stopped_by_the_stiffness_rules():
+    s = Spring(P=20.0, soft=False)
+    mon = loadpath.LoadPathMonitor(s.probe, always=True)
+    mon.start(0.0, 0.0)
+    for t in (0.25, 0.5, 0.75, 1.0):
+        assert mon.accepted(s.equilibrium(t), t, 0.25) is None
+    assert mon.limit(1.0, 1.0) is None and mon.predicted_limit() is None
+    assert mon.points[-1]["stiffness_ratio"] > 1
+
+
+def test_an_unstable_equilibrium_stops_the_path():
+    s = Spring(P=10.0)
+    mon = loadpath.LoadPathMonitor(s.probe, always=True)
+    mon.start(0.0, 0.0)
+    got = mon.accepted(0.15, 0.2, 0.1)  # past u_c: the spring's tangent is negative
+    assert got is not None and got[0] == "limit_point" and "1 negative eigenvalue" in got[1]
+
+
+def test_no_progress_is_stagnation():
+    """Failures that shrink the step below MIN_STEP without a falling stiffness."""
+    s = Spring(P=1.0, soft=False)
+    mon = loadpath.LoadPathMonitor(s.probe)
+    mon.start(0.0, 0.0)
+    got = mon.verdict(0.0, 0.0, 0.01, loadpath.MIN_STEP / 2)
+    assert got is not None and got[0] == "stagnation"
+
+
+@pytest.mark.parametrize("solver", ["pardiso", "cholmod", "dense"])
+def test_factorisations_report_the_inertia(solver):
+    if linalg.why_unavailable(solver):
+        pytest.skip(linalg.why_unavailable(solver))
+    rng = np.random.default_rng(1)
+    n = 60
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    w = np.linspace(1.0, 5.0, n)
+    K = sp.csr_matrix(Q @ np.diag(w) @ Q.T)
+    assert linalg.factorize(K, solver).info["inertia"] == {"positive": n, "negative": 0}
+    if solver == "cholmod":
+        return  # (an indefinite matrix falls through to another solver)
+    w[:3] = [-2.0, -1.0, -0.5]
+    F = linalg.factorize(sp.csr_matrix(Q @ np.diag(w) @ Q.T), solver)
+    assert F.info["inertia"] == {"positive": n - 3, "negative": 3}
+
+
+def test_lowest_mode_finds_a_negative_eigenvalue_far_from_zero():
+    """A tangent with a small positive eigenvalue and a negative one further from zero: the
+    nearest-zero search finds the positive one; the inertia tells, and the search goes on."""
+    if linalg.why_unavailable("pardiso"):
+        pytest.skip("needs PARDISO's inertia")
+    rng = np.random.default_rng(2)
+    n = 700
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    w = np.linspace(1.0, 10.0, n)
+    w[5], w[9] = 0.02, -0.8
+    K = sp.csr_matrix(Q @ np.diag(w) @ Q.T)
+    near, _ = diagnosis.tangent_modes(K, 1)
+    assert near[0] == pytest.approx(0.02, rel=1e-6)
+    low, v, neg = diagnosis.lowest_mode(K)
+    assert low == pytest.approx(-0.8, rel=1e-6) and neg == 1
+
+
+def test_hopeless_load_path_stops_early(tmp_path, capsys):
+    """The pad torso (3000 tets) under 5000 N, 20 times the shipped load: its stiffness along
+    the load falls to a few percent near 350 N. The path is stopped there, as a limit point,
+    in well under 150 Newton iterations (without the monitor it walks on for hundreds and
+    ends on an unstable branch), with the stiffness history, and no loaded results."""
+    out = tmp_path / "r"
+    code = main(["run", str(CASES / "scoliosis_pads.toml"), "--out", str(out), "--set", "tissue.n_tets=3000",
+                 "--set", "load.options.total_N=5000", "--set", "sensitivity.enabled=false"])
+    err = capsys.readouterr().err
+    assert code == 4
+    s = json.loads((out / "result.json").read_text())["solver"]
+    assert s["status"] == "failed" and s["reason"] == "limit_point", s["message"]
+    assert s["newton_iterations"] < 150 and s["load_factor_reached"] < 0.2
+    path = s["load_path"]
+    assert path["points"][0]["stiffness_ratio"] == 1.0 and min(p["stiffness_ratio"] for p in path["points"]) < 0.2
+    assert all(p["negative"] == 0 for p in path["points"]) and path["failed_attempts"]
+    assert not (out / "features.npz").exists() and (out / "failed_state.npz").exists()
+    for w in ("limit_point", "stiffness along the load", "load factor reached", "load steps that failed"):
+        assert w in err
