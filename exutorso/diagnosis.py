@@ -343,8 +343,10 @@ CAUSES = {
                             "material, lower the load or spread it over larger pads",
     "element_inversion": "tissue elements turn inside out under the load (det F <= 0): the load is too large or "
                          "too concentrated for the mesh. Lower the load, enlarge the pads, or refine the mesh",
-    "stagnation": "the Newton iterations stopped reducing the residual: the tangent does not describe the "
-                  "residual (an inconsistent user plugin) or the load is near a limit point",
+    "stagnation": "the Newton iterations stopped reducing the residual, or the load path stopped advancing "
+                  "(load steps failing again and again for little gain of load): the load is near a limit "
+                  "point, or beyond what the model can carry, or the tangent does not describe the residual "
+                  "(an inconsistent user plugin). Lower the load or spread it over larger pads",
     "shrinking_steps": "the line search had to shorten the Newton steps again and again: the tangent is "
                        "far from the residual's slope (near a limit point, or inverting elements)",
     "singular_tangent": "the tangent cannot be factorised: a free rigid mode (check the supports) or a "

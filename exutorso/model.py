@@ -282,6 +282,19 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     if lv:
         law = law.with_param_values(**lv)
 
+    # the supports must remove every rigid motion of the torso: checked here, before the
+    # tissue is meshed (the most expensive part of the build)
+    supports = _supports(case, names)
+    from types import SimpleNamespace
+
+    from .diagnosis import check_supports
+
+    try:
+        check_supports(SimpleNamespace(supports=supports, com=com, n_bones=len(names), bone_names=names),
+                       f"{case.path}: [supports]")
+    except ValueError as exc:
+        raise CaseError(str(exc)) from None
+
     tissue = None
     mu = lam = 0.0
     if data["tissue"]["enabled"]:
@@ -334,7 +347,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
         joints=joints,
         joint_law=law,
         k=joints.kbar * mult,
-        supports=_supports(case, names),
+        supports=supports,
         loads=loads,
         tissue=tissue,
         mu=mu,

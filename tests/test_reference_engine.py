@@ -362,6 +362,12 @@ def test_nonconvergence_is_reported(rng):
     assert not eq.converged
     assert eq.residual_norm > s.abs_tol
     assert "no convergence" in eq.engine["message"] and eq.engine["load_factor"] == 0.0
+    # the same diagnosis as the Exudyn backend's: status, reason, history, stability, load path
+    e = eq.engine
+    assert e["status"] == "failed" and e["reason"] == "iteration_limit"
+    assert [h["iteration"] for h in e["history"]] == [0, 1, 2] and e["history"][0]["load_factor"] == 1.0
+    assert e["stability"]["verdict"] == "positive_definite" and e["load_path"]["points"][0]["stiffness_ratio"] == 1.0
+    assert np.allclose(eq.position, m.com)  # the last equilibrium (rest), not the failed iterate
 
 
 @pytest.mark.parametrize("solver", ["spsolve", "dense"])

@@ -65,9 +65,20 @@ def test_converged_run_reports_status_and_history(tmp_path):
      ["6 rigid mode"]),
 ])
 def test_free_rigid_modes_named(supports, words):
-    model = et.build(case_from_dict({"supports": supports}))
+    """Named when the model is built (before the tissue is meshed) and, for a model built
+    otherwise, when it is solved."""
+    from dataclasses import replace
+
+    with pytest.raises(CaseError) as e:
+        et.build(case_from_dict({"supports": supports, "tissue": {"enabled": True, "n_tets": 2000}}))
+    for w in words:
+        assert w in str(e.value)
+    from exutorso.model import _supports
+
+    model = et.build(case_from_dict({}))
+    bad = replace(model, supports=_supports(case_from_dict({"supports": supports}), model.bone_names))
     with pytest.raises(ValueError) as e:
-        et.solve(model)
+        et.solve(bad)
     for w in words:
         assert w in str(e.value)
 
