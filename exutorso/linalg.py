@@ -102,7 +102,8 @@ class Factorization:
     info     : {'solver', 'requested', 'n', 'nnz', 'factorize_s', 'skipped': [[name, reason], ...],
                'inertia'}; ``inertia`` is ``{'positive', 'negative'}`` (eigenvalue counts of
                ``K``, Sylvester's law on the factor's ``D``) when the solver knows it: PARDISO
-               (``iparm[21]``, ``iparm[22]`` of its Bunch-Kaufman ``L D L^T``), CHOLMOD (a
+               (``iparm[21]``, ``iparm[22]`` of its Bunch-Kaufman ``L D L^T``, when no
+               pivot had to be perturbed), CHOLMOD (a
                Cholesky factor exists only for a positive definite ``K``) and ``dense``
                (an LDL^T); ``None`` for SuperLU
     """
@@ -265,8 +266,11 @@ def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "doub
     def release():
         ps.free_memory(everything=True)
 
-    # the inertia of the factorised matrix (MKL reports it for mtype = -2 after phase 22)
-    solve.inertia = {"positive": int(ps.iparm[21]), "negative": int(ps.iparm[22])}
+    # the inertia of the factorised matrix (MKL reports it for mtype = -2 after phase 22);
+    # unknown when pivots were perturbed (a (nearly) singular matrix: a zero pivot set to
+    # +-1e-8 of the largest would count as a sign)
+    if int(ps.iparm[13]) == 0:
+        solve.inertia = {"positive": int(ps.iparm[21]), "negative": int(ps.iparm[22])}
     return solve, (None if cache is not None else release)
 
 

@@ -633,7 +633,10 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     bar.close()
     probe_solver.close()
     reason = failure["reason"] if not ok else ""
-    if verdict:
+    # the monitor's reason, except that a path stopped for want of progress keeps a specific
+    # symptom of its last attempt (contact that does not settle, inverted elements, ...)
+    if verdict and not (verdict[0] == "stagnation" and reason not in ("", "stagnation", "shrinking_steps",
+                                                                       "iteration_limit")):
         reason = verdict[0]
     if not ok and len(steps) >= max_load_steps and cuts < max_cuts:
         reason = "load_step_limit"
