@@ -52,6 +52,7 @@ prediction must agree with a failed attempt and lie below ``FAR_LIMIT``.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -127,7 +128,6 @@ class LoadPathMonitor:
     failures: list[dict[str, Any]] = field(default_factory=list)
     active: bool = False
     first: tuple[Any, float, Any] | None = None
-    recoveries_since_trouble: int = 0
     t_trouble: float | None = None
     probe_s: float = 0.0
 
@@ -139,8 +139,6 @@ class LoadPathMonitor:
             self._probe(q, t, state)
 
     def _probe(self, q, t: float, state: Any = None) -> dict[str, Any]:
-        import time
-
         t0 = time.perf_counter()
         p = {"load_factor": float(t), **self.probe(q, t, state)}
         self.probe_s += time.perf_counter() - t0
@@ -159,7 +157,6 @@ class LoadPathMonitor:
         if not self.active:
             return None
         p = self._probe(q, t)
-        self.recoveries_since_trouble += 1
         p["increment"] = float(dt)
         if (p.get("negative") or 0) > 0:
             return "limit_point", (f"the equilibrium reached at load factor {t:.4g} is not stable: its tangent has "
