@@ -29,7 +29,7 @@ MOVED_MODULES = {
     "tissue": "mechanics.tissue", "regions": "mechanics.regions", "loads": "mechanics.loads",
     "assembly": "mechanics.assembly", "contact": "mechanics.contact", "brace": "mechanics.brace",
     "linalg": "solve.linalg", "equilibrium": "solve.equilibrium", "linearization": "solve.linearization",
-    "fitting": "solve.fitting", "diagnosis": "solve.diagnosis",
+    "fitting": "solve.fitting", "diagnosis": "solve.diagnosis", "loadpath": "solve.loadpath",
     "sensitivity": "analysis.sensitivity", "convergence": "study.convergence",
 }
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from exutorso import anatomy
+from exutorso.geometry import anatomy
 from exutorso.geometry.features import axial_rotation, cobb_angle, frontal_tilt, sagittal_angle
 from exutorso.geometry.subject import RIBS, VERTEBRAE
 from plugins.subjects.meshes import MeshSubject, load_landmarks, write_example

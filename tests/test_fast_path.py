@@ -13,7 +13,7 @@ import pytest
 import scipy.sparse as sp
 
 import exutorso as et
-from exutorso import linalg
+from exutorso.solve import linalg
 from exutorso.mechanics.assembly import RxyzAssembly
 from exutorso.solve.equilibrium import SolveSettings
 from plugins.engines.exudyn_engine import ExudynEngine
@@ -426,7 +426,7 @@ def test_sensitivity_by_pcg_matches_direct(model, eq_fast):
     """The default sensitivity solve (block PCG with the Newton loop's last factorisation)
     gives the S of a fresh direct factorisation; 'pcg' without a held factorisation is an
     error; the method is recorded."""
-    from exutorso import sensitivity as sen
+    from exutorso.analysis import sensitivity as sen
     from exutorso.api import sensitivities as sensitivity
 
     held = eq_fast.engine["preconditioner"]

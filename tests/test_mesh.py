@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from exutorso import mesh as M
+from exutorso.geometry import mesh as M
 from exutorso.geometry.subject import RIBS, VERTEBRAE, Bone, Subject
 
 

@@ -20,7 +20,7 @@ import pytest
 import scipy.sparse.linalg as spla
 
 import exutorso as et
-from exutorso import fitting
+from exutorso.solve import fitting
 from exutorso.solve.equilibrium import SolveSettings, feature_points
 from exutorso.solve.linearization import rxyz_linearization
 from exutorso.mechanics.params import parameterisation

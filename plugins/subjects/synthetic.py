@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, ClassVar
 
-from exutorso import anatomy
+from exutorso.geometry import anatomy
 from exutorso.geometry.subject import Subject
 
 
