@@ -15,7 +15,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import exutorso as et
-from exutorso import diagnosis, validation
+from exutorso import validation
+from exutorso.solve import diagnosis
 from exutorso.case import CaseError, apply_overrides, case_from_dict, dumps_toml, load_case
 from exutorso.cli import main
 from exutorso.rundir import OutputError, RunDirectory
