@@ -15,8 +15,9 @@ __version__ = "0.1.0"
 
 from .case import Case, CaseError, case_from_dict, load_case  # noqa: E402
 from . import study as _study_package  # noqa: E402,F401  (loaded first: et.study below is the function)
-from .api import analyse, build, run, sensitivities, solve, study  # noqa: E402
+from . import design as _design_module  # noqa: E402,F401  (likewise: et.design below is the function)
+from .api import analyse, build, design, run, sensitivities, solve, study  # noqa: E402
 from .results import read_results  # noqa: E402
 
-__all__ = ["Case", "CaseError", "load_case", "case_from_dict", "build", "solve", "analyse", "sensitivities", "run",
+__all__ = ["Case", "CaseError", "load_case", "case_from_dict", "build", "solve", "analyse", "sensitivities", "run", "design",
            "study", "read_results", "__version__"]

@@ -336,8 +336,28 @@ class _Frame:
     heights: np.ndarray
 
 
+#: The last few brace grids (:func:`_frame`): the skin's ray casts cost seconds, and a brace
+#: design that changes only the pads (exutorso/design.py rebuilds the brace per design) reuses them.
+_FRAMES: dict = {}
+
+
 def _frame(skin, bone_names: list[str], com: np.ndarray, trim_levels, grid_dy: float, grid_nphi: int) -> _Frame:
-    """The grid of a brace between ``trim_levels`` (plus 5 cm) around ``skin``."""
+    """The grid of a brace between ``trim_levels`` (plus 5 cm) around ``skin`` (kept for the
+    same skin and arguments; treat it as read-only)."""
+    key = (id(skin), tuple(bone_names), np.asarray(com, float).tobytes(), tuple(map(float, trim_levels)),
+           float(grid_dy), int(grid_nphi))
+    hit = _FRAMES.get(key)
+    if hit is not None and hit[0] is skin:
+        return hit[1]
+    fr = _frame_uncached(skin, bone_names, com, trim_levels, grid_dy, grid_nphi)
+    while len(_FRAMES) >= 4:
+        _FRAMES.pop(next(iter(_FRAMES)))
+    _FRAMES[key] = (skin, fr)
+    return fr
+
+
+def _frame_uncached(skin, bone_names: list[str], com: np.ndarray, trim_levels, grid_dy: float,
+                    grid_nphi: int) -> _Frame:
     heights = vertebra_heights(bone_names, com)
     y_top, y_bot = level_height(trim_levels[0], heights), level_height(trim_levels[1], heights)
     if not y_top > y_bot:

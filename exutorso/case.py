@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,9 +84,11 @@ SCHEMA: dict[str, Any] = {
         "brace": "fixed_forces",
     },
     "output": {"features": True, "tissue_nodes": False, "report": True, "vtk": False},
+    # brace design by adjoint gradients (exutorso/design.py validates it; empty = no design measures)
+    "design": {},
 }
 _FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options"),
-         ("tissue", "regions")}
+         ("tissue", "regions"), ("design",)}
 _PLUGIN_SLOTS = {
     "subject": ("subject", "source"),
     "joint_law": ("joints", "law"),
@@ -156,7 +159,19 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | dict[str, Any], 
             if not isinstance(nxt, dict):
                 raise CaseError(f"{where}: {key!r}: {p!r} is a value, not a table")
             node = nxt
-        node[parts[-1]] = _parse_value(val) if isinstance(val, str) and not isinstance(overrides, dict) else val
+        val = _parse_value(val) if isinstance(val, str) and not isinstance(overrides, dict) else val
+        m = re.match(r"^(\w+)\[(\d+)\]$", parts[-1])
+        if m:  # one element of a list given in the case, e.g. load.options.ratio[1]=1.5
+            name, i = m.group(1), int(m.group(2))
+            lst = node.get(name)
+            if not isinstance(lst, list) or i >= len(lst):
+                raise CaseError(f"{where}: {key!r}: element {i} of {'.'.join(parts[:-1] + [name])} needs that list "
+                                f"in the case with at least {i + 1} entries (found {lst!r})")
+            lst = list(lst)
+            lst[i] = val
+            node[name] = lst
+        else:
+            node[parts[-1]] = val
 
 
 def _split(item: str, where: str) -> tuple[str, str]:
@@ -386,6 +401,10 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
             raise CaseError(str(exc)) from None
     support_table(data, where)  # the variant exists and gives a valid table
     _validate_regions(data, where)
+    if data["design"]:
+        from .design import validate_table
+
+        data["design"] = validate_table(data["design"], data["load"]["scenario"], where)
     return Case(data=data, path=path)
 
 

@@ -1,4 +1,5 @@
 """Command line: ``exutorso run CASE --out DIR [--set key=value ...] [--vtk]``,
+``exutorso design CASE --out DIR`` (optimise the brace by adjoint gradients),
 ``exutorso report DIR [DIR ...]`` (rebuild a run's report, or compare runs, without
 re-solving), ``exutorso study STUDY --out DIR`` (many runs on Dask), ``exutorso plugins
 [--json]``, ``exutorso case CASE`` (print the resolved case). ``--quiet`` / ``--verbose`` on ``run`` and ``report``: progress bars (on a terminal
@@ -153,6 +154,50 @@ def _study(args) -> int:
     return 0 if c["failed"] == 0 else 4
 
 
+def _design(args) -> int:
+    from .api import design
+
+    _feedback(args)
+    extra = [f"design.max_iterations={args.max_iterations}"] if args.max_iterations else []
+    case = load_case(args.case, overrides=args.set + extra)
+
+    def log(row):
+        if args.verbose:
+            print(f"  eval {row['evaluation']:3d} it {row['iteration']:3d} {row['status']:24s} "
+                  f"objective {row['objective']:.6g} |grad| {row['gradient_norm']:.3g}")
+
+    d = design(case, out_dir=args.out, overwrite=args.overwrite, check_fd=args.check_fd, log=log)
+    s = d.summary
+    if not args.quiet:
+        obj = s["objective"]
+        print(f"case      {args.case}  ->  {args.out}")
+        print(f"design    {s['scenario']}: objective {obj}, {len(s['variables'])} variables, "
+              f"{s['optimiser']['method']}: {s['optimiser']['message']}")
+        a, b = s["start"]["values"], s["optimised"]["values"]
+        for k, unit in (("cobb", "deg"), ("apical_rotation", "deg"), ("kyphosis", "deg"), ("lordosis", "deg"),
+                        ("total_force", "N"), ("peak_pressure", "kPa"), ("pressure_ks", "kPa")):
+            print(f"  {k:16s} {a[k]:9.3f} -> {b[k]:9.3f} {unit}")
+        for v in s["variables"]:
+            print(f"  {v['name']:16s} {v['start']:9.4g} -> {v['optimised']:9.4g}   bounds {v['bounds']}")
+        rr = s["rerun"]
+        if rr["objective_value"] is not None:
+            print(f"re-run    exutorso run {args.out}/case.optimised.toml: {obj} {rr['objective_value']:.6g} "
+                  f"(optimiser {b[obj]:.6g})")
+        n = s["solves"]
+        print(f"solves    start {n['start']}, fd check {n['fd_check']}, optimiser {n['optimiser']} "
+              f"({n['optimiser_failed']} failed, rejected), re-run {n['rerun']}")
+        if "fd_check" in s:
+            worst = max(r["rel_error"] for m in s["fd_check"]["measures"].values() for r in m.values())
+            print(f"fd check  {'passed' if s['fd_check']['passed'] else 'FAILED'} (largest error "
+                  f"{100 * worst:.3g} % of the measure's gradient)")
+        print(f"time      {s['timings_s']['total']:.1f} s")
+    if "fd_check" in s and not s["fd_check"]["passed"]:
+        print("error: the adjoint design gradients disagree with finite differences of the full solve; see "
+              "fd_check in design.json", file=sys.stderr)
+        return EXIT_FD_CHECK
+    return 0
+
+
 def _plugin_rows() -> list[dict]:
     rows = []
     for kind in KINDS:
@@ -254,6 +299,17 @@ def main(argv: list[str] | None = None) -> int:
     st.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one per core)")
     st.add_argument("--retry-failed", action="store_true", help="re-run the runs recorded as failed")
     st.set_defaults(func=_study)
+    dz = sub.add_parser("design", parents=[common, fb], help="optimise the brace (pads, straps) of a case by "
+                        "adjoint gradients under force and pressure limits; write results to --out")
+    dz.add_argument("case")
+    dz.add_argument("--out", required=True, help="design directory")
+    dz.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a case value, e.g. design.objective=score (repeatable)")
+    dz.add_argument("--check-fd", action="store_true",
+                    help="check the adjoint gradients at the start design against central FD of the full solve")
+    dz.add_argument("--max-iterations", type=int, default=None, help="optimiser iterations (design.max_iterations)")
+    dz.add_argument("--overwrite", action="store_true", help="replace an existing design folder as a whole")
+    dz.set_defaults(func=_design)
     pl = sub.add_parser("plugins", parents=[common],
                         help="list the registered plugins: kind, name, version, origin, description, parameters")
     pl.add_argument("--json", action="store_true", help="machine-readable: versions, options, origins")

@@ -29,7 +29,9 @@ import numpy as np
 
 CACHE_SIZE = 2
 _MODELS: "OrderedDict[str, tuple[Any, Any, float]]" = OrderedDict()
-_NOT_MODEL = ("sensitivity", "output", "name", "description")
+_NOT_MODEL = ("sensitivity", "output", "name", "description", "design")
+#: the design measures (exutorso/design.py) of a model's own equilibrium, for cases with a [design] table
+_DESIGN: dict[str, dict[str, Any]] = {}
 
 
 def model_key(case_data: dict[str, Any]) -> str:
@@ -51,6 +53,10 @@ def _model(case_data: dict[str, Any]):
     case = Case(data=case_data)
     model = api.build(case)
     eq = api.solve(model)
+    if case_data.get("design") and eq.converged:  # the design measures of this brace (exutorso/design.py)
+        from ..design import run_summary
+
+        _DESIGN[key] = run_summary(model, eq)
     if model.loads.contact is not None and eq.converged:
         # a contact brace: put on once per model, then its skin field is the fixed load of every
         # parameter sample (the paper's assumption, and the one the sensitivities S make), so a
@@ -65,6 +71,7 @@ def _model(case_data: dict[str, Any]):
 
 def clear_cache() -> None:
     _MODELS.clear()
+    _DESIGN.clear()
 
 
 def _outputs(model, eq) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -134,6 +141,10 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
         else:  # the model's own equilibrium: solved with the model (0 when it was kept from before)
             rec["timings_s"]["solve"] = 0.0 if reused else eq0.timings.get("solve_s", 0.0)
         out, arrays = _outputs(m, eq)
+        d = _DESIGN.get(model_key(task["case"])) if m is model else None
+        if d is not None:  # the brace design's objective and measures (design.* of a case with [design])
+            out["design_objective"] = float(d["objective_value"])
+            out.update({f"design_{k}": float(v) for k, v in d["measures"].items()})
         rec["outputs"] = out
         if not eq.converged:
             raise RuntimeError(f"the static solve did not converge: {eq.engine.get('message', '')}".rstrip(": "))

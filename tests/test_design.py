@@ -1,0 +1,177 @@
+"""Brace design by adjoint gradients (exutorso/design.py): the [design] table, the adjoint
+gradients against central differences of full solves (pads and contact brace, every
+objective, constraint measure and variable kind), the optimiser, and the re-run of the
+optimised case."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import exutorso as et
+from exutorso.case import CaseError
+from exutorso.design import (DEFAULT_PRESSURE_LIMIT_KPA, Point, Problem, fd_check, ks, spec_of, spine_reference,
+                             spine_values)
+
+PADS = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false"]
+MEASURES = ["cobb", "apical_rotation", "kyphosis", "lordosis", "score", "sagittal", "total_force", "pressure_ks"]
+
+
+# ------------------------------------------------------------------ the [design] table
+@pytest.mark.parametrize("override, words", [
+    ("design.objectve=cobb", ["design.objectve", "objective"]),
+    ("design.objective=flat", ["design.objective", "'cobb'", "'score'"]),
+    ("design.budget_N=-1.0", ["design.budget_N", "> 0"]),
+    ("design.variables.main_depth_m=[0.01, 0.02]", ["main_depth_m", "three_point_brace", "valid"]),
+    ("design.variables.main_offset=[1.0, -1.0]", ["main_offset", "lower < upper"]),
+    ("design.weights.twist=1.0", ["design.weights.twist", "cobb"]),
+    ("design.method=nelder", ["design.method", "SLSQP"]),
+])
+def test_bad_design_table_is_refused_with_the_key(override, words):
+    with pytest.raises(CaseError) as err:
+        et.load_case("cases/scoliosis_pads.toml", overrides=[override])
+    msg = str(err.value)
+    assert "scoliosis_pads.toml" in msg
+    for w in words:
+        assert w in msg
+
+
+def test_design_needs_a_brace_scenario():
+    with pytest.raises(CaseError, match="brace load scenario"):
+        et.load_case("cases/bone_pads.toml", overrides=["design.objective=cobb"])
+
+
+def test_defaults_without_a_design_table():
+    case = et.load_case("cases/scoliosis.toml")
+    assert case.data["design"] == {}
+    spec = spec_of(case)
+    assert spec["objective"] == "cobb" and spec["budget_N"] == 250.0
+    assert spec["pressure_limit_kPa"] == DEFAULT_PRESSURE_LIMIT_KPA == 30.0
+
+
+def test_list_element_override():
+    case = et.load_case("cases/scoliosis_pads.toml", overrides=["load.options.ratio[1]=1.5"])
+    assert case.data["load"]["options"]["ratio"] == [2.0, 1.5, 1.0]
+    with pytest.raises(CaseError, match="element 5"):
+        et.load_case("cases/scoliosis_pads.toml", overrides=["load.options.ratio[5]=1.5"])
+
+
+def test_ks_bounds_the_maximum():
+    p = np.array([1.0, 3.0, 2.9, 0.0])
+    k, w = ks(p, 2.0)
+    assert p.max() <= k <= p.max() + np.log(len(p)) / 2.0
+    assert w.sum() == pytest.approx(1.0) and np.argmax(w) == 1
+
+
+# ------------------------------------------------------------------ pads: adjoint vs FD
+@pytest.fixture(scope="module")
+def pads_point():
+    variables = {"main_offset": [-2.0, 2.0], "upper_level": [1.0, 5.0], "main_angle_deg": [-10.0, 50.0],
+                 "main_size_m[0]": [0.08, 0.2], "ratio[1]": [0.3, 3.0], "total_N": [50.0, 300.0]}
+    case = et.load_case("cases/scoliosis_pads.toml", overrides=PADS + [
+        f'design.variables={json.dumps(variables)}'.replace(":", " =").replace('"', "'")])
+    model = et.build(case)
+    eq = et.solve(model)
+    P = Problem(case, model, eq)
+    vals, grads = P.gradients(P.x0, model, eq, MEASURES)
+    return P, Point(P.x0, model, eq, vals, grads)
+
+
+def test_rest_reference_is_the_rest_state(pads_point):
+    P, _ = pads_point
+    ref = P.ref
+    assert (ref["upper_end"], ref["lower_end"], ref["apex"]) == ("T5", "T12", "T9")
+    assert ref["rest"]["cobb"] == pytest.approx(32.0, abs=1e-6)  # the subject's rest Cobb angle
+    v = spine_values(P.model0, np.zeros((P.model0.n_bones, 3)), ref)
+    assert all(v[k] > 0 for k in v)  # signed positive at rest
+
+
+def test_pads_adjoint_gradients_match_fd_of_the_full_solve(pads_point):
+    """Every measure (objectives and constraints) against every variable kind of the pads:
+    level, offset, angle, size, force share, total force."""
+    P, pt = pads_point
+    assert {v.kind for v in P.variables} == {"level", "angle", "size", "share", "force"}
+    fd = fd_check(P, pt, MEASURES)
+    assert fd["passed"], {n: {k: r["rel_error"] for k, r in rows.items()} for n, rows in fd["measures"].items()}
+    for n in MEASURES:
+        if n == "total_force":
+            continue
+        # non-trivial: the measure moves with the pads
+        assert max(abs(r["fd"]) for r in fd["measures"][n].values()) > 1e-3
+        for r in fd["measures"][n].values():
+            assert r["rel_error"] < 5e-3
+    assert fd["measures"]["total_force"]["total_N"]["adjoint"] == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------ contact brace: adjoint vs FD
+CONTACT = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false", "load.options.adjust=none",
+           "load.options.strap_tension_N=65.0"]
+CONTACT_VARS = {"main_offset": [-2.0, 2.0], "main_angle_deg": [-10.0, 50.0], "main_depth_m": [0.005, 0.045],
+                "main_size_m[1]": [0.08, 0.22], "upper_level": [3.0, 6.0], "strap_tension_N": [10.0, 300.0]}
+
+
+def _contact_point(friction):
+    text = "{" + ", ".join(f"'{k}' = {v}" for k, v in CONTACT_VARS.items()) + "}"
+    case = et.load_case("cases/scoliosis.toml", overrides=CONTACT + [f"load.options.friction={friction}",
+                                                                     f"design.variables={text}"])
+    model = et.build(case)
+    eq = et.solve(model)
+    assert eq.converged
+    P = Problem(case, model, eq)
+    vals, grads = P.gradients(P.x0, model, eq, MEASURES)
+    return P, Point(P.x0, model, eq, vals, grads)
+
+
+def test_contact_adjoint_gradients_match_fd_without_friction():
+    """Frictionless contact: the equilibrium is path independent and the adjoint gradient is
+    that of the full solve, for the pads' level, angle, depth, size and the strap tension."""
+    P, pt = _contact_point(0.0)
+    assert {v.kind for v in P.variables} == {"level", "angle", "depth", "size", "force"}
+    assert pt.values["total_force"] == pytest.approx(pt.model.loads.contact.summary(
+        pt.eq.engine["contact_points"], 1.0)["total_normal_N"], rel=1e-9)
+    fd = fd_check(P, pt, MEASURES)
+    assert fd["passed"], {n: {k: r["rel_error"] for k, r in rows.items()} for n, rows in fd["measures"].items()}
+    for n in MEASURES:
+        assert max(abs(r["fd"]) for r in fd["measures"][n].values()) > 1e-4
+
+
+def test_contact_adjoint_gradients_with_frozen_friction_history():
+    """With friction: the gradient of the final Tresca problem (friction history frozen)
+    against FD of solves of that frozen problem; the Coulomb re-solve is reported beside it."""
+    P, pt = _contact_point(0.5)
+    fd = fd_check(P, pt, ["cobb", "total_force", "pressure_ks"], which=[2, 5])
+    assert fd["frozen_friction_history"] and fd["passed"], fd["measures"]
+    for rows in fd["measures"].values():
+        for r in rows.values():
+            assert "fd_coulomb" in r and np.isfinite(r["coulomb_rel_difference"])
+
+
+# ------------------------------------------------------------------ the optimiser
+def test_design_improves_the_objective_within_the_constraints_and_reruns(tmp_path):
+    case = et.load_case("cases/scoliosis_pads.toml", overrides=PADS)
+    d = et.design(case, out_dir=tmp_path / "d", max_iterations=4)
+    s = d.summary
+    obj = s["objective"]
+    assert obj == "cobb"
+    assert s["optimised"]["values"][obj] < s["start"]["values"][obj] - 0.1
+    assert s["optimised"]["feasible"]
+    assert all(c >= -1e-6 for c in s["optimised"]["constraints"].values())
+    assert s["optimised"]["values"]["total_force"] <= 250.0 + 1e-6
+    assert s["optimised"]["values"]["pressure_ks"] <= s["spec"]["pressure_limit_kPa"] + 1e-6
+    for v in s["variables"]:
+        assert v["bounds"][0] - 1e-12 <= v["optimised"] <= v["bounds"][1] + 1e-12
+    out = tmp_path / "d"
+    for f in ("design.json", "history.csv", "history.json", "case.optimised.toml", "optimised/result.json",
+              "optimised/skin_forces.npz", "start/result.json"):
+        assert (out / f).is_file(), f
+    hist = json.loads((out / "history.json").read_text())
+    assert len(hist) == s["optimiser"]["evaluations"] >= 2
+    assert all(np.isfinite(h["gradient_norm"]) for h in hist if h["status"] == "converged")
+    # the optimised case re-runs through exutorso run to the same objective
+    from exutorso.cli import main
+
+    assert main(["run", str(out / "case.optimised.toml"), "--out", str(tmp_path / "rerun"), "--quiet"]) == 0
+    r = json.loads((tmp_path / "rerun" / "result.json").read_text())
+    assert r["design"]["objective_value"] == pytest.approx(s["optimised"]["values"][obj], rel=1e-6)
