@@ -352,9 +352,10 @@ def _pair_pressure(C, loc):
     return dPn * np.sqrt(np.sum(g * g, axis=1))
 
 
-def load_values(model, asm, q, rho: float) -> dict[str, Any]:
+def load_values(model, asm, q, rho: float, gradients: bool = True) -> dict[str, Any]:
     """``total_force`` [N], ``pressure_ks`` and ``peak_pressure`` [kPa] of the brace at ``q``,
-    with ``dm/dq`` ``(ndof,)`` of each (zero for the dead loads of the pads)."""
+    with ``dm/dq`` ``(ndof,)`` of each (zero for the dead loads of the pads; None without
+    ``gradients``)."""
     L = model.loads
     C = L.contact
     if C is None:
@@ -368,6 +369,9 @@ def load_values(model, asm, q, rho: float) -> dict[str, Any]:
     pres = _pair_pressure(C, loc)
     pk = pres * 1e-3
     k, w = ks(pk, rho)
+    if not gradients:
+        return {"total_force": (float(np.sum(C.pair_area * pres)), None), "pressure_ks": (k, None),
+                "peak_pressure": (float(pk.max(initial=0.0)), None)}
     on = np.flatnonzero(pres > 0)
     dN = np.zeros((len(loc), 9))
     dK = np.zeros((len(loc), 9))
@@ -579,7 +583,7 @@ class Problem:
         C = m.loads.contact
         if C is not None:
             C.set_history(eq.engine["contact_history"])
-        lv = load_values(m, asm, q, self.spec["ks_rho_per_kPa"])
+        lv = load_values(m, asm, q, self.spec["ks_rho_per_kPa"], gradients)
         vals.update({k: v[0] for k, v in lv.items()})
         der = derived(vals, self.ref, self.spec)
         vals["score"], vals["sagittal"] = der["score"], der["sagittal"]
@@ -620,7 +624,7 @@ class Problem:
         try:
             g = asm.contact_force(q, 1.0)
             mm = replace(m, loads=loads)
-            meas = {k: v[0] for k, v in load_values(mm, asm, q, rho).items()}
+            meas = {k: v[0] for k, v in load_values(mm, asm, q, rho, gradients=False).items()}
         finally:
             asm.contact = C_old
         return g, meas
@@ -848,8 +852,14 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
             cache["_last_good"] = out
         return out
 
-    u0 = (problem.x0 - lo) / span
+    u0 = (start.x - lo) / span
     maxit = max_iterations or spec["max_iterations"]
+    # the start design is solved already: its evaluation is the first record
+    c, dc = problem.constraints(start.values, start.grads)
+    df = start.grads[obj] / f0 * span
+    cache[tuple(np.round(u0, 14))] = cache["_last_good"] = {"f": start.values[obj] / f0, "df": df, "c": c,
+                                                             "dc": dc * span[None, :], "point": start}
+    record(start, start.x, "converged", start.values[obj] / f0, c, np.linalg.norm(df), "start")
 
     def callback(*args):
         state["iteration"] += 1
@@ -914,7 +924,7 @@ def run_summary(model, eq) -> dict[str, Any]:
     C = model.loads.contact
     if C is not None:
         C.set_history(eq.engine["contact_history"])
-    vals.update({k: v[0] for k, v in load_values(model, asm, eq.q, spec["ks_rho_per_kPa"]).items()})
+    vals.update({k: v[0] for k, v in load_values(model, asm, eq.q, spec["ks_rho_per_kPa"], False).items()})
     der = derived(vals, ref, spec)
     vals["score"], vals["sagittal"] = der["score"], der["sagittal"]
     return {"objective": spec["objective"], "objective_value": vals[spec["objective"]], "measures": vals,

@@ -175,3 +175,30 @@ def test_design_improves_the_objective_within_the_constraints_and_reruns(tmp_pat
     assert main(["run", str(out / "case.optimised.toml"), "--out", str(tmp_path / "rerun"), "--quiet"]) == 0
     r = json.loads((tmp_path / "rerun" / "result.json").read_text())
     assert r["design"]["objective_value"] == pytest.approx(s["optimised"]["values"][obj], rel=1e-6)
+
+
+def test_a_failed_solve_is_rejected_not_used(pads_point, monkeypatch):
+    """A solve that fails inside the optimiser is recorded as rejected; its state is never the
+    result, and the optimiser carries on from the last converged design."""
+    from exutorso.design import optimise
+
+    P, pt = pads_point
+    real = P.solve
+    calls = {"n": 0}
+
+    def flaky(x, warm=None, frozen=False):
+        calls["n"] += 1
+        m, eq = real(x, warm, frozen)
+        if calls["n"] == 1:
+            eq.converged = False
+            eq.engine.update(status="failed", reason="iteration_limit", message="made to fail")
+        return m, eq
+
+    monkeypatch.setattr(P, "solve", flaky)
+    res = optimise(P, pt, max_iterations=3)
+    status = [h["status"] for h in res.history]
+    assert status[0] == "converged" and "rejected (solve failed)" in status
+    assert "made to fail" in res.history[status.index("rejected (solve failed)")]["why"]
+    assert any(s == "converged" for s in status[status.index("rejected (solve failed)") + 1:])
+    assert res.best.eq.converged
+    assert res.best.values["cobb"] <= pt.values["cobb"]
