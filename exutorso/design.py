@@ -53,10 +53,13 @@ knowledge not re-checked against a source; the only pressure read in a source th
 Friction (contact brace). The contact equilibrium is path dependent: the Coulomb
 thresholds ``L_i = mu N_i``, the anchors and tangent planes of the friction law are a history
 (:mod:`exutorso.contact`). The gradient computed here is that of **the final Tresca problem
-with the friction history frozen** at the equilibrium's stored state
-(``Equilibrium.engine["contact_history"]``: thresholds, anchors, tangent planes): the
-equilibrium the tangent describes, with sticking pairs elastic and slipping pairs at their
-fixed thresholds. It is checked against central differences of full nonlinear solves of that
+with the friction history frozen** as the equilibrium was solved with it (thresholds ``L_i``,
+anchors and tangent planes of the last Coulomb fixed-point round, before the return mapping
+moves the anchors of slipping pairs onto their slip cones: :func:`solved_history`): the
+equilibrium the tangent describes, with sticking pairs elastic, slipping pairs at their fixed
+thresholds and blending pairs on the C^2 blend. (After the return mapping a slipping pair sits
+exactly on the kink between slip and blend, where the force is only C^1 in the state:
+central differences there converge at first order only.) It is checked against central differences of full nonlinear solves of that
 frozen problem (``check_fd``: each a Newton solve from the base equilibrium with the history
 held). A Coulomb re-solve (thresholds updated to ``mu N``) differs from it to first order by
 ``mu dN/dd`` on the slipping pairs; the check also reports that difference. Without friction
@@ -137,6 +140,15 @@ DEFAULT_VARIABLES = {
     "contact_brace": ["main_offset", "main_angle_deg", "main_depth_m", "upper_level", "lower_level",
                       "upper_depth_m", "lower_depth_m", "strap_tension_N"],
 }
+
+
+def solved_history(eq):
+    """The friction history a contact equilibrium was solved with: thresholds, anchors and
+    tangent planes of its last Tresca problem, before the return mapping of the anchors
+    (``Equilibrium.engine["contact_fixed_point"]["solved_history"]``; else the stored
+    ``contact_history``)."""
+    h = eq.engine.get("contact_fixed_point", {}).get("solved_history")
+    return h if h is not None else eq.engine["contact_history"]
 
 
 class DesignError(CaseError):
@@ -549,7 +561,7 @@ class Problem:
             if warm is None:
                 raise ValueError("design: the contact brace is solved from a brace already on (a warm start)")
             Cw = warm.model.loads.contact
-            C.set_history(warm.eq.engine["contact_history"])
+            C.set_history(solved_history(warm.eq) if frozen else warm.eq.engine["contact_history"])
             C.links.T_from = float(Cw.strap_tension)
             if frozen:
                 C.update_thresholds = lambda y, s=1.0, _C=C: {"threshold_change_N": 0.0,
@@ -582,7 +594,7 @@ class Problem:
         vals = {k: float(np.real(v)) for k, v in sv.items()}
         C = m.loads.contact
         if C is not None:
-            C.set_history(eq.engine["contact_history"])
+            C.set_history(solved_history(eq))
         lv = load_values(m, asm, q, self.spec["ks_rho_per_kPa"], gradients)
         vals.update({k: v[0] for k, v in lv.items()})
         der = derived(vals, self.ref, self.spec)
@@ -644,7 +656,7 @@ class Problem:
         q = eq.q
         C = m.loads.contact
         if C is not None:
-            C.set_history(eq.engine["contact_history"])
+            C.set_history(solved_history(eq))  # the Tresca problem the equilibrium was solved as
         vals, (dq, _) = self._measure(m, eq, gradients=True)
         ft = system.free_tangent
         free = ft.free
@@ -668,7 +680,7 @@ class Problem:
                 if k in dm_explicit:
                     dm_explicit[k][j] = (parts[0][1][k] - parts[1][1][k]) / (2 * h)
         if C is not None:
-            C.set_history(eq.engine["contact_history"])
+            C.set_history(eq.engine["contact_history"])  # as the engine left it (the next solve starts there)
         grads = {k: dm_explicit[k] - lam[:, i] @ dg for i, k in enumerate(names)}
         return vals, grads
 

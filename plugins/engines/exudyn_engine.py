@@ -685,6 +685,9 @@ def coulomb_fixed_point(contact, asm, q, t, load_step, record, max_rounds: int =
     else:
         return False, q, (f"friction did not settle in {max_rounds} rounds at load factor {t:.4g} (threshold "
                           f"change {record['threshold_change_N'][-1]:.3g} N)"), its
+    # the friction history this step's state was solved with (before the return mapping moves the
+    # anchors of slipping pairs onto their slip cones): the Tresca problem of the equilibrium
+    record["solved_history"] = contact.copy_history()
     record["anchor_change_m"].append(contact.return_map(asm.pair_points(q), t))
     return True, q, "", its
 
