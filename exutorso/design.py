@@ -17,11 +17,17 @@ on the local coordinates of each contact pair (contact forces and pressures).
 
 Measures (all smooth; degrees, newtons, kilopascals):
 
-* ``cobb``: the main-curve Cobb angle in the brace between the **fixed end vertebrae of the
-  rest state** (the superior endplate of the upper one and the inferior endplate of the
-  lower one, frontal projection, signed so that it is positive at rest). The reported Cobb
-  angle re-selects its end vertebrae by a maximum, which is not differentiable; with the
-  ends fixed the two agree as long as the brace does not move the end vertebrae;
+* ``cobb``: the Cobb angle in the brace. The reported Cobb angle
+  (:func:`exutorso.features.cobb_angle`) picks its end vertebrae by a maximum over all pairs,
+  which is not differentiable. ``design.cobb = "soft_max"`` (default): a
+  Kreisselmeier-Steinhauser soft maximum of the frontal angles of every pair (superior
+  endplate of the upper vertebra, inferior endplate of the lower one; ``|.|`` smoothed),
+  ``rho = cobb_rho_per_deg`` (default 2 / deg: at most ``log(136) / rho = 2.5`` deg above
+  the maximum, less when one pair dominates); ``"fixed_ends"``: the angle between the **end
+  vertebrae of the rest state**, signed positive at rest (``cobb_fixed_ends``, always
+  reported). An optimiser can make the fixed-ends angle small by moving the curve's
+  ends (measured on the pad case: 2.96 deg between T5 and T12 with the largest angle still
+  26.0 deg, between T1 and L3), which is why the soft maximum is the default;
 * ``apical_rotation``: the axial rotation of the rest apical vertebra (Stokes-type projected
   angle of :func:`exutorso.features.axial_rotation`), signed positive at rest;
 * ``kyphosis`` (T4 superior - T12 inferior) and ``lordosis`` (L1 superior - L5 inferior):
@@ -98,11 +104,15 @@ DEFAULT_PRESSURE_LIMIT_KPA = 30.0
 
 OBJECTIVES = ("cobb", "apical_rotation", "score", "sagittal")
 SPINE_MEASURES = ("cobb", "apical_rotation", "kyphosis", "lordosis")
+#: every spinal measure (the fixed-ends Cobb angle reported beside the one the design uses)
+SPINE_ALL = (*SPINE_MEASURES, "cobb_fixed_ends")
 SCENARIOS = ("three_point_brace", "contact_brace")
 
 #: The ``[design]`` table: key -> default.
 DEFAULTS: dict[str, Any] = {
     "objective": "cobb",
+    "cobb": "soft_max",
+    "cobb_rho_per_deg": 2.0,
     "weights": {"cobb": 1.0, "apical_rotation": 0.5, "kyphosis": 0.25, "lordosis": 0.25},
     "sagittal_scale_deg": 5.0,
     "budget_N": 250.0,
@@ -195,6 +205,12 @@ def validate_table(table: dict[str, Any], scenario: str, where: str) -> dict[str
     if not _num(out["fd_rel_step"]) or not 0 < out["fd_rel_step"] < 0.1:
         raise DesignError(f"{where}: design.fd_rel_step = {out['fd_rel_step']!r} must be in (0, 0.1) "
                           "(a fraction of each variable's range)")
+    if out["cobb"] not in ("soft_max", "fixed_ends"):
+        raise DesignError(f"{where}: design.cobb = {out['cobb']!r}; valid: 'soft_max' (a smooth maximum over all "
+                          "pairs of vertebrae), 'fixed_ends' (between the end vertebrae of the rest state)")
+    if not _num(out["cobb_rho_per_deg"]) or out["cobb_rho_per_deg"] <= 0:
+        raise DesignError(f"{where}: design.cobb_rho_per_deg = {out['cobb_rho_per_deg']!r} must be a number > 0")
+    out["cobb_rho_per_deg"] = float(out["cobb_rho_per_deg"])
     if out["method"] not in ("SLSQP", "trust-constr"):
         raise DesignError(f"{where}: design.method = {out['method']!r}; valid: 'SLSQP', 'trust-constr'")
     mi = out["max_iterations"]
@@ -301,16 +317,19 @@ def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[s
 
 
 # ------------------------------------------------------------------ measures
-def spine_reference(model) -> dict[str, Any]:
+def spine_reference(model, spec: dict[str, Any] | None = None) -> dict[str, Any]:
     """The rest state's main curve (end vertebrae by the largest Cobb angle), apical vertebra
-    and signs, which fix the spinal measures."""
+    and signs, which fix the spinal measures; which Cobb measure (``spec["cobb"]``)."""
     rest = rest_state(model)
     a0 = spine_angles(model, rest.rotation)
+    spec = spec or DEFAULTS
     ref = {"upper_end": a0["upper_end"], "lower_end": a0["lower_end"], "apex": a0["apical_vertebra"],
+           "cobb": spec["cobb"], "cobb_rho": spec["cobb_rho_per_deg"],
            "sign": {k: 1.0 for k in SPINE_MEASURES}}
-    v = spine_values(model, np.zeros((model.n_bones, 3)), ref)
+    v = spine_values(model, np.zeros((model.n_bones, 3)), {**ref, "cobb": "fixed_ends"})
     ref["sign"] = {k: (1.0 if v[k] >= 0 else -1.0) for k in SPINE_MEASURES}
-    ref["rest"] = {k: abs(v[k]) for k in SPINE_MEASURES}
+    v = spine_values(model, np.zeros((model.n_bones, 3)), ref)
+    ref["rest"] = {k: abs(float(np.real(v[k]))) for k in (*SPINE_MEASURES, "cobb_fixed_ends")}
     return ref
 
 
@@ -331,8 +350,24 @@ def spine_values(model, angles, ref) -> dict[str, Any]:
     frames = R @ model.vertebra_frames
     a = frames[VERTEBRAE.index(ref["apex"]), :, 2]
     s = ref["sign"]
+    fixed = s["cobb"] * deg * (tilt(sup[i0]) - tilt(inf[i1]))
+    if ref.get("cobb", "soft_max") == "soft_max":
+        # KS soft maximum over every pair (upper i above lower j) of the frontal angle between the
+        # superior endplate of i and the inferior endplate of j (smooth |.|): the Cobb angle of
+        # features.cobb_angle, whose end vertebrae are picked by a max, made differentiable
+        ts = tilt(sup.T)
+        ti = tilt(inf.T)
+        iu, ju = np.triu_indices(len(VERTEBRAE), k=1)
+        d = deg * (ts[iu] - ti[ju])
+        d = np.sqrt(d * d + 1e-6)
+        rho = ref["cobb_rho"]
+        mx = float(np.max(np.real(d)))
+        cobb = mx + np.log(np.sum(np.exp(rho * (d - mx)))) / rho
+    else:
+        cobb = fixed
     return {
-        "cobb": s["cobb"] * deg * (tilt(sup[i0]) - tilt(inf[i1])),
+        "cobb": cobb,
+        "cobb_fixed_ends": fixed,
         "apical_rotation": s["apical_rotation"] * deg * cs_atan2(a[0], a[2]),
         "kyphosis": s["kyphosis"] * deg * (sag(sup[VERTEBRAE.index("T4")]) - sag(inf[VERTEBRAE.index("T12")])),
         "lordosis": s["lordosis"] * deg * (sag(sup[VERTEBRAE.index("L1")]) - sag(inf[VERTEBRAE.index("L5")])),
@@ -505,7 +540,7 @@ class Problem:
                 raise DesignError(f"{self.where}: the start value {n} = {s:g} lies outside its bounds "
                                   f"design.variables.{n} = [{lo:g}, {hi:g}]")
             self.variables.append(Variable(n, VARIABLE_KINDS[self.scenario][n], lo, hi, s))
-        self.ref = spine_reference(model)
+        self.ref = spine_reference(model, self.spec)
         self.engine = api.engine_of(model)
         self.settings = SolveSettings.from_case(case)
         self.n_solves = 0
@@ -603,14 +638,14 @@ class Problem:
             return vals, None
         dq: dict[str, np.ndarray] = {}
         h = 1e-30
-        for k in SPINE_MEASURES:
+        for k in SPINE_ALL:
             dq[k] = np.zeros(asm.ndof)
         for i, b in enumerate(m.vertebrae):
             for a in range(3):
                 angc = ang.astype(complex)
                 angc[b, a] += 1j * h
                 sc = spine_values(m, angc, self.ref)
-                for k in SPINE_MEASURES:
+                for k in SPINE_ALL:
                     dq[k][6 * b + 3 + a] = np.imag(sc[k]) / h
         for k in ("score", "sagittal"):
             dq[k] = sum(der[f"_d_{k}"][s] * dq[s] for s in SPINE_MEASURES)
@@ -810,7 +845,7 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
         row = {"evaluation": len(history), "iteration": state["iteration"], "status": status,
                **{v.name: float(xv) for v, xv in zip(problem.variables, x)}}
         if p is not None:
-            row.update({k: float(p.values[k]) for k in ("cobb", "apical_rotation", "kyphosis", "lordosis", "score",
+            row.update({k: float(p.values[k]) for k in ("cobb", "cobb_fixed_ends", "apical_rotation", "kyphosis", "lordosis", "score",
                                                         "sagittal", "total_force", "pressure_ks", "peak_pressure")})
         row["objective"] = float(f) if f is not None else float("nan")
         for i, n in enumerate(cnames):
@@ -928,7 +963,7 @@ def run_summary(model, eq) -> dict[str, Any]:
     ``design``): objective and every measure, with the same definitions as the optimiser."""
     case = model.case
     spec = spec_of(case)
-    ref = spine_reference(model)
+    ref = spine_reference(model, spec)
     nb = model.n_bones
     ang = np.asarray(eq.q[: 6 * nb]).reshape(nb, 6)[:, 3:]
     vals = {k: float(np.real(v)) for k, v in spine_values(model, ang, ref).items()}

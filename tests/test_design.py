@@ -16,7 +16,7 @@ from exutorso.design import (DEFAULT_PRESSURE_LIMIT_KPA, Point, Problem, fd_chec
                              spine_values)
 
 PADS = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false"]
-MEASURES = ["cobb", "apical_rotation", "kyphosis", "lordosis", "score", "sagittal", "total_force", "pressure_ks"]
+MEASURES = ["cobb", "cobb_fixed_ends", "apical_rotation", "kyphosis", "lordosis", "score", "sagittal", "total_force", "pressure_ks"]
 
 
 # ------------------------------------------------------------------ the [design] table
@@ -83,9 +83,11 @@ def test_rest_reference_is_the_rest_state(pads_point):
     P, _ = pads_point
     ref = P.ref
     assert (ref["upper_end"], ref["lower_end"], ref["apex"]) == ("T5", "T12", "T9")
-    assert ref["rest"]["cobb"] == pytest.approx(32.0, abs=1e-6)  # the subject's rest Cobb angle
+    assert ref["rest"]["cobb_fixed_ends"] == pytest.approx(32.0, abs=1e-6)  # the subject's rest Cobb angle
+    # the soft maximum lies above the largest pair's angle, by at most log(n_pairs) / rho
+    assert 32.0 < ref["rest"]["cobb"] <= 32.0 + np.log(136) / P.spec["cobb_rho_per_deg"]
     v = spine_values(P.model0, np.zeros((P.model0.n_bones, 3)), ref)
-    assert all(v[k] > 0 for k in v)  # signed positive at rest
+    assert all(np.real(v[k]) > 0 for k in v)  # signed positive at rest
 
 
 def test_pads_adjoint_gradients_match_fd_of_the_full_solve(pads_point):

@@ -33,7 +33,7 @@ from .bone_pads import spine_curve_side
 
 class SkinThreePointBrace:
     name = "three_point_brace"
-    version = "0.1.0"
+    version = "0.1.1"
     options = {
         "total_N": 250.0,
         "ratio": [2.0, 1.0, 1.0],
@@ -104,7 +104,10 @@ class SkinThreePointBrace:
             if band.sum() < 3:
                 raise ValueError(f"three_point_brace: no skin at the {pad} pad's level {lv:.2f}; "
                                  f"the skin spans levels {level.min():.2f}..{level.max():.2f}")
-            centre = my_c[band].mean(axis=0)
+            # the band's centre weighted smoothly by height (a plain mean jumps when a node enters
+            # or leaves the band, which made the pad forces discontinuous in the pad's level)
+            wb = np.clip(1.0 - (dl / h) ** 2, 0.0, None) ** 2
+            centre = (wb[:, None] * my_c).sum(axis=0) / wb.sum()
             radius = np.linalg.norm(my_c - centre, axis=1)
             ds = da * radius
             r = np.sqrt((dl / (h / 2)) ** 2 + (ds / (w / 2)) ** 2)
