@@ -29,7 +29,17 @@ def main(argv=None) -> int:
     d = json.loads((args.design / "design.json").read_text())
     spec, obj = d["spec"], d["objective"]
     rest = json.loads((args.design / "start" / "result.json").read_text())["design"]["rest"]
-    t = read_table(args.study)
+    if (args.study / "table.parquet").is_file():
+        t = read_table(args.study)
+    else:  # a study still running (or stopped): the runs finished so far
+        import pandas as pd
+
+        recs = [json.loads(f.read_text()) for f in sorted((args.study / "runs").glob("*.json"))]
+        t = pd.DataFrame([{"id": r["id"], "index": r["index"], "group": r["group"], "status": r["status"],
+                           **{f"load.options.{k.split('.')[-1]}" if not k.startswith("load.options.") else k: v
+                              for k, v in r.get("values", {}).items()},
+                           **r.get("outputs", {})} for r in recs])
+        print(f"(no table.parquet: {len(recs)} finished runs of an unfinished study)")
     t = t[(t["status"] == "ok") & (t["group"] == "sample")]
     tol = spec["sagittal_tolerance_deg"]
     ok = (t["design_total_force"] <= spec["budget_N"] + 1e-6) & (t["design_pressure_ks"] <= spec["pressure_limit_kPa"])
