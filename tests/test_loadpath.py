@@ -132,7 +132,8 @@ def test_lowest_mode_finds_a_negative_eigenvalue_far_from_zero():
 
 def test_hopeless_load_path_stops_early(tmp_path, capsys):
     """The pad torso (3000 tets) under 5000 N, 20 times the shipped load: its stiffness along
-    the load falls to a few percent near 350 N. The path is stopped there, as a limit point,
+    the load falls to a few percent near 350 N. The path is stopped as a limit point (the
+    stiffness gone, or a step that lands beyond the limit on an unstable equilibrium)
     in well under 150 Newton iterations (without the monitor it walks on for hundreds and
     ends on an unstable branch), with the stiffness history, and no loaded results."""
     out = tmp_path / "r"
@@ -144,8 +145,14 @@ def test_hopeless_load_path_stops_early(tmp_path, capsys):
     assert s["status"] == "failed" and s["reason"] == "limit_point", s["message"]
     assert s["newton_iterations"] < 150 and s["load_factor_reached"] < 0.2
     path = s["load_path"]
-    assert path["points"][0]["stiffness_ratio"] == 1.0 and min(p["stiffness_ratio"] for p in path["points"]) < 0.2
-    assert all(p["negative"] == 0 for p in path["points"]) and path["failed_attempts"]
+    pts = path["points"]
+    assert pts[0]["stiffness_ratio"] == 1.0 and pts[0]["negative"] == 0 and path["failed_attempts"]
+    # a limit point by either documented criterion: the stiffness along the load has fallen
+    # (no unstable equilibrium on the way), or a load step landed on an unstable equilibrium
+    # beyond the limit (a negative eigenvalue of the tangent)
+    by_stiffness = min(p["stiffness_ratio"] for p in pts) < 0.2 and all(p["negative"] == 0 for p in pts)
+    by_inertia = pts[-1]["negative"] >= 1 and all(p["negative"] == 0 for p in pts[:-1])
+    assert by_stiffness or by_inertia, pts
     assert not (out / "features.npz").exists() and (out / "failed_state.npz").exists()
     for w in ("limit_point", "stiffness along the load", "load factor reached", "load steps that failed"):
         assert w in err
