@@ -44,8 +44,7 @@ import numpy as np
 
 __all__ = ["refine_uniform", "refine"]
 
-# local edges of a tet (the 6 mid-edge nodes m01, m02, m03, m12, m13, m23)
-_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+# local numbering of the mid-edge nodes: m01, m02, m03, m12, m13, m23 (nodes 4-9)
 M01, M02, M03, M12, M13, M23 = range(4, 10)
 # corner tets: each corner with the mid-edge nodes of its three edges
 _CORNER = np.array([[0, M01, M02, M03], [M01, 1, M12, M13], [M02, M12, 2, M23], [M03, M13, M23, 3]])
@@ -70,13 +69,9 @@ def _signed_volumes(x: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
 
 
-def _edges(tets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unique edges (sorted pairs, ``np.unique`` order) and, per tet, the index of each of
-    its six local edges in that list."""
-    e = np.sort(tets[:, _EDGES], axis=2).reshape(-1, 2)
-    keys = e[:, 0] * n + e[:, 1]
-    uniq, inv = np.unique(keys, return_inverse=True)
-    return np.stack([uniq // n, uniq % n], axis=1), inv.reshape(-1, 6)
+# columns of :func:`exutorso.geometry.tetmesh.tet10_connectivity` (corners, then the edges
+# 01, 12, 02, 03, 13, 23) in the local numbering above
+_FROM_TET10 = np.array([0, 1, 2, 3, 4, 6, 7, 5, 8, 9])
 
 
 def _edge_index(keys: np.ndarray, pairs: np.ndarray, n: int, what: str) -> np.ndarray:
@@ -104,7 +99,7 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     ``mesh.bone``'s indices) are the true surfaces; mid-edge nodes of skin and cavity
     edges are moved onto them (see the module docstring). Without them the new nodes stay
     at the edge midpoints. Returns the refined TetMesh (8x the tets, 4x the skin faces)."""
-    from .tetmesh import TetMesh, mesh_quality
+    from .tetmesh import TetMesh, mesh_quality, tet10_connectivity
 
     t0 = time.perf_counter()
     tets = np.asarray(mesh.tets, dtype=np.int64)
@@ -113,7 +108,8 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
                          "first, then make the mesh quadratic")
     x = np.asarray(mesh.nodes, dtype=float)
     n = len(x)
-    edges, tet_edge = _edges(tets, n)
+    tets10, edges = tet10_connectivity(tets, n)
+    nodes_of = tets10[:, _FROM_TET10]                                   # (m, 10) local numbering
     keys = edges[:, 0] * n + edges[:, 1]
     mid = 0.5 * (x[edges[:, 0]] + x[edges[:, 1]])
     b = np.asarray(mesh.bone, dtype=np.int64)
@@ -136,7 +132,6 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     cav_e = np.setdiff1d(cav_e, skin_e)
 
     # the new tets: four corner tets and four around the octahedron's shortest diagonal
-    nodes_of = np.concatenate([tets, n + tet_edge], axis=1)            # (m, 10) local numbering
     target = mid.copy()
     if skin is not None:
         target[skin_e] = _closest(skin, mid[skin_e])
