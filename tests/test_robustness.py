@@ -16,7 +16,7 @@ from hypothesis import given, settings, strategies as st
 
 import exutorso as et
 from exutorso import validation
-from exutorso.solve import diagnosis
+from exutorso.solve import diagnosis, linalg
 from exutorso.case import CaseError, apply_overrides, case_from_dict, dumps_toml, load_case
 from exutorso.cli import main
 from exutorso.rundir import OutputError, RunDirectory
@@ -182,6 +182,27 @@ def test_bit_for_bit_reproducible(tmp_path):
 
     ra, rb = (numbers(json.loads((tmp_path / d / "result.json").read_text())) for d in "ab")
     assert json.dumps(ra, sort_keys=True) == json.dumps(rb, sort_keys=True)
+
+
+@pytest.mark.skipif(linalg.available().get("pardiso") is not None, reason="needs PARDISO (pypardiso)")
+def test_bit_for_bit_reproducible_with_threaded_pardiso(tmp_path):
+    """Two processes with two MKL threads give byte-identical equilibria on a mesh big
+    enough for PARDISO to split the factorisation over its threads (PARDISO's CNR mode,
+    ``iparm[33]``; without it two such runs at 5k tets differed from Newton iteration 3 on)."""
+    script = (
+        "import hashlib, numpy as np, exutorso as et\n"
+        f"case = et.load_case({str(CASES / 'scoliosis_pads.toml')!r}, overrides=['tissue.n_tets=5000', "
+        "'sensitivity.enabled=false'])\n"
+        "eq = et.solve(et.build(case))\n"
+        "assert eq.converged\n"
+        "print(hashlib.sha256(np.ascontiguousarray(eq.q).tobytes()).hexdigest(), eq.newton_iterations)\n")
+    env = {**os.environ, "MKL_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
+    procs = [subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=env) for _ in range(2)]  # at once: they also compete for the cores
+    out = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, out):
+        assert p.returncode == 0, err[-2000:]
+    assert out[0][0].split()[0] == out[1][0].split()[0], [o for o, _ in out]
 
 
 # ----------------------------------------------------------------- properties

@@ -241,3 +241,37 @@ def test_tolerance_boxes_from_a_base_record():
 def test_bad_studies_name_the_key(raw, msg):
     with pytest.raises(StudyError, match=msg.replace("(", r"\(").replace(".", r"\.")):
         study_from_dict({"base": BONE_PADS, **raw})
+
+
+def test_a_failed_warm_start_falls_back_to_the_load_path_from_rest(monkeypatch):
+    """A sample whose Newton solve from the base equilibrium fails is solved again from
+    rest in the case's load steps, and the record says so."""
+    from dataclasses import replace as _replace
+
+    from exutorso import api
+    from exutorso.study import worker
+
+    case = et.load_case(BONE_PADS)
+    calls = []
+    real = api.engine_of
+
+    class Engine:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def solve(self, model, settings):
+            calls.append(settings.q0 is not None)
+            eq = self.inner.solve(model, settings)
+            return _replace(eq, converged=False) if settings.q0 is not None else eq
+
+    monkeypatch.setattr(api, "engine_of", lambda m, backend=None: Engine(real(m, backend)))
+    worker.clear_cache()
+    task = {"id": "s-0", "index": 0, "group": "sample", "values": {"kv_beta": 1.1}, "params": {"kv_beta": 1.1},
+            "case": case.data, "warm_start": True, "sensitivity": False}
+    rec = worker.execute(task)
+    worker.clear_cache()
+    assert calls[-2:] == [True, False]  # warm, then from rest
+    assert rec["status"] == "ok" and rec["warm_start"] is False and rec["warm_start_failed"] is True
+    m = et.build(case).with_params({"kv_beta": 1.1})
+    ana = et.analyse(m, et.solve(m))
+    assert abs(rec["outputs"]["max_vertebra_displacement_mm"] - ana["spine"]["max_vertebra_displacement_mm"]) < 1e-6

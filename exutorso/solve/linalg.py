@@ -219,16 +219,31 @@ def _upper(K: sp.csr_matrix, cache: dict | None) -> sp.csr_matrix:
     return A
 
 
-def _pardiso_single(ps) -> None:
-    """Set the handle's parameters for a single-precision factorisation (``iparm[27] = 1``;
-    everything else as MKL's defaults for ``mtype = -2``: METIS ordering, 1e-8 pivot
-    perturbation, Bunch-Kaufman pivoting, no scaling or matching)."""
+def _mkl_threads(ps) -> int:
+    """The number of threads MKL will use (``mkl_get_max_threads``); 1 if it cannot be asked."""
+    try:
+        return max(1, int(ps.libmkl.MKL_Get_Max_Threads()))
+    except Exception:  # noqa: BLE001 - an MKL runtime without the service function
+        return 1
+
+
+def _pardiso_params(ps, single: bool) -> None:
+    """Set every parameter of the handle (``iparm[0] = 1``): MKL's defaults for
+    ``mtype = -2`` (METIS ordering, 1e-8 pivot perturbation, Bunch-Kaufman pivoting, no
+    scaling or matching, iterative refinement when pivots were perturbed), single precision
+    on request (``iparm[27] = 1``), and PARDISO's conditional numerical reproducibility
+    (``iparm[33]`` = the number of threads): with threads, the default mode sums in an order
+    that depends on the thread timing, so two runs of one case differed in the last bits
+    from Newton iteration 3 on; in CNR mode they are bit-identical for a fixed thread count
+    (``tests/test_fast_path.py``)."""
     ps.iparm[:] = 0
     ps.iparm[0] = 1    # parameters supplied
-    ps.iparm[1] = 2    # nested dissection (METIS)
+    ps.iparm[1] = 2    # nested dissection (METIS); the parallel one (3) would rule out CNR
     ps.iparm[9] = 8    # pivot perturbation 1e-8
+    ps.iparm[17] = -1  # report the factor's non-zeros
     ps.iparm[20] = 1   # Bunch-Kaufman pivoting
-    ps.iparm[27] = 1   # single precision
+    ps.iparm[27] = 1 if single else 0
+    ps.iparm[33] = _mkl_threads(ps)  # CNR mode
 
 
 def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "double"):
@@ -236,8 +251,6 @@ def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "doub
     single = precision == "single"
     if single:  # PARDISO reads the matrix and right-hand sides in the factor's precision
         A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
-    # double: default iparm (iparm[0] = 0): nested-dissection (METIS) ordering, 1e-8 pivot
-    # perturbation, iterative refinement when pivots were perturbed
     reused = False
     if cache is not None and "ps" in cache and cache.get("precision") == precision and _same_pattern(cache, A):
         ps, ia, ja = cache["ps"], cache["ia"], cache["ja"]
@@ -247,8 +260,7 @@ def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "doub
         if cache is not None and "ps" in cache:
             cache.pop("ps").free_memory(everything=True)
         ps = _pardiso_solver()
-        if single:
-            _pardiso_single(ps)
+        _pardiso_params(ps, single)
         ia = (A.indptr + 1).astype(np.int32)
         ja = (A.indices + 1).astype(np.int32)
         _pardiso_call(ps, 12, A, ia, ja, np.zeros(A.shape[0], A.dtype))  # analysis + numerical factorisation

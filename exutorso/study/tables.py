@@ -68,6 +68,7 @@ def rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         row["worker"] = r.get("worker", "")
         row["model_reused"] = r.get("model_reused")
         row["warm_start"] = r.get("warm_start")
+        row["warm_start_failed"] = bool(r.get("warm_start_failed", False))  # then solved from rest
         out.append(row)
     return out
 

@@ -129,10 +129,16 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
         if task["params"] and any(task["params"][k] != model.case.data["params"].get(k) for k in task["params"]):
             m = model.with_params(task["params"])
             settings = SolveSettings.from_case(m.case)
-            if task["warm_start"]:
-                settings = replace(settings, q0=eq0.q)
-            eq = api.engine_of(m).solve(m, settings)
+            engine = api.engine_of(m)
+            eq = engine.solve(m, replace(settings, q0=eq0.q) if task["warm_start"] else settings)
             rec["warm_start"] = bool(task["warm_start"])
+            if task["warm_start"] and not eq.converged:
+                # Newton from the base equilibrium in one step can leave the basin of a sample far
+                # from the base (seen at ratios of 0.5-0.6) where the load path from rest, in the
+                # case's load steps, still converges: try that before calling the run failed
+                eq = engine.solve(m, settings)
+                rec["warm_start"] = False
+                rec["warm_start_failed"] = True
         else:
             m, eq = model, eq0
             rec["warm_start"] = False
