@@ -11,7 +11,10 @@ an older run) is left as it was: nothing that looks like a complete result appea
   unless ``overwrite``.
 * Two runs into one folder cannot corrupt each other: the first holds an exclusive
   ``fcntl`` lock on ``runs/.x.lock`` (released by the kernel if the process dies), the
-  second is refused at once, naming the first one's process id.
+  second is refused at once, naming the first one's process id. If the lock file is
+  deleted during a run (letting a second run in), the second leaves the first's staging
+  folder alone and the first refuses to publish its result (:class:`OutputError`, the
+  staging folder kept), so the folder never holds a mix.
 * :func:`install_signal_handlers` turns SIGTERM (and SIGINT) into :class:`Interrupted`,
   so the same clean-up runs; :data:`interrupted` records which signal arrived (Exudyn
   wraps an exception raised inside a user function, so callers check it).
@@ -24,6 +27,17 @@ import os
 import shutil
 import signal
 from pathlib import Path
+
+
+def _alive(pid: str) -> bool:
+    """Whether a process of this id (a staging folder's suffix) still runs on this machine."""
+    try:
+        os.kill(int(pid), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
 
 
 class OutputError(RuntimeError):
@@ -123,9 +137,11 @@ class RunDirectory:
                 what = "an older run (result.json)" if (p / "result.json").exists() else "files"
                 raise OutputError(f"{self.path} already holds {what}; pass --overwrite to replace the whole folder, "
                                   "or choose another --out (old and new files are never mixed)")
-            # we hold the lock: any staging folder left beside the target is from a killed run
+            # we hold the lock: a staging folder left beside the target is from a killed run,
+            # unless its process still lives (the lock file was deleted under a running run)
             for old in self.parent.glob(f".{p.name}.partial-*"):
-                shutil.rmtree(old, ignore_errors=True)
+                if not _alive(old.name.rsplit("-", 1)[-1]):
+                    shutil.rmtree(old, ignore_errors=True)
             self.stage = self.parent / f".{p.name}.partial-{os.getpid()}"
             self.stage.mkdir()
         except BaseException:
@@ -133,9 +149,23 @@ class RunDirectory:
             raise
         return self.stage
 
+    def _lock_is_ours(self) -> bool:
+        """The lock file at its path is still the one this run locked (not deleted or
+        replaced during the run, which would have let a second run in)."""
+        try:
+            st = os.stat(self.parent / f".{self.name}.lock")
+        except FileNotFoundError:
+            return False
+        own = os.fstat(self._lock.fileno())
+        return (st.st_dev, st.st_ino) == (own.st_dev, own.st_ino)
+
     def commit(self) -> None:
         """Move the staging folder into place (the older run, if any, is removed)."""
         target = self.parent / self.name
+        if self._lock is not None and not self._lock_is_ours():
+            raise OutputError(f"{self.path}: the lock file {self.parent / ('.' + self.name + '.lock')} was deleted or "
+                              "replaced during this run, so another run may be writing this folder; this run's "
+                              f"result is left unpublished in {self.stage}")
         aside = None
         if target.exists():
             aside = self.parent / f".{self.name}.old-{os.getpid()}"
@@ -152,7 +182,7 @@ class RunDirectory:
                 except BaseException:
                     shutil.rmtree(self.stage, ignore_errors=True)
                     raise
-                self.commit()
+                self.commit()  # an OutputError here keeps the staging folder: it is a whole result
             elif self.stage is not None:
                 shutil.rmtree(self.stage, ignore_errors=True)
         finally:

@@ -124,6 +124,25 @@ def test_lock_refuses_a_second_writer(tmp_path):
     assert (tmp_path / "x" / "a").read_text() == "1"
 
 
+def test_deleted_lock_file_cannot_mix_two_runs(tmp_path):
+    """Deleting the lock file during a run lets a second run in; it must leave the first's
+    staging folder alone, and the first must not publish over it."""
+    second = ("import sys; from exutorso.rundir import RunDirectory\n"
+              "with RunDirectory(sys.argv[1], overwrite=True) as st:\n"
+              "    (st / 'who').write_text('second')\n")
+    a = RunDirectory(tmp_path / "x")
+    stage = a.__enter__()
+    (stage / "who").write_text("first")
+    (tmp_path / ".x.lock").unlink()
+    r = subprocess.run([sys.executable, "-c", second, str(tmp_path / "x")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert (stage / "who").read_text() == "first"  # the second run did not take it for a dead run's
+    with pytest.raises(OutputError, match="lock file .* was deleted or replaced during this run"):
+        a.__exit__(None, None, None)
+    assert (tmp_path / "x" / "who").read_text() == "second"  # one whole result, not a mix
+    assert (stage / "who").read_text() == "first"  # the first's result kept, unpublished
+
+
 def test_error_inside_leaves_nothing(tmp_path):
     with pytest.raises(RuntimeError):
         with RunDirectory(tmp_path / "x") as stage:
