@@ -202,7 +202,8 @@ def test_study_on_an_existing_scheduler_and_worker(tmp_path):
 
 
 def test_shipped_studies_validate_and_design_their_runs():
-    for name, n in (("convergence", 4), ("sobol", 1 + 64 * 22), ("cohort", 8), ("tolerance_check", 1)):
+    for name, n in (("convergence", 4), ("sobol", 1 + 64 * 22), ("sobol_narrow", 1 + 16 * 22), ("cohort", 8),
+                    ("tolerance_check", 1)):
         st = load_study(ROOT / "studies" / f"{name}.toml")
         assert len(tasks(st)) == n, name
     st = load_study(ROOT / "studies" / "sobol.toml", overrides=["design.method=\"morris\"", "design.n=3"])
