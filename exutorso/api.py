@@ -113,10 +113,15 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
     law_params = list(getattr(model.joint_law, "parameters", None) or {})
     extra = cfg.get("extra_params") or None
     regions = list(getattr(model.tissue.elements, "region_names", [])) if model.tissue is not None else []
-    par = parameterisation(model.joints.names, model.joints.types, mode, subset, law_params, extra, regions)
+    scen = model.load_scenario_now()
+    load_params = [n for n, spec in (getattr(scen, "parameters", None) or {}).items()
+                   if spec.get("differentiable", True)]
+    par = parameterisation(model.joints.names, model.joints.types, mode, subset, law_params, extra, regions,
+                           load_params)
     if model.tissue is None:
         par = parameterisation(model.joints.names, model.joints.types, mode,
-                               [n for n in par.names if n not in ("mu", "lambda")], law_params)
+                               [n for n in par.names if n not in ("mu", "lambda")], law_params,
+                               load_params=load_params)
     t0 = time.perf_counter()
     lin = engine.linearize(model, eq, par)
     t1 = time.perf_counter()

@@ -243,11 +243,11 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
                 raise CaseError(f"{where}: params must be a table")
             out[key] = dict(default)
             for pk, pv in sub.items():
-                if pk not in GROUPED and not pk.startswith(("k.", "law.", "mu.", "lambda.")):
+                if pk not in GROUPED and not pk.startswith(("k.", "law.", "load.", "mu.", "lambda.")):
                     raise CaseError(
                         f"{where}: unknown parameter params.{pk}{closest(pk, GROUPED)}; valid: {list(GROUPED)}, "
-                        "'k.<selector>.<axis>', 'law.<parameter of the joint law>' or 'mu.<tissue region>', "
-                        "'lambda.<tissue region>'"
+                        "'k.<selector>.<axis>', 'law.<parameter of the joint law>', 'load.<parameter of the load "
+                        "scenario>' or 'mu.<tissue region>', 'lambda.<tissue region>'"
                     )
                 pv = _check_type(1.0, pv, f"params.{pk}", where)
                 if pv <= 0:

@@ -206,8 +206,18 @@ def _plugin_rows() -> list[dict]:
             params = getattr(cls, "parameters", None) or {}
             rows.append({"kind": kind, "name": name, "version": cls.version, "origin": registry.origin(kind, name),
                          "description": registry.description(cls), "options": cls.options,
-                         "parameters": list(params)})
+                         "parameters": list(params), "parameter_specs": params})
     return rows
+
+
+def _parameter_cell(r: dict) -> str:
+    """``total_N [N]`` per sensitivity parameter, ``swept: cobb_deg [deg], ...`` for
+    parameters without a derivative, else the options."""
+    specs = r["parameter_specs"]
+    diff = [f"{n} [{s['unit']}]" for n, s in specs.items() if s.get("differentiable", True)]
+    swept = [f"{n} [{s['unit']}]" for n, s in specs.items() if not s.get("differentiable", True)]
+    cell = ", ".join(diff + ([f"swept: {', '.join(swept)}"] if swept else []))
+    return cell or ("options: " + ", ".join(r["options"]) if r["options"] else "-")
 
 
 def _short_origin(origin: str) -> str:
@@ -222,13 +232,13 @@ def _plugins(args) -> int:
         out: dict = {kind: {} for kind in KINDS}
         for r in _plugin_rows():
             out[r["kind"]][r["name"]] = {"version": r["version"], "options": r["options"], "origin": r["origin"],
-                                         "description": r["description"], "parameters": r["parameters"]}
+                                         "description": r["description"], "parameters": r["parameters"],
+                                         "parameter_specs": r["parameter_specs"]}
         print(json.dumps(out, indent=2, default=str))
         return 0
     rows = _plugin_rows()
     cols = ("kind", "name", "version", "origin", "description", "parameters")
-    cells = [[r["kind"], r["name"], r["version"], _short_origin(r["origin"]), r["description"],
-              ", ".join(r["parameters"]) or ("options: " + ", ".join(r["options"]) if r["options"] else "-")]
+    cells = [[r["kind"], r["name"], r["version"], _short_origin(r["origin"]), r["description"], _parameter_cell(r)]
              for r in rows]
     width = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
     width = [min(w, cap) for w, cap in zip(width, (10, 24, 8, 40, 56, 40))]

@@ -26,6 +26,12 @@ import numpy as np
 
 KINDS = ("joint_law", "material", "load", "engine", "subject", "support")
 
+#: The fields of every declared parameter (``parameters = {name: {field: value}}``), each
+#: required: ``unit`` (str), ``default`` (number), ``range`` ([low, high], low <= default <=
+#: high), ``description`` (str). Optional: ``differentiable`` (bool, default True): False
+#: for parameters without a derivative (subject geometry), which studies sweep instead.
+PARAMETER_FIELDS = ("unit", "default", "range", "description")
+
 #: The two parameters every tissue material has (the defaults of METHOD.md: E = 30 kPa, nu = 0.4).
 LAME_PARAMETERS = {
     "mu": {"unit": "Pa", "default": 10714.285714285714, "range": [0.0, 1e9],
@@ -47,6 +53,9 @@ class Plugin(Protocol):
     ``EXUTORSO_PLUGIN_PATH``) also declares its ``kind`` (one of :data:`KINDS`); built-in
     and entry-point plugins may. The first line of the class docstring (or an optional
     ``description`` string) is the one-line description ``exutorso plugins`` shows.
+
+    Every plugin may declare ``parameters`` (see :data:`PARAMETER_FIELDS` and each
+    kind's protocol; ``{}`` or absent: none), and every built-in plugin does.
     """
 
     name: ClassVar[str]
@@ -139,10 +148,35 @@ class LoadScenario(Plugin, Protocol):
     def build(self, context: Any) -> Any:
         """Return the loads of this scenario for the given model context."""
 
+    # Sensitivity parameters: ``parameters: ClassVar[dict[str, dict]]`` (the fields of
+    # :data:`PARAMETER_FIELDS`; ``{}`` for a scenario without any). When it is non-empty,
+    # the scenario also gives
+    #
+    # ``param_values(self) -> dict[str, float]``: the instance's current values;
+    # ``with_param_values(self, **values) -> LoadScenario``: a new instance with some changed;
+    # ``loads_dparams(self, context, names) -> list[Loads]``: per name, the derivative of
+    # the loads by the parameter's value, in the representation of ``build``: the same
+    # ``bone`` and ``bone_point`` (the application points do not move with a parameter),
+    # ``bone_force`` and ``node_force`` replaced by ``d/dtheta`` of the forces [N per unit].
+    #
+    # The derivative is exact (a closed form; for a load linear in its parameter, the
+    # loads built at the value 1). A case addresses the parameters as ratios
+    # ``load.<name>`` (``[params]``, ``sensitivity.params`` / ``extra_params``) that
+    # multiply the current value; they are not in the grouped 20. Every engine assembles
+    # their columns of ``dg/dxi = -d(f_ext)/dxi`` from ``loads_dparams`` with its own
+    # generalized dead-load force, so a new scenario needs no change elsewhere.
+
 
 @runtime_checkable
 class SubjectSource(Plugin, Protocol):
-    """Where the rest geometry of a subject comes from (synthetic, user meshes)."""
+    """Where the rest geometry of a subject comes from (synthetic, user meshes).
+
+    ``parameters`` declares the subject's numeric geometric parameters (Cobb angle, axial
+    rotation, envelope ...) with unit, default and valid range, each marked
+    ``"differentiable": False``: the mesh, the joint frames and the skin change with them,
+    so no ``df/dxi`` exists at a fixed mesh; studies sweep them instead (``exutorso
+    study``). A subject read from files declares ``{}`` (its geometry is the files).
+    """
 
     def build(self, base_dir: Any) -> Any:
         """Return an :class:`exutorso.geometry.subject.Subject`; relative paths resolve against ``base_dir``."""
@@ -150,7 +184,12 @@ class SubjectSource(Plugin, Protocol):
 
 @runtime_checkable
 class EngineBackend(Plugin, Protocol):
-    """A static equilibrium solver for a :class:`exutorso.model.Model`."""
+    """A static equilibrium solver for a :class:`exutorso.model.Model`.
+
+    ``parameters = {}``: an engine is a solver, not physics; its options (tolerances,
+    linear solvers) change how an equilibrium is found, not which one, so none of them is a
+    sensitivity parameter. The registry refuses a non-empty declaration.
+    """
 
     def solve(self, model: Any, settings: Any) -> Any:
         """Return an :class:`exutorso.solve.equilibrium.Equilibrium` for the model under its loads.
@@ -174,6 +213,11 @@ class SupportSet(Plugin, Protocol):
     fixes no, two or three axes (two fixed axes leave an exact hinge about the third). A
     valid set removes every rigid motion of the whole skeleton (its constraints have
     rank 6 on the rigid motions); see :func:`exutorso.testing.check_support`.
+
+    ``parameters = {}``: a support set is a set of kinematic constraints (which
+    coordinates are fixed), with nothing continuous to differentiate by; its alternatives
+    are compared as variants (``supports.variant``). The registry refuses a non-empty
+    declaration.
     """
 
     def fixed(self, bone_names: list[str]) -> dict[str, dict[str, list[str]]]:

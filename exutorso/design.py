@@ -575,12 +575,19 @@ class Problem:
         data["design"] = copy.deepcopy(self.spec)
         return Case(data=data, path=self.case.path)
 
-    def loads(self, x):
-        scen = self.registry.create("load", self.scenario, self.options(x), f"{self.where} [load]")
-        return scen.build(self.ctx)
+    def scenario_at(self, x):
+        return self.registry.create("load", self.scenario, self.options(x), f"{self.where} [load]")
+
+    def loads(self, x, scen=None):
+        from .mechanics.params import with_load_values
+
+        scen = self.scenario_at(x) if scen is None else scen
+        return with_load_values(scen, self.case.data["params"]).build(self.ctx)
 
     def model_at(self, x):
-        return replace(self.model0, loads=self.loads(x), case=self.case_at(x))
+        scen = self.scenario_at(x)
+        return replace(self.model0, loads=self.loads(x, scen), case=self.case_at(x), load_scenario=scen,
+                       load_context=self.ctx)
 
     # -------------------------------------------------------------- solves
     def solve(self, x, warm=None, frozen: bool = False):

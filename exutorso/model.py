@@ -20,7 +20,7 @@ from .case import Case, CaseError
 from .geometry.features import FEATURE_BONES, FeatureLayout, obb_corners
 from .mechanics.joints import JointSet, build_joints
 from .mechanics.loads import LoadContext, Loads, SkinInfo
-from .mechanics.params import joint_ratio_matrix, law_values
+from .mechanics.params import LOAD_PREFIX, joint_ratio_matrix, law_values, with_load_values
 from .geometry.subject import VERTEBRAE, Subject
 
 AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
@@ -93,6 +93,16 @@ class Model:
     vertebra_frames: np.ndarray | None = None
     plugins: dict[str, dict[str, str]] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
+    #: the load scenario as the case's options made it (before the ``load.<name>`` ratios of
+    #: ``[params]``, which :meth:`load_scenario_now` applies) and the context it built on
+    load_scenario: Any = None
+    load_context: Any = None
+
+    def load_scenario_now(self) -> Any:
+        """The load scenario with this model's ``load.<name>`` ratios applied (what built ``loads``)."""
+        if self.load_scenario is None:
+            return None
+        return with_load_values(self.load_scenario, self.case.data["params"] if self.case is not None else {})
 
     @property
     def n_bones(self) -> int:
@@ -137,7 +147,15 @@ class Model:
             data = copy.deepcopy(case.data)
             data["params"] = full
             case = Case(data=data, path=case.path)
-        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case, joint_law=law, tissue=tissue)
+        loads = self.loads
+        changed = [k for k in params if k.startswith(LOAD_PREFIX) and params[k] != base.get(k, 1.0)]
+        if changed:  # the load's own parameters: the scenario rebuilds its loads with the new values
+            if self.load_scenario is None or self.load_context is None:
+                raise ValueError(f"with_params: {changed} are load parameters, but this model keeps no load "
+                                 "scenario to rebuild its loads with")
+            loads = with_load_values(self.load_scenario, full).build(self.load_context)
+        return replace(self, k=self.joints.kbar * m, mu=mu, lam=lam, case=case, joint_law=law, tissue=tissue,
+                       loads=loads)
 
 
 def _supports(case: Case, names: list[str]) -> list[Support]:
@@ -324,7 +342,11 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir,
                       skin_surface=tissue.skin if tissue is not None else None)
     try:
-        loads = scen.build(ctx)
+        scen_now = with_load_values(scen, data["params"])
+    except KeyError as exc:
+        raise CaseError(f"{case.path}: {exc.args[0]}") from None
+    try:
+        loads = scen_now.build(ctx)
     except ValueError as exc:
         raise CaseError(f"{case.path} [load] scenario {scen.name!r}: {exc}") from None
     if loads.node_force is not None:
@@ -363,4 +385,6 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
         vertebra_frames=np.array([subject.frames[v] for v in VERTEBRAE]),
         plugins=plugins,
         timings=timings,
+        load_scenario=scen,
+        load_context=ctx,
     )

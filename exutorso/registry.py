@@ -136,33 +136,100 @@ def validate(kind: str, cls: type, origin: str | None = None) -> type:
     return cls
 
 
-PARAMETER_FIELDS = ("unit", "default", "range", "description")
+PARAMETER_FIELDS = contracts.PARAMETER_FIELDS
+#: methods a plugin that declares (differentiable) parameters must have, by kind
 _PARAMETER_METHODS = {"joint_law": ("param_values", "with_param_values", "wrench_dparams"),
-                      "material": ("stress_dparams",)}
+                      "material": ("stress_dparams",),
+                      "load": ("param_values", "with_param_values", "loads_dparams")}
+#: arguments (after self) of those methods, checked against the plugin's signature
+_PARAMETER_SIGNATURES = {("joint_law", "wrench_dparams"): ("u", "k"), ("load", "loads_dparams"): ("context", "names"),
+                         ("joint_law", "param_values"): (), ("load", "param_values"): ()}
+#: kinds whose parameters are never differentiable (the geometry changes with them)
+_GEOMETRIC_KINDS = ("subject",)
+#: kinds that declare no parameters, and why (the contracts say so too)
+_NO_PARAMETERS = {"support": "a support set is a set of kinematic constraints, with nothing continuous to "
+                             "differentiate by; compare variants instead (supports.variant)",
+                  "engine": "an engine is a solver: its options change how an equilibrium is found, not which one"}
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) != float("inf")
 
 
 def _validate_parameters(kind: str, cls: type, label: str) -> None:
-    """A plugin's declared sensitivity parameters: fields, ranges and the methods that give
-    their values and derivatives."""
+    """A plugin's declared parameters, for every kind: a dict name -> fields (:data:`PARAMETER_FIELDS`,
+    typed, the default within the range), and for differentiable ones the methods that give
+    their values and derivatives. ``label`` names the plugin, its class and its origin."""
+    label = f"{label} (class {cls.__qualname__})"
     params = getattr(cls, "parameters", None)
-    if not params:
-        return
+    if params is None:
+        return  # no declaration: no parameters (older third-party plugins)
     if not isinstance(params, dict):
-        raise PluginError(f"{label}: 'parameters' must be a dict name -> {{{', '.join(PARAMETER_FIELDS)}}}")
+        raise PluginError(f"{label}: 'parameters' must be a dict name -> {{{', '.join(PARAMETER_FIELDS)}}}, "
+                          f"got {type(params).__name__}")
+    if params and kind in _NO_PARAMETERS:
+        raise PluginError(f"{label}: declares parameters {sorted(params)}, but {kind} plugins declare none "
+                          f"(parameters = {{}}): {_NO_PARAMETERS[kind]}")
+    differentiable = []
     for pname, spec in params.items():
-        missing = [f for f in PARAMETER_FIELDS if not isinstance(spec, dict) or f not in spec]
+        where = f"{label}: parameter {pname!r}"
+        if not isinstance(pname, str) or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", pname):
+            raise PluginError(f"{label}: parameter name {pname!r} must be an identifier (letters, digits, '_'); "
+                              "a case addresses it as a ratio '<prefix>.<name>'")
+        if not isinstance(spec, dict):
+            raise PluginError(f"{where}: the declaration must be a dict with {list(PARAMETER_FIELDS)}, "
+                              f"got {type(spec).__name__}")
+        missing = [f for f in PARAMETER_FIELDS if f not in spec]
         if missing:
-            raise PluginError(f"{label}: parameter {pname!r} lacks {missing} (each parameter declares "
-                              f"{list(PARAMETER_FIELDS)})")
-        lo, hi = spec["range"]
+            raise PluginError(f"{where} lacks {missing} (each parameter declares {list(PARAMETER_FIELDS)})")
+        unknown = sorted(set(spec) - set(PARAMETER_FIELDS) - {"differentiable"})
+        if unknown:
+            raise PluginError(f"{where}: unknown field(s) {unknown}; valid: {list(PARAMETER_FIELDS)} and "
+                              "'differentiable'")
+        for f in ("unit", "description"):
+            if not isinstance(spec[f], str):
+                raise PluginError(f"{where}: field {f!r} must be a string, got {spec[f]!r}")
+        if not _is_number(spec["default"]):
+            raise PluginError(f"{where}: field 'default' must be a finite number, got {spec['default']!r}")
+        rng = spec["range"]
+        if (not isinstance(rng, (list, tuple)) or len(rng) != 2 or not all(_is_number(v) for v in rng)
+                or rng[0] > rng[1]):
+            raise PluginError(f"{where}: field 'range' must be [low, high] with low <= high, got {rng!r}")
+        lo, hi = rng
         if not lo <= spec["default"] <= hi:
-            raise PluginError(f"{label}: parameter {pname!r}: default {spec['default']} outside its range [{lo}, {hi}]")
+            raise PluginError(f"{where}: field 'default' = {spec['default']} is outside its range [{lo}, {hi}]")
+        diff = spec.get("differentiable", True)
+        if not isinstance(diff, bool):
+            raise PluginError(f"{where}: field 'differentiable' must be true or false, got {diff!r}")
+        if kind in _GEOMETRIC_KINDS and diff:
+            raise PluginError(f"{where}: {kind} parameters change the geometry (the mesh), so they have no "
+                              "derivative at a fixed mesh; declare 'differentiable': False (studies sweep them)")
+        if diff:
+            differentiable.append(pname)
+    if not differentiable:
+        return
     if kind not in _PARAMETER_METHODS:
-        raise PluginError(f"{label}: declares parameters, but {kind} plugins have no parameter derivatives "
-                          f"(only {sorted(_PARAMETER_METHODS)} do)")
+        raise PluginError(f"{label}: declares differentiable parameters {differentiable}, but {kind} plugins have "
+                          f"no parameter derivatives (only {sorted(_PARAMETER_METHODS)} do); mark them "
+                          "'differentiable': False")
     for m in _PARAMETER_METHODS[kind]:
-        if not callable(getattr(cls, m, None)):
-            raise PluginError(f"{label} declares parameters but lacks the method {m}()")
+        meth = getattr(cls, m, None)
+        if not callable(meth):
+            raise PluginError(f"{label} declares parameters {differentiable} but lacks the method {m}()")
+        want = _PARAMETER_SIGNATURES.get((kind, m))
+        if want is None:
+            continue
+        raw = inspect.getattr_static(cls, m, None)
+        bound = isinstance(raw, (staticmethod, classmethod))
+        try:
+            sig = inspect.signature(meth)
+        except (TypeError, ValueError):  # pragma: no cover - builtins without a signature
+            continue
+        try:
+            sig.bind(*want) if bound else sig.bind(None, *want)
+        except TypeError:
+            raise PluginError(f"{label}: method {m}{sig} does not take the arguments "
+                              f"{m}(self{''.join(', ' + a for a in want)})") from None
 
 
 def register(kind: str, cls: type) -> type:

@@ -25,8 +25,10 @@ What is checked, per kind:
   and the tangent against the stress (Taylor tests); the tangent's major symmetry;
   ``stress_dparams`` against central differences in ``mu`` and ``lam``;
 * load scenarios: the loads have the documented shapes, finite values and valid bone
-  indices (:func:`check_load`), and at an equilibrium the support reactions balance
-  their resultant force (:func:`check_load_balance`);
+  indices (:func:`check_load`), the declared parameters' ``loads_dparams`` match central
+  differences of ``build`` in each parameter (:func:`check_load_parameters`), and at an
+  equilibrium the support reactions balance their resultant force
+  (:func:`check_load_balance`);
 * support sets: a table of known bones and axes, no single fixed rotation axis, and
   constraints that remove every rigid motion of the skeleton (rank 6).
 
@@ -358,6 +360,59 @@ def check_load(scenario: Any, context: Any) -> Any:
     if not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(L.total()):
         _fail(name, "loads hold non-finite values")
     return L
+
+
+def check_load_parameters(scenario: Any, context: Any, rel_step: float = 1e-4) -> dict[str, float]:
+    """The scenario's declared parameters: values within range, and ``loads_dparams``
+    (``d(loads)/dtheta``) against central differences of ``build`` in each parameter, on
+    ``context``. The derivative keeps the loads' bone indices and application points.
+    Returns the largest difference per parameter relative to the derivative's size.
+    A scenario without parameters passes with ``{}``."""
+    params = getattr(scenario, "parameters", None) or {}
+    params = {p: s for p, s in params.items() if s.get("differentiable", True)}
+    if not params:
+        return {}
+    name = f"load scenario {type(scenario).name!r}"
+    vals = scenario.param_values()
+    if set(vals) != set(params):
+        _fail(name, f"param_values() gives {sorted(vals)}, it declares {sorted(params)}")
+    names = list(params)
+    L0 = scenario.build(context)
+    D = scenario.loads_dparams(context, names)
+    if len(D) != len(names):
+        _fail(name, f"loads_dparams gave {len(D)} derivatives for the {len(names)} parameters {names}")
+    out = {}
+    for p, dL in zip(names, D):
+        lo, hi = params[p]["range"]
+        v = vals[p]
+        if not lo <= v <= hi:
+            _fail(name, f"parameter {p} = {v} outside its range [{lo}, {hi}]")
+        if not np.array_equal(np.asarray(dL.bone), np.asarray(L0.bone)) or \
+                not np.allclose(dL.bone_point, L0.bone_point, rtol=0, atol=1e-12):
+            _fail(name, f"loads_dparams ({p}) must keep the bones and application points of build()")
+        if (dL.node_force is None) != (L0.node_force is None):
+            _fail(name, f"loads_dparams ({p}) must give node forces exactly when build() does")
+        h = rel_step * (abs(v) if v != 0 else max(hi - lo, 1e-12) * 1e-3)
+        if v - h < lo or v + h > hi:
+            continue
+        Lp, Lm = (scenario.with_param_values(**{p: v + s * h}).build(context) for s in (1, -1))
+        parts = [("bone_force", Lp.bone_force, Lm.bone_force, dL.bone_force)]
+        if L0.node_force is not None:
+            parts.append(("node_force", Lp.node_force, Lm.node_force, dL.node_force))
+        worst = 0.0
+        for what, fp, fm, d in parts:
+            fd = (np.asarray(fp, float) - np.asarray(fm, float)) / (2 * h)
+            d = np.asarray(d, float)
+            if fd.shape != d.shape:
+                _fail(name, f"loads_dparams ({p}): {what} has shape {d.shape}, build() gives {fd.shape}")
+            scale = max(np.abs(fd).max(initial=0.0), np.abs(d).max(initial=0.0), 1e-300)
+            err = float(np.abs(fd - d).max(initial=0.0)) / scale
+            if err > 1e-6:
+                _fail(name, f"loads_dparams ({p}): {what} differs from central differences of build() by "
+                            f"{err:.3g} of its size")
+            worst = max(worst, err)
+        out[p] = worst
+    return out
 
 
 def check_load_balance(model: Any, eq: Any, rtol: float = 1e-6) -> None:

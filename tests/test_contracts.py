@@ -63,7 +63,9 @@ def test_load_contract_and_balance(name, coarse, tmp_path):
     ctx = LoadContext(subject=model.subject, bone_names=model.bone_names, com=model.com,
                       skin=SkinInfo(ids, model.tissue.mesh.nodes[ids], normals, areas),
                       n_nodes=len(model.tissue.mesh.nodes), base_dir=c.base_dir, skin_surface=model.tissue.skin)
-    testing.check_load(testing.instance("load", name, c.data["load"]["options"]), ctx)
+    scen = testing.instance("load", name, c.data["load"]["options"])
+    testing.check_load(scen, ctx)
+    testing.check_load_parameters(scen, ctx)  # df/dxi of the declared parameters against central differences
     testing.check_load_balance(model, et.solve(model))
 
 

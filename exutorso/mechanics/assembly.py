@@ -197,6 +197,26 @@ class RxyzAssembly:
             np.add.at(out, 6 * self.load_bone + 3 + a, g[:, a])
         return out
 
+    def external_force(self, q, loads) -> np.ndarray:
+        """``(ndof,)`` generalized force of other dead loads ``loads`` (a
+        :class:`~exutorso.mechanics.loads.Loads`: points on bones and skin node forces) at ``q``;
+        the parameter derivatives of a load scenario (``loads_dparams``) go through here."""
+        out = np.zeros(self.ndof)
+        bone = np.asarray(loads.bone, dtype=int)
+        if len(bone):
+            f = np.asarray(loads.bone_force, float)
+            r = np.asarray(loads.bone_point, float) - self.model.com[bone]
+            ang = np.asarray(q)[: self.nbd].reshape(self.nb, 6)[bone, 3:]
+            g = np.einsum("nji,nj->ni", rxyz_G(ang), np.cross(_mv(rxyz(ang), r), f))
+            for a in range(3):
+                np.add.at(out, 6 * bone + a, f[:, a])
+                np.add.at(out, 6 * bone + 3 + a, g[:, a])
+        if loads.node_force is not None:
+            if self.model.tissue is None:
+                raise ValueError("external_force: node forces on a model without tissue")
+            out += self._reduce(np.asarray(loads.node_force, float), q)
+        return out
+
     def bone_load_stiffness(self, q) -> sp.csr_matrix:
         """``(6 nb, 6 nb)`` load stiffness ``-d(bone load)/dq`` (angle blocks only)."""
         if not len(self.load_bone):

@@ -6,8 +6,9 @@ of bones, and forces on soft-tissue (skin) nodes. Units: N, m.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -103,3 +104,43 @@ class Loads:
                 raise ValueError("total_moment: node forces need the node positions")
             m = m + np.cross(node_points - about, self.node_force).sum(axis=0)
         return m
+
+
+class LinearInParameters:
+    """Mixin for a load scenario whose loads are homogeneous of degree one in each declared
+    parameter (a total force, a scale of a field): ``loads(theta) = theta * loads(theta = 1)``
+    with the application points unchanged. Its exact derivative is then the loads built at
+    the value 1 (no finite differences).
+
+    The class sets ``parameters`` (:data:`exutorso.contracts.PARAMETER_FIELDS`) and
+    ``parameter_attributes``: parameter name -> the instance attribute holding its value.
+    """
+
+    parameter_attributes: ClassVar[dict[str, str]] = {}
+
+    def param_values(self) -> dict[str, float]:
+        return {n: float(getattr(self, a)) for n, a in self.parameter_attributes.items()}
+
+    def with_param_values(self, **values: float) -> "LinearInParameters":
+        unknown = sorted(set(values) - set(self.parameter_attributes))
+        if unknown:
+            raise ValueError(f"{type(self).name}: unknown parameter(s) {unknown}; valid: "
+                             f"{list(self.parameter_attributes)}")
+        new = copy.copy(self)
+        for n, v in values.items():
+            lo, hi = self.parameters[n]["range"]  # type: ignore[attr-defined]
+            if not lo <= v <= hi:
+                raise ValueError(f"{type(self).name}: parameter {n} = {v} outside its range [{lo}, {hi}]")
+            setattr(new, self.parameter_attributes[n], float(v))
+        return new
+
+    def loads_dparams(self, context: LoadContext, names: list[str]) -> list[Loads]:
+        """Per name, ``d(loads)/dtheta`` = the loads built at ``theta = 1``."""
+        out = []
+        for n in names:
+            if n not in self.parameter_attributes:
+                raise ValueError(f"{type(self).name}: no parameter {n!r}; valid: {list(self.parameter_attributes)}")
+            d = self.with_param_values(**{n: 1.0}).build(context)  # type: ignore[attr-defined]
+            out.append(Loads(bone=d.bone, bone_point=d.bone_point, bone_force=d.bone_force,
+                             node_force=d.node_force, info={"derivative_of": n}))
+        return out

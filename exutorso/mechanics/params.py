@@ -28,7 +28,9 @@ ratios ``law.<name>`` (for example ``law.asymmetry_alpha`` of the bilinear law),
 multiply the law's current value; they are not in the grouped 20 (the paper's default
 set) and join a sensitivity analysis through ``sensitivity.extra_params``. So do the
 Lame ratios of heterogeneous tissue regions, ``mu.<region>`` and ``lambda.<region>``
-(:mod:`exutorso.mechanics.regions`).
+(:mod:`exutorso.mechanics.regions`), and the load scenario's declared parameters, the
+ratios ``load.<name>`` (for example ``load.total_N`` of the pad brace: how accurately
+must the brace force be known), which multiply the scenario's current value.
 
 A :class:`Parameterisation` is a linear map from a parameter vector to the per-joint,
 per-axis stiffness multipliers and the two Lame multipliers. The grouped one has the 20
@@ -47,6 +49,7 @@ import scipy.sparse as sp
 from .joints import COMPONENTS, GROUP_PREFIX
 
 LAW_PREFIX = "law."
+LOAD_PREFIX = "load."
 GROUPED = tuple(f"{g}_{c}" for g in ("kv", "kr", "ks") for c in COMPONENTS) + ("mu", "lambda")
 TISSUE_PARAMS = ("mu", "lambda")
 
@@ -60,6 +63,7 @@ class Parameterisation:
     T     : (2, p) dense 0/1 matrix: d(mu, lambda multipliers) / d xi
     law   : column -> name of the joint law's own parameter that the column's ratio multiplies
     region: column -> (tissue region, 'mu' or 'lambda') whose Lame scale the ratio multiplies
+    load  : column -> name of the load scenario's parameter that the column's ratio multiplies
     """
 
     names: list[str]
@@ -67,6 +71,7 @@ class Parameterisation:
     T: np.ndarray
     law: dict[int, str] = field(default_factory=dict)
     region: dict[int, tuple[str, str]] = field(default_factory=dict)
+    load: dict[int, str] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -146,34 +151,50 @@ def joint_ratio_matrix(params: dict[str, float], joint_names: list[str], joint_t
         elif key.startswith("k."):
             for j, c in select(key, joint_names, joint_types):
                 m[j, c] *= val
-        elif key.startswith((LAW_PREFIX, "mu.", "lambda.")):
-            continue  # the joint law's own parameters (law_values), tissue regions (exutorso.mechanics.regions)
+        elif key.startswith((LAW_PREFIX, LOAD_PREFIX, "mu.", "lambda.")):
+            continue  # the joint law's and the load's own parameters (law_values, load_values), tissue regions
         else:
             raise KeyError(f"unknown parameter ratio {key!r}; valid: {list(GROUPED)} or {SELECTOR_HELP}")
     return m
 
 
-def law_values(law, params: dict[str, float]) -> dict[str, float]:
-    """The joint law's own parameter values with the ``law.<name>`` ratios of ``params``
-    applied to ``law``'s current values; unknown names raise ``KeyError``."""
-    given = {k[len(LAW_PREFIX):]: v for k, v in params.items() if k.startswith(LAW_PREFIX)}
+def _plugin_values(obj, params: dict[str, float], prefix: str, what: str) -> dict[str, float]:
+    given = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix)}
     if not given:
         return {}
-    declared = getattr(law, "parameters", None) or {}
+    declared = getattr(obj, "parameters", None) or {}
     unknown = sorted(set(given) - set(declared))
     if unknown:
-        raise KeyError(f"parameters {[LAW_PREFIX + u for u in unknown]}: joint law {type(law).name!r} declares "
-                       f"{[LAW_PREFIX + d for d in declared] or 'no parameters'}")
-    cur = law.param_values()
+        raise KeyError(f"parameters {[prefix + u for u in unknown]}: {what} {type(obj).name!r} declares "
+                       f"{[prefix + d for d in declared] or 'no parameters'}")
+    cur = obj.param_values()
     out = {}
     for name, ratio in given.items():
         value = ratio * cur[name]
         lo, hi = declared[name]["range"]
         if not lo <= value <= hi:
-            raise KeyError(f"parameter {LAW_PREFIX + name} = {ratio} gives {value}, outside the valid range "
-                           f"[{lo}, {hi}] [{declared[name]['unit']}] of joint law {type(law).name!r}")
+            raise KeyError(f"parameter {prefix + name} = {ratio} gives {value}, outside the valid range "
+                           f"[{lo}, {hi}] [{declared[name]['unit']}] of {what} {type(obj).name!r}")
         out[name] = value
     return out
+
+
+def law_values(law, params: dict[str, float]) -> dict[str, float]:
+    """The joint law's own parameter values with the ``law.<name>`` ratios of ``params``
+    applied to ``law``'s current values; unknown names raise ``KeyError``."""
+    return _plugin_values(law, params, LAW_PREFIX, "joint law")
+
+
+def load_values(scenario, params: dict[str, float]) -> dict[str, float]:
+    """The load scenario's parameter values with the ``load.<name>`` ratios of ``params``
+    applied to ``scenario``'s current values; unknown names raise ``KeyError``."""
+    return _plugin_values(scenario, params, LOAD_PREFIX, "load scenario")
+
+
+def with_load_values(scenario, params: dict[str, float]):
+    """``scenario`` with the ``load.<name>`` ratios of ``params`` applied (itself when there are none)."""
+    lv = load_values(scenario, params)
+    return scenario.with_param_values(**lv) if lv else scenario
 
 
 def ungrouped_names(joint_names: list[str]) -> list[str]:
@@ -183,7 +204,7 @@ def ungrouped_names(joint_names: list[str]) -> list[str]:
 def parameterisation(
     joint_names: list[str], joint_types: list[str], mode: str = "grouped", subset: list[str] | None = None,
     law_params: list[str] | tuple[str, ...] = (), extra: list[str] | None = None,
-    regions: list[str] | tuple[str, ...] = (),
+    regions: list[str] | tuple[str, ...] = (), load_params: list[str] | tuple[str, ...] = (),
 ) -> Parameterisation:
     """Build the grouped (20) or ungrouped (6 per joint + 2) parameterisation, optionally a subset.
 
@@ -191,7 +212,8 @@ def parameterisation(
     a region) and ``law.<name>`` ratios of the joint law's own parameters (``law_params``
     are the names the law declares); each is one more parameter, appended in the order
     given, as are the names of ``extra``; and ``mu.<r>``, ``lambda.<r>`` of the tissue
-    ``regions``.
+    ``regions``, and ``load.<name>`` ratios of the load scenario's parameters
+    (``load_params``: the names it declares).
     """
     nj = len(joint_names)
     if mode == "grouped":
@@ -202,17 +224,19 @@ def parameterisation(
         raise ValueError(f"parameterisation mode {mode!r}; valid: 'grouped', 'ungrouped'")
     law_names = [LAW_PREFIX + n for n in law_params]
     region_names = [f"{w}.{r}" for r in regions for w in TISSUE_PARAMS]
+    load_names = [LOAD_PREFIX + n for n in load_params]
 
     def _extra(items: list[str]) -> list[str]:
         out = [s for s in items if s not in names and (s.startswith("k.") or s.startswith(LAW_PREFIX)
-                                                       or s in region_names)]
+                                                       or s in region_names or s in load_names)]
         unknown = [s for s in items if s not in names and s not in out]
         if unknown:
             raise ValueError(f"parameters {unknown} are not in the {mode} set; valid: {names}, {SELECTOR_HELP}, "
-                             f"the joint law's {law_names or 'parameters (it declares none)'}, or the tissue "
-                             f"regions' {region_names or 'ratios (the tissue has no regions)'}")
+                             f"the joint law's {law_names or 'parameters (it declares none)'}, the tissue "
+                             f"regions' {region_names or 'ratios (the tissue has no regions)'}, or the load "
+                             f"scenario's {load_names or 'parameters (it declares none)'}")
         for s_ in out:
-            if s_ in region_names:
+            if s_ in region_names or s_ in load_names:
                 continue
             if s_.startswith(LAW_PREFIX):
                 if s_ not in law_names:
@@ -233,9 +257,12 @@ def parameterisation(
     T = np.zeros((2, len(names)))
     law: dict[int, str] = {}
     region: dict[int, tuple[str, str]] = {}
+    load: dict[int, str] = {}
     for p, name in enumerate(names):
         if name.startswith(LAW_PREFIX):
             law[p] = name[len(LAW_PREFIX):]
+        elif name in load_names:
+            load[p] = name[len(LOAD_PREFIX):]
         elif name in region_names:
             w, r = name.split(".", 1)
             region[p] = (r, w)
@@ -251,4 +278,4 @@ def parameterisation(
                 if GROUP_PREFIX[t] == pre:
                     rows.append(6 * j + c), cols.append(p)
     B = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6 * nj, len(names)))
-    return Parameterisation(names=names, B=B, T=T, law=law, region=region)
+    return Parameterisation(names=names, B=B, T=T, law=law, region=region, load=load)

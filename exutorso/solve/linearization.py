@@ -13,7 +13,9 @@ backend provides the three pieces in its own coordinates as a :class:`Linearizat
 Parameter derivatives are analytic: every joint energy is linear in its stiffness and
 the Neo-Hookean energy is linear in ``mu`` and ``lambda``, so each column of ``dg/dxi``
 is the part of the internal force that its parameter scales, assembled by the same code
-as the force itself.
+as the force itself. A load scenario's own parameters (``load.<name>``) enter as
+``-d(f_ext)/dxi``: the scenario's ``loads_dparams`` (dead loads, exact) mapped to the
+engine's coordinates like the loads themselves.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..mechanics.assembly import FreeTangent, RxyzAssembly
-from ..mechanics.params import Parameterisation
+from ..mechanics.params import LOAD_PREFIX, Parameterisation
 from ..mechanics.rotations import rxyz, rxyz_G, skew
 
 
@@ -69,6 +71,8 @@ def dgradient_dparams(model, asm: RxyzAssembly, q: np.ndarray, par: Parameterisa
     if par.region:
         x = asm.tissue_positions(q)
         add_region_columns(model, G, par, xi, lambda f: asm._reduce(f, q), x)
+    if par.load:
+        add_load_columns(model, G, par, xi, lambda loads: asm.external_force(q, loads))
     if model.tissue is not None and np.any(par.T):
         fm, fl = asm.tissue_force_dparams(q)
         for t, (f, val) in enumerate(((fm, model.mu), (fl, model.lam))):
@@ -104,6 +108,29 @@ def add_region_columns(model, G: np.ndarray, par: Parameterisation, xi: np.ndarr
         reg = el.regions[el.region_names.index(r)]
         s = reg.s_mu if which == "mu" else reg.s_lam
         G[:, p] += reduce(el.forces_dscale(x, model.mu, model.lam, r, which)) * (s / xi[p])
+
+
+def add_load_columns(model, G: np.ndarray, par: Parameterisation, xi: np.ndarray, external_force) -> None:
+    """Add the columns of the load scenario's own parameters ``load.<name>`` to ``G`` (in place).
+
+    ``external_force(loads) -> (ndof,)`` is the engine's generalized force of dead loads (a
+    :class:`~exutorso.mechanics.loads.Loads`) at the equilibrium. The scenario's
+    ``loads_dparams`` gives ``d(loads)/dtheta``; the ratio multiplies the value ``theta``, so
+    ``dtheta/dxi = theta / xi``, and ``g = f_int - f_ext`` gives the minus sign.
+    """
+    scen = model.load_scenario_now()
+    if scen is None or model.load_context is None:
+        raise ValueError(f"sensitivities: {[LOAD_PREFIX + n for n in par.load.values()]} are load parameters, "
+                         "but the model keeps no load scenario (build it with exutorso.build)")
+    cols = sorted(par.load)
+    names = [par.load[p] for p in cols]
+    dloads = scen.loads_dparams(model.load_context, names)
+    if len(dloads) != len(names):
+        raise ValueError(f"load scenario {type(scen).name!r}: loads_dparams gave {len(dloads)} derivatives for "
+                         f"the {len(names)} parameters {names}")
+    values = scen.param_values()
+    for p, name, dL in zip(cols, names, dloads):
+        G[:, p] -= external_force(dL) * (values[name] / xi[p])
 
 
 def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:

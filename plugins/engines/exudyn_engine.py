@@ -781,6 +781,7 @@ class ExudynEngine:
     warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
                "factor_precision": "single", "pcg_max_iterations": 30, "path_monitor": "auto"}
+    parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
 
     def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
                  reuse_factorization: bool = True, factor_precision: str = "single",

@@ -730,7 +730,8 @@ class ReferenceSystem:
     def gradient_dparams(self, s: State, par, xi: np.ndarray) -> np.ndarray:
         """``(ndof, p)`` ``dg/dxi``: joints from ``wrench_dk`` (``dk/dxi_p = k / xi_p`` for
         the components ratio ``p`` multiplies) and, for the joint law's own parameters,
-        ``wrench_dparams``; tissue from ``forces_dparams``."""
+        ``wrench_dparams``; tissue from ``forces_dparams``; the load scenario's own parameters
+        from its ``loads_dparams`` (:meth:`external_force`)."""
         m = self.model
         G = np.zeros((self.ndof, par.n))
         Bc = par.B.tocoo()
@@ -753,6 +754,10 @@ class ReferenceSystem:
             from exutorso.solve.linearization import add_region_columns
 
             add_region_columns(m, G, par, xi, lambda f: self._reduce(s, f), self.nodes(s))
+        if par.load:
+            from exutorso.solve.linearization import add_load_columns
+
+            add_load_columns(m, G, par, xi, lambda loads: self.external_force(s, loads))
         if m.tissue is not None and np.any(par.T):
             fm, fl = m.tissue.elements.forces_dparams(self.nodes(s), m.mu, m.lam)
             for row, (f, val) in enumerate(((fm, m.mu), (fl, m.lam))):
@@ -760,6 +765,24 @@ class ReferenceSystem:
                 for p in np.flatnonzero(par.T[row]):
                     G[:, p] += red * (val / xi[p])
         return G
+
+    def external_force(self, s: State, loads) -> np.ndarray:
+        """``(ndof,)`` generalized force (in the increments) of other dead loads ``loads``: a
+        point force ``F`` at ``p + R r`` of a bone gives ``F`` and the moment ``(R r) x F``;
+        skin node forces go through ``T^T``."""
+        out = np.zeros(self.ndof)
+        lb = np.asarray(loads.bone, dtype=int)
+        if len(lb):
+            f = np.asarray(loads.bone_force, float).reshape(-1, 3)
+            v = _mv(s.rot[lb], np.asarray(loads.bone_point, float) - self.model.com[lb])
+            for a in range(3):
+                np.add.at(out, 6 * lb + a, f[:, a])
+            np.add.at(out, (6 * lb[:, None] + 3 + np.arange(3)).ravel(), np.cross(v, f).ravel())
+        if loads.node_force is not None:
+            if self.model.tissue is None:
+                raise ValueError("reference engine: node forces on a model without tissue")
+            out += self._reduce(s, np.asarray(loads.node_force, float))
+        return out
 
     def feature_jacobian(self, s: State) -> sp.csr_matrix:
         """``(3 n_corners, ndof)`` ``dz/ddelta`` of the OBB corners: ``[I, -[R_b r]x]``."""
@@ -798,6 +821,7 @@ class ReferenceEngine:
     #: ``SolveSettings.q0`` (a warm start in this engine's reported coordinates) is honoured
     warm_start = True
     options = {"line_search": True, "linear_solver": "splu"}
+    parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
     _SOLVERS = ("splu", "spsolve", "dense")
 
     def __init__(self, **options):

@@ -16,6 +16,7 @@ class LinearAxisAngle:
     name = "linear_axis_angle"
     version = "0.1.0"
     options: dict = {}
+    parameters: dict = {}  # only the stiffness k, which every law receives (kv_*, kr_*, ks_*, k.<...>)
 
     def __init__(self, **options):
         pass

@@ -23,13 +23,17 @@ over its bones and applied at a surface point of each bone chosen by ``contact``
   lies anterior to the spine, a lateral push there also twists the trunk.
 ``direction_deg`` turns the push from pure lateral towards anterior in the transverse
 plane (a dorsolateral-to-ventromedial push for positive values).
+
+Sensitivity parameter: ``total_N`` (``load.total_N`` in a case); the pad forces are
+proportional to it at fixed application points, so its exact derivative is the load of a
+1 N brace.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from exutorso.mechanics.loads import LoadContext, Loads
+from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 
 
 def spine_curve_side(context: LoadContext) -> tuple[str, str]:
@@ -45,9 +49,12 @@ def spine_curve_side(context: LoadContext) -> tuple[str, str]:
     return names[k], ("left" if dev[k] > 0 else "right")
 
 
-class BonePads:
+class BonePads(LinearInParameters):
     name = "bone_pads"
     version = "0.1.0"
+    parameters = {"total_N": {"unit": "N", "default": 250.0, "range": [0.0, 1e4],
+                              "description": "total brace force, the sum of the pad forces"}}
+    parameter_attributes = {"total_N": "total"}
     options = {
         "total_N": 250.0,
         "ratio": [2.0, 1.0, 1.0],

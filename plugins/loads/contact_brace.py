@@ -24,6 +24,16 @@ against prosthetic/orthotic liner materials and fabrics lie around 0.4-0.7 (Zhan
 1999, Prosthet. Orthot. Int. 23:135, in-vivo skin friction against Pelite foam, nylon and
 cotton sock materials; stated here from that source's abstract, not re-checked), and a
 cotton undershirt is usually worn under a brace; 0.5 is the middle of that range. Sweep it.
+
+Sensitivity parameters: none (``parameters = {}``). The brace acts through the contact
+element, not through fixed external forces, so none of its values enters ``f_ext``:
+under ``sensitivity.brace = "fixed_forces"`` the skin field of the contact solution is
+held fixed (that is the paper's analysis), so nothing of the brace varies; under
+``"in_contact"`` the brace is held where it is and only the contact stiffness enters the
+tangent. Its shape, strap tension, target force and friction change the contact solution
+itself; they are design variables (``exutorso design``, adjoint gradients), or swept in a
+study. A magnitude ratio of the contact field is available by carrying it as a fixed field
+(the ``transfer`` scenario's ``load.scale``).
 """
 
 from __future__ import annotations
@@ -62,6 +72,7 @@ def main_curve(context: LoadContext) -> dict:
 class ContactBrace:
     name = "contact_brace"
     version = "0.1.0"
+    parameters: dict = {}  # see the module docstring: the brace acts through the contact element
     options = {
         "total_N": 250.0,
         "adjust": "strap_tension",

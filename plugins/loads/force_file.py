@@ -7,6 +7,10 @@ and ``forces`` (n, 3), or a ``.csv`` with a header ``x,y,z,fx,fy,fz``; lengths i
 error (nothing is dropped silently). A run with skin loads writes its own field as
 ``skin_forces.npz`` in this format, so a field can be carried to another run or
 subject.
+
+Sensitivity parameter: ``scale`` (``load.scale``), the magnitude ratio of the field (how
+accurately must the measured force be known); the nodal forces are proportional to it, so
+its exact derivative is the field as read.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from exutorso.mechanics.loads import LoadContext, Loads
+from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 
 
 def read_force_field(path: Path, units: str = "m") -> tuple[np.ndarray, np.ndarray]:
@@ -50,9 +54,12 @@ def read_force_field(path: Path, units: str = "m") -> tuple[np.ndarray, np.ndarr
     return pts * scale, frc
 
 
-class ForceFile:
+class ForceFile(LinearInParameters):
     name = "force_file"
     version = "0.1.0"
+    parameters = {"scale": {"unit": "-", "default": 1.0, "range": [0.0, 1e3],
+                            "description": "magnitude ratio of the field (every force times scale)"}}
+    parameter_attributes = {"scale": "scale"}
     options = {"path": "", "units": "m", "max_distance_m": 0.005, "scale": 1.0}
 
     def __init__(self, path="", units="m", max_distance_m=0.005, scale=1.0):

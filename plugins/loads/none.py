@@ -9,6 +9,7 @@ class NoLoad:
     name = "none"
     version = "0.1.0"
     options: dict = {}
+    parameters: dict = {}
 
     def __init__(self, **options):
         pass

@@ -18,22 +18,31 @@ are ``p a (-n)`` with the lumped nodal areas ``a``. The pad resultants are in th
 ``balance = "lateral"`` the main pad's share is instead chosen so that the lateral
 (X) resultant of the brace vanishes (a brace is a free body), keeping the upper:lower
 ratio and the total; the shares used are reported.
+
+Sensitivity parameter: ``total_N`` (``load.total_N`` in a case: how accurately must the
+brace force be known). Every pad force is proportional to it (also with ``balance =
+"lateral"``, a linear system in the total), so its exact derivative is the field of a 1 N
+brace. The pad positions and sizes change which nodes are loaded and are design variables
+(``exutorso design``), not sensitivity parameters.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from exutorso.mechanics.loads import LoadContext, Loads
+from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
 from exutorso.geometry.subject import VERTEBRAE
 
 from .bone_pads import spine_curve_side
 
 
-class SkinThreePointBrace:
+class SkinThreePointBrace(LinearInParameters):
     name = "three_point_brace"
     version = "0.1.1"
+    parameters = {"total_N": {"unit": "N", "default": 250.0, "range": [0.0, 1e4],
+                              "description": "total brace force, the sum of the pad resultants"}}
+    parameter_attributes = {"total_N": "total"}
     options = {
         "total_N": 250.0,
         "ratio": [2.0, 1.0, 1.0],

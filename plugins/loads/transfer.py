@@ -13,6 +13,12 @@ split over its ``k`` nearest target skin nodes with inverse-distance weights tha
 to one, so the total force is preserved exactly; each force keeps its direction. When
 the source scenario has pads, each pad is carried separately, so every pad's resultant
 (and hence the brace total) is preserved exactly too.
+
+``scale`` multiplies the carried field; it is the scenario's sensitivity parameter
+(``load.scale``: how accurately must the carried brace force be known). The field is
+proportional to it, so its exact derivative is the unscaled field. The carried field is
+computed once per model context and kept by the instance (and the copies that
+``with_param_values`` makes), so changing the scale does not solve the source again.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from exutorso.mechanics.loads import LoadContext, Loads
+from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
 
 
@@ -62,20 +68,42 @@ def _contact_field(src, path):
                                                                           "strap_tension_N", "peak_pressure_kPa")}
 
 
-class TransferredField:
+class TransferredField(LinearInParameters):
     name = "transfer"
-    version = "0.1.0"
-    options = {"source_case": "", "source_overrides": [], "k": 4, "radius_m": 0.1}
+    version = "0.1.1"
+    options = {"source_case": "", "source_overrides": [], "k": 4, "radius_m": 0.1, "scale": 1.0}
+    parameters = {"scale": {"unit": "-", "default": 1.0, "range": [0.0, 1e3],
+                            "description": "magnitude ratio of the carried field (every force times scale)"}}
+    parameter_attributes = {"scale": "scale"}
 
-    def __init__(self, source_case="", source_overrides=(), k=4, radius_m=0.1):
+    def __init__(self, source_case="", source_overrides=(), k=4, radius_m=0.1, scale=1.0):
         if not source_case:
             raise ValueError("transfer: give 'source_case', the case file whose skin forces are carried over")
         if k < 1 or radius_m <= 0:
             raise ValueError("transfer: k must be >= 1 and radius_m > 0")
+        if not 0.0 <= scale <= 1e3:
+            raise ValueError(f"transfer: scale = {scale} must be in [0, 1000]")
         self.source, self.k, self.radius = source_case, int(k), float(radius_m)
         self.source_overrides = [str(o) for o in source_overrides]
+        self.scale = float(scale)
+        self._carried: list = []  # [(context, loads at scale 1)], shared with with_param_values copies
 
     def build(self, context: LoadContext) -> Loads:
+        for ctx, base in self._carried:
+            if ctx is context:
+                break
+        else:
+            base = self._carry(context)
+            self._carried[:] = [(context, base)]
+        if self.scale == 1.0:
+            return base
+        s = self.scale
+        info = {**base.info, "scale": s, "total_N": s * base.info["total_N"],
+                "pads": [{**p, "resultant_N": [s * v for v in p["resultant_N"]], "force_N": s * p["force_N"]}
+                         for p in base.info["pads"]]}
+        return Loads(node_force=s * base.node_force, groups=dict(base.groups), info=info)
+
+    def _carry(self, context: LoadContext) -> Loads:
         from exutorso.case import load_case
         from exutorso.model import build_model
 

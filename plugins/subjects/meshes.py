@@ -97,6 +97,8 @@ class MeshSubject:
     name: ClassVar[str] = "meshes"
     version: ClassVar[str] = "0.1.0"
     options: ClassVar[dict[str, Any]] = {"landmarks": ""}
+    #: none: the geometry is the mesh files (a study varies subjects by giving other files)
+    parameters: ClassVar[dict[str, dict]] = {}
 
     def __init__(self, **options: Any) -> None:
         unknown = sorted(set(options) - set(self.options))

@@ -25,6 +25,8 @@ class TableSupports:
 
     kind = "support"
     options: dict = {}
+    #: none: a support set is a set of kinematic constraints (exutorso.contracts.SupportSet)
+    parameters: dict = {}
     table: dict[str, dict[str, list[str]]] = {}
 
     def __init__(self, **options):
