@@ -26,6 +26,7 @@ import fcntl
 import os
 import shutil
 import signal
+import sys
 from pathlib import Path
 
 
@@ -62,19 +63,35 @@ def _handler(signum, frame):  # pragma: no cover - exercised through subprocess 
     raise Interrupted(name)
 
 
+def _unraisable(hook):
+    """An ``sys.unraisablehook`` that stays silent about :class:`Interrupted`: raised inside
+    a C callback (the R-tree queries of the mesh tools call back into Python), it cannot
+    propagate and Python would print it as "Exception ignored ... Traceback"; the signal is
+    in :data:`interrupted` all the same and :func:`check_interrupted` acts on it."""
+    def silent(u):
+        if not isinstance(u.exc_value, Interrupted):
+            hook(u)
+    silent.previous = hook
+    return silent
+
+
 def install_signal_handlers() -> dict:
     """SIGINT and SIGTERM raise :class:`Interrupted` (main thread only); returns the
     previous handlers (for :func:`restore_signal_handlers`)."""
     interrupted["signal"] = ""
     try:
-        return {sig: signal.signal(sig, _handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        previous = {sig: signal.signal(sig, _handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     except ValueError:  # not the main thread: signals stay with the caller
         return {}
+    sys.unraisablehook = _unraisable(sys.unraisablehook)
+    return previous
 
 
 def restore_signal_handlers(previous: dict) -> None:
     """Put the handlers back; a signal that arrives now, after the run ended, is ignored
     (the run's outcome is already decided and reported)."""
+    if previous and hasattr(sys.unraisablehook, "previous"):
+        sys.unraisablehook = sys.unraisablehook.previous
     for sig, h in previous.items():
         try:
             signal.signal(sig, h)

@@ -174,6 +174,34 @@ def test_interrupted_run_leaves_nothing_and_says_so(tmp_path, sig, code):
     assert not out.exists() and not list(tmp_path.glob(".r.partial-*"))
 
 
+def test_a_signal_inside_a_c_callback_is_silent_and_still_stops_the_run(capsys):
+    """A signal that lands while C code calls back into Python (the mesh tools' R-tree
+    queries do) cannot raise there; it must not print "Exception ignored ... Traceback",
+    and the run must still stop on it."""
+    import ctypes
+    import ctypes.util
+
+    from exutorso import rundir
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    CMP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int))
+
+    def cmp(a, b):
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered here, inside the callback
+        return a[0] - b[0]
+
+    arr = (ctypes.c_int * 3)(3, 1, 2)
+    previous = rundir.install_signal_handlers()
+    try:
+        libc.qsort(arr, 3, ctypes.sizeof(ctypes.c_int), CMP(cmp))
+        with pytest.raises(rundir.Interrupted):
+            rundir.check_interrupted()
+    finally:
+        rundir.restore_signal_handlers(previous)
+        rundir.interrupted["signal"] = ""
+    assert "Traceback" not in capsys.readouterr().err
+
+
 def test_concurrent_runs_do_not_mix(tmp_path):
     out = tmp_path / "r"
     cmd = EXE + ["run", str(CASES / "bone_pads.toml"), "--out", str(out)]
