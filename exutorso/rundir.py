@@ -117,13 +117,13 @@ class RunDirectory:
         self.overwrite = overwrite
         self.name = self.path.resolve().name      # (also for "." or "runs/x/")
         self.parent = self.path.resolve().parent
+        self.lock_path = self.parent / f".{self.name}.lock"
         self.stage: Path | None = None
         self._lock = None
 
     def _acquire(self) -> None:
         self.parent.mkdir(parents=True, exist_ok=True)
-        lock_path = self.parent / f".{self.name}.lock"
-        f = open(lock_path, "a+")
+        f = open(self.lock_path, "a+")
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -170,7 +170,7 @@ class RunDirectory:
         """The lock file at its path is still the one this run locked (not deleted or
         replaced during the run, which would have let a second run in)."""
         try:
-            st = os.stat(self.parent / f".{self.name}.lock")
+            st = os.stat(self.lock_path)
         except FileNotFoundError:
             return False
         own = os.fstat(self._lock.fileno())
@@ -180,7 +180,7 @@ class RunDirectory:
         """Move the staging folder into place (the older run, if any, is removed)."""
         target = self.parent / self.name
         if self._lock is not None and not self._lock_is_ours():
-            raise OutputError(f"{self.path}: the lock file {self.parent / ('.' + self.name + '.lock')} was deleted or "
+            raise OutputError(f"{self.path}: the lock file {self.lock_path} was deleted or "
                               "replaced during this run, so another run may be writing this folder; this run's "
                               f"result is left unpublished in {self.stage}")
         aside = None
