@@ -253,7 +253,9 @@ def _write_brace(out: Path, model: Model, eq: Equilibrium) -> None:
 def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, Any]:
     """``solver.status``, ``reason``, ``message``, ``load_factor_reached``,
     ``adaptive_recoveries``, ``history`` (per Newton iteration), ``load_path`` (the
-    load-path monitor's record, :mod:`exutorso.solve.loadpath`, when it probed) and, for a failed solve,
+    load-path monitor's record, :mod:`exutorso.solve.loadpath`, when it probed), ``final_stability``
+    (the inertia of the tangent at the equilibrium reached, :func:`exutorso.solve.loadpath.final_stability`)
+    and, for a failed solve,
     the diagnosis (``stability``, ``worst_elements``, ``material_stability``, and
     ``diagnosis``: the readable paragraph the command line prints)."""
     from .solve.diagnosis import failure_message
@@ -269,6 +271,8 @@ def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, A
     }
     if "load_path" in e:
         out["load_path"] = e["load_path"]
+    if "final_stability" in e:
+        out["final_stability"] = e["final_stability"]
     if not eq.converged:
         for k in ("stability", "worst_elements", "material_stability"):
             if k in e:

@@ -297,9 +297,12 @@ def test_inexact_newton_gives_the_same_equilibrium(model, settings, tangent, eq_
     solve per iteration) reach the same equilibrium, within both solvers' residuals."""
     kd, kf = eq_direct.engine["krylov"], eq_fast.engine["krylov"]
     assert eq_direct.converged and eq_fast.converged
-    assert eq_direct.engine["factorizations"] == eq_direct.newton_iterations and kd["accepted"] == 0
+    # (the stability check of the equilibrium reached factorises its tangent once more)
+    checks = [eq.engine["final_stability"]["factorizations"] for eq in (eq_direct, eq_fast)]
+    assert checks == [1, 1]
+    assert eq_direct.engine["factorizations"] == eq_direct.newton_iterations + 1 and kd["accepted"] == 0
     assert kf["reuse"] and kf["accepted"] == eq_fast.newton_iterations and kf["direct_solves"] == 0
-    assert kf["refused"] <= eq_fast.engine["factorizations"] < eq_fast.newton_iterations
+    assert kf["refused"] <= eq_fast.engine["factorizations"] - 1 < eq_fast.newton_iterations
     if "pardiso" in AVAILABLE:
         assert kf["factor_precision"] == "single"
     bq, _, free = _bound(model, tangent, eq_fast, eq_direct)

@@ -156,3 +156,140 @@ def test_hopeless_load_path_stops_early(tmp_path, capsys):
     assert not (out / "features.npz").exists() and (out / "failed_state.npz").exists()
     for w in ("limit_point", "stiffness along the load", "load factor reached", "load steps that failed"):
         assert w in err
+
+
+def _spring_path(s, ts, unstable_from):
+    """Equilibria of the softening spring at the load factors ``ts``: on the stable branch
+    below ``unstable_from``, on the unstable one (``u > u_c``, where Newton converges as
+    readily) from there on."""
+    a = s.k / (2 * s.u_c)
+    path = []
+    for t in ts:
+        root = np.sqrt(s.k**2 - 4 * a * t * s.P)
+        u = (s.k - root) / (2 * a) if t < unstable_from else (s.k + root) / (2 * a)
+        path.append((u, t, None))
+    return path
+
+
+def test_final_check_finds_where_a_converged_path_lost_stability():
+    """A path whose every load step converged, on the unstable branch from load factor 0.6
+    on: the check of the end point finds it unstable, and bisection over the accepted
+    equilibria finds the last stable one (0.5) in log2 factorisations."""
+    s = Spring(P=4.0)  # limit at t* = 5 / 4 > 1: both branches exist on the whole path
+    ts = [0.1 * k for k in range(1, 11)]
+    path = _spring_path(s, ts, unstable_from=0.55)
+    calls = []
+
+    def count_negative(u, t, state):
+        calls.append(t)
+        return int(s.stiffness(u) < 0), "dense"
+
+    mon = loadpath.LoadPathMonitor(s.probe)
+    mon.start(0.0, 0.0)
+    rec, stable = loadpath.final_stability(path, mon, count_negative)
+    assert stable is not None and stable[1] == pytest.approx(0.5)
+    assert rec["negative_eigenvalues"] == 1 and rec["last_stable_load_factor"] == pytest.approx(0.5)
+    assert "not stable" in rec["message"] and "0.5" in rec["message"] and "before load factor 0.6" in rec["message"]
+    assert calls[0] == 1.0 and len(calls) <= 1 + int(np.ceil(np.log2(len(ts) + 1)))
+
+
+def test_final_check_of_a_stable_path_and_of_one_unstable_from_the_start():
+    s = Spring(P=4.0)
+    ts = [0.25, 0.5, 0.75, 1.0]
+    mon = loadpath.LoadPathMonitor(s.probe)
+    mon.start(0.0, 0.0)
+    count = lambda u, t, state: (int(s.stiffness(u) < 0), "dense")  # noqa: E731
+    rec, stable = loadpath.final_stability(_spring_path(s, ts, unstable_from=2.0), mon, count)
+    assert stable is None and rec["negative_eigenvalues"] == 0 and "message" not in rec
+    rec, stable = loadpath.final_stability(_spring_path(s, ts, unstable_from=0.0), mon, count)
+    assert stable == mon.first and rec["last_stable_load_factor"] == 0.0 and "from the start" in rec["message"]
+    # no inertia known (a solver without it): nothing is claimed, the path stands
+    rec, stable = loadpath.final_stability(_spring_path(s, ts, unstable_from=0.0), mon, lambda *a: (None, "superlu"))
+    assert stable is None and rec["negative_eigenvalues"] is None
+
+
+def test_final_check_reuses_the_monitors_probe_of_the_end_point():
+    s = Spring(P=4.0)
+    mon = loadpath.LoadPathMonitor(s.probe, always=True)
+    mon.start(0.0, 0.0)
+    path = _spring_path(s, [0.5, 1.0], unstable_from=2.0)
+    for u, t, _ in path:
+        mon.accepted(u, t, 0.5)
+
+    def count_negative(u, t, state):
+        raise AssertionError("the end point was probed already")
+
+    rec, stable = loadpath.final_stability(path, mon, count_negative)
+    assert stable is None and rec["checked_by"] == "load-path monitor"
+
+
+def test_a_warm_start_onto_an_unstable_equilibrium_is_not_a_result():
+    """The pad torso (3000 tets) warm-started from its 250 N equilibrium straight to 1000 N
+    (as a study sample or a design step is solved): Newton converges in one load step, no
+    step fails, so the load-path monitor never starts, but the equilibrium it converges to
+    has a negative tangent eigenvalue (the torso's limit is near 375 N). The final check
+    refuses it; with the check off it would be reported as converged. At the shipped load
+    the check passes, and the linearisation reuses the tangent it assembled: S is the same
+    as without the check."""
+    from dataclasses import replace
+
+    import exutorso as et
+    from exutorso import api
+    from exutorso.solve.equilibrium import SolveSettings
+
+    base = et.load_case(CASES / "scoliosis_pads.toml", overrides=["tissue.n_tets=3000"])
+    m = api.build(base)
+    eq0 = api.solve(m)
+    fs = eq0.engine["final_stability"]
+    assert eq0.converged and fs["load_factor"] == 1.0
+    if linalg.why_unavailable("pardiso"):
+        pytest.skip("needs PARDISO's inertia")
+    assert fs["negative_eigenvalues"] == 0 and fs["checked_by"] == "pardiso"
+    S_checked = api.sensitivities(m, eq0)["S"].S
+    m_off = api.build(base.with_overrides({"solve.options.path_monitor": "off"}))
+    eq_off = api.solve(m_off)
+    assert "final_stability" not in eq_off.engine
+    S_off = api.sensitivities(m_off, eq_off)["S"].S
+    assert np.abs(S_checked - S_off).max() <= 1e-8 * np.abs(S_off).max()
+
+    for pm, converged in (("auto", False), ("off", True)):
+        c = base.with_overrides({"load.options.total_N": 1000.0, "solve.options.path_monitor": pm})
+        m2 = api.build(c)
+        eq = api.engine_of(m2).solve(m2, replace(SolveSettings.from_case(c), q0=eq0.q, load_steps=1))
+        assert eq.converged is converged, eq.engine["message"]
+        if not converged:
+            e = eq.engine
+            assert e["reason"] == "limit_point" and e["load_factor"] == 0.0
+            assert e["final_stability"]["negative_eigenvalues"] >= 1
+            assert "not stable" in e["message"] and "negative eigenvalue" in e["message"]
+
+
+@pytest.mark.parametrize("concave", [True, False])
+def test_a_stiffness_falling_ever_faster_bounds_the_limit(concave):
+    """No progress after failed steps while the stiffness along the load is still 0.6-0.8:
+    when ``S_p^2`` falls ever faster (concave in t: the chord extrapolation is an upper bound
+    of the limit load) the path is a limit point at or below the prediction; when it falls at
+    a steady rate (the fold law, the prediction no bound) it stays ``stagnation``."""
+    t_star = 0.1
+
+    def probe(q, t, state):
+        S2 = 1.0 - (t / t_star) ** 2 if concave else 1.0 - t / (0.16 if t > 0 else 1.0)
+        return {"k": 100.0 * np.sqrt(S2), "work": 1.0, "negative": 0, "direction_norm": 1.0}
+
+    mon = loadpath.LoadPathMonitor(probe)
+    mon.start(0.0, 0.0)
+    t_done, verdict = 0.0, None
+    for t_next in (0.02, 0.035, 0.045, 0.05, 0.055, 0.057):
+        verdict = mon.verdict(None, t_done, t_next + 0.01, 0.01)  # the step beyond fails
+        if verdict is not None:
+            break
+        assert mon.accepted(None, t_next, t_next - t_done) is None  # a smaller step converges
+        t_done = t_next
+    assert verdict is not None
+    S = mon.points[-1]["stiffness_ratio"]
+    assert S > loadpath.S_FALLING  # the rule for a stiffness already low does not apply
+    if concave:
+        assert verdict[0] == "limit_point" and "at the latest" in verdict[1]
+        assert mon.limit_is_bound() and t_done < mon.predicted_limit() <= loadpath.FAR_LIMIT
+    else:
+        assert verdict[0] == "stagnation" and not mon.limit_is_bound()

@@ -327,6 +327,14 @@ def test_tissue_model_agrees_with_exudyn(rng):
     # the reactions balance the total load (the joint and tissue forces are internal)
     R = np.array([r["value"] for r in ref.reactions[:3]])
     assert np.allclose(R, -m.loads.total_force(), atol=np.sqrt(2) * ref.residual_norm + 1e-12)
+    # both engines check the equilibrium they reached for stability, on their own tangents
+    from exutorso.solve import linalg
+
+    for eq in (ref, exu):
+        fs = eq.engine["final_stability"]
+        assert fs["load_factor"] == 1.0
+        if not linalg.why_unavailable("pardiso"):
+            assert fs["negative_eigenvalues"] == 0 and fs["checked_by"] == "pardiso"
 
 
 # ----------------------------------------------------------------------------- solver

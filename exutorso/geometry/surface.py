@@ -24,6 +24,8 @@ class _InsideTest:
         self.axis = axis
         self.uv = [k for k in range(3) if k != axis]
         tri = v[f]  # (f, 3, 3)
+        # a point outside the surface's bounding box is outside (no crossings to count)
+        self.box = (v[f].reshape(-1, 3).min(axis=0), v[f].reshape(-1, 3).max(axis=0)) if len(f) else None
         p = tri[:, :, self.uv]  # (f, 3, 2)
         self.a, self.b, self.c = p[:, 0], p[:, 1], p[:, 2]
         self.h = tri[:, :, axis]  # (f, 3) ray coordinate of the corners
@@ -52,6 +54,17 @@ class _InsideTest:
 
     def __call__(self, points: np.ndarray, chunk: int = 2_000_000) -> np.ndarray:
         q = np.asarray(points, dtype=float).reshape(-1, 3)
+        if self.box is not None:
+            lo, hi = self.box
+            near = np.flatnonzero(((q >= lo) & (q <= hi)).all(axis=1))
+            if len(near) < len(q):
+                out = np.zeros(len(q), dtype=bool)
+                if len(near):
+                    out[near] = self._parity(q[near], chunk)
+                return out
+        return self._parity(q, chunk)
+
+    def _parity(self, q: np.ndarray, chunk: int) -> np.ndarray:
         q2 = q[:, self.uv] + self.scale * np.array([3.14159265e-10, 2.71828183e-10])
         qh = q[:, self.axis]
         ij = np.floor((q2 - self.lo) / self.cell).astype(np.int64)

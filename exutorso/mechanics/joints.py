@@ -104,28 +104,72 @@ def intervertebral_frame(com_parent: np.ndarray, com_child: np.ndarray) -> tuple
     return 0.5 * (com_parent + com_child), np.column_stack([x, y, z])
 
 
+class _Surface:
+    """Exact closest points on a triangle surface (:meth:`closest`).
+
+    The closest point of a query lies no farther than its nearest vertex (distance ``d``),
+    so a face that can hold it has its centroid within ``d + r`` (``r`` the face's
+    circumradius about the centroid): such faces are found with a k-d tree of the face
+    centroids, filtered by their own radius, and the point-triangle problem is solved on
+    all of them at once (``trimesh.triangles.closest_point``). Exact, like
+    ``trimesh.proximity.closest_point``, whose candidate search can miss the nearest face
+    by a little (measured: 1.3 um on a capsule) and which rebuilds caches on every call."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        from scipy.spatial import cKDTree
+
+        self.v = np.array(mesh.vertices, dtype=float)
+        self.tri = self.v[np.asarray(mesh.faces)]
+        self.c = self.tri.mean(axis=1)
+        self.r = np.linalg.norm(self.tri - self.c[:, None], axis=2).max(axis=1)
+        self.vtree, self.ctree = cKDTree(self.v), cKDTree(self.c)
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(points on the surface (n, 3), distances (n,))``."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        d_v, _ = self.vtree.query(p)
+        qi, fi = [], []
+        for i, near in enumerate(self.ctree.query_ball_point(p, d_v + self.r.max() * (1 + 1e-9))):
+            near = np.asarray(near, dtype=np.int64)
+            near = near[np.linalg.norm(self.c[near] - p[i], axis=1) <= (d_v[i] + self.r[near]) * (1 + 1e-9)]
+            qi.append(np.full(len(near), i))
+            fi.append(near)
+        qi, fi = np.concatenate(qi), np.concatenate(fi)
+        cp = trimesh.triangles.closest_point(self.tri[fi], p[qi])
+        dist = np.linalg.norm(cp - p[qi], axis=1)
+        order = np.lexsort((dist, qi))  # per query, the nearest first
+        first = order[np.r_[True, qi[order][1:] != qi[order][:-1]]]
+        return cp[first], dist[first]
+
+
+def closest_point(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact closest points on a triangle surface: ``(points (n, 3), distances (n,))`` (:class:`_Surface`)."""
+    return _Surface(mesh).closest(points)
+
+
 def closest_surface_points(a: trimesh.Trimesh, b: trimesh.Trimesh, n_candidates: int = 24) -> tuple[np.ndarray, np.ndarray, float]:
     """Closest pair of points between two surfaces: ``(point on a, point on b, distance)``.
 
     Candidates are the vertices of each mesh nearest to the other's vertices (k-d trees);
-    they are projected exactly onto the other surface and the best pair is refined by
-    alternating projections.
+    they are projected exactly onto the other surface (:class:`_Surface`) and the best
+    pair is refined by alternating projections.
     """
     from scipy.spatial import cKDTree
 
+    sa, sb = _Surface(a), _Surface(b)
     best = None
-    for src, dst, flip in ((a, b, False), (b, a, True)):
-        d, _ = cKDTree(dst.vertices).query(src.vertices)
-        cand = src.vertices[np.argsort(d)[:n_candidates]]
-        proj, dist, _ = trimesh.proximity.closest_point(dst, cand)
+    for src, dst, flip in ((sa, sb, False), (sb, sa, True)):
+        d, _ = dst.vtree.query(src.v)
+        cand = src.v[np.argsort(d)[:n_candidates]]
+        proj, dist = dst.closest(cand)
         i = int(np.argmin(dist))
         pair = (proj[i], cand[i]) if flip else (cand[i], proj[i])
         if best is None or dist[i] < best[2]:
             best = (pair[0], pair[1], float(dist[i]))
     qa, qb, _ = best
     for _ in range(3):
-        qa = trimesh.proximity.closest_point(a, np.asarray(qb)[None])[0][0]
-        qb = trimesh.proximity.closest_point(b, np.asarray(qa)[None])[0][0]
+        qa = sa.closest(np.asarray(qb)[None])[0][0]
+        qb = sb.closest(np.asarray(qa)[None])[0][0]
     return np.asarray(qa), np.asarray(qb), float(np.linalg.norm(qa - qb))
 
 

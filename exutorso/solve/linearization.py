@@ -148,14 +148,17 @@ def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((blk.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * len(b), asm.ndof))
 
 
-def rxyz_linearization(model, q: np.ndarray, par: Parameterisation, tangent=None) -> Linearization:
+def rxyz_linearization(model, q: np.ndarray, par: Parameterisation, tangent=None,
+                       K: sp.csr_matrix | None = None) -> Linearization:
     """The linearization of an equilibrium ``q`` in Rxyz coordinates. ``tangent``: a
-    :class:`~exutorso.mechanics.assembly.FreeTangent` of this model to reuse (else one is built)."""
+    :class:`~exutorso.mechanics.assembly.FreeTangent` of this model to reuse (else one is built);
+    ``K``: its matrix at ``(q, 1)`` when already assembled (by the equilibrium's stability check)."""
     asm = tangent.asm if tangent is not None else RxyzAssembly(model)
     if tangent is None:
         tangent = FreeTangent(asm)
     free = tangent.free
-    K = tangent(q, 1.0)
+    if K is None:
+        K = tangent(q, 1.0)
     if asm.contact is not None:
         # a contact brace is held where it is (sensitivity.brace = "in_contact"): its coordinates
         # are fixed, the contact pairs keep their stiffness on the skin nodes

@@ -42,7 +42,9 @@ path for ``k_0``) and probes every equilibrium accepted after that. It stops the
 * *no progress*: the next increment would be below ``MIN_STEP`` of the full load, or
   ``MAX_FAILURES`` attempts have failed since the trouble began while the path gained
   less than ``MIN_GAIN`` of the load per failure: ``limit_point`` if the stiffness is
-  falling towards a predicted limit below ``FAR_LIMIT``, else ``stagnation``.
+  falling towards a predicted limit below ``FAR_LIMIT`` (and is below ``S_FALLING``, or
+  falls ever faster, which makes the prediction an upper bound of the limit load:
+  :meth:`LoadPathMonitor.limit_is_bound`), else ``stagnation``.
 
 A path that comes close to a limit point and stiffens again within twice the load (the
 pad torso, whose stiffness along the load falls to about 7 % near 390 N and recovers) is
@@ -79,6 +81,9 @@ MIN_STEP = 1.0 / 512.0
 #: of the load per failure, or it is stopped (``stagnation``).
 MAX_FAILURES = 6
 MIN_GAIN = 0.01
+#: the last chord of ``S_p^2`` against ``t`` must be this much steeper than the one before for
+#: the stiffness to count as falling ever faster (:meth:`LoadPathMonitor.limit_is_bound`).
+CONCAVE_MARGIN = 1.05
 
 
 def stiffness_probe(K, f: np.ndarray, factorize: Callable) -> dict[str, Any]:
@@ -196,6 +201,11 @@ class LoadPathMonitor:
         if star is not None and star <= FAR_LIMIT and np.isfinite(S) and S <= S_FALLING:
             return "limit_point", (f"{why}, where the stiffness along the load has fallen to {S:.3g} x its initial "
                                    f"value and, extrapolated, vanishes at load factor {star:.4g}: near a limit point")
+        if star is not None and star <= FAR_LIMIT and self.limit_is_bound():
+            return "limit_point", (f"{why}, where the stiffness along the load ({S:.3g} x its initial value) falls "
+                                   f"ever faster: it vanishes at load factor {star:.4g} at the latest (the "
+                                   f"extrapolation of a stiffness that falls ever faster is an upper bound), so the "
+                                   f"load asked for is at least {1.0 / star:.3g} x the load the torso can carry")
         return "stagnation", why
 
     def limit(self, t_done: float, t_try: float) -> tuple[str, str] | None:
@@ -239,6 +249,21 @@ class LoadPathMonitor:
             return None
         return float(b["load_factor"] + Sb**2 * dt / (Sa**2 - Sb**2))
 
+    def limit_is_bound(self) -> bool:
+        """Is :meth:`predicted_limit` an upper bound of the limit load? It is when ``S_p^2``
+        falls ever faster along the last three probed points (concave in ``t``: the chord
+        through the last two points then lies above the curve beyond them, so the curve
+        reaches zero first; the last chord must be at least :data:`CONCAVE_MARGIN` times as
+        steep as the one before, clear of rounding). A stiffness that falls at a steady or
+        slowing rate (the fold law itself: ``S_p^2`` linear) gives no bound."""
+        pts = [p for p in self.points if np.isfinite(p["stiffness_ratio"])]
+        if len(pts) < 3:
+            return False
+        (ta, Sa), (tb, Sb), (tc, Sc) = ((p["load_factor"], p["stiffness_ratio"] ** 2) for p in pts[-3:])
+        if not (tc > tb > ta) or not (Sa > Sb > Sc > 0):
+            return False
+        return (Sb - Sc) / (tc - tb) > CONCAVE_MARGIN * (Sa - Sb) / (tb - ta)
+
     def record(self) -> dict[str, Any]:
         """For ``result.json`` (``solver.load_path``): the probed points, the failed attempts,
         the predicted limit and the probing time."""
@@ -246,3 +271,72 @@ class LoadPathMonitor:
         return {"points": [{k: p[k] for k in keep if k in p} for p in self.points],
                 "failed_attempts": self.failures, "predicted_limit": self.predicted_limit(),
                 "probe_s": self.probe_s}
+
+
+def final_stability(path: list[tuple[Any, float, Any]], monitor: LoadPathMonitor,
+                    count_negative: Callable[[Any, float, Any], tuple[int | None, str]]
+                    ) -> tuple[dict[str, Any], tuple[Any, float, Any] | None]:
+    """Is the equilibrium a load path reached stable? The check that ends every converged
+    path (``solve.options.path_monitor`` ``"auto"`` and ``"always"``, both engines): the
+    monitor starts probing at the first failed load step, so a path whose steps all
+    converge is never probed on the way, and Newton converges to an unstable equilibrium
+    as readily as to a stable one once the path has crossed a limit or bifurcation point
+    (measured: the pad torso at 3000 tets under 5000 N reached the full load with 2 to 5
+    negative tangent eigenvalues).
+
+    ``path``: the accepted equilibria ``(q, t, state)`` in load order (``state``: what the
+    engine needs to evaluate the tangent there, e.g. the friction state it was solved as);
+    ``monitor``: the path's monitor (a last point it has probed is not factorised again;
+    its first point is the path's start); ``count_negative(q, t, state)``: ``(n, by)``, the
+    number of negative eigenvalues of the tangent there (Sylvester's law of inertia from
+    an ``L D L^T``; ``None`` when the factorisation gives no inertia, ``-1`` when the
+    tangent does not factorise) and the solver that told.
+
+    Returns ``(record, unstable)``: ``record`` for ``solver.final_stability``
+    (``negative_eigenvalues``, ``checked_by``, ``load_factor``, ``factorizations`` (those the
+    check made), ``check_s``); ``unstable``
+    is None for a stable end point (or one whose inertia is unknown), else the last
+    equilibrium of the path found stable, ``(q, t, state)``, by bisection over the
+    accepted equilibria (which assumes that the path, once unstable, stays so; the
+    path's start when none is), with ``record["message"]`` and
+    ``record["last_stable_load_factor"]``."""
+    t0 = time.perf_counter()
+    calls = [0]
+
+    def count(*point):
+        calls[0] += 1
+        return count_negative(*point)
+
+    if not path:
+        return {"negative_eigenvalues": None, "checked_by": "none (no load step)", "load_factor": 0.0,
+                "factorizations": 0, "check_s": 0.0}, None
+    q_end, t_end, s_end = path[-1]
+    last = monitor.points[-1] if monitor.points else None
+    if last is not None and last["load_factor"] == t_end and last.get("negative") is not None:
+        neg, by = int(last["negative"]), "load-path monitor"
+    else:
+        neg, by = count(q_end, t_end, s_end)
+    rec: dict[str, Any] = {"negative_eigenvalues": neg, "checked_by": by, "load_factor": float(t_end)}
+    if neg is None or neg == 0:
+        rec["factorizations"] = calls[0]
+        rec["check_s"] = time.perf_counter() - t0
+        return rec, None
+    lo, hi = -1, len(path) - 1  # path[lo] stable (-1: the start of the path), path[hi] not
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if count(*path[mid])[0] == 0:
+            lo = mid
+        else:
+            hi = mid
+    stable = path[lo] if lo >= 0 else monitor.first
+    what = f"{neg} negative eigenvalue(s)" if neg > 0 else "a tangent that does not factorise"
+    since = (f"after the last stable equilibrium, at load factor {stable[1]:.4g}" if lo >= 0
+             else "from the start of the path")
+    rec["message"] = (f"the equilibrium reached at load factor {t_end:.4g} is not stable: its tangent has {what}, so "
+                      f"the path crossed a limit or bifurcation point {since}, and before load factor "
+                      f"{path[hi][1]:.4g}; stopped at load factor {stable[1]:.6g}")
+    rec["last_stable_load_factor"] = float(stable[1])
+    rec["factorizations"] = calls[0]
+    rec["check_s"] = time.perf_counter() - t0
+    return rec, stable
+

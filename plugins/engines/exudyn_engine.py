@@ -578,6 +578,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
 
     monitor = loadpath.LoadPathMonitor(path_probe, always=path_monitor == "always")
     monitor.start(q, 0.0, contact.copy_history() if contact is not None else None)
+    # the accepted equilibria of the path, with the friction state each was solved as (for the final
+    # stability check: where a path that ends unstable lost its stability)
+    path: list[tuple[np.ndarray, float, Any]] = []
     dt_max = 1.0 / max(1, settings.load_steps)
     t_done, dt = 0.0, (1.0 if settings.q0 is not None else dt_max)  # warm start: the full load at once
     ok = True
@@ -607,6 +610,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 message = f"load factor {t:.6g}: {verdict[1]}; stopped at load factor {t_done:.6g}"
                 break
             q, t_done = q_new, t
+            if path_monitor != "off":
+                path.append((q, t, fixed_point.get("solved_history") if contact is not None else None))
             recoveries += cuts > 0
             cuts = 0
             dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
@@ -631,6 +636,46 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             message = f"load factor {t:.6g}: {why}; {limit}; stopped at load factor {t_done:.6g}"
             break
     bar.close()
+    final = None
+    final_tangent: dict = {}
+    if ok and path_monitor != "off":
+        # is the equilibrium reached stable? (a path with no failed step is never probed on the way)
+        def count_negative(qp, tp, state):
+            """Negative eigenvalues of the free tangent at ``qp`` (in the friction state the
+            equilibrium was solved as), by the Newton loop's own factorisation: its precision,
+            the ordering reused, and the factor of the final tangent is then the one the
+            sensitivity solves are preconditioned with."""
+            held = None
+            if contact is not None and state is not None:
+                held = contact.copy_history()
+                contact.set_history(state)
+            try:
+                t1 = time.perf_counter()
+                K = tangent(qp, tp)
+                tm["tangent_s"] += time.perf_counter() - t1
+                if not final_tangent and contact is None:
+                    # the end point's tangent (the first one checked), kept for the linearisation
+                    final_tangent.update(q=np.array(qp, copy=True), t=float(tp), K=K)
+                F = factorize(K)
+            except linalg.LinalgError:
+                return -1, "no factorisation"
+            finally:
+                if held is not None:
+                    contact.set_history(held)
+            inertia = (F.info or {}).get("inertia")
+            return (None if inertia is None else int(inertia["negative"])), F.solver
+
+        final, unstable = loadpath.final_stability(path, monitor, count_negative)
+        if unstable is not None:
+            ok = False
+            q_last, t_last, hist_last = unstable
+            message = final.pop("message")
+            q, t_done = q_last, t_last
+            if contact is not None and hist_last is not None:
+                contact.set_history(hist_last)
+            verdict = ("limit_point", message)
+            failure["reason"] = "limit_point"
+            prev["F"] = None  # (not the factor of a converged equilibrium)
     probe_solver.close()
     reason = failure["reason"] if not ok else ""
     # the monitor's reason, except that a path stopped for want of progress keeps a specific
@@ -659,6 +704,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 "diagnosis_s": time.perf_counter() - t0}
     if monitor.points or path_monitor == "always":
         diag["load_path"] = monitor.record()
+    if final is not None:
+        diag["final_stability"] = final
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
@@ -702,6 +749,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                    "direct_solves": kry["direct"]},
         "timings": {**tm, "residual_s": t_res, "residual_calls": res.calls},
         "preconditioner": held,
+        # the free tangent at the equilibrium reached, when the stability check assembled it
+        # (``q``, ``t``, ``K``; no contact brace): the linearisation's tangent, not assembled twice
+        "final_tangent": final_tangent if ok else {},
     }
 
 
@@ -764,19 +814,23 @@ class ExudynEngine:
     * ``path_monitor``: for ``newton = "fast"``: the limit-point / hopeless-path predictor
       of adaptive load stepping (:mod:`exutorso.solve.loadpath`). ``"auto"`` (default): it
       starts probing the path's stiffness at the first failed load step and stops the
-      path when smaller steps cannot reach the full load; ``"always"``: it also probes
+      path when smaller steps cannot reach the full load, and it checks the stability of
+      the equilibrium a path reaches (:func:`exutorso.solve.loadpath.final_stability`:
+      one more tangent and factorisation; an unstable end fails as ``limit_point`` at the
+      last stable equilibrium of the path); ``"always"``: it also probes
       every accepted step of a path that goes well (a record of the stiffness along the
       whole path, ``solver.load_path``; one factorisation per load step more);
       ``"off"``: the step control of Exudyn's ``adaptiveStep`` alone (cut, at most
-      ``MAX_CUTS`` times in a row).
+      ``MAX_CUTS`` times in a row), no check.
 
     A converged fast Newton solve keeps its last factorisation with the equilibrium
     (``Equilibrium.engine["preconditioner"]``, an :class:`exutorso.solve.linalg.HeldFactor`,
-    freed with it): the preconditioner of the sensitivity solves.
+    freed with it; with the final check, that of the final tangent): the preconditioner of
+    the sensitivity solves.
     """
 
     name = "exudyn"
-    version = "0.5.0"
+    version = "0.6.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
     warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
@@ -833,7 +887,7 @@ class ExudynEngine:
                                               "factorizations", "line_search_halvings", "status", "reason",
                                               "history", "adaptive_recoveries", "stability", "worst_elements",
                                               "material_stability", "contact_fixed_point", "preconditioner",
-                                              "load_path")
+                                              "load_path", "final_stability", "final_tangent")
                           if k in out})
             timings = {f"newton_{k}": v for k, v in out["timings"].items()}
         else:
@@ -892,4 +946,7 @@ class ExudynEngine:
         """
         system = eq.engine.get("system")
         ft = system.free_tangent if isinstance(system, ExudynSystem) and system.model is model else None
-        return rxyz_linearization(model, eq.q, par, ft)
+        kept = eq.engine.get("final_tangent") or {}
+        K = (kept["K"] if ft is not None and kept and kept["t"] == 1.0 and np.array_equal(kept["q"], eq.q)
+             else None)  # the tangent the stability check of the equilibrium assembled at this state
+        return rxyz_linearization(model, eq.q, par, ft, K=K)

@@ -817,7 +817,7 @@ class ReferenceEngine:
     ``linear_solver`` in ``{"splu", "spsolve", "dense"}``."""
 
     name = "reference"
-    version = "0.2.0"
+    version = "0.3.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's reported coordinates) is honoured
     warm_start = True
     options = {"line_search": True, "linear_solver": "splu"}
@@ -868,6 +868,7 @@ class ReferenceEngine:
             contact.reset(sysm.pair_points(s))
         first = (s, contact.copy_history() if contact is not None else None)
         accepted = [(s, 0.0)]  # the last two equilibria of the path (for the load-path diagnosis)
+        path: list = []  # every accepted equilibrium (state, load factor, friction state it was solved as)
         for step in range(1, settings.load_steps + 1):
             t = step / settings.load_steps
             saved = contact.copy_history() if contact is not None else None
@@ -885,11 +886,25 @@ class ReferenceEngine:
                 break
             s, t_done = s_new, t
             accepted = [accepted[-1], (s, t)]
+            path.append((s, t, fixed_point.get("solved_history") if contact is not None else None))
         tm["solve_s"] = time.perf_counter() - t_solve
         diag: dict = {}
+        if ok:
+            t0 = time.perf_counter()
+            diag["final_stability"], unstable = self._final_stability(sysm, first, path, log.get("last_tangent"))
+            tm["final_stability_s"] = time.perf_counter() - t0
+            if unstable is not None:
+                ok = False
+                message = diag["final_stability"].pop("message")
+                s, t_done, hist = unstable
+                if contact is not None and hist is not None:
+                    contact.set_history(hist)
+                log["reason"] = "limit_point"
+                accepted = [(first[0], 0.0), (s, t_done)] if t_done > 0 else [(first[0], 0.0)]
+                t = t_done
         if not ok:
             t0 = time.perf_counter()
-            diag = self._diagnose(sysm, first, accepted, t, log["reason"] or "iteration_limit", log)
+            diag.update(self._diagnose(sysm, first, accepted, t, log["reason"] or "iteration_limit", log))
             message += diag.pop("message")
             tm["diagnosis_s"] = time.perf_counter() - t0
 
@@ -931,6 +946,43 @@ class ReferenceEngine:
                 **extra,
             },
         )
+
+    def _final_stability(self, sysm: ReferenceSystem, first, path: list, last_tangent=None):
+        """The inertia of the tangent at the equilibrium reached, and where a path that ends
+        unstable lost its stability (:func:`exutorso.solve.loadpath.final_stability`, the same
+        check as the Exudyn backend's, on this engine's tangent). At the end point the
+        tangent of the last Newton iteration of the last load step is factorised
+        (``last_tangent = (K, t)``; this engine's assembly is slow, and that iterate is within
+        one converged Newton step of the equilibrium, far closer than any eigenvalue that
+        could change sign is to zero for a quadratically converging Newton); the
+        equilibria the bisection visits are assembled anew."""
+        from exutorso.solve import linalg, loadpath
+
+        contact = sysm.contact
+        end = path[-1][0] if path else None
+
+        def count_negative(s, t, state):
+            if s is end and last_tangent is not None and last_tangent[1] == t:
+                K = last_tangent[0]
+            else:
+                K = None
+            held = None
+            if contact is not None and state is not None and K is None:
+                held = contact.copy_history()
+                contact.set_history(state)
+            try:
+                F = linalg.factorize(K if K is not None else sysm.tangent_free(s, t))
+            except linalg.LinalgError:
+                return -1, "no factorisation"
+            finally:
+                if held is not None:
+                    contact.set_history(held)
+            inertia = (F.info or {}).get("inertia")
+            return (None if inertia is None else int(inertia["negative"])), F.solver
+
+        monitor = loadpath.LoadPathMonitor(lambda *a: {})
+        monitor.start(first[0], 0.0, first[1])
+        return loadpath.final_stability(path, monitor, count_negative)
 
     def _diagnose(self, sysm: ReferenceSystem, first, accepted, t_try: float, symptom: str, log: dict) -> dict:
         """Why the load path stopped (the same diagnosis as the Exudyn backend's, on this
@@ -1013,6 +1065,7 @@ class ReferenceEngine:
             ta = time.perf_counter()
             K = sysm.tangent_free(s, t)
             tm["assemble_s"] += time.perf_counter() - ta
+            log["last_tangent"] = (K, t)
             ta = time.perf_counter()
             try:
                 dF = self._solve_linear(K, -g[free])
@@ -1051,6 +1104,7 @@ class ReferenceEngine:
             record["threshold_change_N"].append(ch["threshold_change_N"])
             if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9:
                 contact.set_history(before)
+                record["solved_history"] = contact.copy_history()  # the Tresca problem of the equilibrium
                 record["anchor_change_m"].append(contact.return_map(sysm.pair_points(s), t))
                 return True, s, "", its
             ok, s, it, why = self._load_step(sysm, s, t, settings, tm, log)
