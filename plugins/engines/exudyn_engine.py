@@ -641,29 +641,18 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     if ok and path_monitor != "off":
         # is the equilibrium reached stable? (a path with no failed step is never probed on the way)
         def count_negative(qp, tp, state):
-            """Negative eigenvalues of the free tangent at ``qp`` (in the friction state the
-            equilibrium was solved as), by the Newton loop's own factorisation: its precision,
-            the ordering reused, and the factor of the final tangent is then the one the
-            sensitivity solves are preconditioned with."""
-            held = None
-            if contact is not None and state is not None:
-                held = contact.copy_history()
-                contact.set_history(state)
-            try:
+            """By the Newton loop's own factorisation (its precision, the ordering reused): the
+            factor of the final tangent is then the one the sensitivity solves are
+            preconditioned with, and its matrix is kept for the linearisation."""
+            def assemble():
                 t1 = time.perf_counter()
                 K = tangent(qp, tp)
                 tm["tangent_s"] += time.perf_counter() - t1
-                if not final_tangent and contact is None:
-                    # the end point's tangent (the first one checked), kept for the linearisation
+                if not final_tangent and contact is None:  # the end point's (the first one checked)
                     final_tangent.update(q=np.array(qp, copy=True), t=float(tp), K=K)
-                F = factorize(K)
-            except linalg.LinalgError:
-                return -1, "no factorisation"
-            finally:
-                if held is not None:
-                    contact.set_history(held)
-            inertia = (F.info or {}).get("inertia")
-            return (None if inertia is None else int(inertia["negative"])), F.solver
+                return K
+
+            return loadpath.count_negative(assemble, factorize, contact, state)
 
         final, unstable = loadpath.final_stability(path, monitor, count_negative)
         if unstable is not None:

@@ -963,22 +963,8 @@ class ReferenceEngine:
 
         def count_negative(s, t, state):
             if s is end and last_tangent is not None and last_tangent[1] == t:
-                K = last_tangent[0]
-            else:
-                K = None
-            held = None
-            if contact is not None and state is not None and K is None:
-                held = contact.copy_history()
-                contact.set_history(state)
-            try:
-                F = linalg.factorize(K if K is not None else sysm.tangent_free(s, t))
-            except linalg.LinalgError:
-                return -1, "no factorisation"
-            finally:
-                if held is not None:
-                    contact.set_history(held)
-            inertia = (F.info or {}).get("inertia")
-            return (None if inertia is None else int(inertia["negative"])), F.solver
+                return loadpath.count_negative(lambda: last_tangent[0], linalg.factorize)
+            return loadpath.count_negative(lambda: sysm.tangent_free(s, t), linalg.factorize, contact, state)
 
         monitor = loadpath.LoadPathMonitor(lambda *a: {})
         monitor.start(first[0], 0.0, first[1])
