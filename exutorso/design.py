@@ -291,8 +291,8 @@ def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[s
     if scenario == "contact_brace":
         t0, t1 = options["trim_levels"]
         lo_lv, hi_lv = t0 + 0.5, t1 - 0.5
-    else:
-        lo_lv, hi_lv = 1.0, 17.0
+    else:  # T1 to the top of the pelvis (the pad scenario's counter-pad levels)
+        lo_lv, hi_lv = 1.0, 18.0
     for name in VARIABLE_KINDS[scenario]:
         kind = VARIABLE_KINDS[scenario][name]
         s = start[name]
@@ -528,6 +528,11 @@ class Problem:
             if eq is not None and eq.converged:
                 self.options0["strap_tension_N"] = float(model.loads.contact.strap_tension)
             self.options0["adjust"] = "none"
+        else:  # pads: the counter pads' levels as placed from the curve (level 0) made explicit
+            pads = {p["pad"]: p for p in model.loads.info["pads"]}
+            for k in ("upper", "lower"):
+                if not self.options0.get(f"{k}_level"):
+                    self.options0[f"{k}_level"] = float(pads[k]["level"])
         start = {n: get_option(self.options0, n) for n in VARIABLE_KINDS[self.scenario]}
         bounds = self.spec["variables"] or {n: b for n, b in
                                             default_variables(self.scenario, self.options0, model.loads.info,

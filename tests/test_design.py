@@ -107,6 +107,30 @@ def test_pads_adjoint_gradients_match_fd_of_the_full_solve(pads_point):
     assert fd["measures"]["total_force"]["total_N"]["adjoint"] == pytest.approx(1.0)
 
 
+def test_lenke5_pads_follow_the_lumbar_curve_and_their_gradients_match_fd():
+    """The thoracolumbar subject: the default design puts the main pad at the lumbar curve's
+    apex and the counter pads from its end vertebrae (T8, level 18); the design starts there,
+    with the lower pad's bounds at the top of the pelvis, and the adjoint matches FD for the
+    main pad's offset and the lower pad's level (on its upper bound)."""
+    case = et.load_case("cases/lenke5_pads.toml", overrides=PADS)
+    model = et.build(case)
+    eq = et.solve(model)
+    P = Problem(case, model, eq)
+    assert (P.ref["upper_end"], P.ref["lower_end"]) == ("T10", "L3")
+    assert sorted(P.names) == sorted(["main_offset", "main_angle_deg", "upper_level", "lower_level", "ratio[1]", "total_N"])
+    var = {v.name: v for v in P.variables}
+    assert (var["upper_level"].start, var["upper_level"].lower, var["upper_level"].upper) == (8.0, 6.0, 10.0)
+    assert (var["lower_level"].start, var["lower_level"].lower, var["lower_level"].upper) == (18.0, 16.0, 18.0)
+    pads = {p["pad"]: p for p in model.loads.info["pads"]}
+    assert pads["main"]["side"] == "left" and pads["main"]["level"] >= 12.0
+    names = ["cobb", "apical_rotation", "pressure_ks"]
+    vals, grads = P.gradients(P.x0, model, eq, names)
+    fd = fd_check(P, Point(P.x0, model, eq, vals, grads), names, which=[P.names.index("main_offset"),
+                                                                       P.names.index("lower_level")])
+    assert fd["passed"], {n: {k: r["rel_error"] for k, r in rows.items()} for n, rows in fd["measures"].items()}
+    assert max(abs(r["fd"]) for r in fd["measures"]["cobb"].values()) > 1e-3
+
+
 # ------------------------------------------------------------------ contact brace: adjoint vs FD
 CONTACT = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false", "load.options.adjust=none",
            "load.options.strap_tension_N=65.0"]

@@ -125,3 +125,63 @@ def test_user_skin_mesh(tmp_path):
     bad = et.load_case(CASES / "scoliosis_pads.toml", overrides=COARSE + [f"tissue.skin={tmp_path / 'skin.ply'}"])
     with pytest.raises(et.CaseError, match="skin_units"):
         et.build(bad)  # read as metres, the skin is 1000 times too large
+
+
+def test_pads_follow_the_main_curve_for_a_thoracic_and_a_lumbar_curve(scol):
+    """The default pads (counter levels 0) follow the main curve: for Lenke 1 they are the
+    fixed levels of version 0.1 (3 and 15) and the same forces; for Lenke 5 the main pad goes
+    to the thoracolumbar apex on the convex (left) side, the counter pads to the right."""
+    from plugins.loads.skin_brace import SkinThreePointBrace
+
+    kw = dict(main_size_m=[0.14, 0.16], upper_size_m=[0.12, 0.14], lower_size_m=[0.12, 0.16])
+    auto = SkinThreePointBrace(**kw).build(_context(scol, CASES))
+    fixed = SkinThreePointBrace(upper_level=3.0, lower_level=15.0, **kw).build(_context(scol, CASES))
+    assert auto.info["curve"]["type"] == "thoracic" and auto.info["apex"] == "T8"
+    assert [p["level"] for p in auto.info["pads"]] == [8.0, 3.0, 15.0]
+    assert np.array_equal(auto.node_force, fixed.node_force)
+
+    l5 = et.build(et.load_case(CASES / "lenke5_pads.toml", overrides=COARSE))
+    info = l5.loads.info
+    assert info["curve"]["type"] == "thoracolumbar/lumbar"
+    assert (info["curve"]["upper_end"], info["curve"]["lower_end"]) == ("T10", "L3")
+    assert info["convex_side"] == "left" and info["apex"] == info["curve"]["apex"]
+    pads = _pads(l5.loads)
+    apex_level = 1.0 + ["T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8", "T9", "T10", "T11", "T12",
+                        "L1", "L2", "L3", "L4", "L5"].index(info["apex"])
+    assert apex_level >= 12.0  # thoracolumbar, not the compensating thoracic curve
+    assert pads["main"]["level"] == apex_level and pads["main"]["side"] == "left"
+    assert (pads["upper"]["level"], pads["lower"]["level"]) == (8.0, 18.0)  # T10 - 2, L3 + 3
+    assert pads["upper"]["side"] == pads["lower"]["side"] == "right"
+    # left convex: the main pad pushes towards -X, the counter pads towards +X, balanced
+    assert pads["main"]["resultant_N"][0] < 0 < pads["lower"]["resultant_N"][0]
+    assert abs(l5.loads.total_force()[0]) < 1e-9
+    # a lumbar apex given by name, with its counter pads from the curve
+    ctx = _context(l5, CASES)
+    L3 = SkinThreePointBrace(apex="L3", **kw).build(ctx)
+    assert _pads(L3)["main"]["level"] == 15.0 and L3.info["apex"] == "L3"
+    assert np.isclose(sum(p["force_N"] for p in L3.info["pads"]), 250.0, rtol=1e-12)
+
+
+@pytest.mark.parametrize("opts, words", [
+    ({"apex": "L7"}, ["apex = 'L7'", "T1", "L5", "''"]),
+    ({"apex": "t8"}, ["apex = 't8'", "T12, L1"]),
+    ({"lower_level": 21.0}, ["lower_level = 21.0", "[0.5, 20]", "0 to place it"]),
+    ({"upper_level": 0.2}, ["upper_level = 0.2", "[0.5, 20]"]),
+    ({"upper_offset": 12.0}, ["upper_offset = 12.0", "[-8, 8]"]),
+])
+def test_bad_pad_placement_is_refused_with_the_key(opts, words):
+    from plugins.loads.skin_brace import SkinThreePointBrace
+
+    with pytest.raises(ValueError) as err:
+        SkinThreePointBrace(**opts)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_bad_apex_in_a_case_names_the_file():
+    from exutorso.registry import PluginOptionError
+
+    with pytest.raises(PluginOptionError) as err:
+        et.build(et.load_case(CASES / "lenke5_pads.toml", overrides=COARSE + ["load.options.apex=L7"]))
+    msg = str(err.value)
+    assert "lenke5_pads.toml" in msg and "apex = 'L7'" in msg and "L5" in msg

@@ -3,11 +3,31 @@
 Three pads placed in anatomical terms on the skin of the tissue mesh
 (:mod:`exutorso.geometry.skinmap`: vertebral level and angle around the trunk):
 
-* main pad: at the apex of the main thoracic curve (``main_offset`` levels caudal),
-  on its convex side, turned ``main_angle_deg`` from lateral towards posterior (over the
-  rib hump);
-* upper counter pad (axillary) at level ``upper_level`` and lower counter pad (lumbar)
-  at ``lower_level``, on the concave side.
+* main pad: at the apex of the main curve (``main_offset`` levels caudal), on its convex
+  side, turned ``main_angle_deg`` from lateral towards posterior (over the rib hump);
+* upper counter pad at level ``upper_level`` and lower counter pad at ``lower_level``, on
+  the concave side.
+
+The default design follows the subject's main curve, as the contact brace's does
+(``contact_brace.main_curve``: the curve of the largest frontal Cobb angle at rest, its
+end vertebrae, apex and convex side), so a thoracolumbar/lumbar subject (Lenke 5) gets its
+main pad at its lumbar apex, not on its compensating thoracic curve:
+
+* ``apex = ""``: for a thoracic main curve, the thoracic vertebra farthest laterally
+  from the T1-T12 chord and its side (the rule of version 0.1, kept so that thoracic cases
+  keep their pads; it can differ by one level from the apex measured from the chord of
+  the end vertebrae); for a thoracolumbar/lumbar main curve, that curve's apex and convex
+  side. ``apex`` may name any vertebra T1-L5: the model's skin covers every level (about
+  -3 to 23) and the pad scenario has no trim lines. (A real TLSO reaches about T6-T7;
+  a higher apex needs a superstructure. That is a design choice, not checked here.)
+* ``upper_level = 0`` / ``lower_level = 0`` (the defaults): ``upper_offset`` levels above
+  the main curve's upper end vertebra and ``lower_offset`` levels below its lower end
+  vertebra (-2 and +3, as the contact brace), kept in levels [1, 18] (T1 to the top of the
+  pelvis). For the Lenke-1 subject (T5-T12) that is levels 3 and 15, the fixed defaults
+  of version 0.1; for Lenke 5 (T10-L3), levels 8 and 18 (over the iliac crest, where a
+  Boston brace takes its lower counter force for a lumbar curve). A non-zero level is
+  used as given (in [0.5, 20]: the skin reaches about level 23, and 19-20 is
+  the trochanteric region of a Boston brace's pelvic section).
 
 Each pad has a smooth, compactly supported pressure profile
 ``p = p0 cos^2(pi r / 2)`` for ``r < 1`` with
@@ -35,11 +55,15 @@ from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
 from exutorso.geometry.subject import VERTEBRAE
 
 from .bone_pads import spine_curve_side
+from .contact_brace import main_curve
+
+#: levels a counter pad may take when placed from the curve: T1 to the top of the pelvis
+COUNTER_LEVELS = (1.0, 18.0)
 
 
 class SkinThreePointBrace(LinearInParameters):
     name = "three_point_brace"
-    version = "0.1.1"
+    version = "0.2.0"
     parameters = {"total_N": {"unit": "N", "default": 250.0, "range": [0.0, 1e4],
                               "description": "total brace force, the sum of the pad resultants"}}
     parameter_attributes = {"total_N": "total"}
@@ -51,19 +75,21 @@ class SkinThreePointBrace(LinearInParameters):
         "main_offset": 0.0,
         "main_angle_deg": 0.0,
         "main_size_m": [0.10, 0.12],
-        "upper_level": 3.0,
+        "upper_level": 0.0,
+        "upper_offset": -2.0,
         "upper_angle_deg": 0.0,
         "upper_size_m": [0.08, 0.10],
-        "lower_level": 15.0,
+        "lower_level": 0.0,
+        "lower_offset": 3.0,
         "lower_angle_deg": 0.0,
         "lower_size_m": [0.10, 0.12],
         "balance": "lateral",
     }
 
     def __init__(self, total_N=250.0, ratio=(2.0, 1.0, 1.0), apex="", side="auto", main_offset=0.0,
-                 main_angle_deg=0.0, main_size_m=(0.10, 0.12), upper_level=3.0, upper_angle_deg=0.0,
-                 upper_size_m=(0.08, 0.10), lower_level=15.0, lower_angle_deg=0.0, lower_size_m=(0.10, 0.12),
-                 balance="lateral"):
+                 main_angle_deg=0.0, main_size_m=(0.10, 0.12), upper_level=0.0, upper_offset=-2.0,
+                 upper_angle_deg=0.0, upper_size_m=(0.08, 0.10), lower_level=0.0, lower_offset=3.0,
+                 lower_angle_deg=0.0, lower_size_m=(0.10, 0.12), balance="lateral"):
         if total_N < 0:
             raise ValueError(f"three_point_brace: total_N = {total_N} must be >= 0")
         ratio = np.asarray(ratio, dtype=float)
@@ -71,16 +97,23 @@ class SkinThreePointBrace(LinearInParameters):
             raise ValueError(f"three_point_brace: ratio = {list(ratio)} must be three positive numbers")
         if side not in ("auto", "left", "right"):
             raise ValueError(f"three_point_brace: side = {side!r}; valid: 'auto', 'left', 'right'")
-        if apex and apex not in VERTEBRAE[:12]:
-            raise ValueError(f"three_point_brace: apex = {apex!r}; give T1..T12 or '' for automatic")
+        if apex and apex not in VERTEBRAE:
+            raise ValueError(f"three_point_brace: apex = {apex!r} is not a vertebra; valid: "
+                             f"{', '.join(VERTEBRAE)}, or '' for the main curve's apex")
         if balance not in ("lateral", "none"):
             raise ValueError(f"three_point_brace: balance = {balance!r}; valid: 'lateral', 'none'")
         for nm, sz in (("main_size_m", main_size_m), ("upper_size_m", upper_size_m), ("lower_size_m", lower_size_m)):
             if len(sz) != 2 or min(sz) <= 0:
                 raise ValueError(f"three_point_brace: {nm} = {list(sz)} must be [height, width] > 0 in metres")
         for nm, lv in (("upper_level", upper_level), ("lower_level", lower_level)):
-            if not 0.0 <= lv <= 18.0:
-                raise ValueError(f"three_point_brace: {nm} = {lv} must be a vertebral level in [0, 18] (1 = T1, 17 = L5)")
+            if not (lv == 0.0 or 0.5 <= lv <= 20.0):
+                raise ValueError(f"three_point_brace: {nm} = {lv} must be a vertebral level in [0.5, 20] "
+                                 "(1 = T1, 17 = L5, about 18.5 the pelvis), or 0 to place it from the main curve")
+        for nm, off in (("upper_offset", upper_offset), ("lower_offset", lower_offset)):
+            if not -8.0 <= off <= 8.0:
+                raise ValueError(f"three_point_brace: {nm} = {off} must be in [-8, 8] vertebral levels")
+        self.counter = {"upper": (float(upper_level), float(upper_offset)),
+                        "lower": (float(lower_level), float(lower_offset))}
         self.total, self.ratio, self.apex, self.side, self.balance = float(total_N), ratio, apex, side, balance
         self.pads = {
             "main": (float(main_offset), np.radians(main_angle_deg), tuple(map(float, main_size_m))),
@@ -92,8 +125,13 @@ class SkinThreePointBrace(LinearInParameters):
         if context.skin is None:
             raise ValueError("three_point_brace loads the skin: enable the soft tissue (tissue.enabled = true)")
         sk = context.skin
-        apex_auto, side_auto = spine_curve_side(context)
+        curve = main_curve(context)
+        if curve["type"] == "thoracic":
+            apex_auto, side_auto = spine_curve_side(context)
+        else:
+            apex_auto, side_auto = curve["apex"], curve["convex_side"]
         apex = self.apex or apex_auto
+        ends = {"upper": VERTEBRAE.index(curve["upper_end"]) + 1, "lower": VERTEBRAE.index(curve["lower_end"]) + 1}
         convex = side_auto if self.side == "auto" else self.side
         concave = "left" if convex == "right" else "right"
         level, angle = skin_coordinates(sk.points, context.bone_names, context.com)
@@ -104,6 +142,8 @@ class SkinThreePointBrace(LinearInParameters):
             lv, ang, (h, w) = self.pads[pad]
             if pad == "main":
                 lv = VERTEBRAE.index(apex) + 1 + lv
+            elif lv == 0.0:  # placed from the main curve's end vertebra
+                lv = float(np.clip(ends[pad] + self.counter[pad][1], *COUNTER_LEVELS))
             base = 0.0 if side == "left" else np.pi
             theta = base - ang if side == "left" else base + ang  # towards posterior from lateral
             dl = (level - lv) * spacing
@@ -155,6 +195,7 @@ class SkinThreePointBrace(LinearInParameters):
             d["resultant_N"] = (mags[k] * e[k]).tolist()
             d["peak_pressure_kPa"] = float(mags[k] * d.pop("_peak_per_N") * 1e-3)
             d.pop("_unit_resultant")
-        info = {"apex": apex, "convex_side": convex, "pads": info_pads, "total_N": float(mags.sum()),
+        info = {"apex": apex, "convex_side": convex, "pads": info_pads,
+                "curve": {k: curve[k] for k in ("type", "upper_end", "lower_end", "apex", "convex_side", "cobb_deg")}, "total_N": float(mags.sum()),
                 "shares": (mags / max(mags.sum(), 1e-300)).tolist()}
         return Loads(node_force=node_force, groups=groups, info=info)
