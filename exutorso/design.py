@@ -74,7 +74,9 @@ held). A Coulomb re-solve (thresholds updated to ``mu N``) differs from it to fi
 The optimiser (scipy ``minimize``, SLSQP by default, on the variables scaled to [0, 1])
 solves each new design from the previous converged equilibrium (a warm start; for the
 contact brace a re-fit of the brace already on, with its friction state, as in
-:func:`exutorso.solve.fitting.put_on`). A solve that fails is not used: the point gets an
+:func:`exutorso.solve.fitting.put_on`). A contact brace whose warm-started re-fit fails is
+re-fitted along the design step in halves (:func:`solve_by_halves`: up to two halvings,
+each intermediate design a full solve, counted). A solve that still fails is not used: the point gets an
 objective above every one seen and violated constraints, so the line search steps back,
 and it is recorded as rejected in the history.
 """
@@ -283,8 +285,8 @@ class Variable:
 def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[str, Any],
                       start: dict[str, float]) -> dict[str, list[float]]:
     """Anatomical bounds of the default variables: pad levels within 2 vertebral levels of the
-    start design and inside the skin (pads) or the trim lines (contact brace), the main pad
-    within 2 levels of the apex; angles from 10 deg anterior to 50 deg posterior of lateral;
+    start design and inside levels 1-18 (pads: T1 to the top of the pelvis) or the trim lines
+    (contact brace), the main pad within 2 levels of the apex; angles from 10 deg anterior to 50 deg posterior of lateral;
     sizes 0.06-0.22 m; depths 5-45 mm; the shares of the counter pads 0.3-3 x the main
     pad's; total pad force 50-300 N; strap tension 10-300 N."""
     out: dict[str, list[float]] = {}
@@ -836,6 +838,42 @@ class DesignResult:
     seconds: float
 
 
+def solve_by_halves(problem: Problem, x, warm: Point, eq, m, max_halvings: int = 2):
+    """A contact brace whose design step from ``warm`` failed (a jump of the pads into the skin
+    the single warm-started load step cannot follow): the step is taken in halves instead,
+    the brace re-fitted at ``warm.x + (x - warm.x) / 2`` and from there at ``x`` (each half
+    halved again, down to ``2**-max_halvings``). Returns ``(model, eq, why)``: the last
+    solve at ``x`` and a note of the path (empty when no intermediate design converged)."""
+    n_mid = 0
+
+    def go(xa: np.ndarray, pa: Point, depth: int):
+        nonlocal n_mid
+        xm = 0.5 * (pa.x + xa)
+        mm, em = problem.solve(xm, warm=pa)
+        if not em.converged:
+            if depth + 1 >= max_halvings:
+                return None
+            got = go(xm, pa, depth + 1)
+            if got is None:
+                return None
+            mm, em = got
+        n_mid += 1
+        mid = Point(x=xm, model=mm, eq=em, values={})
+        m2, e2 = problem.solve(xa, warm=mid)
+        if not e2.converged and depth + 1 < max_halvings:
+            got = go(xa, mid, depth + 1)
+            if got is not None:
+                return got
+        return m2, e2
+
+    got = go(np.asarray(x, float), warm, 0)
+    if got is None:
+        return m, eq, ""
+    m2, e2 = got
+    return m2, e2, (f"the step re-fitted through {n_mid} intermediate design(s)" if e2.converged else
+                    f"also failed through {n_mid} intermediate design(s)")
+
+
 def optimise(problem: Problem, start: Point, max_iterations: int | None = None, log=None) -> DesignResult:
     """Minimise the objective over the variables (scaled to [0, 1]) under the constraints, by
     ``scipy.optimize.minimize`` (``design.method``), each design solved from the last
@@ -878,9 +916,12 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
         why = ""
         try:
             m, eq = problem.solve(x, warm=state["last"])
+            if not eq.converged and m.loads.contact is not None:
+                m, eq, path_why = solve_by_halves(problem, x, state["last"], eq, m)
+                why = path_why
             ok = eq.converged
             if not ok:
-                why = f"{eq.engine.get('reason', '')}: {eq.engine.get('message', '')}"
+                why = f"{eq.engine.get('reason', '')}: {eq.engine.get('message', '')}" + (f"; {why}" if why else "")
         except ValueError as exc:  # the scenario refuses the design (e.g. pads that cannot balance)
             ok, why = False, str(exc)
         if ok:
@@ -897,7 +938,7 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
             bc, _ = problem.constraints(best.values)
             if feasible and (not np.all(bc >= -1e-6) or vals[obj] < best.values[obj]):
                 state["best"] = p
-            record(p, x, "converged", f, c, np.linalg.norm(df))
+            record(p, x, "converged", f, c, np.linalg.norm(df), why)
         else:
             # not used: above every objective seen, every constraint violated, so the line search
             # steps back; the gradients of the last good point keep SLSQP's model defined

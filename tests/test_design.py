@@ -163,6 +163,39 @@ def test_contact_adjoint_gradients_match_fd_without_friction():
         assert max(abs(r["fd"]) for r in fd["measures"][n].values()) > 1e-4
 
 
+def test_a_failed_contact_step_is_refitted_in_halves(monkeypatch):
+    """A contact design step whose warm re-fit fails is taken in halves: frictionless, the
+    path does not matter, so the result is the direct solve's; when every solve fails, the
+    halving stops after its bound and the failure is kept."""
+    from exutorso.design import solve_by_halves
+
+    P, pt = _contact_point(0.0)
+    x = np.array(pt.x, float)
+    x[P.names.index("main_depth_m")] += 0.008
+    m_ref, eq_ref = P.solve(x, warm=pt)
+    assert eq_ref.converged
+    ref = P.values(m_ref, eq_ref)
+    n0 = P.n_solves
+    m, eq, why = solve_by_halves(P, x, pt, eq_ref, m_ref)
+    assert eq.converged and "through 1 intermediate" in why and P.n_solves == n0 + 2
+    got = P.values(m, eq)
+    for k in ("cobb", "apical_rotation", "total_force", "pressure_ks"):
+        assert got[k] == pytest.approx(ref[k], rel=1e-5, abs=1e-6)
+    assert got["total_force"] != pytest.approx(pt.values["total_force"], rel=1e-3)  # the step did something
+
+    real, calls = P.solve, {"n": 0}
+
+    def failing(xs, warm=None, frozen=False):
+        calls["n"] += 1
+        mm, ee = real(xs, warm, frozen)
+        ee.converged = False
+        return mm, ee
+
+    monkeypatch.setattr(P, "solve", failing)
+    m2, eq2, why2 = solve_by_halves(P, x, pt, eq_ref, m_ref)
+    assert calls["n"] == 2 and why2 == "" and m2 is m_ref
+
+
 def test_contact_adjoint_gradients_with_frozen_friction_history():
     """With friction: the gradient of the final Tresca problem (friction history frozen)
     against FD of solves of that frozen problem; the Coulomb re-solve is reported beside it."""
