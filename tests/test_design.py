@@ -107,6 +107,30 @@ def test_pads_adjoint_gradients_match_fd_of_the_full_solve(pads_point):
     assert fd["measures"]["total_force"]["total_N"]["adjoint"] == pytest.approx(1.0)
 
 
+def test_lenke5_pads_follow_the_lumbar_curve_and_their_gradients_match_fd():
+    """The thoracolumbar subject: the default design puts the main pad at the lumbar curve's
+    apex and the counter pads from its end vertebrae (T8, level 18); the design starts there,
+    with the lower pad's bounds at the top of the pelvis, and the adjoint matches FD for the
+    main pad's offset and the lower pad's level (on its upper bound)."""
+    case = et.load_case("cases/lenke5_pads.toml", overrides=PADS)
+    model = et.build(case)
+    eq = et.solve(model)
+    P = Problem(case, model, eq)
+    assert (P.ref["upper_end"], P.ref["lower_end"]) == ("T10", "L3")
+    assert sorted(P.names) == sorted(["main_offset", "main_angle_deg", "upper_level", "lower_level", "ratio[1]", "total_N"])
+    var = {v.name: v for v in P.variables}
+    assert (var["upper_level"].start, var["upper_level"].lower, var["upper_level"].upper) == (8.0, 6.0, 10.0)
+    assert (var["lower_level"].start, var["lower_level"].lower, var["lower_level"].upper) == (18.0, 16.0, 18.0)
+    pads = {p["pad"]: p for p in model.loads.info["pads"]}
+    assert pads["main"]["side"] == "left" and pads["main"]["level"] >= 12.0
+    names = ["cobb", "apical_rotation", "pressure_ks"]
+    vals, grads = P.gradients(P.x0, model, eq, names)
+    fd = fd_check(P, Point(P.x0, model, eq, vals, grads), names, which=[P.names.index("main_offset"),
+                                                                       P.names.index("lower_level")])
+    assert fd["passed"], {n: {k: r["rel_error"] for k, r in rows.items()} for n, rows in fd["measures"].items()}
+    assert max(abs(r["fd"]) for r in fd["measures"]["cobb"].values()) > 1e-3
+
+
 # ------------------------------------------------------------------ contact brace: adjoint vs FD
 CONTACT = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false", "load.options.adjust=none",
            "load.options.strap_tension_N=65.0"]
@@ -137,6 +161,39 @@ def test_contact_adjoint_gradients_match_fd_without_friction():
     assert fd["passed"], {n: {k: r["rel_error"] for k, r in rows.items()} for n, rows in fd["measures"].items()}
     for n in MEASURES:
         assert max(abs(r["fd"]) for r in fd["measures"][n].values()) > 1e-4
+
+
+def test_a_failed_contact_step_is_refitted_in_halves(monkeypatch):
+    """A contact design step whose warm re-fit fails is taken in halves: frictionless, the
+    path does not matter, so the result is the direct solve's; when every solve fails, the
+    halving stops after its bound and the failure is kept."""
+    from exutorso.design import solve_by_halves
+
+    P, pt = _contact_point(0.0)
+    x = np.array(pt.x, float)
+    x[P.names.index("main_depth_m")] += 0.008
+    m_ref, eq_ref = P.solve(x, warm=pt)
+    assert eq_ref.converged
+    ref = P.values(m_ref, eq_ref)
+    n0 = P.n_solves
+    m, eq, why = solve_by_halves(P, x, pt, eq_ref, m_ref)
+    assert eq.converged and "through 1 intermediate" in why and P.n_solves == n0 + 2
+    got = P.values(m, eq)
+    for k in ("cobb", "apical_rotation", "total_force", "pressure_ks"):
+        assert got[k] == pytest.approx(ref[k], rel=1e-5, abs=1e-6)
+    assert got["total_force"] != pytest.approx(pt.values["total_force"], rel=1e-3)  # the step did something
+
+    real, calls = P.solve, {"n": 0}
+
+    def failing(xs, warm=None, frozen=False):
+        calls["n"] += 1
+        mm, ee = real(xs, warm, frozen)
+        ee.converged = False
+        return mm, ee
+
+    monkeypatch.setattr(P, "solve", failing)
+    m2, eq2, why2 = solve_by_halves(P, x, pt, eq_ref, m_ref)
+    assert calls["n"] == 2 and why2 == "" and m2 is m_ref
 
 
 def test_contact_adjoint_gradients_with_frozen_friction_history():
