@@ -191,6 +191,11 @@ def _design(args) -> int:
             print(f"fd check  {'passed' if s['fd_check']['passed'] else 'FAILED'} (largest error "
                   f"{100 * worst:.3g} % of the measure's gradient)")
         print(f"time      {s['timings_s']['total']:.1f} s")
+    if not s["optimised"].get("feasible", True):
+        bad = ", ".join(f"{k} ({v:+.3g})" for k, v in s["optimised"]["constraints"].items() if v < -1e-6)
+        print(f"warning: no design the optimiser evaluated met every constraint, so the start design is "
+              f"written as the optimised one; violated (margin, 1 = the whole allowance): {bad}. Relax the "
+              f"limit (e.g. --set design.pressure_limit_kPa=...) or change the start brace", file=sys.stderr)
     if "fd_check" in s and not s["fd_check"]["passed"]:
         print("error: the adjoint design gradients disagree with finite differences of the full solve; see "
               "fd_check in design.json", file=sys.stderr)

@@ -261,3 +261,19 @@ def test_a_failed_solve_is_rejected_not_used(pads_point, monkeypatch):
     assert any(s == "converged" for s in status[status.index("rejected (solve failed)") + 1:])
     assert res.best.eq.converged
     assert res.best.values["cobb"] <= pt.values["cobb"]
+
+
+def test_no_feasible_design_is_said_not_hidden(tmp_path, capsys):
+    """A pressure limit below what any brace of the design space reaches: the optimiser finds
+    no feasible design, design.json says so, and the command line warns on stderr, naming the
+    violated constraint (the start design is what is written)."""
+    from exutorso.cli import main
+
+    out = tmp_path / "d"
+    code = main(["design", "cases/scoliosis_pads.toml", "--out", str(out), "--max-iterations", "1",
+                 *[a for o in PADS for a in ("--set", o)], "--set", "design.pressure_limit_kPa=0.5"])
+    err = capsys.readouterr().err
+    assert code == 0
+    s = json.loads((out / "design.json").read_text())
+    assert not s["optimised"]["feasible"] and s["optimised"]["constraints"]["pressure_limit"] < 0
+    assert "no design the optimiser evaluated met every constraint" in err and "pressure_limit" in err
