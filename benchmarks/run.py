@@ -296,7 +296,7 @@ def print_table(rows: list[dict], summary: dict) -> None:
         r["sens_pcg8"] = sv.get("pcg_1e-8", {}).get("over_equilibrium")
         table.append([_fmt(r.get(k), f) for k, _, f in cols])
     heads = [h for _, h, _ in cols]
-    w = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(heads)]
+    w = [max([len(h)] + [len(t[i]) for t in table]) for i, h in enumerate(heads)]  # (no row if every size failed)
     print("  ".join(h.rjust(w[i]) for i, h in enumerate(heads)))
     for t in table:
         print("  ".join(c.rjust(w[i]) for i, c in enumerate(t)))
