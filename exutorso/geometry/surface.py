@@ -25,7 +25,7 @@ class _InsideTest:
         self.uv = [k for k in range(3) if k != axis]
         tri = v[f]  # (f, 3, 3)
         # a point outside the surface's bounding box is outside (no crossings to count)
-        self.box = (v[f].reshape(-1, 3).min(axis=0), v[f].reshape(-1, 3).max(axis=0)) if len(f) else None
+        self.box = (tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)) if len(f) else None
         p = tri[:, :, self.uv]  # (f, 3, 2)
         self.a, self.b, self.c = p[:, 0], p[:, 1], p[:, 2]
         self.h = tri[:, :, axis]  # (f, 3) ray coordinate of the corners

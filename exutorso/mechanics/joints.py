@@ -142,21 +142,19 @@ class _Surface:
         return cp[first], dist[first]
 
 
-def closest_point(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact closest points on a triangle surface: ``(points (n, 3), distances (n,))`` (:class:`_Surface`)."""
-    return _Surface(mesh).closest(points)
+def _surface(mesh) -> _Surface:
+    return mesh if isinstance(mesh, _Surface) else _Surface(mesh)
 
 
-def closest_surface_points(a: trimesh.Trimesh, b: trimesh.Trimesh, n_candidates: int = 24) -> tuple[np.ndarray, np.ndarray, float]:
-    """Closest pair of points between two surfaces: ``(point on a, point on b, distance)``.
+def closest_surface_points(a, b, n_candidates: int = 24) -> tuple[np.ndarray, np.ndarray, float]:
+    """Closest pair of points between two surfaces (``trimesh.Trimesh``, or :class:`_Surface`
+    to reuse its trees): ``(point on a, point on b, distance)``.
 
     Candidates are the vertices of each mesh nearest to the other's vertices (k-d trees);
     they are projected exactly onto the other surface (:class:`_Surface`) and the best
     pair is refined by alternating projections.
     """
-    from scipy.spatial import cKDTree
-
-    sa, sb = _Surface(a), _Surface(b)
+    sa, sb = _surface(a), _surface(b)
     best = None
     for src, dst, flip in ((sa, sb, False), (sb, sa, True)):
         d, _ = dst.vtree.query(src.v)
@@ -173,11 +171,13 @@ def closest_surface_points(a: trimesh.Trimesh, b: trimesh.Trimesh, n_candidates:
     return np.asarray(qa), np.asarray(qb), float(np.linalg.norm(qa - qb))
 
 
-def rib_frame(rib: trimesh.Trimesh, other: trimesh.Trimesh, rib_is_parent: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """Origin, frame and surface gap of a rib joint (see the module docstring)."""
+def rib_frame(rib, other, rib_is_parent: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """Origin, frame and surface gap of a rib joint (see the module docstring); ``rib`` and
+    ``other``: ``trimesh.Trimesh`` or :class:`_Surface`."""
+    rib = _surface(rib)
     qr, qo, gap = closest_surface_points(rib, other)
     origin = 0.5 * (qr + qo)
-    v = rib.vertices
+    v = rib.v
     near = v[np.linalg.norm(v - origin, axis=1) < RIB_AXIS_RADIUS]
     if len(near) < 6:
         raise ValueError(
@@ -212,7 +212,13 @@ def build_joints(subject: Subject) -> JointSet:
         types.append("thoracic" if upper.startswith("T") else "lumbar")
         par.append(p), chi.append(c), org.append(o), frames.append(R)
 
-    sternum = subject.bone("sternum").mesh
+    surfaces: dict[int, _Surface] = {}  # each bone's closest-point search, built once (a rib has two joints)
+
+    def surf(i: int) -> _Surface:
+        if i not in surfaces:
+            surfaces[i] = _Surface(subject.bones[i].mesh)
+        return surfaces[i]
+
     for side in ("L", "R"):
         for i in range(1, 13):
             rib = f"rib_{side}{i}"
@@ -221,14 +227,14 @@ def build_joints(subject: Subject) -> JointSet:
             vert = subject.rib_heads.get(rib, f"T{i}")
             if vert not in idx:
                 raise ValueError(f"subject {subject.name!r}: rib {rib!r} articulates with unknown bone {vert!r}")
-            o, R, _ = rib_frame(subject.bones[idx[rib]].mesh, subject.bones[idx[vert]].mesh, rib_is_parent=False)
+            o, R, _ = rib_frame(surf(idx[rib]), surf(idx[vert]), rib_is_parent=False)
             names.append(f"{vert}-{rib}")
             types.append("rib_vertebra")
             par.append(idx[vert]), chi.append(idx[rib]), org.append(o), frames.append(R)
     for side in ("L", "R"):
         for i in range(1, N_STERNAL_RIBS + 1):
             rib = f"rib_{side}{i}"
-            o, R, _ = rib_frame(subject.bones[idx[rib]].mesh, sternum, rib_is_parent=True)
+            o, R, _ = rib_frame(surf(idx[rib]), surf(idx["sternum"]), rib_is_parent=True)
             names.append(f"{rib}-sternum")
             types.append("rib_sternum")
             par.append(idx[rib]), chi.append(idx["sternum"]), org.append(o), frames.append(R)

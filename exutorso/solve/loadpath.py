@@ -317,10 +317,13 @@ def final_stability(path: list[tuple[Any, float, Any]], monitor: LoadPathMonitor
     else:
         neg, by = count(q_end, t_end, s_end)
     rec: dict[str, Any] = {"negative_eigenvalues": neg, "checked_by": by, "load_factor": float(t_end)}
+
+    def done(stable):
+        rec.update(factorizations=calls[0], check_s=time.perf_counter() - t0)
+        return rec, stable
+
     if neg is None or neg == 0:
-        rec["factorizations"] = calls[0]
-        rec["check_s"] = time.perf_counter() - t0
-        return rec, None
+        return done(None)
     lo, hi = -1, len(path) - 1  # path[lo] stable (-1: the start of the path), path[hi] not
     while hi - lo > 1:
         mid = (lo + hi) // 2
@@ -336,9 +339,7 @@ def final_stability(path: list[tuple[Any, float, Any]], monitor: LoadPathMonitor
                       f"the path crossed a limit or bifurcation point {since}, and before load factor "
                       f"{path[hi][1]:.4g}; stopped at load factor {stable[1]:.6g}")
     rec["last_stable_load_factor"] = float(stable[1])
-    rec["factorizations"] = calls[0]
-    rec["check_s"] = time.perf_counter() - t0
-    return rec, stable
+    return done(stable)
 
 
 def count_negative(assemble: Callable[[], Any], factorize: Callable, contact: Any = None,

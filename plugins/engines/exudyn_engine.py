@@ -657,9 +657,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         final, unstable = loadpath.final_stability(path, monitor, count_negative)
         if unstable is not None:
             ok = False
-            q_last, t_last, hist_last = unstable
+            q, t_done, hist_last = unstable
             message = final.pop("message")
-            q, t_done = q_last, t_last
             if contact is not None and hist_last is not None:
                 contact.set_history(hist_last)
             verdict = ("limit_point", message)
