@@ -374,3 +374,53 @@ def test_deterministic(skin, samples, tm):
     again = M.tetrahedralize(skin, bp, bi, target_edge=H)
     for f in ("nodes", "tets", "bone", "skin_faces", "sample_node"):
         assert np.array_equal(getattr(tm, f), getattr(again, f)), f
+
+
+def test_repair_moves_free_nodes_of_late_slivers(monkeypatch, skin, samples, tm):
+    """From repair round ``_JIGGLE_FROM_ROUND`` on, the free nodes of a bad tet are moved
+    instead of deleted (the 400k-tet torso cycled with deletion alone). Forced from the first
+    round here: the mesh still meets the radius-ratio floor, keeps every bone sample the
+    default repair keeps, deletes fewer fill nodes, and is deterministic."""
+    from exutorso.geometry import mesher
+
+    bp, bi, _ = samples
+    monkeypatch.setattr(mesher, "_JIGGLE_FROM_ROUND", 0)
+    moved = M.tetrahedralize(skin, bp, bi, target_edge=H)
+    q = moved.quality
+    assert q["n_free_nodes_moved"] > 0 and tm.quality["n_free_nodes_moved"] == 0
+    assert q["n_free_nodes_deleted"] < tm.quality["n_free_nodes_deleted"]
+    assert q["min_radius_ratio"] >= M.RADIUS_RATIO_FLOOR and q["n_inverted"] == 0
+    assert np.array_equal(moved.sample_node >= 0, tm.sample_node >= 0)
+    again = M.tetrahedralize(skin, bp, bi, target_edge=H)
+    assert np.array_equal(moved.nodes, again.nodes) and np.array_equal(moved.tets, again.tets)
+
+
+def test_jiggle_step_and_limits():
+    """A moved free node steps exactly ``_JIGGLE * h``; skin and bone nodes never move; a node
+    moved ``_MAX_JIGGLES`` times, or a step that would leave the skin, hands its tet to
+    deletion."""
+    from scipy.spatial import cKDTree
+
+    from exutorso.geometry import mesher
+
+    h = 0.1
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [5, 5, 5]], dtype=float) * h
+    kind = np.array([mesher._KIND_FREE, mesher._KIND_SKIN, mesher._KIND_BONE, mesher._KIND_FREE,
+                     mesher._KIND_FREE])
+    simp = np.array([[0, 1, 2, 3], [1, 2, 4, 0], [1, 2, 3, 4]])
+    far_skin = cKDTree(np.array([[100.0, 100.0, 100.0]]))
+    everywhere = lambda x: np.ones(len(x), dtype=bool)  # noqa: E731
+    moves = np.zeros(len(pts), dtype=np.int64)
+    moves[4] = mesher._MAX_JIGGLES
+    stats = mesher._RepairStats()
+    before = pts.copy()
+    left = mesher._jiggle_free_nodes(pts, kind, simp, np.array([0, 2]), h, np.random.default_rng(0), everywhere,
+                                     far_skin, moves, stats)
+    assert left.tolist() == [2]  # its free node 4 has been moved the most times allowed
+    step = np.linalg.norm(pts - before, axis=1)
+    assert np.allclose(step[[0, 3]], mesher._JIGGLE * h) and np.all(step[[1, 2, 4]] == 0)
+    assert moves.tolist() == [1, 0, 0, 1, mesher._MAX_JIGGLES] and stats.jiggled == 2
+    nowhere = lambda x: np.zeros(len(x), dtype=bool)  # noqa: E731
+    left = mesher._jiggle_free_nodes(pts, kind, simp, np.array([0]), h, np.random.default_rng(0), nowhere,
+                                     far_skin, moves, stats)
+    assert left.tolist() == [0] and moves.tolist() == [1, 0, 0, 1, mesher._MAX_JIGGLES]

@@ -18,7 +18,12 @@ Tetrahedra (:func:`tetrahedralize`)
        that touch the outer boundary and have only skin nodes are peeled off; tets below
        the floor that touch a bone cavity with only bone nodes are peeled into it; any
        other bad tet loses its free nodes (or, if it has none, one bone node) and the
-       point set is triangulated again.
+       point set is triangulated again. From repair round ``_JIGGLE_FROM_ROUND`` on, a bad
+       tet's free nodes are moved instead (a seeded random step of ``_JIGGLE * h``, kept
+       inside the skin and 0.3 h off it; at most ``_MAX_JIGGLES`` times per node, then
+       deleted): on the largest meshes deleting the four free nodes of an interior sliver
+       leaves a hole whose new tets hold another sliver, and the repair cycled (400k tets:
+       3-12 slivers a round for 30 rounds); moving them does not thin the mesh.
     5. Unused nodes are removed and indices compacted; tets are oriented (det > 0).
 
 Everything is deterministic: random numbers come from ``np.random.default_rng(seed)`` and
@@ -44,6 +49,9 @@ _POISSON_FACTOR = 0.78  # Poisson-disk radius / target spacing (as for the bone 
 _FILL_SKIN_GAP = 0.55  # fill points closer than this * h to the skin are dropped
 _FILL_BONE_GAP = 0.5  # fill points closer than this * h to a bone sample are dropped
 _KIND_SKIN, _KIND_FREE, _KIND_BONE = 0, 1, 2
+_JIGGLE_FROM_ROUND = 6  # repair rounds that delete before free nodes of bad tets are moved instead
+_JIGGLE = 0.2  # step of a moved free node / h
+_MAX_JIGGLES = 4  # moves of one node before it is deleted
 
 
 def _skin_samples(skin: trimesh.Trimesh, h: float, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -211,6 +219,7 @@ class _RepairStats:
     deleted_skin: int = 0
     peeled: int = 0
     filled: int = 0
+    jiggled: int = 0
 
 
 def _peel(tri, kind: np.ndarray, quality_floor: float, delete: np.ndarray, stats: _RepairStats) -> None:
@@ -268,6 +277,32 @@ def _delete_for_bad_tets(simp: np.ndarray, kind: np.ndarray, remaining: np.ndarr
         elif not delete[v].any():
             delete[v.max()] = True
             stats.deleted_skin += 1
+
+
+def _jiggle_free_nodes(pts: np.ndarray, kind: np.ndarray, simp: np.ndarray, remaining: np.ndarray, h: float,
+                       rng, inside, skin_tree, moves: np.ndarray, stats: _RepairStats) -> np.ndarray:
+    """Step 4c, late rounds: move the free nodes of each bad tet by a random step of
+    ``_JIGGLE * h`` (in place on ``pts``; ``moves`` counts per node). Returns the bad tets
+    left to :func:`_delete_for_bad_tets`: those without free nodes, with a node moved
+    ``_MAX_JIGGLES`` times already, or whose moved nodes would leave the skin or come within
+    0.3 h of it."""
+    left = []
+    for t_id in remaining:
+        v = simp[t_id]
+        f = v[kind[v] == _KIND_FREE]
+        if len(f) == 0 or (moves[f] >= _MAX_JIGGLES).any():
+            left.append(t_id)
+            continue
+        step = rng.normal(size=(len(f), 3))
+        step *= _JIGGLE * h / np.linalg.norm(step, axis=1, keepdims=True)
+        newp = pts[f] + step
+        if not (inside(newp) & (skin_tree.query(newp, distance_upper_bound=0.3 * h)[0] > 0.3 * h)).all():
+            left.append(t_id)
+            continue
+        pts[f] = newp
+        moves[f] += 1
+        stats.jiggled += len(f)
+    return np.asarray(left, dtype=np.int64)
 
 
 def _compact(pts, kind, bone, sample_id, tri, n_samples: int, skin_vol: float) -> tuple[TetMesh, np.ndarray]:
@@ -347,6 +382,7 @@ def tetrahedralize(
 
     # 4. repair, until no node has to go
     stats = _RepairStats()
+    moves = np.zeros(len(pts), dtype=np.int64)
     converged = False
     for it in range(max_repair):
         tri = _triangulate(pts, bone, inside, bone_inside)
@@ -361,10 +397,14 @@ def tetrahedralize(
         # (b) peel bad boundary tets (without re-triangulating), (c) delete nodes of the rest
         _peel(tri, kind, quality_floor, delete, stats)
         remaining = np.flatnonzero((label == 1) & (rho < quality_floor))
+        n_bad = len(remaining)
+        jiggled = stats.jiggled
+        if it >= _JIGGLE_FROM_ROUND:
+            remaining = _jiggle_free_nodes(pts, kind, simp, remaining, h, rng, inside, skin_tree, moves, stats)
         _delete_for_bad_tets(simp, kind, remaining, delete, stats)
-        log.debug("repair round %d: %d boundary nodes, %d bad tets left, %d peeled, %d nodes deleted",
-                  it, len(bad_face_nodes), len(remaining), stats.peeled, int(delete.sum()))
-        if not delete.any():
+        log.debug("repair round %d: %d boundary nodes, %d bad tets left, %d peeled, %d nodes deleted, %d moved",
+                  it, len(bad_face_nodes), n_bad, stats.peeled, int(delete.sum()), stats.jiggled - jiggled)
+        if not delete.any() and stats.jiggled == jiggled:
             converged = True
             break
         nb_del = delete & (kind == _KIND_BONE)
@@ -372,7 +412,7 @@ def tetrahedralize(
         stats.dropped_bone_quality += int(nb_del.sum())
         stats.deleted_free += int(np.sum(delete & (kind == _KIND_FREE)))
         keep = ~delete
-        pts, kind, bone, sample_id = pts[keep], kind[keep], bone[keep], sample_id[keep]
+        pts, kind, bone, sample_id, moves = pts[keep], kind[keep], bone[keep], sample_id[keep], moves[keep]
         if stats.deleted_free > 0.1 * n_f + 10 or stats.dropped_bone_quality > 0.05 * len(bp) + 2:
             raise RuntimeError(
                 f"tetrahedralize: mesh repair is running away ({stats.deleted_free} of {n_f} fill nodes and "
@@ -381,7 +421,7 @@ def tetrahedralize(
             )
     if not converged:
         raise RuntimeError(f"tetrahedralize: mesh repair did not converge in {max_repair} rounds "
-                           f"({len(remaining)} tets below radius ratio {quality_floor}); try another target_edge")
+                           f"({n_bad} tets below radius ratio {quality_floor}); try another target_edge")
     timing["repair"] = time.perf_counter() - t0 - sum(timing.values())
 
     # 5. compact
@@ -401,6 +441,7 @@ def tetrahedralize(
         n_skin_nodes_deleted=stats.deleted_skin,
         n_tets_peeled=stats.peeled,
         n_tets_filled=stats.filled,
+        n_free_nodes_moved=stats.jiggled,
         repair_rounds=it + 1,
         time_s=dict(timing, total=time.perf_counter() - t0),
     )
