@@ -104,6 +104,48 @@ def test_transfer_preserves_total_force(scol):
     assert abs(scol.main_level - healthy.main_level) < 0.5
 
 
+def test_transfer_in_the_skin_frame(scol):
+    """``directions = "skin_frame"``: a force carried to its own skin (k = 1) comes back
+    unchanged; carried to the healthy skin, each force keeps its magnitude and its normal
+    (pressure) and tangential parts relative to the skin it lands on, and the frames are
+    orthonormal and right-handed."""
+    from plugins.loads.transfer import skin_frames, transfer_forces
+
+    ids, normals, _ = skin_nodes_and_normals(scol.tissue.mesh)
+    pts = scol.tissue.mesh.nodes[ids]
+    rng = np.random.default_rng(3)
+    f = rng.normal(size=(len(ids), 3))
+    F = skin_frames(normals)
+    assert np.allclose(np.einsum("nij,nkj->nik", F, F), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(F), 1.0) and np.allclose(F[:, 0], normals)
+    same = transfer_forces(pts, f, pts, scol.bone_names, scol.com, pts, scol.bone_names, scol.com, k=1,
+                           src_normals=normals, dst_normals=normals)
+    assert np.allclose(same, f, atol=1e-12)
+
+    healthy = et.build(et.load_case(CASES / "healthy.toml", overrides=COARSE + ["load.scenario=none", "load.options={}"]))
+    ctx = _context(healthy, CASES)
+    load = np.flatnonzero(np.linalg.norm(scol.loads.node_force[ids], axis=1) > 0)
+    fs = scol.loads.node_force[ids][load]
+    one = transfer_forces(pts[load], fs, pts, scol.bone_names, scol.com, ctx.skin.points, healthy.bone_names,
+                          healthy.com, k=1, src_normals=normals[load], dst_normals=ctx.skin.normals)
+    hit = np.linalg.norm(one, axis=1) > 0
+    for i in range(0, len(load), max(1, len(load) // 8)):  # one force at a time, split over k = 4 nodes
+        part = transfer_forces(pts[load[i:i + 1]], fs[i:i + 1], pts, scol.bone_names, scol.com, ctx.skin.points,
+                               healthy.bone_names, healthy.com, k=4, src_normals=normals[load[i:i + 1]],
+                               dst_normals=ctx.skin.normals)
+        assert np.isclose(np.linalg.norm(part, axis=1).sum(), np.linalg.norm(fs[i]), rtol=1e-12)
+    pn_src = np.einsum("ij,ij->i", fs, normals[load]).sum()
+    pn_dst = np.einsum("ij,ij->i", one[hit], ctx.skin.normals[hit]).sum()
+    assert np.isclose(pn_src, pn_dst, rtol=1e-12)  # the pads push into the skin by the same total
+    glob = transfer_forces(pts[load], fs, pts, scol.bone_names, scol.com, ctx.skin.points, healthy.bone_names,
+                           healthy.com, k=1)
+    assert not np.allclose(glob, one)  # the two readings differ on another skin
+    with pytest.raises(ValueError, match="directions"):
+        from plugins.loads.transfer import TransferredField
+
+        TransferredField(source_case="scoliosis.toml", directions="local")
+
+
 def test_skin_scenarios_need_tissue():
     with pytest.raises(et.CaseError, match="tissue"):
         et.build(et.load_case(CASES / "scoliosis_pads.toml", overrides=["tissue.enabled=false"]))

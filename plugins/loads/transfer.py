@@ -14,6 +14,19 @@ to one, so the total force is preserved exactly; each force keeps its direction.
 the source scenario has pads, each pad is carried separately, so every pad's resultant
 (and hence the brace total) is preserved exactly too.
 
+``directions`` says how a force's direction is carried:
+
+* ``"global"`` (default): each force keeps its global direction, as above;
+* ``"skin_frame"``: each force is carried in the local frame of the skin, its normal
+  (pressure) part along the target skin's outward normal and its tangential (friction)
+  parts along the target skin's cranial and circumferential directions (the frame is
+  ``n``, ``t1`` = the cranial axis projected on the tangent plane, ``t2 = n x t1``, at the
+  source point and at each target node). A push that is normal to the scoliotic skin stays
+  normal to the healthy skin, whatever the trunk's rotation; each nodal force keeps its
+  magnitude, so the sum of the magnitudes is preserved, but a pad's resultant is not.
+  The paper does not say how its correspondence map carries directions; this is the
+  other reading.
+
 ``scale`` multiplies the carried field; it is the scenario's sensitivity parameter
 (``load.scale``: how accurately must the carried brace force be known). The field is
 proportional to it, so its exact derivative is the unscaled field. The carried field is
@@ -36,9 +49,32 @@ def embed(level: np.ndarray, angle: np.ndarray, h: float, radius: float) -> np.n
     return np.column_stack([level * h, radius * np.cos(angle), radius * np.sin(angle)])
 
 
-def transfer_forces(src_pts, src_f, src_skin, src_names, src_com, dst_pts, dst_names, dst_com, k=4, radius=0.1):
+DIRECTIONS = ("global", "skin_frame")
+CRANIAL = np.array([0.0, 1.0, 0.0])
+
+
+def skin_frames(normals: np.ndarray) -> np.ndarray:
+    """``(n, 3, 3)`` orthonormal frames ``[n, t1, t2]`` (rows) of skin points from their outward
+    normals: ``t1`` the cranial axis projected on the tangent plane, ``t2 = n x t1``."""
+    n = np.asarray(normals, dtype=float)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    t1 = CRANIAL - (n @ CRANIAL)[:, None] * n
+    norm = np.linalg.norm(t1, axis=1, keepdims=True)
+    if np.any(norm < 1e-6):
+        raise ValueError(f"transfer: {int(np.sum(norm < 1e-6))} loaded skin points have a normal along the cranial "
+                         "axis (a horizontal skin patch, such as the torso's end caps); directions = 'skin_frame' "
+                         "needs loaded skin that is not horizontal; use directions = 'global'")
+    t1 /= norm
+    return np.stack([n, t1, np.cross(n, t1)], axis=1)
+
+
+def transfer_forces(src_pts, src_f, src_skin, src_names, src_com, dst_pts, dst_names, dst_com, k=4, radius=0.1,
+                    src_normals=None, dst_normals=None):
     """``(n_dst, 3)`` forces on the target skin points ``dst_pts`` (the whole target skin)
-    from forces ``src_f`` at source points ``src_pts`` on the source skin ``src_skin``."""
+    from forces ``src_f`` at source points ``src_pts`` on the source skin ``src_skin``.
+    With ``src_normals`` and ``dst_normals`` (outward unit normals at those points), each
+    force is carried in the skin frame (:func:`skin_frames`) instead of keeping its global
+    direction."""
     h = mean_level_spacing(dst_names, dst_com)
     sl, sa = skin_coordinates(src_pts, src_names, src_com, skin_points=src_skin)
     dl, da = skin_coordinates(dst_pts, dst_names, dst_com)
@@ -49,7 +85,13 @@ def transfer_forces(src_pts, src_f, src_skin, src_names, src_com, dst_pts, dst_n
     w = 1.0 / np.maximum(d, 1e-9)
     w /= w.sum(axis=1, keepdims=True)
     out = np.zeros((len(dst_pts), 3))
-    np.add.at(out, idx.ravel(), (w[:, :, None] * src_f[loaded][:, None, :]).reshape(-1, 3))
+    if src_normals is None:
+        np.add.at(out, idx.ravel(), (w[:, :, None] * src_f[loaded][:, None, :]).reshape(-1, 3))
+        return out
+    local = np.einsum("nij,nj->ni", skin_frames(src_normals[loaded]), src_f[loaded])  # (l, 3) in [n, t1, t2]
+    frames = skin_frames(dst_normals[idx.ravel()]).reshape(*idx.shape, 3, 3)  # (l, k, 3, 3), loaded nodes only
+    carried = np.einsum("lkij,li->lkj", frames, local) * w[:, :, None]
+    np.add.at(out, idx.ravel(), carried.reshape(-1, 3))
     return out
 
 
@@ -70,19 +112,23 @@ def _contact_field(src, path):
 
 class TransferredField(LinearInParameters):
     name = "transfer"
-    version = "0.1.1"
-    options = {"source_case": "", "source_overrides": [], "k": 4, "radius_m": 0.1, "scale": 1.0}
+    version = "0.2.0"
+    options = {"source_case": "", "source_overrides": [], "k": 4, "radius_m": 0.1, "scale": 1.0,
+               "directions": "global"}
     parameters = {"scale": {"unit": "-", "default": 1.0, "range": [0.0, 1e3],
                             "description": "magnitude ratio of the carried field (every force times scale)"}}
     parameter_attributes = {"scale": "scale"}
 
-    def __init__(self, source_case="", source_overrides=(), k=4, radius_m=0.1, scale=1.0):
+    def __init__(self, source_case="", source_overrides=(), k=4, radius_m=0.1, scale=1.0, directions="global"):
         if not source_case:
             raise ValueError("transfer: give 'source_case', the case file whose skin forces are carried over")
         if k < 1 or radius_m <= 0:
             raise ValueError("transfer: k must be >= 1 and radius_m > 0")
         if not 0.0 <= scale <= 1e3:
             raise ValueError(f"transfer: scale = {scale} must be in [0, 1000]")
+        if directions not in DIRECTIONS:
+            raise ValueError(f"transfer: directions = {directions!r} is not one of {', '.join(DIRECTIONS)}")
+        self.directions = directions
         self.source, self.k, self.radius = source_case, int(k), float(radius_m)
         self.source_overrides = [str(o) for o in source_overrides]
         self.scale = float(scale)
@@ -124,18 +170,28 @@ class TransferredField(LinearInParameters):
             groups = {**groups, "other": rest}
         from exutorso.geometry.mesh import skin_nodes_and_normals
 
-        src_skin = src.tissue.mesh.nodes[skin_nodes_and_normals(src.tissue.mesh)[0]]
+        skin_ids, skin_normals, _ = skin_nodes_and_normals(src.tissue.mesh)
+        src_skin = src.tissue.mesh.nodes[skin_ids]
+        normal_of = np.full((len(src.tissue.mesh.nodes), 3), np.nan)
+        normal_of[skin_ids] = skin_normals
+        frame = self.directions == "skin_frame"
         node_force = np.zeros((context.n_nodes, 3))
         out_groups, pads = {}, []
         for name, ids in groups.items():
+            if frame and np.isnan(normal_of[ids]).any():
+                raise ValueError(f"transfer: directions = 'skin_frame' carries skin forces, but the source case "
+                                 f"{path} loads {int(np.isnan(normal_of[ids]).any(axis=1).sum())} nodes off its skin")
             f = transfer_forces(src.tissue.mesh.nodes[ids], nf[ids], src_skin, src.bone_names, src.com,
-                                context.skin.points, context.bone_names, context.com, self.k, self.radius)
+                                context.skin.points, context.bone_names, context.com, self.k, self.radius,
+                                src_normals=normal_of[ids] if frame else None,
+                                dst_normals=context.skin.normals if frame else None)
             node_force[context.skin.node_ids] += f
             out_groups[name] = context.skin.node_ids[np.linalg.norm(f, axis=1) > 0]
             res = f.sum(axis=0)
             pads.append({"pad": name, "resultant_N": res.tolist(), "force_N": float(np.linalg.norm(res)),
                          "n_nodes": int(len(out_groups[name]))})
         info = {"source_case": str(path), "source_subject": src.subject.name, "pads": pads,
+                "directions": self.directions,
                 **({"source_contact": solved} if solved is not None else {}),
                 # a contact field is self-equilibrated (the brace is a free body): its total is the
                 # sum of the nodal force magnitudes, not of the (vanishing) resultants
