@@ -24,6 +24,12 @@ Tetrahedra (:func:`tetrahedralize`)
        deleted): on the largest meshes deleting the four free nodes of an interior sliver
        leaves a hole whose new tets hold another sliver, and the repair cycled (400k tets:
        3-12 slivers a round for 30 rounds); moving them does not thin the mesh.
+       Bad tets are handled in the order of their sorted node numbers. After the first
+       round the triangulation is updated locally around the deleted and moved nodes
+       (:mod:`~exutorso.geometry.local_delaunay`), not made afresh, and a repair that used
+       local updates ends with a full triangulation, on which it goes on if that is not
+       clean (a near-cospherical point set can be triangulated in more than one way), so
+       the mesh is always the full point set's Delaunay triangulation.
     5. Unused nodes are removed and indices compacted; tets are oriented (det > 0).
 
 Everything is deterministic: random numbers come from ``np.random.default_rng(seed)`` and
@@ -40,6 +46,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import Delaunay, cKDTree
 
+from .local_delaunay import retriangulate
 from .surface import _check_closed, _dense_surface_sample, _InsideTest, _poisson_select
 from .tetmesh import _TET_FACES, RADIUS_RATIO_FLOOR, TetMesh, _tet_geometry, mesh_quality
 
@@ -173,6 +180,11 @@ def _triangulate(pts: np.ndarray, bone: np.ndarray, inside, bone_inside):
     simp[neg] = simp[neg][:, [1, 0, 2, 3]]
     nb[neg] = nb[neg][:, [1, 0, 2, 3]]
     vol, rho = np.abs(vol), np.abs(rho)
+    return simp, nb, vol, rho, cc, _labels(pts, simp, bone, inside, bone_inside)
+
+
+def _labels(pts: np.ndarray, simp: np.ndarray, bone: np.ndarray, inside, bone_inside) -> np.ndarray:
+    """(m,) int8 label of each tet (see :func:`_triangulate`)."""
     cen = pts[simp].mean(axis=1)
     label = np.zeros(len(simp), dtype=np.int8)
     ins = inside(cen)
@@ -183,7 +195,7 @@ def _triangulate(pts: np.ndarray, bone: np.ndarray, inside, bone_inside):
     if bone_inside is not None:
         cand = np.flatnonzero(label == 1)
         label[cand[bone_inside(cen[cand])]] = 2
-    return simp, nb, vol, rho, cc, label
+    return label
 
 
 def _odt_step(pts: np.ndarray, kind: np.ndarray, h: float, tri, inside, skin_tree) -> None:
@@ -384,8 +396,9 @@ def tetrahedralize(
     stats = _RepairStats()
     moves = np.zeros(len(pts), dtype=np.int64)
     converged = False
+    tri = _triangulate(pts, bone, inside, bone_inside)
+    local, n_local, n_local_refused = False, 0, 0  # the current tri comes from a local update
     for it in range(max_repair):
-        tri = _triangulate(pts, bone, inside, bone_inside)
         simp, nb, vol, rho, cc, label = tri
         delete = np.zeros(len(pts), dtype=bool)
         # (a) the outer boundary must be skin nodes only
@@ -395,16 +408,25 @@ def tetrahedralize(
         bad_face_nodes = bad_face_nodes[kind[bad_face_nodes] != _KIND_SKIN]
         delete[bad_face_nodes] = True
         # (b) peel bad boundary tets (without re-triangulating), (c) delete nodes of the rest
+        fresh = label.copy()  # the labels before peeling, which a local update carries on
         _peel(tri, kind, quality_floor, delete, stats)
         remaining = np.flatnonzero((label == 1) & (rho < quality_floor))
+        # in the order of their sorted nodes, so that what is deleted or moved does not depend
+        # on the order of the tets (a local re-triangulation numbers them otherwise)
+        key = np.sort(simp[remaining], axis=1)
+        remaining = remaining[np.lexsort(key.T[::-1])]
         n_bad = len(remaining)
         jiggled = stats.jiggled
+        before = pts.copy()
         if it >= _JIGGLE_FROM_ROUND:
             remaining = _jiggle_free_nodes(pts, kind, simp, remaining, h, rng, inside, skin_tree, moves, stats)
         _delete_for_bad_tets(simp, kind, remaining, delete, stats)
         log.debug("repair round %d: %d boundary nodes, %d bad tets left, %d peeled, %d nodes deleted, %d moved",
                   it, len(bad_face_nodes), n_bad, stats.peeled, int(delete.sum()), stats.jiggled - jiggled)
         if not delete.any() and stats.jiggled == jiggled:
+            if local:  # the end is checked on the full triangulation (see local_delaunay)
+                tri, local = _triangulate(pts, bone, inside, bone_inside), False
+                continue
             converged = True
             break
         nb_del = delete & (kind == _KIND_BONE)
@@ -412,7 +434,16 @@ def tetrahedralize(
         stats.dropped_bone_quality += int(nb_del.sum())
         stats.deleted_free += int(np.sum(delete & (kind == _KIND_FREE)))
         keep = ~delete
+        changed = delete | (pts != before).any(axis=1)
+        new_tri = retriangulate(before, pts, keep, changed, (simp, nb, vol, rho, cc, fresh),
+                                lambda t, p=pts, b=bone: _labels(p, t, b, inside, bone_inside))
         pts, kind, bone, sample_id, moves = pts[keep], kind[keep], bone[keep], sample_id[keep], moves[keep]
+        if new_tri is None:
+            tri, local = _triangulate(pts, bone, inside, bone_inside), False
+            n_local_refused += 1
+        else:
+            tri, local = new_tri, True
+            n_local += 1
         if stats.deleted_free > 0.1 * n_f + 10 or stats.dropped_bone_quality > 0.05 * len(bp) + 2:
             raise RuntimeError(
                 f"tetrahedralize: mesh repair is running away ({stats.deleted_free} of {n_f} fill nodes and "
@@ -442,6 +473,8 @@ def tetrahedralize(
         n_tets_peeled=stats.peeled,
         n_tets_filled=stats.filled,
         n_free_nodes_moved=stats.jiggled,
+        n_local_retriangulations=n_local,
+        n_local_retriangulations_refused=n_local_refused,
         repair_rounds=it + 1,
         time_s=dict(timing, total=time.perf_counter() - t0),
     )
