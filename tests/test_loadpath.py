@@ -225,10 +225,13 @@ def test_final_check_reuses_the_monitors_probe_of_the_end_point():
 
 def test_a_warm_start_onto_an_unstable_equilibrium_is_not_a_result():
     """The pad torso (3000 tets) warm-started from its 250 N equilibrium straight to 1000 N
-    (as a study sample or a design step is solved): Newton converges in one load step, no
-    step fails, so the load-path monitor never starts, but the equilibrium it converges to
-    has a negative tangent eigenvalue (the torso's limit is near 375 N). The final check
-    refuses it; with the check off it would be reported as converged. At the shipped load
+    (as a study sample or a design step is solved). On the machine this was written on,
+    Newton converges in one load step, no step fails, so the load-path monitor never
+    starts, but the equilibrium it converges to has a negative tangent eigenvalue (the
+    torso's limit is near 375 N): the final check refuses it; with the check off it would be
+    reported as converged. On another machine (another rounding of the same arithmetic) the
+    one step fails instead and the monitor stops the path at its limit point; either way the
+    run is not a result. At the shipped load
     the check passes, and the linearisation reuses the tangent it assembled: S is the same
     as without the check."""
     from dataclasses import replace
@@ -259,9 +262,15 @@ def test_a_warm_start_onto_an_unstable_equilibrium_is_not_a_result():
         assert eq.converged is converged, eq.engine["message"]
         if not converged:
             e = eq.engine
-            assert e["reason"] == "limit_point" and e["load_factor"] == 0.0
-            assert e["final_stability"]["negative_eigenvalues"] >= 1
-            assert "not stable" in e["message"] and "negative eigenvalue" in e["message"]
+            assert e["reason"] == "limit_point"
+            if "final_stability" in e:  # the step converged, onto the unstable branch: the final check
+                assert e["final_stability"]["negative_eigenvalues"] >= 1
+                assert "not stable" in e["message"] and "negative eigenvalue" in e["message"]
+                assert e["load_factor"] == e["final_stability"]["last_stable_load_factor"]
+            else:  # the step failed (round-off decides, machine to machine): the monitor stops it
+                assert e["load_path"]["predicted_limit"] < 0.5
+            # either way the run stops at a stable equilibrium, below the torso's limit (~375 N)
+            assert e["load_factor"] <= 0.38
 
 
 @pytest.mark.parametrize("concave", [True, False])
