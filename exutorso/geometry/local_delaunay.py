@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import Delaunay
 
-from .tetmesh import _TET_FACES, _tet_geometry
+from .tetmesh import _TET_FACES, _orient_tets
 
 _MAX_POINTS = 2**20  # face keys a * N^2 + b * N + c stay below 2^63
 
@@ -37,13 +37,10 @@ def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
     return (f[..., 0] * n + f[..., 1]) * n + f[..., 2]
 
 
-def _barycentric(pts: np.ndarray, tets: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(len(q), len(tets), 4) barycentric coordinates of the points ``q`` in every tet."""
-    p = pts[tets]
-    m = np.transpose(p[:, 1:] - p[:, :1], (0, 2, 1))  # (t, 3, 3), columns the edges from node 0
-    inv = np.linalg.inv(m)
-    lam = np.einsum("tij,qtj->qti", inv, q[:, None, :] - p[None, :, 0])
-    return np.concatenate([1.0 - lam.sum(axis=2, keepdims=True), lam], axis=2)
+def _barycentric(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(4,) barycentric coordinates of the point ``q`` in the tet with corners ``p`` (4, 3)."""
+    lam = np.linalg.solve((p[1:] - p[0]).T, q - p[0])
+    return np.concatenate([[1.0 - lam.sum()], lam])
 
 
 def _locate(pts: np.ndarray, simp: np.ndarray, nb: np.ndarray, start: int, q: np.ndarray,
@@ -52,7 +49,7 @@ def _locate(pts: np.ndarray, simp: np.ndarray, nb: np.ndarray, start: int, q: np
     leaves the triangulation or does not end)."""
     t = start
     for _ in range(max_steps):
-        lam = _barycentric(pts, simp[t:t + 1], q[None])[0, 0]
+        lam = _barycentric(pts[simp[t]], q)
         j = int(np.argmin(lam))
         if lam[j] >= -1e-12:
             return t
@@ -99,7 +96,7 @@ def changed_region(old_pts: np.ndarray, new_pts: np.ndarray, changed: np.ndarray
     return region
 
 
-def _inside_region(old_pts, pts, simp, r_idx, outer, b_keys, new, new_nb, n) -> np.ndarray:
+def _inside_region(old_pts, pts, simp, r_idx, outer, b_keys, b_order, new, new_nb, n) -> np.ndarray:
     """(k,) bool: the tets ``new`` (a tetrahedralisation of the region's points, neighbours
     ``new_nb``) that lie in the region: a flood fill over ``new_nb`` that does not cross the
     region's boundary faces, seeded on each boundary face with the tet on the region's side
@@ -113,8 +110,7 @@ def _inside_region(old_pts, pts, simp, r_idx, outer, b_keys, new, new_nb, n) -> 
     opp = old_pts[t_in[np.arange(len(t_in)), r_face]]
     side_r = _orient(old_pts[face[:, 0]], old_pts[face[:, 1]], old_pts[face[:, 2]], opp)
     k_tet, k_face = np.nonzero(on_b)
-    order = np.argsort(b_keys)
-    bi = order[np.searchsorted(b_keys[order], keys[k_tet, k_face])]
+    bi = b_order[np.searchsorted(b_keys[b_order], keys[k_tet, k_face])]
     f = face[bi]
     side_k = _orient(pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]], pts[new[k_tet, k_face]])
     inside = np.zeros(len(new), dtype=bool)
@@ -159,7 +155,9 @@ def retriangulate(old_pts: np.ndarray, pts: np.ndarray, keep: np.ndarray, change
     b_face = np.full(len(b_out), -1)
     has = b_out >= 0
     b_face[has] = np.argmax(nb[b_out[has]] == b_from[has, None], axis=1)
-    if len(np.unique(b_keys)) != len(b_keys):
+    b_order = np.argsort(b_keys)  # the boundary faces by key
+    b_sorted = b_keys[b_order]
+    if np.any(b_sorted[1:] == b_sorted[:-1]):
         return None
 
     # the Delaunay tets of the region's points that lie in the region
@@ -172,10 +170,8 @@ def retriangulate(old_pts: np.ndarray, pts: np.ndarray, keep: np.ndarray, change
     except Exception:  # noqa: BLE001  (Qhull: a flat or too small point set)
         return None
     new = verts[local.simplices.astype(np.int64)]
-    new = new[_inside_region(old_pts, pts, simp, r_idx, outer, b_keys, new, local.neighbors, n)]
-    v_new, _, _ = _tet_geometry(pts, new)
-    flip = v_new < 0
-    new[flip] = new[flip][:, [1, 0, 2, 3]]
+    new = new[_inside_region(old_pts, pts, simp, r_idx, outer, b_keys, b_order, new, local.neighbors, n)]
+    vol_n, rho_n, cc_n = _orient_tets(pts, new)
 
     # check: the new tets fill the region exactly (boundary faces and volume)
     keys = _face_keys(new[:, _TET_FACES], n)  # (k, 4)
@@ -183,9 +179,9 @@ def retriangulate(old_pts: np.ndarray, pts: np.ndarray, keep: np.ndarray, change
     order = np.argsort(flat, kind="stable")
     sk = flat[order]
     uniq, first, cnt = np.unique(sk, return_index=True, return_counts=True)
-    if cnt.max(initial=0) > 2 or not np.array_equal(uniq[cnt == 1], np.sort(b_keys)):
+    if cnt.max(initial=0) > 2 or not np.array_equal(uniq[cnt == 1], b_sorted):
         return None
-    if not np.isclose(np.abs(v_new).sum(), vol[r_idx].sum(), rtol=1e-9, atol=0.0):
+    if not np.isclose(vol_n.sum(), vol[r_idx].sum(), rtol=1e-9, atol=0.0):
         return None
 
     # neighbours: inner faces pair up, boundary faces meet the tets outside the region
@@ -200,9 +196,7 @@ def retriangulate(old_pts: np.ndarray, pts: np.ndarray, keep: np.ndarray, change
     nb_new.flat[a] = n_kept + b // 4
     nb_new.flat[b] = n_kept + a // 4
     single = order[first[cnt == 1]]
-    match = np.searchsorted(np.sort(b_keys), flat[single])
-    by_key = np.argsort(b_keys)
-    bi = by_key[match]
+    bi = b_order[np.searchsorted(b_sorted, flat[single])]
     u = b_out[bi]
     nb_new.flat[single] = np.where(u >= 0, tmap[np.maximum(u, 0)], -1)
     nb_old = nb[kept]
@@ -217,7 +211,6 @@ def retriangulate(old_pts: np.ndarray, pts: np.ndarray, keep: np.ndarray, change
     s_all = np.vstack([simp[kept], new])
     if np.any(~keep[s_all]):
         return None
-    vol_n, rho_n, cc_n = _tet_geometry(pts, new)
     return (pmap[s_all], np.vstack([nb_old, nb_new]), np.concatenate([vol[kept], vol_n]),
             np.concatenate([rho[kept], rho_n]), np.vstack([cc[kept], cc_n]),
             np.concatenate([label[kept], labels(new)]))

@@ -48,7 +48,7 @@ from scipy.spatial import Delaunay, cKDTree
 
 from .local_delaunay import retriangulate
 from .surface import _check_closed, _dense_surface_sample, _InsideTest, _poisson_select
-from .tetmesh import _TET_FACES, RADIUS_RATIO_FLOOR, TetMesh, _tet_geometry, mesh_quality
+from .tetmesh import _TET_FACES, RADIUS_RATIO_FLOOR, TetMesh, _orient_tets, mesh_quality
 
 log = logging.getLogger(__name__)
 
@@ -174,12 +174,7 @@ def _triangulate(pts: np.ndarray, bone: np.ndarray, inside, bone_inside):
     tri = Delaunay(pts)
     simp = tri.simplices.astype(np.int64)
     nb = tri.neighbors.astype(np.int64)
-    vol, rho, cc = _tet_geometry(pts, simp)
-    neg = vol < 0
-    # swapping vertices 0 and 1 flips the orientation; neighbours are opposite-vertex indexed
-    simp[neg] = simp[neg][:, [1, 0, 2, 3]]
-    nb[neg] = nb[neg][:, [1, 0, 2, 3]]
-    vol, rho = np.abs(vol), np.abs(rho)
+    vol, rho, cc = _orient_tets(pts, simp, nb)
     return simp, nb, vol, rho, cc, _labels(pts, simp, bone, inside, bone_inside)
 
 
@@ -196,6 +191,11 @@ def _labels(pts: np.ndarray, simp: np.ndarray, bone: np.ndarray, inside, bone_in
         cand = np.flatnonzero(label == 1)
         label[cand[bone_inside(cen[cand])]] = 2
     return label
+
+
+def _clear_of_skin(x: np.ndarray, h: float, inside, skin_tree) -> np.ndarray:
+    """(n,) bool: where a free node may move to, inside the skin and at least 0.3 h off it."""
+    return inside(x) & (skin_tree.query(x, distance_upper_bound=0.3 * h)[0] > 0.3 * h)
 
 
 def _odt_step(pts: np.ndarray, kind: np.ndarray, h: float, tri, inside, skin_tree) -> None:
@@ -216,7 +216,7 @@ def _odt_step(pts: np.ndarray, kind: np.ndarray, h: float, tri, inside, skin_tre
     sl = np.linalg.norm(step, axis=1, keepdims=True)
     step *= np.minimum(1.0, 0.3 * h / np.maximum(sl, 1e-300))
     newp = pts[free] + step
-    okm = inside(newp) & (skin_tree.query(newp, distance_upper_bound=0.3 * h)[0] > 0.3 * h)
+    okm = _clear_of_skin(newp, h, inside, skin_tree)
     idx = np.flatnonzero(free)[okm]
     pts[idx] = newp[okm]
 
@@ -308,7 +308,7 @@ def _jiggle_free_nodes(pts: np.ndarray, kind: np.ndarray, simp: np.ndarray, rema
         step = rng.normal(size=(len(f), 3))
         step *= _JIGGLE * h / np.linalg.norm(step, axis=1, keepdims=True)
         newp = pts[f] + step
-        if not (inside(newp) & (skin_tree.query(newp, distance_upper_bound=0.3 * h)[0] > 0.3 * h)).all():
+        if not _clear_of_skin(newp, h, inside, skin_tree).all():
             left.append(t_id)
             continue
         pts[f] = newp

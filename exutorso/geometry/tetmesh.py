@@ -54,6 +54,18 @@ def _tet_geometry(nodes: np.ndarray, tets: np.ndarray):
     return vol, rho, p[:, 0] + np.where(np.isfinite(cc_rel), cc_rel, 0.0)
 
 
+def _orient_tets(nodes: np.ndarray, tets: np.ndarray, neighbors: np.ndarray | None = None):
+    """Orient ``tets`` positively in place (swapping vertices 0 and 1 flips a tet; the
+    ``neighbors``, indexed by opposite vertex, are swapped with them) and return their
+    volume, radius ratio (both positive) and circumcentre."""
+    vol, rho, cc = _tet_geometry(nodes, tets)
+    neg = vol < 0
+    tets[neg] = tets[neg][:, [1, 0, 2, 3]]
+    if neighbors is not None:
+        neighbors[neg] = neighbors[neg][:, [1, 0, 2, 3]]
+    return np.abs(vol), np.abs(rho), cc
+
+
 def _dihedral_angles(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(m, 6) interior dihedral angles [deg]."""
     p = nodes[tets]
