@@ -324,10 +324,18 @@ def print_table(rows: list[dict], summary: dict) -> None:
         print(f"{k}: {v}")
 
 
+def _n_tets(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"a size is a tissue.n_tets >= 1, got {text}")
+    return n
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=int, nargs="+", default=None,
-                    help="requested tissue.n_tets per run (default: the case's default, 50000, 100000)")
+    ap.add_argument("--sizes", type=_n_tets, nargs="+", default=None,
+                    help="requested tissue.n_tets per run (default: the case's default, 50000, 100000, 200000, "
+                         "400000)")
     ap.add_argument("--quick", action="store_true", help="default mesh only; no FD baseline, no SolveStatic reference")
     ap.add_argument("--case", default=str(CASE))
     ap.add_argument("--set", action="append", default=[], help="extra case override (repeatable)")
