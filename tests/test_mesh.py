@@ -424,3 +424,31 @@ def test_jiggle_step_and_limits():
     left = mesher._jiggle_free_nodes(pts, kind, simp, np.array([0]), h, np.random.default_rng(0), nowhere,
                                      far_skin, moves, stats)
     assert left.tolist() == [0] and moves.tolist() == [1, 0, 0, 1, mesher._MAX_JIGGLES]
+
+
+def test_union_inside_test_is_the_or_of_overlapping_surfaces():
+    """The one-pass test for "inside any bone" counts ray crossings per surface: points in
+    the overlap of two surfaces (an even total of crossings) are inside, and the answer is
+    the OR of the single-surface tests and of trimesh's containment everywhere."""
+    from exutorso.geometry.surface import _InsideTest, _UnionInsideTest
+
+    a = trimesh.creation.box(extents=[0.2, 0.2, 0.2])
+    b = trimesh.creation.icosphere(subdivisions=2, radius=0.12)
+    b.apply_translation([0.1, 0.05, 0.08])   # overlaps a
+    c = trimesh.creation.box(extents=[0.05, 0.05, 0.3])
+    c.apply_translation([-0.3, 0.0, 0.0])    # apart from both, its ray column under a's
+    meshes = [a, b, c]
+    rng = np.random.default_rng(4)
+    q = rng.uniform([-0.4, -0.2, -0.3], [0.3, 0.25, 0.3], size=(20000, 3))
+    q = np.vstack([q, [[0.07, 0.04, 0.06]]])  # in the overlap
+    got = _UnionInsideTest(meshes)(q)
+    single = np.zeros(len(q), dtype=bool)
+    for m in meshes:
+        single |= _InsideTest(m.vertices, m.faces)(q)
+    ref = np.zeros(len(q), dtype=bool)
+    for m in meshes:
+        ref |= m.contains(q)
+    assert got[-1] and np.array_equal(got, single) and np.array_equal(got, ref)
+    both = a.contains(q) & b.contains(q)
+    assert both.sum() > 50 and got[both].all()
+    assert not _UnionInsideTest([])(q).any()

@@ -47,7 +47,7 @@ import trimesh
 from scipy.spatial import Delaunay, cKDTree
 
 from .local_delaunay import retriangulate
-from .surface import _check_closed, _dense_surface_sample, _InsideTest, _poisson_select
+from .surface import _check_closed, _dense_surface_sample, _InsideTest, _poisson_select, _UnionInsideTest
 from .tetmesh import _TET_FACES, RADIUS_RATIO_FLOOR, TetMesh, _orient_tets, mesh_quality
 
 log = logging.getLogger(__name__)
@@ -149,18 +149,10 @@ def _fill_points(skin, bp: np.ndarray, h: float, inside, skin_tree, bone_meshes)
         fill = fill[d > _FILL_BONE_GAP * h]
     if bone_meshes is None:
         return fill, None
-    testers = [_InsideTest(m.vertices, m.faces) for m in bone_meshes]
+    bone_inside = _UnionInsideTest(bone_meshes)
     bcloud = np.vstack([_dense_surface_sample(m, h / 6, seed=7) for m in bone_meshes])
     far = cKDTree(bcloud).query(fill, distance_upper_bound=_FILL_BONE_GAP * h)[0] > _FILL_BONE_GAP * h
-    for t in testers:
-        far &= ~t(fill)
-
-    def bone_inside(x):
-        r = np.zeros(len(x), dtype=bool)
-        for t in testers:
-            r |= t(x)
-        return r
-
+    far &= ~bone_inside(fill)
     return fill[far], bone_inside
 
 

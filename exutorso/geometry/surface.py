@@ -18,10 +18,14 @@ class _InsideTest:
     or vertex is not counted twice.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, axis: int = 2):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, axis: int = 2, owner: np.ndarray | None = None):
         v = np.asarray(vertices, dtype=float)
         f = np.asarray(faces, dtype=np.int64)
         self.axis = axis
+        # with ``owner`` (the closed surface each face belongs to), a point is inside when it
+        # is inside any of the surfaces: the crossings are counted per surface
+        self.owner = None if owner is None else np.asarray(owner, dtype=np.int64)
+        self.n_groups = 1 if owner is None or not len(owner) else int(self.owner.max()) + 1
         self.uv = [k for k in range(3) if k != axis]
         tri = v[f]  # (f, 3, 3)
         # a point outside the surface's bounding box is outside (no crossings to count)
@@ -95,9 +99,38 @@ class _InsideTest:
             with np.errstate(divide="ignore", invalid="ignore"):
                 z = (w0 * hh[:, 0] + w1 * hh[:, 1] + w2 * hh[:, 2]) / d
             hit = inside & (z > qh[qi])
-            crossings += np.bincount(qi[hit], minlength=len(q))
+            if self.owner is None:
+                crossings += np.bincount(qi[hit], minlength=len(q))
+            else:  # (query, surface) pairs crossed an odd number of times
+                key, cnt_k = np.unique(qi[hit] * self.n_groups + self.owner[t[hit]], return_counts=True)
+                crossings[key[cnt_k % 2 == 1] // self.n_groups] = 1
             lo_q = hi_q
         return (crossings % 2) == 1
+
+
+class _UnionInsideTest:
+    """Exact test for lying inside any of several closed triangle surfaces (the bones):
+    one :class:`_InsideTest` over all their triangles, whose ray crossings are counted per
+    surface, so a point is inside when its ray crosses some one surface an odd number of
+    times (the surfaces may overlap). One test instead of one per bone: the mesher labels
+    every tet of every triangulation with it (at the default mesh, 42 bone tests per
+    labelling took 0.27 s of the 1.3 s mesher).
+    """
+
+    def __init__(self, meshes):
+        verts, faces, owner, off = [], [], [], 0
+        for k, m in enumerate(meshes):
+            verts.append(np.asarray(m.vertices, dtype=float))
+            faces.append(np.asarray(m.faces, dtype=np.int64) + off)
+            owner.append(np.full(len(m.faces), k, dtype=np.int64))
+            off += len(m.vertices)
+        self.test = (_InsideTest(np.vstack(verts), np.vstack(faces), owner=np.concatenate(owner))
+                     if len(meshes) else None)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        if self.test is None:
+            return np.zeros(len(np.asarray(points).reshape(-1, 3)), dtype=bool)
+        return self.test(points)
 
 
 def _cross2(u: np.ndarray, v: np.ndarray) -> np.ndarray:
