@@ -110,6 +110,23 @@ def worker(args) -> dict:
         }
         out["plain_over_inexact"] = e1.timings["solve_s"] / out["equilibrium_s"]
 
+    if args.fast_variant and getattr(engine, "newton", None) == "fast" and getattr(engine, "reproducible", False):
+        # the same inexact Newton without PARDISO's reproducibility mode (solve.options.reproducible
+        # = false: parallel solves), median of the same number of repeats
+        from plugins.engines.exudyn_engine import ExudynEngine
+
+        fast = ExudynEngine(**{**{k: getattr(engine, k) for k in ExudynEngine.options}, "reproducible": False})
+        e2s = [fast.solve(model, settings) for _ in range(len(ts))]
+        e2 = e2s[-1]
+        out["not_reproducible"] = {
+            "equilibrium_s": statistics.median([e.timings["solve_s"] for e in e2s]), "converged": e2.converged,
+            "newton_iterations": e2.newton_iterations, "factorizations": e2.engine["factorizations"],
+            "pcg_iterations": (e2.engine.get("krylov") or {}).get("pcg_iterations"),
+            "newton_phases_s": {k: v for k, v in e2.timings.items() if k.startswith("newton_")},
+            "max_abs_dq_vs_reproducible": float(np.abs(e2.q - eq.q).max()),
+        }
+        out["not_reproducible_over_equilibrium"] = out["not_reproducible"]["equilibrium_s"] / out["equilibrium_s"]
+
     # the free tangent at the equilibrium: the engine's assembly (FreeTangent) and the
     # generic one (hessian restricted by fancy indexing), then factorisations of the
     # engine's
@@ -276,7 +293,7 @@ def _fmt(v, f="{:.3g}"):
 def print_table(rows: list[dict], summary: dict) -> None:
     cols = [("n_tets", "n_tets", "{}"), ("n_dof", "n_dof", "{}"), ("build_s", "build s", "{:.1f}"),
             ("mesh_s", "mesh s", "{:.1f}"), ("mesh_over_equilibrium", "mesh/eq", "{:.2f}"),
-            ("equilibrium_s", "equil s", "{:.2f}"), ("newton_iterations", "its", "{}"),
+            ("equilibrium_s", "equil s", "{:.2f}"), ("norep_s", "norep s", "{:.2f}"), ("newton_iterations", "its", "{}"),
             ("factorizations", "facts", "{}"), ("pcg", "pcg its", "{}"),
             ("time_per_iteration_s", "s/it", "{:.3f}"), ("fact_s", "fact s", "{:.3f}"),
             ("iteration_over_factorization", "it/fact", "{:.2f}"), ("fact1_s", "fact32 s", "{:.3f}"),
@@ -291,6 +308,7 @@ def print_table(rows: list[dict], summary: dict) -> None:
         r["fact1_s"] = r.get("factorization_single", {}).get("median_s")
         r["pcg"] = (r.get("krylov") or {}).get("pcg_iterations")
         r["plain_s"] = r.get("plain_newton", {}).get("equilibrium_s")
+        r["norep_s"] = r.get("not_reproducible", {}).get("equilibrium_s")
         sv = r.get("sensitivity_variants", {})
         r["sens_direct"] = sv.get("direct", {}).get("over_equilibrium")
         r["sens_pcg8"] = sv.get("pcg_1e-8", {}).get("over_equilibrium")
@@ -348,6 +366,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plain", action=argparse.BooleanOptionalAction, default=True,
                     help="also time plain Newton (a factorisation per iteration) up to --plain-max-tets")
     ap.add_argument("--plain-max-tets", type=int, default=110000)
+    ap.add_argument("--fast-variant", action=argparse.BooleanOptionalAction, default=True,
+                    help="also time the equilibrium with solve.options.reproducible = false (column 'norep s')")
     ap.add_argument("--solver-table-max-tets", type=int, default=110000,
                     help="the table of every linear solver on the tangent up to this size (SuperLU takes minutes above)")
     ap.add_argument("--exudyn-reference", action=argparse.BooleanOptionalAction, default=None,
@@ -387,6 +407,7 @@ def main(argv=None) -> int:
         cmd += ["--no-case"] if args.no_case else []
         cmd += ["--no-solver-table"] if args.no_solver_table else []
         cmd += [] if args.plain else ["--no-plain"]
+        cmd += [] if args.fast_variant else ["--no-fast-variant"]
         cmd += ["--exudyn-reference"] if (ref and is_default) else ["--no-exudyn-reference"]
         cmds[n] = cmd
     # --jobs 1 (default): one worker after the other; --jobs N: the largest size first, at most N
@@ -429,6 +450,10 @@ def main(argv=None) -> int:
                           ("mesh_s", "growth exponent meshing time ~ n_tets^k")):
             y = np.array([r[key] for r in ok], float)
             summary[name] = round(float(np.polyfit(np.log(nt), np.log(y), 1)[0]), 3)
+        if all("not_reproducible" in r for r in ok):
+            y = np.array([r["not_reproducible"]["equilibrium_s"] for r in ok], float)
+            name = "growth exponent equilibrium time, reproducible = false ~ n_tets^k"
+            summary[name] = round(float(np.polyfit(np.log(nt), np.log(y), 1)[0]), 3)
         for get, name in ((lambda r: r["factorization"]["median_s"], "one factorisation"),
                           (lambda r: r["factorization_single"]["median_s"], "one single-precision factorisation"),
                           (lambda r: r.get("tangent_assembly_s"), "one tangent assembly"),
@@ -443,6 +468,10 @@ def main(argv=None) -> int:
             b = base[0]
             summary[f"equilibrium exponent default mesh -> {r['n_tets']} tets"] = round(float(
                 np.log(r["equilibrium_s"] / b["equilibrium_s"]) / np.log(r["n_tets"] / b["n_tets"])), 3)
+            if "not_reproducible" in r and "not_reproducible" in b:
+                summary[f"equilibrium exponent default mesh -> {r['n_tets']} tets, reproducible = false"] = round(
+                    float(np.log(r["not_reproducible"]["equilibrium_s"] / b["not_reproducible"]["equilibrium_s"])
+                          / np.log(r["n_tets"] / b["n_tets"])), 3)
     summary["peak memory"] = "ru_maxrss of each size's fresh worker process (RSS high-water mark, MiB)"
     summary["repeats"] = ("equilibrium: median of 3 at the default mesh, 1 otherwise; one factorisation: "
                           f"median of {args.fact_repeats}; FD baseline, whole case, sensitivity: 1 run")

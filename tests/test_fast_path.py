@@ -329,6 +329,21 @@ def test_inexact_newton_falls_back_when_pcg_fails(model, settings, tangent, eq_d
     assert np.all(np.abs(eq.q - eq_direct.q)[free] <= bq)
 
 
+def test_not_reproducible_mode_gives_the_same_equilibrium(model, settings, tangent, eq_fast, eq_direct):
+    """``reproducible = false`` (PARDISO without its CNR mode, parallel solves) reaches the
+    same equilibrium within the solvers' residuals, and says so in the factorisation record."""
+    eq = ExudynEngine(reproducible=False).solve(model, settings)
+    assert eq.converged
+    if "pardiso" in AVAILABLE:
+        assert eq.engine["preconditioner"].info["reproducible"] is False
+        assert eq_fast.engine["preconditioner"].info["reproducible"] is True
+        assert eq_fast.engine["preconditioner"].info["factor_type"] == "LL^T"  # a stable equilibrium
+    bq, _, free = _bound(model, tangent, eq, eq_direct)
+    assert np.all(np.abs(eq.q - eq_direct.q)[free] <= bq)
+    with pytest.raises(ValueError, match="reproducible = 'no' must be true or false"):
+        ExudynEngine(reproducible="no")
+
+
 def test_engine_rejects_bad_precision():
     with pytest.raises(ValueError, match="factor_precision = 'half'; valid: 'double', 'single'"):
         ExudynEngine(factor_precision="half")

@@ -113,6 +113,40 @@ def test_factorisations_report_the_inertia(solver):
     assert F.info["inertia"] == {"positive": n - 3, "negative": 3}
 
 
+@pytest.mark.parametrize("precision", ["double", "single"])
+def test_pardiso_tries_cholesky_first_and_keeps_to_ldlt_after_an_indefinite_matrix(precision):
+    """PARDISO factorises a positive definite matrix by Cholesky (its success is the
+    inertia), an indefinite one by L D L^T; a Solver that met an indefinite matrix stays
+    with L D L^T for the next (positive definite) one, which it still solves right."""
+    if linalg.why_unavailable("pardiso"):
+        pytest.skip(linalg.why_unavailable("pardiso"))
+    rng = np.random.default_rng(3)
+    n = 80
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    w = np.linspace(1.0, 5.0, n)
+    Kp = sp.csr_matrix(Q @ np.diag(w) @ Q.T)
+    w_neg = w.copy()
+    w_neg[:2] = [-3.0, -0.7]
+    Kn = sp.csr_matrix(Q @ np.diag(w_neg) @ Q.T)
+    b = rng.standard_normal(n)
+    tol = 1e-10 if precision == "double" else 1e-4
+    S = linalg.Solver("pardiso", precision)
+    F = S.factorize(Kp)
+    assert F.info["factor_type"] == "LL^T" and F.info["inertia"] == {"positive": n, "negative": 0}
+    assert np.linalg.norm(Kp @ F.solve(b) - b) < tol * np.linalg.norm(b)
+    F = S.factorize(Kn)
+    assert F.info["factor_type"] == "LDL^T" and F.info["inertia"] == {"positive": n - 2, "negative": 2}
+    assert np.linalg.norm(Kn @ F.solve(b) - b) < tol * np.linalg.norm(b)
+    F = S.factorize(Kp)  # the solver remembers: no second failed Cholesky
+    assert F.info["factor_type"] == "LDL^T" and F.info["inertia"] == {"positive": n, "negative": 0}
+    assert F.info["reused_analysis"]
+    assert np.linalg.norm(Kp @ F.solve(b) - b) < tol * np.linalg.norm(b)
+    S.close()
+    # one-shot factorisations decide afresh
+    assert linalg.factorize(Kp, "pardiso").info["factor_type"] == "LL^T"
+    assert linalg.factorize(Kn, "pardiso").info["factor_type"] == "LDL^T"
+
+
 def test_lowest_mode_finds_a_negative_eigenvalue_far_from_zero():
     """A tangent with a small positive eigenvalue and a negative one further from zero: the
     nearest-zero search finds the positive one; the inertia tells, and the search goes on."""

@@ -9,8 +9,10 @@ and returns ``x`` of the same shape, in the units of ``b`` divided by those of `
 Solvers (``solver=`` by name, or ``"auto"``):
 
 * ``"pardiso"``: Intel MKL PARDISO through ``pypardiso`` (optional extra ``fast``),
-  symmetric indefinite mode (``mtype=-2``, Bunch-Kaufman pivoting with perturbation,
-  iterative refinement), upper triangle only, multithreaded;
+  upper triangle only, multithreaded: first as positive definite (``mtype=2``, a
+  Cholesky ``L L^T``), and where that fails (a non-positive pivot: the matrix is not
+  positive definite) in symmetric indefinite mode (``mtype=-2``, Bunch-Kaufman
+  pivoting with perturbation, iterative refinement), which a :class:`Solver` then keeps;
 * ``"cholmod"``: SuiteSparse CHOLMOD supernodal Cholesky through ``scikit-sparse``
   (needs the system library ``libsuitesparse-dev`` to build); positive definite only
   (a non-positive-definite matrix falls through to the next solver);
@@ -102,8 +104,9 @@ class Factorization:
     info     : {'solver', 'requested', 'n', 'nnz', 'factorize_s', 'skipped': [[name, reason], ...],
                'inertia'}; ``inertia`` is ``{'positive', 'negative'}`` (eigenvalue counts of
                ``K``, Sylvester's law on the factor's ``D``) when the solver knows it: PARDISO
-               (``iparm[21]``, ``iparm[22]`` of its Bunch-Kaufman ``L D L^T``, when no
-               pivot had to be perturbed), CHOLMOD (a
+               (a Cholesky factor, or ``iparm[21]``, ``iparm[22]`` of its Bunch-Kaufman
+               ``L D L^T``, when no pivot had to be perturbed; ``info['factor_type']``
+               says which: ``"LL^T"`` or ``"LDL^T"``), CHOLMOD (a
                Cholesky factor exists only for a positive definite ``K``) and ``dense``
                (an LDL^T); ``None`` for SuperLU
     """
@@ -145,8 +148,22 @@ class Factorization:
 
 
 # --------------------------------------------------------------- the solvers
-def _pardiso_solver():
-    """A ``PyPardisoSolver(mtype=-2)``; the MKL runtime is located once per process
+#: MKL PARDISO matrix types: real symmetric positive definite (Cholesky ``L L^T``) and real
+#: symmetric indefinite (Bunch-Kaufman ``L D L^T``). The positive definite one is tried first:
+#: on the torso tangents (positive definite at and near a stable equilibrium) it factorises
+#: 7 % faster and solves 18 % faster than the indefinite one with the same fill (one
+#: single-precision factorisation / solve at 213k tets: 1.83 s / 54 ms against 1.96 s /
+#: 66 ms; at the default mesh 23 ms / 1.8 ms against 28 ms / 2.2 ms), and its success is the
+#: proof of positive definiteness that the stability checks need.
+PARDISO_SPD, PARDISO_INDEFINITE = 2, -2
+
+
+class _NotPositiveDefinite(RuntimeError):
+    """PARDISO's Cholesky met a non-positive pivot (error -4 with ``mtype = 2``)."""
+
+
+def _pardiso_solver(mtype: int = PARDISO_INDEFINITE):
+    """A ``PyPardisoSolver(mtype)``; the MKL runtime is located once per process
     (pypardiso otherwise searches ``sys.prefix`` on every construction, ~0.1 s)."""
     import os
 
@@ -157,7 +174,7 @@ def _pardiso_solver():
     os.environ.setdefault("KMP_BLOCKTIME", "0")
     from pypardiso import PyPardisoSolver
 
-    ps = PyPardisoSolver(mtype=-2)
+    ps = PyPardisoSolver(mtype=mtype)
     if "PYPARDISO_MKL_RT" not in os.environ and getattr(ps.libmkl, "_name", None):
         os.environ["PYPARDISO_MKL_RT"] = ps.libmkl._name
     return ps
@@ -190,6 +207,8 @@ def _pardiso_call(ps, phase: int, A: sp.csr_matrix, ia: np.ndarray, ja: np.ndarr
         ctypes.byref(ctypes.c_int32(1 if bf.ndim == 1 else bf.shape[1])), ps.iparm.ctypes.data_as(i32),
         ctypes.byref(ctypes.c_int32(int(ps.msglvl))), bf.ctypes.data_as(ctypes.c_void_p),
         x.ctypes.data_as(ctypes.c_void_p), ctypes.byref(err))
+    if err.value == -4 and ps.mtype == PARDISO_SPD:
+        raise _NotPositiveDefinite(f"pardiso phase {phase}: not positive definite (error -4 with mtype 2)")
     if err.value != 0:
         raise RuntimeError(f"pardiso phase {phase}: error {err.value}")
     return np.ascontiguousarray(x)
@@ -227,46 +246,78 @@ def _mkl_threads(ps) -> int:
         return 1
 
 
-def _pardiso_params(ps, single: bool) -> None:
-    """Set every parameter of the handle (``iparm[0] = 1``): MKL's defaults for
-    ``mtype = -2`` (METIS ordering, 1e-8 pivot perturbation, Bunch-Kaufman pivoting, no
-    scaling or matching, iterative refinement when pivots were perturbed), single precision
+def _pardiso_params(ps, single: bool, reproducible: bool = True) -> None:
+    """Set every parameter of the handle (``iparm[0] = 1``): MKL's defaults for the
+    handle's ``mtype`` (METIS ordering; for ``-2`` 1e-8 pivot perturbation and
+    Bunch-Kaufman pivoting, no scaling or matching, iterative refinement when pivots were
+    perturbed; for ``2`` no pivoting and 1e-7 perturbation), single precision
     on request (``iparm[27] = 1``), and PARDISO's conditional numerical reproducibility
     (``iparm[33]`` = the number of threads): with threads, the default mode sums in an order
     that depends on the thread timing, so two runs of one case differed in the last bits
     from Newton iteration 3 on; in CNR mode they are bit-identical for a fixed thread count
-    (``tests/test_fast_path.py``)."""
+    (``tests/test_robustness.py``). CNR costs speed: it makes the solve phase sequential
+    (measured on 2 cores at 213k tets, single precision: a solve 54 ms against 25 ms, a
+    factorisation 1.87 s against 1.56 s). ``reproducible = False`` turns it off and uses the
+    parallel forward/backward solve (``iparm[24] = 2``): faster, and two runs then differ in
+    the last bits (the solves and factorisations are not deterministic: 2 distinct results
+    in 60 factorisations of one matrix at the default mesh)."""
     ps.iparm[:] = 0
     ps.iparm[0] = 1    # parameters supplied
     ps.iparm[1] = 2    # nested dissection (METIS); the parallel one (3) would rule out CNR
-    ps.iparm[9] = 8    # pivot perturbation 1e-8
+    indefinite = ps.mtype == PARDISO_INDEFINITE
+    ps.iparm[9] = 8 if indefinite else 7  # pivot perturbation 1e-8 (1e-7)
     ps.iparm[17] = -1  # report the factor's non-zeros
-    ps.iparm[20] = 1   # Bunch-Kaufman pivoting
+    ps.iparm[20] = 1 if indefinite else 0  # Bunch-Kaufman pivoting
     ps.iparm[27] = 1 if single else 0
-    ps.iparm[33] = _mkl_threads(ps)  # CNR mode
+    ps.iparm[24] = 0 if reproducible else 2  # parallel forward/backward solve (not in CNR mode)
+    ps.iparm[33] = _mkl_threads(ps) if reproducible else 0  # CNR mode
 
 
-def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "double"):
+def _pardiso_factor(A: sp.csr_matrix, cache: dict | None, precision: str, mtype: int, reproducible: bool = True):
+    """Factorise ``A`` (the upper triangle, in the factor's precision) as ``mtype``; with a
+    cache, the handle (ordering, symbolic analysis) is reused for the same pattern,
+    precision and type. Returns ``(ps, ia, ja)``; raises :class:`_NotPositiveDefinite`."""
+    if (cache is not None and "ps" in cache and cache.get("precision") == precision
+            and cache["ps"].mtype == mtype and _same_pattern(cache, A)):
+        ps, ia, ja = cache["ps"], cache["ia"], cache["ja"]
+        _pardiso_call(ps, 22, A, ia, ja, np.zeros(A.shape[0], A.dtype))  # numerical factorisation only
+        cache["reused"] = True
+        return ps, ia, ja
+    if cache is not None and "ps" in cache:
+        cache.pop("ps").free_memory(everything=True)
+    ps = _pardiso_solver(mtype)
+    _pardiso_params(ps, precision == "single", reproducible)
+    ia = (A.indptr + 1).astype(np.int32)
+    ja = (A.indices + 1).astype(np.int32)
+    try:
+        _pardiso_call(ps, 12, A, ia, ja, np.zeros(A.shape[0], A.dtype))  # analysis + numerical factorisation
+    except Exception:
+        ps.free_memory(everything=True)
+        raise
+    if cache is not None:
+        cache.update(ps=ps, ia=ia, ja=ja, indptr=A.indptr.copy(), indices=A.indices.copy(), reused=False,
+                     precision=precision)
+    return ps, ia, ja
+
+
+def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "double", reproducible: bool = True):
     A = _upper(K, cache)
     single = precision == "single"
     if single:  # PARDISO reads the matrix and right-hand sides in the factor's precision
         A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
-    reused = False
-    if cache is not None and "ps" in cache and cache.get("precision") == precision and _same_pattern(cache, A):
-        ps, ia, ja = cache["ps"], cache["ia"], cache["ja"]
-        _pardiso_call(ps, 22, A, ia, ja, np.zeros(A.shape[0], A.dtype))  # numerical factorisation only
-        reused = cache["reused"] = True
-    if not reused:
-        if cache is not None and "ps" in cache:
-            cache.pop("ps").free_memory(everything=True)
-        ps = _pardiso_solver()
-        _pardiso_params(ps, single)
-        ia = (A.indptr + 1).astype(np.int32)
-        ja = (A.indices + 1).astype(np.int32)
-        _pardiso_call(ps, 12, A, ia, ja, np.zeros(A.shape[0], A.dtype))  # analysis + numerical factorisation
+    # Cholesky first; a matrix that is not positive definite is factorised as indefinite,
+    # and a Solver (a Newton loop) that met one stays indefinite (a failed Cholesky costs
+    # up to a factorisation)
+    try:
+        if cache is not None and cache.get("indefinite"):
+            raise _NotPositiveDefinite("an earlier matrix of this solver was not positive definite")
+        ps, ia, ja = _pardiso_factor(A, cache, precision, PARDISO_SPD, reproducible)
+    except _NotPositiveDefinite:
         if cache is not None:
-            cache.update(ps=ps, ia=ia, ja=ja, indptr=A.indptr.copy(), indices=A.indices.copy(), reused=False,
-                         precision=precision)
+            cache["indefinite"] = True
+            if "ps" in cache and cache["ps"].mtype == PARDISO_SPD:
+                cache.pop("ps").free_memory(everything=True)
+        ps, ia, ja = _pardiso_factor(A, cache, precision, PARDISO_INDEFINITE, reproducible)
 
     if single:
         def solve(b):
@@ -278,11 +329,15 @@ def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "doub
     def release():
         ps.free_memory(everything=True)
 
-    # the inertia of the factorised matrix (MKL reports it for mtype = -2 after phase 22);
-    # unknown when pivots were perturbed (a (nearly) singular matrix: a zero pivot set to
-    # +-1e-8 of the largest would count as a sign)
+    # the inertia: a Cholesky factor exists only for a positive definite matrix; for the
+    # indefinite type MKL reports it after phase 22. Unknown when pivots were perturbed (a
+    # (nearly) singular matrix: a zero pivot set to +-1e-8 of the largest would count as a sign)
+    solve.factor_type = "LL^T" if ps.mtype == PARDISO_SPD else "LDL^T"
     if int(ps.iparm[13]) == 0:
-        solve.inertia = {"positive": int(ps.iparm[21]), "negative": int(ps.iparm[22])}
+        if ps.mtype == PARDISO_SPD:
+            solve.inertia = {"positive": int(A.shape[0]), "negative": 0}
+        else:
+            solve.inertia = {"positive": int(ps.iparm[21]), "negative": int(ps.iparm[22])}
     return solve, (None if cache is not None else release)
 
 
@@ -362,19 +417,22 @@ class Solver:
     numerical factorisation is redone. A solver holds one factorisation at a time: the
     :class:`Factorization` a call returns is valid until the next call.
     ``info['reused_analysis']`` says whether the analysis was reused.
+    ``reproducible = False`` gives up PARDISO's bit-for-bit reproducibility for speed (see
+    :func:`_pardiso_params`; the other solvers are deterministic either way).
     """
 
-    def __init__(self, solver: str = "auto", precision: str = "double"):
+    def __init__(self, solver: str = "auto", precision: str = "double", reproducible: bool = True):
         if solver != "auto" and solver not in SOLVERS:
             raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
         if precision not in PRECISIONS:
             raise ValueError(f"precision {precision!r}; valid: " + ", ".join(repr(p) for p in PRECISIONS))
         self.solver = solver
         self.precision = precision
+        self.reproducible = bool(reproducible)
         self._cache: dict[str, dict] = {}
 
     def factorize(self, K) -> Factorization:
-        return _factorize(K, self.solver, self._cache, self.precision)
+        return _factorize(K, self.solver, self._cache, self.precision, self.reproducible)
 
     def close(self) -> None:
         """Free the cached factorisations."""
@@ -434,7 +492,8 @@ class HeldFactor:
         return f"HeldFactor({self.info.get('solver')}, {self.info.get('precision')}, n={self.n})"
 
 
-def _factorize(K, solver: str, caches: dict | None, precision: str = "double") -> Factorization:
+def _factorize(K, solver: str, caches: dict | None, precision: str = "double",
+               reproducible: bool = True) -> Factorization:
     if solver != "auto" and solver not in SOLVERS:
         raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
     if not (sp.issparse(K) and K.format == "csr" and K.dtype == np.float64):
@@ -453,7 +512,7 @@ def _factorize(K, solver: str, caches: dict | None, precision: str = "double") -
         t0 = time.perf_counter()
         try:
             if name == "pardiso":
-                solve, release = _pardiso(K, cache, precision)
+                solve, release = _pardiso(K, cache, precision, reproducible)
             else:
                 solve, release = _FACTOR[name](K, cache)
         except Exception as e:  # a solver-specific failure: try the next one
@@ -468,6 +527,9 @@ def _factorize(K, solver: str, caches: dict | None, precision: str = "double") -
                 "reused_analysis": bool(cache.get("reused", False)) if cache is not None else False,
                 "precision": precision if name == "pardiso" else "double",
                 "inertia": getattr(solve, "inertia", None)}
+        if name == "pardiso":
+            info["factor_type"] = solve.factor_type
+            info["reproducible"] = bool(reproducible)
         return Factorization(name, solve, n, info, release)
     raise LinalgError(f"linalg.factorize: no solver could factorise the {n} x {n} matrix: "
                       + "; ".join(r for _, r in skipped))
@@ -484,28 +546,40 @@ def pcg(K, b: np.ndarray, precondition: Callable[[np.ndarray], np.ndarray], eta:
     preconditioner, is then not positive definite)."""
     b = np.asarray(b, dtype=float)
     x = np.zeros_like(b)
-    tol = eta * np.linalg.norm(b)
+    tol = eta * _norm(b)
     if tol == 0.0:
         return (x, 0) if not np.any(b) else (None, 0)
     r = b.copy()
     z = precondition(r)
     p = z.copy()
-    rz = r @ z
+    rz = _dot(r, z)
     for k in range(1, maxit + 1):
         Kp = K @ p
-        pKp = p @ Kp
+        pKp = _dot(p, Kp)
         if not (pKp > 0.0 and rz > 0.0):
             return None, k
         a = rz / pKp
         x += a * p
         r -= a * Kp
-        if np.linalg.norm(r) <= tol:
+        if _norm(r) <= tol:
             return x, k
         z = precondition(r)
-        rz, rz_old = r @ z, rz
+        rz, rz_old = _dot(r, z), rz
         p *= rz / rz_old
         p += z
     return None, maxit
+
+
+def _dot(u: np.ndarray, v: np.ndarray) -> float:
+    """``u . v`` of two vectors without BLAS: a threaded BLAS (OpenBLAS, numpy's) keeps its
+    threads spinning for a while after each call, and on 2 cores they then take the core
+    that PARDISO's next parallel solve or factorisation needs (measured in PCG at 213k tets:
+    57 ms per iteration with ``u @ v``, 35 ms without, when PARDISO solves in parallel)."""
+    return float(np.einsum("i,i->", u, v))
+
+
+def _norm(u: np.ndarray) -> float:
+    return float(np.sqrt(_dot(u, u)))
 
 
 def solve(K, b: np.ndarray, solver: str = "auto") -> np.ndarray:

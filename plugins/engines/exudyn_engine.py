@@ -299,7 +299,7 @@ MAX_CUTS = 5
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
                 max_halvings: int = 30, max_growth: float = 10.0, max_load_steps: int = 200,
                 reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30,
-                max_cuts: int = MAX_CUTS, path_monitor: str = "auto") -> dict:
+                max_cuts: int = MAX_CUTS, path_monitor: str = "auto", reproducible: bool = True) -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
@@ -378,7 +378,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     energy_search = asm.contact is not None
     tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
     precision = factor_precision if reuse else "double"
-    lsolver = linalg.Solver(linear_solver, precision)  # reuses the ordering/analysis across iterations
+    lsolver = linalg.Solver(linear_solver, precision, reproducible)  # reuses the ordering/analysis across iterations
     solvers_used: dict[str, int] = {}
     skipped: dict[str, str] = {}
     iterations, factorizations, halvings = 0, 0, 0
@@ -442,7 +442,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             if dq is None and prev["F"].info["precision"] == "single":
                 # not a good enough preconditioner in single precision: double from here on
                 lsolver.close()
-                lsolver = linalg.Solver(linear_solver, "double")
+                lsolver = linalg.Solver(linear_solver, "double", reproducible)
                 kry["precision"] = "double (single fell short)"
                 factorize(K)
                 dq = krylov(K, rhs, eta)
@@ -554,7 +554,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
     if contact is not None and not contact.continuing:  # a new put-on: anchors where the skin is, no friction
         contact.reset(asm.pair_points(q))
-    probe_solver = linalg.Solver(linear_solver, "double")  # its own factorisations (the loop keeps its own)
+    probe_solver = linalg.Solver(linear_solver, "double", reproducible)  # its own factorisations (the loop keeps its own)
 
     def path_probe(qp, tp, state):
         """The stiffness along the load at an equilibrium (:func:`exutorso.solve.loadpath.stiffness_probe`):
@@ -809,7 +809,14 @@ class ExudynEngine:
       every accepted step of a path that goes well (a record of the stiffness along the
       whole path, ``solver.load_path``; one factorisation per load step more);
       ``"off"``: the step control of Exudyn's ``adaptiveStep`` alone (cut, at most
-      ``MAX_CUTS`` times in a row), no check.
+      ``MAX_CUTS`` times in a row), no check;
+    * ``reproducible``: ``true`` (default): PARDISO in its conditional numerical
+      reproducibility mode, so that two runs of a case on the same machine and thread
+      count are bit-for-bit identical; ``false``: without it, and with PARDISO's parallel
+      forward/backward solve: the preconditioner solves are about twice as fast on 2
+      cores at 200k tets (an equilibrium there about 20 % faster, see ``benchmarks/``), and
+      two runs agree to the solver tolerance but not in every bit. For large meshes and
+      studies where bit-identity does not matter.
 
     A converged fast Newton solve keeps its last factorisation with the equilibrium
     (``Equilibrium.engine["preconditioner"]``, an :class:`exutorso.solve.linalg.HeldFactor`,
@@ -818,16 +825,17 @@ class ExudynEngine:
     """
 
     name = "exudyn"
-    version = "0.6.0"
+    version = "0.7.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
     warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
-               "factor_precision": "single", "pcg_max_iterations": 30, "path_monitor": "auto"}
+               "factor_precision": "single", "pcg_max_iterations": 30, "path_monitor": "auto",
+               "reproducible": True}
     parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
 
     def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
                  reuse_factorization: bool = True, factor_precision: str = "single",
-                 pcg_max_iterations: int = 30, path_monitor: str = "auto"):
+                 pcg_max_iterations: int = 30, path_monitor: str = "auto", reproducible: bool = True):
         from exutorso.solve import linalg
 
         if threads < 1:
@@ -851,6 +859,9 @@ class ExudynEngine:
         if path_monitor not in ("auto", "always", "off"):
             raise ValueError(f"exudyn engine: path_monitor = {path_monitor!r}; valid: 'auto', 'always', 'off'")
         self.path_monitor = path_monitor
+        if not isinstance(reproducible, bool):
+            raise ValueError(f"exudyn engine: reproducible = {reproducible!r} must be true or false")
+        self.reproducible = reproducible
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:
         return ExudynSystem(model, settings or SolveSettings(), self.threads)
@@ -867,7 +878,8 @@ class ExudynEngine:
         if self.newton == "fast":
             out = newton_fast(system, settings, self.linear_solver, reuse=self.reuse_factorization,
                               factor_precision=self.factor_precision,
-                              pcg_max_iterations=self.pcg_max_iterations, path_monitor=self.path_monitor)
+                              pcg_max_iterations=self.pcg_max_iterations, path_monitor=self.path_monitor,
+                              reproducible=self.reproducible)
             t_solve = time.perf_counter() - t0
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
