@@ -55,6 +55,9 @@ SCHEMA: dict[str, Any] = {
         "skin": "",
         "skin_units": "m",
         "bone_sample_spacing": 0.0,
+        # seed of the mesher's random choices (skin samples, late repair moves): another seed
+        # is another realisation of the same mesh size (scatter studies, scripts/convergence.py)
+        "mesh_seed": 0,
         # material regions by anatomy: name -> {material, options, young_pa, poisson,
         # near_spine_m, levels} (see exutorso/mechanics/regions.py)
         "regions": {},
@@ -381,6 +384,9 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     if isinstance(t["refine"], bool) or not isinstance(t["refine"], int) or not 0 <= t["refine"] <= 4:
         raise CaseError(f"{where}: tissue.refine = {t['refine']!r}; valid: an integer 0-4 (uniform refinements "
                         "of the generated mesh, each one 8x the tets)")
+    if isinstance(t["mesh_seed"], bool) or not isinstance(t["mesh_seed"], int) or t["mesh_seed"] < 0:
+        raise CaseError(f"{where}: tissue.mesh_seed = {t['mesh_seed']!r}; valid: an integer >= 0 (the seed of "
+                        "the mesher's random choices; 0 gives the shipped meshes)")
     if t["element"] not in ("tet4", "tet10"):
         raise CaseError(f"{where}: tissue.element = {t['element']!r}; valid: 'tet4' (linear), 'tet10' (quadratic)")
     if t["skin_units"] not in ("m", "cm", "mm"):

@@ -238,7 +238,8 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     edge = meshing.edge_for_tets(float(skin.volume), t["n_tets"])
     spacing = t["bone_sample_spacing"] or edge
     pts, bidx = meshing.sample_bones(subject, spacing)
-    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones])
+    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
+                                   seed=t["mesh_seed"])
     if t["refine"]:  # nested refinement: every tet into 8, boundary nodes onto skin and bones
         from .geometry.refine import refine
 

@@ -13,6 +13,10 @@ as a power of h, which the scatter between meshes generated afresh hides):
     .venv/bin/python scripts/convergence.py cases/scoliosis.toml --nested 4000 --levels 0 1 2 \\
         --out runs/convergence_nested --set sensitivity.enabled=false --keep-runs
 
+How far one mesh of the default size may be from the limit by the chance of its
+realisation (the same size with other mesher seeds, tissue.mesh_seed): add
+--realisations K (the default mesh and K-1 other seeds).
+
 Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
 directory DIR/runs/n<N>; prints the table. With --keep-runs --reuse a mesh already solved
 for the same resolved case in DIR/runs is read back (to add a finer mesh to a study).
@@ -41,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, metavar="DIR", help="output folder")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="case override (as for exutorso run), repeatable")
+    ap.add_argument("--realisations", type=int, default=1, metavar="K",
+                    help="also run the default mesh's size with K-1 other mesher seeds (tissue.mesh_seed) and "
+                         "report the spread of the K realisations against the extrapolation (default 1)")
     ap.add_argument("--keep-runs", action="store_true", help="also write each mesh's run directory")
     ap.add_argument("--reuse", action="store_true",
                     help="with --keep-runs: read back a mesh whose run directory holds the same resolved case")
@@ -50,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.reuse and not args.keep_runs:
             raise ValueError("--reuse needs --keep-runs (the run directories are what is reused)")
         study = convergence_study(case, args.sizes, nested=args.nested, levels=args.levels, out_dir=args.out if args.keep_runs else None,
-                                  progress=lambda m: print(m, flush=True), reuse=args.reuse)
+                                  progress=lambda m: print(m, flush=True), reuse=args.reuse,
+                                  realisations=args.realisations)
     except (et.CaseError, ValueError, RuntimeError) as exc:
         print(f"convergence: {exc}", file=sys.stderr)
         return 2

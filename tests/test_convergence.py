@@ -112,3 +112,37 @@ def test_script_needs_three_sizes(tmp_path, monkeypatch, capsys):
                    monkeypatch)
     assert code == 2
     assert "at least three distinct mesh sizes" in capsys.readouterr().err
+
+
+def test_realisations_of_the_default_mesh(tmp_path, monkeypatch, capsys):
+    """--realisations 3: the default size with mesher seeds 0, 1, 2; their spread is
+    reported and each is compared with the extrapolation like the default mesh."""
+    out = tmp_path / "conv"
+    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
+            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--realisations", "3"]
+    assert _script(args, monkeypatch) == 0
+    text = capsys.readouterr().out
+    rows = list(csv.DictReader((out / "convergence.csv").read_text().splitlines()))
+    assert [(r["mesh"], r["mesh_seed"]) for r in rows] == [
+        ("2000", "0"), ("3000", "0"), ("4500", "0"), ("3000s1", "1"), ("3000s2", "2")]
+    data = json.loads((out / "convergence.json").read_text())
+    rec = data["realisations"]["max_vertebra_displacement_mm"]
+    vals = [float(r["max_vertebra_displacement_mm"]) for r in rows if r["n_tets_requested"] == "3000"]
+    assert rec["n"] == 3 and rec["seeds"] == [0, 1, 2] and rec["values"] == vals
+    assert len(set(vals)) == 3  # three different meshes
+    assert rec["min"] <= rec["mean"] <= rec["max"] and rec["sd"] > 0
+    assert abs(rec["sd_rel"] - np.std(vals, ddof=1) / np.mean(vals)) < 1e-12
+    q = data["quantities"]["max_vertebra_displacement_mm"]
+    if q["extrapolated"] is not None:
+        assert rec["differences"] == [q["difference"][k] for k in ("3000", "3000s1", "3000s2")]
+        assert 0 <= rec["within_target"] <= 3
+    assert "3 realisations of the default mesh (mesh seeds [0, 1, 2])" in text
+    assert _script(args[:-1] + ["0"], monkeypatch) == 2
+    assert "realisations = 0 must be an integer >= 1" in capsys.readouterr().err
+
+
+def test_mesh_seed_is_validated():
+    case = ROOT / "cases" / "scoliosis_pads.toml"
+    for bad in ("-1", "1.5", "true"):
+        with pytest.raises(et.CaseError, match="tissue.mesh_seed"):
+            et.load_case(case, overrides=[f"tissue.mesh_seed={bad}"])

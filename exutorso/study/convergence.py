@@ -160,12 +160,15 @@ class MeshRun:
     cpu_s: float = math.nan
     is_default: bool = False
     refine: int = 0
+    mesh_seed: int = 0
 
     @property
     def key(self) -> int | str:
-        """The mesh's name in the tables: its requested ``n_tets``, and ``"<n>r<k>"`` for the
-        ``k``-th uniform refinement of that mesh."""
-        return self.n_tets_requested if self.refine == 0 else f"{self.n_tets_requested}r{self.refine}"
+        """The mesh's name in the tables: its requested ``n_tets``, ``"<n>r<k>"`` for the
+        ``k``-th uniform refinement of that mesh and ``"<n>s<j>"`` for the realisation of
+        that size with mesher seed ``j`` (``tissue.mesh_seed``; the case's own seed has no suffix)."""
+        key = self.n_tets_requested if self.refine == 0 else f"{self.n_tets_requested}r{self.refine}"
+        return key if not self.mesh_seed else f"{key}s{self.mesh_seed}"
 
 
 @dataclass
@@ -178,13 +181,15 @@ class Study:
     runs: list[MeshRun]
     analysis: dict[str, dict[str, Any]] = field(default_factory=dict)
     nested: dict[str, Any] | None = None
+    #: per quantity, the spread of the default mesh's realisations (``realisations``)
+    realisations: dict[str, dict[str, Any]] | None = None
 
     def rows(self) -> list[dict[str, Any]]:
         """One flat dict per mesh (the CSV rows), coarse to fine."""
         out = []
         for r in self.runs:
             row: dict[str, Any] = {"mesh": r.key, "n_tets_requested": r.n_tets_requested, "refine": r.refine,
-                                   "n_tets": r.n_tets,
+                                   "mesh_seed": r.mesh_seed, "n_tets": r.n_tets,
                                    "n_nodes": r.n_nodes, "n_dof": r.n_dof, "h_mm": 1e3 * r.h_m,
                                    "default": r.is_default, "converged": r.converged,
                                    "solve_s": r.solve_s, "total_s": r.total_s, "cpu_s": r.cpu_s}
@@ -200,7 +205,7 @@ class Study:
 
     def to_dict(self) -> dict[str, Any]:
         return {"case": self.case, "element": self.element, "default_n_tets": self.default_n_tets,
-                "nested": self.nested, "meshes": self.rows(),
+                "nested": self.nested, "meshes": self.rows(), "realisations": self.realisations,
                 "quantities": {k: {kk: vv for kk, vv in v.items() if kk != "difference"} | {
                     "difference": {str(n): d for n, d in v["difference"].items()}}
                     for k, v in self.analysis.items()}}
@@ -241,19 +246,29 @@ def _analyse(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
 
 def _mesh_record(path: Path, case_text: str) -> MeshRun | None:
     """The :class:`MeshRun` stored in a run directory by an earlier study of the same case
-    (``case.resolved.toml`` identical), or None."""
+    (its ``case.resolved.toml`` resolves, with today's defaults for keys added since, to the
+    same case), or None."""
     import json
+    import tomllib
+
+    from ..case import dumps_toml, validate
 
     rec, toml = path / "convergence_mesh.json", path / "case.resolved.toml"
     if not (rec.is_file() and toml.is_file() and (path / "result.json").is_file()):
         return None
-    if toml.read_text() != case_text:
-        return None
+    text = toml.read_text()
+    if text != case_text:
+        try:  # an older run: a key added later (with its default) is the same case
+            text = dumps_toml(validate(tomllib.loads(text), where=str(toml), path=toml).data)
+        except Exception:  # noqa: BLE001 - a case that no longer validates is not the same case
+            return None
+        if text != case_text:
+            return None
     return MeshRun(**json.loads(rec.read_text()))
 
 
 def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default: bool, run_dir: Path | None,
-                reuse: bool, progress: Callable[[str], None] | None) -> tuple[MeshRun, Any]:
+                reuse: bool, progress: Callable[[str], None] | None, seed: int | None = None) -> tuple[MeshRun, Any]:
     """Run ``case`` on one mesh (``tissue.n_tets = n`` refined ``refine`` times); returns the
     row and the run (None when read back from ``run_dir``)."""
     from dataclasses import asdict
@@ -262,8 +277,10 @@ def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default
     from ..results import write_json
     import exutorso as et
 
-    c = case.with_overrides({"tissue.n_tets": n, "tissue.refine": refine, **overrides})
-    label = f"n_tets {n:>7d}" + (f" refined {refine}x" if refine else "")
+    c = case.with_overrides({"tissue.n_tets": n, "tissue.refine": refine, **overrides,
+                             **({} if seed is None else {"tissue.mesh_seed": seed})})
+    seed = int(c.data["tissue"]["mesh_seed"])
+    label = f"n_tets {n:>7d}" + (f" refined {refine}x" if refine else "") + (f" mesh seed {seed}" if seed else "")
     old = _mesh_record(run_dir, dumps_toml(c.data)) if (reuse and run_dir is not None) else None
     if old is not None:
         old.is_default = is_default
@@ -281,7 +298,7 @@ def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default
                  values={q.key: _lookup(s, q.path) for q in QUANTITIES},
                  converged=bool(run.equilibrium.converged),
                  solve_s=float(run.equilibrium.timings.get("solve_s", math.nan)), total_s=total,
-                 cpu_s=cpu, is_default=is_default, refine=refine)
+                 cpu_s=cpu, is_default=is_default, refine=refine, mesh_seed=seed)
     if not mr.converged:
         raise RuntimeError(f"convergence study: the equilibrium at {label.strip()} did not converge "
                            f"({run.equilibrium.engine.get('message', '')}); the study needs converged solves")
@@ -307,9 +324,36 @@ def _compare_default(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]) -
                 a["default_within_target"] = bool(abs(d) <= q.target)
 
 
+def _realisation_spread(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
+    """Per quantity, the spread of the default mesh's realisations (the default mesh and the
+    same size with other mesher seeds): mean, sample standard deviation (relative for
+    relative quantities), range, their differences from the extrapolated value, and how
+    many are within the target."""
+    out: dict[str, dict[str, Any]] = {}
+    for q in QUANTITIES:
+        a = analysis.get(q.key)
+        vals = [r.values[q.key] for r in runs if r.values[q.key] is not None]
+        if a is None or len(vals) < 2:
+            continue
+        v = np.asarray(vals, float)
+        mean, sd = float(v.mean()), float(v.std(ddof=1))
+        diffs = [a["difference"].get(r.key) for r in runs]
+        d = [x for x in diffs if x is not None]
+        rec: dict[str, Any] = {"n": len(v), "seeds": [r.mesh_seed for r in runs], "values": vals, "mean": mean,
+                               "sd": sd, "sd_rel": (sd / abs(mean)) if (q.relative and mean) else None,
+                               "min": float(v.min()), "max": float(v.max()), "differences": diffs}
+        if d:
+            rec.update(mean_difference=float(np.mean(d)), max_abs_difference=float(np.max(np.abs(d))))
+            if q.target is not None:
+                rec["within_target"] = int(sum(abs(x) <= q.target for x in d))
+        out[q.key] = rec
+    return out
+
+
 def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int | None = None,
                       levels: Sequence[int] = (0, 1, 2), out_dir: str | Path | None = None,
-                      progress: Callable[[str], None] | None = None, reuse: bool = False) -> Study:
+                      progress: Callable[[str], None] | None = None, reuse: bool = False,
+                      realisations: int = 1) -> Study:
     """Run ``case`` (an :class:`exutorso.Case`) on a sequence of tissue meshes and analyse
     the convergence.
 
@@ -333,6 +377,12 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
     the mesh's row in ``convergence_mesh.json``); with ``reuse`` as well, a mesh whose
     run directory holds the same resolved case (``case.resolved.toml``) from an earlier
     study is read back instead of solved again.
+
+    ``realisations = K > 1`` also runs the default mesh's size with ``K - 1`` other mesher
+    seeds (``tissue.mesh_seed`` = the case's seed + 1, + 2, ...): other realisations of
+    the same mesh size, compared with the extrapolated value like the default mesh. The
+    study then reports their spread (``Study.realisations``): how far one mesh of that
+    size may be from the limit by the chance of its realisation.
     """
     if not case.data["tissue"]["enabled"]:
         raise ValueError(f"{case.path or '<case>'}: tissue.enabled = false: there is no tissue mesh to refine")
@@ -343,8 +393,13 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
         raise ValueError(f"{case.path or '<case>'}: tissue.refine = {case.data['tissue']['refine']}: the study "
                          "sets the refinement itself; run it on the case without tissue.refine")
 
-    def rdir(n: int, r: int = 0) -> Path | None:
-        return None if out_dir is None else Path(out_dir) / "runs" / (f"n{n}" + (f"r{r}" if r else ""))
+    if isinstance(realisations, bool) or not isinstance(realisations, int) or realisations < 1:
+        raise ValueError(f"convergence study: realisations = {realisations!r} must be an integer >= 1 (the "
+                         "default mesh and realisations - 1 other mesher seeds)")
+
+    def rdir(n: int, r: int = 0, seed: int = 0) -> Path | None:
+        return None if out_dir is None else Path(out_dir) / "runs" / (
+            f"n{n}" + (f"r{r}" if r else "") + (f"s{seed}" if seed else ""))
 
     nested_info = None
     if sizes is not None:
@@ -380,10 +435,17 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
         runs = [dflt, *seq]
         asked = seq
         nested_info = {"base_n_tets": int(nested), "levels": levels, "bone_sample_spacing_m": spacing}
+    seed0 = int(case.data["tissue"]["mesh_seed"])
+    others = [_solve_mesh(case, default, 0, {}, False, rdir(default, 0, seed0 + j), reuse, progress,
+                          seed=seed0 + j)[0] for j in range(1, realisations)]
+    runs += others
     analysis = _analyse(asked)
     _compare_default(analysis, [r for r in runs if r not in asked])
+    spread = None
+    if others:
+        spread = _realisation_spread(analysis, [next(r for r in runs if r.is_default), *others])
     return Study(case=str(case.data["name"]), element=str(case.data["tissue"].get("element", "tet4")),
-                 default_n_tets=default, runs=runs, analysis=analysis, nested=nested_info)
+                 default_n_tets=default, runs=runs, analysis=analysis, nested=nested_info, realisations=spread)
 
 
 def format_table(study: Study) -> str:
@@ -420,6 +482,17 @@ def format_table(study: Study) -> str:
             w = a["default_within_target"]
             line += (f"; default mesh within {tol}: " + ("unknown (no extrapolation)" if w is None
                                                           else ("yes" if w else "NO")))
+        lines.append(line)
+    for key, rec in (study.realisations or {}).items():
+        q = next(q for q in QUANTITIES if q.key == key)
+        sd = f"sd {100 * rec['sd_rel']:.1f} %" if rec.get("sd_rel") is not None else f"sd {rec['sd']:.3g} {q.unit}"
+        line = (f"{key}: {rec['n']} realisations of the default mesh (mesh seeds {rec['seeds']}): mean "
+                f"{rec['mean']:.6g} {q.unit}, {sd}, range {rec['min']:.6g} - {rec['max']:.6g}")
+        if "mean_difference" in rec:
+            md = f"{100 * rec['mean_difference']:+.2f} %" if q.relative else f"{rec['mean_difference']:+.3f} {q.unit}"
+            line += f"; mean difference from the extrapolation {md}"
+        if "within_target" in rec:
+            line += f"; within the target: {rec['within_target']} of {rec['n']}"
         lines.append(line)
     return "\n".join(lines)
 
