@@ -150,20 +150,49 @@ def _segments_cross(o, d, v0, v1, v2, eps=1e-9):
     return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9) & (t < 1 - 1e-9)
 
 
+def _sphere_pairs(c: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``(m, 2)`` index pairs ``i < j`` of the spheres (centres ``c``, radii ``r``) that may
+    overlap: a superset of ``|c_i - c_j| <= r_i + r_j`` in which every pair is within
+    ``2 r_small`` or involves a large sphere. The faces up to four times the median radius
+    are paired by one k-d tree query at twice that radius; each larger face is paired with
+    every face within its own radius plus the largest. (One query at twice the largest
+    radius, as before, paired every face with every other on a surface with a few large
+    faces, such as the flat cap of a cylinder: at 35k faces that took 24 GB.)"""
+    from scipy.spatial import cKDTree
+
+    n = len(c)
+    if n < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    r_small = 4.0 * float(np.median(r))
+    small = np.flatnonzero(r <= r_small)
+    big = np.flatnonzero(r > r_small)
+    out = []
+    if len(small) >= 2:
+        ps = cKDTree(c[small]).query_pairs(2.0 * r_small, output_type="ndarray")
+        out.append(small[ps])
+    if len(big):
+        tree = cKDTree(c)
+        r_max = float(r.max())
+        for b, near in zip(big, tree.query_ball_point(c[big], r[big] + r_max)):
+            near = np.asarray(near, dtype=np.int64)
+            near = near[near != b]
+            out.append(np.stack([np.minimum(near, b), np.maximum(near, b)], axis=1))
+    pairs = np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
+    return np.unique(pairs.astype(np.int64), axis=0) if len(pairs) else pairs.reshape(0, 2).astype(np.int64)
+
+
 def self_intersections(vertices, faces, limit: int = 5) -> list[tuple[int, int]]:
     """Pairs of faces ``(i, j)`` of a triangle surface that cross each other (an edge of
     one passes through the other), at most ``limit``; empty for a surface without
     self-intersections. Candidate pairs are the faces whose bounding spheres overlap
-    (a k-d tree of centroids); faces sharing a vertex are not tested (coplanar overlaps
+    (:func:`_sphere_pairs`); faces sharing a vertex are not tested (coplanar overlaps
     are not detected)."""
-    from scipy.spatial import cKDTree
-
     V = np.asarray(vertices, dtype=float)
     F = np.asarray(faces, dtype=int)
     T = V[F]                                                    # (n, 3, 3)
     c = T.mean(axis=1)
     r = np.linalg.norm(T - c[:, None], axis=2).max(axis=1)
-    pairs = cKDTree(c).query_pairs(2.0 * float(r.max()), output_type="ndarray")
+    pairs = _sphere_pairs(c, r)
     if len(pairs) == 0:
         return []
     i, j = pairs[:, 0], pairs[:, 1]

@@ -452,3 +452,31 @@ def test_union_inside_test_is_the_or_of_overlapping_surfaces():
     both = a.contains(q) & b.contains(q)
     assert both.sum() > 50 and got[both].all()
     assert not _UnionInsideTest([])(q).any()
+
+
+def test_self_intersection_candidates_with_a_few_large_faces():
+    """The candidate face pairs of the self-intersection check are every pair whose bounding
+    spheres overlap, also on a surface with a few large faces (a fine sphere inside a box of
+    12 triangles), without pairing every face with every other; a crossing is found."""
+    from exutorso.validation import _sphere_pairs, self_intersections
+
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    box = trimesh.creation.box(extents=[0.5, 0.5, 0.5])
+    surf = trimesh.util.concatenate([ball, box])
+    T = surf.vertices[surf.faces]
+    c = T.mean(axis=1)
+    r = np.linalg.norm(T - c[:, None], axis=2).max(axis=1)
+    got = {tuple(p) for p in _sphere_pairs(c, r).tolist()}
+    want = set()
+    for s0 in range(0, len(c), 500):
+        d = np.linalg.norm(c[s0:s0 + 500, None] - c[None], axis=2)
+        i, j = np.nonzero(d <= r[s0:s0 + 500, None] + r[None])
+        i = i + s0
+        want |= {(int(x), int(y)) for x, y in zip(i, j) if x < y}
+    assert want <= got
+    assert len(got) < 0.1 * len(c) ** 2 / 2
+    assert self_intersections(surf.vertices, surf.faces) == []
+    other = ball.copy()
+    other.apply_translation([0.05, 0.0, 0.0])
+    both = trimesh.util.concatenate([ball, other])
+    assert self_intersections(both.vertices, both.faces)
