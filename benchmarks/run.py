@@ -110,23 +110,6 @@ def worker(args) -> dict:
         }
         out["plain_over_inexact"] = e1.timings["solve_s"] / out["equilibrium_s"]
 
-    if args.fast_variant and getattr(engine, "newton", None) == "fast" and getattr(engine, "reproducible", False):
-        # the same inexact Newton without PARDISO's reproducibility mode (solve.options.reproducible
-        # = false: parallel solves), median of the same number of repeats
-        from plugins.engines.exudyn_engine import ExudynEngine
-
-        fast = ExudynEngine(**{**{k: getattr(engine, k) for k in ExudynEngine.options}, "reproducible": False})
-        e2s = [fast.solve(model, settings) for _ in range(len(ts))]
-        e2 = e2s[-1]
-        out["not_reproducible"] = {
-            "equilibrium_s": statistics.median([e.timings["solve_s"] for e in e2s]), "converged": e2.converged,
-            "newton_iterations": e2.newton_iterations, "factorizations": e2.engine["factorizations"],
-            "pcg_iterations": (e2.engine.get("krylov") or {}).get("pcg_iterations"),
-            "newton_phases_s": {k: v for k, v in e2.timings.items() if k.startswith("newton_")},
-            "max_abs_dq_vs_reproducible": float(np.abs(e2.q - eq.q).max()),
-        }
-        out["not_reproducible_over_equilibrium"] = out["not_reproducible"]["equilibrium_s"] / out["equilibrium_s"]
-
     # the free tangent at the equilibrium: the engine's assembly (FreeTangent) and the
     # generic one (hessian restricted by fancy indexing), then factorisations of the
     # engine's
@@ -276,6 +259,29 @@ def worker(args) -> dict:
         }
 
     out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+    if args.fast_variant and getattr(engine, "newton", None) == "fast" and getattr(engine, "reproducible", False):
+        # the same inexact Newton without PARDISO's reproducibility mode (solve.options.reproducible
+        # = false: parallel solves), median of the same number of repeats; last, so that
+        # peak_rss_MiB above is that of the measured path alone
+        from plugins.engines.exudyn_engine import ExudynEngine
+
+        fast = ExudynEngine(**{**{k: getattr(engine, k) for k in ExudynEngine.options}, "reproducible": False})
+        for e in eqs:  # free the measured solves' preconditioners first: the variant's own memory
+            held_f = e.engine.pop("preconditioner", None)
+            if held_f is not None:
+                held_f.release()
+        e2s = [fast.solve(model, settings) for _ in range(len(ts))]
+        e2 = e2s[-1]
+        out["not_reproducible"] = {
+            "equilibrium_s": statistics.median([e.timings["solve_s"] for e in e2s]), "converged": e2.converged,
+            "newton_iterations": e2.newton_iterations, "factorizations": e2.engine["factorizations"],
+            "pcg_iterations": (e2.engine.get("krylov") or {}).get("pcg_iterations"),
+            "newton_phases_s": {k: v for k, v in e2.timings.items() if k.startswith("newton_")},
+            "max_abs_dq_vs_reproducible": float(np.abs(e2.q - eq.q).max()),
+        }
+        out["not_reproducible_over_equilibrium"] = out["not_reproducible"]["equilibrium_s"] / out["equilibrium_s"]
+
     out["loadavg_end"] = os.getloadavg()
     out["exudyn_version"] = exudyn.__version__
     return out
