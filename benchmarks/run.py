@@ -13,6 +13,7 @@ Nothing here asserts a time: the targets are reported, not tested.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -76,13 +77,27 @@ def worker(args) -> dict:
 
     # equilibrium (median of repeats; the last one is kept)
     eqs = []
-    med, ts = _median_time(lambda: eqs.append(et.solve(model)), args.repeats)
+    solve_s: list[float] = []
+
+    def one_solve():
+        # only the last repeat is kept (its preconditioner is the sensitivity step's): the
+        # peak memory is that of one solve, not of every repeat's system and factor
+        for e in eqs:
+            held_e = e.engine.pop("preconditioner", None)
+            if held_e is not None:
+                held_e.release()
+        eqs.clear()
+        gc.collect()
+        eqs.append(et.solve(model))
+        solve_s.append(eqs[-1].timings["solve_s"])
+
+    med, ts = _median_time(one_solve, args.repeats)
     eq = eqs[-1]
     if not eq.converged:
         out["error"] = f"equilibrium did not converge: {eq.engine.get('message', '')}"
     tm = eq.timings
     out.update({
-        "equilibrium_s": statistics.median([e.timings["solve_s"] for e in eqs]),
+        "equilibrium_s": statistics.median(solve_s), "equilibrium_runs_s": solve_s,
         "equilibrium_wall_s": med, "equilibrium_repeats": len(ts),
         "converged": bool(eq.converged), "newton_iterations": int(eq.newton_iterations),
         "residual_norm": float(eq.residual_norm),
@@ -271,10 +286,17 @@ def worker(args) -> dict:
             held_f = e.engine.pop("preconditioner", None)
             if held_f is not None:
                 held_f.release()
-        e2s = [fast.solve(model, settings) for _ in range(len(ts))]
-        e2 = e2s[-1]
+        t2 = []
+        for _ in range(len(ts)):
+            e2 = None
+            gc.collect()
+            e2 = fast.solve(model, settings)
+            held_f = e2.engine.pop("preconditioner", None)
+            if held_f is not None:
+                held_f.release()
+            t2.append(e2.timings["solve_s"])
         out["not_reproducible"] = {
-            "equilibrium_s": statistics.median([e.timings["solve_s"] for e in e2s]), "converged": e2.converged,
+            "equilibrium_s": statistics.median(t2), "equilibrium_runs_s": t2, "converged": e2.converged,
             "newton_iterations": e2.newton_iterations, "factorizations": e2.engine["factorizations"],
             "pcg_iterations": (e2.engine.get("krylov") or {}).get("pcg_iterations"),
             "newton_phases_s": {k: v for k, v in e2.timings.items() if k.startswith("newton_")},
@@ -479,7 +501,9 @@ def main(argv=None) -> int:
                     float(np.log(r["not_reproducible"]["equilibrium_s"] / b["not_reproducible"]["equilibrium_s"])
                           / np.log(r["n_tets"] / b["n_tets"])), 3)
     summary["peak memory"] = "ru_maxrss of each size's fresh worker process (RSS high-water mark, MiB)"
-    summary["repeats"] = ("equilibrium: median of 3 at the default mesh, 1 otherwise; one factorisation: "
+    eq_repeats = (f"median of {args.repeats} at every size" if args.repeats
+                  else "median of 3 at the default mesh, 1 otherwise")
+    summary["repeats"] = (f"equilibrium (and its reproducible = false variant): {eq_repeats}; one factorisation: "
                           f"median of {args.fact_repeats}; FD baseline, whole case, sensitivity: 1 run")
     summary["machine"] = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python {platform.python_version()}"
     summary["benchmark wall time s"] = round(time.perf_counter() - t_all, 1)

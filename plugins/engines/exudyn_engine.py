@@ -814,7 +814,8 @@ class ExudynEngine:
       reproducibility mode, so that two runs of a case on the same machine and thread
       count are bit-for-bit identical; ``false``: without it, and with PARDISO's parallel
       forward/backward solve: the preconditioner solves are about twice as fast on 2
-      cores at 200k tets (an equilibrium there about 20 % faster, see ``benchmarks/``), and
+      cores at 200k tets (an equilibrium 7-24 % faster from 100k to 440k tets, see
+      ``benchmarks/README.md``), and
       two runs agree to the solver tolerance but not in every bit. For large meshes and
       studies where bit-identity does not matter.
 
