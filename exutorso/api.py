@@ -285,7 +285,8 @@ def linear_solver_record(eq: Equilibrium) -> dict[str, Any]:
     """``solver.linear_solver`` of result.json: which linear solver the equilibrium's Newton
     loop ran (``used``: name -> factorisations), what was requested, what was skipped and
     why (``skipped``: name -> reason), the preconditioner's precision, and ``why``: one
-    sentence."""
+    sentence; for PARDISO also the last factorisation's ``factor_type`` (``"LL^T"``, a
+    Cholesky factor, or ``"LDL^T"``) and ``reproducible`` (its CNR mode)."""
     from .solve import linalg
 
     rec = dict(eq.engine.get("linear_solver") or {})
@@ -308,6 +309,12 @@ def linear_solver_record(eq: Equilibrium) -> dict[str, Any]:
     kr = eq.engine.get("krylov") or {}
     if "factor_precision" in kr:
         rec["factor_precision"] = kr["factor_precision"]
+    # the last factorisation (the sensitivity solves' preconditioner): PARDISO's Cholesky
+    # ("LL^T") or L D L^T, and whether it ran in its reproducible (CNR) mode
+    info = getattr(eq.engine.get("preconditioner"), "info", None) or {}
+    for key in ("factor_type", "reproducible"):
+        if key in info:
+            rec[key] = info[key]
     return rec
 
 

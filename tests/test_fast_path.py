@@ -490,6 +490,8 @@ def test_linear_solver_recorded_in_result(model, eq_fast, monkeypatch):
     rec = linear_solver_record(eq_fast)
     assert rec["used"] and rec["why"].startswith(next(iter(rec["used"])))
     assert rec["requested"] == "auto" and "factor_precision" in rec
+    if "pardiso" in AVAILABLE:  # a stable equilibrium: its tangent's Cholesky factor
+        assert rec["factor_type"] == "LL^T" and rec["reproducible"] is True
 
 
 def test_linear_solver_record_says_why_it_fell_back(model, settings, no_optional):
