@@ -42,6 +42,13 @@ def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
     return statistics.median(ts), ts
 
 
+def _free_preconditioner(eq) -> None:
+    """Release the factorisation an equilibrium holds for the sensitivity step (its memory)."""
+    held = eq.engine.pop("preconditioner", None)
+    if held is not None:
+        held.release()
+
+
 def worker(args) -> dict:
     """Measure one mesh size; returns a JSON-able dict (one line on stdout)."""
     import exudyn
@@ -83,9 +90,7 @@ def worker(args) -> dict:
         # only the last repeat is kept (its preconditioner is the sensitivity step's): the
         # peak memory is that of one solve, not of every repeat's system and factor
         for e in eqs:
-            held_e = e.engine.pop("preconditioner", None)
-            if held_e is not None:
-                held_e.release()
+            _free_preconditioner(e)
         eqs.clear()
         gc.collect()
         eqs.append(et.solve(model))
@@ -282,18 +287,13 @@ def worker(args) -> dict:
         from plugins.engines.exudyn_engine import ExudynEngine
 
         fast = ExudynEngine(**{**{k: getattr(engine, k) for k in ExudynEngine.options}, "reproducible": False})
-        for e in eqs:  # free the measured solves' preconditioners first: the variant's own memory
-            held_f = e.engine.pop("preconditioner", None)
-            if held_f is not None:
-                held_f.release()
+        _free_preconditioner(eq)  # the measured solve's factor: the variant's own memory
         t2 = []
         for _ in range(len(ts)):
             e2 = None
             gc.collect()
             e2 = fast.solve(model, settings)
-            held_f = e2.engine.pop("preconditioner", None)
-            if held_f is not None:
-                held_f.release()
+            _free_preconditioner(e2)
             t2.append(e2.timings["solve_s"])
         out["not_reproducible"] = {
             "equilibrium_s": statistics.median(t2), "equilibrium_runs_s": t2, "converged": e2.converged,

@@ -307,16 +307,16 @@ def _pardiso(K: sp.csr_matrix, cache: dict | None = None, precision: str = "doub
         A = sp.csr_matrix((A.data.astype(np.float32), A.indices, A.indptr), shape=A.shape)
     # Cholesky first; a matrix that is not positive definite is factorised as indefinite,
     # and a Solver (a Newton loop) that met one stays indefinite (a failed Cholesky costs
-    # up to a factorisation)
-    try:
-        if cache is not None and cache.get("indefinite"):
-            raise _NotPositiveDefinite("an earlier matrix of this solver was not positive definite")
-        ps, ia, ja = _pardiso_factor(A, cache, precision, PARDISO_SPD, reproducible)
-    except _NotPositiveDefinite:
-        if cache is not None:
-            cache["indefinite"] = True
-            if "ps" in cache and cache["ps"].mtype == PARDISO_SPD:
-                cache.pop("ps").free_memory(everything=True)
+    # up to a factorisation). A cached Cholesky handle is freed by _pardiso_factor when it
+    # makes the indefinite one.
+    ps = None
+    if cache is None or not cache.get("indefinite"):
+        try:
+            ps, ia, ja = _pardiso_factor(A, cache, precision, PARDISO_SPD, reproducible)
+        except _NotPositiveDefinite:
+            if cache is not None:
+                cache["indefinite"] = True
+    if ps is None:
         ps, ia, ja = _pardiso_factor(A, cache, precision, PARDISO_INDEFINITE, reproducible)
 
     if single:

@@ -165,8 +165,8 @@ class MeshRun:
     @property
     def key(self) -> int | str:
         """The mesh's name in the tables: its requested ``n_tets``, ``"<n>r<k>"`` for the
-        ``k``-th uniform refinement of that mesh and ``"<n>s<j>"`` for the realisation of
-        that size with mesher seed ``j`` (``tissue.mesh_seed``; the case's own seed has no suffix)."""
+        ``k``-th uniform refinement of that mesh, each with ``"s<j>"`` appended when it was
+        generated with a mesher seed ``j != 0`` (``tissue.mesh_seed``)."""
         key = self.n_tets_requested if self.refine == 0 else f"{self.n_tets_requested}r{self.refine}"
         return key if not self.mesh_seed else f"{key}s{self.mesh_seed}"
 
