@@ -436,3 +436,60 @@ def test_solver_history_of_both_backends():
     assert [s["load_factor"] for s in h] == [0.5, 1.0] and [s["iterations"] for s in h] == [2, 1]
     assert h[1]["residual_history"] == [5.0, 1e-12] and all(s["converged"] for s in h)
     assert solver_history(SimpleNamespace(engine={}, converged=True, newton_iterations=0, residual_norm=0.0)) == []
+
+
+# ---------------------------------------------------------------- quadratic tissue
+@pytest.fixture(scope="session")
+def tet10_run(tmp_path_factory) -> Path:
+    """A coarse pad-brace run with 10-node tets (6-node skin faces), report and ParaView export."""
+    out = tmp_path_factory.mktemp("tet10")
+    case = et.load_case(CASES / "scoliosis_pads.toml", overrides=[
+        "tissue.n_tets=2000", "tissue.element=tet10", "sensitivity.enabled=false", "output.vtk=true"])
+    et.run(case, out_dir=out)
+    return out
+
+
+def test_quadratic_skin_pressure_uses_the_solvers_lumped_areas(tet10_run):
+    """The pressure figure splits 6-node skin faces into their 4 linear sub-triangles: the
+    node areas it divides by are the solver's (1/12 of a face to a corner, 1/4 to a mid-edge
+    node), and the figure is drawn."""
+    from types import SimpleNamespace
+
+    from exutorso.geometry.tetmesh import skin_nodes_and_normals
+    from exutorso.report.figures import linear_faces, skin_pressure
+
+    run = read_run(tet10_run)
+    geo = run.geometry
+    assert geo["skin_faces"].shape[1] == 6 and geo["tets"].shape[1] == 10
+    X, F, p = skin_pressure(run)
+    assert F.shape == (4 * len(geo["skin_faces"]), 3)
+    tri = X[F]
+    sub = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    ids, _, areas = skin_nodes_and_normals(SimpleNamespace(nodes=X, skin_faces=geo["skin_faces"]))
+    lumped = np.bincount(F.ravel(), weights=np.repeat(sub / 3, 3), minlength=len(X))
+    assert np.allclose(lumped[ids], areas, rtol=1e-12, atol=0.0)
+    sf = run.skin_forces
+    k = np.flatnonzero(np.linalg.norm(sf["forces"], axis=1) > 0)[0]
+    node = int(np.argmin(np.linalg.norm(X - sf["points"][k], axis=1)))
+    assert p[node] == pytest.approx(1e-3 * np.linalg.norm(sf["forces"][k]) / lumped[node], rel=1e-12)
+    with pytest.raises(ValueError, match=r"\(f, 3\) or \(f, 6\)"):
+        linear_faces(np.zeros((2, 4), dtype=int))
+    assert (tet10_run / "figures" / "pressure.png").stat().st_size > 10_000
+
+
+def test_quadratic_mesh_exports_tetra10_and_triangle6(tet10_run):
+    import meshio
+
+    geo = read_run(tet10_run).geometry
+    res = json.loads((tet10_run / "result.json").read_text())
+    tissue = meshio.read(tet10_run / "vtk" / "tissue_loaded.vtu")
+    assert np.array_equal(tissue.cells_dict["tetra10"], geo["tets"])
+    lam = np.asarray(tissue.cell_data["principal_stretch"][0])
+    assert lam.shape == (len(geo["tets"]), 3)
+    # element means of the Gauss-point stretches lie within the Gauss points' extremes
+    assert res["tissue"]["principal_stretch_min"] - 1e-12 <= lam.min() < 1.0 < lam.max() \
+        <= res["tissue"]["principal_stretch_max"] + 1e-12
+    assert np.allclose(meshio.read(tet10_run / "vtk" / "tissue_rest.vtu").cell_data["principal_stretch"][0], 1.0)
+    skin = meshio.read(tet10_run / "vtk" / "skin_loaded.vtu")
+    assert skin.cells_dict["triangle6"].shape == geo["skin_faces"].shape
+    assert np.allclose(skin.point_data["force"].sum(axis=0), res["load"]["resultant_N"], atol=1e-6)

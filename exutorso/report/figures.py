@@ -72,9 +72,22 @@ def _draw_mesh(ax, V: np.ndarray, F: np.ndarray, colors: np.ndarray, alpha: floa
     ax.add_collection(pc)
 
 
+def linear_faces(F: np.ndarray) -> np.ndarray:
+    """Skin faces as 3-node triangles: ``(f, 3)`` as they are; the 6-node faces of a
+    quadratic mesh (corners, then the mid-edge nodes of the edges 0-1, 1-2, 2-0) as their
+    four linear sub-triangles ``(4f, 3)`` (corner, mid, mid and the middle one), the split
+    by which the solver lumps their area (:func:`exutorso.geometry.tetmesh.skin_nodes_and_normals`)."""
+    F = np.asarray(F, dtype=np.int64)
+    if F.ndim != 2 or F.shape[1] not in (3, 6):
+        raise ValueError(f"skin faces must be (f, 3) or (f, 6) node indices, got shape {F.shape}")
+    if F.shape[1] == 3:
+        return F
+    return F[:, [[0, 3, 5], [3, 1, 4], [5, 4, 2], [3, 4, 5]]].reshape(-1, 3)
+
+
 def _skin_surface(geo: dict, loaded: bool) -> tuple[np.ndarray, np.ndarray] | None:
     if "skin_faces" in geo:
-        return (geo["nodes_loaded"] if loaded else geo["nodes_rest"]), geo["skin_faces"]
+        return (geo["nodes_loaded"] if loaded else geo["nodes_rest"]), linear_faces(geo["skin_faces"])
     if "skin_vertices" in geo:
         return geo["skin_vertices"], geo["skin_faces_surface"]
     return None
@@ -163,13 +176,14 @@ def _scalar_mappable(cmap, norm):
 
 def skin_pressure(run: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """``(nodes_rest (n, 3) [m], skin_faces (f, 3), pressure (n,) [kPa])``: the nodal skin
-    force divided by the node's share (a third) of its skin triangles' rest area."""
+    force divided by the node's share (a third) of its skin triangles' rest area (for a
+    quadratic mesh, of the linear sub-triangles of :func:`linear_faces`, the solver's lumping)."""
     geo, sf = run.geometry, run.skin_forces
     if geo is None or sf is None or "skin_faces" not in geo or len(sf["points"]) == 0:
         return None
     from scipy.spatial import cKDTree
 
-    X, F = geo["nodes_rest"], geo["skin_faces"]
+    X, F = geo["nodes_rest"], linear_faces(geo["skin_faces"])
     tri = X[F]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     node_area = np.bincount(F.ravel(), weights=np.repeat(area / 3, 3), minlength=len(X))

@@ -3,13 +3,15 @@ part and state and a ``run.pvd`` collection (time 0 = rest, time 1 = in the brac
 
 Parts (each ``<part>_rest.vtu`` and ``<part>_loaded.vtu``; SI units):
 
-    tissue     tetrahedra; point data ``displacement`` [m], ``node_bone`` (-1 free); cell data
+    tissue     tetrahedra (10-node ``tetra10`` for ``tissue.element = "tet10"``); point data
+               ``displacement`` [m], ``node_bone`` (-1 free); cell data
                ``principal_stretch`` (3, descending) [-], ``cauchy_stress`` (9, row-major) [Pa],
                ``von_mises_stress`` [Pa], ``max_principal_stress`` [Pa] (from the run's
-               material plugin and Lame constants; zero at rest)
+               material plugin and Lame constants; zero at rest; for 10-node tets the mean
+               over the element's 4 Gauss points)
     bones      bone surfaces (triangles); point data ``displacement`` [m], ``bone_index``;
                field data ``bone_names`` in the bone order of ``bone_index`` is in geometry.npz
-    skin       skin surface (triangles); point data ``force`` [N], ``pressure_kPa``, ``displacement`` [m]
+    skin       skin surface (triangles, 6-node ``triangle6`` for tet10); point data ``force`` [N], ``pressure_kPa``, ``displacement`` [m]
     bone_loads point forces on bones (vertex cells); point data ``force`` [N]
     brace      the brace shell, when the run folder holds ``brace_rest.ply`` / ``brace_loaded.ply``
 
@@ -31,7 +33,7 @@ from .rundata import RunData, loaded_bone_vertices, read_run
 def tissue_fields(run: RunData, loaded: bool) -> dict[str, np.ndarray]:
     """Cell fields of the tissue mesh at rest or in the brace (see the module docstring)."""
     from .. import registry
-    from ..mechanics.tissue import TetElements
+    from ..mechanics.tissue import Tet10Elements, TetElements
 
     geo = run.geometry
     case = run.result.get("resolved_case", {}).get("tissue", {})
@@ -41,17 +43,21 @@ def tissue_fields(run: RunData, loaded: bool) -> dict[str, np.ndarray]:
     lam = run.result.get("tissue", {}).get("lambda_pa")
     if mu is None or lam is None:
         raise ValueError(f"{run.path}/result.json: tissue.mu_pa / tissue.lambda_pa missing; cannot compute stresses")
-    el = TetElements(geo["nodes_rest"], geo["tets"], material)
+    quadratic = geo["tets"].shape[1] == 10
+    el = (Tet10Elements if quadratic else TetElements)(geo["nodes_rest"], geo["tets"], material)
     x = geo["nodes_loaded"] if loaded else geo["nodes_rest"]
-    F = el.deformation_gradient(x)
+    F = el.deformation_gradient(x).reshape(-1, 3, 3)  # (m, 3, 3), or (4 m, 3, 3) at the Gauss points
     J = np.linalg.det(F)
     P = material.stress(F, mu, lam)
     sigma = P @ np.swapaxes(F, 1, 2) / J[:, None, None]
     sigma = 0.5 * (sigma + np.swapaxes(sigma, 1, 2))
     dev = sigma - np.trace(sigma, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
     vm = np.sqrt(1.5 * np.einsum("nij,nij->n", dev, dev))
-    return {"principal_stretch": np.linalg.svd(F, compute_uv=False), "cauchy_stress": sigma.reshape(-1, 9),
-            "von_mises_stress": vm, "max_principal_stress": np.linalg.eigvalsh(sigma)[:, -1]}
+    out = {"principal_stretch": np.linalg.svd(F, compute_uv=False), "cauchy_stress": sigma.reshape(-1, 9),
+           "von_mises_stress": vm, "max_principal_stress": np.linalg.eigvalsh(sigma)[:, -1]}
+    if quadratic:  # the element means of the Gauss-point values (the 4 points weigh equally)
+        out = {k: v.reshape(el.n_tets, 4, *v.shape[1:]).mean(axis=1) for k, v in out.items()}
+    return out
 
 
 def _skin_point_fields(run: RunData, n_nodes: int) -> dict[str, np.ndarray]:
@@ -77,14 +83,15 @@ def _parts(run: RunData, loaded: bool) -> dict[str, "meshio.Mesh"]:  # noqa: F82
         x = geo["nodes_loaded"] if loaded else geo["nodes_rest"]
         u = x - geo["nodes_rest"]
         cf = tissue_fields(run, loaded)
-        out["tissue"] = meshio.Mesh(x, [("tetra", geo["tets"])],
+        out["tissue"] = meshio.Mesh(x, [("tetra10" if geo["tets"].shape[1] == 10 else "tetra", geo["tets"])],
                                     point_data={"displacement": u, "node_bone": geo["node_bone"].astype(np.int32)},
                                     cell_data={k: [v] for k, v in cf.items()})
         skin_used = np.unique(geo["skin_faces"])
         remap = np.full(len(x), -1)
         remap[skin_used] = np.arange(len(skin_used))
         pf = _skin_point_fields(run, len(x))
-        out["skin"] = meshio.Mesh(x[skin_used], [("triangle", remap[geo["skin_faces"]])],
+        out["skin"] = meshio.Mesh(x[skin_used], [("triangle6" if geo["skin_faces"].shape[1] == 6 else "triangle",
+                                                   remap[geo["skin_faces"]])],
                                   point_data={"displacement": u[skin_used], "force": pf["force"][skin_used],
                                               "pressure_kPa": pf["pressure_kPa"][skin_used]})
     elif "skin_vertices" in geo:
