@@ -132,6 +132,9 @@ class TissueMaterial(Plugin, Protocol):
     # tetrahedra, ``element_stiffness(F, grad_N, volumes, mu, lam) -> (m, 3k, 3k)`` equal to
     # ``V G_aJ C_iJkL G_bL`` (local dof ``3a + i``), with F (m, 3, 3), grad_N (m, k, 3)
     # and volumes (m,); k = 4 for linear tets, 10 for a quadrature point of a quadratic tet.
+    # A material that also sets ``element_stiffness_quadrature = True`` accepts a quadrature
+    # axis, F (m, q, 3, 3), grad_N (m, q, k, 3), volumes (m, q) (weighted), and returns the
+    # sum over the points, (m, 3k, 3k); ``Tet10Elements`` then passes its 4 points at once.
     # :class:`exutorso.mechanics.tissue.TetElements` and ``Tet10Elements`` use it when present and
     # otherwise contract ``tangent``.
 

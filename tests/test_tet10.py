@@ -177,16 +177,29 @@ def test_cantilever_quadratic_converges_faster_than_linear():
 
 
 def test_closed_form_stiffness_equals_tangent_contraction(rng):
-    """Neo-Hookean's closed-form element stiffness (per quadrature point) and the generic
-    contraction of its ``tangent`` give the same tet10 element matrices."""
+    """Neo-Hookean's closed-form element stiffness, summed over the quadrature points by the
+    material or called per point, and the generic contraction of its ``tangent`` give the
+    same tet10 element matrices."""
     X, t10, _, _ = tet10_mesh(2)
     nh = NeoHookean()
+    assert nh.element_stiffness_quadrature
 
     class TangentOnly:                      # the same material without the closed form
         name, version, options = "nh_tangent_only", "0", {}
         energy_density, stress, tangent, stress_dparams = nh.energy_density, nh.stress, nh.tangent, nh.stress_dparams
 
+    class PerPoint(TangentOnly):            # the closed form, one quadrature point at a time
+        name = "nh_per_point"
+
+        def element_stiffness(self, F, grad_N, volumes, mu, lam):
+            assert F.ndim == 3
+            return nh.element_stiffness(F, grad_N, volumes, mu, lam)
+
     x = deformed(X, rng)
     a = Tet10Elements(X, t10, nh).element_stiffness(x, MU, LAM)
     b = Tet10Elements(X, t10, TangentOnly()).element_stiffness(x, MU, LAM)
+    c = Tet10Elements(X, t10, PerPoint()).element_stiffness(x, MU, LAM)
     assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
+    assert np.abs(c - b).max() <= 1e-12 * np.abs(b).max()
+    with pytest.raises(ValueError, match="quadrature axis"):
+        nh.element_stiffness(np.tile(np.eye(3), (2, 4, 1, 1)), np.ones((2, 4, 10, 3)), np.ones((2, 3)), MU, LAM)

@@ -515,8 +515,9 @@ class Tet10Elements(_ElementSet):
         """``(n_tets, 30, 30)`` element stiffness matrices [N/m], local dof ``3a + i``, symmetric.
 
         Per quadrature point ``wV dN_aJ C_iJkL dN_bL``: the material's closed form (its
-        optional ``element_stiffness``, called with the quadrature points as elements of
-        10 nodes) when it has one, otherwise its ``tangent`` contracted with the gradients
+        optional ``element_stiffness``, called with the quadrature axis when the material
+        sets ``element_stiffness_quadrature`` and sums the points itself, else with the
+        quadrature points as elements of 10 nodes) when it has one, otherwise its ``tangent`` contracted with the gradients
         by two batched matrix products (as in :meth:`TetElements.element_stiffness`); the
         points are summed and the result symmetrised. Blocks of :data:`ELEMENT_BLOCK` / 4
         elements keep the intermediates small.
@@ -534,7 +535,9 @@ class Tet10Elements(_ElementSet):
             m = e.stop - e.start
             Fq = F[e].reshape(m * nq, 3, 3)
             Gq = self.grad_N[e].reshape(m * nq, 10, 3)
-            if self._closed_form is not None:
+            if self._closed_form is not None and getattr(self.material, "element_stiffness_quadrature", False):
+                Ke = self._closed_form(F[e], self.grad_N[e], self.quad_volumes[e], mu, lam)  # summed over q
+            elif self._closed_form is not None:
                 Ke = self._closed_form(Fq, Gq, self.quad_volumes[e].reshape(-1), mu, lam)
                 Ke = Ke.reshape(m, nq, 30, 30).sum(axis=1)
             else:

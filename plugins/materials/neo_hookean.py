@@ -138,7 +138,15 @@ class NeoHookean:
         (144 products per element instead of the 81-entry tangent and two contractions;
         exactly symmetric). ``F`` ``(m, 3, 3)``, ``grad_N`` ``(m, k, 3)`` [1/m],
         ``volumes`` ``(m,)`` [m^3].
+
+        With a quadrature axis, ``F`` ``(m, q, 3, 3)``, ``grad_N`` ``(m, q, k, 3)`` and
+        ``volumes`` ``(m, q)`` (the weighted volumes of the points), the points of each
+        element are summed (:attr:`element_stiffness_quadrature`): the two ``H H`` terms are
+        then one batched product ``(3k, q) (q, 3k)`` each, instead of ``q`` element
+        matrices formed and added (3x faster for 10-node tets at 4 points).
         """
+        if np.ndim(F) == 4:
+            return self._element_stiffness_summed(F, grad_N, volumes, mu, lam)
         J, Finv = _det_inv(F, self.name)
         G = np.asarray(grad_N, dtype=float)
         m = G.shape[0]
@@ -151,6 +159,30 @@ class NeoHookean:
         for i in range(3):
             K[:, :, i, :, i] += GG                                      # d_ik
         return K.reshape(m, 3 * G.shape[1], 3 * G.shape[1])
+
+    #: :meth:`element_stiffness` takes a quadrature axis and sums over it
+    element_stiffness_quadrature = True
+
+    def _element_stiffness_summed(self, F, grad_N, volumes, mu, lam) -> np.ndarray:
+        """``sum_q`` of the element stiffness of the quadrature points (see :meth:`element_stiffness`)."""
+        J, Finv = _det_inv(F, self.name)                                # (m, q), (m, q, 3, 3)
+        G = np.asarray(grad_N, dtype=float)                             # (m, q, k, 3)
+        m, nq, k = G.shape[:3]
+        V = np.asarray(volumes, dtype=float)
+        if V.shape != (m, nq) or F.shape[:2] != (m, nq):
+            raise ValueError(f"{self.name}: element_stiffness with a quadrature axis needs F (m, q, 3, 3), "
+                             f"grad_N (m, q, k, 3) and volumes (m, q); got {np.shape(F)}, {G.shape}, {V.shape}")
+        A = (G @ Finv).reshape(m, nq, 3 * k)                            # H_(ai) at each point
+        At = np.swapaxes(A, 1, 2)                                       # (m, 3k, q)
+        K = (At * (lam * V)[:, None, :]) @ A                            # sum_q lam V H_ai H_bk
+        P = (At * (V * (mu - lam * np.log(J)))[:, None, :]) @ A         # sum_q c H_ai H_bk, then i <-> k
+        K += P.reshape(m, k, 3, k, 3).transpose(0, 1, 4, 3, 2).reshape(m, 3 * k, 3 * k)
+        Gs = np.swapaxes(G, 1, 2).reshape(m, k, 3 * nq)                 # (m, a, (q J))
+        GG = (Gs * np.repeat(mu * V, 3, axis=1)[:, None, :]) @ np.swapaxes(Gs, 1, 2)  # sum_q mu V (G G^T)_ab
+        K4 = K.reshape(m, k, 3, k, 3)
+        for i in range(3):
+            K4[:, :, i, :, i] += GG                                     # d_ik
+        return K
 
     def stress_dparams(self, F: np.ndarray, mu: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
         """``(dP/dmu, dP/dlam) = (F - F^-T, ln(J) F^-T)``, each ``(..., 3, 3)`` [-]."""
