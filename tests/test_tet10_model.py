@@ -99,3 +99,25 @@ def test_exudyn_equilibrium_is_the_reference_equilibrium(model):
 def test_bad_element_name_is_a_case_error():
     with pytest.raises(et.CaseError, match="tissue.element = 'tet20'.*'tet4'.*'tet10'"):
         et.load_case(CASE, overrides=["tissue.element=tet20"])
+
+
+def test_failure_diagnosis_reads_quadratic_elements(model, rng):
+    """The diagnosis of a failed solve (material stability, smallest det F) takes the
+    element's worst quadrature point of a 10-node tet."""
+    from exutorso.solve import diagnosis
+
+    el = model.tissue.elements
+    x = el.X + 2e-4 * rng.standard_normal(el.X.shape)
+    F = el.deformation_gradient(x)                                   # (m, 4, 3, 3)
+    st = diagnosis.element_stability(model, x, k=3)
+    w = diagnosis.ellipticity(model.tissue.material, F.reshape(-1, 3, 3), model.mu, model.lam).reshape(-1, 4)
+    w0 = diagnosis.ellipticity(model.tissue.material, np.eye(3)[None], model.mu, model.lam)[0]
+    e = int(np.argmin(w.min(axis=1)))
+    assert st["elements"][0]["element"] == e
+    assert st["ratio"] == pytest.approx(w[e].min() / w0, rel=1e-12)
+    lam = np.linalg.svd(F[e, np.argmin(w[e])], compute_uv=False)
+    assert st["elements"][0]["min_stretch"] == pytest.approx(lam.min(), rel=1e-12)
+    worst = diagnosis.worst_elements(model, x, k=2)
+    J = np.linalg.det(F).min(axis=1)
+    assert [d["element"] for d in worst] == list(np.argsort(J)[:2])
+    assert worst[0]["J"] == pytest.approx(J.min(), rel=1e-12)

@@ -135,6 +135,8 @@ def worst_elements(model, nodes: np.ndarray, k: int = 5) -> list[dict[str, Any]]
         return []
     el = model.tissue.elements
     J = np.linalg.det(el.deformation_gradient(nodes))
+    if J.ndim == 2:  # 10-node tets: the smallest J of the element's quadrature points
+        J = J.min(axis=1)
     J = np.where(np.isfinite(J), J, -np.inf)
     idx = np.argsort(J)[:k]
     cen = nodes[el.tets[idx]].mean(axis=1)
@@ -169,7 +171,8 @@ def ellipticity(material, F: np.ndarray, mu: float, lam: float, n_dir: int = 64)
 def element_stability(model, nodes: np.ndarray, k: int = 3) -> dict[str, Any]:
     """The tissue elements closest to a material instability at node positions ``nodes``:
     :func:`ellipticity` of each element's deformation against its value at rest (``mu``
-    for an isotropic material). A ratio at or below zero is a material limit point
+    for an isotropic material; for 10-node tets, of the element's worst quadrature point,
+    whose stretches are reported). A ratio at or below zero is a material limit point
     (St. Venant-Kirchhoff in compression below a stretch of about 1/sqrt(3)).
     ``{'ratio', 'n_unstable', 'elements': [{'element', 'ratio', 'min_stretch'}]}``."""
     tis = model.tissue
@@ -177,9 +180,14 @@ def element_stability(model, nodes: np.ndarray, k: int = 3) -> dict[str, Any]:
         return {}
     el = tis.elements
     F = el.deformation_gradient(np.asarray(nodes, float))
-    w1 = ellipticity(tis.material, F, model.mu, model.lam)
     w0 = ellipticity(tis.material, np.eye(3)[None], model.mu, model.lam)[0]
-    ratio = w1 / w0
+    if F.ndim == 4:  # 10-node tets: an element is as close to the limit as its worst quadrature point
+        m, nq = F.shape[:2]
+        r = (ellipticity(tis.material, F.reshape(-1, 3, 3), model.mu, model.lam) / w0).reshape(m, nq)
+        worst = np.argmin(r, axis=1)
+        ratio, F = r[np.arange(m), worst], F[np.arange(m), worst]
+    else:
+        ratio = ellipticity(tis.material, F, model.mu, model.lam) / w0
     idx = np.argsort(ratio)[:k]
     lam = np.linalg.svd(F[idx], compute_uv=False)
     return {"ratio": float(ratio[idx[0]]), "n_unstable": int(np.sum(ratio <= 0)),
