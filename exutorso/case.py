@@ -55,6 +55,8 @@ SCHEMA: dict[str, Any] = {
         "skin": "",
         "skin_units": "m",
         "bone_sample_spacing": 0.0,
+        "skin_spacing": 0.0,
+        "skin_relax": 0,
         # seed of the mesher's random choices (skin samples, late repair moves): another seed
         # is another realisation of the same mesh size (scatter studies, scripts/convergence.py)
         "mesh_seed": 0,
@@ -387,6 +389,14 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     if isinstance(t["mesh_seed"], bool) or not isinstance(t["mesh_seed"], int) or t["mesh_seed"] < 0:
         raise CaseError(f"{where}: tissue.mesh_seed = {t['mesh_seed']!r}; valid: an integer >= 0 (the seed of "
                         "the mesher's random choices; 0 gives the shipped meshes)")
+    for key in ("bone_sample_spacing", "skin_spacing"):
+        v = t[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v == 0 or 1e-4 <= v <= 1.0):
+            raise CaseError(f"{where}: tissue.{key} = {v!r}; valid: 0 (the mesh's target edge) or a length "
+                            "in metres between 1e-4 and 1")
+    if isinstance(t["skin_relax"], bool) or not isinstance(t["skin_relax"], int) or not 0 <= t["skin_relax"] <= 100:
+        raise CaseError(f"{where}: tissue.skin_relax = {t['skin_relax']!r}; valid: an integer 0-100 (Lloyd "
+                        "iterations of the skin nodes on the skin; 0: the raw Poisson-disk skin)")
     if t["element"] not in ("tet4", "tet10"):
         raise CaseError(f"{where}: tissue.element = {t['element']!r}; valid: 'tet4' (linear), 'tet10' (quadratic)")
     if t["skin_units"] not in ("m", "cm", "mm"):

@@ -239,7 +239,8 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     spacing = t["bone_sample_spacing"] or edge
     pts, bidx = meshing.sample_bones(subject, spacing)
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
-                                   seed=t["mesh_seed"])
+                                   seed=t["mesh_seed"], skin_spacing=t["skin_spacing"] or None,
+                                   skin_relax=t["skin_relax"])
     if t["refine"]:  # nested refinement: every tet into 8, boundary nodes onto skin and bones
         from .geometry.refine import refine
 

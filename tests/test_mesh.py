@@ -7,6 +7,8 @@ all with the names and kinds of the real generator.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -379,19 +381,21 @@ def test_deterministic(skin, samples, tm):
 def test_repair_moves_free_nodes_of_late_slivers(monkeypatch, skin, samples, tm):
     """From repair round ``_JIGGLE_FROM_ROUND`` on, the free nodes of a bad tet are moved
     instead of deleted (the 400k-tet torso cycled with deletion alone). Forced from the first
-    round here: the mesh still meets the radius-ratio floor, keeps every bone sample the
-    default repair keeps, deletes fewer fill nodes, and is deterministic."""
+    round here (on the raw Poisson-disk skin, ``skin_relax = 0``): the mesh still meets the
+    radius-ratio floor, keeps every bone sample the default repair keeps, deletes fewer fill
+    nodes, and is deterministic."""
     from exutorso.geometry import mesher
 
     bp, bi, _ = samples
+    tm = M.tetrahedralize(skin, bp, bi, target_edge=H, skin_relax=0)
     monkeypatch.setattr(mesher, "_JIGGLE_FROM_ROUND", 0)
-    moved = M.tetrahedralize(skin, bp, bi, target_edge=H)
+    moved = M.tetrahedralize(skin, bp, bi, target_edge=H, skin_relax=0)
     q = moved.quality
     assert q["n_free_nodes_moved"] > 0 and tm.quality["n_free_nodes_moved"] == 0
     assert q["n_free_nodes_deleted"] < tm.quality["n_free_nodes_deleted"]
     assert q["min_radius_ratio"] >= M.RADIUS_RATIO_FLOOR and q["n_inverted"] == 0
     assert np.array_equal(moved.sample_node >= 0, tm.sample_node >= 0)
-    again = M.tetrahedralize(skin, bp, bi, target_edge=H)
+    again = M.tetrahedralize(skin, bp, bi, target_edge=H, skin_relax=0)
     assert np.array_equal(moved.nodes, again.nodes) and np.array_equal(moved.tets, again.tets)
 
 
@@ -480,3 +484,61 @@ def test_self_intersection_candidates_with_a_few_large_faces():
     other.apply_translation([0.05, 0.0, 0.0])
     both = trimesh.util.concatenate([ball, other])
     assert self_intersections(both.vertices, both.faces)
+
+
+def test_finer_skin_spacing_grades_the_mesh_towards_the_skin(skin, samples, tm):
+    """``skin_spacing = h / 2``: about four times the skin nodes (a 2-D sampling), a valid
+    mesh above the quality floor with a closed skin on the skin surface; the interior fill
+    is unchanged in spacing. Out-of-range spacings are refused."""
+    bp, bi, _ = samples
+    fine = M.tetrahedralize(skin, bp, bi, target_edge=H, skin_spacing=H / 2)
+    ids0, ids1 = np.unique(tm.skin_faces), np.unique(fine.skin_faces)
+    assert 3.0 < len(ids1) / len(ids0) < 5.0
+    q = M.mesh_quality(fine.nodes, fine.tets)
+    assert q["n_inverted"] == 0 and q["min_radius_ratio"] >= M.RADIUS_RATIO_FLOOR
+    sf = trimesh.Trimesh(fine.nodes, fine.skin_faces, process=False)
+    assert sf.is_watertight and sf.volume > 0
+    assert np.abs(trimesh.proximity.signed_distance(skin, fine.nodes[ids1])).max() < 1e-9
+    # a finer skin follows the curved skin closer: less chord deficit
+    assert abs(1 - fine.quality["volume_ratio"]) < abs(1 - tm.quality["volume_ratio"])
+    for bad in (0.0, -H, 3 * H, np.nan):
+        with pytest.raises(ValueError, match="skin_spacing"):
+            M.tetrahedralize(skin, bp, bi, target_edge=H, skin_spacing=bad)
+
+
+@pytest.mark.parametrize("key,value,msg", [
+    ("skin_spacing", "-0.01", "= -0.01; valid: 0"), ("skin_spacing", "2.0", "= 2.0; valid: 0"),
+    ("bone_sample_spacing", "1e-6", "= 1e-06; valid: 0"), ("bone_sample_spacing", "true", "must be float"),
+    ("skin_spacing", "'fine'", "must be float"), ("skin_relax", "-1", "= -1; valid: an integer 0-100")])
+def test_mesh_spacings_are_checked_in_the_case(key, value, msg):
+    import exutorso as et
+
+    case = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
+    with pytest.raises(et.CaseError, match=f"tissue.{key} {msg}"):
+        et.load_case(case, overrides=[f"tissue.{key}={value}"])
+
+
+def test_skin_relaxation_evens_out_the_skin_nodes(skin, samples, tm):
+    """Lloyd relaxation of the skin nodes (``skin_relax``; off by default): every skin node
+    stays on the skin, the spread of the skin nodes' lumped areas (their shares of the skin,
+    on which the contact pressure acts) shrinks against the raw Poisson-disk set, the mesh
+    keeps the quality floor, and the relaxation is deterministic."""
+    from exutorso.geometry.mesher import SKIN_RELAX
+
+    bp, bi, _ = samples
+    assert SKIN_RELAX == 0
+    rel = M.tetrahedralize(skin, bp, bi, target_edge=H, skin_relax=8)
+    assert rel.quality["min_radius_ratio"] >= M.RADIUS_RATIO_FLOOR and rel.quality["n_inverted"] == 0
+
+    def area_cv(m):
+        ids, _, a = M.skin_nodes_and_normals(m)
+        return a.std() / a.mean(), m.nodes[ids]
+
+    cv_raw, _ = area_cv(tm)
+    cv_rel, x = area_cv(rel)
+    assert np.abs(trimesh.proximity.signed_distance(skin, x)).max() < 1e-9
+    assert cv_rel < 0.9 * cv_raw, (cv_rel, cv_raw)
+    again = M.tetrahedralize(skin, bp, bi, target_edge=H, skin_relax=8)
+    assert np.array_equal(rel.nodes, again.nodes) and np.array_equal(rel.tets, again.tets)
+    with pytest.raises(ValueError, match="skin_relax"):
+        M.tetrahedralize(skin, bp, bi, target_edge=H, skin_relax=-1)

@@ -3,7 +3,9 @@ nodes and (optionally) the bones as cavities.
 
 Tetrahedra (:func:`tetrahedralize`)
     1. Nodes: skin samples (Poisson disk of radius ``0.78*h`` on the skin, plus samples
-       on sharp feature edges), interior fill on a body-centred-cubic lattice of constant
+       on sharp feature edges; then ``skin_relax`` Lloyd iterations on a dense surface
+       cloud, which even out the Poisson set's gaps and clusters, see :data:`SKIN_RELAX`;
+       spacing ``skin_spacing`` instead of ``h`` on request), interior fill on a body-centred-cubic lattice of constant
        ``h = target_edge`` (bulk edges 0.87 h and h, radius ratio 0.87), bone samples. Fill
        points closer than ``0.55 h`` to the skin or ``0.5 h`` to a bone sample (or inside /
        near a bone mesh when ``bone_meshes`` is given) are dropped.
@@ -56,13 +58,22 @@ _POISSON_FACTOR = 0.78  # Poisson-disk radius / target spacing (as for the bone 
 _FILL_SKIN_GAP = 0.55  # fill points closer than this * h to the skin are dropped
 _FILL_BONE_GAP = 0.5  # fill points closer than this * h to a bone sample are dropped
 _KIND_SKIN, _KIND_FREE, _KIND_BONE = 0, 1, 2
+SKIN_RELAX = 0
+"""Default Lloyd iterations of the skin nodes (0: the raw Poisson-disk skin). The raw set
+leaves gaps and clusters of nodes; under the brace pads they decide how the contact force
+divides between the pads. Five realisations of the shipped contact case (mesher seeds 0-4,
+19k tets): the maximum vertebra displacement's sd 3.2 % raw, 1.1 % after 8 iterations; the
+peak pressure's 40 % and 13 %; the loaded Cobb angle's 0.056 and 0.020 deg. Not the default:
+with it the mesh of the nested convergence sequence's base (4000 tets, bone samples at
+23.6 mm) does not build (the repair runs away)."""
 _JIGGLE_FROM_ROUND = 6  # repair rounds that delete before free nodes of bad tets are moved instead
 _JIGGLE = 0.2  # step of a moved free node / h
 _MAX_JIGGLES = 4  # moves of one node before it is deleted
 
 
-def _skin_samples(skin: trimesh.Trimesh, h: float, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Poisson-disk skin nodes (sharp-edge samples first) and a dense skin cloud for distances."""
+def _skin_samples(skin: trimesh.Trimesh, h: float, rng, relax: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Poisson-disk skin nodes (sharp-edge samples first), Lloyd-relaxed ``relax`` times on
+    the surface, and a dense skin cloud for distances."""
     dense = _dense_surface_sample(skin, h / 6, seed=int(rng.integers(2**31)), cap=2_000_000)
     # sharp feature edges (dihedral > 40 deg) get samples along them, which are preferred
     ang = skin.face_adjacency_angles
@@ -77,7 +88,27 @@ def _skin_samples(skin: trimesh.Trimesh, h: float, rng) -> tuple[np.ndarray, np.
     prio = rng.random(len(cand))
     prio[: len(feat)] += 1.0
     keep = _poisson_select(cand, _POISSON_FACTOR * h, prio)
-    return cand[keep], dense
+    nodes = cand[keep]
+    if relax:
+        nodes = _relax_on_surface(skin, nodes, keep < len(feat), dense, relax)
+    return nodes, dense
+
+
+def _relax_on_surface(skin: trimesh.Trimesh, nodes: np.ndarray, fixed: np.ndarray, cloud: np.ndarray,
+                      iterations: int) -> np.ndarray:
+    """Lloyd relaxation of surface nodes: each node not ``fixed`` moves to the centroid of
+    the dense surface-cloud points nearest to it (its Voronoi cell on the surface),
+    projected back onto the surface (its closest point). ``iterations`` rounds;
+    sharp-feature nodes stay."""
+    nodes = nodes.copy()
+    move = ~fixed
+    for _ in range(iterations):
+        _, owner = cKDTree(nodes).query(cloud)
+        cnt = np.bincount(owner, minlength=len(nodes)).astype(float)
+        cen = np.stack([np.bincount(owner, weights=cloud[:, k], minlength=len(nodes)) for k in range(3)], axis=1)
+        ok = move & (cnt > 0)
+        nodes[ok] = trimesh.proximity.closest_point(skin, cen[ok] / cnt[ok, None])[0]
+    return nodes
 
 
 def _bcc_lattice(lo: np.ndarray, hi: np.ndarray, a: float) -> np.ndarray:
@@ -342,12 +373,16 @@ def tetrahedralize(
     n_smooth: int = 3,
     quality_floor: float = RADIUS_RATIO_FLOOR,
     max_repair: int = 30,
+    skin_spacing: float | None = None,
+    skin_relax: int = SKIN_RELAX,
 ) -> TetMesh:
     """Delaunay tet mesh of the volume inside ``skin`` with the bone samples as nodes.
 
     skin        : closed, outward-oriented surface [m]
     bone_points : (k, 3) bone surface samples [m]; bone_index : (k,) int bone of each sample
     target_edge : BCC lattice constant h [m] of the interior fill; skin sampled at ~h
+    skin_spacing : the skin nodes' spacing instead [m] (finer: a mesh graded towards the skin)
+    skin_relax  : Lloyd iterations of the skin nodes on the surface (0: the raw Poisson-disk set)
     bone_meshes : optional closed bone surfaces (index = bone_index); when given, fill points
                   inside or within 0.5 h of a bone are dropped and tets whose centroid lies
                   inside a bone are excluded (no tissue inside bones)
@@ -369,7 +404,13 @@ def tetrahedralize(
     rng = np.random.default_rng(seed)
 
     # 1. points
-    skin_pts, dense = _skin_samples(skin, h, rng)
+    h_skin = h if skin_spacing is None else float(skin_spacing)
+    if not (np.isfinite(h_skin) and 0 < h_skin <= 2 * h):
+        raise ValueError(f"tetrahedralize: skin_spacing = {skin_spacing!r} must be a positive length up to twice "
+                         f"the target edge ({h:.4g} m)")
+    if isinstance(skin_relax, bool) or not isinstance(skin_relax, (int, np.integer)) or skin_relax < 0:
+        raise ValueError(f"tetrahedralize: skin_relax = {skin_relax!r} must be an integer >= 0")
+    skin_pts, dense = _skin_samples(skin, h_skin, rng, int(skin_relax))
     skin_tree = cKDTree(dense)
     fill, bone_inside = _fill_points(skin, bp, h, inside, skin_tree, bone_meshes)
     timing["points"] = time.perf_counter() - t0
