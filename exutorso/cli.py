@@ -59,8 +59,9 @@ def _run(args) -> int:
     print(f"case      {args.case}  ->  {args.out}")
     print(f"model     {s['model']['n_bodies']} bodies, {s['model']['n_joints']} joints, "
           f"{s['model']['n_dof']} dof" + (f", {s['model']['n_tets']} tets" if "n_tets" in s["model"] else ""))
-    print(f"load      {s['load']['total_N']:.1f} N ({case.data['load']['scenario']})")
     v = s["solver"]
+    if "total_N" in s["load"]:  # (a contact put-on that failed has no total)
+        print(f"load      {s['load']['total_N']:.1f} N ({case.data['load']['scenario']})")
     if v["status"] != "converged":
         print(f"solver    {v['backend']}: FAILED after {v['newton_iterations']} Newton iterations, "
               f"{s['timings_s']['total']:.1f} s")

@@ -51,6 +51,22 @@ def test_stvk_limit_point_is_diagnosed_fast(tmp_path, capsys):
         assert w in err
 
 
+def test_failed_brace_put_on_explains_itself(tmp_path, capsys):
+    """A contact brace whose put-on fails (here: two Newton iterations allowed) has no total
+    force: the command still prints the failure, its diagnosis and exit code 4 (before, it
+    ended with an internal error, exit 1, while printing the load line)."""
+    out = tmp_path / "put_on"
+    code = main(["run", str(CASES / "scoliosis.toml"), "--out", str(out), "--set", "tissue.n_tets=2000",
+                 "--set", "solve.max_iterations=2", "--set", "sensitivity.enabled=false"])
+    cap = capsys.readouterr()
+    assert code == 4
+    assert "FAILED after" in cap.out and "internal error" not in cap.err
+    assert "put-on: the target total normal force 250 N was not reached" in cap.err
+    assert "failed_state.npz" in cap.err
+    res = json.loads((out / "result.json").read_text())
+    assert res["solver"]["status"] == "failed" and "total_N" not in res["load"]
+
+
 def test_converged_run_reports_status_and_history(tmp_path):
     r = et.run(et.load_case(CASES / "bone_pads.toml"), out_dir=tmp_path / "bp")
     s = json.loads((tmp_path / "bp" / "result.json").read_text())["solver"]
