@@ -151,6 +151,19 @@ def brace_model():
     return et.build(case)
 
 
+def test_skin_nodes_inside_the_brace_at_rest_are_recorded(brace_model, caplog):
+    """Linear-tet skin nodes lie on the skin, so none starts inside the brace (the liner gap
+    is between). The mid-edge skin nodes of 10-node tets lie on chords, outside the skin where
+    it is concave: on a coarse mesh some start past the brace's inner surface, which the load
+    info records (``rest_overlap``) and the log says."""
+    assert brace_model.loads.info["rest_overlap"] == {"n_nodes": 0, "max_depth_m": 0.0}
+    with caplog.at_level("WARNING", logger="plugins.loads.contact_brace"):
+        m10 = et.build(et.load_case("cases/scoliosis.toml", overrides=COARSE + ["tissue.element=tet10"]))
+    ov = m10.loads.info["rest_overlap"]
+    assert ov["n_nodes"] > 0 and 0.0 < ov["max_depth_m"] < 0.02
+    assert f"{ov['n_nodes']} skin nodes lie inside the brace at rest" in caplog.text
+
+
 def test_contact_tangent_is_the_derivative_of_the_force(brace_model):
     """Taylor test of the contact energy, force and tangent at a state with pairs in contact,
     stick, blend and slip (remainders shrink as h^2 and h^3 without the tangent term)."""

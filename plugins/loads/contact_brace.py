@@ -38,6 +38,8 @@ study. A magnitude ratio of the contact field is available by carrying it as a f
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from exutorso.mechanics.brace import Pad, design_brace, read_brace_radius
@@ -46,6 +48,8 @@ from exutorso.geometry.features import cobb_angle
 from exutorso.mechanics.loads import LoadContext, Loads
 from exutorso.geometry.skinmap import skin_coordinates
 from exutorso.geometry.subject import VERTEBRAE
+
+log = logging.getLogger(__name__)
 
 
 def main_curve(context: LoadContext) -> dict:
@@ -71,7 +75,7 @@ def main_curve(context: LoadContext) -> dict:
 
 class ContactBrace:
     name = "contact_brace"
-    version = "0.1.0"
+    version = "0.1.1"
     parameters: dict = {}  # see the module docstring: the brace acts through the contact element
     options = {
         "total_N": 250.0,
@@ -215,8 +219,19 @@ class ContactBrace:
         contact = BraceContact(shape=shape, c0=c0, pair_node=pair_node, pair_half=pair_half, pair_area=pair_area,
                                k_n=o["penalty_pa_per_m"], eps=o["penalty_depth_m"], k_t=o["stick_penalty_pa_per_m"],
                                mu=o["friction"], links=links, strap_tension=o["strap_tension_N"])
+        # skin nodes already inside the brace when it is put on (pads not pushed in): the
+        # mid-edge skin nodes of 10-node tets lie on chords, outside the skin where it is
+        # concave, and can reach past the liner gap; they are recorded and logged, not dropped
+        psi0 = np.max([h.level_set(sk.points[near], 0.0)[0] for h in shape.halves], axis=0)
+        inside = psi0 > 0
+        if inside.any():
+            log.warning("contact_brace: %d skin nodes lie inside the brace at rest (up to %.1f mm past its inner "
+                        "surface); they push on it from the start of the put-on", int(inside.sum()),
+                        1e3 * float(psi0.max()))
         level, angle = skin_coordinates(sk.points, context.bone_names, context.com)
         info = {"brace": {**shape.info, "source": o["mesh"] or "generated", "curve": curve},
+                "rest_overlap": {"n_nodes": int(inside.sum()),
+                                 "max_depth_m": float(max(psi0.max(), 0.0))},
                 "target_total_normal_N": o["total_N"], "adjust": o["adjust"],
                 "pads": [{"pad": p.name, "level": p.level, "angle_deg": float(np.degrees(p.angle)),
                           "size_m": list(p.size), "depth_m": p.depth} for p in pads],
