@@ -542,3 +542,16 @@ def test_skin_relaxation_evens_out_the_skin_nodes(skin, samples, tm):
     assert np.array_equal(rel.nodes, again.nodes) and np.array_equal(rel.tets, again.tets)
     with pytest.raises(ValueError, match="skin_relax"):
         M.tetrahedralize(skin, bp, bi, target_edge=H, skin_relax=-1)
+
+
+@pytest.mark.parametrize("value", ["0.9", "0.001"])
+def test_skin_spacing_far_from_the_target_edge_is_a_case_error(value):
+    """A skin spacing more than twice the target edge or finer than a quarter of it (here
+    1 mm at 2000 tets: about 600k skin nodes) is refused before meshing, naming the key,
+    the value and the valid range for this n_tets."""
+    import exutorso as et
+
+    case = et.load_case(Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml",
+                        overrides=["tissue.n_tets=2000", f"tissue.skin_spacing={value}"])
+    with pytest.raises(et.CaseError, match=r"tissue.skin_spacing = .*between a quarter of and twice .*n_tets = 2000"):
+        et.build(case)
