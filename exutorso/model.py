@@ -237,10 +237,11 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     t0 = time.perf_counter()
     edge = meshing.edge_for_tets(float(skin.volume), t["n_tets"])
     spacing = t["bone_sample_spacing"] or edge
-    if t["skin_spacing"] and not 0.25 * edge <= t["skin_spacing"] <= 2.0 * edge:
+    lo, hi = meshing.SKIN_SPACING_RANGE
+    if t["skin_spacing"] and not lo * edge <= t["skin_spacing"] <= hi * edge:
         raise CaseError(f"{case.path}: tissue.skin_spacing = {t['skin_spacing']!r} m; valid: 0 or a spacing "
                         f"between a quarter of and twice the mesh's target edge ({edge:.4g} m for tissue.n_tets = "
-                        f"{t['n_tets']}), i.e. {0.25 * edge:.4g}-{2 * edge:.4g} m")
+                        f"{t['n_tets']}), i.e. {lo * edge:.4g}-{hi * edge:.4g} m")
     pts, bidx = meshing.sample_bones(subject, spacing)
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
                                    seed=t["mesh_seed"], skin_spacing=t["skin_spacing"] or None,

@@ -24,7 +24,7 @@ from __future__ import annotations
 import trimesh
 
 from .bone_samples import sample_bones
-from .mesher import tetrahedralize
+from .mesher import SKIN_RELAX, SKIN_SPACING_RANGE, tetrahedralize  # noqa: F401
 from .skin import bones_outside, load_skin, synthetic_skin
 from .surface import _InsideTest  # noqa: F401  (a name of the old single module)
 from .tetmesh import (  # noqa: F401

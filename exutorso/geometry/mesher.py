@@ -58,6 +58,8 @@ _POISSON_FACTOR = 0.78  # Poisson-disk radius / target spacing (as for the bone 
 _FILL_SKIN_GAP = 0.55  # fill points closer than this * h to the skin are dropped
 _FILL_BONE_GAP = 0.5  # fill points closer than this * h to a bone sample are dropped
 _KIND_SKIN, _KIND_FREE, _KIND_BONE = 0, 1, 2
+SKIN_SPACING_RANGE = (0.25, 2.0)
+"""``skin_spacing`` from ``0.25 h`` (at 1 mm for 2000 tets, about 600k skin nodes) to ``2 h``."""
 SKIN_RELAX = 0
 """Default Lloyd iterations of the skin nodes (0: the raw Poisson-disk skin). The raw set
 leaves gaps and clusters of nodes; under the brace pads they decide how the contact force
@@ -405,8 +407,9 @@ def tetrahedralize(
 
     # 1. points
     h_skin = h if skin_spacing is None else float(skin_spacing)
-    if not (np.isfinite(h_skin) and 0 < h_skin <= 2 * h):
-        raise ValueError(f"tetrahedralize: skin_spacing = {skin_spacing!r} must be a positive length up to twice "
+    lo, hi = SKIN_SPACING_RANGE
+    if not (np.isfinite(h_skin) and lo * h <= h_skin <= hi * h):
+        raise ValueError(f"tetrahedralize: skin_spacing = {skin_spacing!r} must lie between {lo:g} and {hi:g} times "
                          f"the target edge ({h:.4g} m)")
     if isinstance(skin_relax, bool) or not isinstance(skin_relax, (int, np.integer)) or skin_relax < 0:
         raise ValueError(f"tetrahedralize: skin_relax = {skin_relax!r} must be an integer >= 0")

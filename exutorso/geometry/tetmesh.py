@@ -177,19 +177,30 @@ def skin_nodes_and_normals(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray, np.nd
     if f.ndim != 2 or f.shape[1] not in (3, 6):
         raise ValueError(f"skin_nodes_and_normals: skin_faces must be (f, 3) or (f, 6), got {f.shape}")
     n2 = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])  # 2 * area * unit normal
-    area = 0.5 * np.linalg.norm(n2, axis=1)
     ids = np.unique(f)
     nn = np.zeros((len(x), 3))
     for k in range(f.shape[1]):
         np.add.at(nn, f[:, k], n2)
-    if f.shape[1] == 3:
-        a = np.bincount(f.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
-    else:
-        w = np.array([1, 1, 1, 3, 3, 3]) / 12.0
-        a = np.bincount(f.ravel(), weights=(area[:, None] * w).ravel(), minlength=len(x))
+    a = lumped_skin_areas(x, f)
     nn = nn[ids]
     nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-300)
     return ids, nn, a[ids]
+
+
+def lumped_skin_areas(nodes: np.ndarray, skin_faces: np.ndarray) -> np.ndarray:
+    """``(n_nodes,)`` each node's lumped share of the skin faces' area [m^2] (zero off the
+    skin): a third of each 3-node face; of a 6-node face (corners, then the mid-edge nodes
+    of the edges 0-1, 1-2, 2-0), 1/12 to each corner and 1/4 to each mid-edge node, the
+    lumping of its four linear sub-triangles (see :func:`skin_nodes_and_normals`)."""
+    x = np.asarray(nodes, dtype=float)
+    f = np.asarray(skin_faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] not in (3, 6):
+        raise ValueError(f"lumped_skin_areas: skin_faces must be (f, 3) or (f, 6), got {f.shape}")
+    area = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1)
+    if f.shape[1] == 3:
+        return np.bincount(f.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
+    w = np.array([1, 1, 1, 3, 3, 3]) / 12.0
+    return np.bincount(f.ravel(), weights=(area[:, None] * w).ravel(), minlength=len(x))
 
 
 #: Corner pairs of the mid-edge nodes 4..9 of a 10-node tet (VTK / Gmsh order).

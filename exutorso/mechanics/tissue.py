@@ -469,6 +469,9 @@ class Tet10Elements(_ElementSet):
         self._wVG = wV[:, :, None, None] * G
         self.dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(self.n_tets, 30)
         self._closed_form = getattr(material, "element_stiffness", None)
+        # the closed form sums the quadrature points itself (see exutorso.contracts.TissueMaterial)
+        self._closed_form_sums = self._closed_form is not None and bool(
+            getattr(material, "element_stiffness_quadrature", False))
         self._indptr, self._indices, self._nnz, self._scatter = element_pattern(self.tets, self.n_nodes)
 
     # ------------------------------------------------------------------ kinematics
@@ -535,7 +538,7 @@ class Tet10Elements(_ElementSet):
             m = e.stop - e.start
             Fq = F[e].reshape(m * nq, 3, 3)
             Gq = self.grad_N[e].reshape(m * nq, 10, 3)
-            if self._closed_form is not None and getattr(self.material, "element_stiffness_quadrature", False):
+            if self._closed_form_sums:
                 Ke = self._closed_form(F[e], self.grad_N[e], self.quad_volumes[e], mu, lam)  # summed over q
             elif self._closed_form is not None:
                 Ke = self._closed_form(Fq, Gq, self.quad_volumes[e].reshape(-1), mu, lam)

@@ -176,17 +176,18 @@ def _scalar_mappable(cmap, norm):
 
 def skin_pressure(run: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """``(nodes_rest (n, 3) [m], skin_faces (f, 3), pressure (n,) [kPa])``: the nodal skin
-    force divided by the node's share (a third) of its skin triangles' rest area (for a
-    quadratic mesh, of the linear sub-triangles of :func:`linear_faces`, the solver's lumping)."""
+    force divided by the node's lumped share of the skin's rest area (the solver's,
+    :func:`exutorso.geometry.tetmesh.lumped_skin_areas`); the faces are
+    :func:`linear_faces`, for drawing."""
     geo, sf = run.geometry, run.skin_forces
     if geo is None or sf is None or "skin_faces" not in geo or len(sf["points"]) == 0:
         return None
     from scipy.spatial import cKDTree
 
-    X, F = geo["nodes_rest"], linear_faces(geo["skin_faces"])
-    tri = X[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    node_area = np.bincount(F.ravel(), weights=np.repeat(area / 3, 3), minlength=len(X))
+    from ..geometry.tetmesh import lumped_skin_areas
+
+    X = geo["nodes_rest"]
+    node_area = lumped_skin_areas(X, geo["skin_faces"])  # the solver's lumping
     dist, idx = cKDTree(X).query(sf["points"])
     if dist.max() > 1e-9:
         raise ValueError(f"{run.path}/skin_forces.npz: {int((dist > 1e-9).sum())} force points are not tissue "
@@ -194,7 +195,7 @@ def skin_pressure(run: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray] | N
     p = np.zeros(len(X))
     with np.errstate(divide="ignore", invalid="ignore"):
         p[idx] = np.where(node_area[idx] > 0, np.linalg.norm(sf["forces"], axis=1) / node_area[idx], 0.0)
-    return X, F, 1e-3 * p
+    return X, linear_faces(geo["skin_faces"]), 1e-3 * p
 
 
 def _unwrap(X: np.ndarray, centre: np.ndarray) -> np.ndarray:

@@ -43,10 +43,11 @@ def tissue_fields(run: RunData, loaded: bool) -> dict[str, np.ndarray]:
     lam = run.result.get("tissue", {}).get("lambda_pa")
     if mu is None or lam is None:
         raise ValueError(f"{run.path}/result.json: tissue.mu_pa / tissue.lambda_pa missing; cannot compute stresses")
-    quadratic = geo["tets"].shape[1] == 10
-    el = (Tet10Elements if quadratic else TetElements)(geo["nodes_rest"], geo["tets"], material)
+    el = (Tet10Elements if geo["tets"].shape[1] == 10 else TetElements)(geo["nodes_rest"], geo["tets"], material)
     x = geo["nodes_loaded"] if loaded else geo["nodes_rest"]
-    F = el.deformation_gradient(x).reshape(-1, 3, 3)  # (m, 3, 3), or (4 m, 3, 3) at the Gauss points
+    F = el.deformation_gradient(x)  # (m, 3, 3), or (m, q, 3, 3) at the Gauss points of 10-node tets
+    shape = F.shape[:-2]
+    F = F.reshape(-1, 3, 3)
     J = np.linalg.det(F)
     P = material.stress(F, mu, lam)
     sigma = P @ np.swapaxes(F, 1, 2) / J[:, None, None]
@@ -55,8 +56,8 @@ def tissue_fields(run: RunData, loaded: bool) -> dict[str, np.ndarray]:
     vm = np.sqrt(1.5 * np.einsum("nij,nij->n", dev, dev))
     out = {"principal_stretch": np.linalg.svd(F, compute_uv=False), "cauchy_stress": sigma.reshape(-1, 9),
            "von_mises_stress": vm, "max_principal_stress": np.linalg.eigvalsh(sigma)[:, -1]}
-    if quadratic:  # the element means of the Gauss-point values (the 4 points weigh equally)
-        out = {k: v.reshape(el.n_tets, 4, *v.shape[1:]).mean(axis=1) for k, v in out.items()}
+    if len(shape) == 2:  # the element means of the Gauss-point values (the points weigh equally)
+        out = {k: v.reshape(*shape, *v.shape[1:]).mean(axis=1) for k, v in out.items()}
     return out
 
 
