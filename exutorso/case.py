@@ -49,6 +49,9 @@ SCHEMA: dict[str, Any] = {
         "poisson": 0.4,
         "n_tets": 20000,
         "element": "tet4",
+        # tet10 only: the mid-edge nodes of skin edges on the skin (isoparametric elements);
+        # false: straight-sided (exutorso/geometry/tetmesh.py, quadratic_mesh)
+        "curved": True,
         # uniform refinements of the generated mesh (each splits every tet into 8; nested
         # meshes for convergence studies, see exutorso/geometry/refine.py)
         "refine": 0,

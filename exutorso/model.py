@@ -251,7 +251,10 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
 
         tmesh = refine(tmesh, t["refine"], skin=skin, bone_meshes=[b.mesh for b in subject.bones])
     if t["element"] == "tet10":  # mid-edge nodes; those between nodes of one bone move with it
-        tmesh = meshing.quadratic_mesh(tmesh)
+        # curved: the skin's mid-edge nodes on the skin. The bone cavities stay straight: their
+        # chords cut across the concave vertebral surfaces at these sizes (snapping them left
+        # 100 of 20k elements with det J < 0), and their nodes move rigidly with the bones.
+        tmesh = meshing.quadratic_mesh(tmesh, skin=skin if t["curved"] else None)
     tm["mesh_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     com = np.array([b.com for b in subject.bones])

@@ -153,15 +153,21 @@ def brace_model():
 
 def test_skin_nodes_inside_the_brace_at_rest_are_recorded(brace_model, caplog):
     """Linear-tet skin nodes lie on the skin, so none starts inside the brace (the liner gap
-    is between). The mid-edge skin nodes of 10-node tets lie on chords, outside the skin where
-    it is concave: on a coarse mesh some start past the brace's inner surface, which the load
-    info records (``rest_overlap``) and the log says."""
+    is between). Straight-sided 10-node tets have mid-edge skin nodes on chords, outside the
+    skin where it is concave: on a coarse mesh some start past the brace's inner surface,
+    which the load info records (``rest_overlap``) and the log says. Curved 10-node tets (the
+    default) put them on the skin, apart from those the Jacobian floor holds back: fewer
+    and shallower."""
     assert brace_model.loads.info["rest_overlap"] == {"n_nodes": 0, "max_depth_m": 0.0}
     with caplog.at_level("WARNING", logger="plugins.loads.contact_brace"):
-        m10 = et.build(et.load_case("cases/scoliosis.toml", overrides=COARSE + ["tissue.element=tet10"]))
+        m10 = et.build(et.load_case("cases/scoliosis.toml", overrides=COARSE + ["tissue.element=tet10",
+                                                                               "tissue.curved=false"]))
     ov = m10.loads.info["rest_overlap"]
     assert ov["n_nodes"] > 0 and 0.0 < ov["max_depth_m"] < 0.02
     assert f"{ov['n_nodes']} skin nodes lie inside the brace at rest" in caplog.text
+    curved = et.build(et.load_case("cases/scoliosis.toml", overrides=COARSE + ["tissue.element=tet10"]))
+    oc = curved.loads.info["rest_overlap"]
+    assert oc["n_nodes"] < ov["n_nodes"] and oc["max_depth_m"] < ov["max_depth_m"]
 
 
 def test_contact_tangent_is_the_derivative_of_the_force(brace_model):

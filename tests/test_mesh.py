@@ -509,7 +509,8 @@ def test_finer_skin_spacing_grades_the_mesh_towards_the_skin(skin, samples, tm):
 @pytest.mark.parametrize("key,value,msg", [
     ("skin_spacing", "-0.01", "= -0.01; valid: 0"), ("skin_spacing", "2.0", "= 2.0; valid: 0"),
     ("bone_sample_spacing", "1e-6", "= 1e-06; valid: 0"), ("bone_sample_spacing", "true", "must be float"),
-    ("skin_spacing", "'fine'", "must be float"), ("skin_relax", "-1", "= -1; valid: an integer 0-100")])
+    ("skin_spacing", "'fine'", "must be float"), ("skin_relax", "-1", "= -1; valid: an integer 0-100"),
+    ("curved", "1", "must be bool")])
 def test_mesh_spacings_are_checked_in_the_case(key, value, msg):
     import exutorso as et
 

@@ -24,6 +24,22 @@ def tet10_mesh(m=2, jitter=0.15, seed=0):
     return X, t10, X4, t4
 
 
+def curved_tet10_mesh(m=2, jitter=0.15, seed=0, bend=0.06):
+    """:func:`tet10_mesh` with its interior mid-edge nodes moved off the edges by up to
+    ``bend`` x the edge length (curved, isoparametric elements; the cube's faces stay
+    flat, so the mesh's volume is still the cube's)."""
+    X, t10, X4, t4 = tet10_mesh(m, jitter, seed)
+    rng = np.random.default_rng(seed + 1)
+    n4 = len(X4)
+    _, edges = tet10_connectivity(t4, n4)
+    length = np.linalg.norm(X4[edges[:, 1]] - X4[edges[:, 0]], axis=1)
+    L = X4.max()
+    inner = np.all((X[n4:] > 1e-9) & (X[n4:] < L - 1e-9), axis=1)
+    X = X.copy()
+    X[n4:][inner] += bend * length[inner, None] * rng.uniform(-1, 1, (int(inner.sum()), 3))
+    return X, t10, X4, t4
+
+
 def deformed(X, rng, scale=0.03):
     """A smooth nonlinear deformation plus noise (keeps every element positive)."""
     x = X.copy()
@@ -57,6 +73,8 @@ def test_patch_test_homogeneous_deformation_exact(mat):
     energy is V Psi(A), and the boundary forces equal the traction of P(A)."""
     X, t10, _, _ = tet10_mesh(3, jitter=0.2)
     el = Tet10Elements(X, t10, mat())
+    assert el.volume == pytest.approx(0.1**3, rel=1e-13)
+    assert np.allclose(el.scaled_jacobian, 1.0, atol=1e-12)
     A = np.array([[1.05, 0.08, -0.02], [0.03, 0.97, 0.05], [-0.04, 0.02, 1.02]])
     x = X @ A.T + np.array([0.01, -0.02, 0.03])
     F = el.deformation_gradient(x)
@@ -74,9 +92,10 @@ def test_patch_test_homogeneous_deformation_exact(mat):
     assert np.allclose(f.sum(0), 0.0, atol=1e-11 * scale)
 
 
+@pytest.mark.parametrize("curved", [False, True])
 @pytest.mark.parametrize("mat", MATERIALS)
-def test_energy_force_stiffness_finite_differences(mat, rng):
-    X, t10, _, _ = tet10_mesh(2)
+def test_energy_force_stiffness_finite_differences(mat, rng, curved):
+    X, t10, _, _ = (curved_tet10_mesh if curved else tet10_mesh)(2)
     el = Tet10Elements(X, t10, mat())
     x = deformed(X, rng)
     f = el.forces(x, MU, LAM)
@@ -203,3 +222,50 @@ def test_closed_form_stiffness_equals_tangent_contraction(rng):
     assert np.abs(c - b).max() <= 1e-12 * np.abs(b).max()
     with pytest.raises(ValueError, match="quadrature axis"):
         nh.element_stiffness(np.tile(np.eye(3), (2, 4, 1, 1)), np.ones((2, 4, 10, 3)), np.ones((2, 3)), MU, LAM)
+
+
+def test_curved_patch_test_error_is_the_quadratures():
+    """Curved (isoparametric) elements: a homogeneous deformation still gives F = A at every
+    Gauss point, but the 4-point rule (degree 2) integrates det J (cubic for a curved
+    element) and the nodal force integrand inexactly, so the volume and the interior
+    forces are off by the quadrature error: the volume as the cube of the bend, the forces
+    as its square (measured: 1.4e-4 of the stress x area at 6 % of the edge, 9e-6 at
+    1.5 %). A wrong
+    Jacobian or gradient would leave an O(bend) or O(1) error."""
+    A = np.array([[1.05, 0.08, -0.02], [0.03, 0.97, 0.05], [-0.04, 0.02, 1.02]])
+    mat = NeoHookean()
+    scale = np.abs(mat.stress(A, MU, LAM)).max() * 0.1**2
+    vol, res = [], []
+    for bend in (0.04, 0.02, 0.01):
+        X, t10, _, _ = curved_tet10_mesh(3, jitter=0.2, bend=bend)
+        el = Tet10Elements(X, t10, mat)
+        x = X @ A.T + np.array([0.01, -0.02, 0.03])
+        assert np.allclose(el.deformation_gradient(x), A, atol=1e-13)
+        interior = np.all((X > 1e-9) & (X < 0.1 - 1e-9), axis=1)
+        f = el.forces(x, MU, LAM)
+        assert np.allclose(f.sum(0), 0.0, atol=1e-11 * scale)              # the element forces balance
+        vol.append(abs(el.volume / 0.1**3 - 1.0))
+        res.append(np.abs(f[interior]).max() / scale)
+    r_vol = np.array(vol[:-1]) / np.array(vol[1:])
+    r_res = np.array(res[:-1]) / np.array(res[1:])
+    assert np.all((r_vol > 7.0) & (r_vol < 9.0)), r_vol      # the cubic part of det J only: O(bend^3)
+    assert np.all((r_res > 3.5) & (r_res < 4.5)), r_res      # O(bend^2): 4 per halving
+    assert res[-1] < 1e-5
+
+
+def test_curved_element_gradients_and_refusal():
+    """A curved element's shape-function gradients reproduce the gradient of a linear field
+    exactly at every Gauss point (isoparametric completeness); an element whose mid-edge
+    node is pushed past the opposite corner is refused with its index."""
+    X, t10, _, _ = curved_tet10_mesh(2)
+    el = Tet10Elements(X, t10, NeoHookean())
+    a = np.array([0.3, -1.2, 0.7])
+    g = np.einsum("mqaJ,ma->mqJ", el.grad_N, (X @ a)[t10])                   # gradient of a linear field
+    assert np.allclose(g, a, atol=1e-12)
+    assert np.all(el.quad_volumes > 0)
+    bad = X.copy()
+    e = 3
+    c = X[t10[e, :4]]
+    bad[t10[e, 4]] = c[3] + 1.5 * (c[3] - 0.5 * (c[0] + c[1]))               # mid-node of edge 0-1 beyond corner 3
+    with pytest.raises(ValueError, match=r"tet \d+ .*non-positive Jacobian"):
+        Tet10Elements(bad, t10, NeoHookean())

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
+import trimesh
 
 import exutorso as et
 from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
@@ -26,7 +27,12 @@ def model():
     return et.build(et.load_case(CASE, overrides=COARSE))
 
 
-def test_quadratic_mesh_nodes_attachment_and_skin(model):
+@pytest.fixture(scope="module")
+def straight_model():
+    return et.build(et.load_case(CASE, overrides=COARSE + ["tissue.curved=false"]))
+
+
+def _check_attachment_and_skin(model):
     tis = model.tissue
     m = tis.mesh
     assert isinstance(tis.elements, Tet10Elements) and m.tets.shape[1] == 10
@@ -35,7 +41,6 @@ def test_quadratic_mesh_nodes_attachment_and_skin(model):
     mids = m.tets[:, 4:]
     assert mids.min() >= n_corner and len(m.nodes) == mids.max() + 1
     a, b = corners[:, TET10_EDGES[:, 0]], corners[:, TET10_EDGES[:, 1]]
-    np.testing.assert_allclose(m.nodes[mids], 0.5 * (m.nodes[a] + m.nodes[b]), rtol=0, atol=1e-15)
     # a mid-edge node moves with a bone exactly when both ends are on that bone
     expect = np.where((m.bone[a] == m.bone[b]) & (m.bone[a] >= 0), m.bone[a], -1)
     np.testing.assert_array_equal(m.bone[mids], expect)
@@ -44,23 +49,64 @@ def test_quadratic_mesh_nodes_attachment_and_skin(model):
     att[tis.attached] = True
     np.testing.assert_array_equal(att, m.bone >= 0)
     np.testing.assert_allclose(tis.attached_local, m.nodes[tis.attached] - model.com[tis.attached_bone], atol=1e-15)
-    # skin: 6-node faces lumped as 4 linear sub-triangles (corner 1/12, mid-edge 1/4 of each face)
+    # skin: 6-node faces lumped as their 4 linear sub-triangles, a third of each to its nodes
     f = m.skin_faces
     assert f.shape[1] == 6
     ids, normals, areas = skin_nodes_and_normals(m)
     x = m.nodes
-    total = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1).sum()
-    assert areas.sum() == pytest.approx(total, rel=1e-12)
+    lumped = np.zeros(len(x))
+    for tri in ([0, 3, 5], [3, 1, 4], [5, 4, 2], [3, 4, 5]):
+        at = 0.5 * np.linalg.norm(np.cross(x[f[:, tri[1]]] - x[f[:, tri[0]]], x[f[:, tri[2]]] - x[f[:, tri[0]]]), axis=1)
+        for k in tri:
+            np.add.at(lumped, f[:, k], at / 3.0)
+    np.testing.assert_allclose(areas, lumped[ids], rtol=1e-12)
     assert np.all(areas > 0)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
+    # the pads load corner and mid-edge skin nodes
+    nf = np.linalg.norm(model.loads.node_force, axis=1)
+    assert nf[:n_corner].max() > 0 and nf[n_corner:].max() > 0
+    return m, a, b, ids, areas
+
+
+def test_straight_quadratic_mesh_nodes_attachment_and_skin(straight_model):
+    m, a, b, ids, areas = _check_attachment_and_skin(straight_model)
+    np.testing.assert_allclose(m.nodes[m.tets[:, 4:]], 0.5 * (m.nodes[a] + m.nodes[b]), rtol=0, atol=1e-15)
+    assert m.quality["curved"] is False and m.quality["curved_moved"] == 0
+    # straight-sided faces: 1/12 of each face to each corner, 1/4 to each mid-edge node
+    f, x = m.skin_faces, m.nodes
     a_face = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1)
     lumped = np.zeros(len(x))
     for k, wk in enumerate([1, 1, 1, 3, 3, 3]):
         np.add.at(lumped, f[:, k], wk / 12.0 * a_face)
     np.testing.assert_allclose(areas, lumped[ids], rtol=1e-12)
-    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
-    # the pads load corner and mid-edge skin nodes
-    nf = np.linalg.norm(model.loads.node_force, axis=1)
-    assert nf[:n_corner].max() > 0 and nf[n_corner:].max() > 0
+    np.testing.assert_allclose(straight_model.tissue.elements.scaled_jacobian, 1.0, atol=1e-9)
+
+
+def test_curved_quadratic_mesh_puts_the_skin_nodes_on_the_skin(model, straight_model):
+    """The default tet10 mesh is isoparametric: its mid-edge skin nodes lie on the skin
+    (within the closest-point tolerance) where the Jacobian floor let them move all the
+    way; interior mid-edge nodes stay at the midpoints; the corner mesh is the same."""
+    m, a, b, ids, areas = _check_attachment_and_skin(model)
+    s = straight_model.tissue.mesh
+    n_corner = m.tets[:, :4].max() + 1
+    np.testing.assert_array_equal(m.tets, s.tets)
+    np.testing.assert_array_equal(m.nodes[:n_corner], s.nodes[:n_corner])
+    q = m.quality
+    assert q["curved"] is True and q["curved_moved"] > 0 and q["curved_unsnapped"] < 0.25 * q["curved_moved"]
+    assert q["curved_min_scaled_jacobian"] >= 0.5
+    skin_mid = np.unique(m.skin_faces[:, 3:])
+    _, dist_s, _ = trimesh.proximity.closest_point(model.tissue.skin, s.nodes[skin_mid])
+    _, dist_c, _ = trimesh.proximity.closest_point(model.tissue.skin, m.nodes[skin_mid])
+    assert dist_s.max() > 5e-3                                       # the chords sag by mm at this size
+    assert np.sum(dist_c < 1e-9) >= q["curved_moved"] - q["curved_unsnapped"]
+    assert np.all(dist_c <= dist_s + 1e-12)                          # part-way nodes are nearer the skin
+    # only mid-edge skin nodes moved
+    moved = np.flatnonzero(np.linalg.norm(m.nodes - s.nodes, axis=1) > 0)
+    assert len(moved) == q["curved_moved"] and np.all(np.isin(moved, skin_mid))
+    # the curved elements' volume is the straight one's plus the sagitta's
+    el = model.tissue.elements
+    assert el.scaled_jacobian.min() >= 0.5 and np.any(el.scaled_jacobian < 0.999)
+    assert el.volume > straight_model.tissue.elements.volume
 
 
 def test_free_tangent_equals_restricted_hessian_tet10(model, rng):

@@ -42,7 +42,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["refine_uniform", "refine"]
+__all__ = ["refine_uniform", "refine", "surface_targets", "boundary_edges"]
 
 # local numbering of the mid-edge nodes: m01, m02, m03, m12, m13, m23 (nodes 4-9)
 M01, M02, M03, M12, M13, M23 = range(4, 10)
@@ -92,6 +92,57 @@ def _closest(surface, points: np.ndarray) -> np.ndarray:
     return np.asarray(q, dtype=float)
 
 
+
+def boundary_edges(mesh, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into ``edges`` (sorted corner pairs, the order of
+    :func:`exutorso.geometry.tetmesh.tet10_connectivity`) of the skin edges and of the edges
+    of the other boundary faces (bone cavities) that are not skin edges."""
+    tets = np.asarray(mesh.tets, dtype=np.int64)[:, :4]
+    n = len(mesh.nodes)
+    edges = np.asarray(edges, dtype=np.int64)
+    keys = edges[:, 0] * n + edges[:, 1]
+    sf = np.asarray(mesh.skin_faces, dtype=np.int64)[:, :3]
+    skin_e = np.unique(_edge_index(keys, sf[:, [[0, 1], [1, 2], [2, 0]]], n, "skin face"))
+    faces = np.sort(tets[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    fk, cnt = np.unique(faces[:, 0] * n * n + faces[:, 1] * n + faces[:, 2], return_counts=True)
+    bnd = fk[cnt == 1]
+    bnd = np.stack([bnd // (n * n), (bnd // n) % n, bnd % n], axis=1)
+    sk = np.sort(sf, axis=1)
+    is_skin = np.isin(bnd[:, 0] * n * n + bnd[:, 1] * n + bnd[:, 2], sk[:, 0] * n * n + sk[:, 1] * n + sk[:, 2])
+    cav = bnd[~is_skin]
+    cav_e = np.unique(_edge_index(keys, cav[:, [[0, 1], [1, 2], [2, 0]]], n, "cavity face")) if len(cav) else \
+        np.zeros(0, dtype=np.int64)
+    return skin_e, np.setdiff1d(cav_e, skin_e)
+
+
+def surface_targets(mesh, edges: np.ndarray, *, skin=None, bone_meshes: Sequence | None = None) -> np.ndarray:
+    """``(n_edges, 3)`` where the mid-edge node of each edge of a linear ``mesh`` belongs:
+    the closest point of ``skin`` for a skin edge, of its bone's surface (``bone_meshes``)
+    for a bone-cavity edge (both ends on one bone, on a boundary face that is not skin),
+    and the edge midpoint otherwise (or without the surfaces). ``edges`` are the sorted
+    corner pairs of :func:`exutorso.geometry.tetmesh.tet10_connectivity` (its order).
+    Shared by :func:`refine_uniform` and the curved 10-node mesh
+    (:func:`exutorso.geometry.tetmesh.quadratic_mesh`)."""
+    x = np.asarray(mesh.nodes, dtype=float)
+    edges = np.asarray(edges, dtype=np.int64)
+    mid = 0.5 * (x[edges[:, 0]] + x[edges[:, 1]])
+    target = mid.copy()
+    if skin is None and bone_meshes is None:
+        return target
+    b = np.asarray(mesh.bone, dtype=np.int64)
+    same = (b[edges[:, 0]] == b[edges[:, 1]]) & (b[edges[:, 0]] >= 0)
+    skin_e, cav_e = boundary_edges(mesh, edges)
+    cav_e = cav_e[same[cav_e]]                       # both ends on one bone
+    if skin is not None:
+        target[skin_e] = _closest(skin, mid[skin_e])
+    if bone_meshes is not None and len(cav_e):
+        owner = b[edges[cav_e, 0]]
+        for k in np.unique(owner):
+            sel = cav_e[owner == k]
+            target[sel] = _closest(bone_meshes[int(k)], mid[sel])
+    return target
+
+
 def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     """One level of uniform refinement of a linear :class:`exutorso.geometry.mesh.TetMesh`.
 
@@ -115,31 +166,10 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     b = np.asarray(mesh.bone, dtype=np.int64)
     same = (b[edges[:, 0]] == b[edges[:, 1]]) & (b[edges[:, 0]] >= 0)
     new_bone = np.where(same, b[edges[:, 0]], -1)
-
-    # boundary faces: skin faces, and the other boundary faces (bone cavities)
     sf = np.asarray(mesh.skin_faces, dtype=np.int64)
-    skin_e = np.unique(_edge_index(keys, sf[:, [[0, 1], [1, 2], [2, 0]]], n, "skin face"))
-    faces = np.sort(tets[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
-    fk, cnt = np.unique(faces[:, 0] * n * n + faces[:, 1] * n + faces[:, 2], return_counts=True)
-    bnd = fk[cnt == 1]
-    bnd = np.stack([bnd // (n * n), (bnd // n) % n, bnd % n], axis=1)
-    sk = np.sort(sf, axis=1)
-    is_skin = np.isin(bnd[:, 0] * n * n + bnd[:, 1] * n + bnd[:, 2], sk[:, 0] * n * n + sk[:, 1] * n + sk[:, 2])
-    cav = bnd[~is_skin]
-    cav_e = np.unique(_edge_index(keys, cav[:, [[0, 1], [1, 2], [2, 0]]], n, "cavity face")) if len(cav) else \
-        np.zeros(0, dtype=np.int64)
-    cav_e = cav_e[same[cav_e]]                       # both ends on one bone
-    cav_e = np.setdiff1d(cav_e, skin_e)
+    target = surface_targets(mesh, edges, skin=skin, bone_meshes=bone_meshes)
 
     # the new tets: four corner tets and four around the octahedron's shortest diagonal
-    target = mid.copy()
-    if skin is not None:
-        target[skin_e] = _closest(skin, mid[skin_e])
-    if bone_meshes is not None and len(cav_e):
-        owner = new_bone[cav_e]
-        for k in np.unique(owner):
-            sel = cav_e[owner == k]
-            target[sel] = _closest(bone_meshes[int(k)], mid[sel])
     xn = np.concatenate([x, mid])
     diag = np.stack([np.linalg.norm(xn[nodes_of[:, a]] - xn[nodes_of[:, c]], axis=1)
                      for (a, c), _ in _DIAGONALS], axis=1).argmin(axis=1)

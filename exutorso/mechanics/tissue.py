@@ -53,7 +53,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry.mesh import TET10_EDGES, tet10_connectivity  # noqa: F401  (the tet10 numbering)
+from ..geometry.tetmesh import (  # noqa: F401  (the tet10 numbering, shape functions and Gauss rule)
+    TET10_CHECK_POINTS, TET10_EDGES, TET10_QUAD_POINTS, TET10_QUAD_WEIGHTS, tet10_connectivity, tet10_jacobians,
+    tet10_shape)
 import scipy.sparse as sp
 
 __all__ = ["InvertedElementError", "TetElements", "Tet10Elements", "element_pattern", "tet10_connectivity",
@@ -364,49 +366,23 @@ class TetElements(_ElementSet):
 # quadratic tetrahedra
 # ---------------------------------------------------------------------------------------------
 
-#: Barycentric coordinates ``(4, 4)`` and weights ``(4,)`` (fractions of the element volume)
-#: of the 4-point Gauss rule for tetrahedra, exact for polynomials of degree 2.
-_QA, _QB = 0.5854101966249685, 0.1381966011250105
-TET10_QUAD_POINTS = np.full((4, 4), _QB) + np.eye(4) * (_QA - _QB)
-TET10_QUAD_WEIGHTS = np.full(4, 0.25)
-
-
-def tet10_shape(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Quadratic shape functions at barycentric points ``L : (q, 4)``.
-
-    ``N_a = L_a (2 L_a - 1)`` for the corners ``a = 0..3`` and ``N = 4 L_a L_b`` for the
-    mid-edge node of edge ``(a, b)`` (:data:`TET10_EDGES`). Returns ``N : (q, 10)`` and
-    ``dN/dL : (q, 10, 4)`` (derivatives in the four barycentric coordinates).
-    """
-    L = np.asarray(L, dtype=float)
-    q = L.shape[0]
-    N = np.empty((q, 10))
-    dN = np.zeros((q, 10, 4))
-    for a in range(4):
-        N[:, a] = L[:, a] * (2.0 * L[:, a] - 1.0)
-        dN[:, a, a] = 4.0 * L[:, a] - 1.0
-    for e, (a, b) in enumerate(TET10_EDGES):
-        N[:, 4 + e] = 4.0 * L[:, a] * L[:, b]
-        dN[:, 4 + e, a] = 4.0 * L[:, b]
-        dN[:, 4 + e, b] = 4.0 * L[:, a]
-    return N, dN
-
-
 class Tet10Elements(_ElementSet):
-    r"""Quadratic (10-node) tetrahedra with straight edges, sharing one hyperelastic material.
+    r"""Quadratic (10-node) isoparametric tetrahedra, sharing one hyperelastic material.
 
-    Nodes ``0..3`` are the corners and ``4..9`` the midpoints of the edges
-    :data:`TET10_EDGES` at rest. The rest geometry is affine (mid-edge nodes at the edge
-    midpoints, checked), so with the barycentric coordinates ``L`` of the element the
-    shape-function gradients are ``dN_a/dX = sum_c dN_a/dL_c G_c`` with ``G_c`` the
-    (constant) gradients of the linear tet (:class:`TetElements`). The displacement is
-    quadratic, ``F = sum_a x_a (x) dN_a/dX`` is linear in the element, and energy, forces
-    and stiffness are integrated with the 4-point Gauss rule (degree 2: exact for the
-    linear-elastic stiffness, whose integrand is quadratic)::
+    Nodes ``0..3`` are the corners and ``4..9`` the mid-edge nodes of the edges
+    :data:`TET10_EDGES`, at the edge midpoints (straight-sided) or moved onto a curved
+    surface (:func:`exutorso.geometry.tetmesh.quadratic_mesh` with the skin). The rest
+    geometry is interpolated like the displacement: with the natural coordinates ``xi``
+    of the element, ``J_q = dX/dxi`` at Gauss point ``q``, ``dN_a/dX = dN_a/dxi J_q^-1``
+    and the point's volume ``w_q det J_q / 6`` (for a straight-sided element ``det J = 6 V``
+    and the gradients are those of the linear tet combined by the barycentric
+    derivatives). ``F = sum_a x_a (x) dN_a/dX``; energy, forces and stiffness are
+    integrated with the 4-point Gauss rule (degree 2: exact for the linear-elastic
+    stiffness of a straight-sided element, whose integrand is quadratic)::
 
-        E_e       = V sum_q w_q Psi(F_q)
-        f_{a,i}   = V sum_q w_q P_iJ(F_q) dN_aJ(q)
-        K_{ai,bk} = V sum_q w_q dN_aJ(q) C_iJkL(F_q) dN_bL(q)
+        E_e       = sum_q V_q Psi(F_q)                      V_q = w_q det J_q / 6
+        f_{a,i}   = sum_q V_q P_iJ(F_q) dN_aJ(q)
+        K_{ai,bk} = sum_q V_q dN_aJ(q) C_iJkL(F_q) dN_bL(q)
 
     with ``P`` and ``C`` from the material's ``stress`` and ``tangent``. The interface is
     that of :class:`TetElements` (``n_tets`` counts elements, ``tets`` is ``(m, 10)``,
@@ -416,7 +392,8 @@ class Tet10Elements(_ElementSet):
 
     Parameters
     ----------
-    X : (n_nodes, 3) float - rest positions [m], mid-edge nodes included.
+    X : (n_nodes, 3) float - rest positions [m], mid-edge nodes included; an element whose
+        ``det J`` is not positive at its nodes, centroid and Gauss points is refused.
     tets : (m, 10) int - connectivity; a negatively oriented element is reordered
         (corners 1 and 2 and the matching mid-edge nodes swapped, indices in
         :attr:`flipped`) or, with ``orient="raise"``, refused.
@@ -443,29 +420,33 @@ class Tet10Elements(_ElementSet):
         tets = tets.astype(np.intp, copy=True)
         if lin.flipped.size:
             tets[lin.flipped] = tets[lin.flipped][:, [0, 2, 1, 3, 6, 5, 4, 7, 9, 8]]
-        mid = 0.5 * (X[tets[:, TET10_EDGES[:, 0]]] + X[tets[:, TET10_EDGES[:, 1]]])      # (m, 6, 3)
-        err = np.linalg.norm(X[tets[:, 4:]] - mid, axis=2).max(axis=1)
-        edge = np.linalg.norm(X[tets[:, TET10_EDGES[:, 1]]] - X[tets[:, TET10_EDGES[:, 0]]], axis=2).min(axis=1)
-        off = np.flatnonzero(err > 1e-9 * np.maximum(edge, 1e-300))
-        if off.size:
-            e = int(off[0])
-            raise ValueError(f"tet {e} (nodes {tets[e].tolist()}): mid-edge node(s) off the edge midpoints by up "
-                             f"to {err[e]:.3e} m; Tet10Elements needs straight-sided elements "
-                             f"({off.size} such tet(s))")
+        # isoparametric rest geometry: J_q = dX/dxi at each Gauss point (constant, 6 V, for
+        # straight-sided elements); the element must have det J > 0 at its nodes and points
+        J, dNdxi = tet10_jacobians(X, tets, TET10_QUAD_POINTS)                   # (m, q, 3, 3), (q, 10, 3)
+        detJ = np.linalg.det(J)
+        v6 = 6.0 * lin.rest_volumes
+        sj = np.linalg.det(tet10_jacobians(X, tets, TET10_CHECK_POINTS)[0]) / v6[:, None]
+        bad = np.flatnonzero(sj.min(axis=1) <= 0.0)
+        if bad.size:
+            e = int(bad[0])
+            raise ValueError(f"tet {e} (nodes {tets[e].tolist()}): curved element with a non-positive Jacobian "
+                             f"(scaled det J down to {sj[e].min():.3g} at its nodes and Gauss points); move its "
+                             f"mid-edge nodes towards the edge midpoints ({bad.size} such tet(s))")
         self.material = material
         self.X = X
         self.tets = tets
         self.flipped = lin.flipped
         self.n_nodes = int(X.shape[0])
         self.n_tets = int(tets.shape[0])
-        self.rest_volumes = lin.rest_volumes
-        self.volume = lin.volume
+        #: smallest scaled Jacobian det J / (6 V_corner) of each element (1 when straight-sided)
+        self.scaled_jacobian = sj.min(axis=1)
         self.corner_grad = lin.grad_N                                         # (m, 4, 3)
-        _, dNdL = tet10_shape(TET10_QUAD_POINTS)                              # (q, 10, 4)
-        G = np.einsum("qac,ecJ->eqaJ", dNdL, lin.grad_N)                     # (m, q, 10, 3)
+        G = np.einsum("qaK,mqKJ->mqaJ", dNdxi, np.linalg.inv(J))             # dN_a/dX_J, (m, q, 10, 3)
         self.grad_N = G
-        wV = self.rest_volumes[:, None] * TET10_QUAD_WEIGHTS[None, :]         # (m, q)
+        wV = detJ / 6.0 * TET10_QUAD_WEIGHTS[None, :]                         # (m, q)
         self.quad_volumes = wV
+        self.rest_volumes = wV.sum(axis=1)
+        self.volume = float(self.rest_volumes.sum())
         self._wVG = wV[:, :, None, None] * G
         self.dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(self.n_tets, 30)
         self._closed_form = getattr(material, "element_stiffness", None)

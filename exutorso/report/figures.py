@@ -28,6 +28,7 @@ from matplotlib.collections import PolyCollection
 from matplotlib.colors import LogNorm, Normalize
 from matplotlib.figure import Figure
 
+from ..geometry.tetmesh import linear_skin_faces
 from .rundata import VERTEBRAE, RunData, loaded_bone_vertices
 
 BONE_GREY = np.array([0.86, 0.84, 0.78])
@@ -74,15 +75,9 @@ def _draw_mesh(ax, V: np.ndarray, F: np.ndarray, colors: np.ndarray, alpha: floa
 
 def linear_faces(F: np.ndarray) -> np.ndarray:
     """Skin faces as 3-node triangles: ``(f, 3)`` as they are; the 6-node faces of a
-    quadratic mesh (corners, then the mid-edge nodes of the edges 0-1, 1-2, 2-0) as their
-    four linear sub-triangles ``(4f, 3)`` (corner, mid, mid and the middle one), the split
-    by which the solver lumps their area (:func:`exutorso.geometry.tetmesh.skin_nodes_and_normals`)."""
-    F = np.asarray(F, dtype=np.int64)
-    if F.ndim != 2 or F.shape[1] not in (3, 6):
-        raise ValueError(f"skin faces must be (f, 3) or (f, 6) node indices, got shape {F.shape}")
-    if F.shape[1] == 3:
-        return F
-    return F[:, [[0, 3, 5], [3, 1, 4], [5, 4, 2], [3, 4, 5]]].reshape(-1, 3)
+    quadratic mesh as their four linear sub-triangles ``(4f, 3)``, the split by which the
+    solver lumps their area (:func:`exutorso.geometry.tetmesh.linear_skin_faces`)."""
+    return linear_skin_faces(F, "skin faces (node indices)")
 
 
 def _skin_surface(geo: dict, loaded: bool) -> tuple[np.ndarray, np.ndarray] | None:

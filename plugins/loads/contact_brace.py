@@ -219,9 +219,10 @@ class ContactBrace:
         contact = BraceContact(shape=shape, c0=c0, pair_node=pair_node, pair_half=pair_half, pair_area=pair_area,
                                k_n=o["penalty_pa_per_m"], eps=o["penalty_depth_m"], k_t=o["stick_penalty_pa_per_m"],
                                mu=o["friction"], links=links, strap_tension=o["strap_tension_N"])
-        # skin nodes already inside the brace when it is put on (pads not pushed in): the
-        # mid-edge skin nodes of 10-node tets lie on chords, outside the skin where it is
-        # concave, and can reach past the liner gap; they are recorded and logged, not dropped
+        # skin nodes already inside the brace when it is put on (pads not pushed in): mid-edge
+        # skin nodes of 10-node tets that lie on chords (straight-sided, or moved only part of
+        # the way onto the skin: quality['curved_unsnapped']) are outside the skin where it is
+        # concave and can reach past the liner gap; they are recorded and logged, not dropped
         psi0 = np.max([h.level_set(sk.points[near], 0.0)[0] for h in shape.halves], axis=0)
         inside = psi0 > 0
         if inside.any():
