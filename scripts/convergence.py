@@ -17,6 +17,12 @@ How far one mesh of the default size may be from the limit by the chance of its
 realisation (the same size with other mesher seeds, tissue.mesh_seed): add
 --realisations K (the default mesh and K-1 other seeds).
 
+The limit of the mesh ensemble (every size with K mesher seeds, Richardson on the per-size
+means, with the uncertainty the scatter leaves in it), two meshes at a time:
+
+    .venv/bin/python scripts/convergence.py cases/scoliosis.toml --sizes 4000 8000 16000 --seeds 3 \\
+        --jobs 2 --out runs/convergence_ensemble --set sensitivity.enabled=false
+
 Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
 directory DIR/runs/n<N>; prints the table. With --keep-runs --reuse a mesh already solved
 for the same resolved case in DIR/runs is read back (to add a finer mesh to a study).
@@ -48,6 +54,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realisations", type=int, default=1, metavar="K",
                     help="also run the default mesh's size with K-1 other mesher seeds (tissue.mesh_seed) and "
                          "report the spread of the K realisations against the extrapolation (default 1)")
+    ap.add_argument("--seeds", type=int, default=1, metavar="K",
+                    help="with --sizes: run every size with K mesher seeds and extrapolate the per-size means, "
+                         "with the uncertainty of the limit and the probability that the default mesh is within "
+                         "the target (default 1)")
+    ap.add_argument("--jobs", type=int, default=1, metavar="J",
+                    help="with --sizes: solve J meshes at once, in separate processes (default 1)")
     ap.add_argument("--keep-runs", action="store_true", help="also write each mesh's run directory")
     ap.add_argument("--reuse", action="store_true",
                     help="with --keep-runs: read back a mesh whose run directory holds the same resolved case")
@@ -58,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--reuse needs --keep-runs (the run directories are what is reused)")
         study = convergence_study(case, args.sizes, nested=args.nested, levels=args.levels, out_dir=args.out if args.keep_runs else None,
                                   progress=lambda m: print(m, flush=True), reuse=args.reuse,
-                                  realisations=args.realisations)
+                                  realisations=args.realisations, seeds=args.seeds, jobs=args.jobs)
     except (et.CaseError, ValueError, RuntimeError) as exc:
         print(f"convergence: {exc}", file=sys.stderr)
         return 2

@@ -146,3 +146,53 @@ def test_mesh_seed_is_validated():
     for bad in ("-1", "1.5", "true"):
         with pytest.raises(et.CaseError, match="tissue.mesh_seed"):
             et.load_case(case, overrides=[f"tissue.mesh_seed={bad}"])
+
+
+def test_ensemble_richardson_limit_and_its_uncertainty():
+    """Richardson on per-size means: exact means give the exact limit and order; the spread
+    of the limit over the means' standard errors matches linear error propagation of the
+    fixed-order formula, and vanishes with the errors."""
+    from exutorso.study.convergence import ensemble_richardson
+
+    h = np.array([0.02, 0.0141, 0.01])
+    f = 2.6 + 40.0 * h**1.5
+    se = np.array([0.004, 0.003, 0.002])
+    out = ensemble_richardson(h, f, se, samples=4000)
+    assert out["status"] == "ok" and out["order"] == pytest.approx(1.5, rel=1e-9)
+    assert out["extrapolated"] == pytest.approx(2.6, rel=1e-12)
+    assert out["valid_fraction"] > 0.9 and out["extrapolated_p16"] < 2.6 < out["extrapolated_p84"]
+    # fixed-order propagation, f* = f3 - (f2 - f3) / ((h2/h3)^p - 1), as a lower bound of the
+    # spread (the order is re-estimated in each draw, which only adds to it)
+    c = 1.0 / ((h[1] / h[2]) ** 1.5 - 1.0)
+    lin = np.hypot((1 + c) * se[2], c * se[1])
+    assert out["extrapolated_sd"] >= 0.9 * lin
+    zero = ensemble_richardson(h, f, np.zeros(3), samples=50)
+    assert zero["extrapolated_sd"] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="standard errors"):
+        ensemble_richardson(h, f, [0.1, -0.1, 0.1])
+
+
+def test_script_ensemble_of_seeds_in_parallel(tmp_path, monkeypatch, capsys):
+    """--seeds 2 --jobs 2: every size with mesher seeds 0 and 1, solved two at a time; the
+    per-size means, the limit's uncertainty and the default mesh's probability of being
+    within the target are reported, and each row is the run of its own seed."""
+    out = tmp_path / "ens"
+    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
+            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--seeds", "2", "--jobs", "2"]
+    assert _script(args, monkeypatch) == 0
+    text = capsys.readouterr().out
+    data = json.loads((out / "convergence.json").read_text())
+    rows = data["meshes"]
+    assert sorted((r["n_tets_requested"], r["mesh_seed"]) for r in rows) == [
+        (2000, 0), (2000, 1), (3000, 0), (3000, 1), (4500, 0), (4500, 1)]
+    assert sum(r["default"] for r in rows) == 1
+    a = data["quantities"]["max_vertebra_displacement_mm"]
+    assert [g["n"] for g in a["sizes"]] == [2, 2, 2]
+    for g in a["sizes"]:
+        vals = [r["max_vertebra_displacement_mm"] for r in rows if r["n_tets_requested"] == g["n_tets_requested"]]
+        assert g["mean"] == pytest.approx(np.mean(vals), rel=1e-12) and vals[0] != vals[1]
+    assert "means by size" in text
+    if a["extrapolated"] is not None and a.get("extrapolated_sd") is not None:
+        assert 0.0 <= a["default_probability_within_target"] <= 1.0
+    assert _script(args[:-4] + ["--seeds", "2", "--realisations", "2"], monkeypatch) == 2
+    assert "would repeat them" in capsys.readouterr().err

@@ -133,6 +133,45 @@ def richardson(h: Sequence[float], f: Sequence[float]) -> dict[str, Any]:
     return {"order": p, "extrapolated": float(f[2] - C * h[2] ** p), "status": "ok", "reason": ""}
 
 
+#: Monte Carlo samples of :func:`ensemble_richardson`'s uncertainty.
+ENSEMBLE_SAMPLES = 4000
+
+
+def ensemble_richardson(h: Sequence[float], means: Sequence[float], se: Sequence[float], *,
+                        samples: int = ENSEMBLE_SAMPLES, seed: int = 0) -> dict[str, Any]:
+    """Richardson extrapolation of the means of several mesh realisations per size, with
+    the uncertainty that the realisations' scatter leaves in it.
+
+    ``h (3,)`` mesh sizes, ``means (3,)`` the mean of the quantity over the realisations of
+    each size, ``se (3,)`` their standard errors (sample sd / sqrt(K)). Returns
+    :func:`richardson` of the means, plus the spread of the extrapolation when each mean
+    is redrawn from a normal distribution with its standard error (``samples`` draws,
+    fixed ``seed``): ``valid_fraction`` (the draws that give an order), the sd and the
+    16/50/84 percentiles of the extrapolated values of those draws (None when fewer than
+    half of the draws give one), and ``draws`` (the valid extrapolated values, for the
+    probability that a mesh is within a tolerance of the limit).
+    """
+    h = np.asarray(h, dtype=float)
+    m = np.asarray(means, dtype=float)
+    e = np.asarray(se, dtype=float)
+    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.any(e < 0):
+        raise ValueError(f"ensemble_richardson: need three standard errors >= 0, got {e.tolist()}")
+    out = dict(richardson(h, m))
+    rng = np.random.default_rng(seed)
+    draws = m + e * rng.standard_normal((int(samples), 3))
+    ex = np.array([v for v in (richardson(h, d)["extrapolated"] for d in draws) if v is not None])
+    frac = len(ex) / len(draws)
+    out.update(standard_errors=e.tolist(), samples=int(samples), valid_fraction=frac)
+    if frac >= 0.5:
+        p16, p50, p84 = np.percentile(ex, [16, 50, 84])
+        out.update(extrapolated_sd=float(ex.std(ddof=1)), extrapolated_p16=float(p16),
+                   extrapolated_p50=float(p50), extrapolated_p84=float(p84), draws=ex)
+    else:
+        out.update(extrapolated_sd=None, extrapolated_p16=None, extrapolated_p50=None, extrapolated_p84=None,
+                   draws=None)
+    return out
+
+
 def _lookup(result: dict, dotted: str) -> float | None:
     node: Any = result
     for part in dotted.split("."):
@@ -244,6 +283,45 @@ def _analyse(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
     return analysis
 
 
+def _analyse_ensemble(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
+    """:func:`_analyse` for several realisations (mesher seeds) of each size: Richardson on
+    the per-size means of the three finest sizes (:func:`ensemble_richardson`), the
+    difference of every mesh from that limit, and the per-size means and spreads."""
+    sizes = sorted({r.n_tets_requested for r in runs})
+    groups = {n: [r for r in runs if r.n_tets_requested == n] for n in sizes}
+    analysis: dict[str, dict[str, Any]] = {}
+    for q in QUANTITIES:
+        if all(r.values[q.key] is None for r in runs):
+            continue
+        per = []
+        for n in sizes:
+            v = np.array([r.values[q.key] for r in groups[n] if r.values[q.key] is not None], float)
+            hh = float(np.mean([r.h_m for r in groups[n]]))
+            sd = float(v.std(ddof=1)) if len(v) > 1 else math.nan
+            per.append({"n_tets_requested": n, "h_m": hh, "n": len(v), "seeds": [r.mesh_seed for r in groups[n]],
+                        "mean": float(v.mean()) if len(v) else None, "sd": sd,
+                        "sd_rel": sd / abs(float(v.mean())) if (q.relative and len(v) > 1 and v.mean()) else None,
+                        "se": sd / math.sqrt(len(v)) if len(v) > 1 else math.nan})
+        per.sort(key=lambda g: -g["h_m"])
+        used = [g for g in per if g["mean"] is not None and g["n"] > 1][-3:]
+        if len(used) < 3:
+            rich = {"order": None, "extrapolated": None, "status": "no_order",
+                    "reason": "fewer than three sizes have two or more realisations of this quantity"}
+        else:
+            rich = ensemble_richardson([g["h_m"] for g in used], [g["mean"] for g in used],
+                                       [g["se"] for g in used])
+        draws = rich.pop("draws", None)
+        ref = rich["extrapolated"]
+        diff: dict[int | str, float | None] = {}
+        for r in runs:
+            v = r.values[q.key]
+            diff[r.key] = None if (ref is None or v is None) else ((v - ref) / ref if q.relative else v - ref)
+        analysis[q.key] = {**rich, "unit": q.unit, "relative": q.relative, "target": q.target,
+                           "meshes_used": [f"{g['n_tets_requested']} (mean of {g['n']})" for g in used],
+                           "sizes": per, "default_within_target": None, "difference": diff, "_draws": draws}
+    return analysis
+
+
 def _mesh_record(path: Path, case_text: str) -> MeshRun | None:
     """The :class:`MeshRun` stored in a run directory by an earlier study of the same case
     (its ``case.resolved.toml`` resolves, with today's defaults for keys added since, to the
@@ -322,6 +400,10 @@ def _compare_default(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]) -
             a["difference"][r.key] = d
             if q.target is not None and d is not None and r.is_default:
                 a["default_within_target"] = bool(abs(d) <= q.target)
+                draws = a.get("_draws")
+                if draws is not None:  # an ensemble limit: how sure the verdict is
+                    dd = (v - draws) / draws if q.relative else v - draws
+                    a["default_probability_within_target"] = float(np.mean(np.abs(dd) <= q.target))
 
 
 def _realisation_spread(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
@@ -350,10 +432,37 @@ def _realisation_spread(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]
     return out
 
 
+def _solve_row(case, n: int, seed: int, is_default: bool, run_dir: Path | None, reuse: bool) -> MeshRun:
+    """:func:`_solve_mesh` without the run (for a worker process)."""
+    return _solve_mesh(case, n, 0, {}, is_default, run_dir, reuse, None, seed=seed)[0]
+
+
+def _solve_all(case, todo: list[tuple[int, int]], default: int, seed0: int, rdir, reuse: bool,
+               progress: Callable[[str], None] | None, jobs: int) -> list[MeshRun]:
+    """The meshes ``todo`` (``(n_tets, mesh seed)``), ``jobs`` at a time, in that order."""
+    args = [(n, sd, n == default and sd == seed0, rdir(n, 0, sd), reuse) for n, sd in todo]
+    if jobs == 1 or len(args) == 1:
+        return [_solve_mesh(case, n, 0, {}, dflt, d, re, progress, seed=sd)[0] for n, sd, dflt, d, re in args]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    out: dict[int, MeshRun] = {}
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(_solve_row, case, *a): i for i, a in enumerate(args)}
+        for f in as_completed(futs):
+            r = f.result()
+            out[futs[f]] = r
+            if progress is not None:
+                progress(f"n_tets {r.n_tets_requested:>7d}" + (f" mesh seed {r.mesh_seed}" if r.mesh_seed else "")
+                         + f" -> {r.n_tets} tets, {r.n_dof} dof, h = {1e3 * r.h_m:.2f} mm, solve {r.solve_s:.1f} s, "
+                         f"total {r.total_s:.1f} s (CPU {r.cpu_s:.1f} s)")
+    return [out[i] for i in range(len(args))]
+
+
 def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int | None = None,
                       levels: Sequence[int] = (0, 1, 2), out_dir: str | Path | None = None,
                       progress: Callable[[str], None] | None = None, reuse: bool = False,
-                      realisations: int = 1) -> Study:
+                      realisations: int = 1, seeds: int = 1, jobs: int = 1) -> Study:
     """Run ``case`` (an :class:`exutorso.Case`) on a sequence of tissue meshes and analyse
     the convergence.
 
@@ -383,6 +492,13 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
     the same mesh size, compared with the extrapolated value like the default mesh. The
     study then reports their spread (``Study.realisations``): how far one mesh of that
     size may be from the limit by the chance of its realisation.
+
+    ``seeds = K > 1`` (with ``sizes``) runs every asked size with ``K`` mesher seeds (the
+    case's seed, + 1, ...) and extrapolates the per-size means
+    (:func:`ensemble_richardson`): the limit of the mesh ensemble, with the uncertainty
+    the realisations' scatter leaves in it, and the probability that the default mesh is
+    within the target of that limit (``default_probability_within_target``). ``jobs``
+    runs that many meshes at once (separate processes; ``sizes`` mode).
     """
     if not case.data["tissue"]["enabled"]:
         raise ValueError(f"{case.path or '<case>'}: tissue.enabled = false: there is no tissue mesh to refine")
@@ -393,6 +509,15 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
         raise ValueError(f"{case.path or '<case>'}: tissue.refine = {case.data['tissue']['refine']}: the study "
                          "sets the refinement itself; run it on the case without tissue.refine")
 
+    for name, val in (("seeds", seeds), ("jobs", jobs)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+            raise ValueError(f"convergence study: {name} = {val!r} must be an integer >= 1")
+    if seeds > 1 and realisations > 1:
+        raise ValueError("convergence study: with seeds > 1 every size has its realisations; realisations "
+                         "(the default size only) would repeat them")
+    if nested is not None and (seeds > 1 or jobs > 1):
+        raise ValueError("convergence study: seeds and jobs work with mesh sizes (--sizes), not with a nested "
+                         "sequence (run one nested study per base seed with --set tissue.mesh_seed=K)")
     if isinstance(realisations, bool) or not isinstance(realisations, int) or realisations < 1:
         raise ValueError(f"convergence study: realisations = {realisations!r} must be an integer >= 1 (the "
                          "default mesh and realisations - 1 other mesher seeds)")
@@ -408,8 +533,10 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
             raise ValueError(f"convergence study: give at least three distinct mesh sizes, got {sizes}")
         if min(sizes) < 100:
             raise ValueError(f"convergence study: mesh sizes must be >= 100 tets, got {sizes}")
-        runs = [_solve_mesh(case, n, 0, {}, n == default, rdir(n), reuse, progress)[0]
-                for n in sorted(set(sizes) | {default})]
+        seed0 = int(case.data["tissue"]["mesh_seed"])
+        todo = [(n, seed0 + j) for n in sorted(set(sizes) | {default})
+                for j in range(seeds if n in sizes else 1)]
+        runs = _solve_all(case, todo, default, seed0, rdir, reuse, progress, jobs)
         asked = [r for r in runs if r.n_tets_requested in sizes]
     else:
         levels = sorted({int(k) for k in levels})
@@ -439,8 +566,14 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
     others = [_solve_mesh(case, default, 0, {}, False, rdir(default, 0, seed0 + j), reuse, progress,
                           seed=seed0 + j)[0] for j in range(1, realisations)]
     runs += others
-    analysis = _analyse(asked)
-    _compare_default(analysis, [r for r in runs if r not in asked])
+    if seeds > 1:
+        analysis = _analyse_ensemble(asked)
+        _compare_default(analysis, runs)
+    else:
+        analysis = _analyse(asked)
+        _compare_default(analysis, [r for r in runs if r not in asked])
+    for a in analysis.values():
+        a.pop("_draws", None)
     spread = None
     if others:
         spread = _realisation_spread(analysis, [next(r for r in runs if r.is_default), *others])
@@ -482,7 +615,23 @@ def format_table(study: Study) -> str:
             w = a["default_within_target"]
             line += (f"; default mesh within {tol}: " + ("unknown (no extrapolation)" if w is None
                                                           else ("yes" if w else "NO")))
+            if a.get("default_probability_within_target") is not None:
+                line += f" (probability {a['default_probability_within_target']:.2f} over the limit's uncertainty)"
         lines.append(line)
+        if "sizes" in a:  # an ensemble study: the means per size and the limit's uncertainty
+            parts = []
+            for g in a["sizes"]:
+                sd = "-" if not np.isfinite(g["sd"]) else (f"{100 * g['sd_rel']:.1f} %" if g["sd_rel"] is not None
+                                                          else f"{g['sd']:.3g}")
+                parts.append(f"{g['n_tets_requested']}: {g['mean']:.6g} (sd {sd}, n {g['n']})")
+            lines.append(f"    means by size: " + "; ".join(parts))
+            if a.get("extrapolated_sd") is not None:
+                lines.append(f"    limit over the means' standard errors: sd {a['extrapolated_sd']:.3g} {q.unit}, "
+                             f"16-84 % {a['extrapolated_p16']:.6g} - {a['extrapolated_p84']:.6g} {q.unit} "
+                             f"({100 * a['valid_fraction']:.0f} % of {a['samples']} draws give an order)")
+            elif "valid_fraction" in a:
+                lines.append(f"    limit over the means' standard errors: only {100 * a['valid_fraction']:.0f} % of "
+                             f"{a['samples']} draws give an order; no uncertainty band")
     for key, rec in (study.realisations or {}).items():
         q = next(q for q in QUANTITIES if q.key == key)
         sd = f"sd {100 * rec['sd_rel']:.1f} %" if rec.get("sd_rel") is not None else f"sd {rec['sd']:.3g} {q.unit}"
