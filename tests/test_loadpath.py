@@ -69,6 +69,34 @@ def test_limit_point_far_below_the_load_is_predicted():
     assert star is not None and 0.2 < star < 0.3 and t_done < 0.25
 
 
+def test_without_a_dead_load_only_the_inertia_and_progress_rules_stop_the_path():
+    """``dead_load = False`` (the brace put-on): the falling stiffness that stops the dead-load
+    path above within 8 attempts predicts nothing; the path is cut until it makes no
+    progress (``stagnation``), and an unstable equilibrium still stops it as a limit point."""
+    s = Spring(P=20.0)
+    mon = loadpath.LoadPathMonitor(s.probe, dead_load=False)
+    mon.start(0.0, 0.0)
+    t_done, dt = 0.0, 0.5
+    verdict, attempts = None, 0
+    while verdict is None and attempts < 200:
+        attempts += 1
+        t = t_done + dt
+        u = s.equilibrium(t)
+        if u is None:
+            dt *= 0.25
+            verdict = mon.verdict(s.equilibrium(t_done), t_done, t, dt)
+        else:
+            verdict = mon.accepted(u, t, dt)
+            t_done, dt = t, min(0.5, 2 * dt)
+    assert verdict is not None and verdict[0] == "stagnation", verdict
+    assert attempts > 8 and mon.limit(t_done, t_done + dt) is None
+    assert mon.predicted_limit() is not None           # the extrapolation exists, but is not used
+    unstable = loadpath.LoadPathMonitor(s.probe, dead_load=False, always=True)
+    unstable.start(0.0, 0.0)
+    got = unstable.accepted(0.12, 0.2, 0.1)             # past the limit: a negative eigenvalue
+    assert got is not None and got[0] == "limit_point" and "1 negative eigenvalue" in got[1]
+
+
 def test_a_stiffening_path_is_never_stopped_by_the_stiffness_rules():
     s = Spring(P=20.0, soft=False)
     mon = loadpath.LoadPathMonitor(s.probe, always=True)

@@ -46,6 +46,11 @@ path for ``k_0``) and probes every equilibrium accepted after that. It stops the
   falls ever faster, which makes the prediction an upper bound of the limit load:
   :meth:`LoadPathMonitor.limit_is_bound`), else ``stagnation``.
 
+The stiffness rules (``at the limit``, ``predicted`` and the limit-point verdicts of *no
+progress*) assume a dead load, a fixed ``dr/dt``. The brace put-on is not one (positioning
+springs fade, pads move in, straps follow the brace), so the engines switch them off
+there (``LoadPathMonitor.dead_load``) and keep the inertia rules and ``stagnation``.
+
 A path that comes close to a limit point and stiffens again within twice the load (the
 pad torso, whose stiffness along the load falls to about 7 % near 390 N and recovers) is
 followed by adaptive stepping as before, as long as its equilibria stay stable: the
@@ -129,6 +134,15 @@ class LoadPathMonitor:
 
     probe: Callable[..., dict[str, Any]]
     always: bool = False
+    #: the load is dead (``dr/dt`` a fixed reference load): the stiffness rules (the fold's
+    #: extrapolation, ``S_p`` at the limit) apply. False for a load path whose ``dr/dt``
+    #: changes with the state, like the brace put-on (positioning springs that fade, pads
+    #: pushed in, straps that follow the brace): ``S_p`` then falls as the springs let go
+    #: without any limit point (measured: tet10 contact case at 16k tets, ``S_p`` 0.40 at
+    #: load factor 0.125 with a positive definite tangent at 0.997 x its rest value, and
+    #: the fold's extrapolation stopped the put-on there). Only the rules that do not need
+    #: a dead load stay: an unstable or singular tangent, and no progress (``stagnation``).
+    dead_load: bool = True
     points: list[dict[str, Any]] = field(default_factory=list)
     failures: list[dict[str, Any]] = field(default_factory=list)
     active: bool = False
@@ -197,7 +211,7 @@ class LoadPathMonitor:
                    f"gained only {gained:.3g} of the load: it makes no progress")
         if why is None:
             return None
-        star = self.predicted_limit()
+        star = self.predicted_limit() if self.dead_load else None
         if star is not None and star <= FAR_LIMIT and np.isfinite(S) and S <= S_FALLING:
             return "limit_point", (f"{why}, where the stiffness along the load has fallen to {S:.3g} x its initial "
                                    f"value and, extrapolated, vanishes at load factor {star:.4g}: near a limit point")
@@ -223,6 +237,8 @@ class LoadPathMonitor:
             return "limit_point", (f"the last equilibrium on the load path ({at}) is not stable: its tangent has "
                                    f"{what}, so the path has passed a limit or bifurcation point; smaller load "
                                    "steps cannot pass it")
+        if not self.dead_load:
+            return None
         if np.isfinite(S) and S <= S_LIMIT:
             return "limit_point", (f"the stiffness along the load {at} is {S:.3g} x its initial value (Bergan's "
                                    "current stiffness parameter): the path is at a limit point")

@@ -576,7 +576,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             if held is not None:
                 contact.set_history(held)
 
-    monitor = loadpath.LoadPathMonitor(path_probe, always=path_monitor == "always")
+    monitor = loadpath.LoadPathMonitor(path_probe, always=path_monitor == "always", dead_load=contact is None)
     monitor.start(q, 0.0, contact.copy_history() if contact is not None else None)
     # the accepted equilibria of the path, with the friction state each was solved as (for the final
     # stability check: where a path that ends unstable lost its stability)

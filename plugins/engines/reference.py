@@ -999,7 +999,7 @@ class ReferenceEngine:
         def diagnosis_factorize(K):
             return linalg.factorize(K)
 
-        monitor = loadpath.LoadPathMonitor(probe)
+        monitor = loadpath.LoadPathMonitor(probe, dead_load=contact is None)
         monitor.start(first[0], 0.0, first[1])
         monitor.active = True
         monitor._probe(first[0], 0.0, first[1])
