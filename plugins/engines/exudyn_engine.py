@@ -826,7 +826,7 @@ class ExudynEngine:
     """
 
     name = "exudyn"
-    version = "0.7.0"
+    version = "0.7.1"
     #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
     warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,

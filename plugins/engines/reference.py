@@ -817,7 +817,7 @@ class ReferenceEngine:
     ``linear_solver`` in ``{"splu", "spsolve", "dense"}``."""
 
     name = "reference"
-    version = "0.3.0"
+    version = "0.3.1"
     #: ``SolveSettings.q0`` (a warm start in this engine's reported coordinates) is honoured
     warm_start = True
     options = {"line_search": True, "linear_solver": "splu"}
