@@ -45,15 +45,13 @@ def test_stiffness_probe_of_a_spring():
     assert s.probe(0.12, 0.5, None)["negative"] == 1 and s.probe(0.12, 0.5, None)["work"] < 0
 
 
-def test_limit_point_far_below_the_load_is_predicted():
-    """A spring whose limit load is 1/4 of the load asked for: the monitor, started at the
-    first failure, predicts the limit from the falling stiffness and stops the path."""
-    s = Spring(P=20.0)  # limit at t* = 5 / 20 = 0.25
-    mon = loadpath.LoadPathMonitor(s.probe)
-    mon.start(0.0, 0.0)
+def _walk(s, mon, max_attempts):
+    """Adaptive load stepping of the spring ``s`` watched by ``mon``: a failed attempt cuts the
+    step by 4 and asks for the verdict, an accepted one doubles it (up to 0.5). Returns the
+    verdict, the attempts, and the last accepted load factor and the next increment."""
     t_done, dt = 0.0, 0.5
     verdict, attempts = None, 0
-    while verdict is None and attempts < 40:
+    while verdict is None and attempts < max_attempts:
         attempts += 1
         t = t_done + dt
         u = s.equilibrium(t)
@@ -63,6 +61,16 @@ def test_limit_point_far_below_the_load_is_predicted():
         else:
             verdict = mon.accepted(u, t, dt)
             t_done, dt = t, min(0.5, 2 * dt)
+    return verdict, attempts, t_done, dt
+
+
+def test_limit_point_far_below_the_load_is_predicted():
+    """A spring whose limit load is 1/4 of the load asked for: the monitor, started at the
+    first failure, predicts the limit from the falling stiffness and stops the path."""
+    s = Spring(P=20.0)  # limit at t* = 5 / 20 = 0.25
+    mon = loadpath.LoadPathMonitor(s.probe)
+    mon.start(0.0, 0.0)
+    verdict, attempts, t_done, dt = _walk(s, mon, 40)
     assert verdict is not None and verdict[0] == "limit_point", verdict
     assert attempts <= 8
     star = mon.predicted_limit()
@@ -76,18 +84,7 @@ def test_without_a_dead_load_only_the_inertia_and_progress_rules_stop_the_path()
     s = Spring(P=20.0)
     mon = loadpath.LoadPathMonitor(s.probe, dead_load=False)
     mon.start(0.0, 0.0)
-    t_done, dt = 0.0, 0.5
-    verdict, attempts = None, 0
-    while verdict is None and attempts < 200:
-        attempts += 1
-        t = t_done + dt
-        u = s.equilibrium(t)
-        if u is None:
-            dt *= 0.25
-            verdict = mon.verdict(s.equilibrium(t_done), t_done, t, dt)
-        else:
-            verdict = mon.accepted(u, t, dt)
-            t_done, dt = t, min(0.5, 2 * dt)
+    verdict, attempts, t_done, dt = _walk(s, mon, 200)
     assert verdict is not None and verdict[0] == "stagnation", verdict
     assert attempts > 8 and mon.limit(t_done, t_done + dt) is None
     assert mon.predicted_limit() is not None           # the extrapolation exists, but is not used
