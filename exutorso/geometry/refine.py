@@ -92,7 +92,6 @@ def _closest(surface, points: np.ndarray) -> np.ndarray:
     return np.asarray(q, dtype=float)
 
 
-
 def boundary_edges(mesh, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices into ``edges`` (sorted corner pairs, the order of
     :func:`exutorso.geometry.tetmesh.tet10_connectivity`) of the skin edges and of the edges

@@ -266,6 +266,16 @@ def tet10_jacobians(X: np.ndarray, tets10: np.ndarray, L: np.ndarray) -> tuple[n
     return J, dNdxi
 
 
+def tet10_scaled_jacobians(X: np.ndarray, tets10: np.ndarray) -> np.ndarray:
+    """``(m, 15)`` scaled Jacobians of 10-node tets at :data:`TET10_CHECK_POINTS`: ``det J``
+    over the corner tet's signed ``6 V`` (1 everywhere for a straight-sided element, of
+    either orientation; a valid curved element is positive everywhere)."""
+    X = np.asarray(X, dtype=float)
+    p = X[np.asarray(tets10)[:, :4]]
+    v6 = np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
+    return np.linalg.det(tet10_jacobians(X, tets10, TET10_CHECK_POINTS)[0]) / v6[:, None]
+
+
 def tet10_connectivity(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
     """Mid-edge nodes of a linear tet mesh.
 
@@ -337,14 +347,11 @@ def quadratic_mesh(mesh: TetMesh, *, skin=None, bone_meshes=None,
         moved = np.flatnonzero(np.any(target != mid, axis=1))
         if len(moved):
             d_full = target[moved] - mid[moved]
-            # the elements of the nodes that move, and their corner volumes
+            # the elements of the nodes that move
             is_moved = np.zeros(len(nodes), dtype=bool)
             is_moved[n + moved] = True
             el = np.flatnonzero(is_moved[tets10].any(axis=1))
             t_el = tets10[el]
-            p = mesh.nodes[mesh.tets[el]]
-            v6 = np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])))
-            sign = np.sign(np.linalg.det(tet10_jacobians(nodes, t_el, np.full((1, 4), 0.25))[0][:, 0]))
             frac = np.ones(len(moved))
             owner = np.full(len(nodes), -1)
             owner[n + moved] = np.arange(len(moved))
@@ -352,7 +359,7 @@ def quadratic_mesh(mesh: TetMesh, *, skin=None, bone_meshes=None,
                 xs = nodes.copy()
                 d = frac[:, None] * d_full
                 xs[n + moved] += d
-                sj = sign[:, None] * np.linalg.det(tet10_jacobians(xs, t_el, TET10_CHECK_POINTS)[0]) / v6[:, None]
+                sj = tet10_scaled_jacobians(xs, t_el)
                 bad = sj.min(axis=1) < jacobian_floor
                 if not bad.any():
                     break

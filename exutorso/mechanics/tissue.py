@@ -54,8 +54,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry.tetmesh import (  # noqa: F401  (the tet10 numbering, shape functions and Gauss rule)
-    TET10_CHECK_POINTS, TET10_EDGES, TET10_QUAD_POINTS, TET10_QUAD_WEIGHTS, tet10_connectivity, tet10_jacobians,
-    tet10_shape)
+    TET10_EDGES, TET10_QUAD_POINTS, TET10_QUAD_WEIGHTS, tet10_connectivity, tet10_jacobians,
+    tet10_scaled_jacobians, tet10_shape)
 import scipy.sparse as sp
 
 __all__ = ["InvertedElementError", "TetElements", "Tet10Elements", "element_pattern", "tet10_connectivity",
@@ -424,8 +424,7 @@ class Tet10Elements(_ElementSet):
         # straight-sided elements); the element must have det J > 0 at its nodes and points
         J, dNdxi = tet10_jacobians(X, tets, TET10_QUAD_POINTS)                   # (m, q, 3, 3), (q, 10, 3)
         detJ = np.linalg.det(J)
-        v6 = 6.0 * lin.rest_volumes
-        sj = np.linalg.det(tet10_jacobians(X, tets, TET10_CHECK_POINTS)[0]) / v6[:, None]
+        sj = tet10_scaled_jacobians(X, tets)
         bad = np.flatnonzero(sj.min(axis=1) <= 0.0)
         if bad.size:
             e = int(bad[0])

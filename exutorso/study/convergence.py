@@ -285,8 +285,9 @@ def _analyse(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
 
 def _analyse_ensemble(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
     """:func:`_analyse` for several realisations (mesher seeds) of each size: Richardson on
-    the per-size means of the three finest sizes (:func:`ensemble_richardson`), the
-    difference of every mesh from that limit, and the per-size means and spreads."""
+    the per-size means of the three finest sizes (:func:`ensemble_richardson`) and the
+    per-size means and spreads (the meshes' differences from the limit are left to
+    :func:`_compare_default`)."""
     sizes = sorted({r.n_tets_requested for r in runs})
     groups = {n: [r for r in runs if r.n_tets_requested == n] for n in sizes}
     analysis: dict[str, dict[str, Any]] = {}
@@ -311,14 +312,10 @@ def _analyse_ensemble(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
             rich = ensemble_richardson([g["h_m"] for g in used], [g["mean"] for g in used],
                                        [g["se"] for g in used])
         draws = rich.pop("draws", None)
-        ref = rich["extrapolated"]
-        diff: dict[int | str, float | None] = {}
-        for r in runs:
-            v = r.values[q.key]
-            diff[r.key] = None if (ref is None or v is None) else ((v - ref) / ref if q.relative else v - ref)
+        # the differences of the meshes from the limit: _compare_default, over every mesh
         analysis[q.key] = {**rich, "unit": q.unit, "relative": q.relative, "target": q.target,
                            "meshes_used": [f"{g['n_tets_requested']} (mean of {g['n']})" for g in used],
-                           "sizes": per, "default_within_target": None, "difference": diff, "_draws": draws}
+                           "sizes": per, "default_within_target": None, "difference": {}, "_draws": draws}
     return analysis
 
 
@@ -432,9 +429,11 @@ def _realisation_spread(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]
     return out
 
 
-def _solve_row(case, n: int, seed: int, is_default: bool, run_dir: Path | None, reuse: bool) -> MeshRun:
-    """:func:`_solve_mesh` without the run (for a worker process)."""
-    return _solve_mesh(case, n, 0, {}, is_default, run_dir, reuse, None, seed=seed)[0]
+def _solve_row(case, n: int, seed: int, is_default: bool, run_dir: Path | None,
+               reuse: bool) -> tuple[MeshRun, list[str]]:
+    """:func:`_solve_mesh` without the run, with its progress messages (for a worker process)."""
+    msgs: list[str] = []
+    return _solve_mesh(case, n, 0, {}, is_default, run_dir, reuse, msgs.append, seed=seed)[0], msgs
 
 
 def _solve_all(case, todo: list[tuple[int, int]], default: int, seed0: int, rdir, reuse: bool,
@@ -450,12 +449,10 @@ def _solve_all(case, todo: list[tuple[int, int]], default: int, seed0: int, rdir
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         futs = {pool.submit(_solve_row, case, *a): i for i, a in enumerate(args)}
         for f in as_completed(futs):
-            r = f.result()
-            out[futs[f]] = r
+            out[futs[f]], msgs = f.result()
             if progress is not None:
-                progress(f"n_tets {r.n_tets_requested:>7d}" + (f" mesh seed {r.mesh_seed}" if r.mesh_seed else "")
-                         + f" -> {r.n_tets} tets, {r.n_dof} dof, h = {1e3 * r.h_m:.2f} mm, solve {r.solve_s:.1f} s, "
-                         f"total {r.total_s:.1f} s (CPU {r.cpu_s:.1f} s)")
+                for m in msgs:
+                    progress(m)
     return [out[i] for i in range(len(args))]
 
 
@@ -522,6 +519,8 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
         raise ValueError(f"convergence study: realisations = {realisations!r} must be an integer >= 1 (the "
                          "default mesh and realisations - 1 other mesher seeds)")
 
+    seed0 = int(case.data["tissue"]["mesh_seed"])
+
     def rdir(n: int, r: int = 0, seed: int = 0) -> Path | None:
         return None if out_dir is None else Path(out_dir) / "runs" / (
             f"n{n}" + (f"r{r}" if r else "") + (f"s{seed}" if seed else ""))
@@ -533,7 +532,6 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
             raise ValueError(f"convergence study: give at least three distinct mesh sizes, got {sizes}")
         if min(sizes) < 100:
             raise ValueError(f"convergence study: mesh sizes must be >= 100 tets, got {sizes}")
-        seed0 = int(case.data["tissue"]["mesh_seed"])
         todo = [(n, seed0 + j) for n in sorted(set(sizes) | {default})
                 for j in range(seeds if n in sizes else 1)]
         runs = _solve_all(case, todo, default, seed0, rdir, reuse, progress, jobs)
@@ -562,7 +560,6 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
         runs = [dflt, *seq]
         asked = seq
         nested_info = {"base_n_tets": int(nested), "levels": levels, "bone_sample_spacing_m": spacing}
-    seed0 = int(case.data["tissue"]["mesh_seed"])
     others = [_solve_mesh(case, default, 0, {}, False, rdir(default, 0, seed0 + j), reuse, progress,
                           seed=seed0 + j)[0] for j in range(1, realisations)]
     runs += others
