@@ -60,6 +60,10 @@ SCHEMA: dict[str, Any] = {
         "bone_sample_spacing": 0.0,
         "skin_spacing": 0.0,
         "skin_relax": 0,
+        # how the tissue holds the bones: "cavity" (every node of a bone cavity's faces moves
+        # with its bone, moved onto the bone surface) or "samples" (only the bone samples, the
+        # bond of exutorso <= 0.9; see exutorso/geometry/bone_samples.py, bond_cavity_nodes)
+        "bone_bond": "cavity",
         # seed of the mesher's random choices (skin samples, late repair moves): another seed
         # is another realisation of the same mesh size (scatter studies, scripts/convergence.py)
         "mesh_seed": 0,
@@ -400,6 +404,9 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     if isinstance(t["skin_relax"], bool) or not isinstance(t["skin_relax"], int) or not 0 <= t["skin_relax"] <= 100:
         raise CaseError(f"{where}: tissue.skin_relax = {t['skin_relax']!r}; valid: an integer 0-100 (Lloyd "
                         "iterations of the skin nodes on the skin; 0: the raw Poisson-disk skin)")
+    if t["bone_bond"] not in ("cavity", "samples"):
+        raise CaseError(f"{where}: tissue.bone_bond = {t['bone_bond']!r}; valid: 'cavity' (every node of a bone "
+                        "cavity moves with its bone) or 'samples' (only the bone samples do)")
     if t["element"] not in ("tet4", "tet10"):
         raise CaseError(f"{where}: tissue.element = {t['element']!r}; valid: 'tet4' (linear), 'tet10' (quadratic)")
     if t["skin_units"] not in ("m", "cm", "mm"):

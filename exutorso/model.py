@@ -246,6 +246,8 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
                                    seed=t["mesh_seed"], skin_spacing=t["skin_spacing"] or None,
                                    skin_relax=t["skin_relax"])
+    if t["bone_bond"] == "cavity":  # the bond is the cavity surface, not the sample points
+        tmesh = meshing.bond_cavity_nodes(tmesh, [b.mesh for b in subject.bones])
     if t["refine"]:  # nested refinement: every tet into 8, boundary nodes onto skin and bones
         from .geometry.refine import refine
 
