@@ -342,6 +342,32 @@ def test_brace_shell_and_contact_totals(scoliosis_run, tmp_path, chromium):
 
 
 # ---------------------------------------------------------------- progress
+def test_a_carried_contact_field_shows_its_totals_not_pad_bars(scoliosis_run, tmp_path):
+    """A contact field carried to another subject is self-equilibrated: its one group's
+    resultant is zero, so the report shows the carried and source totals, not a 0 N bar."""
+    d = tmp_path / "carried"
+    shutil.copytree(scoliosis_run, d)
+    (d / "report.html").unlink()
+    shutil.rmtree(d / "figures")
+    res = json.loads((d / "result.json").read_text())
+    res["load"] = {"source_case": "cases/scoliosis.toml", "source_subject": "synthetic-scoliosis",
+                   "directions": "global", "pads": [{"pad": "brace", "resultant_N": [1e-10, 0.0, 0.0],
+                                                      "force_N": 1e-10, "n_nodes": 191}],
+                   "source_contact": {"total_normal_N": 250.05, "total_tangential_N": 56.96,
+                                      "strap_tension_N": 65.24, "peak_pressure_kPa": 52.52},
+                   "total_N": 249.62, "source_total_N": 258.98}
+    (d / "result.json").write_text(json.dumps(res))
+    assert main(["report", str(d), "-q"]) == 0
+    img = _png(d / "figures" / "pressure.png")
+    right = img[:, img.shape[1] // 2:]
+    assert _share_near(right, (1.0, 0.498, 0.055), 0.05) < 1e-3  # no pad bar
+    assert _share_near(right, (0.965, 0.90, 0.86), 0.04) > 0.05  # this subject's skin (translucent)
+    page = (d / "report.html").read_text()
+    assert "Carried contact field" in page and "Brace pad totals" not in page
+    for v in ("250", "259", "65.2", "52.5", "synthetic-scoliosis", "cases/scoliosis.toml"):
+        assert v in page
+
+
 def test_progress_is_silent_off_a_terminal_and_in_ci(monkeypatch):
     class Tty:
         def isatty(self):

@@ -4,7 +4,8 @@ on the Agg canvas, never pyplot), each written as PNG and SVG.
     spine        Fig. 3: skeleton and skin at rest and in the brace, seen from the back;
                  vertebrae coloured by displacement, Cobb end plates and angle marked
     pressure     skin pressure of the brace on the unwrapped skin, and the brace shell
-                 (or the pad totals); for a skeleton-only run the bone forces
+                 (or the pad totals, or a carried contact field's totals); for a
+                 skeleton-only run the bone forces
     validation   Fig. 4: linearisation error per vertebra, 1 % and 10 % changes (log colours)
     displacement Fig. 5: per-vertebra displacement for a 100 % change of the top parameters
     modes        Fig. 6: the first four right singular vectors scaled by their singular value
@@ -279,10 +280,39 @@ def fig_pressure(runs: list[RunData]) -> Figure | None:
             a_map.autoscale_view()
         if run.brace:
             _draw_brace(a_side, run)
+        elif run.result.get("load", {}).get("source_contact"):
+            _carried_contact(a_side, run)
         else:
             _pad_totals(a_side, run)
     fig.suptitle("Brace load on the torso", fontsize=11)
     return fig
+
+
+def _carried_contact(ax, run: RunData) -> None:
+    """A contact field carried from another subject (``transfer``): this skin from the back
+    with the field's totals beside the source's. The field is self-equilibrated (the brace
+    is a free body), so its resultant, which pad bars would show, is zero."""
+    geo, load = run.geometry, run.result.get("load", {})
+    skin = _skin_surface(geo, True)
+    if skin is not None:
+        _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.5, zorder=1)
+    _back_view(ax, f"{run.label}: contact field carried from\n{load.get('source_subject', '?')}")
+    ax.autoscale_view()
+    src = load.get("source_contact") or {}
+    n = sum(int(p.get("n_nodes", 0)) for p in load.get("pads", []))
+
+    def f(v, fmt=".1f"):
+        return format(v, fmt) if isinstance(v, (int, float)) else "-"
+
+    lines = ["carried field", f"  sum |f|         {f(load.get('total_N'))} N", f"  skin nodes      {n}",
+             f"  directions      {load.get('directions', '-')}", "source contact",
+             f"  sum |f|         {f(load.get('source_total_N'))} N",
+             f"  normal force    {f(src.get('total_normal_N'))} N",
+             f"  tangential      {f(src.get('total_tangential_N'))} N",
+             f"  peak pressure   {f(src.get('peak_pressure_kPa'))} kPa",
+             f"  strap tension   {f(src.get('strap_tension_N'))} N"]
+    ax.text(0.02, 0.02, "\n".join(lines), transform=ax.transAxes, ha="left", va="bottom", fontsize=7,
+            family="monospace", zorder=8, bbox=dict(facecolor="white", alpha=0.85, lw=0))
 
 
 def _draw_brace(ax, run: RunData) -> None:

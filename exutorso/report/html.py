@@ -177,6 +177,15 @@ def _load(run: RunData) -> str:
 
         rows = [[k, fmt(c[k])] for k in keys if k in c]
         return "<h3>Brace contact totals</h3>" + _table(rows, ["quantity", "value"])
+    src = load.get("source_contact")
+    if src:  # a contact field carried from another subject: self-equilibrated, no pad resultants
+        rows = [["source case", load.get("source_case", "-")], ["source subject", load.get("source_subject", "-")],
+                ["directions", load.get("directions", "-")],
+                ["carried field: sum of nodal force magnitudes [N]", load.get("total_N")],
+                ["carried field: skin nodes", sum(int(p.get("n_nodes", 0)) for p in load.get("pads", []))],
+                ["source field: sum of nodal force magnitudes [N]", load.get("source_total_N")]]
+        rows += [[f"source contact: {k}", v] for k, v in src.items()]
+        return "<h3>Carried contact field</h3>" + _table(rows, ["quantity", "value"])
     pads = load.get("pads", [])
     rows = []
     for p in pads:
