@@ -64,7 +64,8 @@ SKIN_RELAX = 0
 """Default Lloyd iterations of the skin nodes (0: the raw Poisson-disk skin). The raw set
 leaves gaps and clusters of nodes; under the brace pads they decide how the contact force
 divides between the pads. Five realisations of the shipped contact case (mesher seeds 0-4,
-19k tets): the maximum vertebra displacement's sd 3.2 % raw, 1.1 % after 8 iterations; the
+19k tets, measured with the former bond at the bone samples, ``tissue.bone_bond = "samples"``):
+the maximum vertebra displacement's sd 3.2 % raw, 1.1 % after 8 iterations; the
 peak pressure's 40 % and 13 %; the loaded Cobb angle's 0.056 and 0.020 deg. Not the default:
 with it the mesh of the nested convergence sequence's base (4000 tets, bone samples at
 23.6 mm) does not build (the repair runs away)."""
