@@ -156,7 +156,7 @@ def test_cavity_bond_attaches_and_snaps_every_cavity_node(sphere_meshes):
     _, dist, _ = trimesh.proximity.closest_point(ball, bonded.nodes[was_free])
     assert np.sum(dist < 1e-9) >= was_free.sum() - q["bond_unsnapped"]
     assert q["bond_unsnapped"] < 0.25 * q["bond_nodes"]
-    assert q["n_inverted"] == 0 and q["min_radius_ratio"] >= 0.5 * tm.quality["min_radius_ratio"]
+    assert q["n_inverted"] == 0 and q["min_radius_ratio"] >= tm.quality["min_radius_ratio"]  # never worse
     assert 0 < q["bond_max_distance_m"] < 0.03
 
 

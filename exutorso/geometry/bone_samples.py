@@ -138,7 +138,7 @@ def bond_cavity_nodes(mesh, bone_meshes, *, snap: bool = True):
     a skin node or already on a bone moves with the bone whose surface is nearest. With
     ``snap``, it is first moved onto that closest surface point, as far as the element
     quality allows (all the way, else 1/2, 1/4, ... or not at all: no incident tet may end
-    below half its radius ratio and below the mesh's worst), as :mod:`.refine` does for
+    below the mesh's worst radius ratio), as :mod:`.refine` does for
     its cavity mid-edge nodes. Returns a new :class:`~exutorso.geometry.tetmesh.TetMesh`
     (same nodes, tets and numbering) whose quality gains ``bond_nodes``,
     ``bond_max_distance_m`` (largest node-to-bone distance before the move),
@@ -177,19 +177,22 @@ def bond_cavity_nodes(mesh, bone_meshes, *, snap: bool = True):
         loc = np.flatnonzero(np.isin(tets, cand).any(axis=1) & ~rigid)   # the tets a move can spoil
         T = tets[loc]
         rho0 = _tet_geometry(x, T)[1]
-        floor = np.minimum(0.5 * rho0, _tet_geometry(x, tets[~rigid])[1].min(initial=1.0))
+        # no tet may end below the mesh's worst: allowing half a tet's own radius ratio
+        # as well took the 100k-400k meshes from the mesher's 0.100 to 0.068-0.074
+        floor = _tet_geometry(x, tets[~rigid])[1].min(initial=1.0)
         start = x[cand].copy()
         frac = np.ones(len(cand))
-        for _ in range(8):
+        rnd = 0
+        while True:  # halve the moves of a bad tet's nodes, then (round 8 on, or below 1/5) withdraw them;
+            # this ends: a tet with all its nodes back where they were is good, so a bad one
+            # always has a move left to withdraw
             x[cand] = start + frac[:, None] * (target - start)
             bad = (_tet_geometry(x, T)[1] < floor) | (_signed_volumes(x, T) <= 0)
             if not bad.any():
                 break
             hit = np.isin(cand, np.unique(T[bad]))
-            frac[hit] = np.where(frac[hit] > 0.2, 0.5 * frac[hit], 0.0)
-        else:
-            frac[np.isin(cand, np.unique(T[bad]))] = 0.0
-            x[cand] = start + frac[:, None] * (target - start)
+            frac[hit] = np.where((frac[hit] > 0.2) & (rnd < 8), 0.5 * frac[hit], 0.0)
+            rnd += 1
         q["bond_unsnapped"] = int(np.sum(frac < 1.0))
     # leave out the rigid tets and the nodes only they used; renumber
     tets = tets[~rigid]
