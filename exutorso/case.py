@@ -404,7 +404,9 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     if isinstance(t["skin_relax"], bool) or not isinstance(t["skin_relax"], int) or not 0 <= t["skin_relax"] <= 100:
         raise CaseError(f"{where}: tissue.skin_relax = {t['skin_relax']!r}; valid: an integer 0-100 (Lloyd "
                         "iterations of the skin nodes on the skin; 0: the raw Poisson-disk skin)")
-    if t["bone_bond"] not in ("cavity", "samples"):
+    from .geometry.bone_samples import BONE_BONDS
+
+    if t["bone_bond"] not in BONE_BONDS:
         raise CaseError(f"{where}: tissue.bone_bond = {t['bone_bond']!r}; valid: 'cavity' (every node of a bone "
                         "cavity moves with its bone) or 'samples' (only the bone samples do)")
     if t["element"] not in ("tet4", "tet10"):

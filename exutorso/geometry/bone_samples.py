@@ -176,7 +176,6 @@ def bond_cavity_nodes(mesh, bone_meshes, *, snap: bool = True):
     if len(cand) and snap:
         loc = np.flatnonzero(np.isin(tets, cand).any(axis=1) & ~rigid)   # the tets a move can spoil
         T = tets[loc]
-        rho0 = _tet_geometry(x, T)[1]
         # no tet may end below the mesh's worst: allowing half a tet's own radius ratio
         # as well took the 100k-400k meshes from the mesher's 0.100 to 0.068-0.074
         floor = _tet_geometry(x, tets[~rigid])[1].min(initial=1.0)

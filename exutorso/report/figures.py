@@ -201,10 +201,14 @@ def _unwrap(X: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return np.c_[th, 1e3 * X[:, 1]]
 
 
+def _fmt(v, fmt: str = ".1f", scale: float = 1.0) -> str:
+    """A number of result.json as text, or '-' when it is missing."""
+    return "-" if not isinstance(v, (int, float)) else format(scale * v, fmt)
+
+
 def _contact_lines(c: dict) -> list[str]:
     def f(k, scale=1.0, fmt=".1f"):
-        v = c.get(k)
-        return "-" if not isinstance(v, (int, float)) else format(scale * v, fmt)
+        return _fmt(c.get(k), fmt, scale)
 
     return [f"normal force      {f('total_normal_N')} N", f"tangential force  {f('total_tangential_N')} N",
             f"contact area      {f('contact_area_m2', 1e4, '.0f')} cm2",
@@ -288,40 +292,36 @@ def fig_pressure(runs: list[RunData]) -> Figure | None:
     return fig
 
 
+def _draw_loaded_skin(ax, geo: dict) -> None:
+    """The loaded skin, translucent, under what a side panel draws over it."""
+    skin = _skin_surface(geo, True)
+    if skin is not None:
+        _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.5, zorder=1)
+
+
 def _carried_contact(ax, run: RunData) -> None:
     """A contact field carried from another subject (``transfer``): this skin from the back
     with the field's totals beside the source's. The field is self-equilibrated (the brace
     is a free body), so its resultant, which pad bars would show, is zero."""
-    geo, load = run.geometry, run.result.get("load", {})
-    skin = _skin_surface(geo, True)
-    if skin is not None:
-        _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.5, zorder=1)
+    load = run.result.get("load", {})
+    _draw_loaded_skin(ax, run.geometry)
     _back_view(ax, f"{run.label}: contact field carried from\n{load.get('source_subject', '?')}")
     ax.autoscale_view()
     src = load.get("source_contact") or {}
     n = sum(int(p.get("n_nodes", 0)) for p in load.get("pads", []))
-
-    def f(v, fmt=".1f"):
-        return format(v, fmt) if isinstance(v, (int, float)) else "-"
-
-    lines = ["carried field", f"  sum |f|         {f(load.get('total_N'))} N", f"  skin nodes      {n}",
-             f"  directions      {load.get('directions', '-')}", "source contact",
-             f"  sum |f|         {f(load.get('source_total_N'))} N",
-             f"  normal force    {f(src.get('total_normal_N'))} N",
-             f"  tangential      {f(src.get('total_tangential_N'))} N",
-             f"  peak pressure   {f(src.get('peak_pressure_kPa'))} kPa",
-             f"  strap tension   {f(src.get('strap_tension_N'))} N"]
-    ax.text(0.02, 0.02, "\n".join(lines), transform=ax.transAxes, ha="left", va="bottom", fontsize=7,
-            family="monospace", zorder=8, bbox=dict(facecolor="white", alpha=0.85, lw=0))
+    _totals_box(ax, ["carried field", f"  sum |f|         {_fmt(load.get('total_N'))} N", f"  skin nodes      {n}",
+                     f"  directions      {load.get('directions', '-')}", "source contact",
+                     f"  sum |f|         {_fmt(load.get('source_total_N'))} N",
+                     f"  normal force    {_fmt(src.get('total_normal_N'))} N",
+                     f"  tangential      {_fmt(src.get('total_tangential_N'))} N",
+                     f"  peak pressure   {_fmt(src.get('peak_pressure_kPa'))} kPa",
+                     f"  strap tension   {_fmt(src.get('strap_tension_N'))} N"])
 
 
 def _draw_brace(ax, run: RunData) -> None:
     """The brace shell (loaded if present, else at rest) over the skin, from the back, with
     the contact totals written below."""
-    geo = run.geometry
-    skin = _skin_surface(geo, True)
-    if skin is not None:
-        _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.5, zorder=1)
+    _draw_loaded_skin(ax, run.geometry)
     mesh = run.brace.get("loaded", run.brace.get("rest"))
     V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
     _draw_mesh(ax, V, F, np.tile([0.25, 0.45, 0.85], (len(F), 1)), alpha=0.55, zorder=3)
@@ -329,8 +329,13 @@ def _draw_brace(ax, run: RunData) -> None:
     ax.autoscale_view()
     c = run.result.get("load", {}).get("contact") or {}
     if c:
-        ax.text(0.02, 0.02, "\n".join(_contact_lines(c)), transform=ax.transAxes, ha="left", va="bottom",
-                fontsize=7, family="monospace", zorder=8, bbox=dict(facecolor="white", alpha=0.85, lw=0))
+        _totals_box(ax, _contact_lines(c))
+
+
+def _totals_box(ax, lines: list[str]) -> None:
+    """Lines of totals in a white box at the panel's lower left."""
+    ax.text(0.02, 0.02, "\n".join(lines), transform=ax.transAxes, ha="left", va="bottom", fontsize=7,
+            family="monospace", zorder=8, bbox=dict(facecolor="white", alpha=0.85, lw=0))
 
 
 def _validation_matrix(run: RunData, step: float, params: list[str]) -> np.ndarray | None:
