@@ -284,13 +284,16 @@ def test_final_check_reuses_the_monitors_probe_of_the_end_point():
 
 def test_a_warm_start_onto_an_unstable_equilibrium_is_not_a_result():
     """The pad torso (3000 tets) warm-started from its 250 N equilibrium straight to 1000 N
-    (as a study sample or a design step is solved). On the machine this was written on,
-    Newton converges in one load step, no step fails, so the load-path monitor never
-    starts, but the equilibrium it converges to has a negative tangent eigenvalue (the
-    torso's limit is near 375 N): the final check refuses it; with the check off it would be
-    reported as converged. On another machine (another rounding of the same arithmetic) the
-    one step fails instead and the monitor stops the path at its limit point; either way the
-    run is not a result. At the shipped load
+    (as a study sample or a design step is solved). Its path is stable up to a bifurcation
+    between load factor 0.61 and 0.63 (610-630 N: 32 equal load steps from rest find a first
+    negative tangent eigenvalue there, with either line search; the stiffness along the load
+    falls to 6.5 % of its initial value near 375 N and recovers). With the residual rule,
+    Newton either converged in one step onto an unstable equilibrium (the final check refused
+    it) or failed near 375 N, where the monitor's fold extrapolation stopped it; with the
+    energy line search (the default) the adaptive steps follow the path through 375 N and
+    the monitor stops it at the first unstable equilibrium. With the check off the
+    one-step solve is reported as converged. Either way the run is not a result, and it
+    stops at a stable equilibrium before the bifurcation. At the shipped load
     the check passes, and the linearisation reuses the tangent it assembled: S is the same
     as without the check."""
     from dataclasses import replace
@@ -326,10 +329,10 @@ def test_a_warm_start_onto_an_unstable_equilibrium_is_not_a_result():
                 assert e["final_stability"]["negative_eigenvalues"] >= 1
                 assert "not stable" in e["message"] and "negative eigenvalue" in e["message"]
                 assert e["load_factor"] == e["final_stability"]["last_stable_load_factor"]
-            else:  # the step failed (round-off decides, machine to machine): the monitor stops it
-                assert e["load_path"]["predicted_limit"] < 0.5
-            # either way the run stops at a stable equilibrium, below the torso's limit (~375 N)
-            assert e["load_factor"] <= 0.38
+            else:  # the step failed: the monitor stops the adaptive steps (at an unstable point, or predicted)
+                assert "not stable" in e["message"] or e["load_path"]["predicted_limit"] < 0.63
+            # either way the run stops at a stable equilibrium, before the bifurcation (610-630 N)
+            assert e["load_factor"] <= 0.63
 
 
 @pytest.mark.parametrize("concave", [True, False])

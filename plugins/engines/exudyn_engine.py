@@ -294,12 +294,16 @@ STALL_WINDOW = loadpath.STALL_WINDOW
 SHRINK_ALPHA = 1.0 / 16.0
 SHRINK_COUNT = 3
 MAX_CUTS = 5
+#: Newton step acceptance of :func:`newton_fast` (its docstring): Armijo on the total potential,
+#: or the former residual-growth safeguard (no effect with a contact brace, which always uses the potential).
+LINE_SEARCHES = ("energy", "residual")
 
 
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
                 max_halvings: int = 30, max_growth: float = 10.0, max_load_steps: int = 200,
                 reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30,
-                max_cuts: int = MAX_CUTS, path_monitor: str = "auto", reproducible: bool = True) -> dict:
+                max_cuts: int = MAX_CUTS, path_monitor: str = "auto", reproducible: bool = True,
+                line_search: str = "energy") -> dict:
     """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
@@ -335,13 +339,24 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       the solve, and when PCG fails on a fresh double factor (``K`` not positive
       definite) the step is the direct solve with it. ``reuse = False``: plain Newton,
       every iteration factorises (double) and solves directly;
-    * safeguard: backtracking on the residual norm (halving, up to ``max_halvings``
-      times) when a step gives a non-finite residual or one more than ``max_growth``
-      times the current one. The full Newton step is otherwise taken, as in Exudyn:
-      after a load increment the residual of the torso typically grows 3-4x in the
-      first iteration before converging quadratically, and a monotone residual
-      decrease test would reject those good steps (measured: 142 instead of 15
-      iterations at the default mesh);
+    * line search, ``line_search = "energy"`` (default): every load step minimises the
+      total potential (:meth:`exutorso.mechanics.assembly.Assembly.potential`: joints,
+      tissue, the work of the dead loads, the brace), so a Newton step is accepted by
+      Armijo's rule on it (sufficient decrease ``1e-4 alpha`` times its slope; below the
+      potential's rounding a smaller residual decides) and halved otherwise, up to
+      ``max_halvings`` times. Newton's own step passes the rule wherever the model is
+      near its quadratic model, so well-behaved solves are unchanged; after a load
+      increment the residual of the torso typically grows 3-4x in the first iteration
+      before converging quadratically, and a monotone residual decrease test would
+      reject those good steps (measured: 142 instead of 15 iterations at the default
+      mesh), while the potential falls. ``line_search = "residual"`` (the former rule,
+      for a pad or field load only): the full step unless it gives a non-finite residual
+      or one more than ``max_growth`` times the current one. Measured on the pad case at
+      435k tets: with ``"residual"`` the step from load factor 0.5 to 1 overshoots and
+      stagnates (10 iterations), and adaptive stepping needs 32 iterations and 270 s in
+      all; with ``"energy"`` the same step converges in 10 iterations with two halvings
+      (15 iterations, 120 s). A contact brace always uses the potential: a decrease of
+      the residual alone can step over the contact's narrow regularisation zones;
     * failure, detected early: a load step fails on stagnation (no halving of the best
       residual in :data:`STALL_WINDOW` iterations), on shrinking steps
       (:data:`SHRINK_COUNT` line-search factors <= :data:`SHRINK_ALPHA` in a row), on
@@ -375,7 +390,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         if len(settings.q0) != n:
             raise ValueError(f"exudyn: initial coordinates q0 have {len(settings.q0)} entries, the model has {n}")
         q = np.array(settings.q0, dtype=float)
-    energy_search = asm.contact is not None
+    if line_search not in LINE_SEARCHES:
+        raise ValueError(f"exudyn: line_search = {line_search!r}; valid: " + ", ".join(map(repr, LINE_SEARCHES)))
+    energy_search = asm.contact is not None or line_search == "energy"
     tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
     precision = factor_precision if reuse else "double"
     lsolver = linalg.Solver(linear_solver, precision, reproducible)  # reuses the ordering/analysis across iterations
@@ -503,7 +520,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             if dq is None:
                 return fail("singular_tangent", why)
             alpha = 1.0
-            if energy_search:  # contact: Armijo on the potential (each load step minimises it)
+            if energy_search:  # Armijo on the potential (each load step minimises it)
                 E0, E_scale = asm.potential(qk, t, scale=True)
                 slope = -float(r[free] @ dq)  # d(potential)/d(alpha) at 0 (r = -gradient)
             n_inverted = 0
@@ -817,7 +834,11 @@ class ExudynEngine:
       cores at 200k tets (an equilibrium 7-24 % faster from 100k to 440k tets, see
       ``benchmarks/README.md``), and
       two runs agree to the solver tolerance but not in every bit. For large meshes and
-      studies where bit-identity does not matter.
+      studies where bit-identity does not matter;
+    * ``line_search``: for ``newton = "fast"``: ``"energy"`` (default) accepts a Newton step
+      by Armijo's rule on the total potential, ``"residual"`` takes the full step unless the
+      residual grows more than tenfold (the rule before engine 0.8; a contact brace uses the
+      potential either way). See :func:`newton_fast`.
 
     A converged fast Newton solve keeps its last factorisation with the equilibrium
     (``Equilibrium.engine["preconditioner"]``, an :class:`exutorso.solve.linalg.HeldFactor`,
@@ -826,17 +847,18 @@ class ExudynEngine:
     """
 
     name = "exudyn"
-    version = "0.7.1"
+    version = "0.8.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
     warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
                "factor_precision": "single", "pcg_max_iterations": 30, "path_monitor": "auto",
-               "reproducible": True}
+               "reproducible": True, "line_search": "energy"}
     parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
 
     def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
                  reuse_factorization: bool = True, factor_precision: str = "single",
-                 pcg_max_iterations: int = 30, path_monitor: str = "auto", reproducible: bool = True):
+                 pcg_max_iterations: int = 30, path_monitor: str = "auto", reproducible: bool = True,
+                 line_search: str = "energy"):
         from exutorso.solve import linalg
 
         if threads < 1:
@@ -863,6 +885,10 @@ class ExudynEngine:
         if not isinstance(reproducible, bool):
             raise ValueError(f"exudyn engine: reproducible = {reproducible!r} must be true or false")
         self.reproducible = reproducible
+        if line_search not in LINE_SEARCHES:
+            raise ValueError(f"exudyn engine: line_search = {line_search!r}; valid: "
+                             + ", ".join(repr(x) for x in LINE_SEARCHES))
+        self.line_search = line_search
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:
         return ExudynSystem(model, settings or SolveSettings(), self.threads)
@@ -880,7 +906,7 @@ class ExudynEngine:
             out = newton_fast(system, settings, self.linear_solver, reuse=self.reuse_factorization,
                               factor_precision=self.factor_precision,
                               pcg_max_iterations=self.pcg_max_iterations, path_monitor=self.path_monitor,
-                              reproducible=self.reproducible)
+                              reproducible=self.reproducible, line_search=self.line_search)
             t_solve = time.perf_counter() - t0
             ok, iters = out["converged"], out["iterations"]
             q, lam, r = out["q"], out["lambda"], out["residual_ode2"]
