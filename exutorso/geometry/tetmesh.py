@@ -33,7 +33,14 @@ _TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
 def _tet_geometry(nodes: np.ndarray, tets: np.ndarray):
-    """Signed volume (m,), radius ratio (m,), circumcentre (m,3) of each tet."""
+    """Signed volume (m,), radius ratio (m,), circumcentre (m,3) of each tet (on the cores
+    for many tets: :func:`exutorso.geometry.surface.split_rows`)."""
+    from .surface import split_rows
+
+    return split_rows(_tet_geometry_rows, tets, nodes)
+
+
+def _tet_geometry_rows(tets: np.ndarray, nodes: np.ndarray):
     p = nodes[tets]
     e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
     det = np.einsum("ij,ij->i", e1, np.cross(e2, e3))
