@@ -240,14 +240,16 @@ def _write_sensitivity(out: Path, model: Model, sens: dict[str, Any]) -> None:
 
 def _write_brace(out: Path, model: Model, eq: Equilibrium) -> None:
     """The brace's inner surface as designed (``brace_rest.ply``) and in place (``brace_loaded.ply``)."""
+    from .mechanics.brace import ply_with_units
     from .results import write_bytes
 
     C = model.loads.contact
     p, A = eq.engine["brace_pose"]
     rest = C.shape.trimesh(1.0)
     placed = C.shape.trimesh(1.0, poses=[(p[h], A[h], C.c0[h]) for h in (0, 1)])
-    write_bytes(out / "brace_rest.ply", rest.export(file_type="ply"))
-    write_bytes(out / "brace_loaded.ply", placed.export(file_type="ply"))
+    # in metres, declared in the header: read back as a user brace (load.options.mesh) as they are
+    write_bytes(out / "brace_rest.ply", ply_with_units(rest.export(file_type="ply"), "m"))
+    write_bytes(out / "brace_loaded.ply", ply_with_units(placed.export(file_type="ply"), "m"))
 
 
 def solver_outcome(eq: Equilibrium, total_N: float | None = None) -> dict[str, Any]:

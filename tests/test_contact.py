@@ -13,6 +13,7 @@ import exutorso as et
 from exutorso.analytic import chain_model
 from exutorso.mechanics.assembly import RxyzAssembly
 from exutorso.mechanics.brace import TWO_PI, Axis, BraceShape, Grid, RadialSurface, _ghost
+from exutorso.mechanics import brace as brace_mod
 from exutorso.mechanics.contact import BLEND, BraceContact, PointLink
 from exutorso.solve.equilibrium import SolveSettings
 from exutorso.mechanics.loads import Loads
@@ -250,6 +251,29 @@ def test_brace_mesh_with_wrong_units_is_refused(brace_run, tmp_path):
         f"load.options.mesh='{tmp_path / 'brace_m.stl'}'", "load.options.mesh_units='mm'"])
     with pytest.raises(et.CaseError, match="units"):
         et.build(case)
+
+
+def test_run_brace_files_declare_their_units(brace_run, tmp_path):
+    """The brace surfaces a run writes are in metres and say so in their PLY header, so the
+    run's own brace reads back as a user brace with the default mesh_units ('auto'); asking
+    for millimetres then is refused, naming the declared units."""
+    r, out = brace_run
+    path = out / "brace_rest.ply"
+    assert brace_mod.declared_units(path) == "m" and brace_mod.declared_units(out / "brace_loaded.ply") == "m"
+    import trimesh
+
+    back = trimesh.load(path, force="mesh", process=False)
+    assert np.allclose(back.vertices, r.model.loads.contact.shape.trimesh(1.0).vertices)
+    m = et.build(et.load_case("cases/scoliosis.toml", overrides=COARSE + [f"load.options.mesh='{path}'"]))
+    assert m.loads.contact is not None
+    case = et.load_case("cases/scoliosis.toml", overrides=COARSE + [
+        f"load.options.mesh='{path}'", "load.options.mesh_units='mm'"])
+    with pytest.raises(et.CaseError, match="declares 'm'"):
+        et.build(case)
+    from exutorso.registry import PluginOptionError
+
+    with pytest.raises(PluginOptionError, match="mesh_units = 'inch'; valid: 'auto', 'm', 'mm'"):
+        et.build(et.load_case("cases/scoliosis.toml", overrides=COARSE + ["load.options.mesh_units='inch'"]))
 
 
 @pytest.mark.parametrize("preset, apex_range, convex, kind", [

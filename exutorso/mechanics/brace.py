@@ -466,6 +466,41 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
                       y_range=(y_bot, y_top), info=info, thickness=thickness)
 
 
+#: the ``mesh_units`` a brace file may be read in: ``"auto"`` takes the units the file declares
+#: (:func:`declared_units`), and millimetres for a file that declares none
+BRACE_UNITS = ("auto", "m", "mm")
+
+
+def ply_with_units(data: bytes, units: str) -> bytes:
+    """A PLY file's bytes with a ``comment units <units>`` header line after its ``format``
+    line (the brace surfaces a run writes declare their units, so that reading one back
+    as a user brace needs no ``mesh_units``)."""
+    head, sep, rest = data.partition(b"\n")
+    if not head.startswith(b"ply") or not sep:
+        raise ValueError("ply_with_units: not a PLY file")
+    fmt, sep2, rest2 = rest.partition(b"\n")
+    if not fmt.startswith(b"format"):
+        raise ValueError("ply_with_units: no format line after 'ply'")
+    return head + sep + fmt + sep2 + f"comment units {units}\n".encode() + rest2
+
+
+def declared_units(path: str | Path) -> str | None:
+    """The units a PLY brace file declares in a ``comment units m`` or ``comment units mm``
+    header line (:func:`ply_with_units`), or None (no such line, or not a PLY file)."""
+    path = Path(path)
+    if path.suffix.lower() != ".ply":
+        return None
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    if not head.startswith(b"ply"):
+        return None
+    for line in head.split(b"end_header")[0].splitlines():
+        words = line.decode("ascii", "replace").split()
+        if len(words) == 3 and words[:2] == ["comment", "units"]:
+            return words[2]
+    return None
+
+
 def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str], com: np.ndarray,
                       trim_levels: tuple[float, float], grid_dy: float = 0.01, grid_nphi: int = 120,
                       flare_m: float = 0.02) -> np.ndarray:
@@ -478,8 +513,16 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"brace mesh {path} not found")
-    if units not in ("m", "mm"):
-        raise ValueError(f"brace mesh {path}: units = {units!r}; valid: 'm', 'mm'")
+    if units not in BRACE_UNITS:
+        raise ValueError(f"brace mesh {path}: units = {units!r}; valid: " + ", ".join(map(repr, BRACE_UNITS)))
+    declared = declared_units(path)
+    if declared is not None and declared not in ("m", "mm"):
+        raise ValueError(f"brace mesh {path}: its header declares 'comment units {declared}'; valid: 'm', 'mm'")
+    if units == "auto":
+        units = declared or "mm"
+    elif declared is not None and declared != units:
+        raise ValueError(f"brace mesh {path}: read in {units!r} (mesh_units), but the file declares {declared!r} "
+                         f"('comment units {declared}' in its header); set mesh_units = 'auto' or {declared!r}")
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for unreadable files

@@ -42,7 +42,7 @@ import logging
 
 import numpy as np
 
-from exutorso.mechanics.brace import Pad, design_brace, read_brace_radius
+from exutorso.mechanics.brace import BRACE_UNITS, Pad, design_brace, read_brace_radius
 from exutorso.mechanics.contact import BraceContact, PointLink
 from exutorso.geometry.features import cobb_angle
 from exutorso.mechanics.loads import LoadContext, Loads
@@ -83,7 +83,7 @@ class ContactBrace:
         "strap_tension_N": 70.0,
         "friction": 0.5,
         "mesh": "",
-        "mesh_units": "mm",
+        "mesh_units": "auto",
         "liner_gap_m": 0.003,
         "trim_levels": [2.5, 19.5],
         "opening_deg": 30.0,
@@ -141,8 +141,9 @@ class ContactBrace:
             raise ValueError(f"contact_brace: side = {o['side']!r}; valid: 'auto', 'left', 'right'")
         if o["apex"] and o["apex"] not in VERTEBRAE:
             raise ValueError(f"contact_brace: apex = {o['apex']!r}; give T1..L5 or '' for the main curve's apex")
-        if o["mesh_units"] not in ("m", "mm"):
-            raise ValueError(f"contact_brace: mesh_units = {o['mesh_units']!r}; valid: 'm', 'mm'")
+        if o["mesh_units"] not in BRACE_UNITS:
+            raise ValueError(f"contact_brace: mesh_units = {o['mesh_units']!r}; valid: "
+                             + ", ".join(repr(u) for u in BRACE_UNITS))
         tl = o["trim_levels"]
         if len(tl) != 2 or not -2.0 <= tl[0] < tl[1] <= 22.0:
             raise ValueError(f"contact_brace: trim_levels = {list(tl)} must be [top, bottom] vertebral levels "
