@@ -69,6 +69,16 @@ def worker(args) -> dict:
     out["build_s"] = time.perf_counter() - t0
     out["mesh_s"] = model.timings.get("tissue_mesh_s")
     out["build_timings_s"] = dict(model.timings)
+    if args.mesh_repeats > 1 and out["mesh_s"] is not None:
+        # the mesher again on the same case (the same mesh: it is deterministic), median of all
+        runs = [out["mesh_s"]]
+        for _ in range(args.mesh_repeats - 1):
+            again = et.build(case)
+            runs.append(again.timings["tissue_mesh_s"])
+            del again
+            gc.collect()
+        out["mesh_runs_s"] = runs
+        out["mesh_s"] = statistics.median(runs)
     if model.tissue is not None:
         q = model.tissue.mesh.quality
         out["mesh_quality"] = {k: q[k] for k in ("min_radius_ratio", "median_radius_ratio", "min_dihedral_deg",
@@ -387,6 +397,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], help="extra case override (repeatable)")
     ap.add_argument("--repeats", type=int, default=None, help="equilibrium repeats at the default mesh (median)")
     ap.add_argument("--fact-repeats", type=int, default=3, help="repeats of one factorisation (median)")
+    ap.add_argument("--mesh-repeats", type=int, default=1, help="repeats of the model build, for the mesher's time (median)")
     ap.add_argument("--fd-rel-step", type=float, default=1e-5)
     ap.add_argument("--no-fd", action="store_true")
     ap.add_argument("--no-case", action="store_true", help="skip the whole-case timing")
@@ -426,7 +437,7 @@ def main(argv=None) -> int:
     for n in sizes:
         is_default = n == default_n
         cmd = [sys.executable, __file__, "--worker", "--n-tets", str(n), "--case", args.case,
-               "--fact-repeats", str(args.fact_repeats), "--fd-rel-step", str(args.fd_rel_step),
+               "--fact-repeats", str(args.fact_repeats), "--mesh-repeats", str(args.mesh_repeats), "--fd-rel-step", str(args.fd_rel_step),
                "--repeats", str(args.repeats or (3 if is_default else 1)),
                "--plain-max-tets", str(args.plain_max_tets), "--solver-table-max-tets", str(args.solver_table_max_tets)]
         cmd += [f"--set={s}" for s in args.set]
@@ -504,7 +515,8 @@ def main(argv=None) -> int:
     eq_repeats = (f"median of {args.repeats} at every size" if args.repeats
                   else "median of 3 at the default mesh, 1 otherwise")
     summary["repeats"] = (f"equilibrium (and its reproducible = false variant): {eq_repeats}; one factorisation: "
-                          f"median of {args.fact_repeats}; FD baseline, whole case, sensitivity: 1 run")
+                          f"median of {args.fact_repeats}; mesher: median of {args.mesh_repeats} builds; FD baseline, "
+                          "whole case, sensitivity: 1 run")
     summary["machine"] = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python {platform.python_version()}"
     summary["benchmark wall time s"] = round(time.perf_counter() - t_all, 1)
     print_table(ok, summary)
