@@ -26,6 +26,10 @@ means, with the uncertainty the scatter leaves in it), two meshes at a time:
 Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
 directory DIR/runs/n<N>; prints the table. With --keep-runs --reuse a mesh already solved
 for the same resolved case in DIR/runs is read back (to add a finer mesh to a study).
+
+A mesh whose mesher or equilibrium fails is left out (its row says why, convergence.json
+lists it under failed_meshes) and the study goes on with the others; the exit status is
+then 1 (0: every mesh gave a result; 2: bad input).
 """
 
 from __future__ import annotations
@@ -78,6 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(format_table(study))
     print(f"\nwrote {csv_path} and {json_path}")
+    if study.failed:  # the table stands on the other meshes; the exit status says it is incomplete
+        print(f"convergence: {len(study.failed)} mesh(es) failed and are left out: "
+              + "; ".join(f"{r.key}: {r.failure[:300]}" for r in study.failed), file=sys.stderr)
+        return 1
     return 0
 
 

@@ -196,3 +196,38 @@ def test_script_ensemble_of_seeds_in_parallel(tmp_path, monkeypatch, capsys):
         assert 0.0 <= a["default_probability_within_target"] <= 1.0
     assert _script(args[:-4] + ["--seeds", "2", "--realisations", "2"], monkeypatch) == 2
     assert "would repeat them" in capsys.readouterr().err
+
+
+def test_a_failed_mesh_is_left_out_and_the_study_goes_on(tmp_path, monkeypatch, capsys):
+    """One mesh whose mesher gives up and one whose equilibrium does not converge: the study
+    runs the others, marks both (row, failed_meshes, the table), analyses without them
+    (one asked size remains: no order, said so) and exits with 1, not with a traceback."""
+    real_run = et.run
+
+    def run(case, out_dir=None, **kw):
+        n = int(case.data["tissue"]["n_tets"])
+        if n == 2500:
+            raise RuntimeError("tetrahedralize: mesh repair did not converge in 30 rounds (test)")
+        if n == 2000:
+            case = case.with_overrides({"solve.max_iterations": 1, "solve.options.path_monitor": "off"})
+        return real_run(case, out_dir=out_dir, **kw)
+
+    monkeypatch.setattr(et, "run", run)
+    out = tmp_path / "conv"
+    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "2500", "4500", "--out", str(out),
+            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"]
+    assert _script(args, monkeypatch) == 1
+    cap = capsys.readouterr()
+    assert "2 mesh(es) failed" in cap.err and "2500: RuntimeError: tetrahedralize" in cap.err
+    assert cap.out.count("FAILED, left out") >= 2
+    data = json.loads((out / "convergence.json").read_text())
+    failed = {f["mesh"]: f["failure"] for f in data["failed_meshes"]}
+    assert set(failed) == {2000, 2500}
+    assert "did not converge" in failed[2000] and "mesh repair" in failed[2500]
+    rows = {int(r["n_tets_requested"]): r for r in csv.DictReader((out / "convergence.csv").read_text().splitlines())}
+    assert set(rows) == {2000, 2500, 3000, 4500}
+    assert rows[2000]["max_vertebra_displacement_mm"] == "" and rows[3000]["failure"] == ""
+    assert float(rows[4500]["max_vertebra_displacement_mm"]) > 0
+    for a in data["quantities"].values():  # only 4500 of the asked sizes is left: no order, and the reason
+        assert a["order"] is None and a["extrapolated"] is None and "fewer than three" in a["reason"]
+        assert a["meshes_used"] == [4500]

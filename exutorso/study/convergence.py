@@ -200,6 +200,9 @@ class MeshRun:
     is_default: bool = False
     refine: int = 0
     mesh_seed: int = 0
+    #: why this mesh gave no result ("" when it did): the mesher or the solve failed; the
+    #: study goes on without it (its values are None, it enters no analysis)
+    failure: str = ""
 
     @property
     def key(self) -> int | str:
@@ -223,6 +226,11 @@ class Study:
     #: per quantity, the spread of the default mesh's realisations (``realisations``)
     realisations: dict[str, dict[str, Any]] | None = None
 
+    @property
+    def failed(self) -> list[MeshRun]:
+        """The meshes that gave no result (:attr:`MeshRun.failure`)."""
+        return [r for r in self.runs if r.failure]
+
     def rows(self) -> list[dict[str, Any]]:
         """One flat dict per mesh (the CSV rows), coarse to fine."""
         out = []
@@ -231,7 +239,8 @@ class Study:
                                    "mesh_seed": r.mesh_seed, "n_tets": r.n_tets,
                                    "n_nodes": r.n_nodes, "n_dof": r.n_dof, "h_mm": 1e3 * r.h_m,
                                    "default": r.is_default, "converged": r.converged,
-                                   "solve_s": r.solve_s, "total_s": r.total_s, "cpu_s": r.cpu_s}
+                                   "solve_s": r.solve_s, "total_s": r.total_s, "cpu_s": r.cpu_s,
+                                   "failure": r.failure}
             for q in QUANTITIES:
                 a = self.analysis.get(q.key)
                 if a is None:
@@ -245,6 +254,7 @@ class Study:
     def to_dict(self) -> dict[str, Any]:
         return {"case": self.case, "element": self.element, "default_n_tets": self.default_n_tets,
                 "nested": self.nested, "meshes": self.rows(), "realisations": self.realisations,
+                "failed_meshes": [{"mesh": r.key, "failure": r.failure} for r in self.failed],
                 "quantities": {k: {kk: vv for kk, vv in v.items() if kk != "difference"} | {
                     "difference": {str(n): d for n, d in v["difference"].items()}}
                     for k, v in self.analysis.items()}}
@@ -363,7 +373,17 @@ def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default
             progress(f"{label} -> {old.n_tets} tets: read from {run_dir}")
         return old, None
     t0, c0 = time.perf_counter(), time.process_time()
-    run = et.run(c, out_dir=run_dir)
+    try:
+        run = et.run(c, out_dir=run_dir)
+    except RuntimeError as exc:  # the mesher gave up (repair did not converge, ...): this mesh only
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
+        mr = MeshRun(n_tets_requested=n, n_tets=0, n_nodes=0, n_dof=0, h_m=math.nan,
+                     values={q.key: None for q in QUANTITIES}, converged=False, solve_s=math.nan, total_s=total,
+                     cpu_s=cpu, is_default=is_default, refine=refine, mesh_seed=seed,
+                     failure=f"{type(exc).__name__}: {exc}")
+        if progress is not None:
+            progress(f"{label} -> FAILED, left out of the study: {mr.failure}")
+        return mr, None
     total, cpu = time.perf_counter() - t0, time.process_time() - c0
     s = run.summary
     el = run.model.tissue.elements
@@ -374,9 +394,12 @@ def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default
                  converged=bool(run.equilibrium.converged),
                  solve_s=float(run.equilibrium.timings.get("solve_s", math.nan)), total_s=total,
                  cpu_s=cpu, is_default=is_default, refine=refine, mesh_seed=seed)
-    if not mr.converged:
-        raise RuntimeError(f"convergence study: the equilibrium at {label.strip()} did not converge "
-                           f"({run.equilibrium.engine.get('message', '')}); the study needs converged solves")
+    if not mr.converged:  # no result of this mesh: the study goes on without it
+        mr.values = {q.key: None for q in QUANTITIES}
+        mr.failure = f"the equilibrium did not converge: {run.equilibrium.engine.get('message', '')}"
+        if progress is not None:
+            progress(f"{label} -> {mr.n_tets} tets: FAILED, left out of the study: {mr.failure}")
+        return mr, run
     if run_dir is not None:
         write_json(run_dir / "convergence_mesh.json", asdict(mr))
     if progress is not None:
@@ -563,17 +586,19 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
     others = [_solve_mesh(case, default, 0, {}, False, rdir(default, 0, seed0 + j), reuse, progress,
                           seed=seed0 + j)[0] for j in range(1, realisations)]
     runs += others
+    good = [r for r in asked if not r.failure]  # a failed mesh enters no analysis
     if seeds > 1:
-        analysis = _analyse_ensemble(asked)
+        analysis = _analyse_ensemble(good)
         _compare_default(analysis, runs)
     else:
-        analysis = _analyse(asked)
+        analysis = _analyse(good)
         _compare_default(analysis, [r for r in runs if r not in asked])
     for a in analysis.values():
         a.pop("_draws", None)
     spread = None
     if others:
-        spread = _realisation_spread(analysis, [next(r for r in runs if r.is_default), *others])
+        spread = _realisation_spread(analysis, [r for r in [next(r for r in runs if r.is_default), *others]
+                                                if not r.failure])
     return Study(case=str(case.data["name"]), element=str(case.data["tissue"].get("element", "tet4")),
                  default_n_tets=default, runs=runs, analysis=analysis, nested=nested_info, realisations=spread)
 
@@ -590,9 +615,12 @@ def format_table(study: Study) -> str:
                      f"{study.nested['levels']} times (8x the tets each), bone samples at "
                      f"{1e3 * study.nested['bone_sample_spacing_m']:.2f} mm as in the default mesh")
     lines += [head, "-" * len(head)]
-    for r in sorted(study.runs, key=lambda r: -r.h_m):
+    for r in sorted(study.runs, key=lambda r: (math.isnan(r.h_m), -r.h_m if not math.isnan(r.h_m) else 0.0)):
         s = (f"{str(r.key):>9} {r.n_tets:>8d} {r.n_dof:>8d} {1e3 * r.h_m:>6.2f} {r.solve_s:>8.2f}"
              f" {r.cpu_s:>7.1f}")
+        if r.failure:
+            lines.append(s + f" | FAILED, left out: {r.failure[:200]}" + ("  <- default" if r.is_default else ""))
+            continue
         for q in qs:
             v = r.values[q.key]
             d = study.analysis[q.key]["difference"].get(r.key)
@@ -600,6 +628,9 @@ def format_table(study: Study) -> str:
             s += f" | {'-' if v is None else f'{v:.6g}':>34} {ds:>8}"
         lines.append(s + ("  <- default" if r.is_default else ""))
     lines.append("")
+    if study.failed:
+        lines.append(f"{len(study.failed)} of {len(study.runs)} meshes gave no result and are left out of the "
+                     f"analysis: " + ", ".join(str(r.key) for r in study.failed))
     for q in qs:
         a = study.analysis[q.key]
         ex = "-" if a["extrapolated"] is None else f"{a['extrapolated']:.6g} {q.unit}"
