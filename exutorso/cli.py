@@ -7,7 +7,8 @@ only) and the summary off, or the log and the timings on. Every command takes
 ``--plugin-path DIR`` (repeatable): folders of plugin files to load first.
 
 Exit codes: 0 success; 1 an internal error (a bug: ``--verbose`` shows the traceback);
-2 invalid input (case file, override, option, mesh or data file); 3 the finite-difference
+2 invalid input (case file, override, option, mesh or data file, or tissue options the
+mesher cannot mesh); 3 the finite-difference
 check of the sensitivities failed; 4 the static solve did not reach equilibrium
 (``result.json`` says why, ``failed_state.npz`` holds the last state); 5 the output folder
 cannot be used (it holds an older run and ``--overwrite`` was not given, or another run
@@ -381,6 +382,13 @@ def _report_error(exc: BaseException, args) -> int:
         return EXIT_OUTPUT
     if isinstance(exc, (CaseError, registry.PluginError, ValueError, FileNotFoundError)):
         print(f"error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    from .geometry.mesher import MeshingError
+
+    if isinstance(exc, MeshingError):  # the tissue options ask for a mesh the mesher cannot make
+        case = getattr(args, "case", None)
+        print(f"error: {case + ': ' if case else ''}the tissue mesh cannot be made with these [tissue] options "
+              f"(n_tets, bone_sample_spacing, skin_spacing, mesh_seed): {exc}", file=sys.stderr)
         return EXIT_INPUT
     print(f"error: internal error {type(exc).__name__}: {exc} (run with --verbose for the traceback)",
           file=sys.stderr)

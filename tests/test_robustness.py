@@ -51,6 +51,21 @@ def test_stvk_limit_point_is_diagnosed_fast(tmp_path, capsys):
         assert w in err
 
 
+def test_a_mesh_the_mesher_cannot_make_is_an_input_error(tmp_path, capsys):
+    """Bone samples far denser than the fill (a quarter of the 3000-tet mesh's edge): the
+    mesher's repair runs away. That is the tissue options' doing, not a bug: exit 2 with
+    the case, the options and the mesher's reason (before: 'internal error', exit 1), and
+    nothing written."""
+    out = tmp_path / "mesh"
+    code = main(["run", str(CASES / "scoliosis_pads.toml"), "--out", str(out), "--set", "tissue.n_tets=3000",
+                 "--set", "tissue.bone_sample_spacing=0.0111", "--set", "sensitivity.enabled=false"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "scoliosis_pads.toml: the tissue mesh cannot be made" in err and "bone_sample_spacing" in err
+    assert "mesh repair is running away" in err and "internal error" not in err
+    assert not out.exists()
+
+
 def test_failed_brace_put_on_explains_itself(tmp_path, capsys):
     """A contact brace whose put-on fails (here: two Newton iterations allowed) has no total
     force: the command still prints the failure, its diagnosis and exit code 4 (before, it

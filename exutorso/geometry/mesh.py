@@ -26,7 +26,7 @@ from __future__ import annotations
 import trimesh
 
 from .bone_samples import BONE_BONDS, bond_cavity_nodes, sample_bones  # noqa: F401
-from .mesher import SKIN_RELAX, SKIN_SPACING_RANGE, tetrahedralize  # noqa: F401
+from .mesher import SKIN_RELAX, SKIN_SPACING_RANGE, MeshingError, tetrahedralize  # noqa: F401
 from .skin import bones_outside, load_skin, synthetic_skin
 from .surface import _InsideTest  # noqa: F401  (a name of the old single module)
 from .tetmesh import (  # noqa: F401
@@ -35,7 +35,7 @@ from .tetmesh import (  # noqa: F401
 )
 
 __all__ = ["TetMesh", "mesh_subject", "synthetic_skin", "load_skin", "bones_outside", "sample_bones",
-           "tetrahedralize", "bond_cavity_nodes", "mesh_quality", "edge_for_tets", "skin_nodes_and_normals", "quadratic_mesh",
+           "tetrahedralize", "MeshingError", "bond_cavity_nodes", "mesh_quality", "edge_for_tets", "skin_nodes_and_normals", "quadratic_mesh",
            "tet10_connectivity", "TET10_EDGES", "RADIUS_RATIO_FLOOR", "DEGENERATE_RADIUS_RATIO",
            "TETS_PER_EDGE_CUBE"]
 

@@ -58,6 +58,12 @@ _POISSON_FACTOR = 0.78  # Poisson-disk radius / target spacing (as for the bone 
 _FILL_SKIN_GAP = 0.55  # fill points closer than this * h to the skin are dropped
 _FILL_BONE_GAP = 0.5  # fill points closer than this * h to a bone sample are dropped
 _KIND_SKIN, _KIND_FREE, _KIND_BONE = 0, 1, 2
+
+
+class MeshingError(RuntimeError):
+    """The mesher cannot make a mesh of the requested size and spacings (its repair runs
+    away or does not converge): a property of the tissue options, which the message names,
+    not a bug. A ``RuntimeError``, so code that catches those goes on catching it."""
 SKIN_SPACING_RANGE = (0.25, 2.0)
 """``skin_spacing`` from ``0.25 h`` (at 1 mm for 2000 tets, about 600k skin nodes) to ``2 h``."""
 SKIN_RELAX = 0
@@ -390,7 +396,7 @@ def tetrahedralize(
                   inside or within 0.5 h of a bone are dropped and tets whose centroid lies
                   inside a bone are excluded (no tissue inside bones)
     quality_floor : minimum radius ratio of every final tet
-    Raises ValueError for bad input, RuntimeError if the repair does not converge.
+    Raises ValueError for bad input, :class:`MeshingError` if the repair runs away or does not converge.
     See the module docstring for the algorithm.
     """
     import time
@@ -482,13 +488,13 @@ def tetrahedralize(
             tri, local = new_tri, True
             n_local += 1
         if stats.deleted_free > 0.1 * n_f + 10 or stats.dropped_bone_quality > 0.05 * len(bp) + 2:
-            raise RuntimeError(
+            raise MeshingError(
                 f"tetrahedralize: mesh repair is running away ({stats.deleted_free} of {n_f} fill nodes and "
                 f"{stats.dropped_bone_quality} of {len(bp)} bone samples deleted after {it + 1} rounds); lower "
                 f"quality_floor (now {quality_floor}) or change target_edge / the bone sample spacing"
             )
     if not converged:
-        raise RuntimeError(f"tetrahedralize: mesh repair did not converge in {max_repair} rounds "
+        raise MeshingError(f"tetrahedralize: mesh repair did not converge in {max_repair} rounds "
                            f"({n_bad} tets below radius ratio {quality_floor}); try another target_edge")
     timing["repair"] = time.perf_counter() - t0 - sum(timing.values())
 
