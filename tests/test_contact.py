@@ -12,8 +12,7 @@ import pytest
 import exutorso as et
 from exutorso.analytic import chain_model
 from exutorso.mechanics.assembly import RxyzAssembly
-from exutorso.mechanics.brace import TWO_PI, Axis, BraceShape, Grid, RadialSurface, _ghost
-from exutorso.mechanics import brace as brace_mod
+from exutorso.mechanics.brace import TWO_PI, Axis, BraceShape, Grid, RadialSurface, _ghost, declared_units
 from exutorso.mechanics.contact import BLEND, BraceContact, PointLink
 from exutorso.solve.equilibrium import SolveSettings
 from exutorso.mechanics.loads import Loads
@@ -259,7 +258,7 @@ def test_run_brace_files_declare_their_units(brace_run, tmp_path):
     for millimetres then is refused, naming the declared units."""
     r, out = brace_run
     path = out / "brace_rest.ply"
-    assert brace_mod.declared_units(path) == "m" and brace_mod.declared_units(out / "brace_loaded.ply") == "m"
+    assert declared_units(path) == "m" and declared_units(out / "brace_loaded.ply") == "m"
     import trimesh
 
     back = trimesh.load(path, force="mesh", process=False)

@@ -10,7 +10,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 
-#: queries from which :class:`_InsideTest` splits its work over the cores
+#: rows from which :func:`split_rows` (the inside test, the tet geometry) splits its work over the cores
 _THREADED_MIN = 50_000
 _POOL: list = []
 
@@ -35,7 +35,7 @@ def _pool():
     return _POOL[0]
 
 
-def split_rows(fn, rows: np.ndarray, *args, min_rows: int = 50_000):
+def split_rows(fn, rows: np.ndarray, *args, min_rows: int = _THREADED_MIN):
     """``fn(rows, *args)`` for a row-wise ``fn`` (each output row depends on its input row
     only), evaluated in parts on the cores when there are at least ``min_rows`` rows: the
     same arrays as one call, joined along the first axis (a tuple of arrays for a ``fn``
@@ -112,7 +112,7 @@ class _InsideTest:
         release the GIL, and every point's parity is its own, so the answer is the same
         (measured: the mesher labels the 260k tets of a 212k-tet mesh's triangulations in
         about 0.6 of the time on 2 cores)."""
-        return split_rows(lambda x: self._parity(x, max(1, chunk // _workers())), q, min_rows=_THREADED_MIN)
+        return split_rows(lambda x: self._parity(x, max(1, chunk // _workers())), q)
 
     def _parity(self, q: np.ndarray, chunk: int) -> np.ndarray:
         q2 = q[:, self.uv] + self.scale * np.array([3.14159265e-10, 2.71828183e-10])

@@ -516,8 +516,9 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
     if units not in BRACE_UNITS:
         raise ValueError(f"brace mesh {path}: units = {units!r}; valid: " + ", ".join(map(repr, BRACE_UNITS)))
     declared = declared_units(path)
-    if declared is not None and declared not in ("m", "mm"):
-        raise ValueError(f"brace mesh {path}: its header declares 'comment units {declared}'; valid: 'm', 'mm'")
+    if declared is not None and declared not in BRACE_UNITS[1:]:
+        raise ValueError(f"brace mesh {path}: its header declares 'comment units {declared}'; valid: "
+                         + ", ".join(map(repr, BRACE_UNITS[1:])))
     if units == "auto":
         units = declared or "mm"
     elif declared is not None and declared != units:

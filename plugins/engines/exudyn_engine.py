@@ -390,8 +390,6 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         if len(settings.q0) != n:
             raise ValueError(f"exudyn: initial coordinates q0 have {len(settings.q0)} entries, the model has {n}")
         q = np.array(settings.q0, dtype=float)
-    if line_search not in LINE_SEARCHES:
-        raise ValueError(f"exudyn: line_search = {line_search!r}; valid: " + ", ".join(map(repr, LINE_SEARCHES)))
     energy_search = asm.contact is not None or line_search == "energy"
     tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
     precision = factor_precision if reuse else "double"
