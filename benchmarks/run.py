@@ -6,7 +6,9 @@ the shipped case before the contact brace; see benchmarks/README.md).
     .venv/bin/python benchmarks/run.py --quick               # default mesh only, no FD baseline
 
 Every mesh size runs in a fresh worker subprocess (so the peak memory is per size);
-the parent prints one table and writes it as JSON to benchmarks/results/latest.json.
+the parent prints one table and writes it as JSON to benchmarks/results/latest.json (``--out``);
+a run in which a size failed writes ``<out>.failed.json`` instead and exits 1, so a failed run
+never stands where a result was. Sizes are checked against the case before any worker starts.
 Nothing here asserts a time: the targets are reported, not tested.
 """
 
@@ -429,6 +431,11 @@ def main(argv=None) -> int:
 
     default_n = int(et.load_case(args.case, overrides=BASE_OVERRIDES + args.set).data["tissue"]["n_tets"])
     sizes = args.sizes or ([default_n] if args.quick else [default_n, 50000, 100000, 200000, 400000])
+    for n in sizes:  # every size through the case's own checks, before any worker starts
+        try:
+            et.load_case(args.case, overrides=BASE_OVERRIDES + args.set + [f"tissue.n_tets={n}"])
+        except et.CaseError as exc:
+            ap.error(f"--sizes {n}: {exc}")
     if args.quick:
         args.no_fd = True
     ref = (not args.quick) if args.exudyn_reference is None else args.exudyn_reference
@@ -524,10 +531,15 @@ def main(argv=None) -> int:
         if "error" in r:
             print(f"n_tets={r['n_tets']}: ERROR {r['error'][-500:]}")
     outp = Path(args.out)
+    failed = [r["n_tets"] for r in rows if "error" in r]
+    if failed:  # a run with a failed size is kept beside the results, never written over them
+        outp = outp.with_suffix(".failed.json")
     outp.parent.mkdir(parents=True, exist_ok=True)
-    outp.write_text(json.dumps({"rows": rows, "summary": summary, "argv": sys.argv[1:]}, indent=1, default=float))
-    print(f"[benchmarks] wrote {outp}", file=sys.stderr)
-    return 0 if all("error" not in r for r in rows) else 1
+    outp.write_text(json.dumps({"rows": rows, "summary": summary, "argv": sys.argv[1:], "failed_sizes": failed},
+                               indent=1, default=float))
+    print(f"[benchmarks] wrote {outp}" + (f" (sizes {failed} failed; {args.out} left as it was)" if failed else ""),
+          file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

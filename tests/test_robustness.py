@@ -458,3 +458,14 @@ def test_adaptive_load_stepping_recovers_and_says_so(tmp_path, capsys):
     s = json.loads((out / "result.json").read_text())["solver"]
     assert s["status"] == "converged" and s["adaptive_recoveries"] > 0 and s["load_factor_reached"] == 1.0
     assert "reduced load step(s) recovered" in capsys.readouterr().out
+
+
+def test_benchmark_refuses_a_size_the_case_refuses(tmp_path):
+    """``benchmarks/run.py`` checks every size against the case before a worker starts: a
+    size below the case's minimum ends with exit 2 naming it, and no result file is written."""
+    out = tmp_path / "latest.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "run.py"), "--sizes", "10", "--quick", "--out",
+                        str(out)], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2
+    assert "--sizes 10" in r.stderr and "tissue.n_tets = 10 is too small" in r.stderr
+    assert not out.exists() and not out.with_suffix(".failed.json").exists()
