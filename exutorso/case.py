@@ -27,6 +27,8 @@ from .mechanics.params import GROUPED
 from .validation import closest
 
 AXES = ("x", "y", "z")
+BONE_SAMPLE_RATIO = (0.25, 2.0)
+"""Valid ``tissue.bone_sample_ratio``: from a quarter of the target edge to twice it."""
 
 
 class CaseError(ValueError):
@@ -58,6 +60,9 @@ SCHEMA: dict[str, Any] = {
         "skin": "",
         "skin_units": "m",
         "bone_sample_spacing": 0.0,
+        # the bone samples' spacing as a fraction of the mesh's target edge when
+        # bone_sample_spacing is 0 (0.5: twice as dense; a convergence family keeps the ratio)
+        "bone_sample_ratio": 1.0,
         "skin_spacing": 0.0,
         "skin_relax": 0,
         # how the tissue holds the bones: "cavity" (every node of a bone cavity's faces moves
@@ -401,6 +406,14 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v == 0 or 1e-4 <= v <= 1.0):
             raise CaseError(f"{where}: tissue.{key} = {v!r}; valid: 0 (the mesh's target edge) or a length "
                             "in metres between 1e-4 and 1")
+    r = t["bone_sample_ratio"]
+    if isinstance(r, bool) or not isinstance(r, (int, float)) or not (BONE_SAMPLE_RATIO[0] <= r <= BONE_SAMPLE_RATIO[1]):
+        raise CaseError(f"{where}: tissue.bone_sample_ratio = {r!r}; valid: a number from {BONE_SAMPLE_RATIO[0]} to "
+                        f"{BONE_SAMPLE_RATIO[1]} (the bone samples' spacing over the mesh's target edge)")
+    if t["bone_sample_spacing"] and r != 1.0:
+        raise CaseError(f"{where}: tissue.bone_sample_spacing = {t['bone_sample_spacing']!r} and "
+                        f"tissue.bone_sample_ratio = {r!r} both set the bone samples' spacing; give one of them "
+                        "(bone_sample_spacing = 0 to use the ratio, or bone_sample_ratio = 1.0)")
     if isinstance(t["skin_relax"], bool) or not isinstance(t["skin_relax"], int) or not 0 <= t["skin_relax"] <= 100:
         raise CaseError(f"{where}: tissue.skin_relax = {t['skin_relax']!r}; valid: an integer 0-100 (Lloyd "
                         "iterations of the skin nodes on the skin; 0: the raw Poisson-disk skin)")

@@ -388,7 +388,7 @@ def _report_error(exc: BaseException, args) -> int:
     if isinstance(exc, MeshingError):  # the tissue options ask for a mesh the mesher cannot make
         case = getattr(args, "case", None)
         print(f"error: {case + ': ' if case else ''}the tissue mesh cannot be made with these [tissue] options "
-              f"(n_tets, bone_sample_spacing, skin_spacing, mesh_seed): {exc}", file=sys.stderr)
+              f"(n_tets, bone_sample_spacing, bone_sample_ratio, skin_spacing, mesh_seed): {exc}", file=sys.stderr)
         return EXIT_INPUT
     print(f"error: internal error {type(exc).__name__}: {exc} (run with --verbose for the traceback)",
           file=sys.stderr)

@@ -236,7 +236,7 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     tm["skin_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     edge = meshing.edge_for_tets(float(skin.volume), t["n_tets"])
-    spacing = t["bone_sample_spacing"] or edge
+    spacing = t["bone_sample_spacing"] or t["bone_sample_ratio"] * edge
     lo, hi = meshing.SKIN_SPACING_RANGE
     if t["skin_spacing"] and not lo * edge <= t["skin_spacing"] <= hi * edge:
         raise CaseError(f"{case.path}: tissue.skin_spacing = {t['skin_spacing']!r} m; valid: 0 or a spacing "

@@ -510,7 +510,8 @@ def test_finer_skin_spacing_grades_the_mesh_towards_the_skin(skin, samples, tm):
     ("skin_spacing", "-0.01", "= -0.01; valid: 0"), ("skin_spacing", "2.0", "= 2.0; valid: 0"),
     ("bone_sample_spacing", "1e-6", "= 1e-06; valid: 0"), ("bone_sample_spacing", "true", "must be float"),
     ("skin_spacing", "'fine'", "must be float"), ("skin_relax", "-1", "= -1; valid: an integer 0-100"),
-    ("curved", "1", "must be bool")])
+    ("curved", "1", "must be bool"), ("bone_sample_ratio", "0.1", "= 0.1; valid: a number from 0.25 to 2.0"),
+    ("bone_sample_ratio", "'half'", "must be float")])
 def test_mesh_spacings_are_checked_in_the_case(key, value, msg):
     import exutorso as et
 
@@ -556,3 +557,25 @@ def test_skin_spacing_far_from_the_target_edge_is_a_case_error(value):
                         overrides=["tissue.n_tets=2000", f"tissue.skin_spacing={value}"])
     with pytest.raises(et.CaseError, match=r"tissue.skin_spacing = .*between a quarter of and twice .*n_tets = 2000"):
         et.build(case)
+
+
+def test_bone_sample_ratio_scales_the_bone_spacing_with_the_edge():
+    """``tissue.bone_sample_ratio`` sets the bone samples' spacing to that fraction of the
+    target edge: the same mesh as the spacing given in metres, more than twice the samples
+    at half the edge, and refused together with an explicit spacing."""
+    import exutorso as et
+    from exutorso.geometry.mesh import edge_for_tets
+    from exutorso.model import build_model
+
+    case = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
+    base = ["tissue.n_tets=4000", "sensitivity.enabled=false"]
+    m1 = build_model(et.load_case(case, overrides=base)).tissue.mesh
+    half = build_model(et.load_case(case, overrides=base + ["tissue.bone_sample_ratio=0.5"]))
+    edge = edge_for_tets(float(half.tissue.skin.volume), 4000)
+    m_abs = build_model(et.load_case(case, overrides=base + [f"tissue.bone_sample_spacing={0.5 * edge!r}"])).tissue.mesh
+    m2 = half.tissue.mesh
+    assert np.array_equal(m2.nodes, m_abs.nodes) and np.array_equal(m2.tets, m_abs.tets)
+    # four times the samples on the large bones; the small ones keep their minimum of six
+    assert 2.0 < m2.quality["n_bone_samples_in"] / m1.quality["n_bone_samples_in"] < 4.5
+    with pytest.raises(et.CaseError, match="both set the bone samples' spacing"):
+        et.load_case(case, overrides=base + ["tissue.bone_sample_ratio=0.5", "tissue.bone_sample_spacing=0.01"])

@@ -576,8 +576,8 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
                 vol = float(run_model.tissue.skin.volume)
             else:
                 vol = float(run.model.tissue.skin.volume)
-            spacing = edge_for_tets(vol, default)
-        over = {"tissue.bone_sample_spacing": spacing}
+            spacing = float(case.data["tissue"]["bone_sample_ratio"]) * edge_for_tets(vol, default)
+        over = {"tissue.bone_sample_spacing": spacing, "tissue.bone_sample_ratio": 1.0}
         seq = [_solve_mesh(case, int(nested), k, over, False, rdir(int(nested), k), reuse, progress)[0]
                for k in levels]
         runs = [dflt, *seq]
