@@ -23,6 +23,12 @@ means, with the uncertainty the scatter leaves in it), two meshes at a time:
     .venv/bin/python scripts/convergence.py cases/scoliosis.toml --sizes 4000 8000 16000 --seeds 3 \\
         --jobs 2 --out runs/convergence_ensemble --set sensitivity.enabled=false
 
+The same ensemble on a Dask cluster (every mesh one task; for sizes and seeds beyond one
+machine, e.g. quadratic tets above 50k, which need more than 24 GiB each):
+
+    .venv/bin/python scripts/convergence.py cases/scoliosis.toml --sizes 20000 40000 80000 --seeds 3 \\
+        --scheduler tcp://SCHEDULER:8786 --out runs/convergence_cluster --set sensitivity.enabled=false
+
 Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
 directory DIR/runs/n<N>; prints the table. With --keep-runs --reuse a mesh already solved
 for the same resolved case in DIR/runs is read back (to add a finer mesh to a study).
@@ -64,6 +70,10 @@ def main(argv: list[str] | None = None) -> int:
                          "the target (default 1)")
     ap.add_argument("--jobs", type=int, default=1, metavar="J",
                     help="with --sizes: solve J meshes at once, in separate processes (default 1)")
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="with --sizes: run every mesh as a task on the Dask cluster at ADDRESS (e.g. "
+                         "tcp://10.0.0.5:8786) instead of on this machine; its workers need exutorso installed "
+                         "and, with --keep-runs, the output folder on a shared file system")
     ap.add_argument("--keep-runs", action="store_true", help="also write each mesh's run directory")
     ap.add_argument("--reuse", action="store_true",
                     help="with --keep-runs: read back a mesh whose run directory holds the same resolved case")
@@ -74,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--reuse needs --keep-runs (the run directories are what is reused)")
         study = convergence_study(case, args.sizes, nested=args.nested, levels=args.levels, out_dir=args.out if args.keep_runs else None,
                                   progress=lambda m: print(m, flush=True), reuse=args.reuse,
-                                  realisations=args.realisations, seeds=args.seeds, jobs=args.jobs)
+                                  realisations=args.realisations, seeds=args.seeds, jobs=args.jobs,
+                                  scheduler=args.scheduler)
     except (et.CaseError, ValueError, RuntimeError) as exc:
         print(f"convergence: {exc}", file=sys.stderr)
         return 2

@@ -231,3 +231,27 @@ def test_a_failed_mesh_is_left_out_and_the_study_goes_on(tmp_path, monkeypatch, 
     for a in data["quantities"].values():  # only 4500 of the asked sizes is left: no order, and the reason
         assert a["order"] is None and a["extrapolated"] is None and "fewer than three" in a["reason"]
         assert a["meshes_used"] == [4500]
+
+
+def test_script_on_a_dask_cluster_gives_the_local_answers(tmp_path, monkeypatch, capsys):
+    """--scheduler ADDRESS: every mesh is a task on that Dask cluster; the rows are those of
+    the same study solved here, in the same order; an unreachable scheduler and a scheduler
+    with --jobs or --nested are input errors (exit 2)."""
+    from dask.distributed import LocalCluster
+
+    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500",
+            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"]
+    assert _script(args + ["--out", str(tmp_path / "here")], monkeypatch) == 0
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        assert _script(args + ["--out", str(tmp_path / "there"), "--scheduler", cluster.scheduler_address],
+                       monkeypatch) == 0
+        assert _script(args + ["--out", str(tmp_path / "x"), "--scheduler", cluster.scheduler_address, "--jobs", "2"],
+                       monkeypatch) == 2
+        assert "not both" in capsys.readouterr().err
+    here, there = ([(r["n_tets_requested"], r["n_tets"], r["max_vertebra_displacement_mm"], r["cobb_loaded_deg"])
+                    for r in json.loads((tmp_path / d / "convergence.json").read_text())["meshes"]]
+                   for d in ("here", "there"))
+    assert there == here and len(here) == 3
+    monkeypatch.setattr(sys.modules["exutorso.study.convergence"], "SCHEDULER_TIMEOUT", "2s")
+    assert _script(args + ["--out", str(tmp_path / "y"), "--scheduler", "tcp://127.0.0.1:9"], monkeypatch) == 2
+    assert "no Dask scheduler at 'tcp://127.0.0.1:9'" in capsys.readouterr().err

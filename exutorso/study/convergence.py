@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -460,9 +461,12 @@ def _solve_row(case, n: int, seed: int, is_default: bool, run_dir: Path | None,
 
 
 def _solve_all(case, todo: list[tuple[int, int]], default: int, seed0: int, rdir, reuse: bool,
-               progress: Callable[[str], None] | None, jobs: int) -> list[MeshRun]:
-    """The meshes ``todo`` (``(n_tets, mesh seed)``), ``jobs`` at a time, in that order."""
+               progress: Callable[[str], None] | None, jobs: int, scheduler: str | None = None) -> list[MeshRun]:
+    """The meshes ``todo`` (``(n_tets, mesh seed)``), ``jobs`` at a time (or on the Dask
+    cluster at ``scheduler``), returned in that order."""
     args = [(n, sd, n == default and sd == seed0, rdir(n, 0, sd), reuse) for n, sd in todo]
+    if scheduler:
+        return _solve_on_cluster(case, args, scheduler, progress)
     if jobs == 1 or len(args) == 1:
         return [_solve_mesh(case, n, 0, {}, dflt, d, re, progress, seed=sd)[0] for n, sd, dflt, d, re in args]
     import multiprocessing as mp
@@ -479,10 +483,40 @@ def _solve_all(case, todo: list[tuple[int, int]], default: int, seed0: int, rdir
     return [out[i] for i in range(len(args))]
 
 
+SCHEDULER_TIMEOUT = "30s"
+"""How long the study waits for a Dask scheduler to answer before it gives up."""
+
+
+def _solve_on_cluster(case, args: list[tuple], scheduler: str, progress: Callable[[str], None] | None) -> list[MeshRun]:
+    """Every mesh of ``args`` as one task on the Dask cluster at ``scheduler`` (its workers
+    need this package and, for run directories, the file system of ``out_dir``); the
+    largest meshes are submitted first, so that they do not come last on a busy cluster."""
+    from dask.distributed import Client, as_completed
+
+    try:
+        client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+    except OSError as exc:
+        raise RuntimeError(f"convergence study: no Dask scheduler at {scheduler!r} ({exc})") from None
+    try:
+        order = sorted(range(len(args)), key=lambda i: -args[i][0])
+        futs = {client.submit(_solve_row, case, *args[i], pure=False, key=f"convergence-mesh-{i}-{uuid.uuid4().hex}"): i
+                for i in order}
+        out: dict[int, MeshRun] = {}
+        for f in as_completed(list(futs)):
+            out[futs[f]], msgs = f.result()
+            if progress is not None:
+                for m in msgs:
+                    progress(m)
+    finally:
+        client.close()
+    return [out[i] for i in range(len(args))]
+
+
 def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int | None = None,
                       levels: Sequence[int] = (0, 1, 2), out_dir: str | Path | None = None,
                       progress: Callable[[str], None] | None = None, reuse: bool = False,
-                      realisations: int = 1, seeds: int = 1, jobs: int = 1) -> Study:
+                      realisations: int = 1, seeds: int = 1, jobs: int = 1,
+                      scheduler: str | None = None) -> Study:
     """Run ``case`` (an :class:`exutorso.Case`) on a sequence of tissue meshes and analyse
     the convergence.
 
@@ -518,7 +552,9 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
     (:func:`ensemble_richardson`): the limit of the mesh ensemble, with the uncertainty
     the realisations' scatter leaves in it, and the probability that the default mesh is
     within the target of that limit (``default_probability_within_target``). ``jobs``
-    runs that many meshes at once (separate processes; ``sizes`` mode).
+    runs that many meshes at once (separate processes; ``sizes`` mode); ``scheduler`` (a
+    Dask scheduler address, ``sizes`` mode) runs every mesh as a task on that cluster
+    instead, for ensembles of meshes larger than one machine solves in a session.
     """
     if not case.data["tissue"]["enabled"]:
         raise ValueError(f"{case.path or '<case>'}: tissue.enabled = false: there is no tissue mesh to refine")
@@ -535,8 +571,13 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
     if seeds > 1 and realisations > 1:
         raise ValueError("convergence study: with seeds > 1 every size has its realisations; realisations "
                          "(the default size only) would repeat them")
-    if nested is not None and (seeds > 1 or jobs > 1):
-        raise ValueError("convergence study: seeds and jobs work with mesh sizes (--sizes), not with a nested "
+    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler):
+        raise ValueError(f"convergence study: scheduler = {scheduler!r} must be a Dask scheduler address "
+                         "(e.g. 'tcp://10.0.0.5:8786')")
+    if scheduler and jobs > 1:
+        raise ValueError("convergence study: give jobs (local processes) or a scheduler (a Dask cluster), not both")
+    if nested is not None and (seeds > 1 or jobs > 1 or scheduler):
+        raise ValueError("convergence study: seeds, jobs and a scheduler work with mesh sizes (--sizes), not with a nested "
                          "sequence (run one nested study per base seed with --set tissue.mesh_seed=K)")
     if isinstance(realisations, bool) or not isinstance(realisations, int) or realisations < 1:
         raise ValueError(f"convergence study: realisations = {realisations!r} must be an integer >= 1 (the "
@@ -557,7 +598,7 @@ def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int |
             raise ValueError(f"convergence study: mesh sizes must be >= 100 tets, got {sizes}")
         todo = [(n, seed0 + j) for n in sorted(set(sizes) | {default})
                 for j in range(seeds if n in sizes else 1)]
-        runs = _solve_all(case, todo, default, seed0, rdir, reuse, progress, jobs)
+        runs = _solve_all(case, todo, default, seed0, rdir, reuse, progress, jobs, scheduler)
         asked = [r for r in runs if r.n_tets_requested in sizes]
     else:
         levels = sorted({int(k) for k in levels})
