@@ -380,7 +380,12 @@ def _report_error(exc: BaseException, args) -> int:
     if isinstance(exc, OutputError):
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_OUTPUT
-    if isinstance(exc, (CaseError, registry.PluginError, ValueError, FileNotFoundError)):
+    from numpy.linalg import LinAlgError
+
+    # a LinAlgError is a ValueError, but a singular or non-convergent linear algebra step
+    # inside the code is not bad input: it is reported as internal, with where it happened
+    if isinstance(exc, (CaseError, registry.PluginError, ValueError, FileNotFoundError)) and not isinstance(
+            exc, LinAlgError):
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     from .geometry.mesher import MeshingError
@@ -390,8 +395,8 @@ def _report_error(exc: BaseException, args) -> int:
         print(f"error: {case + ': ' if case else ''}the tissue mesh cannot be made with these [tissue] options "
               f"(n_tets, bone_sample_spacing, bone_sample_ratio, skin_spacing, mesh_seed): {exc}", file=sys.stderr)
         return EXIT_INPUT
-    print(f"error: internal error {type(exc).__name__}: {exc} (run with --verbose for the traceback)",
-          file=sys.stderr)
+    print(f"error: internal error {type(exc).__name__} while {_stage(exc.__traceback__)}: {exc} (run with "
+          "--verbose for the traceback)", file=sys.stderr)
     return EXIT_INTERNAL
 
 

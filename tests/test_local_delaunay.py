@@ -86,6 +86,18 @@ def test_a_far_move_is_located_by_the_walk():
     assert out is not None and _as_set(out[0]) == _as_set(Delaunay(new).simplices)
 
 
+def test_a_flat_tet_on_the_walk_refuses_the_update():
+    """A zero-volume tet (Qhull keeps those of coplanar points) gives the walk no direction:
+    the point is not located and the local update is refused (the caller re-triangulates),
+    not a "Singular matrix" error (a 384k-tet mesh's repair ended with one)."""
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0.2, 0.2, 1.0]], dtype=float)
+    simp = np.array([[0, 1, 2, 3], [0, 1, 2, 4]])  # the first is flat
+    nb = np.full((2, 4), -1)
+    assert L._barycentric(pts[simp[0]], np.array([0.5, 0.5, 0.5])) is None
+    assert L._locate(pts, simp, nb, 0, np.array([0.2, 0.2, 0.5])) == -1
+    assert L._locate(pts, simp, nb, 1, np.array([0.2, 0.2, 0.5])) == 1
+
+
 def test_mesher_is_the_same_with_and_without_local_updates(monkeypatch):
     """Every repair round after the first is a local update; the mesh is bit-identical to the
     one made with a full Delaunay every round (the stand-in torso of test_mesh)."""

@@ -469,3 +469,19 @@ def test_benchmark_refuses_a_size_the_case_refuses(tmp_path):
     assert r.returncode == 2
     assert "--sizes 10" in r.stderr and "tissue.n_tets = 10 is too small" in r.stderr
     assert not out.exists() and not out.with_suffix(".failed.json").exists()
+
+
+def test_a_linear_algebra_failure_inside_is_internal_not_bad_input(monkeypatch, capsys):
+    """numpy's LinAlgError is a ValueError, but a singular solve inside the code is not bad
+    input: exit 1 (internal), with the error's type and the run stage, not exit 2 with a
+    bare "Singular matrix" (what a 384k-tet mesher failure printed)."""
+    import exutorso.api as api
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(api, "build_model", broken)
+    code = main(["run", str(CASES / "bone_pads.toml"), "--out", "/nonexistent/never"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "internal error LinAlgError while building the model: Singular matrix" in err

@@ -37,19 +37,25 @@ def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
     return (f[..., 0] * n + f[..., 1]) * n + f[..., 2]
 
 
-def _barycentric(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(4,) barycentric coordinates of the point ``q`` in the tet with corners ``p`` (4, 3)."""
-    lam = np.linalg.solve((p[1:] - p[0]).T, q - p[0])
+def _barycentric(p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+    """(4,) barycentric coordinates of the point ``q`` in the tet with corners ``p`` (4, 3),
+    or None for a flat tet (Qhull keeps zero-volume tets of coplanar points)."""
+    try:
+        lam = np.linalg.solve((p[1:] - p[0]).T, q - p[0])
+    except np.linalg.LinAlgError:
+        return None
     return np.concatenate([[1.0 - lam.sum()], lam])
 
 
 def _locate(pts: np.ndarray, simp: np.ndarray, nb: np.ndarray, start: int, q: np.ndarray,
             max_steps: int = 2000) -> int:
     """The tet that contains ``q``, by a visibility walk from tet ``start`` (-1 if the walk
-    leaves the triangulation or does not end)."""
+    leaves the triangulation, meets a flat tet or does not end)."""
     t = start
     for _ in range(max_steps):
         lam = _barycentric(pts[simp[t]], q)
+        if lam is None:  # no direction to walk on: the caller triangulates afresh
+            return -1
         j = int(np.argmin(lam))
         if lam[j] >= -1e-12:
             return t
