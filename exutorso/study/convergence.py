@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -472,15 +471,22 @@ def _solve_all(case, todo: list[tuple[int, int]], default: int, seed0: int, rdir
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    out: dict[int, MeshRun] = {}
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         futs = {pool.submit(_solve_row, case, *a): i for i, a in enumerate(args)}
-        for f in as_completed(futs):
-            out[futs[f]], msgs = f.result()
-            if progress is not None:
-                for m in msgs:
-                    progress(m)
-    return [out[i] for i in range(len(args))]
+        return _gather(futs, as_completed, progress)
+
+
+def _gather(futs: dict, as_completed, progress: Callable[[str], None] | None) -> list[MeshRun]:
+    """The runs of the futures ``futs`` (future -> index into the study's meshes) as they
+    complete (``as_completed`` of their executor), with each one's progress messages,
+    returned in the study's order."""
+    out: dict[int, MeshRun] = {}
+    for f in as_completed(list(futs)):
+        out[futs[f]], msgs = f.result()
+        if progress is not None:
+            for m in msgs:
+                progress(m)
+    return [out[i] for i in range(len(futs))]
 
 
 SCHEDULER_TIMEOUT = "30s"
@@ -499,17 +505,11 @@ def _solve_on_cluster(case, args: list[tuple], scheduler: str, progress: Callabl
         raise RuntimeError(f"convergence study: no Dask scheduler at {scheduler!r} ({exc})") from None
     try:
         order = sorted(range(len(args)), key=lambda i: -args[i][0])
-        futs = {client.submit(_solve_row, case, *args[i], pure=False, key=f"convergence-mesh-{i}-{uuid.uuid4().hex}"): i
-                for i in order}
-        out: dict[int, MeshRun] = {}
-        for f in as_completed(list(futs)):
-            out[futs[f]], msgs = f.result()
-            if progress is not None:
-                for m in msgs:
-                    progress(m)
+        # pure=False: every submission its own task, never a result cached under the same key
+        futs = {client.submit(_solve_row, case, *args[i], pure=False): i for i in order}
+        return _gather(futs, as_completed, progress)
     finally:
         client.close()
-    return [out[i] for i in range(len(args))]
 
 
 def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int | None = None,
