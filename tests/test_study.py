@@ -170,7 +170,8 @@ def test_study_on_an_existing_scheduler_and_worker(tmp_path):
                                        "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL, start_new_session=True))
         t0 = time.time()
-        while not sched_file.is_file():
+        # the scheduler creates the file before it writes it: wait for the whole JSON
+        while not (sched_file.is_file() and sched_file.read_text().rstrip().endswith("}")):
             assert time.time() - t0 < 60 and procs[0].poll() is None, "dask scheduler did not start"
             time.sleep(0.1)
         address = json.loads(sched_file.read_text())["address"]
