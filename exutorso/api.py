@@ -51,6 +51,10 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
         def one(m, q0):
             return engine.solve(m, settings if q0 is None else _replace(settings, q0=q0, load_steps=1))
 
+        if target is not None and model.loads.contact.coulomb and getattr(engine, "force_target", False):
+            from .solve.fitting import put_on_bordered
+
+            return put_on_bordered(model, one, target)
         return put_on(model, one, target, retension=getattr(engine, "warm_start", False))
     return engine.solve(model, settings)
 
@@ -106,7 +110,10 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
     if model.loads.contact is not None:
         # the brace kept in contact (held where it is, its forces free to change): the contact
         # tangent with the friction state of this equilibrium; see Engine.linearize
-        model.loads.contact.set_history(eq.engine["contact_history"])
+        # (the anchors the equilibrium was solved from, before the return mapping moved the
+        # slipping ones onto their cones: the same forces, and the tangent of that solve)
+        solved = eq.engine.get("contact_fixed_point", {}).get("solved_history")
+        model.loads.contact.set_history(solved if solved is not None else eq.engine["contact_history"])
         if check_fd or validate:
             raise ValueError("sensitivities: the finite-difference check and the validation re-solve the model; "
                              "with sensitivity.brace = 'in_contact' they are not available (use 'fixed_forces')")
@@ -509,6 +516,9 @@ def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
             write_npz(out / "skin_forces.npz", points=model.tissue.mesh.nodes[ids], forces=nf[ids], node_ids=ids)
         if contact is not None and eq.converged:
             _write_brace(out, model, eq)
+            from .solve.fitting import contact_pairs
+
+            write_npz(out / "contact_pairs.npz", **contact_pairs(model, eq))
         if sens is not None:
             _write_sensitivity(out, model, sens)
         write_json(out / "result.json", summary)

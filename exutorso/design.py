@@ -696,7 +696,7 @@ class Problem:
         partials by central differences of the residual and the measures (``h`` =
         ``fd_rel_step`` x 0.1 of each variable's range; the loads are rebuilt, nothing is
         re-solved)."""
-        from .solve.linalg import factorize
+        from .solve.linalg import factorize, is_symmetric, solve_unsymmetric
 
         names = names or ["cobb", "apical_rotation", "kyphosis", "lordosis", "score", "sagittal", "total_force",
                           "pressure_ks"]
@@ -710,9 +710,12 @@ class Problem:
         ft = system.free_tangent
         free = ft.free
         K = ft(q, 1.0)
-        F = factorize(K, "auto")
         B = np.column_stack([dq[k][free] for k in names])
-        lam = F.solve(B)
+        if is_symmetric(K):
+            F = factorize(K, "auto")
+            lam = F.solve(B)
+        else:  # Coulomb friction's consistent tangent: the adjoint solves with K^T
+            lam = solve_unsymmetric(K.T, B)
         lam = lam.reshape(len(free), len(names))
         nv = len(self.variables)
         dg = np.zeros((len(free), nv))

@@ -49,7 +49,8 @@ def _block_mesh(n: int = 4, size=(0.05, 0.1, 0.1)):
     return g, np.array(tets)
 
 
-def _plate_model(T_normal: float, T_tangent: float, mu: float, k_spring: float = 2e4, E: float = 1e10):
+def _plate_model(T_normal: float, T_tangent: float, mu: float, k_spring: float = 2e4, E: float = 1e10,
+                 friction_law: str = "coulomb"):
     """Bone 0 (fixed) carries the bottom of a stiff block; brace half 0 is a flat plate on the
     block's top (x = TOP) pulled onto it with ``T_normal`` and along +Y with ``T_tangent``,
     held by four springs ``k_spring`` at its rest position; half 1 is tied to ground."""
@@ -89,7 +90,7 @@ def _plate_model(T_normal: float, T_tangent: float, mu: float, k_spring: float =
     area = 0.1 * 0.1 / len(top)  # uniform lumped areas summing to the top face
     C = BraceContact(shape=shape, c0=c0, pair_node=top, pair_half=np.zeros(len(top), int),
                      pair_area=np.full(len(top), area), k_n=2e7, eps=2e-4, k_t=2e7, mu=mu, links=links,
-                     strap_tension=T_normal)
+                     strap_tension=T_normal, law=friction_law)
     model.tissue, model.mu, model.lam = tissue, mu_t, lam_t
     model.loads = Loads(contact=C)
     return model, 0.1 * 0.1
@@ -117,15 +118,18 @@ def test_plate_normal_force_and_penetration_closed_form():
     assert -u[0] == pytest.approx(d, rel=1e-3)
 
 
+@pytest.mark.parametrize("law", ["coulomb", "tresca_rounds"])
 @pytest.mark.parametrize("ratio", [0.4, 1.6])
-def test_plate_stick_and_slip_under_a_tangential_pull(ratio):
+def test_plate_stick_and_slip_under_a_tangential_pull(ratio, law):
     """A tangential pull below mu N sticks (elastic stick displacement T_t / (4 k + A k_t));
-    above it the plate slides until the springs carry T_t - mu N."""
+    above it the plate slides until the springs carry T_t - mu N (the block's analytic stick
+    limit and slip force). Coulomb inside Newton holds the slip force to rounding, the
+    Tresca rounds to their fixed-point tolerance."""
     T, k, mu = 200.0, 2e4, 0.5
-    model, A = _plate_model(T, 0.0, mu=mu, k_spring=k)
+    model, A = _plate_model(T, 0.0, mu=mu, k_spring=k, friction_law=law)
     N = _solve_plate(model)[1]["N"].sum()  # the normal force (the pull does not change it)
     Tt = ratio * mu * N
-    model, A = _plate_model(T, Tt, mu=mu, k_spring=k)
+    model, A = _plate_model(T, Tt, mu=mu, k_spring=k, friction_law=law)
     eq, fr, u = _solve_plate(model)
     C = model.loads.contact
     assert fr["N"].sum() == pytest.approx(N, rel=1e-4)
@@ -136,6 +140,8 @@ def test_plate_stick_and_slip_under_a_tangential_pull(ratio):
         assert ft.sum() < (1 - BLEND) * mu * N
     else:
         assert fr["slip"].all()
+        if law == "coulomb":  # |f_t| = mu N at every slipping pair, to rounding
+            assert np.abs(ft - mu * fr["N"]).max() <= 1e-9 * mu * fr["N"].max()
         # Coulomb holds to the fixed-point tolerance of the thresholds (1e-3 of the largest)
         assert ft.sum() == pytest.approx(mu * N, rel=1e-3)
         assert u[1] == pytest.approx((Tt - mu * N) / (4 * k), rel=1e-3 / (ratio - 1) * 1.5)
@@ -171,11 +177,20 @@ def test_skin_nodes_inside_the_brace_at_rest_are_recorded(brace_model, caplog):
 
 
 def test_contact_tangent_is_the_derivative_of_the_force(brace_model):
-    """Taylor test of the contact energy, force and tangent at a state with pairs in contact,
-    stick, blend and slip (remainders shrink as h^2 and h^3 without the tangent term)."""
+    """Taylor test of the Tresca problem's contact energy, force and tangent at a state with
+    pairs in contact, stick, blend and slip (remainders shrink as h^2 and h^3 without the
+    tangent term); its tangent is symmetric."""
     model = brace_model
     asm = RxyzAssembly(model)
     C = model.loads.contact
+    C.law = "tresca_rounds"
+    try:
+        _tresca_taylor(asm, C)
+    finally:
+        C.law = "coulomb"
+
+
+def _tresca_taylor(asm, C):
     rng = np.random.default_rng(3)
     q = 2e-3 * rng.standard_normal(asm.ndof)
     y = asm.pair_points(q)
@@ -194,6 +209,83 @@ def test_contact_tangent_is_the_derivative_of_the_force(brace_model):
     assert r1[0] / r1[1] == pytest.approx(4, rel=0.15) and r1[1] / r1[2] == pytest.approx(4, rel=0.15)
     assert r2[0] / r2[1] > 3.3 and r2[1] / r2[2] > 3.3
     assert abs(K - K.T).max() <= 1e-9 * abs(K).max()
+
+
+def _coulomb_state(asm, C, rng, regime: str):
+    """Coordinates with the brace pressed on and every active pair's anchor placed so that
+    its normalised slip ``u`` is in ``regime``: "stick" (u < 1 - b), "slip" (u > 1 + b) or
+    "boundary" (u at the ends of the stick-slip blend, 1 - b and 1 + b, where the law is
+    only C^1)."""
+    q = 2e-3 * rng.standard_normal(asm.ndof)
+    y = asm.pair_points(q)
+    C.reset(y)
+    t = C._coulomb_terms(y, 0.8)
+    act = t["psi"] > 0
+    assert act.sum() >= 5
+    s0 = C.mu * t["N"] / (C.pair_area * C.k_t)  # the stick limit of each pair [m]
+    u = {"stick": rng.uniform(0.1, 0.6, C.n_pairs), "slip": rng.uniform(1.5, 3.0, C.n_pairs),
+         "boundary": np.where(rng.random(C.n_pairs) < 0.5, 1 - BLEND, 1 + BLEND)}[regime]
+    d = rng.standard_normal(y.shape)
+    d -= np.sum(d * t["n"], axis=1)[:, None] * t["n"]  # in the tangent plane
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    anchor = y - np.where(act, u * s0, 0.0)[:, None] * d
+    C.anchor = anchor
+    return q, act
+
+
+@pytest.mark.parametrize("regime", ["stick", "slip", "boundary"])
+def test_coulomb_tangent_against_differences_of_the_force(brace_model, regime):
+    """The consistent tangent of Coulomb friction inside Newton (threshold mu N(y), current
+    tangent plane) against central differences of the contact residual, in stick, in slip
+    and across the stick/slip boundary; it is not symmetric where pairs slip. The frozen
+    merit's gradient is the Coulomb force at the point it was frozen at."""
+    model = brace_model
+    asm = RxyzAssembly(model)
+    C = model.loads.contact
+    assert C.coulomb
+    rng = np.random.default_rng({"stick": 1, "slip": 2, "boundary": 3}[regime])
+    q, act = _coulomb_state(asm, C, rng, regime)
+    fr = C.forces(asm.pair_points(q), 0.8)
+    ft, N = np.linalg.norm(fr["ft"], axis=1), fr["N"]
+    assert np.all(ft <= C.mu * N * (1 + 1e-12) + 1e-300)  # Coulomb at every iterate
+    if regime == "slip":
+        assert fr["slip"][act].all() and np.allclose(ft[act], C.mu * N[act], rtol=1e-12)
+    if regime == "stick":
+        assert not fr["slip"].any() and not fr["blend"].any()
+    K = asm.contact_stiffness(q, 0.8)
+    d = rng.standard_normal(asm.ndof) * 1e-3
+    h = 1e-4 if regime != "boundary" else 1e-7  # (one-sided kinks of the derivative there)
+    fd = (asm.contact_force(q + h * d, 0.8) - asm.contact_force(q - h * d, 0.8)) / (2 * h)
+    Kd = K @ d
+    tol = 1e-6 if regime != "boundary" else 1e-3
+    assert np.linalg.norm(fd - Kd) <= tol * np.linalg.norm(Kd), np.linalg.norm(fd - Kd) / np.linalg.norm(Kd)
+    asym = abs(K - K.T).max() / abs(K).max()
+    assert (asym > 1e-6) if regime in ("slip", "boundary") else True
+    # the merit frozen at q: its gradient there is the Coulomb force
+    C.freeze(asm.pair_points(q), 0.8)
+    e0 = asm.contact_energy(q, 0.8)
+    g_merit = (asm.contact_energy(q + 1e-7 * d, 0.8) - asm.contact_energy(q - 1e-7 * d, 0.8)) / 2e-7
+    assert g_merit == pytest.approx(float(asm.contact_force(q, 0.8) @ d), rel=1e-5)
+    assert np.isfinite(e0)
+
+
+def test_coulomb_law_holds_at_every_pair_of_the_converged_state(brace_run):
+    """``contact_pairs.npz``: one row per pair in contact, ``|f_t| <= mu N`` to 1e-6 relative
+    and ``|f_t| = mu N`` at slipping pairs, forces normal/tangential to the normal used."""
+    r, out = brace_run
+    f = np.load(out / "contact_pairs.npz")
+    mu = r.summary["load"]["contact"]["friction_coefficient"]
+    N, ft, n = f["normal_force_N"], f["tangential_force_N"], f["normals"]
+    assert len(N) == r.summary["load"]["contact"]["n_pairs_in_contact"] > 10
+    assert set(f.files) >= {"node_ids", "normals", "normal_force_N", "tangential_force_N", "state", "gap_m"}
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert np.abs(np.sum(ft * n, axis=1)).max() <= 1e-9 * N.max()  # tangential to the contact normal
+    mag = np.linalg.norm(ft, axis=1)
+    assert np.all(mag <= mu * N * (1 + 1e-6))
+    slip = f["state"] == 1
+    assert 0 < slip.sum() < len(N)
+    assert np.allclose(mag[slip], mu * N[slip], rtol=1e-6)
+    assert np.all(f["gap_m"] < 0) and np.all(N > 0)
 
 
 @pytest.fixture(scope="module")
@@ -312,7 +404,8 @@ def _held_brace_fd_errors(model, eq, h):
     from exutorso.solve.equilibrium import feature_points
 
     C = model.loads.contact
-    C.set_history(eq.engine["contact_history"])
+    solved = eq.engine["contact_fixed_point"]["solved_history"]  # the history S is taken at
+    C.set_history(solved)
     sens = et.sensitivities(model, eq, params=["mu", "kv_gamma", "kv_beta"], check_fd=False, validate=False)
     S = sens["S"]
 
@@ -329,7 +422,9 @@ def _held_brace_fd_errors(model, eq, h):
             if hist[-1] < 1e-9:
                 break
             dq = spla.spsolve(ft(q, 1.0)[keep][:, keep].tocsc(), g)
-            a = 1.0  # backtracking on the potential (the held problem minimises it)
+            a = 1.0  # backtracking on the potential (Coulomb: the merit frozen at q)
+            if C.coulomb:
+                C.freeze(asm.pair_points(q), 1.0)
             E0 = asm.potential(q, 1.0)
             while a > 1e-4:
                 qn = q.copy()
@@ -345,7 +440,7 @@ def _held_brace_fd_errors(model, eq, h):
 
     err = {}
     for j, name in enumerate(S.params):
-        C.set_history(eq.engine["contact_history"])
+        C.set_history(solved)
         fd = (held_solve(model.with_params({name: 1 + h})) - held_solve(model.with_params({name: 1 - h}))) / (2 * h)
         err[name] = float(np.abs(fd - S.S[:, j]).max() / np.abs(S.S[:, j]).max())
     return err
@@ -387,7 +482,7 @@ def test_friction_that_does_not_settle_is_diagnosed(monkeypatch):
     import plugins.engines.exudyn_engine as ex
 
     monkeypatch.setattr(ex.coulomb_fixed_point, "__defaults__", (1, 1e-3))
-    model, _ = _plate_model(200.0, 30.0, mu=0.5)
+    model, _ = _plate_model(200.0, 30.0, mu=0.5, friction_law="tresca_rounds")
     eq = ExudynEngine().solve(model, SolveSettings(load_steps=2, rel_tol=1e-10, abs_tol=1e-6))
     assert not eq.converged
     assert eq.engine["reason"] == "contact_not_settled"

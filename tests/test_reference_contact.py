@@ -64,10 +64,20 @@ def _active_state(model, rng, t):
     return S, s
 
 
-def test_taylor_energy_gradient_tangent(fixed_tension, rng):
-    """Along the retraction: Pi(s (+) h v) - Pi - h g.v = O(h^2); minus 1/2 h^2 v.Hv: O(h^3)."""
+@pytest.fixture
+def tresca(fixed_tension):
+    """The model with the former friction law (a potential for fixed thresholds)."""
+    C = fixed_tension.loads.contact
+    C.law = "tresca_rounds"
+    yield fixed_tension
+    C.law = "coulomb"
+
+
+def test_taylor_energy_gradient_tangent(tresca, rng):
+    """The Tresca problem (thresholds held), along the retraction: Pi(s (+) h v) - Pi - h g.v =
+    O(h^2); minus 1/2 h^2 v.Hv: O(h^3)."""
     t = 0.8
-    S, s = _active_state(fixed_tension, rng, t)
+    S, s = _active_state(tresca, rng, t)
     E0, g, H = S.energy(s, t), S.gradient(s, t), S.hessian(s, t)
     v = rng.normal(size=S.ndof) * 1e-3
     hs = 2e-2 * 0.5 ** np.arange(6)
@@ -83,13 +93,24 @@ def test_taylor_energy_gradient_tangent(fixed_tension, rng):
     assert r2[-1] < 1e-3 * r1[-1]
 
 
-def test_tangent_against_gradient_differences(fixed_tension, rng):
+@pytest.mark.parametrize("law", ["tresca_rounds", "coulomb"])
+def test_tangent_against_gradient_differences(fixed_tension, rng, law):
     """The contact tangent against central differences of the contact gradient along the
-    retraction, on the brace increments and the skin nodes in contact: sym(Dg) = H, and
-    skew(Dg) = -1/2 [g_phi]x per brace half (the same BCH correction as for the bones)."""
+    retraction, on the brace increments and the skin nodes in contact: the differences are
+    the tangent plus -1/2 [g_phi]x per brace half (the same BCH correction as for the
+    bones). The Tresca problem's tangent is symmetric; Coulomb's (threshold mu N of the
+    current state) is not."""
     t = 0.8
-    S, s = _active_state(fixed_tension, rng, t)
     C = fixed_tension.loads.contact
+    C.law = law
+    try:
+        _check_tangent(fixed_tension, rng, t, C, law)
+    finally:
+        C.law = "coulomb"
+
+
+def _check_tangent(fixed_tension, rng, t, C, law):
+    S, s = _active_state(fixed_tension, rng, t)
     fr = C.forces(S.pair_points(s), t)
     nodes = np.unique(S.c_free[fr["active"] | (C.threshold > 0)])
     idx = np.concatenate([(S.nbd + 3 * nodes[:, None] + np.arange(3)).ravel(), S.nt + np.arange(12)])
@@ -101,15 +122,19 @@ def test_tangent_against_gradient_differences(fixed_tension, rng):
         for e in np.eye(S.ndof)[idx]])
     scale = np.abs(Hc).max()
     tol = 1e-6 * scale  # central differences of a C^1 gradient (kinks of the penalty's curvature): ~h / eps
-    assert np.abs(Hc - Hc.T).max() <= 1e-12 * scale
-    assert np.abs(0.5 * (Dg + Dg.T) - Hc).max() < tol
+    if law == "tresca_rounds":
+        assert np.abs(Hc - Hc.T).max() <= 1e-12 * scale
+        assert np.abs(0.5 * (Dg + Dg.T) - Hc).max() < tol
+    else:
+        assert np.abs(Hc - Hc.T).max() > 1e-3 * scale
+        assert np.abs(0.5 * (Dg + Dg.T) - 0.5 * (Hc + Hc.T)).max() < tol
     skew = np.zeros_like(Hc)
     for k in (0, 1):
         i = len(idx) - 12 + 6 * k + 3
         skew[i:i + 3, i:i + 3] = -0.5 * np.array([[0, -g[S.nt + 6 * k + 5], g[S.nt + 6 * k + 4]],
                                                    [g[S.nt + 6 * k + 5], 0, -g[S.nt + 6 * k + 3]],
                                                    [-g[S.nt + 6 * k + 4], g[S.nt + 6 * k + 3], 0]])
-    assert np.abs(0.5 * (Dg - Dg.T) - skew).max() < tol
+    assert np.abs(0.5 * (Dg - Dg.T) - skew - 0.5 * (Hc - Hc.T)).max() < tol
 
 
 # ----------------------------------------------------------------------------- engine comparison
@@ -193,9 +218,26 @@ def test_engines_agree_fixed_tension(fixed_tension, fixed_tension_solutions):
 
 
 def test_engines_agree_target_force():
-    """The strap tension fitted to the target (both backends re-tension from a warm start)."""
+    """The strap tension solved with the force target in the Newton system (bordered) by
+    both backends: one solve each, the same tension and state."""
     model = _model("strap_tension")
     ex, ref = _compare(model)
+    for eq in (ex, ref):
+        assert eq.engine["put_on"]["reached"] and eq.engine["put_on"]["path"].endswith("(bordered)")
+        assert eq.engine["history"][-1]["phase"] == "force_target"
+        assert abs(eq.engine["history"][-1]["force_error_N"]) < 1e-6
+    tx = [h["strap_tension_N"] for h in ex.engine["put_on"]["solves"]]
+    tr = [h["strap_tension_N"] for h in ref.engine["put_on"]["solves"]]
+    assert len(tx) == len(tr) == 1
+    assert np.allclose(tx, tr, rtol=1e-9)
+
+
+def test_engines_agree_target_force_with_tresca_rounds():
+    """The former friction law (Tresca rounds around whole solves) keeps the former strap
+    fit (a secant on whole re-tensioning solves) in both backends, which agree."""
+    case = et.load_case(CASES / "scoliosis.toml", overrides=BASE + [
+        'load.options={adjust="strap_tension", friction_law="tresca_rounds"}'])
+    ex, ref = _compare(et.build(case))
     for eq in (ex, ref):
         assert eq.engine["put_on"]["reached"] and eq.engine["put_on"]["path"].startswith("re-tensioned")
     tx = [h["strap_tension_N"] for h in ex.engine["put_on"]["solves"]]

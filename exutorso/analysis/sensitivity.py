@@ -111,7 +111,14 @@ def sensitivity_matrix(lin: Linearization, par: Parameterisation, precondition=N
     tm: dict = {}
     info: dict = {}
     t0 = time.perf_counter()
-    if usable and method != "direct":
+    if not linalg.is_symmetric(lin.K):
+        # the consistent tangent of Coulomb friction (a brace held in contact): not symmetric,
+        # so neither PCG nor the symmetric factorisations apply; SuperLU on all columns
+        dx = -linalg.solve_unsymmetric(lin.K, G)
+        t2 = time.perf_counter()
+        tm.update(solve_s=t2 - t0)
+        info.update(method="direct (unsymmetric)", solver="superlu")
+    elif usable and method != "direct":
         B = -G
         limit = PCG_HELD_ITERATIONS if hasattr(precondition, "refactorize") else None
         dx, ok, its = linalg.pcg_block(lin.K, B, precondition.solve, rel_tol, max_iterations, predict_limit=limit)

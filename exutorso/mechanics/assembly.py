@@ -525,6 +525,63 @@ class RxyzAssembly:
             Kl[:, i] = self._link_gen(qi, s)[1].imag / H_CS
         return Ke, Kl
 
+    def normal_total(self, q, s: float = 1.0) -> tuple[float, np.ndarray]:
+        """The total normal force of the contact pairs ``sum_i N_i`` [N] and its gradient
+        ``(ndof,)`` in the coordinates (complex step in each pair's 9 local coordinates): the
+        force target's equation and its row of the bordered Newton system."""
+        C = self.contact
+        loc = self._pair_local(q)
+        half = C.pair_half
+
+        def pair_N(lc, idx):
+            h = half[idx]
+            p = C.c0[h] + lc[:, 3:6]
+            y = np.einsum("nji,nj->ni", rxyz(lc[:, 6:]), lc[:, :3] - p) + C.c0[h]
+            return C.pair_normal_forces(y, s, idx)
+
+        N = pair_N(loc, np.arange(len(loc)))
+        dN = np.zeros((len(loc), 9))
+        on = np.flatnonzero(N > 0)
+        lc = loc[on].astype(complex)
+        for i in range(9):
+            li = lc.copy()
+            li[:, i] += 1j * H_CS
+            dN[on, i] = pair_N(li, on).imag / H_CS
+        grad = np.bincount(self.c_dofs.ravel(), weights=dN.ravel(), minlength=self.ndof)
+        return float(N.sum()), grad
+
+    def strap_gradient(self, q, s: float = 1.0) -> np.ndarray:
+        """``(ndof,)`` derivative of :meth:`contact_force` in the strap tension (per newton of
+        every strap's tension): the strap forces are linear in it."""
+        L = self.contact.links
+        held = L.value.copy()
+        qb = self.brace_coordinates(q).ravel()
+        try:
+            L.value = np.where(L.kind == 1, 1.0, held)
+            g1 = self._link_gen(qb, s)[1]
+            L.value = np.where(L.kind == 1, 0.0, held)
+            g0 = self._link_gen(qb, s)[1]
+        finally:
+            L.value = held
+        out = np.zeros(self.ndof)
+        out[self.brace0 : self.brace0 + 12] = g1 - g0
+        return out
+
+    def contact_element_matrices_frozen(self, q, s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`contact_element_matrices` of the Tresca problem frozen at ``q`` (friction
+        thresholds ``mu N`` and tangent planes held, :meth:`BraceContact.freeze`): symmetric,
+        the Hessian of the line search's merit. With Coulomb friction it is the matrix whose
+        inertia the stability checks count and the preconditioner of the Newton steps."""
+        C = self.contact
+        if not C.coulomb:
+            return self.contact_element_matrices(q, s)
+        C.freeze(self.pair_points(q), s)
+        C.law = "tresca_rounds"
+        try:
+            return self.contact_element_matrices(q, s)
+        finally:
+            C.law = "coulomb"
+
     def contact_entries(self) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the contact tangent's entries (in :meth:`contact_element_matrices` order)."""
         d = self.c_dofs
@@ -693,7 +750,28 @@ class FreeTangent:
             raise RuntimeError("FreeTangent: bone-bone entries outside the pattern of interacting bone pairs")
         vals = np.concatenate(parts)[self._keep]
         data = np.bincount(self._pos, weights=vals, minlength=self._nnz)
+        return self._csr(data)
+
+    def _csr(self, data) -> sp.csr_matrix:
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
         K.indices, K.indptr = self.indices, self.indptr  # (scipy wraps them in views)
         K.has_sorted_indices = True
         return K
+
+    def frozen(self, K: sp.csr_matrix, q, t: float = 1.0) -> sp.csr_matrix:
+        """``K`` (this tangent at ``q``) with its Coulomb contact part replaced by the frozen
+        Tresca one (:meth:`RxyzAssembly.contact_element_matrices_frozen`): symmetric. ``K``
+        itself without a Coulomb contact brace."""
+        C = self.asm.contact
+        if not self._contact or not C.coulomb:
+            return K
+        Ke1, Kl1 = self.asm.contact_element_matrices(q, t)
+        Ke2, Kl2 = self.asm.contact_element_matrices_frozen(q, t)
+        nc = Ke1.size + Kl1.size
+        if not hasattr(self, "_cpos"):
+            kept_index = np.cumsum(self._keep) - 1
+            tail = self._keep[-nc:]
+            self._cpos = (tail, self._pos[kept_index[-nc:][tail]])
+        tail, pos = self._cpos
+        d = np.concatenate([(Ke2 - Ke1).ravel(), (Kl2 - Kl1).ravel()])[tail]
+        return self._csr(K.data + np.bincount(pos, weights=d, minlength=self._nnz))

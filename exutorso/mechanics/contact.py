@@ -20,30 +20,43 @@ so the contact pressure ``k_n Pi'(psi)`` grows smoothly from zero (C^1 force, co
 tangent). ``k_n`` [Pa/m] is the compliance of the foam liner (default ``2e7``: a 5 mm
 liner of about 100 kPa compressive modulus), ``eps`` the regularisation depth.
 
-Friction (Coulomb, as a fixed point of Tresca problems)
--------------------------------------------------------
-Within a load step the friction of pair ``i`` is the Tresca law with threshold ``L_i`` and
-a stick penalty ``k_t``: with the tangential slip
-``s_t = P_a (y - y_a)`` (``y_a`` the anchor, ``P_a = I - n_a n_a^T`` the tangent plane at
-it),
+Friction (Coulomb, inside the Newton iteration; ``law = "coulomb"``, the default)
+--------------------------------------------------------------------------------
+Within a load step the tangential slip of pair ``i`` is measured from its anchor ``y_a``
+(where the step started, after the previous step's return mapping) in the tangent plane
+of the *current* contact normal ``n = grad psi / |grad psi|``: ``s_t = P(n) (y - y_a)``,
+``P = I - n n^T``. The slip bound is the current Coulomb threshold ``L_i = mu N_i(y)``
+(``N_i = a_i k_n Pi'(psi) |grad psi|``, the pair's normal force), and the friction force
+on the skin node is
 
-    f_t = -a_i k_t s_t                        for |s_t| <= (1 - b) s0,  s0 = L_i / (a_i k_t)  (stick)
-    f_t = -L_i s_t / |s_t|                    for |s_t| >= (1 + b) s0                      (slip)
+    f_t = -L_i F(u) s_t / |s_t|,   u = |s_t| a_i k_t / L_i,
 
-blended by a cubic in between (``b`` = :data:`BLEND`: the potential ``W_t`` is C^2),
-which is a potential: for fixed thresholds the step's problem is a minimisation with a
-symmetric tangent (Newton, conjugate gradients and symmetric factorisations apply
-unchanged). Each load step is solved for a sequence of thresholds: after a solve,
-:meth:`BraceContact.update_thresholds` sets ``L_i = mu N_i`` from the normal forces (and
-the tangent planes to the current normals) and the step is solved again, from the same
-anchors, until the thresholds no longer change: the step's state then satisfies Coulomb's
-law ``|f_t| <= mu N`` with stick or slip per pair (Panagiotopoulos' treatment of Coulomb
-friction as a fixed point of Tresca problems). :meth:`BraceContact.return_map` then moves
-the anchor of every slipping pair onto its slip cone, which starts the next load step from
-the slipped state. This was chosen over
-Exudyn's ``GeneralContact``, whose friction is regularised on relative velocity and gives
-no tangential resistance in a static solve (so a free brace body is singular there), and
-over a non-symmetric Coulomb tangent, which would rule out the symmetric linear solvers.
+with ``F(u) = u`` (stick: ``f_t = -a_i k_t s_t``, the liner's tangential compliance) up
+to ``u = 1 - b``, ``F = 1`` (slip: ``|f_t| = mu N_i`` exactly) from ``u = 1 + b`` and a
+cubic Hermite blend in between (``b`` = :data:`BLEND`). ``|f_t| <= mu N_i`` holds at every
+iterate, not only at a fixed point, and the force is differentiated in full: the
+tangent holds the derivative of the threshold in the normal force and of the tangent
+plane in the normal (the consistent tangent of the regularised Coulomb law; it is not
+symmetric: Coulomb friction has no potential). An engine computes it by the complex
+step of :meth:`BraceContact.pair_gradient` (docs/theory.md, "Contact and friction").
+
+Coulomb friction has no potential, so the Newton line search uses a merit function:
+:meth:`BraceContact.freeze` fixes the thresholds and tangent planes at the current
+iterate (``threshold``, ``normal_a``), and :meth:`BraceContact.pair_energy` is then the
+Tresca potential with those: its gradient at the iterate is exactly the Coulomb force,
+so Armijo's rule on the total potential with this term tests the Newton step as for the
+other loads. After each converged load step :meth:`BraceContact.return_map` moves the
+anchor of every slipping pair onto its slip cone (its force unchanged).
+
+Friction as a fixed point of Tresca problems (``law = "tresca_rounds"``, the former default)
+-------------------------------------------------------------------------------------------
+The threshold is a constant ``L_i`` within a solve; a load step is solved for a
+sequence of thresholds: after a solve :meth:`BraceContact.update_thresholds` sets
+``L_i = mu N_i`` (and the tangent planes to the current normals) and the step is solved
+again until the thresholds change by less than a relative tolerance (Panagiotopoulos'
+treatment of Coulomb friction as a fixed point of Tresca problems). For fixed thresholds
+the problem is a minimisation with a symmetric tangent. It is kept for comparison; the
+rounds stop on the largest threshold change, so small pairs can end above ``mu N``.
 
 Hinge, straps, positioning
 --------------------------
@@ -56,6 +69,13 @@ Hinge, straps, positioning
 
 At the end (``s = 1``) the brace is a free body: skin forces, hinge and strap forces
 balance on it, and the net skin force on it is zero to the solver tolerance.
+
+Force target (a bordered Newton system)
+---------------------------------------
+"Tighten the straps until the skin carries ``N*``" adds the strap tension ``T`` as an
+unknown and ``h = sum_i N_i - N* = 0`` as its equation. :meth:`BraceContact.normal_total`
+gives ``sum_i N_i`` of pair points; an engine differentiates it by the complex step and
+the strap forces are linear in ``T`` (see :mod:`exutorso.solve.bordered`).
 """
 
 from __future__ import annotations
@@ -81,6 +101,10 @@ def penalty(d, k: float, eps: float):
 
 #: Half-width of the stick-slip blend of the friction law (in units of the stick limit).
 BLEND = 0.3
+
+#: Friction laws of :class:`BraceContact`: Coulomb inside the Newton iteration (the
+#: default), or the former fixed point of Tresca problems around whole solves.
+FRICTION_LAWS = ("coulomb", "tresca_rounds")
 
 
 def friction_profile(u):
@@ -147,7 +171,10 @@ class BraceContact:
                   friction coefficient [-]
     links       : :class:`PointLink` (hinge, straps, positioning)
     strap_tension : tension of each strap at the end of the put-on [N]
-    anchor, normal_a, threshold : friction history (P, 3), (P, 3), (P,) [m, -, N]
+    law         : friction law, one of :data:`FRICTION_LAWS` (module docstring)
+    anchor, normal_a, threshold : friction history (P, 3), (P, 3), (P,) [m, -, N]; with
+                  ``law = "coulomb"`` only the anchors carry history, and ``normal_a``,
+                  ``threshold`` are the line search's frozen merit (:meth:`freeze`)
     """
 
     shape: BraceShape
@@ -161,12 +188,18 @@ class BraceContact:
     mu: float
     links: PointLink
     strap_tension: float
+    law: str = "coulomb"
+    #: the force target of the put-on [N] (the strap tension then one more unknown of the
+    #: Newton system), or None (the tension as given)
+    target_N: float | None = None
     anchor: np.ndarray = field(default=None)
     normal_a: np.ndarray = field(default=None)
     threshold: np.ndarray = field(default=None)
     info: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
+        if self.law not in FRICTION_LAWS:
+            raise ValueError(f"contact: friction law {self.law!r}; valid: {', '.join(FRICTION_LAWS)}")
         if self.anchor is None:
             self.reset(None)
         self.initial_tension = float(self.strap_tension)
@@ -212,22 +245,89 @@ class BraceContact:
         return psi, g
 
     def pair_energy(self, y, s: float) -> np.ndarray:
-        """``(P,)`` contact energy of each pair [J]."""
+        """``(P,)`` contact energy of each pair [J]: the Tresca potential with the thresholds
+        and tangent planes held (with ``law = "coulomb"`` the line search's merit, see
+        :meth:`freeze`)."""
         psi, _ = self.level_set(y, s)
         Pn, _ = penalty(psi, self.k_n, self.eps)
         st = self._slip(y)
         return self.pair_area * Pn + self._friction(st)[0]
 
+    @property
+    def coulomb(self) -> bool:
+        """True when friction is Coulomb's law inside the Newton iteration."""
+        return self.law == "coulomb"
+
     def pair_gradient(self, y, s: float, idx=None) -> np.ndarray:
-        """``(P, 3)`` ``dW/dy`` of each pair [N] (complex-step safe). A pair that opens within a
-        load step keeps its (lagged) friction threshold until the next history update, which
-        sets it to ``mu N = 0``: at the Coulomb fixed point open pairs carry no force."""
+        """``(P, 3)`` ``dW/dy`` of each pair [N], the negative force on the skin node (complex-step
+        safe). ``law = "coulomb"``: the current threshold ``mu N(y)`` and tangent plane, not a
+        potential's gradient. ``"tresca_rounds"``: a pair that opens within a load step keeps
+        its (lagged) threshold until the next history update, which sets it to ``mu N = 0``."""
         sel = slice(None) if idx is None else idx
+        if self.coulomb:
+            t = self._coulomb_terms(y, s, idx)
+            return t["an"][:, None] * t["g"] + t["coef"][:, None] * t["st"]
         psi, g = self.level_set(y, s, idx)
         _, dPn = penalty(psi, self.k_n, self.eps)
         st = self._slip(y, sel)
         _, coef = self._friction(st, sel)
         return (self.pair_area[sel] * dPn)[:, None] * g + coef[:, None] * st
+
+    def _coulomb_terms(self, y, s: float, idx=None) -> dict[str, np.ndarray]:
+        """The Coulomb law's parts at pair points ``y`` (complex-step safe): level set ``psi``,
+        its gradient ``g``, ``an = a k_n Pi'(psi)`` (``dW_n/dy = an g``), normal force ``N``,
+        unit normal ``n``, slip ``st`` in the current tangent plane, ``coef`` (``dW_t/dy =
+        coef st``) and the normalised slip ``u``."""
+        sel = slice(None) if idx is None else idx
+        psi, g = self.level_set(y, s, idx)
+        _, dPn = penalty(psi, self.k_n, self.eps)
+        a = self.pair_area[sel]
+        gn = np.sqrt(np.sum(g * g, axis=1))
+        N = a * dPn * gn
+        n = g / gn[:, None]
+        d = y - self.anchor[sel]
+        st = d - np.sum(d * n, axis=1)[:, None] * n
+        L = self.mu * N
+        on = np.real(L) > 0
+        Ls = np.where(on, L, 1.0)
+        ns = np.sqrt(np.sum(st * st, axis=1) + 1e-300)
+        u = ns * (a * self.k_t) / Ls
+        F, _ = friction_profile(u)
+        coef = np.where(on, Ls * F / ns, 0.0)
+        return {"psi": psi, "g": g, "an": a * dPn, "N": N, "n": n, "st": st, "coef": coef,
+                "u": np.where(on, u, 0.0), "pressure": dPn * gn}
+
+    def pair_normal_forces(self, y, s: float = 1.0, idx=None):
+        """``(P,)`` normal force ``N_i = a_i k_n Pi'(psi) |grad psi|`` of each pair (or the pairs
+        ``idx``) at pair points ``y`` [N] (complex-step safe)."""
+        sel = slice(None) if idx is None else idx
+        psi, g = self.level_set(y, s, idx)
+        _, dPn = penalty(psi, self.k_n, self.eps)
+        return self.pair_area[sel] * dPn * np.sqrt(np.sum(g * g, axis=1))
+
+    def normal_total(self, y, s: float = 1.0):
+        """Sum of the pairs' normal forces ``sum_i N_i`` at pair points ``y`` [N] (complex-step safe)."""
+        return np.sum(self.pair_normal_forces(y, s))
+
+    def normal_force_gradients(self, y, s: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """``N (P,)`` and ``dN_i/dy_i (P, 3)`` (complex step; zero for open pairs)."""
+        N = self.pair_normal_forces(y, s)
+        dN = np.zeros(y.shape)
+        on = np.flatnonzero(N > 0)
+        yc = np.asarray(y[on], complex)
+        for a in range(3):
+            yi = yc.copy()
+            yi[:, a] += 1j * 1e-30
+            dN[on, a] = self.pair_normal_forces(yi, s, on).imag / 1e-30
+        return N, dN
+
+    def freeze(self, y, s: float = 1.0) -> None:
+        """``law = "coulomb"``: fix the thresholds ``mu N`` and tangent planes at the pair points
+        ``y`` for the line search's merit (:meth:`pair_energy`; module docstring)."""
+        t = self._coulomb_terms(y, s)
+        active = t["psi"] > 0
+        self.normal_a = np.where(active[:, None], t["n"], self.normal_a)
+        self.threshold = self.mu * t["N"]
 
     def _slip(self, y, sel=slice(None)):
         d = y - self.anchor[sel]
@@ -252,7 +352,16 @@ class BraceContact:
     def forces(self, y, s: float = 1.0) -> dict[str, np.ndarray]:
         """Per pair: normal force magnitude ``N (P,)`` [N], the force on the skin node in the
         brace frame ``f (P, 3)`` [N] (``-dW/dy``), its normal and tangential parts, pressure
-        [Pa] and stick/slip state."""
+        [Pa], the contact normal and stick/slip state (``slip``: ``|f_t| = mu N``)."""
+        if self.coulomb:
+            t = self._coulomb_terms(y, s)
+            fn = -t["an"][:, None] * t["g"]
+            ft = -t["coef"][:, None] * t["st"]
+            active = t["psi"] > 0
+            slip = active & (t["u"] >= (1 + BLEND) * (1 - 1e-9))  # (on the cone after the return mapping)
+            return {"N": t["N"], "f": fn + ft, "fn": fn, "ft": ft, "pressure": t["pressure"], "psi": t["psi"],
+                    "active": active, "slip": slip, "normal": t["n"],
+                    "blend": active & (t["u"] > 1 - BLEND) & ~slip}
         psi, g = self.level_set(y, s)
         _, dPn = penalty(psi, self.k_n, self.eps)
         gn = np.linalg.norm(g, axis=1)
@@ -262,9 +371,11 @@ class BraceContact:
         ft = -coef[:, None] * st
         fn = -(self.pair_area * dPn)[:, None] * g
         akt = self.pair_area * self.k_t
-        slip = (np.linalg.norm(st, axis=1) >= (1 + BLEND) * self.threshold / akt * (1 - 1e-6)) & (self.threshold > 0)
+        ns = np.linalg.norm(st, axis=1)
+        slip = (ns >= (1 + BLEND) * self.threshold / akt * (1 - 1e-6)) & (self.threshold > 0)
+        blend = (ns > (1 - BLEND) * self.threshold / akt) & ~slip & (self.threshold > 0)
         return {"N": N, "f": fn + ft, "fn": fn, "ft": ft, "pressure": dPn * gn, "psi": psi,
-                "active": psi > 0, "slip": slip & (psi > 0), "normal": g / gn[:, None]}
+                "active": psi > 0, "slip": slip & (psi > 0), "normal": g / gn[:, None], "blend": blend & (psi > 0)}
 
     def update_thresholds(self, y, s: float = 1.0) -> dict[str, float]:
         """One Coulomb fixed-point update within a load step: thresholds ``L = mu N`` from the
@@ -283,18 +394,25 @@ class BraceContact:
         (its force unchanged), an open pair's anchor follows its node; returns the largest
         anchor move [m]."""
         fr = self.forces(y, s)
-        n = self.normal_a
-        d = y - self.anchor
-        st = d - np.sum(d * n, axis=1)[:, None] * n
-        ns = np.linalg.norm(st, axis=1)
-        s0 = (1 + BLEND) * self.threshold / (self.pair_area * self.k_t)  # where the force reaches the threshold
         active = fr["active"]
+        if self.coulomb:
+            t = self._coulomb_terms(y, s)
+            st, ns = t["st"], np.linalg.norm(t["st"], axis=1)
+            s0 = (1 + BLEND) * self.mu * t["N"] / (self.pair_area * self.k_t)
+        else:
+            n = self.normal_a
+            d = y - self.anchor
+            st = d - np.sum(d * n, axis=1)[:, None] * n
+            ns = np.linalg.norm(st, axis=1)
+            s0 = (1 + BLEND) * self.threshold / (self.pair_area * self.k_t)  # where the force reaches the threshold
         new_anchor = self.anchor.copy()
         slip = active & (ns > s0)
         new_anchor[slip] = y[slip] - (s0[slip] / ns[slip])[:, None] * st[slip]
         new_anchor[~active] = y[~active]
         da = float(np.max(np.linalg.norm(new_anchor - self.anchor, axis=1)[active])) if active.any() else 0.0
         self.anchor = new_anchor
+        if self.coulomb:
+            self.freeze(y, s)
         return da
 
     def update_history(self, y, s: float = 1.0) -> dict[str, float]:
@@ -319,7 +437,12 @@ class BraceContact:
             "peak_pressure_kPa": float(p.max(initial=0.0) * 1e-3),
             "mean_pressure_kPa": float(N[act].sum() / area * 1e-3) if area > 0 else 0.0,
             "n_active_nodes": int(len(np.unique(self.pair_node[act]))),
+            "n_pairs_in_contact": int(act.sum()),
             "slip_fraction": float(fr["slip"][act].mean()) if act.any() else 0.0,
+            "blend_fraction": float(fr["blend"][act].mean()) if act.any() else 0.0,
+            "coulomb_ratio_max": float(np.max(tang[act] / np.maximum(self.mu * N[act], 1e-300), initial=0.0))
+            if self.mu > 0 else 0.0,
             "friction_coefficient": self.mu,
+            "friction_law": self.law,
             "strap_tension_N": self.strap_tension,
         }

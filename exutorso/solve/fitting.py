@@ -45,6 +45,29 @@ def contact_state(model, eq) -> dict[str, Any]:
     return {"forces": fr, "f_global": f_global, "summary": summ}
 
 
+def contact_pairs(model, eq) -> dict[str, np.ndarray]:
+    """The pairs in contact at a contact equilibrium, one row each, in the global frame:
+    ``node_ids``, unit contact ``normals`` (the gradient of the brace's level set: outward,
+    from the trunk into the brace; the brace pushes the skin node along ``-normals``),
+    ``normal_force_N`` (the pair's normal force magnitude), ``tangential_force_N`` (the friction force on the skin node,
+    a vector in the plane normal to ``normals``), ``state`` (0 stick, 1 slip: ``|f_t| = mu
+    N``), ``gap_m`` (negative: the penetration into the liner), ``half`` and ``area_m2``."""
+    C = model.loads.contact
+    st = contact_state(model, eq)
+    fr = st["forces"]
+    _, A = eq.engine["brace_pose"]
+    act = fr["active"]
+    R = A[C.pair_half[act]]
+    return {"node_ids": C.pair_node[act].astype(np.int64),
+            "normals": np.einsum("nij,nj->ni", R, fr["normal"][act]),
+            "normal_force_N": fr["N"][act],
+            "tangential_force_N": np.einsum("nij,nj->ni", R, fr["ft"][act]),
+            "state": fr["slip"][act].astype(np.int8),
+            "gap_m": -fr["psi"][act],
+            "half": C.pair_half[act].astype(np.int8),
+            "area_m2": C.pair_area[act]}
+
+
 def skin_field(model, eq) -> np.ndarray:
     """``(n_nodes, 3)`` force of the brace on each tissue node at a contact equilibrium [N]."""
     st = contact_state(model, eq)
@@ -119,6 +142,35 @@ def put_on(model, solve: Callable, target_N: float | None, tol_N: float = 0.5, m
                                 f"{target_N:g} N was not reached in {len(history)} solves (last "
                                 f"{history[-1]['total_normal_N']:.4g} N at {history[-1]['strap_tension_N']:.4g} N "
                                 "strap tension)").lstrip("; ")
+    return eq
+
+
+def put_on_bordered(model, solve: Callable, target_N: float, tol_N: float = 0.5) -> Any:
+    """Solve the contact brace with the force target as an equation of the Newton system
+    (the strap tension one more unknown, :mod:`exutorso.mechanics.contact`): one engine solve
+    (``solve(model, None)``, an engine whose Newton loop takes ``contact.target_N``). Returns
+    the equilibrium with ``engine["put_on"]`` as :func:`put_on` records it."""
+    C = model.loads.contact
+    t0 = time.perf_counter()
+    T0 = C.initial_tension
+    C.set_strap_tension(T0)
+    C.target_N = float(target_N)
+    try:
+        eq = solve(model, None)
+    finally:
+        C.target_N = None
+    N = contact_state(model, eq)["summary"]["total_normal_N"] if eq.converged else float("nan")
+    reached = bool(eq.converged and abs(N - target_N) <= tol_N)
+    eq.engine["put_on"] = {"target_total_normal_N": float(target_N), "tolerance_N": tol_N,
+                           "initial_strap_tension_N": float(T0),
+                           "solves": [{"strap_tension_N": float(C.strap_tension), "total_normal_N": N,
+                                       "converged": bool(eq.converged), "newton_iterations": eq.newton_iterations}],
+                           "path": "force target in the Newton system (bordered)", "reached": reached,
+                           "time_s": time.perf_counter() - t0}
+    if not reached:
+        eq.converged = False
+        if eq.engine.get("status", "converged") == "converged":
+            eq.engine.update(status="failed", reason="target_force_not_reached")
     return eq
 
 

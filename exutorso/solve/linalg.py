@@ -570,6 +570,98 @@ def pcg(K, b: np.ndarray, precondition: Callable[[np.ndarray], np.ndarray], eta:
     return None, maxit
 
 
+def gmres(K, b: np.ndarray, precondition: Callable[[np.ndarray], np.ndarray], eta: float,
+          maxit: int) -> tuple[np.ndarray | None, int]:
+    """Right-preconditioned GMRES (modified Gram-Schmidt, Givens rotations, no restart) for
+    ``K x = b`` with a *non-symmetric* ``K`` (the consistent tangent of Coulomb friction),
+    ``precondition(r) ~ K^-1 r`` (e.g. the symmetric factorisation of a nearby tangent:
+    PARDISO's symmetric modes read the upper triangle), from ``x0 = 0`` to ``|K x - b| <=
+    eta |b|`` (right preconditioning: the residual monitored is the true one, in exact
+    arithmetic) in at most ``maxit`` iterations. Returns ``(x, iterations)``; ``x`` is
+    ``None`` when it does not get there. The same contract as :func:`pcg`."""
+    b = np.asarray(b, dtype=float)
+    beta = _norm(b)
+    if beta == 0.0:
+        return np.zeros_like(b), 0
+    n = len(b)
+    V = np.empty((maxit + 1, n))
+    Z = np.empty((maxit, n))
+    H = np.zeros((maxit + 1, maxit))
+    cs, sn = np.zeros(maxit), np.zeros(maxit)
+    g = np.zeros(maxit + 1)
+    g[0] = beta
+    V[0] = b / beta
+    for k in range(maxit):
+        Z[k] = precondition(V[k])
+        w = K @ Z[k]
+        for j in range(k + 1):
+            H[j, k] = _dot(w, V[j])
+            w -= H[j, k] * V[j]
+        H[k + 1, k] = _norm(w)
+        breakdown = not H[k + 1, k] > 1e-300
+        if not breakdown:
+            V[k + 1] = w / H[k + 1, k]
+        for j in range(k):
+            hj = cs[j] * H[j, k] + sn[j] * H[j + 1, k]
+            H[j + 1, k] = -sn[j] * H[j, k] + cs[j] * H[j + 1, k]
+            H[j, k] = hj
+        d = float(np.hypot(H[k, k], H[k + 1, k]))
+        if d == 0.0:
+            return None, k + 1
+        cs[k], sn[k] = H[k, k] / d, H[k + 1, k] / d
+        H[k, k], H[k + 1, k] = d, 0.0
+        g[k + 1] = -sn[k] * g[k]
+        g[k] = cs[k] * g[k]
+        if abs(g[k + 1]) <= eta * beta or breakdown:
+            y = np.zeros(k + 1)
+            for i in range(k, -1, -1):  # back substitution
+                y[i] = (g[i] - H[i, i + 1 : k + 1] @ y[i + 1 :]) / H[i, i]
+            x = y @ Z[: k + 1]
+            return (x, k + 1) if np.all(np.isfinite(x)) else (None, k + 1)
+    return None, maxit
+
+
+_SYM_PERM: dict = {}
+
+
+def symmetric_part(K: sp.csr_matrix) -> sp.csr_matrix:
+    """``(K + K^T) / 2`` of a structurally symmetric CSR matrix, in ``K``'s own pattern (the
+    same ``indices``/``indptr`` arrays, so a solver that caches the pattern's analysis
+    reuses it). The transpose's entry permutation is computed once per pattern."""
+    key = (id(K.indices), id(K.indptr), K.nnz)
+    perm = _SYM_PERM.get(key)
+    if perm is None:
+        P = sp.csr_matrix((np.arange(K.nnz, dtype=np.float64) + 1.0, K.indices, K.indptr), shape=K.shape)
+        T = P.T.tocsr()
+        T.sort_indices()
+        if T.nnz != K.nnz or not (np.array_equal(T.indices, K.indices) and np.array_equal(T.indptr, K.indptr)):
+            raise ValueError("symmetric_part: the matrix is not structurally symmetric with sorted indices")
+        perm = T.data.astype(np.int64) - 1
+        if len(_SYM_PERM) > 8:
+            _SYM_PERM.clear()
+        _SYM_PERM[key] = (perm, K.indices, K.indptr)  # (the arrays kept alive: ids stay valid)
+    else:
+        perm = perm[0]
+    return sp.csr_matrix((0.5 * (K.data + K.data[perm]), K.indices, K.indptr), shape=K.shape)
+
+
+def is_symmetric(K, rtol: float = 1e-12) -> bool:
+    """True when the sparse ``K`` equals its transpose to ``rtol`` of its largest entry."""
+    K = sp.csr_matrix(K)
+    if K.nnz == 0:
+        return True
+    return bool(abs(K - K.T).max() <= rtol * abs(K).max())
+
+
+def solve_unsymmetric(K, b: np.ndarray) -> np.ndarray:
+    """``K^-1 b`` for a sparse non-symmetric ``K`` by SuperLU (the direct fallback of
+    :func:`gmres`); raises :class:`LinalgError` when ``K`` is singular."""
+    try:
+        return spla.splu(sp.csc_matrix(K)).solve(np.asarray(b, dtype=float))
+    except RuntimeError as err:
+        raise LinalgError(f"superlu (unsymmetric): {err}") from err
+
+
 def _dot(u: np.ndarray, v: np.ndarray) -> float:
     """``u . v`` of two vectors without BLAS: a threaded BLAS (OpenBLAS, numpy's) keeps its
     threads spinning for a while after each call, and on 2 cores they then take the core

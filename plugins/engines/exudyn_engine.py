@@ -391,6 +391,10 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             raise ValueError(f"exudyn: initial coordinates q0 have {len(settings.q0)} entries, the model has {n}")
         q = np.array(settings.q0, dtype=float)
     energy_search = asm.contact is not None or line_search == "energy"
+    # Coulomb friction inside the Newton iteration: a non-symmetric consistent tangent (GMRES
+    # preconditioned with a symmetric factorisation, SuperLU as the direct fallback) and the
+    # line search's merit frozen at each iterate (exutorso.mechanics.contact.BraceContact.freeze)
+    coulomb = asm.contact is not None and asm.contact.coulomb
     tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
     precision = factor_precision if reuse else "double"
     lsolver = linalg.Solver(linear_solver, precision, reproducible)  # reuses the ordering/analysis across iterations
@@ -428,7 +432,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         """PCG with the current factorisation in at most ``pcg_max_iterations``;
         ``None`` if it does not converge there."""
         t0 = time.perf_counter()
-        x, its = linalg.pcg(K, rhs, prev["F"].solve, eta, pcg_max_iterations)
+        x, its = (linalg.gmres if coulomb else linalg.pcg)(K, rhs, prev["F"].solve, eta, pcg_max_iterations)
         tm["krylov_s"] += time.perf_counter() - t0
         kry["iterations"] += its
         kry["solves" if x is not None else "refused"] += 1
@@ -437,13 +441,21 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         prev["aged"] = x is None or its > pcg_max_iterations // 2
         return x
 
-    def newton_step(K, rhs, eta):
+    def newton_step(K, rhs, eta, Ks=None):
         """The Newton step ``K^-1 rhs``: ``(dq, why)``, ``dq = None`` if ``K`` could not be
-        factorised (``why``)."""
+        factorised (``why``). ``Ks()``: the symmetric matrix to factorise as the
+        preconditioner (a Coulomb tangent's frozen Tresca part), default ``K``."""
+        Ks = Ks or (lambda: K)
         nonlocal lsolver
         try:
+            if coulomb and not reuse:  # plain Newton on the non-symmetric tangent
+                t0 = time.perf_counter()
+                dq = linalg.solve_unsymmetric(K, rhs)
+                tm["linear_solve_s"] += time.perf_counter() - t0
+                kry["direct"] += 1
+                return dq, ""
             if not reuse:
-                F = factorize(K)
+                F = factorize(Ks())
                 t0 = time.perf_counter()
                 dq = F.solve(rhs)
                 tm["linear_solve_s"] += time.perf_counter() - t0
@@ -452,30 +464,43 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 dq = krylov(K, rhs, eta)
                 if dq is not None:
                     return dq, ""
-            factorize(K)
+            factorize(Ks())
             dq = krylov(K, rhs, eta)
             if dq is None and prev["F"].info["precision"] == "single":
                 # not a good enough preconditioner in single precision: double from here on
                 lsolver.close()
                 lsolver = linalg.Solver(linear_solver, "double", reproducible)
                 kry["precision"] = "double (single fell short)"
-                factorize(K)
+                factorize(Ks())
                 dq = krylov(K, rhs, eta)
             if dq is None:  # K not positive definite: the exact solve with its (double) LDL^T
                 kry["direct"] += 1
                 t0 = time.perf_counter()
-                dq = prev["F"].solve(rhs)
+                dq = linalg.solve_unsymmetric(K, rhs) if coulomb else prev["F"].solve(rhs)
                 tm["linear_solve_s"] += time.perf_counter() - t0
             return dq, ""
         except linalg.LinalgError as err:
             return None, f"tangent not factorisable: {err}"
 
-    def load_step(q0, t):
-        """Newton at load factor t from q0: (ok, q, iterations, residual, why)."""
+    def load_step(q0, t, target=None):
+        """Newton at load factor t from q0: (ok, q, iterations, residual, why). ``target``: the
+        force target as an equation, the strap tension as one more unknown (the bordered
+        system of :mod:`exutorso.mechanics.contact`; the residual is then that of both): the
+        tension takes its whole Newton step, the coordinates are searched on the potential
+        at the new tension."""
         nonlocal halvings
         qk = q0.copy()
+        bordered = target is not None
+        if bordered:
+            C = asm.contact
+            T = C.strap_tension
+
+            def force_error(qx):
+                return C.normal_total(asm.pair_points(qx), t) - target
+
+            h = force_error(qk)
         r = res(qk, t)
-        e = e_ref = norm(r)
+        e = e_ref = float(np.hypot(norm(r), h)) if bordered else norm(r)
         e_prev = np.inf
         step_residuals.clear()
         step_residuals.append(e)
@@ -487,6 +512,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
 
         def fail(reason, why):
             failure["reason"] = reason
+            if bordered:
+                C.set_strap_tension(T)
+                failure["force_error_N"] = float(h)
             return False, qk, it, e, why
 
         while True:
@@ -514,20 +542,42 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 eta_ew = 0.9 * (e / e_prev) ** 2
                 eta = min(ETA_MAX, max(eta_ew, 0.9 * eta**2 if 0.9 * eta**2 > 0.1 else 0.0))
             tol = max(settings.abs_tol, settings.rel_tol * e_ref)
-            dq, why = newton_step(K, r[free], max(1e-12, min(ETA_MAX, max(eta, 0.5 * tol / e))))
+            eta_k = max(1e-12, min(ETA_MAX, max(eta, 0.5 * tol / e)))
+            Ks = (lambda: tangent.frozen(K, qk, t)) if coulomb else None
+            dq, why = newton_step(K, r[free], eta_k, Ks)
             if dq is None:
                 return fail("singular_tangent", why)
+            if bordered:  # K dq + b dT = r, c . dq = -h: block elimination with two solves
+                _, c = asm.normal_total(qk, t)
+                b = asm.strap_gradient(qk, t)[free]
+                x2, why = newton_step(K, b, eta_k, Ks)
+                if x2 is None:
+                    return fail("singular_tangent", why)
+                cx2 = float(c[free] @ x2)
+                if not (np.isfinite(cx2) and cx2 != 0.0):
+                    return fail("target_force_not_reached", "the total normal force does not depend on the strap "
+                                                            "tension (no skin node touches the brace)")
+                dT = (float(c[free] @ dq) + h) / cx2
+                dq = dq - x2 * dT
+                # the tension's step is taken whole; the coordinates' step is then a descent
+                # direction of the potential at the new tension (K dq = r - b dT), searched on it
+                C.set_strap_tension(T + dT)
             alpha = 1.0
+            if coulomb:  # the merit: friction thresholds and tangent planes of this iterate
+                asm.contact.freeze(asm.pair_points(qk), t)
             if energy_search:  # Armijo on the potential (each load step minimises it)
                 E0, E_scale = asm.potential(qk, t, scale=True)
-                slope = -float(r[free] @ dq)  # d(potential)/d(alpha) at 0 (r = -gradient)
+                # d(potential)/d(alpha) at 0 (r = -gradient; at the new tension r - b dT)
+                slope = -float((r[free] - b * dT) @ dq) if bordered else -float(r[free] @ dq)
             n_inverted = 0
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
                 qn[free] += alpha * dq
                 try:
+                    if bordered:
+                        hn = force_error(qn)
                     rn = res(qn, t)
-                    en = norm(rn)
+                    en = float(np.hypot(norm(rn), hn)) if bordered else norm(rn)
                 except exu.ModelError as err:  # the trial state is not admissible: shorten the step
                     # (inverted tissue elements, or a plugin that refuses the state, e.g. a joint
                     # rotation of 180 deg, whose rotation vector is undefined)
@@ -563,7 +613,11 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             errs.append(e)
             step_residuals.append(e)
             it += 1
-            history.append({"load_factor": t, "iteration": it, "residual": e, "step_length": alpha})
+            rec = {"load_factor": t, "iteration": it, "residual": e, "step_length": alpha}
+            if bordered:
+                T, h = T + dT, hn
+                rec.update(phase="force_target", strap_tension_N=float(T), force_error_N=float(h))
+            history.append(rec)
 
     contact = asm.contact
     fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
@@ -586,7 +640,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             t1 = time.perf_counter()
             K = tangent(qp, tp)
             tm["tangent_s"] += time.perf_counter() - t1
-            return loadpath.stiffness_probe(K, f, probe_solver.factorize)
+            return loadpath.stiffness_probe(tangent.frozen(K, qp, tp), f, probe_solver.factorize)
         finally:
             if held is not None:
                 contact.set_history(held)
@@ -600,17 +654,24 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     t_done, dt = 0.0, (1.0 if settings.q0 is not None else dt_max)  # warm start: the full load at once
     ok = True
     bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
+    prev_point = None
     cuts, recoveries = 0, 0
     verdict = None
     while t_done < 1.0 - 1e-12:
         t = 1.0 if t_done + dt > 1.0 - 1e-12 else t_done + dt  # (the last step ends exactly at 1)
         failure.update(reason="", inverted=None, refused="", n_inverted=0)
         saved = contact.copy_history() if contact is not None else None
-        good, q_new, it, e, why = load_step(q, t)
+        q_start = q
+        if prev_point is not None and coulomb:  # secant predictor along the load path
+            q_start = q + (t - t_done) / (t_done - prev_point[1]) * (q - prev_point[0])
+        good, q_new, it, e, why = load_step(q_start, t)
         iterations += it
         steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
                       "reason": failure["reason"], "residual_history": list(step_residuals)})
-        if good and contact is not None:  # Coulomb friction: the step's thresholds to their fixed point
+        if good and coulomb:  # Coulomb friction held in the step: slipping anchors onto their cones
+            fixed_point["solved_history"] = contact.copy_history()
+            fixed_point["anchor_change_m"].append(contact.return_map(asm.pair_points(q_new), t))
+        elif good and contact is not None:  # Tresca rounds: the step's thresholds to their fixed point
             good, q_new, why, its = coulomb_fixed_point(contact, asm, q_new, t, load_step, fixed_point)
             iterations += its
             if not good and "did not settle" in why:
@@ -624,6 +685,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 ok = False
                 message = f"load factor {t:.6g}: {verdict[1]}; stopped at load factor {t_done:.6g}"
                 break
+            prev_point = (q, t_done)
             q, t_done = q_new, t
             if path_monitor != "off":
                 path.append((q, t, fixed_point.get("solved_history") if contact is not None else None))
@@ -650,6 +712,33 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 limit = f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}; stopped at load factor {t_done:.6g}"
             break
+    target = contact.target_N if contact is not None else None
+    if ok and target is not None:  # noqa
+        # the force target: the strap tension one more unknown of the Newton system at the
+        # full put-on, from its equilibrium and friction state (one phase of the same loop)
+        if not coulomb:
+            raise ValueError("exudyn: a force target in the Newton system needs friction_law = 'coulomb'")
+        failure.update(reason="", inverted=None, refused="", n_inverted=0)
+        T_start = contact.strap_tension
+        good, q_new, it, e, why = load_step(q, 1.0, target=target)
+        iterations += it
+        steps.append({"load_factor": 1.0, "iterations": it, "residual": e, "converged": good,
+                      "reason": failure["reason"], "residual_history": list(step_residuals),
+                      "phase": "force_target", "strap_tension_from_N": float(T_start),
+                      "strap_tension_N": float(contact.strap_tension)})
+        bar.update(1.0, it, e)
+        if good:
+            fixed_point["solved_history"] = contact.copy_history()
+            fixed_point["anchor_change_m"].append(contact.return_map(asm.pair_points(q_new), 1.0))
+            q = q_new
+            if path:
+                path[-1] = (q, 1.0, fixed_point["solved_history"])
+        else:
+            ok = False
+            failure["reason"] = "target_force_not_reached" if failure["reason"] in (
+                "", "stagnation", "shrinking_steps", "iteration_limit", "target_force_not_reached") else failure["reason"]
+            message = (f"force target {target:g} N: {why}; the brace is on at {T_start:.4g} N strap tension "
+                       f"({target + failure.get('force_error_N', float('nan')):.4g} N at the last iterate)")
     bar.close()
     final = None
     final_tangent: dict = {}
@@ -661,7 +750,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             preconditioned with, and its matrix is kept for the linearisation."""
             def assemble():
                 t1 = time.perf_counter()
-                K = tangent(qp, tp)
+                K = tangent.frozen(tangent(qp, tp), qp, tp)
                 tm["tangent_s"] += time.perf_counter() - t1
                 if not final_tangent and contact is None:  # the end point's (the first one checked)
                     final_tangent.update(q=np.array(qp, copy=True), t=float(tp), K=K)
@@ -691,7 +780,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     diag: dict = {}
     if not ok:
         t0 = time.perf_counter()
-        stab = diagnosis.stability(system.model, free, tangent(q, t_done), tangent(np.zeros(n), 0.0),
+        stab = diagnosis.stability(system.model, free, tangent.frozen(tangent(q, t_done), q, t_done),
+                                   tangent.frozen(tangent(np.zeros(n), 0.0), np.zeros(n), 0.0),
                                    factorize=lambda A: linalg.factorize(A, linear_solver))
         worst_at = failure["inverted"] if failure["inverted"] is not None else q
         mat = (diagnosis.element_stability(system.model, asm.tissue_positions(q))
@@ -845,7 +935,7 @@ class ExudynEngine:
     """
 
     name = "exudyn"
-    version = "0.8.0"
+    version = "0.9.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
     warm_start = True
     options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
@@ -868,6 +958,8 @@ class ExudynEngine:
                              + ", ".join(repr(x) for x in linalg.SOLVERS))
         self.threads = threads
         self.newton = newton
+        #: a contact brace's force target is solved in the Newton system (``contact.target_N``)
+        self.force_target = newton == "fast"
         self.linear_solver = linear_solver
         self.reuse_factorization = bool(reuse_factorization)
         if factor_precision not in linalg.PRECISIONS:

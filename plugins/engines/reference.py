@@ -594,7 +594,7 @@ class ReferenceSystem:
             yi = yc.copy()
             yi[:, a] += 1j * H_CS
             Hy[:, :, a] = C.pair_gradient(yi, t).imag / H_CS
-        return 0.5 * (Hy + _T(Hy))
+        return Hy if C.coulomb else 0.5 * (Hy + _T(Hy))  # (Coulomb friction has no potential)
 
     def contact_element_matrices(self, s: State, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Pair tangents ``(P, 9, 9)`` in ``[dx, dp, dphi]`` and the links' ``(12, 12)`` in the
@@ -623,7 +623,8 @@ class ReferenceSystem:
         Ke[:, 6:, 3:6] -= F
         Ke[:, 3:6, 6:] += F
         Ke[:, 6:, 6:] += _exp_geometric(r, f)
-        Ke = 0.5 * (Ke + _T(Ke))
+        if not C.coulomb:
+            Ke = 0.5 * (Ke + _T(Ke))
         # links
         L = C.links
         d, _, fl, aa, ab = self._links(s, t)
@@ -717,14 +718,54 @@ class ReferenceSystem:
         if self.contact is not None:
             parts.append(self.contact_stiffness(s, t))
         K = sp.csr_matrix((self.ndof, self.ndof))
+        nonsym = None
         for p in parts:
             K = K + p
+        if self.contact is not None and self.contact.coulomb:  # the contact part is not symmetric
+            nonsym = parts.pop()
+            K = K - nonsym
         K = 0.5 * (K + K.T)
+        if nonsym is not None:
+            K = K + nonsym
         return K.tocsr()
 
-    def tangent_free(self, s: State, t: float = 1.0) -> sp.csr_matrix:
-        """``(n_free, n_free)`` tangent on the free increments."""
+    def tangent_free(self, s: State, t: float = 1.0, frozen: bool = False) -> sp.csr_matrix:
+        """``(n_free, n_free)`` tangent on the free increments. ``frozen``: with Coulomb
+        friction, that of the Tresca problem frozen at ``s`` (symmetric; the matrix whose
+        inertia the stability checks count, :meth:`BraceContact.freeze`)."""
+        C = self.contact
+        if frozen and C is not None and C.coulomb:
+            C.freeze(self.pair_points(s), t)
+            C.law = "tresca_rounds"
+            try:
+                return self.hessian(s, t)[self.free][:, self.free].tocsr()
+            finally:
+                C.law = "coulomb"
         return self.hessian(s, t)[self.free][:, self.free].tocsr()
+
+    def normal_total(self, s: State, t: float = 1.0) -> tuple[float, np.ndarray]:
+        """The total normal force of the contact pairs [N] and its gradient ``(ndof,)`` in the
+        increments (``dy = R^T (dx - dp + [r]x dphi)``, as :meth:`contact_gradient`)."""
+        C = self.contact
+        h = C.pair_half
+        N, dN = C.normal_force_gradients(self.pair_points(s), t)
+        f = _mv(s.bR[h], dN)
+        r = s.xf[self.c_free] - s.bp[h]
+        ge = np.concatenate([f, -f, np.cross(f, r)], axis=1)
+        return float(N.sum()), np.bincount(self.c_dofs.ravel(), ge.ravel(), minlength=self.ndof)
+
+    def strap_gradient(self, s: State, t: float = 1.0) -> np.ndarray:
+        """``(ndof,)`` derivative of :meth:`contact_gradient` in the strap tension (linear in it)."""
+        L = self.contact.links
+        held = L.value.copy()
+        try:
+            L.value = np.where(L.kind == 1, 1.0, held)
+            g1 = self.contact_gradient(s, t)
+            L.value = np.where(L.kind == 1, 0.0, held)
+            g0 = self.contact_gradient(s, t)
+        finally:
+            L.value = held
+        return g1 - g0
 
     # ------------------------------------------------------------------ parameters
     def gradient_dparams(self, s: State, par, xi: np.ndarray) -> np.ndarray:
@@ -817,9 +858,11 @@ class ReferenceEngine:
     ``linear_solver`` in ``{"splu", "spsolve", "dense"}``."""
 
     name = "reference"
-    version = "0.3.1"
+    version = "0.4.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's reported coordinates) is honoured
     warm_start = True
+    #: a contact brace's force target is solved in the Newton system (``contact.target_N``)
+    force_target = True
     options = {"line_search": True, "linear_solver": "splu"}
     parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
     _SOLVERS = ("splu", "spsolve", "dense")
@@ -843,7 +886,8 @@ class ReferenceEngine:
 
     def _solve_linear(self, K: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
         if self.linear_solver == "dense":
-            return sla.solve(K.toarray(), rhs, assume_a="sym")
+            sym = abs(K - K.T).max() <= 1e-12 * abs(K).max() if K.nnz else True
+            return sla.solve(K.toarray(), rhs, assume_a="sym" if sym else "gen")
         if self.linear_solver == "spsolve":
             return spla.spsolve(K.tocsc(), rhs)
         return spla.splu(K.tocsc()).solve(rhs)
@@ -874,7 +918,10 @@ class ReferenceEngine:
             saved = contact.copy_history() if contact is not None else None
             ok, s_new, it, why = self._load_step(sysm, s, t, settings, tm, log)
             iters += it
-            if ok and contact is not None:
+            if ok and contact is not None and contact.coulomb:  # slipping anchors onto their cones
+                fixed_point["solved_history"] = contact.copy_history()
+                fixed_point["anchor_change_m"].append(contact.return_map(sysm.pair_points(s_new), t))
+            elif ok and contact is not None:
                 ok, s_new, why, it = self._coulomb(sysm, s_new, t, settings, tm, log, fixed_point)
                 iters += it
                 if not ok and "did not settle" in why:
@@ -887,6 +934,25 @@ class ReferenceEngine:
             s, t_done = s_new, t
             accepted = [accepted[-1], (s, t)]
             path.append((s, t, fixed_point.get("solved_history") if contact is not None else None))
+        if ok and contact is not None and contact.target_N is not None:
+            # the force target in the Newton system, from the put-on's equilibrium (as the Exudyn backend)
+            if not contact.coulomb:
+                raise ValueError("reference engine: a force target in the Newton system needs friction_law = "
+                                 "'coulomb'")
+            T_start = contact.strap_tension
+            ok, s_new, it, why = self._load_step(sysm, s, 1.0, settings, tm, log, target=contact.target_N)
+            iters += it
+            if ok:
+                fixed_point["solved_history"] = contact.copy_history()
+                fixed_point["anchor_change_m"].append(contact.return_map(sysm.pair_points(s_new), 1.0))
+                s = s_new
+                path[-1] = (s, 1.0, fixed_point["solved_history"])
+                log.pop("last_tangent", None)  # (the bordered phase's: not the frozen tangent at s)
+            else:
+                contact.set_strap_tension(T_start)
+                log["reason"] = "target_force_not_reached" if log["reason"] in (
+                    "", "stagnation", "shrinking_steps", "iteration_limit") else log["reason"]
+                message = f"force target {contact.target_N:g} N: {why}; the brace is on at {T_start:.4g} N"
         tm["solve_s"] = time.perf_counter() - t_solve
         diag: dict = {}
         if ok:
@@ -961,10 +1027,13 @@ class ReferenceEngine:
         contact = sysm.contact
         end = path[-1][0] if path else None
 
+        coulomb = contact is not None and contact.coulomb
+
         def count_negative(s, t, state):
-            if s is end and last_tangent is not None and last_tangent[1] == t:
+            if s is end and last_tangent is not None and last_tangent[1] == t and not coulomb:
                 return loadpath.count_negative(lambda: last_tangent[0], linalg.factorize)
-            return loadpath.count_negative(lambda: sysm.tangent_free(s, t), linalg.factorize, contact, state)
+            return loadpath.count_negative(lambda: sysm.tangent_free(s, t, frozen=True), linalg.factorize, contact,
+                                           state)
 
         monitor = loadpath.LoadPathMonitor(lambda *a: {})
         monitor.start(first[0], 0.0, first[1])
@@ -989,7 +1058,7 @@ class ReferenceEngine:
                 h = 1e-4
                 lo, hi = max(0.0, t - h), t + h
                 f = -(sysm.gradient(s, hi)[sysm.free] - sysm.gradient(s, lo)[sysm.free]) / (hi - lo)
-                return loadpath.stiffness_probe(sysm.tangent_free(s, t), f, diagnosis_factorize)
+                return loadpath.stiffness_probe(sysm.tangent_free(s, t, frozen=True), f, diagnosis_factorize)
             finally:
                 if held is not None:
                     contact.set_history(held)
@@ -1008,8 +1077,8 @@ class ReferenceEngine:
                 monitor._probe(st, tp)
         s_done, t_done = accepted[-1]
         found = monitor.limit(t_done, t_try)
-        K = sysm.tangent_free(s_done, t_done)
-        K0 = sysm.tangent_free(first[0], 0.0)
+        K = sysm.tangent_free(s_done, t_done, frozen=True)
+        K0 = sysm.tangent_free(first[0], 0.0, frozen=True)
         stab = diagnosis.stability(model, sysm.free, K, K0, diagnosis_factorize)
         nodes = sysm.nodes(s_done) if model.tissue is not None else None
         mat = diagnosis.element_stability(model, nodes) if nodes is not None else {}
@@ -1018,16 +1087,23 @@ class ReferenceEngine:
         return {"reason": reason, "message": f" ({found[1]})" if found else "", "stability": stab,
                 "worst_elements": worst, "material_stability": mat, "load_path": monitor.record()}
 
-    def _load_step(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict):
+    def _load_step(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict,
+                   target: float | None = None):
         """Newton iterations at load factor ``t`` from ``s``: ``(ok, state, iterations, why)``;
-        ``log["reason"]`` gets the failure's code (:data:`exutorso.solve.diagnosis.CAUSES`)."""
+        ``log["reason"]`` gets the failure's code (:data:`exutorso.solve.diagnosis.CAUSES`).
+        ``target``: the force target as one more equation and the strap tension as one more
+        unknown (bordered; the tension takes its whole Newton step, the increments are
+        searched on the potential at the new tension), as the Exudyn backend."""
         from exutorso.solve.loadpath import STALL_WINDOW
 
         free = sysm.free
+        C = sysm.contact
+        bordered = target is not None
         ta = time.perf_counter()
         g = sysm.gradient(s, t)
         tm["assemble_s"] += time.perf_counter() - ta
-        r = float(np.linalg.norm(g[free]))
+        h = (sysm.normal_total(s, t)[0] - target) if bordered else 0.0
+        r = float(np.hypot(np.linalg.norm(g[free]), h))
         r_first = r
         hist, alph, stp = [r], [], []
         log["residuals"].append(hist)
@@ -1054,7 +1130,21 @@ class ReferenceEngine:
             log["last_tangent"] = (K, t)
             ta = time.perf_counter()
             try:
-                dF = self._solve_linear(K, -g[free])
+                if bordered:  # K dF + b dT = -g, c . dF = -h
+                    _, c = sysm.normal_total(s, t)
+                    b = sysm.strap_gradient(s, t)[free]
+                    X = self._solve_linear(K, np.stack([-g[free], b], axis=1))
+                    x1, x2 = X[:, 0], X[:, 1]
+                    cx2 = float(c[free] @ x2)
+                    if not (np.isfinite(cx2) and cx2 != 0.0):
+                        return fail("target_force_not_reached", "the total normal force does not depend on the "
+                                                                "strap tension (no skin node touches the brace)")
+                    dT = (float(c[free] @ x1) + h) / cx2
+                    dF = x1 - x2 * dT
+                    T_new = C.strap_tension + dT
+                    C.set_strap_tension(T_new)
+                else:
+                    dF = self._solve_linear(K, -g[free])
             except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
                 return fail("singular_tangent", f"linear solve failed ({exc})")
             tm["linear_solve_s"] += time.perf_counter() - ta
@@ -1063,13 +1153,20 @@ class ReferenceEngine:
             delta = np.zeros(sysm.ndof)
             delta[free] = dF
             ta = time.perf_counter()
-            accepted = self._line_search(sysm, s, t, g, r, delta)
+            g_at = sysm.gradient(s, t) if bordered else g  # the gradient at the new tension
+            accepted = self._line_search(sysm, s, t, g_at, r, delta, target)
             tm["line_search_s"] += time.perf_counter() - ta
             it += 1
             if accepted is None:
                 return fail("shrinking_steps", f"line search found no acceptable step (residual {r:.3e})")
             s, g, r, alpha = accepted
-            log["history"].append({"load_factor": t, "iteration": it, "residual": r, "step_length": alpha})
+            rec = {"load_factor": t, "iteration": it, "residual": r, "step_length": alpha}
+            if bordered:
+                h = sysm.normal_total(s, t)[0] - target
+                r = float(np.hypot(r, h))
+                rec.update(residual=r, phase="force_target", strap_tension_N=float(C.strap_tension),
+                           force_error_N=float(h))
+            log["history"].append(rec)
             hist.append(r)
             alph.append(alpha)
             stp.append(float(np.linalg.norm(alpha * dF)))
@@ -1101,8 +1198,10 @@ class ReferenceEngine:
         return False, s, (f"friction did not settle in {max_rounds} rounds (threshold change "
                           f"{record['threshold_change_N'][-1]:.3g} N)"), its
 
-    def _line_search(self, sysm: ReferenceSystem, s: State, t: float, g: np.ndarray, r: float, delta: np.ndarray):
-        """``(state, gradient, residual, alpha)`` of an acceptable step, or None.
+    def _line_search(self, sysm: ReferenceSystem, s: State, t: float, g: np.ndarray, r: float, delta: np.ndarray,
+                     target: float | None = None):
+        """``(state, gradient, residual, alpha)`` of an acceptable step, or None (``target``: a
+        bordered step, whose residual ``r`` holds the force error, so only the potential decides).
 
         With a contact brace only the potential decides (Armijo; below the rounding of the
         potential a smaller residual): a load step of the put-on minimises it, and a
@@ -1110,6 +1209,8 @@ class ReferenceEngine:
         zones to a far point of the same residual."""
         slope = float(g @ delta)
         contact = sysm.contact is not None
+        if contact and sysm.contact.coulomb:  # the merit: thresholds and tangent planes of this iterate
+            sysm.contact.freeze(sysm.pair_points(s), t)
         E0 = None
         alpha = 1.0
         for _ in range(31):

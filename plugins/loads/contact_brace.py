@@ -43,7 +43,7 @@ import logging
 import numpy as np
 
 from exutorso.mechanics.brace import BRACE_UNITS, Pad, design_brace, read_brace_radius
-from exutorso.mechanics.contact import BraceContact, PointLink
+from exutorso.mechanics.contact import FRICTION_LAWS, BraceContact, PointLink
 from exutorso.geometry.features import cobb_angle
 from exutorso.mechanics.loads import LoadContext, Loads
 from exutorso.geometry.skinmap import skin_coordinates
@@ -75,13 +75,14 @@ def main_curve(context: LoadContext) -> dict:
 
 class ContactBrace:
     name = "contact_brace"
-    version = "0.1.1"
+    version = "0.2.0"
     parameters: dict = {}  # see the module docstring: the brace acts through the contact element
     options = {
         "total_N": 250.0,
         "adjust": "strap_tension",
         "strap_tension_N": 70.0,
         "friction": 0.5,
+        "friction_law": "coulomb",
         "mesh": "",
         "mesh_units": "auto",
         "liner_gap_m": 0.003,
@@ -135,6 +136,9 @@ class ContactBrace:
         for key, ok, why in checks:
             if not ok:
                 raise ValueError(f"contact_brace: {key} = {o[key]!r} {why}")
+        if o["friction_law"] not in FRICTION_LAWS:
+            raise ValueError(f"contact_brace: friction_law = {o['friction_law']!r}; valid: "
+                             + ", ".join(repr(v) for v in FRICTION_LAWS))
         if o["adjust"] not in ("strap_tension", "none"):
             raise ValueError(f"contact_brace: adjust = {o['adjust']!r}; valid: 'strap_tension', 'none'")
         if o["side"] not in ("auto", "left", "right"):
@@ -219,7 +223,8 @@ class ContactBrace:
         links = self._links(shape, c0)
         contact = BraceContact(shape=shape, c0=c0, pair_node=pair_node, pair_half=pair_half, pair_area=pair_area,
                                k_n=o["penalty_pa_per_m"], eps=o["penalty_depth_m"], k_t=o["stick_penalty_pa_per_m"],
-                               mu=o["friction"], links=links, strap_tension=o["strap_tension_N"])
+                               mu=o["friction"], links=links, strap_tension=o["strap_tension_N"],
+                               law=o["friction_law"])
         # skin nodes already inside the brace when it is put on (pads not pushed in): mid-edge
         # skin nodes of 10-node tets that lie on chords (straight-sided, or moved only part of
         # the way onto the skin: quality['curved_unsnapped']) are outside the skin where it is
