@@ -58,8 +58,9 @@ if not any(isinstance(f, _MovedModuleFinder) for f in _sys.meta_path):
 from .case import Case, CaseError, case_from_dict, load_case  # noqa: E402
 from . import study as _study_package  # noqa: E402,F401  (loaded first: et.study below is the function)
 from . import design as _design_module  # noqa: E402,F401  (likewise: et.design below is the function)
-from .api import analyse, build, design, run, sensitivities, solve, study  # noqa: E402
+from .api import analyse, build, design, resolve, run, sensitivities, solve, study  # noqa: E402
 from .results import read_results  # noqa: E402
 
-__all__ = ["Case", "CaseError", "load_case", "case_from_dict", "build", "solve", "analyse", "sensitivities", "run", "design",
+__all__ = ["Case", "CaseError", "load_case", "case_from_dict", "build", "solve", "analyse", "sensitivities", "run",
+           "resolve", "design",
            "study", "read_results", "__version__"]

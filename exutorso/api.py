@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -404,10 +404,6 @@ def _supports_summary(model: Model) -> dict[str, Any]:
     return {"variant": variant, "fixed": fixed}
 
 
-def run(case: Case, out_dir: str | Path | None = None) -> Run:
-    """Build, solve, analyse and (with ``out_dir``) write the result files."""
-
-
 def run(case: Case, out_dir: str | Path | None = None, overwrite: bool = False) -> Run:
     """Build, solve, analyse and (with ``out_dir``) write the result files.
 
@@ -532,6 +528,109 @@ def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
             with progress.stage("ParaView files (vtk/)"):
                 write_vtk(out)
     return Run(model=model, equilibrium=eq, summary=summary, out_dir=out)
+
+
+#: What a warm re-solve (:func:`resolve`) may change: parameter ratios and the load's options;
+#: the subject, mesh, supports and engine stay those of the previous run.
+RESOLVE_PREFIXES = ("params.", "load.options.")
+
+
+def resolve(previous: Run, changes: dict[str, Any] | list[str], backend: str | None = None) -> Run:
+    """Re-solve a converged run after a small change, warm-started from its equilibrium.
+
+    ``changes``: ``{"params.kv_gamma": 1.01}``, ``{"load.options.main_depth_m": 0.026}``,
+    ``{"load.options.total_N": 255.0}`` (or ``["key=value", ...]`` as ``--set`` takes
+    them); only ``params.*`` and ``load.options.*`` (:data:`RESOLVE_PREFIXES`). The model
+    keeps its subject, mesh and supports (no re-meshing); the solve starts from the
+    previous coordinates in one load step. A contact brace starts from the brace already
+    on, with its friction state and strap tension; with a force target the tension is
+    solved with it (the bordered system). Returns a :class:`Run` without files
+    (``summary`` as :func:`run` would write it, less the sensitivities; ``summary["resolve"]``
+    says what was changed and how the solve started).
+
+    A pad or field load, or a frictionless brace, has one equilibrium, so the answer is a
+    cold solve's to the solver tolerance. With friction the equilibrium depends on the
+    path: the warm answer is that of the brace adjusted while worn (the orthotist's
+    path), within friction's path effect of a new put-on (measured in ``benchmarks/``)."""
+    model, eq = previous.model, previous.equilibrium
+    if not eq.converged:
+        raise ValueError("resolve: the previous run did not reach equilibrium; solve the changed case from rest")
+    if model.case is None:
+        raise ValueError("resolve: the previous model has no case to change")
+    keys = list(changes) if isinstance(changes, dict) else [str(c).split("=", 1)[0].strip() for c in changes]
+    bad = [k for k in keys if not k.startswith(RESOLVE_PREFIXES)]
+    if bad:
+        raise ValueError(f"resolve: {bad[0]!r} changes the model itself; a warm re-solve changes only "
+                         + ", ".join(f"{p}*" for p in RESOLVE_PREFIXES) + " (build and solve the changed case)")
+    t_all = time.perf_counter()
+    case = model.case.with_overrides(changes)
+    m = model.with_params(case.data["params"])
+    if any(k.startswith("load.options.") for k in keys):
+        from .mechanics.params import with_load_values
+
+        if model.load_context is None:
+            raise ValueError("resolve: the previous model keeps no load context to rebuild its loads with")
+        ld = case.data["load"]
+        scen = registry.create("load", ld["scenario"], ld["options"], f"{case.path} [load]")
+        m = replace(m, loads=with_load_values(scen, case.data["params"]).build(model.load_context),
+                    load_scenario=scen)
+    m = replace(m, case=case)
+    engine = engine_of(m, backend or eq.engine.get("backend"))
+    settings = replace(SolveSettings.from_case(case), q0=eq.q, load_steps=1)
+    C, C0 = m.loads.contact, model.loads.contact
+    start = "warm"
+    if C is not None:
+        same = C0 is not None and np.array_equal(C.pair_node, C0.pair_node) and np.array_equal(C.pair_half,
+                                                                                               C0.pair_half)
+        info = m.loads.info
+        target = info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
+        if not same or not C.coulomb or (target is not None and not getattr(engine, "force_target", False)):
+            start = "cold (the contact pairs changed)" if not same else "cold (no warm force target here)"
+            eq2 = solve(m, backend or eq.engine.get("backend"))
+        else:
+            solved_T = float(C0.strap_tension)
+            C.set_history(eq.engine["contact_history"])
+            C.links.T_from = solved_T  # the brace already on: no positioning, pads in place
+            T_new = solved_T if target is not None else float(C.strap_tension)
+            C.set_strap_tension(T_new)
+            C.target_N = target
+            t0 = time.perf_counter()
+            try:
+                eq2 = engine.solve(m, settings)
+            finally:
+                C.links.T_from = None
+                C.target_N = None
+            N = _total_normal(m, eq2)
+            reached = bool(eq2.converged and (target is None or abs(N - target) <= 0.5))
+            eq2.engine["put_on"] = {"target_total_normal_N": target, "tolerance_N": 0.5,
+                                    "initial_strap_tension_N": solved_T,
+                                    "solves": [{"strap_tension_N": float(C.strap_tension), "total_normal_N": N,
+                                                "converged": bool(eq2.converged),
+                                                "newton_iterations": eq2.newton_iterations}],
+                                    "path": "warm re-solve of the brace already on", "reached": reached,
+                                    "time_s": time.perf_counter() - t0}
+            if not reached and eq2.converged:
+                eq2.converged = False
+                eq2.engine.update(status="failed", reason="target_force_not_reached")
+    else:
+        eq2 = engine.solve(m, settings)
+    ana = analyse(m, eq2)
+    summary = _summary(m, eq2, ana, {"resolve": time.perf_counter() - t_all})
+    if C is not None and eq2.converged:
+        from .solve import fitting
+
+        summary["load"]["contact"] = {**fitting.contact_state(m, eq2)["summary"], "converged": True,
+                                      "put_on": eq2.engine.get("put_on", {})}
+    summary["resolve"] = {"changes": changes if isinstance(changes, dict) else list(changes), "start": start,
+                          "newton_iterations": eq2.newton_iterations}
+    return Run(model=m, equilibrium=eq2, summary=summary, out_dir=None)
+
+
+def _total_normal(model: Model, eq: Equilibrium) -> float:
+    """The total normal force of a contact equilibrium [N] (nan when it did not converge)."""
+    from .solve import fitting
+
+    return fitting.contact_state(model, eq)["summary"]["total_normal_N"] if eq.converged else float("nan")
 
 
 def study(study, out_dir: str | Path, overrides: list[str] | None = None, scheduler: str | None = None,

@@ -222,7 +222,7 @@ def _coulomb_state(asm, C, rng, regime: str):
     t = C._coulomb_terms(y, 0.8)
     act = t["psi"] > 0
     assert act.sum() >= 5
-    s0 = C.mu * t["N"] / (C.pair_area * C.k_t)  # the stick limit of each pair [m]
+    s0 = C.stick_limit(C.mu * t["N"], C.pair_area * C.k_t)  # the stick limit of each pair [m]
     u = {"stick": rng.uniform(0.1, 0.6, C.n_pairs), "slip": rng.uniform(1.5, 3.0, C.n_pairs),
          "boundary": np.where(rng.random(C.n_pairs) < 0.5, 1 - BLEND, 1 + BLEND)}[regime]
     d = rng.standard_normal(y.shape)

@@ -189,6 +189,9 @@ class BraceContact:
     links: PointLink
     strap_tension: float
     law: str = "coulomb"
+    #: the stick limit's floor [m]: a pair sticks elastically up to the slip
+    #: ``s0 = sqrt((L / (a k_t))^2 + s_floor^2)`` (module docstring)
+    s_floor: float = 0.0
     #: the force target of the put-on [N] (the strap tension then one more unknown of the
     #: Newton system), or None (the tension as given)
     target_N: float | None = None
@@ -198,6 +201,8 @@ class BraceContact:
     info: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
+        if not (self.s_floor >= 0.0):
+            raise ValueError(f"contact: s_floor = {self.s_floor!r} must be >= 0 [m]")
         if self.law not in FRICTION_LAWS:
             raise ValueError(f"contact: friction law {self.law!r}; valid: {', '.join(FRICTION_LAWS)}")
         if self.anchor is None:
@@ -291,11 +296,16 @@ class BraceContact:
         on = np.real(L) > 0
         Ls = np.where(on, L, 1.0)
         ns = np.sqrt(np.sum(st * st, axis=1) + 1e-300)
-        u = ns * (a * self.k_t) / Ls
+        u = ns / self.stick_limit(Ls, a * self.k_t)
         F, _ = friction_profile(u)
         coef = np.where(on, Ls * F / ns, 0.0)
         return {"psi": psi, "g": g, "an": a * dPn, "N": N, "n": n, "st": st, "coef": coef,
                 "u": np.where(on, u, 0.0), "pressure": dPn * gn}
+
+    def stick_limit(self, L, akt):
+        """The slip ``s0`` [m] at which the stick force ``(L / s0) |s_t|`` reaches the threshold
+        ``L`` (``akt = a k_t``): ``L / akt``, floored smoothly at ``s_floor`` (complex-step safe)."""
+        return np.sqrt((L / akt) ** 2 + self.s_floor**2)
 
     def pair_normal_forces(self, y, s: float = 1.0, idx=None):
         """``(P,)`` normal force ``N_i = a_i k_n Pi'(psi) |grad psi|`` of each pair (or the pairs
@@ -341,7 +351,7 @@ class BraceContact:
         in between, so the potential is C^2 (Newton keeps its convergence across the switch)."""
         akt = self.pair_area[sel] * self.k_t
         L = self.threshold[sel]
-        s0 = np.where(L > 0, L / akt, 1.0)
+        s0 = np.where(L > 0, self.stick_limit(L, akt), 1.0)
         n = np.sqrt(np.sum(st * st, axis=1) + 1e-300)
         u = n / s0
         F, Wu = friction_profile(u)
@@ -372,8 +382,9 @@ class BraceContact:
         fn = -(self.pair_area * dPn)[:, None] * g
         akt = self.pair_area * self.k_t
         ns = np.linalg.norm(st, axis=1)
-        slip = (ns >= (1 + BLEND) * self.threshold / akt * (1 - 1e-6)) & (self.threshold > 0)
-        blend = (ns > (1 - BLEND) * self.threshold / akt) & ~slip & (self.threshold > 0)
+        s0 = self.stick_limit(self.threshold, akt)
+        slip = (ns >= (1 + BLEND) * s0 * (1 - 1e-6)) & (self.threshold > 0)
+        blend = (ns > (1 - BLEND) * s0) & ~slip & (self.threshold > 0)
         return {"N": N, "f": fn + ft, "fn": fn, "ft": ft, "pressure": dPn * gn, "psi": psi,
                 "active": psi > 0, "slip": slip & (psi > 0), "normal": g / gn[:, None], "blend": blend & (psi > 0)}
 
@@ -398,13 +409,13 @@ class BraceContact:
         if self.coulomb:
             t = self._coulomb_terms(y, s)
             st, ns = t["st"], np.linalg.norm(t["st"], axis=1)
-            s0 = (1 + BLEND) * self.mu * t["N"] / (self.pair_area * self.k_t)
+            s0 = (1 + BLEND) * self.stick_limit(self.mu * t["N"], self.pair_area * self.k_t)
         else:
             n = self.normal_a
             d = y - self.anchor
             st = d - np.sum(d * n, axis=1)[:, None] * n
             ns = np.linalg.norm(st, axis=1)
-            s0 = (1 + BLEND) * self.threshold / (self.pair_area * self.k_t)  # where the force reaches the threshold
+            s0 = (1 + BLEND) * self.stick_limit(self.threshold, self.pair_area * self.k_t)  # the force at the threshold
         new_anchor = self.anchor.copy()
         slip = active & (ns > s0)
         new_anchor[slip] = y[slip] - (s0[slip] / ns[slip])[:, None] * st[slip]
@@ -420,6 +431,14 @@ class BraceContact:
         ch = self.update_thresholds(y, s)
         ch["anchor_change_m"] = self.return_map(y, s)
         return ch
+
+    def progress(self, y, s: float = 1.0) -> dict[str, float]:
+        """What a Newton iteration's record shows of the contact at pair points ``y``: pairs in
+        contact, the slipping share of them and the total normal force [N]."""
+        fr = self.forces(y, s)
+        act = fr["active"]
+        return {"active_pairs": int(act.sum()), "slip_fraction": float(fr["slip"][act].mean()) if act.any() else 0.0,
+                "total_normal_N": float(fr["N"].sum())}
 
     # ------------------------------------------------------------- summary
     def summary(self, y, s: float) -> dict[str, Any]:

@@ -463,7 +463,8 @@ def fig_tolerances(runs: list[RunData]) -> Figure | None:
 
 
 def fig_convergence(runs: list[RunData]) -> Figure | None:
-    """Newton residual norm per iteration, each load step in its own colour."""
+    """Newton residual norm per iteration, each load step (and a contact brace's force-target
+    phase) in its own colour: every iteration of the solve."""
     runs = [r for r in runs if r.result.get("solver", {}).get("load_steps")]
     if not runs:
         return None
@@ -476,8 +477,9 @@ def fig_convergence(runs: list[RunData]) -> Figure | None:
             if not h:
                 continue
             it = np.arange(start, start + len(h))
-            ax.semilogy(it, h, marker="o", ms=3, label=f"step {i + 1}: load {st['load_factor']:.2f}"
-                        + ("" if st.get("converged", True) else " (cut back)"))
+            what = ("force target" if st.get("phase") == "force_target"
+                    else f"step {i + 1}: load {st['load_factor']:.2f}")
+            ax.semilogy(it, h, marker="o", ms=3, label=what + ("" if st.get("converged", True) else " (cut back)"))
             start += len(h)
         tol = run.result.get("resolved_case", {}).get("solve", {}).get("abs_tol")
         if tol:

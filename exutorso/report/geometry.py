@@ -76,12 +76,14 @@ def write_geometry(out_dir: str | Path, model, eq) -> Path:
 
 def solver_history(eq) -> list[dict]:
     """Load steps of a solve for ``result.json``: ``[{'load_factor', 'iterations', 'residual',
-    'converged', 'residual_history'}]`` (residual norms [N, N*m] of each Newton iterate).
+    'converged', 'residual_history'}]`` (residual norms [N, N*m] of each Newton iterate; a
+    contact brace's force-target phase has ``phase = 'force_target'`` and its tensions).
     The Exudyn backend records one entry per load-step attempt, the reference backend one
     per load step."""
     e = eq.engine or {}
     if e.get("steps"):
-        return [{k: s[k] for k in ("load_factor", "iterations", "residual", "converged", "residual_history")
+        return [{k: s[k] for k in ("load_factor", "iterations", "residual", "converged", "residual_history", "phase",
+                                   "strap_tension_from_N", "strap_tension_N")
                  if k in s} for s in e["steps"]]
     if e.get("residuals"):  # reference backend: one residual list per (equal) load step
         hs = e["residuals"]

@@ -157,9 +157,11 @@ def _convergence(run: RunData) -> str:
     for i, s in enumerate(steps):
         hist = ", ".join(f"{v:.2e}" for v in s.get("residual_history", []))
         ok = '<span class="ok">yes</span>' if s.get("converged") else '<span class="bad">no (cut back)</span>'
-        rows.append([str(i + 1), s.get("load_factor"), s.get("iterations"), f"{s.get('residual', 0):.2e}", ok, hist])
+        phase = "force target" if s.get("phase") == "force_target" else "load step"
+        rows.append([str(i + 1), phase, s.get("load_factor"), s.get("iterations"), f"{s.get('residual', 0):.2e}", ok,
+                     hist])
     msg = _get(run.result, "solver.message")
-    return _table(rows, ["load step", "load factor", "Newton iterations", "final residual", "converged",
+    return _table(rows, ["#", "phase", "load factor", "Newton iterations", "final residual", "converged",
                          "residual history [N, N m]"]) + (f"<p>{_e(msg)}</p>" if msg else "")
 
 

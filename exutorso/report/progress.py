@@ -77,6 +77,25 @@ class LoadSteps:
         self._bar.n = 100.0 * load_factor
         self._bar.set_postfix_str(f"newton {self._iterations}, residual {residual:.2e}", refresh=True)
 
+    def iteration(self, rec: dict) -> None:
+        """After a Newton iteration (its history record): the phase, the iterations so far,
+        the residual and, with a contact brace, the pairs in contact, the slipping share and
+        the force target's error."""
+        self._iterations += 1
+        self._bar.n = 100.0 * rec.get("load_factor", 0.0)
+        parts = [rec.get("phase", "put-on" if "active_pairs" in rec else "load").replace("_", " "),
+                 f"newton {self._iterations}", f"residual {rec['residual']:.2e}"]
+        if "active_pairs" in rec:
+            parts.append(f"contact {rec['active_pairs']} pairs, {100 * rec['slip_fraction']:.0f} % slipping")
+        if "force_error_N" in rec:
+            parts.append(f"force error {rec['force_error_N']:+.2e} N")
+        self._bar.set_postfix_str(", ".join(parts), refresh=True)
+
+    def steps_done(self, load_factor: float, residual: float) -> None:
+        """After a load step whose iterations were shown by :meth:`iteration`."""
+        self._bar.n = 100.0 * load_factor
+        self._bar.refresh()
+
     def close(self) -> None:
         self._bar.close()
 

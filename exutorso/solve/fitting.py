@@ -171,6 +171,8 @@ def put_on_bordered(model, solve: Callable, target_N: float, tol_N: float = 0.5)
         eq.converged = False
         if eq.engine.get("status", "converged") == "converged":
             eq.engine.update(status="failed", reason="target_force_not_reached")
+        eq.engine["message"] = (eq.engine.get("message", "") + f"; put-on: the target total normal force "
+                                f"{target_N:g} N was not reached").lstrip("; ")
     return eq
 
 

@@ -376,7 +376,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     residual, line-search factor), ``adaptive_recoveries`` (cut load steps that then
     converged), ``stability`` and ``worst_elements`` (failed solves).
     """
-    from exutorso.solve import diagnosis, linalg
+    from exutorso.solve import bordered, diagnosis, linalg
 
     asm = system.asm
     n = asm.ndof
@@ -485,13 +485,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     def load_step(q0, t, target=None):
         """Newton at load factor t from q0: (ok, q, iterations, residual, why). ``target``: the
         force target as an equation, the strap tension as one more unknown (the bordered
-        system of :mod:`exutorso.mechanics.contact`; the residual is then that of both): the
+        system of :mod:`exutorso.solve.bordered`; the residual is then that of both): the
         tension takes its whole Newton step, the coordinates are searched on the potential
         at the new tension."""
         nonlocal halvings
         qk = q0.copy()
-        bordered = target is not None
-        if bordered:
+        with_target = target is not None
+        if with_target:
             C = asm.contact
             T = C.strap_tension
 
@@ -500,7 +500,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
 
             h = force_error(qk)
         r = res(qk, t)
-        e = e_ref = float(np.hypot(norm(r), h)) if bordered else norm(r)
+        e = e_ref = float(np.hypot(norm(r), h)) if with_target else norm(r)
         e_prev = np.inf
         step_residuals.clear()
         step_residuals.append(e)
@@ -512,7 +512,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
 
         def fail(reason, why):
             failure["reason"] = reason
-            if bordered:
+            if with_target:
                 C.set_strap_tension(T)
                 failure["force_error_N"] = float(h)
             return False, qk, it, e, why
@@ -547,7 +547,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             dq, why = newton_step(K, r[free], eta_k, Ks)
             if dq is None:
                 return fail("singular_tangent", why)
-            if bordered:  # K dq + b dT = r, c . dq = -h: block elimination with two solves
+            if with_target:  # K dq + b dT = r, c . dq = -h: block elimination with two solves
                 _, c = asm.normal_total(qk, t)
                 b = asm.strap_gradient(qk, t)[free]
                 x2, why = newton_step(K, b, eta_k, Ks)
@@ -557,7 +557,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 if not (np.isfinite(cx2) and cx2 != 0.0):
                     return fail("target_force_not_reached", "the total normal force does not depend on the strap "
                                                             "tension (no skin node touches the brace)")
-                dT = (float(c[free] @ dq) + h) / cx2
+                dT = bordered.safe_tension_step(T, (float(c[free] @ dq) + h) / cx2)
                 dq = dq - x2 * dT
                 # the tension's step is taken whole; the coordinates' step is then a descent
                 # direction of the potential at the new tension (K dq = r - b dT), searched on it
@@ -568,16 +568,16 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             if energy_search:  # Armijo on the potential (each load step minimises it)
                 E0, E_scale = asm.potential(qk, t, scale=True)
                 # d(potential)/d(alpha) at 0 (r = -gradient; at the new tension r - b dT)
-                slope = -float((r[free] - b * dT) @ dq) if bordered else -float(r[free] @ dq)
+                slope = -float((r[free] - b * dT) @ dq) if with_target else -float(r[free] @ dq)
             n_inverted = 0
             for _ in range(max_halvings + 1):
                 qn = qk.copy()
                 qn[free] += alpha * dq
                 try:
-                    if bordered:
+                    if with_target:
                         hn = force_error(qn)
                     rn = res(qn, t)
-                    en = float(np.hypot(norm(rn), hn)) if bordered else norm(rn)
+                    en = float(np.hypot(norm(rn), hn)) if with_target else norm(rn)
                 except exu.ModelError as err:  # the trial state is not admissible: shorten the step
                     # (inverted tissue elements, or a plugin that refuses the state, e.g. a joint
                     # rotation of 180 deg, whose rotation vector is undefined)
@@ -614,10 +614,15 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             step_residuals.append(e)
             it += 1
             rec = {"load_factor": t, "iteration": it, "residual": e, "step_length": alpha}
-            if bordered:
+            if with_target:
                 T, h = T + dT, hn
                 rec.update(phase="force_target", strap_tension_N=float(T), force_error_N=float(h))
+            elif asm.contact is not None:
+                rec["phase"] = "put_on"
+            if asm.contact is not None:
+                rec.update(asm.contact.progress(asm.pair_points(qk), t))
             history.append(rec)
+            bar.iteration(rec)
 
     contact = asm.contact
     fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
@@ -655,6 +660,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     ok = True
     bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
     prev_point = None
+    target = contact.target_N if contact is not None else None
+    target_done = False
     cuts, recoveries = 0, 0
     verdict = None
     while t_done < 1.0 - 1e-12:
@@ -664,7 +671,10 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         q_start = q
         if prev_point is not None and coulomb:  # secant predictor along the load path
             q_start = q + (t - t_done) / (t_done - prev_point[1]) * (q - prev_point[0])
-        good, q_new, it, e, why = load_step(q_start, t)
+        # a warm start near the solution takes the force target from its first iteration
+        warm_target = target is not None and coulomb and settings.q0 is not None and t_done == 0.0 and t == 1.0
+        good, q_new, it, e, why = load_step(q_start, t, target if warm_target else None)
+        target_done = target_done or (good and warm_target)
         iterations += it
         steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
                       "reason": failure["reason"], "residual_history": list(step_residuals)})
@@ -676,7 +686,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
             iterations += its
             if not good and "did not settle" in why:
                 failure["reason"] = "contact_not_settled"
-        bar.update(t_done if not good else t, it, e)
+        bar.steps_done(t_done if not good else t, e)
         if good:
             verdict = None if path_monitor == "off" else monitor.accepted(q_new, t, t - t_done)
             if verdict:  # an unstable equilibrium: stop at the last stable one
@@ -712,33 +722,39 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 limit = f"{len(steps)} load-step attempts"
             message = f"load factor {t:.6g}: {why}; {limit}; stopped at load factor {t_done:.6g}"
             break
-    target = contact.target_N if contact is not None else None
-    if ok and target is not None:  # noqa
+    if ok and target is not None and not target_done:
         # the force target: the strap tension one more unknown of the Newton system at the
         # full put-on, from its equilibrium and friction state (one phase of the same loop)
         if not coulomb:
             raise ValueError("exudyn: a force target in the Newton system needs friction_law = 'coulomb'")
-        failure.update(reason="", inverted=None, refused="", n_inverted=0)
         T_start = contact.strap_tension
-        good, q_new, it, e, why = load_step(q, 1.0, target=target)
-        iterations += it
-        steps.append({"load_factor": 1.0, "iterations": it, "residual": e, "converged": good,
-                      "reason": failure["reason"], "residual_history": list(step_residuals),
-                      "phase": "force_target", "strap_tension_from_N": float(T_start),
-                      "strap_tension_N": float(contact.strap_tension)})
-        bar.update(1.0, it, e)
-        if good:
+        N_put_on = contact.normal_total(asm.pair_points(q), 1.0)
+        reached = N_put_on
+        for goal in bordered.targets(N_put_on, target):
+            failure.update(reason="", inverted=None, refused="", n_inverted=0)
+            T_from = contact.strap_tension
+            good, q_new, it, e, why = load_step(q, 1.0, target=goal)
+            iterations += it
+            steps.append({"load_factor": 1.0, "iterations": it, "residual": e, "converged": good,
+                          "reason": failure["reason"], "residual_history": list(step_residuals),
+                          "phase": "force_target", "target_N": float(goal), "strap_tension_from_N": float(T_from),
+                          "strap_tension_N": float(contact.strap_tension)})
+            bar.steps_done(1.0, e)
+            if not good:
+                break
             fixed_point["solved_history"] = contact.copy_history()
             fixed_point["anchor_change_m"].append(contact.return_map(asm.pair_points(q_new), 1.0))
-            q = q_new
+            q, reached = q_new, goal
             if path:
                 path[-1] = (q, 1.0, fixed_point["solved_history"])
-        else:
+        if not good:
             ok = False
             failure["reason"] = "target_force_not_reached" if failure["reason"] in (
                 "", "stagnation", "shrinking_steps", "iteration_limit", "target_force_not_reached") else failure["reason"]
-            message = (f"force target {target:g} N: {why}; the brace is on at {T_start:.4g} N strap tension "
-                       f"({target + failure.get('force_error_N', float('nan')):.4g} N at the last iterate)")
+            message = (f"force target {target:g} N: {why} (on the way to {goal:.4g} N); the last equilibrium "
+                       f"reached carries {reached:.4g} N at {contact.strap_tension:.4g} N strap tension (the "
+                       f"put-on: {N_put_on:.4g} N at {T_start:.4g} N)")
+            failure["reached_N"] = float(reached)
     bar.close()
     final = None
     final_tangent: dict = {}

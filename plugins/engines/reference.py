@@ -939,20 +939,29 @@ class ReferenceEngine:
             if not contact.coulomb:
                 raise ValueError("reference engine: a force target in the Newton system needs friction_law = "
                                  "'coulomb'")
+            from exutorso.solve import bordered
+
             T_start = contact.strap_tension
-            ok, s_new, it, why = self._load_step(sysm, s, 1.0, settings, tm, log, target=contact.target_N)
-            iters += it
-            if ok:
+            N_put_on = sysm.normal_total(s, 1.0)[0]
+            reached = N_put_on
+            for goal in bordered.targets(N_put_on, contact.target_N):
+                T_from = contact.strap_tension
+                ok, s_new, it, why = self._load_step(sysm, s, 1.0, settings, tm, log, target=goal)
+                iters += it
+                if not ok:
+                    contact.set_strap_tension(T_from)
+                    break
                 fixed_point["solved_history"] = contact.copy_history()
                 fixed_point["anchor_change_m"].append(contact.return_map(sysm.pair_points(s_new), 1.0))
-                s = s_new
+                s, reached = s_new, goal
                 path[-1] = (s, 1.0, fixed_point["solved_history"])
                 log.pop("last_tangent", None)  # (the bordered phase's: not the frozen tangent at s)
-            else:
-                contact.set_strap_tension(T_start)
+            if not ok:
                 log["reason"] = "target_force_not_reached" if log["reason"] in (
                     "", "stagnation", "shrinking_steps", "iteration_limit") else log["reason"]
-                message = f"force target {contact.target_N:g} N: {why}; the brace is on at {T_start:.4g} N"
+                message = (f"force target {contact.target_N:g} N: {why} (on the way to {goal:.4g} N); the last "
+                           f"equilibrium reached carries {reached:.4g} N at {contact.strap_tension:.4g} N strap "
+                           f"tension (the put-on: {N_put_on:.4g} N at {T_start:.4g} N)")
         tm["solve_s"] = time.perf_counter() - t_solve
         diag: dict = {}
         if ok:
@@ -1139,7 +1148,9 @@ class ReferenceEngine:
                     if not (np.isfinite(cx2) and cx2 != 0.0):
                         return fail("target_force_not_reached", "the total normal force does not depend on the "
                                                                 "strap tension (no skin node touches the brace)")
-                    dT = (float(c[free] @ x1) + h) / cx2
+                    from exutorso.solve.bordered import safe_tension_step
+
+                    dT = safe_tension_step(C.strap_tension, (float(c[free] @ x1) + h) / cx2)
                     dF = x1 - x2 * dT
                     T_new = C.strap_tension + dT
                     C.set_strap_tension(T_new)

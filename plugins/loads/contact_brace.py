@@ -73,6 +73,12 @@ def main_curve(context: LoadContext) -> dict:
             "apex_level": float(seg[k] + 1), "convex_side": "left" if dev[k] > 0 else "right", "type": kind}
 
 
+#: The largest total brace force of the published range [N] (a larger target gets a warning):
+#: in-brace measurements of Boston braces gave 58 +- 18 N in all (Chase et al. 1989, Spine
+#: 14:636); the modelling literature the paper cites uses 100-600 N.
+PUBLISHED_MAX_N = 600.0
+
+
 class ContactBrace:
     name = "contact_brace"
     version = "0.2.0"
@@ -111,6 +117,7 @@ class ContactBrace:
         "penalty_pa_per_m": 2e7,
         "penalty_depth_m": 2e-4,
         "stick_penalty_pa_per_m": 2e7,
+        "stick_floor_m": 1e-4,
         "hinge_stiffness_N_per_m": 1e6,
         "positioning_stiffness_N_per_m": 2e3,
         "grid_dy_m": 0.01,
@@ -128,6 +135,7 @@ class ContactBrace:
             ("penalty_pa_per_m", o["penalty_pa_per_m"] > 0, "must be > 0 [Pa/m]"),
             ("penalty_depth_m", o["penalty_depth_m"] > 0, "must be > 0 [m]"),
             ("stick_penalty_pa_per_m", o["stick_penalty_pa_per_m"] > 0, "must be > 0 [Pa/m]"),
+            ("stick_floor_m", 0 <= o["stick_floor_m"] <= 1e-3, "must be in [0, 1e-3] m"),
             ("hinge_stiffness_N_per_m", o["hinge_stiffness_N_per_m"] > 0, "must be > 0 [N/m]"),
             ("positioning_stiffness_N_per_m", o["positioning_stiffness_N_per_m"] > 0, "must be > 0 [N/m]"),
             ("grid_dy_m", 0.002 <= o["grid_dy_m"] <= 0.05, "must be in [0.002, 0.05] m"),
@@ -136,6 +144,10 @@ class ContactBrace:
         for key, ok, why in checks:
             if not ok:
                 raise ValueError(f"contact_brace: {key} = {o[key]!r} {why}")
+        if o["total_N"] > PUBLISHED_MAX_N:
+            log.warning("contact_brace: total_N = %g N is above the published range of brace forces: Boston braces "
+                        "measured 58 +- 18 N in all (Chase et al. 1989, Spine 14:636), and the modelling study this "
+                        "tool follows cites 100-600 N", o["total_N"])
         if o["friction_law"] not in FRICTION_LAWS:
             raise ValueError(f"contact_brace: friction_law = {o['friction_law']!r}; valid: "
                              + ", ".join(repr(v) for v in FRICTION_LAWS))
@@ -224,7 +236,7 @@ class ContactBrace:
         contact = BraceContact(shape=shape, c0=c0, pair_node=pair_node, pair_half=pair_half, pair_area=pair_area,
                                k_n=o["penalty_pa_per_m"], eps=o["penalty_depth_m"], k_t=o["stick_penalty_pa_per_m"],
                                mu=o["friction"], links=links, strap_tension=o["strap_tension_N"],
-                               law=o["friction_law"])
+                               law=o["friction_law"], s_floor=o["stick_floor_m"])
         # skin nodes already inside the brace when it is put on (pads not pushed in): mid-edge
         # skin nodes of 10-node tets that lie on chords (straight-sided, or moved only part of
         # the way onto the skin: quality['curved_unsnapped']) are outside the skin where it is
