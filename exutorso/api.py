@@ -588,30 +588,7 @@ def resolve(previous: Run, changes: dict[str, Any] | list[str], backend: str | N
             start = "cold (the contact pairs changed)" if not same else "cold (no warm force target here)"
             eq2 = solve(m, backend or eq.engine.get("backend"))
         else:
-            solved_T = float(C0.strap_tension)
-            C.set_history(eq.engine["contact_history"])
-            C.links.T_from = solved_T  # the brace already on: no positioning, pads in place
-            T_new = solved_T if target is not None else float(C.strap_tension)
-            C.set_strap_tension(T_new)
-            C.target_N = target
-            t0 = time.perf_counter()
-            try:
-                eq2 = engine.solve(m, settings)
-            finally:
-                C.links.T_from = None
-                C.target_N = None
-            N = _total_normal(m, eq2)
-            reached = bool(eq2.converged and (target is None or abs(N - target) <= 0.5))
-            eq2.engine["put_on"] = {"target_total_normal_N": target, "tolerance_N": 0.5,
-                                    "initial_strap_tension_N": solved_T,
-                                    "solves": [{"strap_tension_N": float(C.strap_tension), "total_normal_N": N,
-                                                "converged": bool(eq2.converged),
-                                                "newton_iterations": eq2.newton_iterations}],
-                                    "path": "warm re-solve of the brace already on", "reached": reached,
-                                    "time_s": time.perf_counter() - t0}
-            if not reached and eq2.converged:
-                eq2.converged = False
-                eq2.engine.update(status="failed", reason="target_force_not_reached")
+            m, eq2 = warm_contact_solve(m, model, eq, engine)
     else:
         eq2 = engine.solve(m, settings)
     ana = analyse(m, eq2)
@@ -624,6 +601,45 @@ def resolve(previous: Run, changes: dict[str, Any] | list[str], backend: str | N
     summary["resolve"] = {"changes": changes if isinstance(changes, dict) else list(changes), "start": start,
                           "newton_iterations": eq2.newton_iterations}
     return Run(model=m, equilibrium=eq2, summary=summary, out_dir=None)
+
+
+def warm_contact_solve(m: Model, model0: Model, eq0: Equilibrium, engine=None) -> tuple[Model, Equilibrium]:
+    """The contact brace of ``m`` solved from the converged contact equilibrium ``eq0`` of
+    ``model0`` (the same contact pairs): the brace already on, with its friction state and
+    strap tension, one load step; with a force target the strap tension is solved with it
+    (the bordered system from the first iteration). Returns ``(model, equilibrium)``: the
+    model is ``m``, with a contact of its own when ``m`` shares ``model0``'s (a model with
+    other ratios shares its loads); ``engine["put_on"]`` records the solve as
+    :func:`exutorso.solve.fitting.put_on` does."""
+    engine = engine or engine_of(m, eq0.engine.get("backend"))
+    if m.loads.contact is model0.loads.contact:  # (a model with other ratios shares its loads)
+        m = replace(m, loads=replace(m.loads, contact=replace(m.loads.contact, links=replace(m.loads.contact.links))))
+    C, C0 = m.loads.contact, model0.loads.contact
+    settings = replace(SolveSettings.from_case(m.case), q0=eq0.q, load_steps=1)
+    info = m.loads.info
+    target = info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
+    solved_T = float(eq0.engine.get("strap_tension_N", C0.strap_tension))  # (C0 may have been re-tensioned since)
+    C.set_history(eq0.engine["contact_history"])
+    C.links.T_from = solved_T  # the brace already on: no positioning, pads in place
+    C.set_strap_tension(solved_T if target is not None else float(C.strap_tension))
+    C.target_N = target
+    t0 = time.perf_counter()
+    try:
+        eq = engine.solve(m, settings)
+    finally:
+        C.links.T_from = None
+        C.target_N = None
+    N = _total_normal(m, eq)
+    reached = bool(eq.converged and (target is None or abs(N - target) <= 0.5))
+    eq.engine["put_on"] = {"target_total_normal_N": target, "tolerance_N": 0.5, "initial_strap_tension_N": solved_T,
+                           "solves": [{"strap_tension_N": float(C.strap_tension), "total_normal_N": N,
+                                       "converged": bool(eq.converged), "newton_iterations": eq.newton_iterations}],
+                           "path": "warm re-solve of the brace already on", "reached": reached,
+                           "time_s": time.perf_counter() - t0}
+    if not reached and eq.converged:
+        eq.converged = False
+        eq.engine.update(status="failed", reason="target_force_not_reached")
+    return m, eq
 
 
 def _total_normal(model: Model, eq: Equilibrium) -> float:

@@ -42,11 +42,14 @@ from .spec import Study, case_key
 
 
 def _task(index: int, group: str, case_data: dict, params: dict[str, float], values: dict[str, Any],
-          sensitivity: bool, warm_start: bool) -> dict[str, Any]:
-    body = json.dumps({"case": case_data, "params": params, "sensitivity": sensitivity}, sort_keys=True, default=str)
-    h = hashlib.sha1(body.encode()).hexdigest()[:10]
+          sensitivity: bool, warm_start: bool, contact: str = "fixed_field") -> dict[str, Any]:
+    body = {"case": case_data, "params": params, "sensitivity": sensitivity}
+    if contact != "fixed_field":  # (the ids of the default mode as before)
+        body["contact"] = contact
+    h = hashlib.sha1(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return {"id": f"{group}-{index:05d}-{h}", "index": index, "group": group, "case": case_data,
-            "params": dict(params), "values": values, "sensitivity": sensitivity, "warm_start": warm_start}
+            "params": dict(params), "values": values, "sensitivity": sensitivity, "warm_start": warm_start,
+            "contact": contact}
 
 
 def _split(study: Study, assignment: dict[str, Any]) -> tuple[dict, dict[str, float]]:
@@ -64,7 +67,18 @@ def _base(study: Study, index: int = 0) -> dict[str, Any]:
 
 def tasks(study: Study, base_record: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """The runs of a study. ``tolerance_check`` needs the record of its base run (with
-    sensitivities) for its boxes: without it only the base run is returned."""
+    sensitivities) for its boxes: without it only the base run is returned. With the
+    study's ``contact = "resolve"`` every task re-solves a contact brace per sample (its id
+    says so)."""
+    out = _tasks(study, base_record)
+    mode = study.data.get("contact", "fixed_field")
+    if mode == "fixed_field":
+        return out
+    return [_task(t["index"], t["group"], t["case"], t["params"], t["values"], t["sensitivity"], t["warm_start"], mode)
+            for t in out]
+
+
+def _tasks(study: Study, base_record: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     d = study.design
     warm = study.data["warm_start"]
     kind = d["kind"]

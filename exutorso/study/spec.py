@@ -9,6 +9,9 @@ runs and a design::
     scheduler = ""                      # "" = a LocalCluster on this machine, or "tcp://host:8786"
     n_workers = 0                       # LocalCluster workers (0 = one per core)
     warm_start = true                   # start each parameter sample at the base equilibrium
+    contact = "fixed_field"             # a contact brace: its skin field held fixed after one put-on
+                                        # (the paper's), or "resolve": the contact solved per sample,
+                                        # warm-started from the base put-on
     [design]
     kind = "sample"                     # grid | sample | tolerance_check | cohort
     ...
@@ -35,7 +38,9 @@ class StudyError(CaseError):
 
 
 TOP = {"name": "", "description": "", "base": "", "set": [], "scheduler": "", "n_workers": 0,
-       "threads_per_worker": 1, "warm_start": True, "design": {}}
+       "threads_per_worker": 1, "warm_start": True, "contact": "fixed_field", "design": {}}
+#: what a parameter sample of a contact-brace case solves (``contact`` in a study file)
+CONTACT_MODES = ("fixed_field", "resolve")
 DESIGNS = {
     "grid": {"kind": "grid", "grid": {}},
     "sample": {"kind": "sample", "method": "sobol", "n": 64, "seed": 0, "calc_second_order": False,
@@ -183,6 +188,8 @@ def validate_study(raw: dict[str, Any], where: str, path: Path | None = None) ->
         raise StudyError(f"{where}: 'base' (the base case file, relative to the study file) is required")
     if any(not isinstance(s, str) for s in data["set"]):
         raise StudyError(f"{where}: 'set' must be a list of 'dotted.key=value' strings")
+    if data["contact"] not in CONTACT_MODES:
+        raise StudyError(f"{where}: contact = {data['contact']!r}; valid: " + ", ".join(map(repr, CONTACT_MODES)))
     if data["n_workers"] < 0 or data["threads_per_worker"] < 1:
         raise StudyError(f"{where}: n_workers must be >= 0 (0 = one per core) and threads_per_worker >= 1")
     base = Path(data["base"])

@@ -6,7 +6,8 @@ supports, loads, solver and its own parameter ratios; not the sensitivity or out
 With a model goes its equilibrium at the case's own parameter ratios, solved from rest
 once; every run with other ratios is ``model.with_params(ratios)`` solved from that
 equilibrium (``SolveSettings.q0``, with ``warm_start``; a contact brace is put on once per model and
-its skin field then held fixed), so a parameter sample costs
+its skin field then held fixed, or with the study's ``contact = "resolve"`` re-solved per sample
+from the brace already on, :func:`exutorso.api.warm_contact_solve`), so a parameter sample costs
 the solve alone, without the subject generator, the mesher or the cold load steps.
 
 :func:`execute` never raises: a run that fails returns a record with ``status =
@@ -39,12 +40,14 @@ def model_key(case_data: dict[str, Any]) -> str:
     return hashlib.sha1(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _model(case_data: dict[str, Any]):
-    """(model at the case's own ratios, its equilibrium, build + solve seconds, reused)."""
+def _model(case_data: dict[str, Any], contact: str = "fixed_field"):
+    """(model at the case's own ratios, its equilibrium, build + solve seconds, reused).
+    ``contact``: a contact brace's skin field as the fixed load of the returned model
+    (``"fixed_field"``), or the contact model itself (``"resolve"``)."""
     from .. import api
     from ..case import Case
 
-    key = model_key(case_data)
+    key = model_key(case_data) + ("" if contact == "fixed_field" else f":{contact}")
     if key in _MODELS:
         _MODELS.move_to_end(key)
         m, eq, t = _MODELS[key]
@@ -57,7 +60,7 @@ def _model(case_data: dict[str, Any]):
         from ..design import run_summary
 
         _DESIGN[key] = run_summary(model, eq)
-    if model.loads.contact is not None and eq.converged:
+    if model.loads.contact is not None and eq.converged and contact == "fixed_field":
         # a contact brace: put on once per model, then its skin field is the fixed load of every
         # parameter sample (the paper's assumption, and the one the sensitivities S make), so a
         # sample is a warm-started torso solve, not a new put-on along another friction path
@@ -121,7 +124,8 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
                            "values": task["values"], "params": task["params"],
                            "worker": f"{socket.gethostname()}:{os.getpid()}", "started_at": time.time()}
     try:
-        model, eq0, t_model, reused = _model(task["case"])
+        mode = task.get("contact", "fixed_field")
+        model, eq0, t_model, reused = _model(task["case"], mode)
         rec["model_reused"] = reused
         rec["plugins"] = model.plugins
         rec["timings_s"] = {"model": 0.0 if reused else t_model}
@@ -130,13 +134,17 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
             m = model.with_params(task["params"])
             settings = SolveSettings.from_case(m.case)
             engine = api.engine_of(m)
-            eq = engine.solve(m, replace(settings, q0=eq0.q) if task["warm_start"] else settings)
+            if m.loads.contact is not None:  # contact = "resolve": the brace adjusted while worn
+                m, eq = api.warm_contact_solve(m, model, eq0, engine) if task["warm_start"] else (m, api.solve(m))
+                rec["contact"] = "resolve"
+            else:
+                eq = engine.solve(m, replace(settings, q0=eq0.q) if task["warm_start"] else settings)
             rec["warm_start"] = bool(task["warm_start"])
             if task["warm_start"] and not eq.converged:
                 # Newton from the base equilibrium in one step can leave the basin of a sample far
                 # from the base (seen at ratios of 0.5-0.6) where the load path from rest, in the
                 # case's load steps, still converges: try that before calling the run failed
-                eq = engine.solve(m, settings)
+                eq = api.solve(m) if m.loads.contact is not None else engine.solve(m, settings)
                 rec["warm_start"] = False
                 rec["warm_start_failed"] = True
         else:

@@ -1048,7 +1048,8 @@ class ExudynEngine:
         if model.loads.contact is not None:
             bp, bA = system.asm.brace_pose(q)
             extra.update({"brace_pose": (bp, bA), "contact_points": system.asm.pair_points(q),
-                          "contact_history": model.loads.contact.copy_history()})
+                          "contact_history": model.loads.contact.copy_history(),
+                          "strap_tension_N": float(model.loads.contact.strap_tension)})
         return Equilibrium(
             q=q,
             position=p,

@@ -993,7 +993,8 @@ class ReferenceEngine:
         extra = {}
         if contact is not None:
             extra = {"brace_pose": (s.bp.copy(), s.bR.copy()), "contact_points": sysm.pair_points(s),
-                     "contact_history": contact.copy_history(), "contact_fixed_point": fixed_point}
+                     "contact_history": contact.copy_history(), "contact_fixed_point": fixed_point,
+                     "strap_tension_N": float(contact.strap_tension)}
         return Equilibrium(
             q=sysm.coordinates(s),
             position=s.pos.copy(),
