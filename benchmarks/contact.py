@@ -1,7 +1,7 @@
 """The contact brace solve in one Newton loop: put-on cost, Coulomb's law at the solution,
 warm re-solves, a grid of synthetic subjects.
 
-    .venv/bin/python benchmarks/contact.py                      # all parts (~10 min)
+    .venv/bin/python benchmarks/contact.py                      # all parts (~5 min)
     .venv/bin/python benchmarks/contact.py --repeats 5 --skip-grid
 
 A. Put-on per phase: ``exutorso run cases/scoliosis.toml`` (contact brace) and
@@ -104,6 +104,9 @@ def _contact_values(res: dict) -> dict:
         "newton_iterations": _get(res, "solver.newton_iterations"),
         "put_on_steps_iterations": [s.get("iterations") for s in po],
         "put_on_steps_load_factor": [s.get("load_factor") for s in po],
+        "put_on_steps_converged": [s.get("converged") for s in po],
+        "adaptive_recoveries": _get(res, "solver.adaptive_recoveries"),
+        "load_factor_reached": _get(res, "solver.load_factor_reached"),
         "force_target_iterations": sum(s.get("iterations", 0) for s in ft) if ft else None,
         "force_target_steps": [{k: v for k, v in s.items() if k != "residual_history"} for s in ft],
         "put_on_path": put_on.get("path"),
@@ -147,6 +150,25 @@ def _coulomb(pairs: dict, mu: float) -> dict:
         "total_normal_N": float(fn.sum()), "total_tangential_N": float(ft.sum()),
         "gap_m_min": float(np.min(pairs["gap_m"])) if "gap_m" in pairs and len(fn) else None,
     }
+
+
+SOURCES = ("exutorso/api.py", "exutorso/mechanics/contact.py", "plugins/loads/contact_brace.py",
+           "plugins/engines/exudyn_engine.py", "exutorso/solve/fitting.py", "exutorso/solve/bordered.py",
+           "exutorso/solve/equilibrium.py", "exutorso/geometry/anatomy.py")
+
+
+def _sources() -> dict:
+    """sha256 and modification time of the files the measured route lives in (the code is edited
+    while benchmarks run; no git here)."""
+    import hashlib
+
+    out = {}
+    for rel in SOURCES:
+        f = ROOT / rel
+        if f.exists():
+            out[rel] = {"sha256": hashlib.sha256(f.read_bytes()).hexdigest()[:16],
+                        "mtime": datetime.datetime.fromtimestamp(f.stat().st_mtime).isoformat(timespec="seconds")}
+    return out
 
 
 def _machine() -> dict:
@@ -196,6 +218,7 @@ def part_a(repeats: int, tmp: Path) -> tuple[dict, dict]:
                     "iterations_identical_over_repeats": deterministic,
                     "solve_s": _stats([v["timings_s"]["equilibrium.solve_s"] for v in vals_a if v]),
                     "total_s": _stats([v["timings_s"]["total"] for v in vals_a if v]),
+                    "put_on_s": _stats([v["put_on_time_s"] for v in vals_a if v]),
                     "loadavg": [[r["loadavg_start"], r["loadavg_end"]] for r in runs_a]},
         "pads": {"wall_s": _stats([r["wall_s"] for r in runs_b]), "returncodes": [r["returncode"] for r in runs_b],
                  "newton_iterations": [_get(r["result"], "solver.newton_iterations") for r in runs_b],
@@ -347,6 +370,9 @@ def part_d(tmp: Path) -> dict:
                         "message": _get(res, "solver.message"),
                         "newton_iterations": v.get("newton_iterations"),
                         "put_on_steps_iterations": v.get("put_on_steps_iterations"),
+                        "put_on_steps_load_factor": v.get("put_on_steps_load_factor"),
+                        "put_on_steps_converged": v.get("put_on_steps_converged"),
+                        "adaptive_recoveries": v.get("adaptive_recoveries"),
                         "force_target_iterations": v.get("force_target_iterations"),
                         "total_normal_N": v.get("total_normal_N"), "strap_tension_N": v.get("strap_tension_N"),
                         "slip_fraction": v.get("slip_fraction"),
@@ -400,7 +426,8 @@ def print_tables(out: dict) -> None:
             ("  force-target phase", _f(v["force_target_iterations"]), "-"),
             ("whole solves", str(len(v["put_on_solves"])), str(len(f.get("put_on_solves", [])))),
             ("wall s (median of repeats)", _mmm(a["contact"]["wall_s"]), _f(a["former"]["wall_s"])),
-            ("equilibrium.solve_s", _mmm(a["contact"]["solve_s"]), _f((f.get("timings_s") or {}).get("equilibrium.solve_s"))),
+            ("put-on s (put_on.time_s)", _mmm(a["contact"]["put_on_s"]), _f(f.get("put_on_time_s"))),
+            ("timings_s.total", _mmm(a["contact"]["total_s"]), _f((f.get("timings_s") or {}).get("total"))),
             ("total normal N", _f(v["total_normal_N"], 3), _f(f.get("total_normal_N"), 3)),
             ("strap tension N", _f(v["strap_tension_N"], 3), _f(f.get("strap_tension_N"), 3)),
             ("Cobb loaded deg", _f(v["cobb_loaded_deg"], 3), _f(f.get("cobb_loaded_deg"), 3)),
@@ -442,15 +469,21 @@ def print_tables(out: dict) -> None:
     if d:
         print(f"\nD. synthetic subjects, default brace: {d['n_converged']} / {d['n']} converged, "
               f"{d['n_bordered']} on the bordered path")
-        print(f"{'main':13s} {'curve':6s} {'side':5s} {'Cobb':>4s} {'conv':>5s} {'its':>4s} {'ft':>3s} {'wall s':>6s} "
-              f"{'N':>7s} {'rest':>6s} {'loaded':>6s}  status/path")
+        print(f"{'main':13s} {'curve':6s} {'side':5s} {'Cobb':>4s} {'conv':>5s} {'its':>4s} {'ft':>3s} {'rec':>3s} {'wall s':>6s} "
+              f"{'N':>7s} {'rest':>6s} {'loaded':>6s} {'ends':>7s} {'pad':>8s}  status/path")
         for r in d["rows"]:
             st = "" if r["converged"] else f"{r['status']} {r['reason']}"
             path = "" if r["bordered"] else f" path={r['put_on_path']}"
             print(f"{r['main']:13s} {r['curve']:6s} {r['convex_side']:5s} {r['cobb_deg']:4.0f} {_f(r['converged']):>5s} "
-                  f"{_f(r['newton_iterations']):>4s} {_f(r['force_target_iterations']):>3s} {r['wall_s']:6.1f} "
-                  f"{_f(r['total_normal_N'], 1):>7s} {_f(r['cobb_rest_deg'], 1):>6s} {_f(r['cobb_loaded_deg'], 1):>6s}  "
-                  f"{st}{path}")
+                  f"{_f(r['newton_iterations']):>4s} {_f(r['force_target_iterations']):>3s} "
+                  f"{_f(r['adaptive_recoveries']):>3s} {r['wall_s']:6.1f} "
+                  f"{_f(r['total_normal_N'], 1):>7s} {_f(r['cobb_rest_deg'], 1):>6s} {_f(r['cobb_loaded_deg'], 1):>6s} "
+                  f"{'-'.join(r['rest_end_vertebrae'] or ['?']):>7s} {_pad(r):>8s}  {st}{path}")
+
+
+def _pad(r) -> str:
+    c = r.get("brace_curve") or {}
+    return f"{c.get('apex', '?')} {str(c.get('brace_convex_side', '?'))[:1]}"
 
 
 def _jsonable(x):
@@ -478,7 +511,8 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT))
     os.chdir(ROOT)
     out = {"command": " ".join(["benchmarks/contact.py", *(argv if argv is not None else sys.argv[1:])]),
-           "machine": _machine(), "loadavg_start": os.getloadavg(), "repeats": args.repeats}
+           "machine": _machine(), "loadavg_start": os.getloadavg(), "repeats": args.repeats,
+           "sources_start": _sources()}
     t_all = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix="exutorso_contact_bench_"))
     try:
@@ -494,6 +528,8 @@ def main(argv=None) -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         out["loadavg_end"] = os.getloadavg()
+        out["sources_end"] = _sources()
+        out["sources_changed_during_run"] = out["sources_end"] != out["sources_start"]
         out["wall_s"] = time.perf_counter() - t_all
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(_jsonable(out), indent=1))
