@@ -56,20 +56,18 @@ knowledge not re-checked against a source; the only pressure read in a source th
 7.5 kPa mean over 164 cm^2 of a 2:1:1 pad FE model). It is a case option: set
 ``design.pressure_limit_kPa``.
 
-Friction (contact brace). The contact equilibrium is path dependent: the Coulomb
-thresholds ``L_i = mu N_i``, the anchors and tangent planes of the friction law are a history
-(:mod:`exutorso.mechanics.contact`). The gradient computed here is that of **the final Tresca problem
-with the friction history frozen** as the equilibrium was solved with it (thresholds ``L_i``,
-anchors and tangent planes of the last Coulomb fixed-point round, before the return mapping
-moves the anchors of slipping pairs onto their slip cones: :func:`solved_history`): the
-equilibrium the tangent describes, with sticking pairs elastic, slipping pairs at their fixed
-thresholds and blending pairs on the C^2 blend. (After the return mapping a slipping pair sits
-exactly on the kink between slip and blend, where the force is only C^1 in the state:
-central differences there converge at first order only.) It is checked against central differences of full nonlinear solves of that
-frozen problem (``check_fd``: each a Newton solve from the base equilibrium with the history
-held). A Coulomb re-solve (thresholds updated to ``mu N``) differs from it to first order by
-``mu dN/dd`` on the slipping pairs; the check also reports that difference. Without friction
-(``friction = 0``) the two coincide.
+Friction (contact brace). The contact equilibrium is path dependent: the anchors of the
+friction law are a history (:mod:`exutorso.mechanics.contact`). With Coulomb friction inside
+Newton (the default ``friction_law``) the gradient computed here is that of the equilibrium
+with the anchors it was solved from held (:func:`solved_history`, before the return mapping
+moves the anchors of slipping pairs onto their slip cones): the consistent tangent of the
+Coulomb law, not symmetric, so the adjoint solves with ``K^T``. With the former
+``"tresca_rounds"`` law it is that of the final Tresca problem with the thresholds frozen
+(sticking pairs elastic, slipping pairs at their fixed thresholds); a Coulomb re-solve
+differs from it to first order by ``mu dN/dd`` on the slipping pairs, which the check
+reports. Either is checked against central differences of full nonlinear solves from the
+base equilibrium with the history held (``check_fd``). Without friction (``friction =
+0``) the two coincide.
 
 The optimiser (scipy ``minimize``, SLSQP by default, on the variables scaled to [0, 1])
 solves each new design from the previous converged equilibrium (a warm start; for the

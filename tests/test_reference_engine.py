@@ -369,7 +369,7 @@ def test_nonconvergence_is_reported(rng):
     eq = ReferenceEngine().solve(m, s)
     assert not eq.converged
     assert eq.residual_norm > s.abs_tol
-    assert "no convergence" in eq.engine["message"] and eq.engine["load_factor"] == 0.0
+    assert "without convergence" in eq.engine["message"] and eq.engine["load_factor"] == 0.0
     # the same diagnosis as the Exudyn backend's: status, reason, history, stability, load path
     e = eq.engine
     assert e["status"] == "failed" and e["reason"] == "iteration_limit"

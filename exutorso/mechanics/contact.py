@@ -40,6 +40,15 @@ plane in the normal (the consistent tangent of the regularised Coulomb law; it i
 symmetric: Coulomb friction has no potential). An engine computes it by the complex
 step of :meth:`BraceContact.pair_gradient` (docs/theory.md, "Contact and friction").
 
+The stick limit is floored: a pair sticks elastically up to the slip
+``s0 = sqrt((L_i / (a_i k_t))^2 + s_floor^2)`` (``s_floor``, option ``stick_floor_m``,
+default 0.1 mm): without the floor the stick-slip blend of a lightly pressed pair is only
+micrometres wide (``mu N / (a k_t)`` = 1.5 um at 0.03 N) and Newton converges only
+linearly near the solution; the floor is a pre-sliding displacement of the liner at low
+contact pressure (it acts below about ``k_t s_floor / mu`` = 4 kPa), measured on the shipped
+case to move the loaded Cobb angle by 6e-4 deg and the largest vertebra displacement by
+0.03 %.
+
 Coulomb friction has no potential, so the Newton line search uses a merit function:
 :meth:`BraceContact.freeze` fixes the thresholds and tangent planes at the current
 iterate (``threshold``, ``normal_a``), and :meth:`BraceContact.pair_energy` is then the

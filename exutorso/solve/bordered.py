@@ -1,8 +1,8 @@
 """The force target of a contact brace as an equation of the Newton system.
 
 "Tighten the straps until the skin carries ``N*``" makes the strap tension ``T`` one more
-unknown and ``h(q) = sum_i N_i(q) - N* = 0`` one more equation (docs/theory.md, "Contact
-and friction"). With ``r(q, T)`` the residual (``-dPi/dq``), ``K = -dr/dq``,
+unknown and ``h(q) = sum_i N_i(q) - N* = 0`` one more equation (docs/theory.md, "The force
+target"). With ``r(q, T)`` the residual (``-dPi/dq``), ``K = -dr/dq``,
 ``b = -dr/dT`` (the strap forces are linear in ``T``) and ``c = dh/dq``, the Newton step
 solves the bordered system
 

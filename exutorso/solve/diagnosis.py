@@ -197,7 +197,10 @@ def element_stability(model, nodes: np.ndarray, k: int = 3) -> dict[str, Any]:
 
 
 def _mode_description(model, free: np.ndarray, v: np.ndarray, k: int = 4) -> str:
-    """Where the mode ``v`` (on the free coordinates) is largest: bones and tissue nodes."""
+    """Where the mode ``v`` (on the free coordinates) is largest: bones and tissue nodes
+    (``""`` for a problem without a model, e.g. a toy problem of the Newton driver)."""
+    if model is None:
+        return ""
     full = np.zeros(int(free.max()) + 1 if len(free) else 0)
     full[free] = v
     nbd = 6 * model.n_bones

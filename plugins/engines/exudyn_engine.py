@@ -34,7 +34,7 @@ import exudyn as exu
 from exudyn.utilities import InertiaSphere, ObjectGenericODE2, NodePoint, NodePointGround
 from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 
-from exutorso.solve import loadpath
+from exutorso.solve import newton
 from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
 from exutorso.solve.equilibrium import Equilibrium, SolveSettings
 from exutorso.solve.linearization import Linearization, rxyz_linearization
@@ -278,25 +278,103 @@ class ExudynResidual:
         self.solver.FinalizeSolver(self.mbs, self.system.settings)
 
 
-#: Largest relative residual of an inexact Newton step (``reuse``): a PCG iteration costs
-#: a few percent of a Newton iteration on the torso, so the linear solves are kept tight.
-ETA_MAX = 1e-4
+#: Failure detection and line searches: :mod:`exutorso.solve.newton` (the driver both
+#: engines share); the names are kept here for scripts that read them.
+ETA_MAX = newton.ETA_MAX
+STALL_WINDOW = newton.STALL_WINDOW
+SHRINK_ALPHA = newton.SHRINK_ALPHA
+SHRINK_COUNT = newton.SHRINK_COUNT
+MAX_CUTS = newton.MAX_CUTS
+LINE_SEARCHES = newton.LINE_SEARCHES
 
 
-#: Failure detection of :func:`newton_fast`: a load step stagnates when the best residual of
-#: its last ``STALL_WINDOW`` iterations is not below half the best one before them (an
-#: oscillating residual that still makes progress goes on); the steps
-#: shrink when ``SHRINK_COUNT`` consecutive iterations needed a line-search factor of at
-#: most ``SHRINK_ALPHA``; the load path stops after ``MAX_CUTS`` consecutive cuts of the
-#: load increment at one load factor (a limit point, not a hard step). Reference: the
-#: StVK limit point at 36 % of 250 N took 758 iterations to give up before these checks.
-STALL_WINDOW = loadpath.STALL_WINDOW
-SHRINK_ALPHA = 1.0 / 16.0
-SHRINK_COUNT = 3
-MAX_CUTS = 5
-#: Newton step acceptance of :func:`newton_fast` (its docstring): Armijo on the total potential,
-#: or the former residual-growth safeguard (no effect with a contact brace, which always uses the potential).
-LINE_SEARCHES = ("energy", "residual")
+class ExudynProblem(newton.StaticProblem):
+    """The static problem of an :class:`ExudynSystem` for :class:`exutorso.solve.newton.NewtonSolver`:
+    Exudyn's residual (:class:`ExudynResidual`) on the free coordinates (the supports are
+    linear coordinate constraints ``q_fixed = 0``, eliminated, so their multipliers never
+    enter the free rows), the free tangent :attr:`ExudynSystem.free_tangent` (the same
+    sparse user-function Jacobians Exudyn's own Newton assembles, in one fixed pattern), the
+    total potential as the merit (:meth:`exutorso.mechanics.assembly.RxyzAssembly.potential`;
+    with ``line_search = "residual"`` and no contact brace, none), and the contact brace's
+    friction history and force target."""
+
+    def __init__(self, system: "ExudynSystem", line_search: str = "energy"):
+        self.system = system
+        self.asm = asm = system.asm
+        self.model = system.model
+        self.free = np.setdiff1d(np.arange(asm.ndof), asm.fixed_dofs())
+        self.res = ExudynResidual(system)
+        self.ftangent = system.free_tangent
+        if not np.array_equal(self.ftangent.free, self.free):
+            raise RuntimeError("exudyn: free coordinates of the tangent and of the Newton loop differ")
+        self.contact = asm.contact
+        # Coulomb friction inside the Newton iteration: a non-symmetric consistent tangent (GMRES
+        # preconditioned with the frozen Tresca tangent, SuperLU as the direct fallback) and the
+        # line search's merit frozen at each iterate (exutorso.mechanics.contact.BraceContact.freeze)
+        self.symmetric = self.contact is None or not self.contact.coulomb
+        self.has_merit = self.contact is not None or line_search == "energy"
+        self.check_interrupted = check_interrupted
+
+    def residual(self, q, t):
+        try:
+            return self.res(q, t)[self.free]
+        except exu.ModelError as err:  # the trial state is not admissible (inverted tissue elements,
+            # or a plugin that refuses the state, e.g. a joint rotation of 180 deg)
+            self.check_interrupted()  # a Ctrl-C inside a user function arrives wrapped
+            msg = str(err)
+            raise newton.Inadmissible(msg.split("\n")[1] if "\n" in msg else msg,
+                                      inverted="InvertedElementError" in msg) from None
+
+    def tangent(self, q, t):
+        return self.ftangent(q, t)
+
+    def frozen_tangent(self, K, q, t):
+        return self.ftangent.frozen(K, q, t)
+
+    def merit(self, q, t, scale=False):
+        return self.asm.potential(q, t, scale=scale) if self.has_merit else None
+
+    def before_line_search(self, q, t):
+        if self.contact is not None and self.contact.coulomb:  # the merit: thresholds and planes of q
+            self.contact.freeze(self.asm.pair_points(q), t)
+
+    def advance(self, q, dq, alpha):
+        qn = q.copy()
+        qn[self.free] += alpha * dq
+        return qn
+
+    def predict(self, prev, q, t_done, t):
+        if self.contact is None or not self.contact.coulomb or t_done <= prev[1]:
+            return None
+        return q + (t - t_done) / (t_done - prev[1]) * (q - prev[0])
+
+    def accept_load_step(self, q, t, solve_step, record):
+        if self.contact is None:
+            return True, q, "", 0
+        return newton.accept_contact_step(self, self.asm.pair_points, q, t, solve_step, record)
+
+    def iteration_record(self, q, t):
+        return {} if self.contact is None else self.contact.progress(self.asm.pair_points(q), t)
+
+    def force_error(self, q, t, target):
+        return self.contact.normal_total(self.asm.pair_points(q), t) - target
+
+    def force_rows(self, q, t):
+        _, c = self.asm.normal_total(q, t)
+        return c[self.free], self.asm.strap_gradient(q, t)[self.free]
+
+    def history(self):
+        return self.contact.copy_history() if self.contact is not None else None
+
+    def set_history(self, h):
+        if self.contact is not None and h is not None:
+            self.contact.set_history(h)
+
+    def tissue_nodes(self, q):
+        return self.asm.tissue_positions(q) if self.model.tissue is not None else None
+
+    def rest(self):
+        return np.zeros(self.asm.ndof)
 
 
 def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: str = "auto",
@@ -304,7 +382,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30,
                 max_cuts: int = MAX_CUTS, path_monitor: str = "auto", reproducible: bool = True,
                 line_search: str = "energy") -> dict:
-    """Static equilibrium by a Newton loop driven from Python on Exudyn's residual.
+    """Static equilibrium by the shared Newton driver (:class:`exutorso.solve.newton.NewtonSolver`)
+    on Exudyn's residual (:class:`ExudynProblem`); the state reached is written back into
+    Exudyn (coordinates, load factor, support multipliers). What the driver does:
 
     * residual: Exudyn's (:class:`ExudynResidual`), restricted to the free coordinates
       (the supports are linear coordinate constraints ``q_fixed = 0``; they are
@@ -315,7 +395,9 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     * load steps: ``settings.load_steps`` equal steps of the load factor; a step that
       fails (iteration limit, failed backtracking, non-finite values) is retried with a
       quarter of the increment and the increment doubles again after a success (as
-      Exudyn's ``adaptiveStep``), down to ``1e-8`` and at most ``max_load_steps`` attempts;
+      Exudyn's ``adaptiveStep``), at most ``max_cuts`` times in a row at one load factor and
+      ``max_load_steps`` attempts in all; a later step of a contact put-on starts from the
+      secant predictor of the last two equilibria;
     * convergence per load step, as Exudyn's Newton (``weightTolerancePerCoordinate``
       off, ``adaptInitialResidual`` on): ``|r_free| <= abs_tol`` or
       ``|r_free| <= rel_tol r_ref`` (2-norm; ``r_ref`` = the larger of the residual at the
@@ -376,445 +458,30 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     residual, line-search factor), ``adaptive_recoveries`` (cut load steps that then
     converged), ``stability`` and ``worst_elements`` (failed solves).
     """
-    from exutorso.solve import bordered, diagnosis, linalg
-
+    problem = ExudynProblem(system, line_search)
     asm = system.asm
     n = asm.ndof
-    free = np.setdiff1d(np.arange(n), asm.fixed_dofs())
-    res = ExudynResidual(system)
-    tangent = system.free_tangent
-    if not np.array_equal(tangent.free, free):
-        raise RuntimeError("exudyn: free coordinates of the tangent and of the Newton loop differ")
     q = system.q()  # the initial state (InitializeSolver reset it)
     if settings.q0 is not None:  # a warm start
         if len(settings.q0) != n:
             raise ValueError(f"exudyn: initial coordinates q0 have {len(settings.q0)} entries, the model has {n}")
         q = np.array(settings.q0, dtype=float)
-    energy_search = asm.contact is not None or line_search == "energy"
-    # Coulomb friction inside the Newton iteration: a non-symmetric consistent tangent (GMRES
-    # preconditioned with a symmetric factorisation, SuperLU as the direct fallback) and the
-    # line search's merit frozen at each iterate (exutorso.mechanics.contact.BraceContact.freeze)
-    coulomb = asm.contact is not None and asm.contact.coulomb
-    tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
-    precision = factor_precision if reuse else "double"
-    lsolver = linalg.Solver(linear_solver, precision, reproducible)  # reuses the ordering/analysis across iterations
-    solvers_used: dict[str, int] = {}
-    skipped: dict[str, str] = {}
-    iterations, factorizations, halvings = 0, 0, 0
-    steps: list[dict] = []
-    history: list[dict] = []
-    failure = {"reason": "", "inverted": None, "refused": "", "n_inverted": 0}
-    step_residuals: list[float] = []  # residual norm of each Newton iterate of the current load step [N, N*m]
-    message = ""
-
-    def norm(r):
-        e = float(np.linalg.norm(r[free]))
-        return e if np.isfinite(e) else np.inf
-
-    prev = {"F": None, "aged": True}
-    kry = {"solves": 0, "iterations": 0, "refused": 0, "precision": precision, "direct": 0}
-
-    def factorize(K):
-        t1 = time.perf_counter()
-        F = lsolver.factorize(K)
-        dt = time.perf_counter() - t1
-        tm["factorize_s"] += dt
-        nonlocal factorizations
-        factorizations += 1
-        solvers_used[F.solver] = solvers_used.get(F.solver, 0) + 1
-        skipped.update({k: v for k, v in F.info["skipped"]})
-        prev.update(F=F, aged=False)
-        if not kry["precision"].endswith("fell short)"):
-            kry["precision"] = F.info["precision"]
-        return F
-
-    def krylov(K, rhs, eta):
-        """PCG with the current factorisation in at most ``pcg_max_iterations``;
-        ``None`` if it does not converge there."""
-        t0 = time.perf_counter()
-        x, its = (linalg.gmres if coulomb else linalg.pcg)(K, rhs, prev["F"].solve, eta, pcg_max_iterations)
-        tm["krylov_s"] += time.perf_counter() - t0
-        kry["iterations"] += its
-        kry["solves" if x is not None else "refused"] += 1
-        # the preconditioner only ages: once a step needs more than half the iterations
-        # allowed, the next one factorises
-        prev["aged"] = x is None or its > pcg_max_iterations // 2
-        return x
-
-    def newton_step(K, rhs, eta, Ks=None):
-        """The Newton step ``K^-1 rhs``: ``(dq, why)``, ``dq = None`` if ``K`` could not be
-        factorised (``why``). ``Ks()``: the symmetric matrix to factorise as the
-        preconditioner (a Coulomb tangent's frozen Tresca part), default ``K``."""
-        Ks = Ks or (lambda: K)
-        nonlocal lsolver
-        try:
-            if coulomb and not reuse:  # plain Newton on the non-symmetric tangent
-                t0 = time.perf_counter()
-                dq = linalg.solve_unsymmetric(K, rhs)
-                tm["linear_solve_s"] += time.perf_counter() - t0
-                kry["direct"] += 1
-                return dq, ""
-            if not reuse:
-                F = factorize(Ks())
-                t0 = time.perf_counter()
-                dq = F.solve(rhs)
-                tm["linear_solve_s"] += time.perf_counter() - t0
-                return dq, ""
-            if prev["F"] is not None and not prev["aged"]:
-                dq = krylov(K, rhs, eta)
-                if dq is not None:
-                    return dq, ""
-            factorize(Ks())
-            dq = krylov(K, rhs, eta)
-            if dq is None and prev["F"].info["precision"] == "single":
-                # not a good enough preconditioner in single precision: double from here on
-                lsolver.close()
-                lsolver = linalg.Solver(linear_solver, "double", reproducible)
-                kry["precision"] = "double (single fell short)"
-                factorize(Ks())
-                dq = krylov(K, rhs, eta)
-            if dq is None:  # K not positive definite: the exact solve with its (double) LDL^T
-                kry["direct"] += 1
-                t0 = time.perf_counter()
-                dq = linalg.solve_unsymmetric(K, rhs) if coulomb else prev["F"].solve(rhs)
-                tm["linear_solve_s"] += time.perf_counter() - t0
-            return dq, ""
-        except linalg.LinalgError as err:
-            return None, f"tangent not factorisable: {err}"
-
-    def load_step(q0, t, target=None):
-        """Newton at load factor t from q0: (ok, q, iterations, residual, why). ``target``: the
-        force target as an equation, the strap tension as one more unknown (the bordered
-        system of :mod:`exutorso.solve.bordered`; the residual is then that of both): the
-        tension takes its whole Newton step, the coordinates are searched on the potential
-        at the new tension."""
-        nonlocal halvings
-        qk = q0.copy()
-        with_target = target is not None
-        if with_target:
-            C = asm.contact
-            T = C.strap_tension
-
-            def force_error(qx):
-                return C.normal_total(asm.pair_points(qx), t) - target
-
-            h = force_error(qk)
-        r = res(qk, t)
-        e = e_ref = float(np.hypot(norm(r), h)) if with_target else norm(r)
-        e_prev = np.inf
-        step_residuals.clear()
-        step_residuals.append(e)
-        eta = ETA_MAX
-        it = 0
-        errs = [e]
-        short = 0
-        history.append({"load_factor": t, "iteration": 0, "residual": e, "step_length": None})
-
-        def fail(reason, why):
-            failure["reason"] = reason
-            if with_target:
-                C.set_strap_tension(T)
-                failure["force_error_N"] = float(h)
-            return False, qk, it, e, why
-
-        while True:
-            check_interrupted()  # a signal whose exception was swallowed (e.g. in a __del__)
-            if it == 1:
-                e_ref = max(e_ref, e)
-            if e <= settings.abs_tol or e <= settings.rel_tol * e_ref:
-                return True, qk, it, e, ""
-            if not np.isfinite(e):
-                return fail("non_finite", "non-finite residual")
-            if it >= settings.max_iterations:
-                return fail("iteration_limit", f"{it} iterations without convergence (residual {e:.3e})")
-            if it >= STALL_WINDOW and min(errs[-STALL_WINDOW:]) > 0.5 * min(errs[:-STALL_WINDOW]):
-                return fail("stagnation", f"the residual stagnates at {e:.3e} (its best value did not halve "
-                                          f"in the last {STALL_WINDOW} iterations: {min(errs):.3e})")
-            if short >= SHRINK_COUNT:
-                return fail("shrinking_steps", f"{short} Newton steps in a row shortened to <= "
-                                               f"{SHRINK_ALPHA:g} by the line search (residual {e:.3e})")
-            t0 = time.perf_counter()
-            K = tangent(qk, t)
-            tm["tangent_s"] += time.perf_counter() - t0
-            # inexact Newton: Eisenstat-Walker forcing term (choice 2, safeguarded), at most
-            # ETA_MAX, and no tighter than reaching the convergence tolerance needs
-            if it > 0:
-                eta_ew = 0.9 * (e / e_prev) ** 2
-                eta = min(ETA_MAX, max(eta_ew, 0.9 * eta**2 if 0.9 * eta**2 > 0.1 else 0.0))
-            tol = max(settings.abs_tol, settings.rel_tol * e_ref)
-            eta_k = max(1e-12, min(ETA_MAX, max(eta, 0.5 * tol / e)))
-            Ks = (lambda: tangent.frozen(K, qk, t)) if coulomb else None
-            dq, why = newton_step(K, r[free], eta_k, Ks)
-            if dq is None:
-                return fail("singular_tangent", why)
-            if with_target:  # K dq + b dT = r, c . dq = -h: block elimination with two solves
-                _, c = asm.normal_total(qk, t)
-                b = asm.strap_gradient(qk, t)[free]
-                x2, why = newton_step(K, b, eta_k, Ks)
-                if x2 is None:
-                    return fail("singular_tangent", why)
-                cx2 = float(c[free] @ x2)
-                if not (np.isfinite(cx2) and cx2 != 0.0):
-                    return fail("target_force_not_reached", "the total normal force does not depend on the strap "
-                                                            "tension (no skin node touches the brace)")
-                dT = bordered.safe_tension_step(T, (float(c[free] @ dq) + h) / cx2)
-                dq = dq - x2 * dT
-                # the tension's step is taken whole; the coordinates' step is then a descent
-                # direction of the potential at the new tension (K dq = r - b dT), searched on it
-                C.set_strap_tension(T + dT)
-            alpha = 1.0
-            if coulomb:  # the merit: friction thresholds and tangent planes of this iterate
-                asm.contact.freeze(asm.pair_points(qk), t)
-            if energy_search:  # Armijo on the potential (each load step minimises it)
-                E0, E_scale = asm.potential(qk, t, scale=True)
-                # d(potential)/d(alpha) at 0 (r = -gradient; at the new tension r - b dT)
-                slope = -float((r[free] - b * dT) @ dq) if with_target else -float(r[free] @ dq)
-            n_inverted = 0
-            for _ in range(max_halvings + 1):
-                qn = qk.copy()
-                qn[free] += alpha * dq
-                try:
-                    if with_target:
-                        hn = force_error(qn)
-                    rn = res(qn, t)
-                    en = float(np.hypot(norm(rn), hn)) if with_target else norm(rn)
-                except exu.ModelError as err:  # the trial state is not admissible: shorten the step
-                    # (inverted tissue elements, or a plugin that refuses the state, e.g. a joint
-                    # rotation of 180 deg, whose rotation vector is undefined)
-                    check_interrupted()  # a Ctrl-C inside a user function arrives wrapped
-                    rn, en = None, np.inf
-                    if "InvertedElementError" in str(err):
-                        n_inverted += 1
-                        failure["n_inverted"] += 1
-                        if failure["inverted"] is None:
-                            failure["inverted"] = qn
-                    else:
-                        failure["refused"] = str(err).split("\n")[1] if "\n" in str(err) else str(err)
-                if energy_search and np.isfinite(en):
-                    En = asm.potential(qn, t)
-                    # below rounding of the potential, a smaller residual decides
-                    if En <= E0 + 1e-4 * alpha * slope or (abs(En - E0) <= 1e-13 * E_scale and en < e):
-                        break
-                elif not energy_search and en <= max_growth * e:
-                    break
-                alpha *= 0.5
-                halvings += 1
-            else:
-                if n_inverted == max_halvings + 1:
-                    return fail("element_inversion", f"every trial step inverts tissue elements, down to "
-                                                     f"{alpha * 2:.2g} of the Newton step")
-                if energy_search:
-                    return fail("shrinking_steps", f"line search failed: no decrease of the potential along the "
-                                                   f"Newton step after {max_halvings} halvings (residual {e:.3e})")
-                return fail("shrinking_steps", f"backtracking failed: residual above {max_growth:g} x {e:.3e} "
-                                               f"after {max_halvings} halvings")
-            short = short + 1 if alpha <= SHRINK_ALPHA else 0
-            qk, r, e, e_prev = qn, rn, en, e
-            errs.append(e)
-            step_residuals.append(e)
-            it += 1
-            rec = {"load_factor": t, "iteration": it, "residual": e, "step_length": alpha}
-            if with_target:
-                T, h = T + dT, hn
-                rec.update(phase="force_target", strap_tension_N=float(T), force_error_N=float(h))
-            elif asm.contact is not None:
-                rec["phase"] = "put_on"
-            if asm.contact is not None:
-                rec.update(asm.contact.progress(asm.pair_points(qk), t))
-            history.append(rec)
-            bar.iteration(rec)
-
     contact = asm.contact
-    fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
     if contact is not None and not contact.continuing:  # a new put-on: anchors where the skin is, no friction
         contact.reset(asm.pair_points(q))
-    probe_solver = linalg.Solver(linear_solver, "double", reproducible)  # its own factorisations (the loop keeps its own)
-
-    def path_probe(qp, tp, state):
-        """The stiffness along the load at an equilibrium (:func:`exutorso.solve.loadpath.stiffness_probe`):
-        the free tangent and the load derivative ``dr/dt`` (a central difference of the residual in
-        the load factor: exact for dead loads, which enter linearly)."""
-        held = None
-        if state is not None:  # the friction state of that point
-            held = contact.copy_history()
-            contact.set_history(state)
-        try:
-            h = 1e-4
-            lo, hi = max(0.0, tp - h), tp + h
-            f = (res(qp, hi)[free] - res(qp, lo)[free]) / (hi - lo)
-            t1 = time.perf_counter()
-            K = tangent(qp, tp)
-            tm["tangent_s"] += time.perf_counter() - t1
-            return loadpath.stiffness_probe(tangent.frozen(K, qp, tp), f, probe_solver.factorize)
-        finally:
-            if held is not None:
-                contact.set_history(held)
-
-    monitor = loadpath.LoadPathMonitor(path_probe, always=path_monitor == "always", dead_load=contact is None)
-    monitor.start(q, 0.0, contact.copy_history() if contact is not None else None)
-    # the accepted equilibria of the path, with the friction state each was solved as (for the final
-    # stability check: where a path that ends unstable lost its stability)
-    path: list[tuple[np.ndarray, float, Any]] = []
-    dt_max = 1.0 / max(1, settings.load_steps)
-    t_done, dt = 0.0, (1.0 if settings.q0 is not None else dt_max)  # warm start: the full load at once
-    ok = True
-    bar = progress.LoadSteps()  # a progress bar on a terminal, silent otherwise
-    prev_point = None
-    target = contact.target_N if contact is not None else None
-    target_done = False
-    cuts, recoveries = 0, 0
-    verdict = None
-    while t_done < 1.0 - 1e-12:
-        t = 1.0 if t_done + dt > 1.0 - 1e-12 else t_done + dt  # (the last step ends exactly at 1)
-        failure.update(reason="", inverted=None, refused="", n_inverted=0)
-        saved = contact.copy_history() if contact is not None else None
-        q_start = q
-        if prev_point is not None and coulomb:  # secant predictor along the load path
-            q_start = q + (t - t_done) / (t_done - prev_point[1]) * (q - prev_point[0])
-        # a warm start near the solution takes the force target from its first iteration
-        warm_target = target is not None and coulomb and settings.q0 is not None and t_done == 0.0 and t == 1.0
-        good, q_new, it, e, why = load_step(q_start, t, target if warm_target else None)
-        target_done = target_done or (good and warm_target)
-        iterations += it
-        steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
-                      "reason": failure["reason"], "residual_history": list(step_residuals)})
-        if good and coulomb:  # Coulomb friction held in the step: slipping anchors onto their cones
-            fixed_point["solved_history"] = contact.copy_history()
-            fixed_point["anchor_change_m"].append(contact.return_map(asm.pair_points(q_new), t))
-        elif good and contact is not None:  # Tresca rounds: the step's thresholds to their fixed point
-            good, q_new, why, its = coulomb_fixed_point(contact, asm, q_new, t, load_step, fixed_point)
-            iterations += its
-            if not good and "did not settle" in why:
-                failure["reason"] = "contact_not_settled"
-        bar.steps_done(t_done if not good else t, e)
-        if good:
-            verdict = None if path_monitor == "off" else monitor.accepted(q_new, t, t - t_done)
-            if verdict:  # an unstable equilibrium: stop at the last stable one
-                if saved is not None:
-                    contact.set_history(saved)
-                ok = False
-                message = f"load factor {t:.6g}: {verdict[1]}; stopped at load factor {t_done:.6g}"
-                break
-            prev_point = (q, t_done)
-            q, t_done = q_new, t
-            if path_monitor != "off":
-                path.append((q, t, fixed_point.get("solved_history") if contact is not None else None))
-            recoveries += cuts > 0
-            cuts = 0
-            dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
-            continue
-        if saved is not None:  # a failed attempt leaves the friction history as it was
-            contact.set_history(saved)
-        dt *= 0.25  # Exudyn: adaptiveStepDecrease
-        cuts += 1
-        hard = failure["reason"] in ("singular_tangent", "non_finite")
-        tiny = dt < dt_max * 0.25**max_cuts
-        # can smaller steps still lead to the full load? (a limit point ahead, no progress)
-        verdict = None if hard or path_monitor == "off" else monitor.verdict(q, t_done, t, dt)
-        if verdict or tiny or len(steps) >= max_load_steps or cuts >= max_cuts or (hard and cuts >= 2):
-            ok = False
-            if verdict:
-                limit = verdict[1]
-            elif tiny or cuts >= max_cuts:
-                limit = (f"the load increment fell to {4 * dt:.2g} (1/{dt_max / (4 * dt):.0f} of a load step) "
-                         f"after {len(steps)} attempts")
-            else:
-                limit = f"{len(steps)} load-step attempts"
-            message = f"load factor {t:.6g}: {why}; {limit}; stopped at load factor {t_done:.6g}"
-            break
-    if ok and target is not None and not target_done:
-        # the force target: the strap tension one more unknown of the Newton system at the
-        # full put-on, from its equilibrium and friction state (one phase of the same loop)
-        if not coulomb:
-            raise ValueError("exudyn: a force target in the Newton system needs friction_law = 'coulomb'")
-        T_start = contact.strap_tension
-        N_put_on = contact.normal_total(asm.pair_points(q), 1.0)
-        reached = N_put_on
-        for goal in bordered.targets(N_put_on, target):
-            failure.update(reason="", inverted=None, refused="", n_inverted=0)
-            T_from = contact.strap_tension
-            good, q_new, it, e, why = load_step(q, 1.0, target=goal)
-            iterations += it
-            steps.append({"load_factor": 1.0, "iterations": it, "residual": e, "converged": good,
-                          "reason": failure["reason"], "residual_history": list(step_residuals),
-                          "phase": "force_target", "target_N": float(goal), "strap_tension_from_N": float(T_from),
-                          "strap_tension_N": float(contact.strap_tension)})
-            bar.steps_done(1.0, e)
-            if not good:
-                break
-            fixed_point["solved_history"] = contact.copy_history()
-            fixed_point["anchor_change_m"].append(contact.return_map(asm.pair_points(q_new), 1.0))
-            q, reached = q_new, goal
-            if path:
-                path[-1] = (q, 1.0, fixed_point["solved_history"])
-        if not good:
-            ok = False
-            failure["reason"] = "target_force_not_reached" if failure["reason"] in (
-                "", "stagnation", "shrinking_steps", "iteration_limit", "target_force_not_reached") else failure["reason"]
-            message = (f"force target {target:g} N: {why} (on the way to {goal:.4g} N); the last equilibrium "
-                       f"reached carries {reached:.4g} N at {contact.strap_tension:.4g} N strap tension (the "
-                       f"put-on: {N_put_on:.4g} N at {T_start:.4g} N)")
-            failure["reached_N"] = float(reached)
-    bar.close()
-    final = None
-    final_tangent: dict = {}
-    if ok and path_monitor != "off":
-        # is the equilibrium reached stable? (a path with no failed step is never probed on the way)
-        def count_negative(qp, tp, state):
-            """By the Newton loop's own factorisation (its precision, the ordering reused): the
-            factor of the final tangent is then the one the sensitivity solves are
-            preconditioned with, and its matrix is kept for the linearisation."""
-            def assemble():
-                t1 = time.perf_counter()
-                K = tangent.frozen(tangent(qp, tp), qp, tp)
-                tm["tangent_s"] += time.perf_counter() - t1
-                if not final_tangent and contact is None:  # the end point's (the first one checked)
-                    final_tangent.update(q=np.array(qp, copy=True), t=float(tp), K=K)
-                return K
-
-            return loadpath.count_negative(assemble, factorize, contact, state)
-
-        final, unstable = loadpath.final_stability(path, monitor, count_negative)
-        if unstable is not None:
-            ok = False
-            q, t_done, hist_last = unstable
-            message = final.pop("message")
-            if contact is not None and hist_last is not None:
-                contact.set_history(hist_last)
-            verdict = ("limit_point", message)
-            failure["reason"] = "limit_point"
-            prev["F"] = None  # (not the factor of a converged equilibrium)
-    probe_solver.close()
-    reason = failure["reason"] if not ok else ""
-    # the monitor's reason, except that a path stopped for want of progress keeps a specific
-    # symptom of its last attempt (contact that does not settle, inverted elements, ...)
-    if verdict and not (verdict[0] == "stagnation" and reason not in ("", "stagnation", "shrinking_steps",
-                                                                       "iteration_limit")):
-        reason = verdict[0]
-    if not ok and len(steps) >= max_load_steps and cuts < max_cuts:
-        reason = "load_step_limit"
-    diag: dict = {}
-    if not ok:
-        t0 = time.perf_counter()
-        stab = diagnosis.stability(system.model, free, tangent.frozen(tangent(q, t_done), q, t_done),
-                                   tangent.frozen(tangent(np.zeros(n), 0.0), np.zeros(n), 0.0),
-                                   factorize=lambda A: linalg.factorize(A, linear_solver))
-        worst_at = failure["inverted"] if failure["inverted"] is not None else q
-        mat = (diagnosis.element_stability(system.model, asm.tissue_positions(q))
-               if system.model.tissue is not None else {})
-        reason = diagnosis.classify(reason, stab, mat, failure["n_inverted"], predicted=bool(verdict))
-        if failure["n_inverted"] and reason in ("element_inversion", "limit_point"):
-            message += f" ({failure['n_inverted']} trial steps of the last attempt inverted tissue elements)"
-        worst = (diagnosis.worst_elements(system.model, asm.tissue_positions(
-            worst_at if reason == "element_inversion" else q)) if system.model.tissue is not None else [])
-        if failure.get("refused"):
-            message += f" (trial states refused: {failure['refused'].strip()})"
-        diag = {"stability": stab, "worst_elements": worst, "material_stability": mat,
-                "diagnosis_s": time.perf_counter() - t0}
-    if monitor.points or path_monitor == "always":
-        diag["load_path"] = monitor.record()
-    if final is not None:
-        diag["final_stability"] = final
+    if contact is not None and contact.target_N is not None and not contact.coulomb:
+        raise ValueError("exudyn: a force target in the Newton system needs friction_law = 'coulomb'")
+    options = newton.NewtonOptions(
+        abs_tol=settings.abs_tol, rel_tol=settings.rel_tol, max_iterations=settings.max_iterations,
+        line_search=line_search, max_halvings=max_halvings, max_growth=max_growth, max_load_steps=max_load_steps,
+        max_cuts=max_cuts, reuse=reuse, linear_solver=linear_solver, factor_precision=factor_precision,
+        pcg_max_iterations=pcg_max_iterations, reproducible=reproducible, path_monitor=path_monitor)
+    out = newton.NewtonSolver(options).solve(problem, q, settings.load_steps, warm=settings.q0 is not None,
+                                             bar=progress.LoadSteps())  # (on a terminal; silent otherwise)
+    q, t_done, res = out.pop("x"), out["load_factor"], problem.res
+    ft = out.get("final_tangent") or {}
+    if ft:
+        out["final_tangent"] = {"q": np.array(ft["x"], copy=True), "t": ft["t"], "K": ft["K"]}
 
     # write the state back into Exudyn: coordinates, time, support multipliers
     cd = system.constrained_dofs()
@@ -832,67 +499,13 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         lam[ae] = -r0[cd] / s
         system.mbs.systemData.SetAECoordinates(lam, exu.ConfigurationType.Current)
     r = res(q, t_done)
-    t_res = res.seconds
-    held = None
-    if ok and prev["F"] is not None:
-        # the last factorisation stays alive with its solver (freed with the equilibrium):
-        # the preconditioner of the sensitivity solves (exutorso.analysis.sensitivity)
-        held = linalg.HeldFactor(lsolver, prev["F"])
-    else:
-        lsolver.close()
     res.finalize()
     sd = system.mbs.systemData
     sd.SetODE2Coordinates(q, exu.ConfigurationType.Current)
     sd.SetAECoordinates(lam, exu.ConfigurationType.Current)
     sd.SetTime(t_done, exu.ConfigurationType.Current)
-    return {
-        "converged": ok, "status": "converged" if ok else "failed", "reason": reason, "history": history,
-        "adaptive_recoveries": recoveries, **diag,
-        "q": q, "lambda": lam, "load_factor": t_done, "iterations": iterations,
-        "contact_fixed_point": fixed_point,
-        "factorizations": factorizations, "line_search_halvings": halvings, "message": message,
-        "residual_ode2": r[:n], "steps": steps,
-        "linear_solver": {"requested": linear_solver, "used": solvers_used, "skipped": skipped},
-        "krylov": {"reuse": reuse, "accepted": kry["solves"], "refused": kry["refused"],
-                   "pcg_iterations": kry["iterations"], "factor_precision": kry["precision"],
-                   "direct_solves": kry["direct"]},
-        "timings": {**tm, "residual_s": t_res, "residual_calls": res.calls},
-        "preconditioner": held,
-        # the free tangent at the equilibrium reached, when the stability check assembled it
-        # (``q``, ``t``, ``K``; no contact brace): the linearisation's tangent, not assembled twice
-        "final_tangent": final_tangent if ok else {},
-    }
-
-
-def coulomb_fixed_point(contact, asm, q, t, load_step, record, max_rounds: int = 40, rel_tol: float = 1e-3):
-    """Coulomb friction in one load step as successive Tresca problems (:mod:`exutorso.mechanics.contact`):
-    from the step's solution ``q`` at load factor ``t``, set the thresholds to ``mu N`` and
-    solve the step again (``load_step(q, t)``, the anchors of the step kept) until the
-    thresholds change by less than ``rel_tol`` of the largest one (the thresholds ``q`` was
-    solved with are kept, so forces and state agree exactly); then the return mapping
-    of the anchors. Appends to ``record``; returns ``(ok, q, why, iterations)``."""
-    its = 0
-    for k in range(max_rounds):
-        solved_with = contact.copy_history()
-        ch = contact.update_thresholds(asm.pair_points(q), t)
-        record["threshold_change_N"].append(ch["threshold_change_N"])
-        if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9:
-            contact.set_history(solved_with)  # keep the thresholds q was solved with (consistent forces)
-            break
-        good, q_new, it, e, why = load_step(q, t)
-        its += it
-        record["rounds"] += 1
-        if not good:
-            return False, q, f"friction round {k + 1} at load factor {t:.4g}: {why}", its
-        q = q_new
-    else:
-        return False, q, (f"friction did not settle in {max_rounds} rounds at load factor {t:.4g} (threshold "
-                          f"change {record['threshold_change_N'][-1]:.3g} N)"), its
-    # the friction history this step's state was solved with (before the return mapping moves the
-    # anchors of slipping pairs onto their slip cones): the Tresca problem of the equilibrium
-    record["solved_history"] = contact.copy_history()
-    record["anchor_change_m"].append(contact.return_map(asm.pair_points(q), t))
-    return True, q, "", its
+    out["timings"] = {**out["timings"], "residual_s": res.seconds, "residual_calls": res.calls}
+    return {**out, "q": q, "lambda": lam, "residual_ode2": r[:n]}
 
 
 class ExudynEngine:

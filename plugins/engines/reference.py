@@ -106,13 +106,17 @@ the gradient and the tangent here are this backend's own (see
 ``g`` by the chain rule, ``H`` the Hessian of the pulled-back energy, with the physics'
 second derivatives in ``y`` (``d`` for the links) by the complex step.
 
-The put-on: the friction history is reset at the start (anchors where the skin nodes are,
-no thresholds) unless the straps are being re-tensioned on a brace already on
-(``contact.continuing``); after each converged load step below 1 the history is updated
-(thresholds ``mu N``, return mapping of the anchors); at load factor 1 the Coulomb fixed
-point alternates history updates and Newton solves until the thresholds change by at most
-1e-3 of the largest and the anchors by at most 1 um. Each load step minimises the
-potential, so the line search is the Armijo test on the potential only.
+Coulomb friction is solved inside the Newton iteration (the default ``friction_law``): the
+pair forces follow the current normal force, so ``Hy`` (and the pair tangent) is not
+symmetrised; the stability checks use the Tresca tangent frozen at the state
+(:meth:`ReferenceSystem.tangent_free` with ``frozen``). The put-on: the friction history
+is reset at the start (anchors where the skin nodes are) unless the straps are being
+re-tensioned on a brace already on (``contact.continuing``); after each converged load
+step the anchors of slipping pairs move onto their slip cones (the former
+``"tresca_rounds"`` law: the Coulomb fixed point of Tresca problems). With a force target
+the strap tension is one more unknown (:mod:`exutorso.solve.bordered`; the total normal
+force's gradient and the strap forces' derivative in this backend's increments:
+:meth:`ReferenceSystem.normal_total`, :meth:`ReferenceSystem.strap_gradient`).
 ``SolveSettings.q0`` (reported coordinates) is a warm start.
 
 Supports
@@ -138,19 +142,20 @@ with ``G = [e_x, Rx(a) e_y, Rx(a) Ry(b) e_z]``; they equal these moments only wh
 
 Solver
 ------
-``settings.load_steps`` equal load steps ``t = s/N``; per step, Newton iterations until
-``|g_free| <= abs_tol`` or ``|g_free| <= rel_tol * |g_free|_first`` (2-norm over the
-free increments, mixed N and N*m; "first" = at the start of the load step), at most
-``max_iterations`` per step. Linear solves with SciPy (``splu`` or ``spsolve``, or
-``dense``). Backtracking line search (halving, at most 30 times): a step is accepted when
-the energy decreases by the Armijo condition (``c = 1e-4``, if the step is a descent
-direction) or the residual norm decreases (with a contact brace: the Armijo condition only,
-or a smaller residual where the potentials agree to 1e-13 relative); an element inversion
-(:class:`exutorso.mechanics.tissue.InvertedElementError`) or a non-finite value also halves the
-step. Without the line search the full step is taken unless it inverts an element. A
-step that fails (no acceptable step length, singular tangent, or ``max_iterations``)
-ends the solve with ``converged=False`` at the last state, ``engine["load_factor"]``
-the last converged load factor and ``engine["message"]`` saying why.
+The Newton driver both engines share (:class:`exutorso.solve.newton.NewtonSolver`) on this
+backend's own residual, tangent and retraction (:class:`ReferenceProblem`): ``settings.load_steps``
+equal load steps ``t = s/N`` that are not cut (a step that fails ends the solve with
+``converged=False`` at the last equilibrium, diagnosed; ``engine["load_factor"]`` the last
+converged load factor and ``engine["message"]`` saying why); per step, Newton iterations until
+``|g_free| <= abs_tol`` or ``|g_free| <= rel_tol * r_ref`` (2-norm over the free
+increments, mixed N and N*m), at most ``max_iterations`` per step. Linear solves with
+SciPy (``splu`` or ``spsolve``, or ``dense``), every iteration. Backtracking line search
+(halving, at most 30 times): Armijo's condition on the potential (``c = 1e-4``; with
+Coulomb friction the Tresca potential frozen at the iterate), or a smaller residual where
+the potentials agree to rounding; an element inversion
+(:class:`exutorso.mechanics.tissue.InvertedElementError`) or a non-finite value also halves
+the step. Without the line search (``line_search = False``) the full step is taken unless
+it inverts an element.
 """
 
 from __future__ import annotations
@@ -853,6 +858,86 @@ def tangent_free(model, eq: Equilibrium) -> tuple[sp.csr_matrix, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------- engine
+class ReferenceProblem:
+    """This engine's static problem for :class:`exutorso.solve.newton.NewtonSolver`: the
+    gradient and tangent of :class:`ReferenceSystem` on the free increments, its retraction
+    as the state update, the potential as the merit, its own direct solves, and the contact
+    brace's friction history and force target."""
+
+    def __init__(self, sysm: ReferenceSystem, direct_solve):
+        from exutorso.solve import newton
+
+        self._newton = newton
+        self.sysm = sysm
+        self.model = sysm.model
+        self.free = sysm.free
+        self.contact = sysm.contact
+        self.symmetric = self.contact is None or not self.contact.coulomb
+        self._direct = direct_solve
+
+    def residual(self, s, t):
+        try:
+            g = self.sysm.gradient(s, t)
+        except InvertedElementError as err:
+            raise self._newton.Inadmissible(str(err), inverted=True) from None
+        return -g[self.free]
+
+    def tangent(self, s, t):
+        return self.sysm.tangent_free(s, t)
+
+    def frozen_tangent(self, K, s, t):
+        return K if self.symmetric else self.sysm.tangent_free(s, t, frozen=True)
+
+    def merit(self, s, t, scale=False):
+        E = self.sysm.energy(s, t)
+        return (E, max(abs(E), 1.0)) if scale else E
+
+    def before_line_search(self, s, t):
+        if self.contact is not None and self.contact.coulomb:  # the merit: thresholds and planes of s
+            self.contact.freeze(self.sysm.pair_points(s), t)
+
+    def advance(self, s, dx, alpha):
+        delta = np.zeros(self.sysm.ndof)
+        delta[self.free] = alpha * dx
+        return self.sysm.retract(s, delta)
+
+    def predict(self, prev, s, t_done, t):
+        return None
+
+    def direct_solve(self, K, rhs):
+        return self._direct(K, rhs)
+
+    def accept_load_step(self, s, t, solve_step, record):
+        if self.contact is None:
+            return True, s, "", 0
+        return self._newton.accept_contact_step(self, self.sysm.pair_points, s, t, solve_step, record)
+
+    def iteration_record(self, s, t):
+        return {} if self.contact is None else self.contact.progress(self.sysm.pair_points(s), t)
+
+    def force_error(self, s, t, target):
+        return self.sysm.normal_total(s, t)[0] - target
+
+    def force_rows(self, s, t):
+        return self.sysm.normal_total(s, t)[1][self.free], self.sysm.strap_gradient(s, t)[self.free]
+
+    def history(self):
+        return self.contact.copy_history() if self.contact is not None else None
+
+    def set_history(self, h):
+        if self.contact is not None and h is not None:
+            self.contact.set_history(h)
+
+    def tissue_nodes(self, s):
+        return self.sysm.nodes(s) if self.model.tissue is not None else None
+
+    def rest(self):
+        return self.sysm.rest_state()
+
+    def check_interrupted(self):
+        pass
+
+
 class ReferenceEngine:
     """Independent static solver (module docstring). Options: ``line_search`` (bool),
     ``linear_solver`` in ``{"splu", "spsolve", "dense"}``."""
@@ -893,108 +978,63 @@ class ReferenceEngine:
         return spla.splu(K.tocsc()).solve(rhs)
 
     def solve(self, model, settings: SolveSettings | None = None) -> Equilibrium:
+        """Static equilibrium by the shared Newton driver (:class:`exutorso.solve.newton.NewtonSolver`)
+        on this engine's own residual, tangent and state update (:class:`ReferenceProblem`):
+        plain Newton (a direct solve of the tangent every iteration, ``linear_solver``), the
+        potential's Armijo line search (``line_search = False``: full steps), equal load
+        steps that are not cut (a failed step ends the solve, diagnosed)."""
+        from exutorso.solve import newton
+
         settings = settings or SolveSettings()
         if settings.load_steps < 1 or settings.max_iterations < 0:
             raise ValueError(f"reference engine: load_steps = {settings.load_steps} must be >= 1 and "
                              f"max_iterations = {settings.max_iterations} >= 0")
-        tm = {"assemble_s": 0.0, "linear_solve_s": 0.0, "line_search_s": 0.0}
         t0 = time.perf_counter()
         sysm = self.build(model)
         s = sysm.rest_state() if settings.q0 is None else sysm.state_from_coordinates(settings.q0)
-        tm["engine_build_s"] = time.perf_counter() - t0
+        tm = {"engine_build_s": time.perf_counter() - t0}
         free = sysm.free
-        t_solve = time.perf_counter()
-        log = {"residuals": [], "step_lengths": [], "step_norms": [], "history": [], "reason": ""}
-        iters, ok, message, t_done = 0, True, "", 0.0
         contact = sysm.contact
-        fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
         if contact is not None and not contact.continuing:  # a new put-on: anchors at the skin, no friction
             contact.reset(sysm.pair_points(s))
-        first = (s, contact.copy_history() if contact is not None else None)
-        accepted = [(s, 0.0)]  # the last two equilibria of the path (for the load-path diagnosis)
-        path: list = []  # every accepted equilibrium (state, load factor, friction state it was solved as)
-        for step in range(1, settings.load_steps + 1):
-            t = step / settings.load_steps
-            saved = contact.copy_history() if contact is not None else None
-            ok, s_new, it, why = self._load_step(sysm, s, t, settings, tm, log)
-            iters += it
-            if ok and contact is not None and contact.coulomb:  # slipping anchors onto their cones
-                fixed_point["solved_history"] = contact.copy_history()
-                fixed_point["anchor_change_m"].append(contact.return_map(sysm.pair_points(s_new), t))
-            elif ok and contact is not None:
-                ok, s_new, why, it = self._coulomb(sysm, s_new, t, settings, tm, log, fixed_point)
-                iters += it
-                if not ok and "did not settle" in why:
-                    log["reason"] = "contact_not_settled"
-            if not ok:  # the solve ends at the last equilibrium of the path (not the failed iterate)
-                message = f"load step {step}: {why}; stopped at load factor {t_done:.6g}"
-                if saved is not None:
-                    contact.set_history(saved)
-                break
-            s, t_done = s_new, t
-            accepted = [accepted[-1], (s, t)]
-            path.append((s, t, fixed_point.get("solved_history") if contact is not None else None))
-        if ok and contact is not None and contact.target_N is not None:
-            # the force target in the Newton system, from the put-on's equilibrium (as the Exudyn backend)
-            if not contact.coulomb:
-                raise ValueError("reference engine: a force target in the Newton system needs friction_law = "
-                                 "'coulomb'")
-            from exutorso.solve import bordered
-
-            T_start = contact.strap_tension
-            N_put_on = sysm.normal_total(s, 1.0)[0]
-            reached = N_put_on
-            for goal in bordered.targets(N_put_on, contact.target_N):
-                T_from = contact.strap_tension
-                ok, s_new, it, why = self._load_step(sysm, s, 1.0, settings, tm, log, target=goal)
-                iters += it
-                if not ok:
-                    contact.set_strap_tension(T_from)
-                    break
-                fixed_point["solved_history"] = contact.copy_history()
-                fixed_point["anchor_change_m"].append(contact.return_map(sysm.pair_points(s_new), 1.0))
-                s, reached = s_new, goal
-                path[-1] = (s, 1.0, fixed_point["solved_history"])
-                log.pop("last_tangent", None)  # (the bordered phase's: not the frozen tangent at s)
-            if not ok:
-                log["reason"] = "target_force_not_reached" if log["reason"] in (
-                    "", "stagnation", "shrinking_steps", "iteration_limit") else log["reason"]
-                message = (f"force target {contact.target_N:g} N: {why} (on the way to {goal:.4g} N); the last "
-                           f"equilibrium reached carries {reached:.4g} N at {contact.strap_tension:.4g} N strap "
-                           f"tension (the put-on: {N_put_on:.4g} N at {T_start:.4g} N)")
+        if contact is not None and contact.target_N is not None and not contact.coulomb:
+            raise ValueError("reference engine: a force target in the Newton system needs friction_law = 'coulomb'")
+        problem = ReferenceProblem(sysm, self._solve_linear)
+        options = newton.NewtonOptions(abs_tol=settings.abs_tol, rel_tol=settings.rel_tol,
+                                       max_iterations=settings.max_iterations,
+                                       line_search="energy" if self.line_search else "none", reuse=False,
+                                       adaptive=False)
+        t_solve = time.perf_counter()
+        out = newton.NewtonSolver(options).solve(problem, s, settings.load_steps, warm=settings.q0 is not None)
         tm["solve_s"] = time.perf_counter() - t_solve
-        diag: dict = {}
-        if ok:
-            t0 = time.perf_counter()
-            diag["final_stability"], unstable = self._final_stability(sysm, first, path, log.get("last_tangent"))
-            tm["final_stability_s"] = time.perf_counter() - t0
-            if unstable is not None:
-                ok = False
-                message = diag["final_stability"].pop("message")
-                s, t_done, hist = unstable
-                if contact is not None and hist is not None:
-                    contact.set_history(hist)
-                log["reason"] = "limit_point"
-                accepted = [(first[0], 0.0), (s, t_done)] if t_done > 0 else [(first[0], 0.0)]
-                t = t_done
-        if not ok:
-            t0 = time.perf_counter()
-            diag.update(self._diagnose(sysm, first, accepted, t, log["reason"] or "iteration_limit", log))
-            message += diag.pop("message")
-            tm["diagnosis_s"] = time.perf_counter() - t0
-
+        tm.update(out.pop("timings"))
+        s, ok = out.pop("x"), out["converged"]
+        held = out.pop("preconditioner", None)
+        if held is not None:
+            held.release()
+        out.pop("final_tangent", None)
         ta = time.perf_counter()
         g_final = sysm.gradient(s, 1.0)  # the residual at the full load (reactions)
-        tm["assemble_s"] += time.perf_counter() - ta
+        tm["assemble_s"] = time.perf_counter() - ta
         reactions = [
             {"bone": model.bone_names[b], "dof": ["ux", "uy", "uz", "mx", "my", "mz"][c], "value": float(g_final[6 * b + c])}
             for b, c in sysm.reaction_dofs()
         ]
+        # per load step: the residual norms, step lengths and step norms of its iterations
+        log: dict = {"residuals": [], "step_lengths": [], "step_norms": []}
+        for h in out["history"]:
+            if h["iteration"] == 0:
+                log["residuals"].append([h["residual"]])
+                log["step_lengths"].append([])
+                log["step_norms"].append([])
+            else:
+                log["residuals"][-1].append(h["residual"])
+                log["step_lengths"][-1].append(h["step_length"])
+                log["step_norms"][-1].append(h["step_norm"])
         extra = {}
         if contact is not None:
             extra = {"brace_pose": (s.bp.copy(), s.bR.copy()), "contact_points": sysm.pair_points(s),
-                     "contact_history": contact.copy_history(), "contact_fixed_point": fixed_point,
-                     "strap_tension_N": float(contact.strap_tension)}
+                     "contact_history": contact.copy_history(), "strap_tension_N": float(contact.strap_tension)}
         return Equilibrium(
             q=sysm.coordinates(s),
             position=s.pos.copy(),
@@ -1002,249 +1042,12 @@ class ReferenceEngine:
             nodes=sysm.nodes(s) if model.tissue is not None else None,
             reactions=reactions,
             converged=ok,
-            newton_iterations=iters,
+            newton_iterations=out.pop("iterations"),
             residual_norm=float(np.linalg.norm(g_final[free])),
             timings=tm,
-            engine={
-                "backend": self.name,
-                **log,
-                "load_factor": t_done,
-                "message": message,
-                "status": "converged" if ok else "failed",
-                "reason": "" if ok else diag.pop("reason"),
-                "history": log["history"],
-                "adaptive_recoveries": 0,
-                **diag,
-                "gradient": g_final,
-                "free": free,
-                "state": s,
-                "system": sysm,
-                **extra,
-            },
+            engine={"backend": self.name, **log, **out, "gradient": g_final, "free": free, "state": s,
+                    "system": sysm, **extra},
         )
-
-    def _final_stability(self, sysm: ReferenceSystem, first, path: list, last_tangent=None):
-        """The inertia of the tangent at the equilibrium reached, and where a path that ends
-        unstable lost its stability (:func:`exutorso.solve.loadpath.final_stability`, the same
-        check as the Exudyn backend's, on this engine's tangent). At the end point the
-        tangent of the last Newton iteration of the last load step is factorised
-        (``last_tangent = (K, t)``; this engine's assembly is slow, and that iterate is within
-        one converged Newton step of the equilibrium, far closer than any eigenvalue that
-        could change sign is to zero for a quadratically converging Newton); the
-        equilibria the bisection visits are assembled anew."""
-        from exutorso.solve import linalg, loadpath
-
-        contact = sysm.contact
-        end = path[-1][0] if path else None
-
-        coulomb = contact is not None and contact.coulomb
-
-        def count_negative(s, t, state):
-            if s is end and last_tangent is not None and last_tangent[1] == t and not coulomb:
-                return loadpath.count_negative(lambda: last_tangent[0], linalg.factorize)
-            return loadpath.count_negative(lambda: sysm.tangent_free(s, t, frozen=True), linalg.factorize, contact,
-                                           state)
-
-        monitor = loadpath.LoadPathMonitor(lambda *a: {})
-        monitor.start(first[0], 0.0, first[1])
-        return loadpath.final_stability(path, monitor, count_negative)
-
-    def _diagnose(self, sysm: ReferenceSystem, first, accepted, t_try: float, symptom: str, log: dict) -> dict:
-        """Why the load path stopped (the same diagnosis as the Exudyn backend's, on this
-        engine's tangent): the tangent's lowest eigenvalue at the last equilibrium against
-        rest, the worst and the least stable elements, the stiffness along the load on the
-        path's first and last two equilibria (:mod:`exutorso.solve.loadpath`), and the reason."""
-        from exutorso.solve import diagnosis, loadpath
-
-        model = sysm.model
-        contact = sysm.contact
-
-        def probe(s, t, state):
-            held = None
-            if state is not None:
-                held = contact.copy_history()
-                contact.set_history(state)
-            try:
-                h = 1e-4
-                lo, hi = max(0.0, t - h), t + h
-                f = -(sysm.gradient(s, hi)[sysm.free] - sysm.gradient(s, lo)[sysm.free]) / (hi - lo)
-                return loadpath.stiffness_probe(sysm.tangent_free(s, t, frozen=True), f, diagnosis_factorize)
-            finally:
-                if held is not None:
-                    contact.set_history(held)
-
-        from exutorso.solve import linalg
-
-        def diagnosis_factorize(K):
-            return linalg.factorize(K)
-
-        monitor = loadpath.LoadPathMonitor(probe, dead_load=contact is None)
-        monitor.start(first[0], 0.0, first[1])
-        monitor.active = True
-        monitor._probe(first[0], 0.0, first[1])
-        for st, tp in accepted:
-            if tp > 0.0:
-                monitor._probe(st, tp)
-        s_done, t_done = accepted[-1]
-        found = monitor.limit(t_done, t_try)
-        K = sysm.tangent_free(s_done, t_done, frozen=True)
-        K0 = sysm.tangent_free(first[0], 0.0, frozen=True)
-        stab = diagnosis.stability(model, sysm.free, K, K0, diagnosis_factorize)
-        nodes = sysm.nodes(s_done) if model.tissue is not None else None
-        mat = diagnosis.element_stability(model, nodes) if nodes is not None else {}
-        reason = diagnosis.classify(found[0] if found else symptom, stab, mat, 0, predicted=bool(found))
-        worst = diagnosis.worst_elements(model, nodes) if nodes is not None else []
-        return {"reason": reason, "message": f" ({found[1]})" if found else "", "stability": stab,
-                "worst_elements": worst, "material_stability": mat, "load_path": monitor.record()}
-
-    def _load_step(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict,
-                   target: float | None = None):
-        """Newton iterations at load factor ``t`` from ``s``: ``(ok, state, iterations, why)``;
-        ``log["reason"]`` gets the failure's code (:data:`exutorso.solve.diagnosis.CAUSES`).
-        ``target``: the force target as one more equation and the strap tension as one more
-        unknown (bordered; the tension takes its whole Newton step, the increments are
-        searched on the potential at the new tension), as the Exudyn backend."""
-        from exutorso.solve.loadpath import STALL_WINDOW
-
-        free = sysm.free
-        C = sysm.contact
-        bordered = target is not None
-        ta = time.perf_counter()
-        g = sysm.gradient(s, t)
-        tm["assemble_s"] += time.perf_counter() - ta
-        h = (sysm.normal_total(s, t)[0] - target) if bordered else 0.0
-        r = float(np.hypot(np.linalg.norm(g[free]), h))
-        r_first = r
-        hist, alph, stp = [r], [], []
-        log["residuals"].append(hist)
-        log["step_lengths"].append(alph)
-        log["step_norms"].append(stp)
-        log["history"].append({"load_factor": t, "iteration": 0, "residual": r, "step_length": None})
-        it = 0
-
-        def fail(reason, why):
-            log["reason"] = reason
-            return False, s, it, why
-
-        while not (r <= settings.abs_tol or r <= settings.rel_tol * r_first):
-            if it >= settings.max_iterations:
-                return fail("iteration_limit", f"no convergence in {it} iterations (residual {r:.3e})")
-            if not np.isfinite(r):
-                return fail("non_finite", "non-finite residual")
-            if it >= STALL_WINDOW and min(hist[-STALL_WINDOW:]) > 0.5 * min(hist[:-STALL_WINDOW]):
-                return fail("stagnation", f"the residual stagnates at {r:.3e} (its best value did not halve in the "
-                                          f"last {STALL_WINDOW} iterations: {min(hist):.3e})")
-            ta = time.perf_counter()
-            K = sysm.tangent_free(s, t)
-            tm["assemble_s"] += time.perf_counter() - ta
-            log["last_tangent"] = (K, t)
-            ta = time.perf_counter()
-            try:
-                if bordered:  # K dF + b dT = -g, c . dF = -h
-                    _, c = sysm.normal_total(s, t)
-                    b = sysm.strap_gradient(s, t)[free]
-                    X = self._solve_linear(K, np.stack([-g[free], b], axis=1))
-                    x1, x2 = X[:, 0], X[:, 1]
-                    cx2 = float(c[free] @ x2)
-                    if not (np.isfinite(cx2) and cx2 != 0.0):
-                        return fail("target_force_not_reached", "the total normal force does not depend on the "
-                                                                "strap tension (no skin node touches the brace)")
-                    from exutorso.solve.bordered import safe_tension_step
-
-                    dT = safe_tension_step(C.strap_tension, (float(c[free] @ x1) + h) / cx2)
-                    dF = x1 - x2 * dT
-                    T_new = C.strap_tension + dT
-                    C.set_strap_tension(T_new)
-                else:
-                    dF = self._solve_linear(K, -g[free])
-            except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
-                return fail("singular_tangent", f"linear solve failed ({exc})")
-            tm["linear_solve_s"] += time.perf_counter() - ta
-            if not np.all(np.isfinite(dF)):
-                return fail("singular_tangent", "singular tangent (non-finite Newton step)")
-            delta = np.zeros(sysm.ndof)
-            delta[free] = dF
-            ta = time.perf_counter()
-            g_at = sysm.gradient(s, t) if bordered else g  # the gradient at the new tension
-            accepted = self._line_search(sysm, s, t, g_at, r, delta, target)
-            tm["line_search_s"] += time.perf_counter() - ta
-            it += 1
-            if accepted is None:
-                return fail("shrinking_steps", f"line search found no acceptable step (residual {r:.3e})")
-            s, g, r, alpha = accepted
-            rec = {"load_factor": t, "iteration": it, "residual": r, "step_length": alpha}
-            if bordered:
-                h = sysm.normal_total(s, t)[0] - target
-                r = float(np.hypot(r, h))
-                rec.update(residual=r, phase="force_target", strap_tension_N=float(C.strap_tension),
-                           force_error_N=float(h))
-            log["history"].append(rec)
-            hist.append(r)
-            alph.append(alpha)
-            stp.append(float(np.linalg.norm(alpha * dF)))
-        return True, s, it, ""
-
-    def _coulomb(self, sysm: ReferenceSystem, s: State, t: float, settings: SolveSettings, tm: dict, log: dict,
-                 record: dict, max_rounds: int = 40, rel_tol: float = 1e-3):
-        """Coulomb friction in the load step at ``t`` as successive Tresca problems
-        (:mod:`exutorso.mechanics.contact`): with the step's anchors kept, set the thresholds to ``mu N``
-        of the state and solve the step again, until they change by at most ``rel_tol`` of the
-        largest (plus 1 nN); the thresholds the state was solved with are then kept and the
-        anchors return-mapped. Returns ``(ok, state, why, iterations)``."""
-        contact = sysm.contact
-        its = 0
-        for k in range(1, max_rounds + 1):
-            before = contact.copy_history()
-            ch = contact.update_thresholds(sysm.pair_points(s), t)
-            record["threshold_change_N"].append(ch["threshold_change_N"])
-            if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9:
-                contact.set_history(before)
-                record["solved_history"] = contact.copy_history()  # the Tresca problem of the equilibrium
-                record["anchor_change_m"].append(contact.return_map(sysm.pair_points(s), t))
-                return True, s, "", its
-            ok, s, it, why = self._load_step(sysm, s, t, settings, tm, log)
-            its += it
-            record["rounds"] += 1
-            if not ok:
-                return False, s, f"friction round {k}: {why}", its
-        return False, s, (f"friction did not settle in {max_rounds} rounds (threshold change "
-                          f"{record['threshold_change_N'][-1]:.3g} N)"), its
-
-    def _line_search(self, sysm: ReferenceSystem, s: State, t: float, g: np.ndarray, r: float, delta: np.ndarray,
-                     target: float | None = None):
-        """``(state, gradient, residual, alpha)`` of an acceptable step, or None (``target``: a
-        bordered step, whose residual ``r`` holds the force error, so only the potential decides).
-
-        With a contact brace only the potential decides (Armijo; below the rounding of the
-        potential a smaller residual): a load step of the put-on minimises it, and a
-        decrease of the residual alone can step over the contact's narrow regularisation
-        zones to a far point of the same residual."""
-        slope = float(g @ delta)
-        contact = sysm.contact is not None
-        if contact and sysm.contact.coulomb:  # the merit: thresholds and tangent planes of this iterate
-            sysm.contact.freeze(sysm.pair_points(s), t)
-        E0 = None
-        alpha = 1.0
-        for _ in range(31):
-            try:
-                s1 = sysm.retract(s, alpha * delta)
-                g1 = sysm.gradient(s1, t)
-                r1 = float(np.linalg.norm(g1[sysm.free]))
-                if not np.isfinite(r1):
-                    raise FloatingPointError
-                if not self.line_search or (r1 < r and not contact):
-                    return s1, g1, r1, alpha
-                if slope < 0 or contact:
-                    if E0 is None:
-                        E0 = sysm.energy(s, t)
-                    E1 = sysm.energy(s1, t)
-                    if np.isfinite(E1) and (E1 <= E0 + 1e-4 * alpha * slope
-                                            or (contact and abs(E1 - E0) <= 1e-13 * max(abs(E0), 1.0) and r1 < r)):
-                        return s1, g1, r1, alpha
-            except (InvertedElementError, FloatingPointError):
-                pass
-            alpha *= 0.5
-        return None
 
     def linearize(self, model, eq: Equilibrium, par):
         """:class:`exutorso.solve.linearization.Linearization` on the free increments at ``eq``:

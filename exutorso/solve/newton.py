@@ -1,0 +1,730 @@
+"""One Newton solver for every engine backend: a static problem's load path, line search,
+convergence tests, failure diagnosis, factorisation reuse and inexact solves.
+
+An engine backend states its problem as a :class:`StaticProblem` (residual, tangent, merit,
+state update, and the contact brace's hooks) and :class:`NewtonSolver` solves it. The
+residuals and tangents stay the engines' own (Exudyn's assembly against the reference
+backend's), so that comparing the engines still compares two independent assemblies; the
+driver on top is shared and tested on its own (``tests/test_newton.py``, toy problems).
+Modelled on DOLFINx's ``NewtonSolver`` over a ``NonlinearProblem``.
+
+The algorithm (docs/theory.md, "Static equilibrium and the Newton solver"):
+
+* **load path**: ``load_steps`` equal steps of the load factor ``t``; a step that fails is
+  retried with a quarter of the increment and the increment doubles again after a success
+  (as Exudyn's ``adaptiveStep``), down to ``1/4^max_cuts`` of a step; a later step starts
+  from the secant predictor of the last two equilibria when the problem gives one; a warm
+  start (``x0`` given) takes the full load at once;
+* **convergence** per load step, as Exudyn's Newton: ``|r| <= abs_tol`` or ``|r| <= rel_tol
+  r_ref`` (2-norm; ``r_ref`` the larger of the residual at the start of the step and after
+  its first iteration), at most ``max_iterations`` iterations;
+* **line search**: Armijo's rule on the problem's merit (the total potential; with Coulomb
+  friction the Tresca potential frozen at the iterate) with halvings, or, without a merit
+  (``line_search = "residual"``), the full step unless the residual grows more than
+  ``max_growth`` times;
+* **linear solves**: with ``reuse``, conjugate gradients (GMRES for a non-symmetric
+  tangent) preconditioned with a factorisation of an earlier tangent (its symmetric frozen
+  part), renewed when the Krylov solve gets slow (Eisenstat-Walker forcing terms, at most
+  :data:`ETA_MAX`); without, a direct solve each iteration (the problem's own, when it has
+  one);
+* **failure**, detected early: stagnation, shrinking steps, inverted elements on every
+  trial, a tangent that does not factorise, a non-finite residual; the load path ends after
+  ``max_cuts`` cuts at one load factor or when the path monitor predicts a limit point;
+  a failed solve is diagnosed at its last equilibrium (:mod:`exutorso.solve.diagnosis`);
+* **contact brace**: after each converged load step the friction history advances
+  (:meth:`StaticProblem.accept_load_step`: the return mapping, or the former Tresca
+  rounds); with a force target the strap tension is one more unknown (the bordered system
+  of :mod:`exutorso.solve.bordered`), as a phase at the full put-on.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from . import bordered, diagnosis, linalg, loadpath
+
+#: Largest relative residual of an inexact Newton step (``reuse``): a PCG iteration costs
+#: a few percent of a Newton iteration on the torso, so the linear solves are kept tight.
+ETA_MAX = 1e-4
+#: Failure detection: a load step stagnates when the best residual of its last
+#: ``STALL_WINDOW`` iterations is not below half the best one before them (an oscillating
+#: residual that still makes progress goes on); the steps shrink when ``SHRINK_COUNT``
+#: consecutive iterations needed a line-search factor of at most ``SHRINK_ALPHA``; the load
+#: path stops after ``MAX_CUTS`` consecutive cuts of the load increment at one load factor
+#: (a limit point, not a hard step). Reference: the StVK limit point at 36 % of 250 N took
+#: 758 iterations to give up before these checks.
+STALL_WINDOW = loadpath.STALL_WINDOW
+SHRINK_ALPHA = 1.0 / 16.0
+SHRINK_COUNT = 3
+MAX_CUTS = 5
+#: Newton step acceptance: Armijo on the merit (the potential), the residual-growth rule, or
+#: none (full Newton steps, unless the trial state is refused or not finite).
+LINE_SEARCHES = ("energy", "residual", "none")
+
+
+def _norm(v) -> float:
+    """The 2-norm, ``inf`` for a vector that overflows or is not finite (a diverging trial)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        e = float(np.linalg.norm(v))
+    return e if np.isfinite(e) else np.inf
+
+
+class Inadmissible(Exception):
+    """A trial state the problem refuses (inverted tissue elements, a joint rotation a plugin
+    cannot take): the line search shortens the step. ``inverted``: it was element inversion."""
+
+    def __init__(self, why: str, inverted: bool = False):
+        super().__init__(why)
+        self.inverted = inverted
+
+
+class StaticProblem:
+    """What :class:`NewtonSolver` needs of a static problem ``r(x, t) = 0`` (``t`` the load
+    factor). ``x`` is the problem's state (a vector, or a state object with its own update),
+    vectors are on the free unknowns. An engine subclasses it; the defaults are those of a
+    problem without a contact brace.
+
+    Attributes: ``contact`` (the :class:`exutorso.mechanics.contact.BraceContact` or None),
+    ``symmetric`` (the tangent; False for Coulomb friction), ``model`` (for the diagnosis),
+    ``free`` (the free coordinates' indices, for the diagnosis)."""
+
+    contact = None
+    symmetric = True
+    model = None
+    free = None
+
+    def residual(self, x, t: float) -> np.ndarray:
+        """``r = -dPi/dx`` on the free unknowns; raises :class:`Inadmissible` for a state it refuses."""
+        raise NotImplementedError
+
+    def tangent(self, x, t: float):
+        """``K = -dr/dx`` (sparse)."""
+        raise NotImplementedError
+
+    def frozen_tangent(self, K, x, t: float):
+        """The symmetric matrix to factorise as the preconditioner and whose inertia the
+        stability checks count (with Coulomb friction: the Tresca problem frozen at ``x``)."""
+        return K
+
+    def merit(self, x, t: float, scale: bool = False):
+        """The potential whose gradient is ``-r`` (``scale``: ``(value, sum of the magnitudes of
+        its terms)``), or None: no merit, the residual-growth rule decides."""
+        return None
+
+    def before_line_search(self, x, t: float) -> None:
+        """Called at each iterate before its line search (Coulomb: freeze the merit there)."""
+
+    def advance(self, x, dx: np.ndarray, alpha: float):
+        """The state ``x + alpha dx``."""
+        raise NotImplementedError
+
+    def predict(self, prev, x, t_done: float, t: float):
+        """A start for the load step to ``t`` from the equilibria ``prev = (x_prev, t_prev)``
+        and ``(x, t_done)``, or None (start at ``x``)."""
+        return None
+
+    def direct_solve(self, K, rhs: np.ndarray) -> np.ndarray | None:
+        """The problem's own direct solve of ``K dx = rhs`` for ``reuse = False`` (None: the
+        driver's)."""
+        return None
+
+    def accept_load_step(self, x, t: float, solve_step: Callable, record: dict):
+        """After a converged load step: advance the contact's friction history. Returns
+        ``(ok, x, why, iterations)`` (the Tresca rounds may re-solve the step)."""
+        return True, x, "", 0
+
+    def iteration_record(self, x, t: float) -> dict:
+        """What an iteration's history record shows of the problem (the contact's progress)."""
+        return {}
+
+    # force target (a contact brace): the strap tension one more unknown
+    def force_error(self, x, t: float, target: float) -> float:
+        raise NotImplementedError
+
+    def force_rows(self, x, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(c, b)``: the total normal force's gradient and ``-dr/dT`` on the free unknowns."""
+        raise NotImplementedError
+
+    # the friction history, saved with each equilibrium of the path
+    def history(self):
+        return None
+
+    def set_history(self, h) -> None:
+        pass
+
+    # diagnosis of a failed solve
+    def tissue_nodes(self, x):
+        return None
+
+    def rest(self):
+        """The state at rest (the tangent there is the diagnosis's reference)."""
+        raise NotImplementedError
+
+    def check_interrupted(self) -> None:
+        """Raise if a signal arrived whose exception a user function swallowed."""
+
+
+@dataclass
+class NewtonOptions:
+    """The driver's options (see the module docstring)."""
+
+    abs_tol: float = 1e-9
+    rel_tol: float = 1e-10
+    max_iterations: int = 25
+    line_search: str = "energy"
+    max_halvings: int = 30
+    max_growth: float = 10.0
+    max_load_steps: int = 200
+    max_cuts: int = MAX_CUTS
+    reuse: bool = True
+    linear_solver: str = "auto"
+    factor_precision: str = "single"
+    pcg_max_iterations: int = 30
+    reproducible: bool = True
+    path_monitor: str = "auto"
+    adaptive: bool = True  # cut failed load steps (False: a failed step ends the path)
+
+    def __post_init__(self):
+        if self.line_search not in LINE_SEARCHES:
+            raise ValueError(f"newton: line_search = {self.line_search!r}; valid: "
+                             + ", ".join(repr(x) for x in LINE_SEARCHES))
+        if self.path_monitor not in ("auto", "always", "off"):
+            raise ValueError(f"newton: path_monitor = {self.path_monitor!r}; valid: 'auto', 'always', 'off'")
+
+
+class _Linear:
+    """The Newton steps' linear solves: factorisation reuse and Krylov solves, or direct."""
+
+    def __init__(self, problem: StaticProblem, o: NewtonOptions, tm: dict):
+        self.p, self.o, self.tm = problem, o, tm
+        precision = o.factor_precision if o.reuse else "double"
+        self.solver = linalg.Solver(o.linear_solver, precision, o.reproducible)
+        self.F = None
+        self.aged = True
+        self.factorizations = 0
+        self.used: dict[str, int] = {}
+        self.skipped: dict[str, str] = {}
+        self.kry = {"solves": 0, "iterations": 0, "refused": 0, "precision": precision, "direct": 0}
+
+    def factorize(self, K):
+        t1 = time.perf_counter()
+        F = self.solver.factorize(K)
+        self.tm["factorize_s"] += time.perf_counter() - t1
+        self.factorizations += 1
+        self.used[F.solver] = self.used.get(F.solver, 0) + 1
+        self.skipped.update({k: v for k, v in F.info["skipped"]})
+        self.F, self.aged = F, False
+        if not self.kry["precision"].endswith("fell short)"):
+            self.kry["precision"] = F.info["precision"]
+        return F
+
+    def _krylov(self, K, rhs, eta):
+        t0 = time.perf_counter()
+        method = linalg.pcg if self.p.symmetric else linalg.gmres
+        x, its = method(K, rhs, self.F.solve, eta, self.o.pcg_max_iterations)
+        self.tm["krylov_s"] += time.perf_counter() - t0
+        self.kry["iterations"] += its
+        self.kry["solves" if x is not None else "refused"] += 1
+        # the preconditioner only ages: once a step needs more than half the iterations
+        # allowed, the next one factorises
+        self.aged = x is None or its > self.o.pcg_max_iterations // 2
+        return x
+
+    def _direct(self, K, rhs):
+        t0 = time.perf_counter()
+        dx = self.p.direct_solve(K, rhs)
+        if dx is None:
+            dx = linalg.solve_unsymmetric(K, rhs) if not self.p.symmetric else self.factorize(K).solve(rhs)
+        self.tm["linear_solve_s"] += time.perf_counter() - t0
+        return dx
+
+    def step(self, K, rhs, eta, Ks: Callable):
+        """``K^-1 rhs``: ``(dx, why)``, ``dx = None`` if ``K`` could not be factorised."""
+        try:
+            if not self.o.reuse:
+                self.kry["direct"] += 1
+                return self._direct(K, rhs), ""
+            if self.F is not None and not self.aged:
+                dx = self._krylov(K, rhs, eta)
+                if dx is not None:
+                    return dx, ""
+            self.factorize(Ks())
+            dx = self._krylov(K, rhs, eta)
+            if dx is None and self.F.info["precision"] == "single":
+                # not a good enough preconditioner in single precision: double from here on
+                self.solver.close()
+                self.solver = linalg.Solver(self.o.linear_solver, "double", self.o.reproducible)
+                self.kry["precision"] = "double (single fell short)"
+                self.factorize(Ks())
+                dx = self._krylov(K, rhs, eta)
+            if dx is None:  # K not positive definite (or not symmetric): the exact solve
+                self.kry["direct"] += 1
+                t0 = time.perf_counter()
+                dx = self.F.solve(rhs) if self.p.symmetric else linalg.solve_unsymmetric(K, rhs)
+                self.tm["linear_solve_s"] += time.perf_counter() - t0
+            return dx, ""
+        except (linalg.LinalgError, RuntimeError, ValueError, np.linalg.LinAlgError) as err:
+            return None, f"tangent not factorisable: {err}"
+
+    def record(self) -> dict:
+        return {"used": self.used, "skipped": self.skipped}
+
+    def krylov_record(self) -> dict:
+        k = self.kry
+        return {"reuse": self.o.reuse, "accepted": k["solves"], "refused": k["refused"],
+                "pcg_iterations": k["iterations"], "factor_precision": k["precision"], "direct_solves": k["direct"]}
+
+
+class _Silent:
+    """No progress bar (an engine passes its own: :class:`exutorso.report.progress.LoadSteps`)."""
+
+    def iteration(self, rec: dict) -> None:
+        pass
+
+    def steps_done(self, load_factor: float, residual: float) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class NewtonSolver:
+    """Solve a :class:`StaticProblem` along its load path (module docstring)."""
+
+    def __init__(self, options: NewtonOptions | None = None):
+        self.o = options or NewtonOptions()
+
+    # ------------------------------------------------------------------ one load step
+    def _step(self, p: StaticProblem, lin: _Linear, x0, t: float, target: float | None, st: dict):
+        """Newton at load factor ``t`` from ``x0``: ``(ok, x, iterations, residual, why)``;
+        ``target``: the force target as one more equation, the strap tension one more
+        unknown (the tension takes its whole step, ``x`` is searched on the merit at it)."""
+        o = self.o
+        x = x0
+        with_target = target is not None
+        C = p.contact
+        T = C.strap_tension if with_target else None
+        fail_info = st["failure"]
+
+        def residual(xs):
+            r = p.residual(xs, t)
+            e = _norm(r)
+            if with_target:
+                h_ = p.force_error(xs, t, target)
+                e = float(np.hypot(e, h_))
+            else:
+                h_ = 0.0
+            return r, (e if np.isfinite(e) else np.inf), h_
+
+        r, e, h = residual(x)
+        e_ref, e_prev = e, np.inf
+        st["step_residuals"] = [e]
+        eta = ETA_MAX
+        it, short = 0, 0
+        errs = [e]
+        st["history"].append({"load_factor": t, "iteration": 0, "residual": e, "step_length": None})
+        merit = (o.line_search == "energy" or C is not None) and o.line_search != "none"
+
+        def fail(reason, why):
+            fail_info["reason"] = reason
+            if with_target:
+                C.set_strap_tension(T)
+                fail_info["force_error_N"] = float(h)
+            return False, x, it, e, why
+
+        while True:
+            p.check_interrupted()
+            if it == 1:
+                e_ref = max(e_ref, e)
+            if e <= o.abs_tol or e <= o.rel_tol * e_ref:
+                return True, x, it, e, ""
+            if not np.isfinite(e):
+                return fail("non_finite", "non-finite residual")
+            if it >= o.max_iterations:
+                return fail("iteration_limit", f"{it} iterations without convergence (residual {e:.3e})")
+            if it >= STALL_WINDOW and min(errs[-STALL_WINDOW:]) > 0.5 * min(errs[:-STALL_WINDOW]):
+                return fail("stagnation", f"the residual stagnates at {e:.3e} (its best value did not halve "
+                                          f"in the last {STALL_WINDOW} iterations: {min(errs):.3e})")
+            if short >= SHRINK_COUNT:
+                return fail("shrinking_steps", f"{short} Newton steps in a row shortened to <= "
+                                               f"{SHRINK_ALPHA:g} by the line search (residual {e:.3e})")
+            t0 = time.perf_counter()
+            K = p.tangent(x, t)
+            st["tm"]["tangent_s"] += time.perf_counter() - t0
+            # inexact Newton: Eisenstat-Walker forcing term (choice 2, safeguarded), at most
+            # ETA_MAX, and no tighter than reaching the convergence tolerance needs
+            if it > 0:
+                eta_ew = 0.9 * (e / e_prev) ** 2
+                eta = min(ETA_MAX, max(eta_ew, 0.9 * eta**2 if 0.9 * eta**2 > 0.1 else 0.0))
+            tol = max(o.abs_tol, o.rel_tol * e_ref)
+            eta_k = max(1e-12, min(ETA_MAX, max(eta, 0.5 * tol / e)))
+            xk = x
+
+            def Ks():
+                return p.frozen_tangent(K, xk, t)
+
+            dx, why = lin.step(K, r, eta_k, Ks)
+            if dx is None:
+                return fail("singular_tangent", why)
+            if not np.all(np.isfinite(dx)):
+                return fail("singular_tangent", "singular tangent (non-finite Newton step)")
+            b = None
+            if with_target:  # K dx + b dT = r, c . dx = -h: block elimination with two solves
+                c, b = p.force_rows(x, t)
+                x2, why = lin.step(K, b, eta_k, Ks)
+                if x2 is None:
+                    return fail("singular_tangent", why)
+                cx2 = float(c @ x2)
+                if not (np.isfinite(cx2) and cx2 != 0.0):
+                    return fail("target_force_not_reached", "the total normal force does not depend on the strap "
+                                                            "tension (no skin node touches the brace)")
+                dT = bordered.safe_tension_step(T, (float(c @ dx) + h) / cx2)
+                dx = dx - x2 * dT
+                C.set_strap_tension(T + dT)
+            alpha = 1.0
+            p.before_line_search(x, t)
+            if merit:  # Armijo on the merit (each load step minimises it)
+                E0, E_scale = p.merit(x, t, scale=True)
+                # d(merit)/d(alpha) at 0 (r = -gradient; at the new tension r - b dT)
+                slope = -float(((r - b * dT) if with_target else r) @ dx)
+            n_inverted = 0
+            for _ in range(o.max_halvings + 1):
+                xn = p.advance(x, dx, alpha)
+                try:
+                    rn, en, hn = residual(xn)
+                except Inadmissible as err:  # the trial state is not admissible: shorten the step
+                    p.check_interrupted()
+                    rn, en, hn = None, np.inf, h
+                    if err.inverted:
+                        n_inverted += 1
+                        fail_info["n_inverted"] += 1
+                        if fail_info["inverted"] is None:
+                            fail_info["inverted"] = xn
+                    else:
+                        fail_info["refused"] = str(err)
+                if merit and np.isfinite(en):
+                    En = p.merit(xn, t)
+                    # below rounding of the merit, a smaller residual decides
+                    if En <= E0 + 1e-4 * alpha * slope or (abs(En - E0) <= 1e-13 * E_scale and en < e):
+                        break
+                elif not merit and (o.line_search == "none" and np.isfinite(en) or en <= o.max_growth * e):
+                    break
+                alpha *= 0.5
+                st["halvings"] += 1
+            else:
+                if n_inverted == o.max_halvings + 1:
+                    return fail("element_inversion", f"every trial step inverts tissue elements, down to "
+                                                     f"{alpha * 2:.2g} of the Newton step")
+                if merit:
+                    return fail("shrinking_steps", f"line search failed: no decrease of the potential along the "
+                                                   f"Newton step after {o.max_halvings} halvings (residual {e:.3e})")
+                return fail("shrinking_steps", f"backtracking failed: residual above {o.max_growth:g} x {e:.3e} "
+                                               f"after {o.max_halvings} halvings")
+            short = short + 1 if alpha <= SHRINK_ALPHA else 0
+            x, r, e, e_prev, h = xn, rn, en, e, hn
+            errs.append(e)
+            st["step_residuals"].append(e)
+            it += 1
+            rec = {"load_factor": t, "iteration": it, "residual": e, "step_length": alpha,
+                   "step_norm": alpha * _norm(dx)}
+            if with_target:
+                T = T + dT
+                rec.update(phase="force_target", strap_tension_N=float(T), force_error_N=float(h))
+            elif C is not None:
+                rec["phase"] = "put_on"
+            rec.update(p.iteration_record(x, t))
+            st["history"].append(rec)
+            st["bar"].iteration(rec)
+
+    # ------------------------------------------------------------------ the load path
+    def solve(self, p: StaticProblem, x0, load_steps: int, warm: bool = False, bar=None) -> dict:
+        """Solve ``p`` along its load path from ``x0`` (``warm``: a warm start, the full load at
+        once; ``bar``: a progress bar with ``iteration(record)``, ``steps_done(t, residual)``
+        and ``close()``). Returns a dict: ``converged``, ``status``, ``reason`` (a code of
+        :data:`exutorso.solve.diagnosis.CAUSES`), ``x``, ``load_factor``, ``iterations``,
+        ``message``, ``history`` (one record per Newton iteration), ``steps`` (one per
+        load-step attempt and force-target phase), ``adaptive_recoveries``,
+        ``contact_fixed_point``, ``factorizations``, ``line_search_halvings``,
+        ``linear_solver``, ``krylov``, ``timings``, ``preconditioner`` (the last
+        factorisation, held alive), ``final_tangent`` (no contact brace) and, for a failed
+        solve, the diagnosis (``stability``, ``worst_elements``, ``material_stability``);
+        ``load_path`` and ``final_stability`` when the monitor ran."""
+        o = self.o
+        tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
+        lin = _Linear(p, o, tm)
+        C = p.contact
+        st = {"history": [], "halvings": 0, "tm": tm, "step_residuals": [],
+              "failure": {"reason": "", "inverted": None, "refused": "", "n_inverted": 0},
+              "bar": bar or _Silent()}
+        failure = st["failure"]
+        steps: list[dict] = []
+        fixed_point: dict = {"rounds": 0, "threshold_change_N": [], "anchor_change_m": []}
+        iterations = 0
+        message = ""
+        x = x0
+        probe_solver = linalg.Solver(o.linear_solver, "double", o.reproducible)
+
+        def load_derivative(xp, tp):
+            h = 1e-4
+            lo, hi = max(0.0, tp - h), tp + h
+            return (p.residual(xp, hi) - p.residual(xp, lo)) / (hi - lo)
+
+        def path_probe(xp, tp, state):
+            """The stiffness along the load at an equilibrium (:func:`loadpath.stiffness_probe`):
+            the frozen tangent and ``dr/dt`` (a central difference: exact for dead loads)."""
+            held = None
+            if state is not None:  # the friction state of that point
+                held = p.history()
+                p.set_history(state)
+            try:
+                f = load_derivative(xp, tp)
+                t1 = time.perf_counter()
+                K = p.frozen_tangent(p.tangent(xp, tp), xp, tp)
+                tm["tangent_s"] += time.perf_counter() - t1
+                return loadpath.stiffness_probe(K, f, probe_solver.factorize)
+            finally:
+                if held is not None:
+                    p.set_history(held)
+
+        def solve_step(xs, ts):  # for the Tresca rounds
+            return self._step(p, lin, xs, ts, None, st)
+
+        monitor = loadpath.LoadPathMonitor(path_probe, always=o.path_monitor == "always", dead_load=C is None)
+        monitor.start(x, 0.0, p.history())
+        # the accepted equilibria of the path, with the friction state each was solved as
+        path: list[tuple[Any, float, Any]] = []
+        dt_max = 1.0 / max(1, load_steps)
+        t_done, dt = 0.0, (1.0 if warm else dt_max)
+        ok = True
+        cuts, recoveries = 0, 0
+        verdict = None
+        prev_point = None
+        target = C.target_N if C is not None else None
+        target_done = False
+        while t_done < 1.0 - 1e-12:
+            t = 1.0 if t_done + dt > 1.0 - 1e-12 else t_done + dt  # (the last step ends exactly at 1)
+            failure.update(reason="", inverted=None, refused="", n_inverted=0)
+            saved = p.history()
+            x_start = x
+            if prev_point is not None:  # the secant predictor along the load path
+                pred = p.predict(prev_point, x, t_done, t)
+                x_start = x if pred is None else pred
+            # a warm start near the solution takes the force target from its first iteration
+            warm_target = target is not None and warm and t_done == 0.0 and t == 1.0
+            good, x_new, it, e, why = self._step(p, lin, x_start, t, target if warm_target else None, st)
+            target_done = target_done or (good and warm_target)
+            iterations += it
+            steps.append({"load_factor": t, "iterations": it, "residual": e, "converged": good,
+                          "reason": failure["reason"], "residual_history": list(st["step_residuals"])})
+            if good:
+                good, x_new, why, its = p.accept_load_step(x_new, t, solve_step, fixed_point)
+                iterations += its
+                if not good and "did not settle" in why:
+                    failure["reason"] = "contact_not_settled"
+            st["bar"].steps_done(t_done if not good else t, e)
+            if good:
+                verdict = None if o.path_monitor == "off" else monitor.accepted(x_new, t, t - t_done)
+                if verdict:  # an unstable equilibrium: stop at the last stable one
+                    p.set_history(saved)
+                    ok = False
+                    message = f"load factor {t:.6g}: {verdict[1]}; stopped at load factor {t_done:.6g}"
+                    break
+                prev_point = (x, t_done)
+                x, t_done = x_new, t
+                if o.path_monitor != "off":
+                    path.append((x, t, fixed_point.get("solved_history") if C is not None else None))
+                recoveries += cuts > 0
+                cuts = 0
+                dt = min(dt_max, 2.0 * dt)  # grow back after a reduced step (Exudyn: adaptiveStepIncrease)
+                continue
+            p.set_history(saved)  # a failed attempt leaves the friction history as it was
+            dt *= 0.25  # Exudyn: adaptiveStepDecrease
+            cuts += 1
+            hard = failure["reason"] in ("singular_tangent", "non_finite")
+            tiny = dt < dt_max * 0.25**o.max_cuts
+            # can smaller steps still lead to the full load? (a limit point ahead, no progress;
+            # without adaptive steps only whether the path passed a limit point)
+            verdict = (None if hard or o.path_monitor == "off"
+                       else monitor.verdict(x, t_done, t, dt if o.adaptive else dt_max))
+            if (not o.adaptive or verdict or tiny or len(steps) >= o.max_load_steps or cuts >= o.max_cuts
+                    or (hard and cuts >= 2)):
+                ok = False
+                if verdict:
+                    limit = verdict[1]
+                elif not o.adaptive:
+                    limit = "load steps are not cut"
+                elif tiny or cuts >= o.max_cuts:
+                    limit = (f"the load increment fell to {4 * dt:.2g} (1/{dt_max / (4 * dt):.0f} of a load step) "
+                             f"after {len(steps)} attempts")
+                else:
+                    limit = f"{len(steps)} load-step attempts"
+                message = f"load factor {t:.6g}: {why}; {limit}; stopped at load factor {t_done:.6g}"
+                break
+        if ok and target is not None and not target_done:
+            # the force target: the strap tension one more unknown of the Newton system at the
+            # full put-on, from its equilibrium and friction state (a phase of the same loop),
+            # through intermediate targets when the put-on's force is far from it
+            T_start = C.strap_tension
+            N_put_on = p.force_error(x, 1.0, 0.0)
+            reached = N_put_on
+            for goal in bordered.targets(N_put_on, target):
+                failure.update(reason="", inverted=None, refused="", n_inverted=0)
+                T_from = C.strap_tension
+                good, x_new, it, e, why = self._step(p, lin, x, 1.0, goal, st)
+                iterations += it
+                steps.append({"load_factor": 1.0, "iterations": it, "residual": e, "converged": good,
+                              "reason": failure["reason"], "residual_history": list(st["step_residuals"]),
+                              "phase": "force_target", "target_N": float(goal), "strap_tension_from_N": float(T_from),
+                              "strap_tension_N": float(C.strap_tension)})
+                st["bar"].steps_done(1.0, e)
+                if not good:
+                    break
+                good, x_new, why, its = p.accept_load_step(x_new, 1.0, solve_step, fixed_point)
+                iterations += its
+                if not good:
+                    break
+                x, reached = x_new, goal
+                if path:
+                    path[-1] = (x, 1.0, fixed_point.get("solved_history"))
+            if not good:
+                ok = False
+                failure["reason"] = "target_force_not_reached" if failure["reason"] in (
+                    "", "stagnation", "shrinking_steps", "iteration_limit", "target_force_not_reached") \
+                    else failure["reason"]
+                message = (f"force target {target:g} N: {why} (on the way to {goal:.4g} N); the last equilibrium "
+                           f"reached carries {reached:.4g} N at {C.strap_tension:.4g} N strap tension (the "
+                           f"put-on: {N_put_on:.4g} N at {T_start:.4g} N)")
+        st["bar"].close()
+        final = None
+        final_tangent: dict = {}
+        if ok and o.path_monitor != "off":
+            # is the equilibrium reached stable? (a path with no failed step is never probed on the way)
+            def count_negative(xp, tp, state):
+                """By the Newton loop's own factorisation (its precision, the ordering reused): the
+                factor of the final tangent is then the one the sensitivity solves are
+                preconditioned with, and its matrix is kept for the linearisation."""
+                def assemble():
+                    t1 = time.perf_counter()
+                    K = p.frozen_tangent(p.tangent(xp, tp), xp, tp)
+                    tm["tangent_s"] += time.perf_counter() - t1
+                    if not final_tangent and C is None:  # the end point's (the first one checked)
+                        final_tangent.update(x=xp, t=float(tp), K=K)
+                    return K
+
+                return loadpath.count_negative(assemble, lin.factorize, C, state)
+
+            final, unstable = loadpath.final_stability(path, monitor, count_negative)
+            if unstable is not None:
+                ok = False
+                x, t_done, hist_last = unstable
+                message = final.pop("message")
+                if C is not None and hist_last is not None:
+                    p.set_history(hist_last)
+                verdict = ("limit_point", message)
+                failure["reason"] = "limit_point"
+                lin.F = None  # (not the factor of a converged equilibrium)
+        probe_solver.close()
+        reason = failure["reason"] if not ok else ""
+        # the monitor's reason, except that a path stopped for want of progress keeps a specific
+        # symptom of its last attempt (contact that does not settle, inverted elements, ...)
+        if verdict and not (verdict[0] == "stagnation" and reason not in ("", "stagnation", "shrinking_steps",
+                                                                           "iteration_limit")):
+            reason = verdict[0]
+        if not ok and len(steps) >= o.max_load_steps and cuts < o.max_cuts:
+            reason = "load_step_limit"
+        diag: dict = {}
+        if not ok:
+            diag = self._diagnose(p, x, t_done, reason, failure, bool(verdict))
+            reason = diag.pop("reason")
+            message += diag.pop("message_suffix", "")
+        if monitor.points or o.path_monitor == "always":
+            diag["load_path"] = monitor.record()
+        if final is not None:
+            diag["final_stability"] = final
+        held = None
+        if ok and lin.F is not None:
+            # the last factorisation stays alive with its solver (freed with the equilibrium):
+            # the preconditioner of the sensitivity solves (exutorso.analysis.sensitivity)
+            held = linalg.HeldFactor(lin.solver, lin.F)
+        else:
+            lin.solver.close()
+        return {
+            "converged": ok, "status": "converged" if ok else "failed", "reason": reason,
+            "history": st["history"], "adaptive_recoveries": recoveries, **diag,
+            "x": x, "load_factor": t_done, "iterations": iterations,
+            "contact_fixed_point": fixed_point, "factorizations": lin.factorizations,
+            "line_search_halvings": st["halvings"], "message": message, "steps": steps,
+            "linear_solver": {"requested": o.linear_solver, **lin.record()}, "krylov": lin.krylov_record(),
+            "timings": tm, "preconditioner": held, "final_tangent": final_tangent if ok else {},
+        }
+
+    def _diagnose(self, p: StaticProblem, x, t_done: float, reason: str, failure: dict, predicted: bool) -> dict:
+        """Why a solve failed, at its last equilibrium: the frozen tangent's eigenvalue nearest
+        zero against the one at rest and its mode, the least stable and the worst elements."""
+        t0 = time.perf_counter()
+        x0 = p.rest()
+        stab = diagnosis.stability(p.model, p.free, p.frozen_tangent(p.tangent(x, t_done), x, t_done),
+                                   p.frozen_tangent(p.tangent(x0, 0.0), x0, 0.0),
+                                   factorize=lambda A: linalg.factorize(A, self.o.linear_solver))
+        nodes = p.tissue_nodes(x)
+        mat = diagnosis.element_stability(p.model, nodes) if nodes is not None else {}
+        reason = diagnosis.classify(reason, stab, mat, failure["n_inverted"], predicted=predicted)
+        suffix = ""
+        if failure["n_inverted"] and reason in ("element_inversion", "limit_point"):
+            suffix += f" ({failure['n_inverted']} trial steps of the last attempt inverted tissue elements)"
+        worst_at = failure["inverted"] if failure["inverted"] is not None else x
+        worst_nodes = p.tissue_nodes(worst_at if reason == "element_inversion" else x)
+        worst = diagnosis.worst_elements(p.model, worst_nodes) if worst_nodes is not None else []
+        if failure.get("refused"):
+            suffix += f" (trial states refused: {failure['refused'].strip()})"
+        return {"reason": reason, "message_suffix": suffix, "stability": stab, "worst_elements": worst,
+                "material_stability": mat, "diagnosis_s": time.perf_counter() - t0}
+
+
+def coulomb_fixed_point(p: StaticProblem, pair_points: Callable, x, t: float, solve_step: Callable, record: dict,
+                        max_rounds: int = 40, rel_tol: float = 1e-3):
+    """The former friction law (``friction_law = "tresca_rounds"``): Coulomb friction in one
+    load step as successive Tresca problems. From the step's solution ``x`` at ``t``, set the
+    thresholds to ``mu N`` and solve the step again (``solve_step(x, t)``, the anchors kept)
+    until the thresholds change by less than ``rel_tol`` of the largest one (the thresholds
+    ``x`` was solved with are kept, so forces and state agree exactly); then the return
+    mapping. Appends to ``record``; returns ``(ok, x, why, iterations)``."""
+    C = p.contact
+    its = 0
+    for k in range(max_rounds):
+        solved_with = C.copy_history()
+        ch = C.update_thresholds(pair_points(x), t)
+        record["threshold_change_N"].append(ch["threshold_change_N"])
+        if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9:
+            C.set_history(solved_with)  # keep the thresholds x was solved with (consistent forces)
+            break
+        good, x_new, it, e, why = solve_step(x, t)
+        its += it
+        record["rounds"] += 1
+        if not good:
+            return False, x, f"friction round {k + 1} at load factor {t:.4g}: {why}", its
+        x = x_new
+    else:
+        return False, x, (f"friction did not settle in {max_rounds} rounds at load factor {t:.4g} (threshold "
+                          f"change {record['threshold_change_N'][-1]:.3g} N)"), its
+    # the friction history this step's state was solved with (before the return mapping moves the
+    # anchors of slipping pairs onto their slip cones): the Tresca problem of the equilibrium
+    record["solved_history"] = C.copy_history()
+    record["anchor_change_m"].append(C.return_map(pair_points(x), t))
+    return True, x, "", its
+
+
+def accept_contact_step(p: StaticProblem, pair_points: Callable, x, t: float, solve_step: Callable, record: dict):
+    """:meth:`StaticProblem.accept_load_step` of a contact brace: with Coulomb friction inside
+    Newton the anchors of slipping pairs move onto their slip cones (the force unchanged);
+    with the former Tresca rounds, :func:`coulomb_fixed_point`."""
+    C = p.contact
+    if C.coulomb:
+        record["solved_history"] = C.copy_history()
+        record["anchor_change_m"].append(C.return_map(pair_points(x), t))
+        return True, x, "", 0
+    return coulomb_fixed_point(p, pair_points, x, t, solve_step, record)

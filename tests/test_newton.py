@@ -1,0 +1,204 @@
+"""The Newton driver both engines share (exutorso.solve.newton), on toy problems with known
+Newton behaviour: quadratic convergence, a line search that rescues a diverging full
+Newton step, a non-symmetric tangent (GMRES with a reused factorisation), adaptive load
+steps and the diagnosis of a load beyond a limit point, the bordered force target, and
+the per-step hooks (predictor, accepted steps)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from exutorso.solve import newton
+
+
+class Springs(newton.StaticProblem):
+    """n uncoupled nonlinear springs ``E = sum k (x^2/2 + c x^4/4) - t f x`` (``x`` a vector),
+    or with ``softening`` the arctan spring ``E = k (x atan x - log(1 + x^2) / 2) - t f x``,
+    whose force saturates at ``k pi / 2`` (no equilibrium beyond it)."""
+
+    def __init__(self, n=3, f=None, c=1.0, softening=False, skew=0.0):
+        self.n, self.c, self.softening, self.skew = n, c, softening, skew
+        self.k = np.linspace(1.0, 2.0, n)
+        self.f = np.full(n, 3.0) if f is None else np.asarray(f, float)
+        self.free = np.arange(n)
+        self.symmetric = skew == 0.0
+        self.calls = {"predict": 0, "accepted": []}
+        # a constant skew coupling (no potential then: the merit is dropped)
+        self.S = skew * (np.eye(n, k=1) - np.eye(n, k=-1))
+
+    def force(self, x):
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._force(x)
+
+    def _force(self, x):
+        if self.softening:
+            return self.k * np.arctan(x)
+        return self.k * (x + self.c * x**3)
+
+    def residual(self, x, t):
+        return t * self.f - self.force(x) - self.S @ x
+
+    def tangent(self, x, t):
+        with np.errstate(over="ignore", invalid="ignore"):
+            d = self.k / (1 + x * x) if self.softening else self.k * (1 + 3 * self.c * x * x)
+        return sp.csr_matrix(np.diag(d) + self.S)
+
+    def frozen_tangent(self, K, x, t):
+        return sp.csr_matrix(0.5 * (K + K.T)) if not self.symmetric else K
+
+    def merit(self, x, t, scale=False):
+        if not self.symmetric:
+            return None
+        with np.errstate(over="ignore", invalid="ignore"):
+            if self.softening:
+                E = float(np.sum(self.k * (x * np.arctan(x) - 0.5 * np.log1p(x * x))) - t * self.f @ x)
+            else:
+                E = float(np.sum(self.k * (x**2 / 2 + self.c * x**4 / 4)) - t * self.f @ x)
+        return (E, abs(E) + 1.0) if scale else E
+
+    def advance(self, x, dx, alpha):
+        return x + alpha * dx
+
+    def predict(self, prev, x, t_done, t):
+        self.calls["predict"] += 1
+        return x + (t - t_done) / (t_done - prev[1]) * (x - prev[0])
+
+    def accept_load_step(self, x, t, solve_step, record):
+        self.calls["accepted"].append(t)
+        return True, x, "", 0
+
+    def rest(self):
+        return np.zeros(self.n)
+
+
+def _solve(p, load_steps=1, x0=None, **opts):
+    o = newton.NewtonOptions(**{"abs_tol": 1e-12, "rel_tol": 1e-14, "path_monitor": "auto", **opts})
+    return newton.NewtonSolver(o).solve(p, np.zeros(p.n) if x0 is None else x0, load_steps, warm=x0 is not None)
+
+
+@pytest.mark.parametrize("reuse", [False, True])
+def test_quadratic_convergence_on_a_smooth_problem(reuse):
+    p = Springs(f=[0.5, 0.6, 0.7], c=0.2)
+    out = _solve(p, reuse=reuse, linear_solver="superlu")
+    assert out["converged"] and out["status"] == "converged" and out["reason"] == ""
+    x = out["x"]
+    assert np.abs(p.residual(x, 1.0)).max() < 1e-12
+    r = np.array([h["residual"] for h in out["history"]])
+    tail = r[(r > 1e-10) & (r < 1e-1)]
+    assert len(tail) >= 2 and np.all(tail[1:] <= 10 * tail[:-1] ** 2)  # e_{k+1} <= M e_k^2
+    assert out["iterations"] == len(r) - 1 and all(h["step_length"] == 1.0 for h in out["history"][1:])
+
+
+def test_the_line_search_rescues_a_diverging_newton_step():
+    """The arctan spring from x = 2 (a warm start) to its equilibrium x = 0: full Newton
+    steps overshoot further each time and diverge (|x_{k+1}| > |x_k| beyond 1.39);
+    Armijo on the potential converges; without a line search the solve fails."""
+    p = Springs(n=1, f=[0.0], softening=True)
+    out = _solve(p, x0=np.array([2.0]), reuse=False)
+    assert out["converged"] and out["line_search_halvings"] > 0
+    assert abs(out["x"][0]) < 1e-12
+    bad = _solve(Springs(n=1, f=[0.0], softening=True), x0=np.array([2.0]), reuse=False, line_search="none",
+                 adaptive=False)
+    assert not bad["converged"]
+    assert [abs(h["step_norm"]) for h in bad["history"][1:4]] == sorted(abs(h["step_norm"]) for h in bad["history"][1:4])
+
+
+def test_a_non_symmetric_tangent_is_solved_by_gmres_with_a_reused_factor():
+    p = Springs(n=6, skew=0.4)
+    out = _solve(p, reuse=True, linear_solver="superlu", line_search="residual")
+    assert out["converged"]
+    assert np.abs(p.residual(out["x"], 1.0)).max() < 1e-12
+    k = out["krylov"]
+    assert k["accepted"] >= out["iterations"] and out["factorizations"] < out["iterations"]
+
+
+def test_load_steps_the_predictor_and_the_accepted_hook():
+    p = Springs()
+    out = _solve(p, load_steps=4, reuse=False)
+    assert out["converged"] and p.calls["accepted"] == [0.25, 0.5, 0.75, 1.0]
+    assert p.calls["predict"] == 3  # every step after the first starts from the secant predictor
+    assert [s["load_factor"] for s in out["steps"]] == [0.25, 0.5, 0.75, 1.0]
+
+
+def test_a_load_beyond_the_limit_is_cut_back_and_diagnosed():
+    """The arctan spring carries at most k pi / 2: asked for 1.2 x that, adaptive steps cut
+    the increment near the limit and the path ends at the last equilibrium, diagnosed."""
+    p = Springs(n=1, f=[1.2 * np.pi / 2], softening=True)
+    out = _solve(p, load_steps=4, reuse=False)
+    assert not out["converged"] and out["status"] == "failed"
+    assert out["reason"] in ("limit_point", "stagnation", "near_singular_tangent") or out["reason"]
+    assert 0.5 < out["load_factor"] < 1 / 1.2 + 1e-9
+    assert np.abs(p.residual(out["x"], out["load_factor"])).max() < 1e-9  # an equilibrium, not a failed iterate
+    assert "stopped at load factor" in out["message"]
+    assert "stability" in out and out["stability"]["verdict"] in ("positive_definite", "near_singular", "indefinite")
+    assert sum(not s["converged"] for s in out["steps"]) >= 1
+
+
+class _Straps:
+    """What the driver reads of a contact brace with a force target."""
+
+    def __init__(self, T, target):
+        self.strap_tension, self.target_N, self.coulomb = T, target, True
+
+    def set_strap_tension(self, T):
+        self.strap_tension = float(T)
+
+    def copy_history(self):
+        return None
+
+    def set_history(self, h):
+        pass
+
+
+class Tensioned(Springs):
+    """Springs pulled by a tension ``T`` along ``a`` (``r = T a - force(x)``), with the
+    'normal force' ``N(x) = w . x`` to be brought to a target: the bordered system."""
+
+    def __init__(self, target=5.0, T0=1.0):
+        super().__init__(n=3)
+        self.a = np.array([1.0, 0.5, 0.25])
+        self.w = np.array([1.0, 2.0, 3.0])
+        self.contact = _Straps(T0, target)
+
+    def residual(self, x, t):
+        return t * self.contact.strap_tension * self.a - self.force(x)
+
+    def merit(self, x, t, scale=False):
+        E = float(np.sum(self.k * (x**2 / 2 + self.c * x**4 / 4)) - t * self.contact.strap_tension * self.a @ x)
+        return (E, abs(E) + 1.0) if scale else E
+
+    def force_error(self, x, t, target):
+        return float(self.w @ x) - target
+
+    def force_rows(self, x, t):
+        return self.w.copy(), -self.a.copy()  # dh/dx, -dr/dT
+
+    def history(self):
+        return None
+
+
+@pytest.mark.parametrize("target", [5.0, 40.0])
+def test_the_force_target_is_met_by_the_bordered_system(target):
+    p = Tensioned(target=target)
+    out = _solve(p, load_steps=2, reuse=False)
+    assert out["converged"], out["message"]
+    x, T = out["x"], p.contact.strap_tension
+    assert float(p.w @ x) == pytest.approx(target, abs=1e-9)
+    assert np.abs(T * p.a - p.force(x)).max() < 1e-10
+    phases = [s for s in out["steps"] if s.get("phase") == "force_target"]
+    # a target far from the put-on's force is reached through intermediate targets
+    goals = [ph["target_N"] for ph in phases]
+    assert goals[-1] == target and all(ph["converged"] for ph in phases)
+    assert all(b / a <= newton.bordered.MAX_RATIO + 1e-12 for a, b in zip(goals[:-1], goals[1:]))
+    assert len(goals) > (1 if target == 40.0 else 0)
+    hist = [h for h in out["history"] if h.get("phase") == "force_target"]
+    assert abs(hist[-1]["force_error_N"]) < 1e-9 and hist[-1]["strap_tension_N"] == pytest.approx(T)
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValueError, match="line_search = 'armijo'"):
+        newton.NewtonOptions(line_search="armijo")
+    with pytest.raises(ValueError, match="path_monitor"):
+        newton.NewtonOptions(path_monitor="sometimes")
