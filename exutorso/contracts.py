@@ -32,7 +32,7 @@ KINDS = ("joint_law", "material", "load", "engine", "subject", "support")
 #: for parameters without a derivative (subject geometry), which studies sweep instead.
 PARAMETER_FIELDS = ("unit", "default", "range", "description")
 
-#: The two parameters every tissue material has (the defaults of METHOD.md: E = 30 kPa, nu = 0.4).
+#: The two parameters every tissue material has (the defaults of docs/theory.md: E = 30 kPa, nu = 0.4).
 LAME_PARAMETERS = {
     "mu": {"unit": "Pa", "default": 10714.285714285714, "range": [0.0, 1e9],
            "description": "shear modulus (Lame's second constant), from tissue.young_pa and poisson"},
@@ -70,7 +70,7 @@ class JointLaw(Plugin, Protocol):
     ``u : (n, 6) float`` joint displacement ``[d, theta]``: translation of the child
     attachment point relative to the parent's, in the joint frame [m], and the rotation
     vector (axis-angle) of the relative joint rotation [rad]
-    (METHOD.md section 2).
+    (docs/theory.md, "Joint law").
     ``k : (n, 6) float`` stiffness per local axis ``[k_x, k_y, k_z, k_alpha, k_beta,
     k_gamma]`` [N/m, N*m/rad], already multiplied by the parameter ratios.
     """

@@ -1,4 +1,4 @@
-"""This project's tolerance table beside the paper's Table 2 (METHOD.md section 9).
+"""This project's tolerance table beside the paper's Table 2 (docs/theory.md, "Sensitivities").
 
     .venv/bin/python scripts/table2.py runs/scoliosis [runs/healthy ...]
 

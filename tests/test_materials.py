@@ -18,7 +18,7 @@ from plugins.materials.stvk import StVenantKirchhoff
 
 MATERIALS = [NeoHookean, StVenantKirchhoff]
 
-# METHOD.md section 4 defaults: E = 30 kPa, nu = 0.4
+# docs/theory.md, "Soft tissue" defaults: E = 30 kPa, nu = 0.4
 MU = 30e3 / (2 * 1.4)
 LAM = 30e3 * 0.4 / (1.4 * 0.2)
 

@@ -1,4 +1,4 @@
-"""The shipped skeleton cases run end to end and their joints are built as METHOD.md says."""
+"""The shipped skeleton cases run end to end and their joints are built as docs/theory.md says."""
 
 import json
 from pathlib import Path

@@ -12,7 +12,7 @@ from plugins.materials.neo_hookean import NeoHookean
 from plugins.materials.stvk import StVenantKirchhoff
 
 MATERIALS = [NeoHookean, StVenantKirchhoff]
-MU = 30e3 / (2 * 1.4)  # METHOD.md section 4: E = 30 kPa, nu = 0.4 [Pa]
+MU = 30e3 / (2 * 1.4)  # docs/theory.md, "Soft tissue": E = 30 kPa, nu = 0.4 [Pa]
 LAM = 30e3 * 0.4 / (1.4 * 0.2)
 L = 0.1  # cube edge [m]
 

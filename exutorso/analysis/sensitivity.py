@@ -1,6 +1,6 @@
 """Implicit sensitivities of the feature points and the paper's analyses.
 
-* :func:`sensitivity_matrix`: ``S = dz/dxi = -Z K^-1 G`` (METHOD.md section 7) with one
+* :func:`sensitivity_matrix`: ``S = dz/dxi = -Z K^-1 G`` (docs/theory.md, "Sensitivities") with one
   sparse factorisation of ``K`` for all parameters; ``S`` is ``(3 n_corners, p)``,
   row ``3 i + a`` = corner ``i``, axis ``a``, in metres per unit ratio.
 * :func:`fd_check`: central finite differences of the full nonlinear solve, per
@@ -10,7 +10,7 @@
 * :func:`analyse`: column norms, per-vertebra RMS of each column (Fig. 5), SVD with the
   first singular vectors scaled by ``sigma / sqrt(n_corners)`` (Fig. 6), and the
   uniform (eq. 12) and sensitivity-based (eq. 13) tolerances for a bound applied per
-  corner or as an RMS over all corners (METHOD.md section 9).
+  corner or as an RMS over all corners (docs/theory.md, "Sensitivities").
 """
 
 from __future__ import annotations

@@ -45,7 +45,7 @@ Cobetto 2017: T 29-33, L 25-28 deg [V-abstract]) and a small proximal thoracic c
 (``proximal_ratio``). The amplitude is solved (scipy ``brentq``) so that
 :func:`exutorso.geometry.features.cobb_angle` of the generated endplate normals equals ``cobb_deg``
 (to 1e-6 deg). The healthy preset uses the same shape at 3 deg (the paper's healthy
-subject has 3.2 deg at rest, METHOD.md section 5).
+subject has 3.2 deg at rest, docs/theory.md, "Loads and supports").
 
 Axial rotation: vertebral rotation about the vertebra's own axial axis, PCHIP profile
 peaking at the apex, bodies rotated towards the convexity (so the ribs on the convex side

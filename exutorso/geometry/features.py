@@ -1,7 +1,7 @@
 """Feature points (OBB corners of the vertebrae and pelvis) and spinal angles.
 
 The feature vector ``z`` stacks the 8 corners of an oriented bounding box around each of
-T1-L5 and the pelvis, moved rigidly with its bone (METHOD.md section 6): ``(144, 3)``
+T1-L5 and the pelvis, moved rigidly with its bone (docs/theory.md, "Sensitivities"): ``(144, 3)``
 for the 18 boxes. The Cobb angle is measured on endplate normals projected on the
 frontal plane; it is reported, not used as a feature (it is not differentiable).
 """

@@ -10,7 +10,7 @@ Each skin node gets ``(level, angle)``:
 
 Two subjects' skins correspond where these coordinates agree, which is the
 correspondence map used to transfer a brace force field from one subject to another
-(METHOD.md section 5).
+(docs/theory.md, "Loads and supports").
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ Coordinates ``q`` (all displacements from the rest configuration):
   ``q[6b+3:6b+6]`` Tait-Bryan angles ``(a, b, c)`` with ``A = Rx(a) Ry(b) Rz(c)`` [rad];
 * free tissue node ``n`` (in the order of ``model.tissue.free``): ``q[6 nb + 3n : ...]`` [m].
 
-Joints (METHOD.md section 2): with ``M_p = R0^T A_p^T``,
+Joints (docs/theory.md, "Joint law"): with ``M_p = R0^T A_p^T``,
 
     d     = M_p (p_c + A_c r_c - p_p - A_p r_p)
     theta = log(R0^T A_p^T A_c R0)

@@ -1,10 +1,10 @@
 """Joint topology, joint frames and default stiffness of the torso skeleton.
 
-61 joints (METHOD.md section 3, interpretation): 17 intervertebral (T1-T2 ... L4-L5,
+61 joints (docs/theory.md, "Joint law"; an interpretation): 17 intervertebral (T1-T2 ... L4-L5,
 L5-pelvis), 24 rib-vertebra (rib i of each side with vertebra Ti), 20 rib-sternum (ribs
 1-10 of each side; 11 and 12 float).
 
-Frames (METHOD.md section 2; bones have the identity rotation at rest, so a frame in the
+Frames (docs/theory.md, "Joint law"; bones have the identity rotation at rest, so a frame in the
 parent's local axes equals the global one at rest):
 
 * Intervertebral: parent = the caudal bone, child = the cranial one. Origin at the
@@ -41,7 +41,7 @@ TABLE1 = {
     "rib_vertebra": np.array([53.9e3, 123e3, 123e3, 9.7, 6.87, 6.87]),
     "rib_sternum": np.array([51.85e3, 8e3, 8e3, 9.7, 2.29, 2.29]),
 }
-#: Parameter-ratio group prefix of each joint type (METHOD.md section 8).
+#: Parameter-ratio group prefix of each joint type (docs/theory.md, "Joint law").
 GROUP_PREFIX = {"thoracic": "kv", "lumbar": "kv", "rib_vertebra": "kr", "rib_sternum": "ks"}
 
 RIB_AXIS_RADIUS = 0.025  # m

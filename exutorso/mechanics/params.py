@@ -1,8 +1,8 @@
 """Parameter ratios ``xi`` and how they map to physical parameters.
 
-Every physical parameter is ``k = xi * kbar`` with ``kbar`` its default (METHOD.md
-section 1). The paper groups the 368 parameters (61 joints x 6 stiffness + 2 Lame
-constants) into 20 ratios (section 8):
+Every physical parameter is ``k = xi * kbar`` with ``kbar`` its default (docs/theory.md,
+"Joint law"). The paper groups the 368 parameters (61 joints x 6 stiffness + 2 Lame
+constants) into 20 ratios:
 
 * ``kv_x ... kv_gamma``: all intervertebral joints (thoracic and lumbar share a ratio but
   keep their own defaults), ``kr_*``: rib-vertebra, ``ks_*``: rib-sternum;

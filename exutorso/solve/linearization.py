@@ -6,7 +6,7 @@ coordinate constraints), the implicit function theorem gives
 
     dx/dxi = -K^-1 dg/dxi,      K = d2Pi/dx2 = -(df/dx)
 
-and the features follow with ``S = dz/dx dx/dxi`` (METHOD.md section 7). An engine
+and the features follow with ``S = dz/dx dx/dxi`` (docs/theory.md, "Sensitivities"). An engine
 backend provides the three pieces in its own coordinates as a :class:`Linearization`;
 :mod:`exutorso.analysis.sensitivity` combines them with one factorisation of ``K``.
 

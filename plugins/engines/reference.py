@@ -1,7 +1,7 @@
 r"""The reference engine backend: an independent Lie-group Newton solver (no Exudyn).
 
-It solves the same static equilibrium as the Exudyn backend (METHOD.md sections 1, 2,
-4, 5) with its own coordinates, kinematics, derivatives and linear algebra, calling the
+It solves the same static equilibrium as the Exudyn backend (docs/theory.md, "Bodies and
+coordinates", "Joint law", "Soft tissue", "Loads and supports") with its own coordinates, kinematics, derivatives and linear algebra, calling the
 very same plugin objects (joint law, tissue elements), so that a comparison of the two
 backends tests the engines.
 
@@ -289,7 +289,7 @@ class State:
 
 
 def joint_displacements(model, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """``(n_joints, 6)`` joint displacements ``[d, theta]`` of bone poses (METHOD.md section 2)."""
+    """``(n_joints, 6)`` joint displacements ``[d, theta]`` of bone poses (docs/theory.md, "Joint law")."""
     J = model.joints
     pp, Rp, pc, Rc = position[J.parent], rotation[J.parent], position[J.child], rotation[J.child]
     M = _T(J.R0) @ _T(Rp)

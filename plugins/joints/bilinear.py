@@ -5,7 +5,7 @@ displacement along each joint axis.
 
 ``r_a`` is the relative asymmetry per axis (option ``asymmetry``, six numbers in
 ``[0, 1)``); ``r = 0`` recovers the linear law. The paper's sources report flexion and
-extension stiffness about 17 % off their average (METHOD.md section 2), i.e. ``r = 0.17``
+extension stiffness about 17 % off their average (docs/theory.md, "Joint law"), i.e. ``r = 0.17``
 on the flexion/extension axis. The energy is C1: the stiffness jumps at ``u = 0``, where
 the tangent takes the mean value (exact for the energy's one-sided second derivatives on
 either side).

@@ -3,7 +3,7 @@
     E = 1/2 d^T diag(k_x, k_y, k_z) d + 1/2 theta^T diag(k_alpha, k_beta, k_gamma) theta
 
 with ``d`` the translation of the child attachment point in the joint frame and
-``theta`` the rotation vector of the relative joint rotation (METHOD.md section 2).
+``theta`` the rotation vector of the relative joint rotation (docs/theory.md, "Joint law").
 Symmetric: the same stiffness in tension and compression, flexion and extension.
 """
 

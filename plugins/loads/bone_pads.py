@@ -1,6 +1,6 @@
 """A 3-point brace applied directly to bones: the paper's early approximation.
 
-Three pads (METHOD.md section 5, anatomy notes section 5.1):
+Three pads (docs/theory.md, "Loads and supports"):
 
 * main pad: on the ribs of the convex side of the main thoracic curve, at the apex and
   the levels around it, pushing towards the concave side;

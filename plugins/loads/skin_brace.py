@@ -1,4 +1,4 @@
-"""A 3-point brace as pressure pads on the skin (the paper's loading, METHOD.md section 5).
+"""A 3-point brace as pressure pads on the skin (the paper's loading, docs/theory.md, "Loads and supports").
 
 Three pads placed in anatomical terms on the skin of the tissue mesh
 (:mod:`exutorso.geometry.skinmap`: vertebral level and angle around the trunk):

@@ -1,5 +1,5 @@
 """A brace force field carried from another subject's skin (the paper carries the
-scoliotic subject's brace field to the healthy subject, METHOD.md section 5).
+scoliotic subject's brace field to the healthy subject, docs/theory.md, "Loads and supports").
 
 When the source case has a contact brace, its field is that of the contact solution (the
 source is solved first, with its own engine backend). The source is another case file

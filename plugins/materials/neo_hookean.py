@@ -1,4 +1,4 @@
-r"""Compressible Neo-Hookean tissue material (METHOD.md section 4, eq. 7).
+r"""Compressible Neo-Hookean tissue material (docs/theory.md, "Soft tissue"; the paper's eq. 7).
 
 Strain energy per reference volume, with ``F = dx/dX``, ``J = det F``,
 ``I1 = tr(F^T F)`` and Lame constants ``mu``, ``lam`` [Pa]::
@@ -81,7 +81,7 @@ def check_jacobian(J: np.ndarray, who: str) -> None:
 class NeoHookean:
     """Compressible Neo-Hookean material, ``Psi = mu/2 (I1-3) - mu ln J + lam/2 ln^2 J``.
 
-    No options. ``mu``, ``lam`` are Lame constants [Pa] (METHOD.md defaults:
+    No options. ``mu``, ``lam`` are Lame constants [Pa] (docs/theory.md:
     ``mu = 10.714 kPa``, ``lam = 42.857 kPa``).
     """
 

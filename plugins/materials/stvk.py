@@ -1,4 +1,4 @@
-r"""St. Venant-Kirchhoff tissue material (the paper's comparison law, METHOD.md section 4).
+r"""St. Venant-Kirchhoff tissue material (the paper's comparison law, docs/theory.md, "Soft tissue").
 
 Green-Lagrange strain ``E = (F^T F - I)/2`` and Lame constants ``mu``, ``lam`` [Pa]::
 
