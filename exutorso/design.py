@@ -51,7 +51,7 @@ pressure_limit_kPa``, ``|kyphosis - rest|`` and ``|lordosis - rest| <= sagittal_
 :func:`default_variables`).
 
 Default pressure limit: **30 kPa**, the upper end of the pad pressures of braces, "of the
-order of 5-30 kPa" (the project's anatomy notes, section 5.1; tagged there as general
+order of 5-30 kPa" (docs/anatomy.md, "Brace forces and pressures"; tagged there as general
 knowledge not re-checked against a source; the only pressure read in a source there is
 7.5 kPa mean over 164 cm^2 of a 2:1:1 pad FE model). It is a case option: set
 ``design.pressure_limit_kPa``.

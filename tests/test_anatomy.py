@@ -76,7 +76,8 @@ def test_spine_layout(scol, healthy):
         y = np.array([s.bone(v).com[1] for v in VERTEBRAE])
         assert np.all(np.diff(y) < 0), "vertebrae must be ordered cranio-caudally"
         assert s.bone("pelvis").com[1] < s.bone("L5").com[1]
-        # T1-S1 length 40-45 cm (notes 4.5); straight distance somewhat shorter
+        # T1-S1 length 40-45 cm (docs/anatomy.md, "Trunk dimensions and skin profiles");
+        # straight distance somewhat shorter
         assert 0.40 <= s.meta["t1_s1_arc_length"] <= 0.45
         assert 0.36 <= s.meta["t1_s1_distance"] <= 0.45
         # body sizes scaled from the table (age_scale 0.9)

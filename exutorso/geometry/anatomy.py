@@ -2,12 +2,12 @@
 
 :func:`generate` builds a :class:`exutorso.geometry.subject.Subject` with 43 bones (T1..T12,
 L1..L5, pelvis, sternum with costal cartilages, rib_L1..rib_L12, rib_R1..rib_R12) from
-numbers collected in ``/work/shared/notes/anatomy-and-braces.md`` (section 4; tags
-[V] read in a source, [A] abstract only, [K] general knowledge/assumption). Every number
+numbers collected in ``docs/anatomy.md`` (tags [V] read in a source, [A] abstract only,
+[K] general knowledge/assumption; docs/anatomy.md, "Confidence tags"). Every number
 is a parameter (see :data:`DEFAULTS`); the sources are:
 
-Vertebral bodies (notes 4.1, adult means, multiplied by ``age_scale`` = 0.9, the notes'
-0.85-0.95 x adult for a 14-year-old [K]):
+Vertebral bodies (docs/anatomy.md, "Vertebral bodies"; adult means, multiplied by
+``age_scale`` = 0.9, the 0.85-0.95 x adult for a 14-year-old given there [K]):
 
 =====  ============  ==========  ===========
 level  endplate      body depth  posterior
@@ -22,64 +22,70 @@ T12    39.2 [V]      32          22.3 (Tan 21.5 - Kunkel 23.1 [V])
 L1-L5  41.2 42.6 44.1 46.6 47.3 [V]  33..37   23.8 24.3 23.8 24.1 22.9 [V] (Panjabi 1992)
 =====  ============  ==========  ===========
 
-Discs (notes 4.2): thoracic 4 -> 6 mm increasing caudally [K]; T12-L1 9.3, L1-L2 10.3,
-L2-L3 11.5, L3-L4 11.8, L4-L5 12.7, L5-S1 8.8 mm (Busscher 2010 [V]); all x ``age_scale``.
-With the defaults the T1-S1 arc length is about 0.43 m (notes 4.5: 40-45 cm).
+Discs (docs/anatomy.md, "Intervertebral discs"): thoracic 4 -> 6 mm increasing caudally
+[K]; T12-L1 9.3, L1-L2 10.3, L2-L3 11.5, L3-L4 11.8, L4-L5 12.7, L5-S1 8.8 mm (Busscher
+2010 [V]); all x ``age_scale``.
+With the defaults the T1-S1 arc length is about 0.43 m (40-45 cm: docs/anatomy.md,
+"Trunk dimensions and skin profiles").
 
-Sagittal profile (notes 4.3): thoracic kyphosis T4-T12 = ``kyphosis_deg`` (40; Mac-Thiong
-43, Voutsinas 38+-8, Bernhardt 36+-10 [A]); lumbar lordosis L1-S1 = ``lordosis_deg`` (48;
-Mac-Thiong 48.5 [A]). Both are measured like the Cobb angle on cranial endplate normals
-projected on the sagittal plane (:func:`exutorso.geometry.features.sagittal_angle`, superior
-endplate of the upper vertebra against the inferior endplate of the lower one, or the
-S1 endplate). The curvature of each region is a smooth bump (zero at the ends, peaking at
-T7/T8 and L3/L4); the sacral slope is solved so that the centre of T1 lies
-``sagittal_balance`` anterior of the centre of the S1 endplate (0 = plumb; the resulting
-sacral slope, about 40 deg, is in ``meta``; Mac-Thiong SS 41.2 [A]).
+Sagittal profile (docs/anatomy.md, "Sagittal profile"): thoracic kyphosis T4-T12 =
+``kyphosis_deg`` (40; Mac-Thiong 43, Voutsinas 38+-8, Bernhardt 36+-10 [A]); lumbar lordosis
+L1-S1 = ``lordosis_deg`` (48; Mac-Thiong 48.5 [A]). Both are measured like the Cobb angle on
+cranial endplate normals projected on the sagittal plane
+(:func:`exutorso.geometry.features.sagittal_angle`, superior endplate of the upper vertebra
+against the inferior endplate of the lower one, or the S1 endplate). The curvature of each
+region is a smooth bump (zero at the ends, peaking at T7/T8 and L3/L4); the sacral slope is
+solved so that the centre of T1 lies ``sagittal_balance`` anterior of the centre of the S1
+endplate (0 = plumb; the resulting sacral slope, about 40 deg, is in ``meta``; Mac-Thiong SS
+41.2 [A]).
 
-Frontal curve (notes 4.6, Lenke 1): the frontal tilt of the vertebrae is a monotone
-(PCHIP) interpolation through the end vertebrae (tilt extrema) and the apices (tilt 0):
-main thoracic curve ``upper_end`` T5 - ``apex`` T8/T9 - ``lower_end`` T12, convex to
-``convex_side`` (right, the common AIS pattern), compensating lumbar curve down to
-``lumbar_end`` L4 with apex ``lumbar_apex`` L2 (Lumbar Cobb = ``lumbar_ratio`` x main;
-Cobetto 2017: T 29-33, L 25-28 deg [V-abstract]) and a small proximal thoracic curve
-(``proximal_ratio``). The amplitude is solved (scipy ``brentq``) so that
-:func:`exutorso.geometry.features.cobb_angle` of the generated endplate normals equals ``cobb_deg``
-(to 1e-6 deg). The healthy preset uses the same shape at 3 deg (the paper's healthy
-subject has 3.2 deg at rest, docs/theory.md, "Loads and supports").
+Frontal curve (Lenke 1; docs/anatomy.md, "Scoliotic curve shape and axial rotation"): the
+frontal tilt of the vertebrae is a monotone (PCHIP) interpolation through the end vertebrae
+(tilt extrema) and the apices (tilt 0): main thoracic curve ``upper_end`` T5 - ``apex``
+T8/T9 - ``lower_end`` T12, convex to ``convex_side`` (right, the common AIS pattern),
+compensating lumbar curve down to ``lumbar_end`` L4 with apex ``lumbar_apex`` L2 (Lumbar
+Cobb = ``lumbar_ratio`` x main; Cobetto 2017: T 29-33, L 25-28 deg [V-abstract]) and a small
+proximal thoracic curve (``proximal_ratio``). The amplitude is solved (scipy ``brentq``) so
+that :func:`exutorso.geometry.features.cobb_angle` of the generated endplate normals equals
+``cobb_deg`` (to 1e-6 deg). The healthy preset uses the same shape at 3 deg (the paper's
+healthy subject has 3.2 deg at rest, docs/theory.md, "Loads and supports").
 
 Axial rotation: vertebral rotation about the vertebra's own axial axis, PCHIP profile
 peaking at the apex, bodies rotated towards the convexity (so the ribs on the convex side
 move posteriorly: rib hump); the lumbar curve rotates the other way
 (``lumbar_rotation_ratio``). Its amplitude is solved so that the largest
 :func:`exutorso.geometry.features.axial_rotation` in the main curve equals ``axial_rotation_deg``
-(12 deg; notes 4.6: 10-15 deg for a 30-40 deg curve [K], Cobetto 7-9 deg [A]).
+(12 deg; 10-15 deg for a 30-40 deg curve [K], Cobetto 7-9 deg [A]: docs/anatomy.md,
+"Scoliotic curve shape and axial rotation").
 
 Optional frontal wedging (``wedge_fraction``, default 0): that fraction of the local
 change of frontal tilt per level is put into the vertebral body (superior and inferior
 endplates tilted by +-w/2 about the body's anterior axis; the body mesh follows).
 
-Rib cage (notes 4.4, 4.5): rib arc lengths (adult, Cyclopaedia table [V]) 133 229 279 311
-318 320 311 307 292 267 210 114 mm, shortened for ``age_years`` with the EOS growth rates
-(linear growth to 20 years, 4 mm/yr rib 1 to 10.5 mm/yr rib 10 [A]; ribs 11, 12 shortened
-in the same proportion as rib 10). Chest breadth ``chest_breadth`` 0.26 m and depth
-``chest_depth`` 0.18 m are skin measures (notes 4.5 [K]); the rib cage is inside them by
+Rib cage (docs/anatomy.md, "Rib cage" and "Trunk dimensions and skin profiles"): rib arc
+lengths (adult, Cyclopaedia table [V]) 133 229 279 311 318 320 311 307 292 267 210 114 mm,
+shortened for ``age_years`` with the EOS growth rates (linear growth to 20 years, 4 mm/yr
+rib 1 to 10.5 mm/yr rib 10 [A]; ribs 11, 12 shortened in the same proportion as rib 10).
+Chest breadth ``chest_breadth`` 0.26 m and depth ``chest_depth`` 0.18 m are skin measures
+(docs/anatomy.md, "Trunk dimensions and skin profiles" [K]); the rib cage is inside them by
 ``lateral_tissue``/``front_tissue``/``back_tissue``. Rib i's head articulates with T_i,
-posterolateral to its body (30 deg behind the lateral-most point; its surface about ``rib_head_gap`` = 2 mm from the body by
-construction), its neck runs in front of the transverse process to the tubercle, then to
-the rib angle (the most posterior point), around laterally and anteriorly, descending:
-ribs 1-7 end on the path to their sternal attachment, ribs 8-10 at the costal margin,
-11-12 float. The posterior part moves rigidly with T_i (translation, tilt and axial
-rotation of the scoliotic spine); towards the front the ribs blend smoothly into a
-symmetric cage whose anterior ends converge on the (midline) sternum.
+posterolateral to its body (30 deg behind the lateral-most point; its surface about
+``rib_head_gap`` = 2 mm from the body by construction), its neck runs in front of the
+transverse process to the tubercle, then to the rib angle (the most posterior point), around
+laterally and anteriorly, descending: ribs 1-7 end on the path to their sternal attachment,
+ribs 8-10 at the costal margin, 11-12 float. The posterior part moves rigidly with T_i
+(translation, tilt and axial rotation of the scoliotic spine); towards the front the ribs
+blend smoothly into a symmetric cage whose anterior ends converge on the (midline) sternum.
 
-Sternum (notes 4.4 [K]): manubrium 50, body 95, xiphoid 25 mm long, 45/30/15 mm wide,
-13 mm thick, x ``sternum_scale`` 0.88; the jugular notch at the height of the T2/T3 disc,
-inclined ``sternum_inclination_deg`` (15 deg, lower end anterior [K]), its anterior surface
-``chest_depth`` - ``front_tissue`` - ``back_tissue`` in front of the back of T5 (nipple
-level [K]); the resulting thoracic inlet depth (T1 body to manubrium) is in ``meta``. Costal
-cartilages of ribs 1-10 are tubes (part of the bone 'sternum') from ``cartilage_gap``
-(4 mm) beyond each rib's anterior end to the sternal edge (ribs 8-10 to the lower body/
-xiphoid region, forming the costal margin); the rib-sternum joint sits in that gap.
+Sternum (docs/anatomy.md, "Sternum and pelvis" [K]): manubrium 50, body 95, xiphoid 25 mm
+long, 45/30/15 mm wide, 13 mm thick, x ``sternum_scale`` 0.88; the jugular notch at the
+height of the T2/T3 disc, inclined ``sternum_inclination_deg`` (15 deg, lower end anterior
+[K]), its anterior surface ``chest_depth`` - ``front_tissue`` - ``back_tissue`` in front of
+the back of T5 (nipple level [K]); the resulting thoracic inlet depth (T1 body to manubrium)
+is in ``meta``. Costal cartilages of ribs 1-10 are tubes (part of the bone 'sternum') from
+``cartilage_gap`` (4 mm) beyond each rib's anterior end to the sternal edge (ribs 8-10 to
+the lower body/xiphoid region, forming the costal margin); the rib-sternum joint sits in
+that gap.
 
 Pelvis: sacrum (convex hull below the S1 endplate, which is the pelvis's top surface,
 at the origin of the global frame), two iliac wings and a pubic bar; iliac crest breadth
@@ -110,7 +116,7 @@ from .features import axial_rotation, cobb_angle, frontal_tilt, sagittal_angle
 from .subject import RIBS, VERTEBRAE, Bone, Subject
 
 # --------------------------------------------------------------------------------------
-# tables (adult, mm) -- notes section 4.1 and 4.2
+# tables (adult, mm) -- docs/anatomy.md, "Vertebral bodies" and "Intervertebral discs"
 # --------------------------------------------------------------------------------------
 ADULT_ENDPLATE_WIDTH_MM = (24.5, 24.5, 24.0, 24.0, 25.0, 26.0, 27.2, 28.4, 29.8, 30.6, 35.2, 39.2,
                            41.2, 42.6, 44.1, 46.6, 47.3)

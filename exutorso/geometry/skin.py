@@ -10,8 +10,8 @@ Skin (:func:`synthetic_skin`)
     meet with a common tangent (G1). The centre follows the spine (vertebral centres of
     mass, monotone cubic interpolation in Y), the section rotates about Y with
     ``rotation_follow`` x the axial rotation of the vertebral frames. Nominal breadth /
-    depth profiles (hip, waist, chest, shoulders; adolescent defaults of
-    anatomy-and-braces.md section 4.5) are enlarged per level until every dense bone
+    depth profiles (hip, waist, chest, shoulders; adolescent defaults of docs/anatomy.md,
+    "Trunk dimensions and skin profiles") are enlarged per level until every dense bone
     surface sample of the slab around the level lies at least ``margin`` (radially)
     inside the section, then smoothed as an upper envelope. Rings are re-sampled at equal
     arc length, so the side surface is a regular quad strip split into triangles. Where the

@@ -1,6 +1,6 @@
 """The Exudyn engine backend.
 
-Model in Exudyn 1.13.6 (see ``shared`` engine notes for the measurements behind it):
+Model in Exudyn 1.13.6 (each choice below measured on that version; the tests hold the checks):
 
 * every bone is an ``ObjectRigidBody`` on a ``NodeRigidBodyRxyz`` with reference
   rotation I (coordinates: displacement and Tait-Bryan angles from rest; far from the
