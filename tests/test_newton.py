@@ -69,6 +69,9 @@ class Springs(newton.StaticProblem):
         self.calls["accepted"].append(t)
         return True, x, "", 0
 
+    def iteration_record(self, x, t):
+        return {"x0": float(x[0])}
+
     def rest(self):
         return np.zeros(self.n)
 
@@ -89,6 +92,7 @@ def test_quadratic_convergence_on_a_smooth_problem(reuse):
     tail = r[(r > 1e-10) & (r < 1e-1)]
     assert len(tail) >= 2 and np.all(tail[1:] <= 10 * tail[:-1] ** 2)  # e_{k+1} <= M e_k^2
     assert out["iterations"] == len(r) - 1 and all(h["step_length"] == 1.0 for h in out["history"][1:])
+    assert out["history"][-1]["x0"] == x[0]  # the problem's own record of each iteration
 
 
 def test_the_line_search_rescues_a_diverging_newton_step():
@@ -140,7 +144,7 @@ class _Straps:
     """What the driver reads of a contact brace with a force target."""
 
     def __init__(self, T, target):
-        self.strap_tension, self.target_N, self.coulomb = T, target, True
+        self.strap_tension, self.target_N, self.coulomb = T, target, False  # (no friction to freeze)
 
     def set_strap_tension(self, T):
         self.strap_tension = float(T)

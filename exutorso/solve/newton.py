@@ -115,8 +115,15 @@ class StaticProblem:
         its terms)``), or None: no merit, the residual-growth rule decides."""
         return None
 
+    def pair_points(self, x):
+        """``(P, 3)`` brace-frame points of the contact pairs at ``x`` (a contact brace)."""
+        raise NotImplementedError
+
     def before_line_search(self, x, t: float) -> None:
-        """Called at each iterate before its line search (Coulomb: freeze the merit there)."""
+        """Called at each iterate before its line search: with Coulomb friction, the merit
+        (thresholds and tangent planes) frozen there."""
+        if self.contact is not None and self.contact.coulomb:
+            self.contact.freeze(self.pair_points(x), t)
 
     def advance(self, x, dx: np.ndarray, alpha: float):
         """The state ``x + alpha dx``."""
@@ -133,17 +140,21 @@ class StaticProblem:
         return None
 
     def accept_load_step(self, x, t: float, solve_step: Callable, record: dict):
-        """After a converged load step: advance the contact's friction history. Returns
-        ``(ok, x, why, iterations)`` (the Tresca rounds may re-solve the step)."""
-        return True, x, "", 0
+        """After a converged load step: advance the contact's friction history
+        (:func:`accept_contact_step`). Returns ``(ok, x, why, iterations)`` (the Tresca rounds
+        may re-solve the step)."""
+        if self.contact is None:
+            return True, x, "", 0
+        return accept_contact_step(self, self.pair_points, x, t, solve_step, record)
 
     def iteration_record(self, x, t: float) -> dict:
         """What an iteration's history record shows of the problem (the contact's progress)."""
-        return {}
+        return {} if self.contact is None else self.contact.progress(self.pair_points(x), t)
 
     # force target (a contact brace): the strap tension one more unknown
     def force_error(self, x, t: float, target: float) -> float:
-        raise NotImplementedError
+        """The total normal force of the contact pairs minus ``target`` [N]."""
+        return self.contact.normal_total(self.pair_points(x), t) - target
 
     def force_rows(self, x, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(c, b)``: the total normal force's gradient and ``-dr/dT`` on the free unknowns."""
@@ -151,10 +162,11 @@ class StaticProblem:
 
     # the friction history, saved with each equilibrium of the path
     def history(self):
-        return None
+        return self.contact.copy_history() if self.contact is not None else None
 
     def set_history(self, h) -> None:
-        pass
+        if self.contact is not None and h is not None:
+            self.contact.set_history(h)
 
     # diagnosis of a failed solve
     def tissue_nodes(self, x):

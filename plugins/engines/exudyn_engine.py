@@ -334,10 +334,6 @@ class ExudynProblem(newton.StaticProblem):
     def merit(self, q, t, scale=False):
         return self.asm.potential(q, t, scale=scale) if self.has_merit else None
 
-    def before_line_search(self, q, t):
-        if self.contact is not None and self.contact.coulomb:  # the merit: thresholds and planes of q
-            self.contact.freeze(self.asm.pair_points(q), t)
-
     def advance(self, q, dq, alpha):
         qn = q.copy()
         qn[self.free] += alpha * dq
@@ -348,27 +344,12 @@ class ExudynProblem(newton.StaticProblem):
             return None
         return q + (t - t_done) / (t_done - prev[1]) * (q - prev[0])
 
-    def accept_load_step(self, q, t, solve_step, record):
-        if self.contact is None:
-            return True, q, "", 0
-        return newton.accept_contact_step(self, self.asm.pair_points, q, t, solve_step, record)
-
-    def iteration_record(self, q, t):
-        return {} if self.contact is None else self.contact.progress(self.asm.pair_points(q), t)
-
-    def force_error(self, q, t, target):
-        return self.contact.normal_total(self.asm.pair_points(q), t) - target
+    def pair_points(self, q):
+        return self.asm.pair_points(q)
 
     def force_rows(self, q, t):
         _, c = self.asm.normal_total(q, t)
         return c[self.free], self.asm.strap_gradient(q, t)[self.free]
-
-    def history(self):
-        return self.contact.copy_history() if self.contact is not None else None
-
-    def set_history(self, h):
-        if self.contact is not None and h is not None:
-            self.contact.set_history(h)
 
     def tissue_nodes(self, q):
         return self.asm.tissue_positions(q) if self.model.tissue is not None else None

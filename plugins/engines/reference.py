@@ -170,6 +170,7 @@ import scipy.sparse.linalg as spla
 
 from exutorso.solve.equilibrium import Equilibrium, SolveSettings
 from exutorso.mechanics.tissue import InvertedElementError
+from exutorso.solve import newton
 
 __all__ = [
     "ReferenceEngine",
@@ -858,16 +859,13 @@ def tangent_free(model, eq: Equilibrium) -> tuple[sp.csr_matrix, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------- engine
-class ReferenceProblem:
+class ReferenceProblem(newton.StaticProblem):
     """This engine's static problem for :class:`exutorso.solve.newton.NewtonSolver`: the
     gradient and tangent of :class:`ReferenceSystem` on the free increments, its retraction
     as the state update, the potential as the merit, its own direct solves, and the contact
     brace's friction history and force target."""
 
     def __init__(self, sysm: ReferenceSystem, direct_solve):
-        from exutorso.solve import newton
-
-        self._newton = newton
         self.sysm = sysm
         self.model = sysm.model
         self.free = sysm.free
@@ -879,7 +877,7 @@ class ReferenceProblem:
         try:
             g = self.sysm.gradient(s, t)
         except InvertedElementError as err:
-            raise self._newton.Inadmissible(str(err), inverted=True) from None
+            raise newton.Inadmissible(str(err), inverted=True) from None
         return -g[self.free]
 
     def tangent(self, s, t):
@@ -892,10 +890,6 @@ class ReferenceProblem:
         E = self.sysm.energy(s, t)
         return (E, max(abs(E), 1.0)) if scale else E
 
-    def before_line_search(self, s, t):
-        if self.contact is not None and self.contact.coulomb:  # the merit: thresholds and planes of s
-            self.contact.freeze(self.sysm.pair_points(s), t)
-
     def advance(self, s, dx, alpha):
         delta = np.zeros(self.sysm.ndof)
         delta[self.free] = alpha * dx
@@ -907,26 +901,11 @@ class ReferenceProblem:
     def direct_solve(self, K, rhs):
         return self._direct(K, rhs)
 
-    def accept_load_step(self, s, t, solve_step, record):
-        if self.contact is None:
-            return True, s, "", 0
-        return self._newton.accept_contact_step(self, self.sysm.pair_points, s, t, solve_step, record)
-
-    def iteration_record(self, s, t):
-        return {} if self.contact is None else self.contact.progress(self.sysm.pair_points(s), t)
-
-    def force_error(self, s, t, target):
-        return self.sysm.normal_total(s, t)[0] - target
+    def pair_points(self, s):
+        return self.sysm.pair_points(s)
 
     def force_rows(self, s, t):
         return self.sysm.normal_total(s, t)[1][self.free], self.sysm.strap_gradient(s, t)[self.free]
-
-    def history(self):
-        return self.contact.copy_history() if self.contact is not None else None
-
-    def set_history(self, h):
-        if self.contact is not None and h is not None:
-            self.contact.set_history(h)
 
     def tissue_nodes(self, s):
         return self.sysm.nodes(s) if self.model.tissue is not None else None
@@ -983,8 +962,6 @@ class ReferenceEngine:
         plain Newton (a direct solve of the tangent every iteration, ``linear_solver``), the
         potential's Armijo line search (``line_search = False``: full steps), equal load
         steps that are not cut (a failed step ends the solve, diagnosed)."""
-        from exutorso.solve import newton
-
         settings = settings or SolveSettings()
         if settings.load_steps < 1 or settings.max_iterations < 0:
             raise ValueError(f"reference engine: load_steps = {settings.load_steps} must be >= 1 and "
