@@ -487,3 +487,35 @@ def test_friction_that_does_not_settle_is_diagnosed(monkeypatch):
     assert not eq.converged
     assert eq.engine["reason"] == "contact_not_settled"
     assert "did not settle" in eq.engine["message"]
+
+
+def test_a_brace_mesh_that_intersects_itself_is_refused(brace_run, tmp_path, capsys):
+    """A shell with a fold through its own wall is refused with exit 2, naming the file and
+    where it crosses; the generated shell (an open surface) passes the same check."""
+    import trimesh
+
+    from exutorso.cli import main
+    from exutorso.mechanics.brace import self_intersections
+
+    r, _ = brace_run
+    shell = r.model.loads.contact.shape.trimesh(1.0)
+    assert len(self_intersections(shell.vertices, shell.faces)) == 0 and not shell.is_watertight
+    c = shell.vertices.mean(axis=0)
+    f0 = shell.faces[len(shell.faces) // 3]
+    p = shell.vertices[f0].mean(axis=0)  # a point of the wall; a triangle through it, across the wall
+    n = (p - c) * np.array([1.0, 0.0, 1.0])
+    n /= np.linalg.norm(n)
+    t = np.cross(n, [0.0, 1.0, 0.0])
+    extra = np.array([p - 0.02 * n - 0.01 * t, p + 0.02 * n - 0.01 * t, p + 0.02 * t])
+    bad = trimesh.Trimesh(np.vstack([shell.vertices, extra]),
+                          np.vstack([shell.faces, len(shell.vertices) + np.arange(3)[None]]), process=False)
+    assert len(self_intersections(bad.vertices, bad.faces)) > 0
+    bad.vertices *= 1e3
+    bad.export(tmp_path / "folded.stl")
+    code = main(["run", "cases/scoliosis.toml", "--out", str(tmp_path / "out")] + sum(
+        (["--set", s] for s in COARSE + [f"load.options.mesh='{tmp_path / 'folded.stl'}'",
+                                          "load.options.mesh_units='mm'"]), []))
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "folded.stl" in err and "intersects itself" in err and "pairs of triangles cross" in err
+    assert not (tmp_path / "out").exists()

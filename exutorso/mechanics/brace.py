@@ -501,6 +501,53 @@ def declared_units(path: str | Path) -> str | None:
     return None
 
 
+def self_intersections(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """``(k, 2)`` pairs of triangles of the surface ``(V, F)`` that cross each other (an edge
+    of one passes through the other; triangles that share a vertex are not compared), found
+    with an R-tree of the triangles' bounding boxes and a vectorised segment-triangle test
+    (Moller-Trumbore); vertices closer than 1e-9 of the surface's size count as one. Empty
+    for a surface that does not intersect itself."""
+    from rtree import index
+
+    V = np.asarray(V, float)
+    scale = float(np.ptp(V, axis=0).max()) or 1.0
+    # coincident vertices are one (a shell of parts that meet, e.g. two halves at a hinge line)
+    _, first, weld = np.unique(np.round(V / (1e-9 * scale)), axis=0, return_index=True, return_inverse=True)
+    F = np.asarray(first[weld.ravel()][np.asarray(F, np.int64)], np.int64)
+    T = V[F]
+    lo, hi = T.min(axis=1), T.max(axis=1)
+    eps = 1e-12 * scale
+    prop = index.Property()
+    prop.dimension = 3
+    tree = index.Index(((i, (*lo[i] - eps, *hi[i] + eps), None) for i in range(len(F))), properties=prop)
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    ids, counts = tree.intersection_v(np.minimum(a, b), np.maximum(a, b))
+    edge = np.repeat(np.arange(len(E)), np.asarray(counts, np.int64))
+    tri = np.asarray(ids, np.int64)
+    shared = np.any(F[tri] == E[edge, 0][:, None], axis=1) | np.any(F[tri] == E[edge, 1][:, None], axis=1)
+    edge, tri = edge[~shared], tri[~shared]
+    if not len(tri):
+        return np.zeros((0, 2), np.int64)
+    p0, d = V[E[edge, 0]], V[E[edge, 1]] - V[E[edge, 0]]
+    t0, e1, e2 = T[tri, 0], T[tri, 1] - T[tri, 0], T[tri, 2] - T[tri, 0]
+    h = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, h)
+    ok = np.abs(det) > 1e-14 * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(d, axis=1)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    sv = p0 - t0
+    u = np.einsum("ij,ij->i", sv, h) * inv
+    qv = np.cross(sv, e1)
+    v = np.einsum("ij,ij->i", d, qv) * inv
+    w = np.einsum("ij,ij->i", e2, qv) * inv
+    tol = 1e-9
+    hit = ok & (u > tol) & (v > tol) & (u + v < 1 - tol) & (w > tol) & (w < 1 - tol)
+    # the triangle of each crossing edge that owns it: report triangle pairs
+    owner = {tuple(sorted(k)): i for i, f in enumerate(F) for k in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+    pairs = {tuple(sorted((owner[tuple(E[e])], int(t)))) for e, t in zip(edge[hit], tri[hit])}
+    return np.array(sorted(pairs), np.int64).reshape(-1, 2)
+
+
 def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str], com: np.ndarray,
                       trim_levels: tuple[float, float], grid_dy: float = 0.01, grid_nphi: int = 120,
                       flare_m: float = 0.02) -> np.ndarray:
@@ -536,6 +583,14 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
         raise ValueError(f"brace mesh {path}: its size is {ratio.max():.3g} times the skin's along an axis (read "
                          f"in {units!r}); check the brace units ('m' or 'mm')")
     mesh = trimesh.Trimesh(V, np.asarray(mesh.faces), process=False)
+    crossing = self_intersections(mesh.vertices, mesh.faces)
+    if len(crossing):
+        i, j = crossing[0]
+        at = 1e3 * mesh.vertices[mesh.faces[i]].mean(axis=0)
+        raise ValueError(f"brace mesh {path}: the shell intersects itself ({len(crossing)} pairs of triangles cross, "
+                         f"e.g. triangles {i} and {j} near [{at[0]:.1f}, {at[1]:.1f}, {at[2]:.1f}] mm); a brace shell "
+                         "must be a surface without self-intersections (an open shell is fine): repair it and read "
+                         "it again")
     fr = _frame(skin, bone_names, com, trim_levels, grid_dy, grid_nphi)
     grid, Rs, YY, y_top, y_bot = fr.grid, fr.Rs, fr.YY, fr.y_top, fr.y_bot
     R = ray_radius(mesh, *_radial_rays(fr.axis, grid)).reshape(YY.shape)
