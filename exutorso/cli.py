@@ -123,8 +123,6 @@ def _report_cmd(args) -> int:
     from .report import write_report, write_vtk
 
     _feedback(args)
-    if args.out is not None and len(args.dirs) == 1 and args.out.is_dir():
-        raise ValueError(f"report --out {args.out}: a folder; give the path of the .html file to write")
     path = write_report(args.dirs, out=args.out)
     if not args.quiet:
         print(f"report    {path}")
@@ -298,8 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     rp = sub.add_parser("report", parents=[common, fb], help="rebuild the report of a run folder, or compare "
                         "several, from their files (no solve)")
     rp.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="run folders (written by exutorso run)")
-    rp.add_argument("--out", type=Path, default=None, help="the HTML file to write (default: DIR/report.html for "
-                    "one folder, report_<a>_vs_<b>.html here for several)")
+    rp.add_argument("--out", type=Path, default=None, help="the HTML file to write, or an existing folder to "
+                    "write it into (default: DIR/report.html for one folder, report_<a>_vs_<b>.html here for several)")
     rp.add_argument("--vtk", action="store_true", help="also write each folder's ParaView files (DIR/vtk/)")
     rp.set_defaults(func=_report_cmd)
     c = sub.add_parser("case", parents=[common], help="print the resolved case (every default filled in)")

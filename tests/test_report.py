@@ -519,3 +519,37 @@ def test_quadratic_mesh_exports_tetra10_and_triangle6(tet10_run):
     skin = meshio.read(tet10_run / "vtk" / "skin_loaded.vtu")
     assert skin.cells_dict["triangle6"].shape == geo["skin_faces"].shape
     assert np.allclose(skin.point_data["force"].sum(axis=0), res["load"]["resultant_N"], atol=1e-6)
+
+
+def test_report_into_an_existing_folder(scoliosis_run, bone_pads_run, tmp_path, capsys):
+    """``exutorso report A B --out X`` with X an existing folder writes the comparison inside
+    it (it ended in IsADirectoryError, exit 1); a single run's report there is report.html."""
+    dest = tmp_path / "reports"
+    dest.mkdir()
+    assert main(["report", str(scoliosis_run), str(bone_pads_run), "--out", str(dest)]) == 0
+    html = list(dest.glob("report_*_vs_*.html"))
+    assert len(html) == 1 and html[0].stat().st_size > 1000
+    one = tmp_path / "one"
+    one.mkdir()
+    assert main(["report", str(bone_pads_run), "--out", str(one)]) == 0
+    assert (one / "report.html").is_file()
+    capsys.readouterr()
+
+
+def test_result_files_respect_the_umask(tmp_path):
+    """Result files are written through a temporary file (mkstemp: mode 0600) and renamed:
+    their mode is then that of an ordinary file under the process's umask."""
+    from exutorso.results import write_json, write_npz, write_text
+
+    old = os.umask(0o022)
+    try:
+        write_json(tmp_path / "r.json", {"a": 1})
+        write_text(tmp_path / "t.txt", "x")
+        write_npz(tmp_path / "a.npz", x=np.zeros(2))
+        os.umask(0o077)
+        write_text(tmp_path / "private.txt", "x")
+    finally:
+        os.umask(old)
+    for name in ("r.json", "t.txt", "a.npz"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o644, name
+    assert (tmp_path / "private.txt").stat().st_mode & 0o777 == 0o600

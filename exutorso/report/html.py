@@ -300,7 +300,8 @@ def _figure_titles() -> dict:
 
 def write_report(dirs, out: str | Path | None = None, figures_dir: str | Path | None = None) -> Path:
     """Write the report of one run folder (``DIR/report.html``) or the comparison of
-    several, from their files only; returns the path of the HTML file."""
+    several, from their files only; ``out`` an HTML file or an existing folder to write it
+    into; returns the path of the HTML file."""
     from .figures import render_all
 
     dirs = [Path(d) for d in ([dirs] if isinstance(dirs, (str, Path)) else dirs)]
@@ -313,6 +314,8 @@ def write_report(dirs, out: str | Path | None = None, figures_dir: str | Path | 
         else:
             out = Path("report_" + "_vs_".join(d.name for d in dirs) + ".html")
     out = Path(out)
+    if out.is_dir():  # a folder: the report goes inside it
+        out = out / ("report.html" if len(runs) == 1 else "report_" + "_vs_".join(d.name for d in dirs) + ".html")
     if figures_dir is None:
         figures_dir = out.parent / "figures" if len(runs) == 1 else out.parent / f"{out.stem}_figures"
     figures = render_all(runs, figures_dir)

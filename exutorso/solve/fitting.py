@@ -131,6 +131,7 @@ def put_on(model, solve: Callable, target_N: float | None, tol_N: float = 0.5, m
         else:
             pass
     reached = eq.converged and (target_N is None or abs(history[-1]["total_normal_N"] - target_N) <= tol_N)
+    eq.newton_iterations = int(sum(h["newton_iterations"] for h in history))  # every whole solve's, not the last's
     eq.engine["put_on"] = {"target_total_normal_N": target_N, "tolerance_N": tol_N, "solves": history,
                            "path": "re-tensioned from the first put-on" if retension else "each a put-on from rest",
                            "reached": bool(reached), "time_s": time.perf_counter() - t0}
