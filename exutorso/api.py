@@ -142,6 +142,10 @@ def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None
                                          "sensitivity_step": t2 - t0,
                                          **S.timings},
                            "linear_solve": S.info}
+    from .analysis.decomposition import column_parts
+
+    # each column split into the bones' translations, axial rotations and bending (what makes a rank)
+    out["decomposition"] = column_parts(model, S.S, list(S.params), feature_points(model, eq.position, eq.rotation))
     solve_fn = engine.solve
     if check_fd:
         out["fd_check"] = sen.fd_check(model, S, solve_fn, settings, engine.linearize, par,
@@ -212,6 +216,8 @@ def _sensitivity_summary(model: Model, sens: dict[str, Any], timings: dict[str, 
         "timings_s": {**sens["timings_s"], "equilibrium": timings.get("equilibrium.solve_s", float("nan"))},
         "linear_solve": sens.get("linear_solve", {}),
     }
+    if "decomposition" in sens:
+        out["decomposition"] = sens["decomposition"]
     eq_t = timings.get("equilibrium.solve_s")
     if eq_t:
         out["timings_s"]["ratio_sensitivity_to_equilibrium"] = sens["timings_s"]["sensitivity_step"] / eq_t
@@ -481,6 +487,12 @@ def _run_into(case: Case, out_dir: str | Path | None = None) -> Run:
     if sens is not None:
         summary["sensitivity"] = _sensitivity_summary(model, sens, timings)
         summary["sensitivity"]["brace"] = case.data["sensitivity"]["brace"] if contact is not None else "none"
+    field = mf if contact is not None else model
+    if eq.converged and field is not None and field.loads.node_force is not None and model.tissue is not None:
+        from .analysis.decomposition import field_levels
+
+        # the skin field per vertebral level: net force and moment about the spinal axis
+        summary["load"]["levels"] = field_levels(model, field.loads.node_force)
     if not eq.converged:
         summary = _failed_summary(summary, model)
         if contact is not None:  # the totals of a state that is no equilibrium are no result

@@ -494,6 +494,48 @@ def fig_convergence(runs: list[RunData]) -> Figure | None:
     return fig
 
 
+def fig_decomposition(runs: list[RunData]) -> Figure | None:
+    """What each parameter's column of S is made of (sensitivity.decomposition): its relative
+    weight split by the shares of the squared norm into the vertebrae's translations, axial
+    rotations and bending; and, with a skin field, its moment about the spinal axis per
+    vertebral level (load.levels)."""
+    runs = [r for r in runs if r.result.get("sensitivity", {}).get("decomposition")]
+    if not runs:
+        return None
+    with_levels = any(r.result.get("load", {}).get("levels") for r in runs)
+    fig = _fig(len(runs), 2 if with_levels else 1, w=5.4, h=3.8)
+    axes = np.array(fig.subplots(2 if with_levels else 1, len(runs), squeeze=False))
+    colors = {"translation": "#4c72b0", "axial rotation": "#dd8452", "bending": "#55a868"}
+    for j, run in enumerate(runs):
+        d = run.result["sensitivity"]["decomposition"]["per_parameter"]
+        names = sorted(d, key=lambda k: -d[k]["norm_mm"])[:10][::-1]
+        ax = axes[0, j]
+        left = np.zeros(len(names))
+        for label, key in (("translation", "translation_mm"), ("axial rotation", "axial_rotation_mm"),
+                           ("bending", "bending_mm")):
+            w = np.array([d[n]["relative_weight"] * (d[n][key] / d[n]["norm_mm"]) ** 2 if d[n]["norm_mm"] > 0 else 0.0
+                          for n in names])
+            ax.barh(np.arange(len(names)), w, left=left, color=colors[label], label=label)
+            left += w
+        ax.set_yticks(np.arange(len(names)), names, fontsize=8)
+        ax.set_xlabel("relative weight, split by share of |S_j|^2")
+        ax.set_title(run.label, fontsize=10)
+        ax.grid(alpha=0.3, axis="x")
+        ax.legend(fontsize=7, loc="lower right")
+        if with_levels:
+            ax2 = axes[1, j]
+            lv = run.result.get("load", {}).get("levels") or []
+            x = np.arange(len(lv))
+            ax2.bar(x, [v["axial_moment_Nm"] for v in lv], color="#8172b3")
+            ax2.set_xticks(x, [v["vertebra"] for v in lv], rotation=90, fontsize=8)
+            ax2.set_ylabel("skin field's axial moment [N m]")
+            ax2.axhline(0, color="grey", lw=0.8)
+            ax2.grid(alpha=0.3, axis="y")
+    fig.suptitle("The parts of each column of S" + ("; the field's twist per level" if with_levels else ""),
+                 fontsize=10)
+    return fig
+
+
 FIGURES = {
     "spine": ("Fig. 3: spine and torso from the back", fig_spine),
     "pressure": ("Brace load: skin pressure and the brace or pad totals", fig_pressure),
@@ -501,6 +543,7 @@ FIGURES = {
     "displacement": ("Fig. 5: per-vertebra displacement for a 100 % change", fig_displacement),
     "modes": ("Fig. 6: scaled right singular vectors", fig_modes),
     "tolerances": ("Table 2: parameter tolerances", fig_tolerances),
+    "decomposition": ("What makes a ranking: translation, axial rotation and bending of each column", fig_decomposition),
     "convergence": ("Solver convergence", fig_convergence),
 }
 
