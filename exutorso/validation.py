@@ -135,8 +135,10 @@ def validate_study(study: dict[str, Any], case_data: dict[str, Any], where: str 
     return out
 
 
-def _segments_cross(o, d, v0, v1, v2, eps=1e-9):
-    """Möller-Trumbore for segments ``o + t d``, ``0 < t < 1``, against triangles (all ``(n, 3)``)."""
+def segments_cross(o, d, v0, v1, v2, eps=1e-9, inside: float = 0.0):
+    """Möller-Trumbore for segments ``o + t d``, ``0 < t < 1``, against triangles (all ``(n, 3)``);
+    ``inside > 0``: only crossings at least that far inside the triangle (barycentric), not on
+    its edges."""
     e1, e2 = v1 - v0, v2 - v0
     p = np.cross(d, e2)
     det = np.einsum("ij,ij->i", e1, p)
@@ -147,7 +149,11 @@ def _segments_cross(o, d, v0, v1, v2, eps=1e-9):
     q = np.cross(sv, e1)
     v = np.einsum("ij,ij->i", d, q) * inv
     t = np.einsum("ij,ij->i", e2, q) * inv
+    if inside > 0:
+        return ok & (u > inside) & (v > inside) & (u + v < 1 - inside) & (t > 1e-9) & (t < 1 - 1e-9)
     return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9) & (t < 1 - 1e-9)
+
+
 
 
 def _sphere_pairs(c: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -203,5 +209,5 @@ def self_intersections(vertices, faces, limit: int = 5) -> list[tuple[int, int]]
     for a, b in ((i, j), (j, i)):
         for k in range(3):
             o, d = T[a, k], T[a, (k + 1) % 3] - T[a, k]
-            hit |= _segments_cross(o, d, T[b, 0], T[b, 1], T[b, 2])
+            hit |= segments_cross(o, d, T[b, 0], T[b, 1], T[b, 2])
     return [(int(x), int(y)) for x, y in zip(i[hit][:limit], j[hit][:limit])]

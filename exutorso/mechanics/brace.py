@@ -529,19 +529,10 @@ def self_intersections(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     edge, tri = edge[~shared], tri[~shared]
     if not len(tri):
         return np.zeros((0, 2), np.int64)
-    p0, d = V[E[edge, 0]], V[E[edge, 1]] - V[E[edge, 0]]
-    t0, e1, e2 = T[tri, 0], T[tri, 1] - T[tri, 0], T[tri, 2] - T[tri, 0]
-    h = np.cross(d, e2)
-    det = np.einsum("ij,ij->i", e1, h)
-    ok = np.abs(det) > 1e-14 * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1) * np.linalg.norm(d, axis=1)
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    sv = p0 - t0
-    u = np.einsum("ij,ij->i", sv, h) * inv
-    qv = np.cross(sv, e1)
-    v = np.einsum("ij,ij->i", d, qv) * inv
-    w = np.einsum("ij,ij->i", e2, qv) * inv
-    tol = 1e-9
-    hit = ok & (u > tol) & (v > tol) & (u + v < 1 - tol) & (w > tol) & (w < 1 - tol)
+    from ..validation import segments_cross
+
+    p0 = V[E[edge, 0]]
+    hit = segments_cross(p0, V[E[edge, 1]] - p0, T[tri, 0], T[tri, 1], T[tri, 2], eps=1e-14, inside=1e-9)
     # the triangle of each crossing edge that owns it: report triangle pairs
     owner = {tuple(sorted(k)): i for i, f in enumerate(F) for k in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
     pairs = {tuple(sorted((owner[tuple(E[e])], int(t)))) for e, t in zip(edge[hit], tri[hit])}
