@@ -206,3 +206,29 @@ def test_bad_options_are_refused():
         newton.NewtonOptions(line_search="armijo")
     with pytest.raises(ValueError, match="path_monitor"):
         newton.NewtonOptions(path_monitor="sometimes")
+
+
+def test_a_failed_force_target_phase_is_retried_half_the_way(monkeypatch):
+    """A force-target phase that fails is retried from the last equilibrium with the target
+    half the way (geometrically), then the full target again."""
+    p = Tensioned(target=5.0)
+    real = newton.NewtonSolver._step
+    calls = []
+
+    def flaky(self, p_, lin, x0, t, target, st):
+        calls.append(target)
+        if target == 5.0 and calls.count(5.0) == 1:  # the first try at the full target fails
+            st["failure"]["reason"] = "shrinking_steps"
+            return False, x0, 3, 1.0, "made to fail"
+        return real(self, p_, lin, x0, t, target, st)
+
+    monkeypatch.setattr(newton.NewtonSolver, "_step", flaky)
+    out = _solve(p, load_steps=1, reuse=False)
+    assert out["converged"], out["message"]
+    goals = [s["target_N"] for s in out["steps"] if s.get("phase") == "force_target"]
+    assert goals[-1] == 5.0 and goals.count(5.0) == 2
+    i = goals.index(5.0)
+    assert goals[i + 1] < 5.0 and not out["steps"][[s.get("phase") for s in out["steps"]].index("force_target") + i]["converged"]
+    assert float(p.w @ out["x"]) == pytest.approx(5.0, abs=1e-9)
+    assert newton.bordered.halfway(100.0, 400.0) == pytest.approx(200.0)
+    assert not newton.bordered.splittable(250.0, 251.0) and newton.bordered.splittable(200.0, 250.0)

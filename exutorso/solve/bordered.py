@@ -16,7 +16,9 @@ search ``dq`` on the potential at the new tension, for which ``dq`` is a descent
 
 A target far from the force of the put-on (more than :data:`MAX_RATIO` times it, or less
 than its inverse) is approached through intermediate targets (:func:`targets`), each
-solved from the last, so that every phase starts near its solution.
+solved from the last, so that every phase starts near its solution; a phase that fails is
+retried from the last equilibrium with a target half the way (:func:`halfway`), at most
+:data:`MAX_RETRIES` times in a solve.
 """
 
 from __future__ import annotations
@@ -26,6 +28,10 @@ import math
 #: The largest ratio between successive force targets of the phase (and between the first
 #: one and the put-on's force).
 MAX_RATIO = 1.5
+#: How often a failed force-target phase is retried half the way, in one solve.
+MAX_RETRIES = 4
+#: Targets closer than this ratio are not split further.
+MIN_SPLIT = 1.02
 
 
 def targets(N_start: float, target: float, max_ratio: float = MAX_RATIO) -> list[float]:
@@ -37,6 +43,16 @@ def targets(N_start: float, target: float, max_ratio: float = MAX_RATIO) -> list
         return [target]
     n = max(1, math.ceil(abs(math.log(target / N_start)) / math.log(max_ratio) - 1e-12))
     return [N_start * (target / N_start) ** (k / n) for k in range(1, n)] + [target]
+
+
+def splittable(reached: float, goal: float) -> bool:
+    """Whether the way from the force ``reached`` to ``goal`` can still be halved."""
+    return reached > 0 and goal > 0 and abs(math.log(goal / reached)) > math.log(MIN_SPLIT)
+
+
+def halfway(reached: float, goal: float) -> float:
+    """The geometric middle of the forces ``reached`` and ``goal``."""
+    return math.sqrt(reached * goal)
 
 
 def safe_tension_step(T: float, dT: float) -> float:

@@ -34,7 +34,8 @@ The algorithm (docs/theory.md, "Static equilibrium and the Newton solver"):
 * **contact brace**: after each converged load step the friction history advances
   (:meth:`StaticProblem.accept_load_step`: the return mapping, or the former Tresca
   rounds); with a force target the strap tension is one more unknown (the bordered system
-  of :mod:`exutorso.solve.bordered`), as a phase at the full put-on.
+  of :mod:`exutorso.solve.bordered`), as a phase at the full put-on, through intermediate
+  targets, each failed one retried from the last equilibrium half the way first.
 """
 
 from __future__ import annotations
@@ -583,7 +584,10 @@ class NewtonSolver:
             T_start = C.strap_tension
             N_put_on = p.force_error(x, 1.0, 0.0)
             reached = N_put_on
-            for goal in bordered.targets(N_put_on, target):
+            goals = bordered.targets(N_put_on, target)
+            retries = 0
+            while goals:
+                goal = goals[0]
                 failure.update(reason="", inverted=None, refused="", n_inverted=0)
                 T_from = C.strap_tension
                 good, x_new, it, e, why = self._step(p, lin, x, 1.0, goal, st)
@@ -593,12 +597,19 @@ class NewtonSolver:
                               "phase": "force_target", "target_N": float(goal), "strap_tension_from_N": float(T_from),
                               "strap_tension_N": float(C.strap_tension)})
                 st["bar"].steps_done(1.0, e)
+                if not good and retries < bordered.MAX_RETRIES and bordered.splittable(reached, goal):
+                    # a failed phase: from the last equilibrium, half the way first (geometrically)
+                    C.set_strap_tension(T_from)
+                    goals.insert(0, bordered.halfway(reached, goal))
+                    retries += 1
+                    continue
                 if not good:
                     break
                 good, x_new, why, its = p.accept_load_step(x_new, 1.0, solve_step, fixed_point)
                 iterations += its
                 if not good:
                     break
+                goals.pop(0)
                 x, reached = x_new, goal
                 if path:
                     path[-1] = (x, 1.0, fixed_point.get("solved_history"))
