@@ -144,7 +144,11 @@ class _Straps:
     """What the driver reads of a contact brace with a force target."""
 
     def __init__(self, T, target):
-        self.strap_tension, self.target_N, self.coulomb = T, target, False  # (no friction to freeze)
+        self.strap_tension, self.target_N, self.coulomb = T, target, True
+        self.continuing = True  # (no put-on to reset)
+
+    def freeze(self, y, t):  # (no friction to freeze)
+        pass
 
     def set_strap_tension(self, T):
         self.strap_tension = float(T)
@@ -172,6 +176,9 @@ class Tensioned(Springs):
     def merit(self, x, t, scale=False):
         E = float(np.sum(self.k * (x**2 / 2 + self.c * x**4 / 4)) - t * self.contact.strap_tension * self.a @ x)
         return (E, abs(E) + 1.0) if scale else E
+
+    def pair_points(self, x):
+        return None
 
     def force_error(self, x, t, target):
         return float(self.w @ x) - target
@@ -206,6 +213,10 @@ def test_bad_options_are_refused():
         newton.NewtonOptions(line_search="armijo")
     with pytest.raises(ValueError, match="path_monitor"):
         newton.NewtonOptions(path_monitor="sometimes")
+    p = Tensioned()
+    p.contact.coulomb = False  # the former friction law has no force target in the Newton system
+    with pytest.raises(ValueError, match="needs friction_law = 'coulomb'"):
+        _solve(p)
 
 
 def test_a_failed_force_target_phase_is_retried_half_the_way(monkeypatch):

@@ -343,9 +343,11 @@ class BraceContact:
     def freeze(self, y, s: float = 1.0) -> None:
         """``law = "coulomb"``: fix the thresholds ``mu N`` and tangent planes at the pair points
         ``y`` for the line search's merit (:meth:`pair_energy`; module docstring)."""
-        t = self._coulomb_terms(y, s)
-        active = t["psi"] > 0
-        self.normal_a = np.where(active[:, None], t["n"], self.normal_a)
+        self._freeze(self._coulomb_terms(y, s))
+
+    def _freeze(self, t: dict[str, np.ndarray]) -> None:
+        """:meth:`freeze` from the Coulomb terms of the pair points."""
+        self.normal_a = np.where((t["psi"] > 0)[:, None], t["n"], self.normal_a)
         self.threshold = self.mu * t["N"]
 
     def _slip(self, y, sel=slice(None)):
@@ -413,13 +415,13 @@ class BraceContact:
         """At the end of a load step: the anchor of a slipping pair moves onto its slip cone
         (its force unchanged), an open pair's anchor follows its node; returns the largest
         anchor move [m]."""
-        fr = self.forces(y, s)
-        active = fr["active"]
         if self.coulomb:
             t = self._coulomb_terms(y, s)
+            active = t["psi"] > 0
             st, ns = t["st"], np.linalg.norm(t["st"], axis=1)
             s0 = (1 + BLEND) * self.stick_limit(self.mu * t["N"], self.pair_area * self.k_t)
         else:
+            active = self.level_set(y, s)[0] > 0
             n = self.normal_a
             d = y - self.anchor
             st = d - np.sum(d * n, axis=1)[:, None] * n
@@ -431,8 +433,8 @@ class BraceContact:
         new_anchor[~active] = y[~active]
         da = float(np.max(np.linalg.norm(new_anchor - self.anchor, axis=1)[active])) if active.any() else 0.0
         self.anchor = new_anchor
-        if self.coulomb:
-            self.freeze(y, s)
+        if self.coulomb:  # the merit frozen at y (the anchors moved, the normal forces and planes did not)
+            self._freeze(t)
         return da
 
     def update_history(self, y, s: float = 1.0) -> dict[str, float]:

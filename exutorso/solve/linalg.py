@@ -621,30 +621,6 @@ def gmres(K, b: np.ndarray, precondition: Callable[[np.ndarray], np.ndarray], et
     return None, maxit
 
 
-_SYM_PERM: dict = {}
-
-
-def symmetric_part(K: sp.csr_matrix) -> sp.csr_matrix:
-    """``(K + K^T) / 2`` of a structurally symmetric CSR matrix, in ``K``'s own pattern (the
-    same ``indices``/``indptr`` arrays, so a solver that caches the pattern's analysis
-    reuses it). The transpose's entry permutation is computed once per pattern."""
-    key = (id(K.indices), id(K.indptr), K.nnz)
-    perm = _SYM_PERM.get(key)
-    if perm is None:
-        P = sp.csr_matrix((np.arange(K.nnz, dtype=np.float64) + 1.0, K.indices, K.indptr), shape=K.shape)
-        T = P.T.tocsr()
-        T.sort_indices()
-        if T.nnz != K.nnz or not (np.array_equal(T.indices, K.indices) and np.array_equal(T.indptr, K.indptr)):
-            raise ValueError("symmetric_part: the matrix is not structurally symmetric with sorted indices")
-        perm = T.data.astype(np.int64) - 1
-        if len(_SYM_PERM) > 8:
-            _SYM_PERM.clear()
-        _SYM_PERM[key] = (perm, K.indices, K.indptr)  # (the arrays kept alive: ids stay valid)
-    else:
-        perm = perm[0]
-    return sp.csr_matrix((0.5 * (K.data + K.data[perm]), K.indices, K.indptr), shape=K.shape)
-
-
 def is_symmetric(K, rtol: float = 1e-12) -> bool:
     """True when the sparse ``K`` equals its transpose to ``rtol`` of its largest entry."""
     K = sp.csr_matrix(K)

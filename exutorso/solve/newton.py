@@ -467,9 +467,14 @@ class NewtonSolver:
         solve, the diagnosis (``stability``, ``worst_elements``, ``material_stability``);
         ``load_path`` and ``final_stability`` when the monitor ran."""
         o = self.o
+        C = p.contact
+        if C is not None:
+            if C.target_N is not None and not C.coulomb:
+                raise ValueError("newton: a force target in the Newton system needs friction_law = 'coulomb'")
+            if not C.continuing:  # a new put-on: anchors where the skin is, no friction
+                C.reset(p.pair_points(x0))
         tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
         lin = _Linear(p, o, tm)
-        C = p.contact
         st = {"history": [], "halvings": 0, "tm": tm, "step_residuals": [],
               "failure": {"reason": "", "inverted": None, "refused": "", "n_inverted": 0},
               "bar": bar or _Silent()}

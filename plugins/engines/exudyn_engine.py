@@ -285,7 +285,8 @@ STALL_WINDOW = newton.STALL_WINDOW
 SHRINK_ALPHA = newton.SHRINK_ALPHA
 SHRINK_COUNT = newton.SHRINK_COUNT
 MAX_CUTS = newton.MAX_CUTS
-LINE_SEARCHES = newton.LINE_SEARCHES
+#: the engine's ``line_search`` option (the driver also takes "none", which this engine does not offer)
+LINE_SEARCHES = ("energy", "residual")
 
 
 class ExudynProblem(newton.StaticProblem):
@@ -447,11 +448,6 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
         if len(settings.q0) != n:
             raise ValueError(f"exudyn: initial coordinates q0 have {len(settings.q0)} entries, the model has {n}")
         q = np.array(settings.q0, dtype=float)
-    contact = asm.contact
-    if contact is not None and not contact.continuing:  # a new put-on: anchors where the skin is, no friction
-        contact.reset(asm.pair_points(q))
-    if contact is not None and contact.target_N is not None and not contact.coulomb:
-        raise ValueError("exudyn: a force target in the Newton system needs friction_law = 'coulomb'")
     options = newton.NewtonOptions(
         abs_tol=settings.abs_tol, rel_tol=settings.rel_tol, max_iterations=settings.max_iterations,
         line_search=line_search, max_halvings=max_halvings, max_growth=max_growth, max_load_steps=max_load_steps,

@@ -170,7 +170,7 @@ import scipy.sparse.linalg as spla
 
 from exutorso.solve.equilibrium import Equilibrium, SolveSettings
 from exutorso.mechanics.tissue import InvertedElementError
-from exutorso.solve import newton
+from exutorso.solve import linalg, newton
 
 __all__ = [
     "ReferenceEngine",
@@ -721,18 +721,13 @@ class ReferenceSystem:
             parts.append((T.T @ el.stiffness(x, m.mu, m.lam) @ T).tocsr())
             v = _mv(s.rot[self.t_bone], self.t_r)
             parts.append(self._bone_blocks(self.t_bone, _exp_geometric(v, f[self.t_att])))
-        if self.contact is not None:
-            parts.append(self.contact_stiffness(s, t))
         K = sp.csr_matrix((self.ndof, self.ndof))
-        nonsym = None
         for p in parts:
             K = K + p
-        if self.contact is not None and self.contact.coulomb:  # the contact part is not symmetric
-            nonsym = parts.pop()
-            K = K - nonsym
         K = 0.5 * (K + K.T)
-        if nonsym is not None:
-            K = K + nonsym
+        if self.contact is not None:
+            # (its own symmetry: the Tresca problem's is symmetric, Coulomb friction's is not)
+            K = K + self.contact_stiffness(s, t)
         return K.tocsr()
 
     def tangent_free(self, s: State, t: float = 1.0, frozen: bool = False) -> sp.csr_matrix:
@@ -895,9 +890,6 @@ class ReferenceProblem(newton.StaticProblem):
         delta[self.free] = alpha * dx
         return self.sysm.retract(s, delta)
 
-    def predict(self, prev, s, t_done, t):
-        return None
-
     def direct_solve(self, K, rhs):
         return self._direct(K, rhs)
 
@@ -912,9 +904,6 @@ class ReferenceProblem(newton.StaticProblem):
 
     def rest(self):
         return self.sysm.rest_state()
-
-    def check_interrupted(self):
-        pass
 
 
 class ReferenceEngine:
@@ -950,8 +939,7 @@ class ReferenceEngine:
 
     def _solve_linear(self, K: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
         if self.linear_solver == "dense":
-            sym = abs(K - K.T).max() <= 1e-12 * abs(K).max() if K.nnz else True
-            return sla.solve(K.toarray(), rhs, assume_a="sym" if sym else "gen")
+            return sla.solve(K.toarray(), rhs, assume_a="sym" if linalg.is_symmetric(K) else "gen")
         if self.linear_solver == "spsolve":
             return spla.spsolve(K.tocsc(), rhs)
         return spla.splu(K.tocsc()).solve(rhs)
@@ -972,10 +960,6 @@ class ReferenceEngine:
         tm = {"engine_build_s": time.perf_counter() - t0}
         free = sysm.free
         contact = sysm.contact
-        if contact is not None and not contact.continuing:  # a new put-on: anchors at the skin, no friction
-            contact.reset(sysm.pair_points(s))
-        if contact is not None and contact.target_N is not None and not contact.coulomb:
-            raise ValueError("reference engine: a force target in the Newton system needs friction_law = 'coulomb'")
         problem = ReferenceProblem(sysm, self._solve_linear)
         options = newton.NewtonOptions(abs_tol=settings.abs_tol, rel_tol=settings.rel_tol,
                                        max_iterations=settings.max_iterations,
