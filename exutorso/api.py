@@ -44,8 +44,9 @@ def solve(model: Model, backend: str | None = None, settings: SolveSettings | No
     if model.loads.contact is not None:  # a contact brace: put it on, straps adjusted to the target force
         from .solve.fitting import put_on
 
-        info = model.loads.info
-        target = info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
+        from .solve.fitting import force_target
+
+        target = force_target(model)
         from dataclasses import replace as _replace
 
         def one(m, q0):
@@ -594,8 +595,9 @@ def resolve(previous: Run, changes: dict[str, Any] | list[str], backend: str | N
     if C is not None:
         same = C0 is not None and np.array_equal(C.pair_node, C0.pair_node) and np.array_equal(C.pair_half,
                                                                                                C0.pair_half)
-        info = m.loads.info
-        target = info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
+        from .solve.fitting import force_target
+
+        target = force_target(m)
         if not same or not C.coulomb or (target is not None and not getattr(engine, "force_target", False)):
             start = "cold (the contact pairs changed)" if not same else "cold (no warm force target here)"
             eq2 = solve(m, backend or eq.engine.get("backend"))
@@ -628,8 +630,9 @@ def warm_contact_solve(m: Model, model0: Model, eq0: Equilibrium, engine=None) -
         m = replace(m, loads=replace(m.loads, contact=replace(m.loads.contact, links=replace(m.loads.contact.links))))
     C, C0 = m.loads.contact, model0.loads.contact
     settings = replace(SolveSettings.from_case(m.case), q0=eq0.q, load_steps=1)
-    info = m.loads.info
-    target = info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
+    from .solve import fitting
+
+    target = fitting.force_target(m)
     solved_T = float(eq0.engine.get("strap_tension_N", C0.strap_tension))  # (C0 may have been re-tensioned since)
     C.set_history(eq0.engine["contact_history"])
     C.links.T_from = solved_T  # the brace already on: no positioning, pads in place
@@ -641,24 +644,7 @@ def warm_contact_solve(m: Model, model0: Model, eq0: Equilibrium, engine=None) -
     finally:
         C.links.T_from = None
         C.target_N = None
-    N = _total_normal(m, eq)
-    reached = bool(eq.converged and (target is None or abs(N - target) <= 0.5))
-    eq.engine["put_on"] = {"target_total_normal_N": target, "tolerance_N": 0.5, "initial_strap_tension_N": solved_T,
-                           "solves": [{"strap_tension_N": float(C.strap_tension), "total_normal_N": N,
-                                       "converged": bool(eq.converged), "newton_iterations": eq.newton_iterations}],
-                           "path": "warm re-solve of the brace already on", "reached": reached,
-                           "time_s": time.perf_counter() - t0}
-    if not reached and eq.converged:
-        eq.converged = False
-        eq.engine.update(status="failed", reason="target_force_not_reached")
-    return m, eq
-
-
-def _total_normal(model: Model, eq: Equilibrium) -> float:
-    """The total normal force of a contact equilibrium [N] (nan when it did not converge)."""
-    from .solve import fitting
-
-    return fitting.contact_state(model, eq)["summary"]["total_normal_N"] if eq.converged else float("nan")
+    return m, fitting.record_one_solve(m, eq, target, solved_T, "warm re-solve of the brace already on", t0)
 
 
 def study(study, out_dir: str | Path, overrides: list[str] | None = None, scheduler: str | None = None,

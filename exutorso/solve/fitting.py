@@ -146,9 +146,15 @@ def put_on(model, solve: Callable, target_N: float | None, tol_N: float = 0.5, m
     return eq
 
 
+def force_target(model) -> float | None:
+    """The force target of a model's contact brace [N] (``adjust = "strap_tension"``), or None."""
+    info = model.loads.info
+    return info.get("target_total_normal_N") if info.get("adjust") == "strap_tension" else None
+
+
 def put_on_bordered(model, solve: Callable, target_N: float, tol_N: float = 0.5) -> Any:
     """Solve the contact brace with the force target as an equation of the Newton system
-    (the strap tension one more unknown, :mod:`exutorso.mechanics.contact`): one engine solve
+    (the strap tension one more unknown, :mod:`exutorso.solve.bordered`): one engine solve
     (``solve(model, None)``, an engine whose Newton loop takes ``contact.target_N``). Returns
     the equilibrium with ``engine["put_on"]`` as :func:`put_on` records it."""
     C = model.loads.contact
@@ -160,15 +166,23 @@ def put_on_bordered(model, solve: Callable, target_N: float, tol_N: float = 0.5)
         eq = solve(model, None)
     finally:
         C.target_N = None
+    return record_one_solve(model, eq, target_N, T0, "force target in the Newton system (bordered)", t0, tol_N)
+
+
+def record_one_solve(model, eq, target_N: float | None, T0: float, path: str, t0: float, tol_N: float = 0.5):
+    """``eq.engine["put_on"]`` of a contact solve that met its force target (or kept its
+    tension, ``target_N = None``) in one engine solve from the tension ``T0``, as
+    :func:`put_on` records a fit; an equilibrium that missed the target is marked failed
+    (``target_force_not_reached``). Returns ``eq``."""
+    C = model.loads.contact
     N = contact_state(model, eq)["summary"]["total_normal_N"] if eq.converged else float("nan")
-    reached = bool(eq.converged and abs(N - target_N) <= tol_N)
-    eq.engine["put_on"] = {"target_total_normal_N": float(target_N), "tolerance_N": tol_N,
-                           "initial_strap_tension_N": float(T0),
+    reached = bool(eq.converged and (target_N is None or abs(N - target_N) <= tol_N))
+    eq.engine["put_on"] = {"target_total_normal_N": None if target_N is None else float(target_N),
+                           "tolerance_N": tol_N, "initial_strap_tension_N": float(T0),
                            "solves": [{"strap_tension_N": float(C.strap_tension), "total_normal_N": N,
                                        "converged": bool(eq.converged), "newton_iterations": eq.newton_iterations}],
-                           "path": "force target in the Newton system (bordered)", "reached": reached,
-                           "time_s": time.perf_counter() - t0}
-    if not reached:
+                           "path": path, "reached": reached, "time_s": time.perf_counter() - t0}
+    if not reached and target_N is not None:
         eq.converged = False
         if eq.engine.get("status", "converged") == "converged":
             eq.engine.update(status="failed", reason="target_force_not_reached")
