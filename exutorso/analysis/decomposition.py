@@ -92,10 +92,10 @@ def column_parts(model, S: np.ndarray, params: list[str], z: np.ndarray) -> dict
     return out
 
 
-def _levels(model, points: np.ndarray) -> tuple[list[str], np.ndarray]:
-    """The vertebra each point is assigned to: the nearest vertebra, by arc length along the
-    spine's polyline, to the point's projection on it."""
-    names, c, _ = spine_curve(model)
+def _levels(c: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The vertebra (index into the centres ``c`` of :func:`spine_curve`) each point is
+    assigned to: the nearest, by arc length along the spine's polyline, to the point's
+    projection on it."""
     seg = c[1:] - c[:-1]
     L = np.linalg.norm(seg, axis=1)
     s_v = np.concatenate([[0.0], np.cumsum(L)])
@@ -105,8 +105,16 @@ def _levels(model, points: np.ndarray) -> tuple[list[str], np.ndarray]:
     dist = np.linalg.norm(points[:, None] - foot, axis=2)
     k = np.argmin(dist, axis=1)
     s = s_v[k] + u[np.arange(len(points)), k] * L[k]
-    level = np.argmin(np.abs(s[:, None] - s_v[None]), axis=1)
-    return names, level
+    return np.argmin(np.abs(s[:, None] - s_v[None]), axis=1)
+
+
+def _loaded_levels(model, node_force: np.ndarray):
+    """The spine curve (:func:`spine_curve`) and the loaded skin nodes of a field: their ids,
+    rest positions and the level each is assigned to."""
+    names, c, t = spine_curve(model)
+    ids = np.flatnonzero(np.linalg.norm(np.asarray(node_force, float), axis=1) > 0)
+    x = model.tissue.mesh.nodes[ids]
+    return names, c, t, ids, x, _levels(c, x)
 
 
 def field_levels(model, node_force: np.ndarray) -> list[dict[str, Any]]:
@@ -114,12 +122,8 @@ def field_levels(model, node_force: np.ndarray) -> list[dict[str, Any]]:
     the tissue mesh at rest: ``vertebra``, ``n_nodes``, ``force_N`` (net, a vector),
     ``axial_moment_Nm`` (about the spinal axis through the vertebra's centre) and
     ``force_magnitude_sum_N``."""
-    names, c, t = spine_curve(model)
-    nf = np.asarray(node_force, float)
-    ids = np.flatnonzero(np.linalg.norm(nf, axis=1) > 0)
-    x = model.tissue.mesh.nodes[ids]
-    f = nf[ids]
-    _, level = _levels(model, x)
+    names, c, t, ids, x, level = _loaded_levels(model, node_force)
+    f = np.asarray(node_force, float)[ids]
     out = []
     for k, v in enumerate(names):
         m = level == k
@@ -134,11 +138,8 @@ def without_axial_moment(model, node_force: np.ndarray) -> np.ndarray:
     """The field with each level's moment about its spinal axis removed and its resultant
     kept: ``f_i - alpha (t x r_i)`` on the level's nodes, ``r_i`` from their centroid
     (so the correction sums to zero), ``alpha`` = the axial moment over ``sum |t x r_i|^2``."""
-    names, c, t = spine_curve(model)
+    names, c, t, ids, x, level = _loaded_levels(model, node_force)
     nf = np.array(node_force, float)
-    ids = np.flatnonzero(np.linalg.norm(nf, axis=1) > 0)
-    x = model.tissue.mesh.nodes[ids]
-    _, level = _levels(model, x)
     for k in range(len(names)):
         m = np.flatnonzero(level == k)
         if len(m) < 2:
