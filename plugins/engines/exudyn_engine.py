@@ -296,10 +296,10 @@ class ExudynProblem(newton.StaticProblem):
     enter the free rows), the free tangent :attr:`ExudynSystem.free_tangent` (the same
     sparse user-function Jacobians Exudyn's own Newton assembles, in one fixed pattern), the
     total potential as the merit (:meth:`exutorso.mechanics.assembly.RxyzAssembly.potential`;
-    with ``line_search = "residual"`` and no contact brace, none), and the contact brace's
+    the driver's ``line_search`` decides whether it is used), and the contact brace's
     friction history and force target."""
 
-    def __init__(self, system: "ExudynSystem", line_search: str = "energy"):
+    def __init__(self, system: "ExudynSystem"):
         self.system = system
         self.asm = asm = system.asm
         self.model = system.model
@@ -313,7 +313,6 @@ class ExudynProblem(newton.StaticProblem):
         # preconditioned with the frozen Tresca tangent, SuperLU as the direct fallback) and the
         # line search's merit frozen at each iterate (exutorso.mechanics.contact.BraceContact.freeze)
         self.symmetric = self.contact is None or not self.contact.coulomb
-        self.has_merit = self.contact is not None or line_search == "energy"
         self.check_interrupted = check_interrupted
 
     def residual(self, q, t):
@@ -333,7 +332,7 @@ class ExudynProblem(newton.StaticProblem):
         return self.ftangent.frozen(K, q, t)
 
     def merit(self, q, t, scale=False):
-        return self.asm.potential(q, t, scale=scale) if self.has_merit else None
+        return self.asm.potential(q, t, scale=scale)
 
     def advance(self, q, dq, alpha):
         qn = q.copy()
@@ -440,7 +439,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     residual, line-search factor), ``adaptive_recoveries`` (cut load steps that then
     converged), ``stability`` and ``worst_elements`` (failed solves).
     """
-    problem = ExudynProblem(system, line_search)
+    problem = ExudynProblem(system)
     asm = system.asm
     n = asm.ndof
     q = system.q()  # the initial state (InitializeSolver reset it)
