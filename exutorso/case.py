@@ -75,6 +75,18 @@ SCHEMA: dict[str, Any] = {
         # material regions by anatomy: name -> {material, options, young_pa, poisson,
         # near_spine_m, levels} (see exutorso/mechanics/regions.py)
         "regions": {},
+        # how the tissue holds the bones: "embedded" (bone samples as nodes of a Delaunay mesh
+        # of the whole torso, the paper's way; exutorso/geometry/mesher.py) or "carved" (the
+        # bones cut out of the tissue, their surfaces its inner boundaries, meshed by Netgen;
+        # exutorso/geometry/carve.py). The carved mesh is sized by size / mesh_sizes /
+        # size_scale (and n_tets: 20000 keeps the tier's sizes, 8x that halves them), not by
+        # the bone-sample options.
+        "bones": "embedded",
+        # carved meshes: a size tier ("coarse", "default", "fine"), single sizes of it
+        # overridden in mesh_sizes (e.g. { rib_m = 0.003 }), every length times size_scale
+        "size": "default",
+        "mesh_sizes": {},
+        "size_scale": 1.0,
     },
     "params": {name: 1.0 for name in GROUPED},
     # a support-set plugin (variant) and its options; any other key is a bone table
@@ -110,7 +122,7 @@ SCHEMA: dict[str, Any] = {
     "design": {},
 }
 _FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options"),
-         ("tissue", "regions"), ("design",)}
+         ("tissue", "regions"), ("tissue", "mesh_sizes"), ("design",)}
 _PLUGIN_SLOTS = {
     "subject": ("subject", "source"),
     "joint_law": ("joints", "law"),
@@ -275,6 +287,76 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
     return out
 
 
+#: The embedded mesher's options, and what sizes a carved mesh instead (tissue.bones = "carved").
+CARVED_REPLACES = {
+    "bone_sample_spacing": "the bone surfaces are meshed at tissue.mesh_sizes.<kind>_m (vertebra_m, rib_m, "
+                           "sternum_m, pelvis_m)",
+    "bone_sample_ratio": "the bone surfaces are meshed at tissue.mesh_sizes.<kind>_m; tissue.size_scale scales "
+                         "every size",
+    "skin_spacing": "the skin is meshed at tissue.mesh_sizes.skin_m (band_skin_m between the trim levels)",
+    "skin_relax": "the skin is remeshed by Netgen and optimised, there is nothing to relax",
+    "bone_bond": "every node of a bone's surface moves with the bone (the cavity bond)",
+    "mesh_seed": "the carved mesh is deterministic; another realisation of a size is tissue.size_scale = 0.9 "
+                 "or 1.1",
+}
+#: ``tissue.n_tets`` at which a carved mesh has its tier's sizes; another n_tets scales the size
+#: field by (CARVED_REFERENCE_N_TETS / n_tets)^(1/3), the density the embedded mesh would change by
+CARVED_REFERENCE_N_TETS = 20000
+
+
+def _validate_carved(t: dict, given: dict, where: str) -> None:
+    """tissue.bones, size, mesh_sizes and size_scale; the embedded mesher's options are refused
+    with a carved mesh (naming what replaces each)."""
+    if t["bones"] not in ("embedded", "carved"):
+        raise CaseError(f"{where}: tissue.bones = {t['bones']!r}; valid: 'embedded' (bone samples as mesh nodes, "
+                        "the paper's way) or 'carved' (the bones cut out of the tissue mesh)")
+    from .geometry.carve import SIZE_TIERS, MeshSizes
+
+    if t["size"] not in SIZE_TIERS:
+        raise CaseError(f"{where}: tissue.size = {t['size']!r}; valid: {', '.join(map(repr, SIZE_TIERS))}")
+    fields = [f for f in MeshSizes.__dataclass_fields__ if f != "optsteps3d"]
+    for k, v in t["mesh_sizes"].items():
+        if k not in fields:
+            raise CaseError(f"{where}: unknown key tissue.mesh_sizes.{k}; valid keys: {fields}")
+        ok = (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)) if k == "band_levels" \
+            else (isinstance(v, (int, float)) and not isinstance(v, bool))
+        if not ok:
+            raise CaseError(f"{where}: tissue.mesh_sizes.{k} = {v!r}; valid: "
+                            + ("[top, bottom] vertebral levels" if k == "band_levels" else "a number"))
+    sc = t["size_scale"]
+    if isinstance(sc, bool) or not isinstance(sc, (int, float)) or not 0.2 <= sc <= 5.0:
+        raise CaseError(f"{where}: tissue.size_scale = {sc!r}; valid: a factor from 0.2 to 5 on every mesh size")
+    if t["bones"] == "carved":
+        for key, instead in CARVED_REPLACES.items():
+            if key in given:
+                raise CaseError(f"{where}: tissue.{key} is an option of the embedded mesh (tissue.bones = "
+                                f"'embedded'); with tissue.bones = 'carved' {instead}")
+        if t["regions"]:
+            raise CaseError(f"{where}: tissue.regions work with tissue.bones = 'embedded' only for now")
+        try:
+            carved_sizes(t).check(f"{where}: tissue.mesh_sizes")
+        except ValueError as exc:
+            raise CaseError(str(exc)) from None
+    else:
+        for key in ("mesh_sizes",):
+            if t[key]:
+                raise CaseError(f"{where}: tissue.{key} sizes a carved mesh; set tissue.bones = 'carved' or remove it")
+        if t["size"] != "default" or t["size_scale"] != 1.0:
+            raise CaseError(f"{where}: tissue.size and tissue.size_scale size a carved mesh; set tissue.bones = "
+                            "'carved', or choose the embedded mesh's density with tissue.n_tets")
+
+
+def carved_sizes(t: dict):
+    """The :class:`~exutorso.geometry.carve.MeshSizes` of a validated ``[tissue]`` table."""
+    from dataclasses import replace
+
+    from .geometry.carve import SIZE_TIERS
+
+    over = {k: (tuple(v) if k == "band_levels" else float(v)) for k, v in t["mesh_sizes"].items()}
+    density = (CARVED_REFERENCE_N_TETS / float(t["n_tets"])) ** (1.0 / 3.0)
+    return replace(SIZE_TIERS[t["size"]], **over).scaled(float(t["size_scale"]) * density)
+
+
 def _validate_supports(sup: dict, where: str, prefix: str = "supports") -> None:
     for bone, spec in sup.items():
         if prefix == "supports" and bone in _SUPPORT_KEYS:
@@ -422,6 +504,7 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     if t["bone_bond"] not in BONE_BONDS:
         raise CaseError(f"{where}: tissue.bone_bond = {t['bone_bond']!r}; valid: 'cavity' (every node of a bone "
                         "cavity moves with its bone) or 'samples' (only the bone samples do)")
+    _validate_carved(t, raw.get("tissue", {}) if isinstance(raw.get("tissue"), dict) else {}, where)
     if t["element"] not in ("tet4", "tet10"):
         raise CaseError(f"{where}: tissue.element = {t['element']!r}; valid: 'tet4' (linear), 'tet10' (quadratic)")
     if t["skin_units"] not in ("m", "cm", "mm"):

@@ -204,6 +204,47 @@ def _regional_elements(case: Case, subject: Subject, tmesh: Any, material: Any, 
     return RegionalTetElements(tmesh.nodes, tmesh.tets, material, regions)
 
 
+def _embedded_mesh(case: Case, subject: Subject, skin):
+    """The paper's mesh (``tissue.bones = "embedded"``): bone samples as nodes of a Delaunay
+    mesh of the torso, bonded to the bones over their cavities (``tissue.bone_bond``)."""
+    from .geometry import mesh as meshing
+
+    t = case.data["tissue"]
+    edge = meshing.edge_for_tets(float(skin.volume), t["n_tets"])
+    spacing = t["bone_sample_spacing"] or t["bone_sample_ratio"] * edge
+    lo, hi = meshing.SKIN_SPACING_RANGE
+    if t["skin_spacing"] and not lo * edge <= t["skin_spacing"] <= hi * edge:
+        raise CaseError(f"{case.path}: tissue.skin_spacing = {t['skin_spacing']!r} m; valid: 0 or a spacing "
+                        f"between a quarter of and twice the mesh's target edge ({edge:.4g} m for tissue.n_tets = "
+                        f"{t['n_tets']}), i.e. {lo * edge:.4g}-{hi * edge:.4g} m")
+    pts, bidx = meshing.sample_bones(subject, spacing)
+    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
+                                   seed=t["mesh_seed"], skin_spacing=t["skin_spacing"] or None,
+                                   skin_relax=t["skin_relax"])
+    tmesh.quality["mesher"] = "embedded"
+    if t["bone_bond"] == "cavity":  # the bond is the cavity surface, not the sample points
+        tmesh = meshing.bond_cavity_nodes(tmesh, [b.mesh for b in subject.bones])
+    return tmesh
+
+
+def _carved_mesh(case: Case, subject: Subject, skin):
+    """The carved mesh (``tissue.bones = "carved"``, exutorso/geometry/carve.py), from the mesh
+    cache when it holds it: ``(TetMesh, the bone surfaces as trimesh meshes)``; a mesh the
+    carved mesher cannot make is a :class:`CaseError` naming the case and the step."""
+    import trimesh
+
+    from .case import carved_sizes
+    from .geometry.carve import CarveError
+    from .geometry.mesh_cache import carved_mesh_cached
+
+    try:
+        tmesh, surfaces, rec = carved_mesh_cached(skin, subject, carved_sizes(case.data["tissue"]))
+    except CarveError as exc:
+        raise CaseError(f"{case.path}: the carved tissue mesh cannot be made: {exc}") from None
+    tmesh.quality["cache"] = rec
+    return tmesh, [trimesh.Trimesh(s.vertices, s.faces, process=False) for s in surfaces]
+
+
 def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, dict[str, float]]:
     """Skin, tetrahedral mesh with bone samples as nodes (refined ``tissue.refine`` times,
     plus mid-edge nodes for ``tissue.element = "tet10"``), and the element set."""
@@ -235,23 +276,14 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
         skin = meshing.synthetic_skin(subject)
     tm["skin_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    edge = meshing.edge_for_tets(float(skin.volume), t["n_tets"])
-    spacing = t["bone_sample_spacing"] or t["bone_sample_ratio"] * edge
-    lo, hi = meshing.SKIN_SPACING_RANGE
-    if t["skin_spacing"] and not lo * edge <= t["skin_spacing"] <= hi * edge:
-        raise CaseError(f"{case.path}: tissue.skin_spacing = {t['skin_spacing']!r} m; valid: 0 or a spacing "
-                        f"between a quarter of and twice the mesh's target edge ({edge:.4g} m for tissue.n_tets = "
-                        f"{t['n_tets']}), i.e. {lo * edge:.4g}-{hi * edge:.4g} m")
-    pts, bidx = meshing.sample_bones(subject, spacing)
-    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
-                                   seed=t["mesh_seed"], skin_spacing=t["skin_spacing"] or None,
-                                   skin_relax=t["skin_relax"])
-    if t["bone_bond"] == "cavity":  # the bond is the cavity surface, not the sample points
-        tmesh = meshing.bond_cavity_nodes(tmesh, [b.mesh for b in subject.bones])
+    if t["bones"] == "carved":
+        tmesh, bone_meshes = _carved_mesh(case, subject, skin)
+    else:
+        tmesh, bone_meshes = _embedded_mesh(case, subject, skin), [b.mesh for b in subject.bones]
     if t["refine"]:  # nested refinement: every tet into 8, boundary nodes onto skin and bones
         from .geometry.refine import refine
 
-        tmesh = refine(tmesh, t["refine"], skin=skin, bone_meshes=[b.mesh for b in subject.bones])
+        tmesh = refine(tmesh, t["refine"], skin=skin, bone_meshes=bone_meshes)
     if t["element"] == "tet10":  # mid-edge nodes; those between nodes of one bone move with it
         # curved: the skin's mid-edge nodes on the skin. The bone cavities stay straight: their
         # chords cut across the concave vertebral surfaces at these sizes (snapping them left

@@ -142,6 +142,18 @@ def _mesh_quality(run: RunData) -> str:
             ("max_dihedral_deg", "max dihedral [deg]"), ("mean_edge", "mean edge [m]"),
             ("volume_ratio", "tet volume / skin volume")]
     rows = [[label, q[k]] for k, label in keys if k in q]
+    if "mesher" in q:
+        rows.insert(0, ["mesher", {"carved": "carved (bones cut out, Netgen)",
+                                   "embedded": "embedded (bone samples as nodes)"}.get(q["mesher"], q["mesher"])])
+    hist = q.get("dihedral_histogram")
+    if hist:  # tets by their smallest dihedral angle
+        e, c = hist["edges_deg"], hist["counts"]
+        rows.append(["tets by smallest dihedral [deg]",
+                     ", ".join(f"{e[i]:g}-{e[i + 1]:g}: {c[i]}" for i in range(len(c)))])
+    cache = q.get("cache")
+    if cache:
+        rows.append(["mesh cache", ("hit, loaded in {:.2f} s".format(cache["load_s"]) if cache.get("hit")
+                                    else "miss, meshed in {:.1f} s".format(cache.get("make_s", float("nan"))))])
     t = _get(run.result, "tissue", {})
     if "principal_stretch_min" in t:
         rows.append(["principal stretch in the brace (min / max)",

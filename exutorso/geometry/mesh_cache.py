@@ -1,0 +1,105 @@
+"""Carved tissue meshes cached on disk, keyed by everything they depend on.
+
+A carved mesh (:mod:`~exutorso.geometry.carve`) takes a minute or more to make and is the
+same, bit for bit, for the same input and library versions. It is stored once under
+:func:`cache_dir` as ``<key>.npz`` (:func:`~exutorso.geometry.carve.cache_key`: the skin's
+and every bone's vertices and faces, the size field, the gap and the versions of Netgen,
+scikit-image, NumPy, SciPy, trimesh and the pipeline), and every later run, study sample
+or test with the same key loads it (well under a second). A file is written to a temporary
+name and renamed, so a cache entry is whole or absent; two processes that make the same
+mesh at once both write it, and the last rename wins with the same bytes.
+
+``EXUTORSO_MESH_CACHE`` names the folder (default: ``$XDG_CACHE_HOME/exutorso/meshes``,
+else ``~/.cache/exutorso/meshes``); ``EXUTORSO_MESH_CACHE=off`` turns the cache off.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def cache_dir() -> Path | None:
+    """The cache folder, or ``None`` when ``EXUTORSO_MESH_CACHE=off``."""
+    env = os.environ.get("EXUTORSO_MESH_CACHE", "")
+    if env.lower() in ("off", "0", "none", "false"):
+        return None
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "exutorso" / "meshes"
+
+
+def _pack(mesh, surfaces) -> dict[str, np.ndarray]:
+    sv = [np.asarray(s.vertices, dtype=np.float64) for s in surfaces]
+    sf = [np.asarray(s.faces, dtype=np.int64) for s in surfaces]
+    return dict(
+        nodes=np.asarray(mesh.nodes, dtype=np.float64), tets=np.asarray(mesh.tets, dtype=np.int64),
+        bone=np.asarray(mesh.bone, dtype=np.int64), skin_faces=np.asarray(mesh.skin_faces, dtype=np.int64),
+        quality=np.frombuffer(json.dumps(mesh.quality, sort_keys=True).encode(), dtype=np.uint8),
+        surf_vertices=np.concatenate(sv) if sv else np.zeros((0, 3)),
+        surf_faces=np.concatenate(sf) if sf else np.zeros((0, 3), dtype=np.int64),
+        surf_nv=np.array([len(v) for v in sv], dtype=np.int64), surf_nf=np.array([len(f) for f in sf], dtype=np.int64),
+        surf_index=np.array([s.index for s in surfaces], dtype=np.int64),
+    )
+
+
+def _unpack(z, names, kinds):
+    from .carve import BoneSurface
+    from .tetmesh import TetMesh
+
+    q = json.loads(bytes(z["quality"]).decode())
+    mesh = TetMesh(nodes=z["nodes"], tets=z["tets"], bone=z["bone"], skin_faces=z["skin_faces"], quality=q)
+    surfaces, ov, of = [], 0, 0
+    for i, nv, nf in zip(z["surf_index"], z["surf_nv"], z["surf_nf"]):
+        info = q.get("bone_surfaces", {}).get(names[i], {})
+        surfaces.append(BoneSurface(int(i), names[i], kinds[i], z["surf_vertices"][ov:ov + nv],
+                                    z["surf_faces"][of:of + nf], float(info.get("volume_ratio") or np.nan),
+                                    float(info.get("time_s", 0.0)), int(info.get("passes", 1)),
+                                    float(info.get("size_m", np.nan))))
+        ov, of = ov + nv, of + nf
+    return mesh, surfaces
+
+
+def carved_mesh_cached(skin, subject, sizes, *, gap: float | None = None):
+    """``(TetMesh, bone surfaces, cache record)`` of the carved mesh of ``subject`` in
+    ``skin``: loaded from the cache when its key is there, else made
+    (:func:`~exutorso.geometry.carve.carved_mesh`) and stored. The record says
+    ``hit``, ``key``, ``path`` and ``load_s`` or ``make_s``."""
+    import time
+
+    from . import carve
+
+    gap = carve.GAP_M if gap is None else gap
+    key = carve.cache_key(skin, subject, sizes, gap)
+    folder = cache_dir()
+    names, kinds = [b.name for b in subject.bones], [b.kind for b in subject.bones]
+    path = folder / f"{key}.npz" if folder is not None else None
+    t0 = time.perf_counter()
+    if path is not None and path.exists():
+        try:
+            with np.load(path) as z:
+                mesh, surfaces = _unpack(z, names, kinds)
+            return mesh, surfaces, {"hit": True, "key": key, "path": str(path), "load_s": time.perf_counter() - t0}
+        except Exception as exc:  # a damaged entry is made again (and replaced), never used
+            log.warning("mesh cache: %s is unreadable (%s); meshing again", path, exc)
+    mesh, surfaces = carve.carved_mesh(skin, subject, sizes, gap=gap)
+    rec = {"hit": False, "key": key, "path": str(path) if path else None, "make_s": time.perf_counter() - t0}
+    if path is not None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{key[:12]}-", suffix=".npz")
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **_pack(mesh, surfaces))
+            os.replace(tmp, path)
+        except OSError as exc:  # a read-only or full disk costs the next run a mesh, nothing else
+            log.warning("mesh cache: could not store %s (%s)", path, exc)
+            rec["store_error"] = str(exc)
+    return mesh, surfaces, rec
