@@ -328,7 +328,8 @@ def _validate_carved(t: dict, given: dict, where: str) -> None:
         raise CaseError(f"{where}: tissue.size_scale = {sc!r}; valid: a factor from 0.2 to 5 on every mesh size")
     if t["bones"] == "carved":
         for key, instead in CARVED_REPLACES.items():
-            if key in given:
+            # set to anything but its default (a resolved case, validated again, holds every key)
+            if key in given and given[key] != SCHEMA["tissue"][key]:
                 raise CaseError(f"{where}: tissue.{key} is an option of the embedded mesh (tissue.bones = "
                                 f"'embedded'); with tissue.bones = 'carved' {instead}")
         if t["regions"]:

@@ -50,7 +50,7 @@ import trimesh
 
 log = logging.getLogger(__name__)
 
-MESHER_VERSION = "2"
+MESHER_VERSION = "3"
 """Version of this pipeline; part of the cache key (bump on any change of its output)."""
 REBUILD_PITCH_M = 0.001
 """Grid step of a rebuilt bone's signed distance [m]; fixed, so that a bone's rebuilt shape
@@ -73,7 +73,8 @@ MIN_DIHEDRAL_DEG = 10.0
 the sliver peel."""
 FALLBACK_SIZES = (0.85, 0.7)
 """Where Netgen's surface mesher aborts on a bone's contour (it does so on a few inputs, e.g.
-the rebuilt rib_L11 at 4 mm), the bone is meshed again at these fractions of its size."""
+the rebuilt rib_L11 at 4 mm) or its mesh crosses itself, the bone is meshed again at these
+fractions of its size."""
 CLOSE_SIZE_GAPS = 1.5
 """A bone's surface is meshed at this many gaps where it is nearer than its size to another
 bone (the pair that touched is then :data:`GAP_M` apart, filled by tets of about that size)."""
@@ -427,18 +428,27 @@ def _close(field, lo: np.ndarray, p: float, V: np.ndarray, h: float, gap: float)
 
 
 def _surface_with_fallbacks(field, lo, p, level, step, h, gap, what):
-    """Netgen's surface mesh of the bone's contour at ``level``; where Netgen aborts, the
-    full grid's contour (if ``step`` was coarser), then sizes of 0.85 and 0.7 ``h``. Returns
-    ``(P mm, T, step, h used)``; raises the last :class:`_NetgenAborted`."""
+    """Netgen's surface mesh of the bone's contour at ``level``; where Netgen aborts or the
+    mesh crosses itself, the full grid's contour (if ``step`` was coarser), then sizes of
+    0.85 and 0.7 ``h``. Returns ``(P mm, T, step, h used)``; raises the last failure."""
     tries = ([(step, h)] + ([(1, h)] if step > 1 else []) + [(1, FALLBACK_SIZES[0] * h), (1, FALLBACK_SIZES[1] * h)])
+    from ..validation import self_intersections
+
     for k, (st, hh) in enumerate(tries):
         try:
             V, F = _contour(field, lo, p, level, st)
             P, T = _surface_mesh(V * 1e3, F, hh * 1e3, what, _close(field, lo, p, V, hh, gap))
-            return P, T, st, hh
         except _NetgenAborted:
             if k == len(tries) - 1:
                 raise
+            continue
+        # a surface mesh that crosses itself (opposite sides of a part thinner than the size
+        # drawn through each other, as the rebuilt rib_R11 at 5 mm) would stop the volume mesher
+        if not self_intersections(P, T, limit=1):
+            return P, T, st, hh
+        if k == len(tries) - 1:
+            raise CarveError(f"{what}: the surface mesh crosses itself at every size tried "
+                             f"({', '.join(f'{t[1] * 1e3:.2f} mm' for t in tries)})")
 
 
 def _one_bone(subject, i: int, sizes: MeshSizes, gap: float, near: list[int]) -> BoneSurface:
