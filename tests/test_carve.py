@@ -237,3 +237,22 @@ def test_a_mesh_the_mesher_cannot_make_is_bad_input(monkeypatch):
     skin, subject = _subject()
     with pytest.raises(CaseError, match="my_case.toml.*T1"):
         model._carved_mesh(case, subject, skin)
+
+
+def test_refinement_and_tet10_work_on_a_carved_mesh(carved):
+    from exutorso.geometry.refine import refine
+    from exutorso.geometry.tetmesh import mesh_quality, quadratic_mesh
+
+    skin, _, mesh, surfaces = carved
+    bones = [trimesh.Trimesh(s.vertices, s.faces, process=False) for s in surfaces]
+    fine = refine(mesh, 1, skin=skin, bone_meshes=bones)
+    assert fine.n_tets == 8 * mesh.n_tets
+    assert mesh_quality(fine.nodes, fine.tets)["n_inverted"] == 0
+    assert _tet_volume(fine) == pytest.approx(_tet_volume(mesh), rel=0.01)
+    quad = quadratic_mesh(mesh, skin=skin)
+    assert quad.tets.shape[1] == 10 and quad.skin_faces.shape[1] == 6
+    # a mid-edge node between two nodes of one bone moves with that bone
+    e = quad.tets[:, [4]].ravel()
+    a, b = quad.tets[:, 0], quad.tets[:, 1]
+    same = (quad.bone[a] >= 0) & (quad.bone[a] == quad.bone[b])
+    assert (quad.bone[e[same]] == quad.bone[a[same]]).all()
