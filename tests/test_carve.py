@@ -256,3 +256,20 @@ def test_refinement_and_tet10_work_on_a_carved_mesh(carved):
     a, b = quad.tets[:, 0], quad.tets[:, 1]
     same = (quad.bone[a] >= 0) & (quad.bone[a] == quad.bone[b])
     assert (quad.bone[e[same]] == quad.bone[a[same]]).all()
+
+
+def test_memory_is_checked_on_the_carved_mesh_itself(monkeypatch, carved):
+    """tissue.n_tets does not count a carved mesh's tets: the memory check uses the mesh made."""
+    from pathlib import Path
+
+    from exutorso import model, validation
+    from exutorso.case import CaseError, validate
+
+    skin, subject, mesh, surfaces = carved
+    monkeypatch.setattr("exutorso.geometry.mesh_cache.carved_mesh_cached",
+                        lambda *a, **k: (mesh, surfaces, {"hit": True}))
+    monkeypatch.setattr(validation, "available_memory_mib", lambda: validation.estimate_memory_mib(mesh.n_tets) / 2)
+    case = validate({"tissue": {"enabled": True, "bones": "carved", "skin": ""}}, "my_case.toml", Path("my_case.toml"))
+    monkeypatch.setattr(subject, "skin", skin)
+    with pytest.raises(CaseError, match=f"the carved mesh has {mesh.n_tets} tets"):
+        model.build_tissue(case, subject, None)
