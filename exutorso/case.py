@@ -339,9 +339,8 @@ def _validate_carved(t: dict, given: dict, where: str) -> None:
         except ValueError as exc:
             raise CaseError(str(exc)) from None
     else:
-        for key in ("mesh_sizes",):
-            if t[key]:
-                raise CaseError(f"{where}: tissue.{key} sizes a carved mesh; set tissue.bones = 'carved' or remove it")
+        if t["mesh_sizes"]:
+            raise CaseError(f"{where}: tissue.mesh_sizes sizes a carved mesh; set tissue.bones = 'carved' or remove it")
         if t["size"] != "default" or t["size_scale"] != 1.0:
             raise CaseError(f"{where}: tissue.size and tissue.size_scale size a carved mesh; set tissue.bones = "
                             "'carved', or choose the embedded mesh's density with tissue.n_tets")

@@ -254,11 +254,14 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     t = case.data["tissue"]
     from .validation import check_memory
 
-    try:  # a carved mesh's count is known once it is made (below); tissue.n_tets only scales its sizes
-        if t["bones"] != "carved":
-            check_memory(t["n_tets"] * 8 ** t["refine"], f"{case.path}")
-    except ValueError as exc:
-        raise CaseError(str(exc)) from None
+    def memory(n_tets: int, where: str) -> None:  # the mesh's tets after tissue.refine
+        try:
+            check_memory(n_tets * 8 ** t["refine"], where)
+        except ValueError as exc:
+            raise CaseError(str(exc)) from None
+
+    if t["bones"] != "carved":  # a carved mesh's count is known once it is made; n_tets only scales its sizes
+        memory(t["n_tets"], f"{case.path}")
     tm: dict[str, float] = {}
     t0 = time.perf_counter()
     if t["skin"]:
@@ -279,11 +282,8 @@ def build_tissue(case: Case, subject: Subject, material: Any) -> tuple[Tissue, d
     t0 = time.perf_counter()
     if t["bones"] == "carved":
         tmesh, bone_meshes = _carved_mesh(case, subject, skin)
-        try:
-            check_memory(tmesh.n_tets * 8 ** t["refine"], f"{case.path} (the carved mesh has {tmesh.n_tets} tets"
-                         + (f", {8 ** t['refine']}x that refined" if t["refine"] else "") + ")")
-        except ValueError as exc:
-            raise CaseError(str(exc)) from None
+        memory(tmesh.n_tets, f"{case.path} (the carved mesh has {tmesh.n_tets} tets"
+               + (f", {8 ** t['refine']}x that refined" if t["refine"] else "") + ")")
     else:
         tmesh, bone_meshes = _embedded_mesh(case, subject, skin), [b.mesh for b in subject.bones]
     if t["refine"]:  # nested refinement: every tet into 8, boundary nodes onto skin and bones

@@ -79,10 +79,10 @@ CLOSE_SIZE_GAPS = 1.5
 """A bone's surface is meshed at this many gaps where it is nearer than its size to another
 bone (the pair that touched is then :data:`GAP_M` apart, filled by tets of about that size)."""
 VOLUME_TOLERANCE = 0.01
-MAX_CONTOURS = 3
-"""At most this many contours of a bone are remeshed in search of its volume."""
 """A bone's remeshed surface may enclose this much less or more than its volume (relative)
 before it is contoured again further out or in."""
+MAX_CONTOURS = 3
+"""At most this many contours of a bone are remeshed in search of its volume."""
 
 #: Netgen STL parameters of the surface meshes: no extra refinement by the distance to
 #: chart boundaries (on the rebuilt sternum at 4 mm it doubled the triangles, 22,590 against
@@ -147,16 +147,13 @@ SIZE_TIERS: dict[str, MeshSizes] = {
 
 
 # ----------------------------------------------------------------------------------------------
-# Netgen, quietly
+# Netgen, in processes of its own
 # ----------------------------------------------------------------------------------------------
 
 
 def _stage(what: str) -> None:
     """Say in the mesher's log which step runs (the parent quotes it if the child dies)."""
-    import sys
-
     print(f"@stage {what}", flush=True)
-    sys.stdout.flush()
 
 
 @contextlib.contextmanager
@@ -254,13 +251,6 @@ def _surface_mesh_here(V_mm, F, h_mm, what, restrict):
 # ----------------------------------------------------------------------------------------------
 
 
-def triangle_quality(P: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Radius ratio of each triangle, ``4 sqrt(3) A / (l1^2 + l2^2 + l3^2)`` (1: equilateral)."""
-    a, b, c = P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 1]]
-    A = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
-    return 4.0 * np.sqrt(3.0) * A / np.maximum((a * a).sum(1) + (b * b).sum(1) + (c * c).sum(1), 1e-300)
-
-
 @dataclass
 class BoneSurface:
     """The surface of one bone as the mesher takes it [m] (module docstring, step 1)."""
@@ -334,15 +324,13 @@ def _dense(mesh_or_vf, spacing: float) -> np.ndarray:
     return np.vstack([_dense_surface_sample(m, spacing, seed=0), np.asarray(m.vertices, dtype=float)])
 
 
-def _grid_sdf(meshes, lo: np.ndarray, shape: tuple[int, int, int], p: float) -> np.ndarray:
-    """Signed distance [m] (negative inside) of the union of ``meshes`` on the grid
-    ``lo + p * index``, from its occupancy (Euclidean distance transform); +inf where
-    the union does not reach the grid."""
+def _sdf(occ: np.ndarray, p: float) -> np.ndarray:
+    """Signed distance [m] (negative inside) of an occupancy on a grid of step ``p``
+    (Euclidean distance transform); +inf everywhere for an empty occupancy."""
     from scipy import ndimage
 
-    occ = grid_occupancy(meshes, lo, shape, p)
     if not occ.any():
-        return np.full(shape, np.inf)
+        return np.full(occ.shape, np.inf)
     return (ndimage.distance_transform_edt(~occ) - ndimage.distance_transform_edt(occ)) * p
 
 
@@ -360,15 +348,16 @@ def _implicit(bi: int, subject, gap: float, neighbours: list[int]):
     lo = V.min(axis=0) - margin
     shape = tuple(int(s) for s in np.ceil((V.max(axis=0) + margin - lo) / p).astype(int) + 1)
     pieces = _pieces(bone.mesh)
-    phi = _grid_sdf(pieces, lo, shape, p)
+    occupied = [grid_occupancy([pc], lo, shape, p) for pc in pieces]
+    phi = _sdf(np.logical_or.reduce(occupied), p)
     others = [pc for j in neighbours for pc in _pieces(subject.bones[j].mesh)]
-    phi_o = _grid_sdf(others, lo, shape, p) if others else np.full(shape, np.inf)
+    phi_o = _sdf(grid_occupancy(others, lo, shape, p), p) if others else np.full(shape, np.inf)
     separated = np.isfinite(phi_o).any()
     raw = np.maximum(phi, 0.5 * (phi - phi_o + gap)) if separated else phi
     # the volume to keep: the pieces' exact volumes less what the grid counts twice (their
     # overlaps) and what the gap takes; only these corrections carry the grid's error (a
     # count of the whole, a 6 mm tube on a 1 mm grid, was 5 % short)
-    counted = sum(int(grid_occupancy([pc], lo, shape, p).sum()) for pc in pieces)
+    counted = sum(int(o.sum()) for o in occupied)
     target_volume = sum(abs(float(pc.volume)) for pc in pieces) - (counted - float(np.sum(raw < 0))) * p ** 3
     psi = ndimage.gaussian_filter(phi, sigma)
     po = ndimage.gaussian_filter(np.where(np.isfinite(phi_o), phi_o, 10.0 * gap), sigma) if separated else None
@@ -592,13 +581,12 @@ def carved_mesh(skin: trimesh.Trimesh, subject, sizes: MeshSizes, *, gap: float 
     """:func:`carve` (``(TetMesh, bone surfaces)``) in a child process: Netgen aborts the process on some inputs it cannot
     mesh, and a child's death becomes a :class:`CarveError` that names the step it died in
     and quotes the end of its log, instead of taking the caller down."""
+    import importlib.util
     import pickle
     import subprocess
     import sys
 
     sizes.check("tissue.size")
-    import importlib.util
-
     missing = [pkg for mod, pkg in (("netgen", "netgen-mesher"), ("skimage", "scikit-image"))
                if importlib.util.find_spec(mod) is None]
     if missing:
@@ -624,13 +612,6 @@ def carved_mesh(skin: trimesh.Trimesh, subject, sizes: MeshSizes, *, gap: float 
                          f"{proc.returncode} (Netgen aborted)" + (": " + " | ".join(tail) if tail else ""))
 
 
-def _cores() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def _child(job: str, result: str) -> int:
     """The child's side of :func:`carved_mesh` (``python -m exutorso.geometry.carve JOB RESULT``)."""
     import pickle
@@ -638,7 +619,9 @@ def _child(job: str, result: str) -> int:
     with open(job, "rb") as f:
         skin, subject, sizes, gap = pickle.load(f)
     try:
-        out, code = carve(skin, subject, sizes, gap=gap, workers=_cores()), 0
+        from .surface import available_cores
+
+        out, code = carve(skin, subject, sizes, gap=gap, workers=available_cores()), 0
     except (CarveError, ValueError) as exc:
         out, code = exc, 3
     with open(result, "wb") as f:
@@ -668,7 +651,6 @@ def volume_mesh(Ps: np.ndarray, Ts: np.ndarray, surfaces: list[BoneSurface], siz
                 skin_volume: float | None = None):
     """Steps 3-5 of the module docstring: the tets between the skin ``(Ps, Ts)`` [m,
     outward] and the bone ``surfaces``, as a TetMesh."""
-    from .bone_samples import _cavity_faces
     from .surface import _InsideTest
     from .tetmesh import _TET_FACES, TetMesh, _dihedral_angles, _orient_tets, mesh_quality
 
@@ -709,10 +691,10 @@ def volume_mesh(Ps: np.ndarray, Ts: np.ndarray, surfaces: list[BoneSurface], siz
     nodes, owner, tets = nodes[used], owner[used], new[tets]
     faces = tets[:, _TET_FACES].reshape(-1, 3)
     _, inv, cnt = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
-    bface = faces[cnt[inv.ravel()] == 1]
-    skin_faces = bface[(owner[bface] == -2).all(axis=1)]  # outward: positive tets, _TET_FACES wind outward
+    bface = faces[cnt[inv.ravel()] == 1]  # outward: positive tets, _TET_FACES wind outward
+    on_skin = (owner[bface] == -2).all(axis=1)
+    skin_faces, cav = bface[on_skin], bface[~on_skin]
     bone = np.where(owner >= 0, owner, -1)
-    cav = _cavity_faces(tets, skin_faces, len(nodes))
     if (bone[cav] < 0).any():
         raise CarveError(f"tissue volume: {int((bone[cav] < 0).any(axis=1).sum())} boundary faces lie on neither "
                          "the skin nor a bone (the volume mesh has a hole)")
@@ -793,7 +775,7 @@ def cache_key(skin: trimesh.Trimesh, subject, sizes: MeshSizes, gap: float = GAP
 
 __all__ = ["MeshSizes", "SIZE_TIERS", "BoneSurface", "CarveError", "bone_surfaces", "skin_surface", "carved_mesh", "carve",
            "grid_occupancy", "tissue_cover",
-           "cache_key", "library_versions", "level_heights", "triangle_quality", "GAP_M", "MIN_DIHEDRAL_DEG",
+           "cache_key", "library_versions", "level_heights", "GAP_M", "MIN_DIHEDRAL_DEG",
            "MESHER_VERSION"]
 
 

@@ -93,6 +93,8 @@ def carved_mesh_cached(skin, subject, sizes, *, gap: float | None = None):
     mesh, surfaces = carve.carved_mesh(skin, subject, sizes, gap=gap)
     rec = {"hit": False, "key": key, "path": str(path) if path else None, "make_s": time.perf_counter() - t0}
     if path is not None:
+        # written here, not by exutorso.results (its atomic writer is a layer above geometry)
+        tmp = None
         try:
             folder.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{key[:12]}-", suffix=".npz")
@@ -100,6 +102,8 @@ def carved_mesh_cached(skin, subject, sizes, *, gap: float | None = None):
                 np.savez(f, **_pack(mesh, surfaces))
             os.replace(tmp, path)
         except OSError as exc:  # a read-only or full disk costs the next run a mesh, nothing else
+            if tmp is not None and os.path.exists(tmp):  # no half-written entry left behind
+                os.unlink(tmp)
             log.warning("mesh cache: could not store %s (%s)", path, exc)
             rec["store_error"] = str(exc)
     return mesh, surfaces, rec

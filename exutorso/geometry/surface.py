@@ -15,15 +15,20 @@ _THREADED_MIN = 50_000
 _POOL: list = []
 
 
-def _workers() -> int:
-    """Threads for the inside test: the cores this process may use, at most 4."""
+def available_cores() -> int:
+    """The cores this process may use (its CPU affinity where the system tells it)."""
     import os
 
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         n = os.cpu_count() or 1
-    return max(1, min(4, n))
+    return max(1, n)
+
+
+def _workers() -> int:
+    """Threads for the inside test: the cores this process may use, at most 4."""
+    return min(4, available_cores())
 
 
 def _pool():
