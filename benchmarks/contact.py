@@ -152,9 +152,9 @@ def _coulomb(pairs: dict, mu: float) -> dict:
     }
 
 
-SOURCES = ("exutorso/api.py", "exutorso/mechanics/contact.py", "plugins/loads/contact_brace.py",
-           "plugins/engines/exudyn_engine.py", "exutorso/solve/fitting.py", "exutorso/solve/bordered.py",
-           "exutorso/solve/equilibrium.py", "exutorso/geometry/anatomy.py")
+SOURCES = ("exutorso/pipeline.py", "exutorso/mechanics/contact.py", "plugins/loads/contact_brace.py",
+           "plugins/engines/exudyn_engine.py", "exutorso/solvers/fitting.py", "exutorso/solvers/bordered.py",
+           "exutorso/solvers/equilibrium.py", "exutorso/geometry/anatomy.py")
 
 
 def _sources() -> dict:

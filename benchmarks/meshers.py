@@ -41,7 +41,8 @@ MESHERS = ("exutorso", "gmsh_delaunay", "gmsh_hxt", "ftetwild")
 def _subject(n_tets: int):
     sys.path.insert(0, str(ROOT))
     import exutorso as et
-    from exutorso import mesh as M, registry
+    from exutorso import registry
+    from exutorso.geometry import mesh as M
 
     case = et.load_case(str(CASE), overrides=[f"tissue.n_tets={n_tets}"])
     src = registry.create("subject", case.data["subject"]["source"], case.data["subject"]["options"], str(CASE))

@@ -55,10 +55,10 @@ def worker(args) -> dict:
     """Measure one mesh size; returns a JSON-able dict (one line on stdout)."""
     import exudyn
     import exutorso as et
-    from exutorso import linalg
-    from exutorso.api import engine_of, sensitivities as sensitivity
+    from exutorso.solvers import linalg
+    from exutorso.pipeline import engine_of, sensitivities as sensitivity
     from exutorso.mechanics.assembly import RxyzAssembly
-    from exutorso.solve.equilibrium import SolveSettings, feature_points
+    from exutorso.solvers.equilibrium import SolveSettings, feature_points
 
     overrides = BASE_OVERRIDES + list(args.set) + ([f"tissue.n_tets={args.n_tets}"] if args.n_tets else [])
     case = et.load_case(args.case, overrides=overrides)
@@ -213,7 +213,7 @@ def worker(args) -> dict:
     # (the former default), block PCG at two tolerances with the held factor as the default
     # step left it (refreshed on the equilibrium tangent if the default step did that:
     # out["sensitivity_linear_solve"]["refactorized"])
-    from exutorso import sensitivity as sen_mod
+    from exutorso.analysis import sensitivity as sen_mod
 
     lin, par, held = sens["S"].lin, sens["parameterisation"], eq.engine.get("preconditioner")
     t_lin = sens["timings_s"]["linearize"]

@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import exutorso as et  # noqa: E402
-from exutorso.api import engine_of  # noqa: E402
-from exutorso.solve.equilibrium import SolveSettings  # noqa: E402
+from exutorso.pipeline import engine_of  # noqa: E402
+from exutorso.solvers.equilibrium import SolveSettings  # noqa: E402
 from exutorso.mechanics.params import GROUPED  # noqa: E402
 
 
@@ -57,7 +57,7 @@ def per_sample(case_file: Path, overrides: list[str], repeats: int, seed: int, s
     if contact:
         # as a study worker does (exutorso/study/worker.py): the brace is put on once, then its
         # skin field is the fixed load of every sample
-        model, eq0 = et.api.fixed_field(model, eq0)
+        model, eq0 = et.pipeline.fixed_field(model, eq0)
     X = latin.sample({"num_vars": len(GROUPED), "names": list(GROUPED), "bounds": [[1 - spread, 1 + spread]] * len(GROUPED)},
                      repeats, seed=seed)
     warm, cold, its, its_cold, failed, dz = [], [], [], [], [], float('nan')
@@ -97,13 +97,13 @@ def scaling(case_file: Path, overrides: list[str], n_tets: int, samples: int, se
     out = {}
     for n in (1, 2):
         raw = {"name": f"throughput_{n}", "base": str(case_file), "set": overrides + [f"tissue.n_tets={n_tets}"],
-               "design": {"kind": "sample", "method": "latin", "n": samples, "seed": seed,
+               "plan": {"kind": "sample", "method": "latin", "n": samples, "seed": seed,
                           "reference_sensitivity": False,
                           "params": {p: [1 - spread, 1 + spread] for p in GROUPED}}}
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0") as cl, \
                 Client(cl) as client, tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            res = et.study(raw, tmp, client=client, progress=False)
+            res = et.run_study(raw, tmp, client=client, progress=False)
             wall = time.perf_counter() - t0
         recs = [r for r in res.records if r["status"] == "ok"]
         timed = [r for r in res.records if "finished_at" in r]  # failed runs take time too

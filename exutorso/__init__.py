@@ -9,58 +9,19 @@ The public API (see :mod:`exutorso.api`)::
     import exutorso as et
     case = et.load_case("cases/scoliosis.toml", overrides=["params.kv_gamma=1.1"])
     run = et.run(case, out_dir="runs/scoliosis")
+
+The subpackages are the layers of the data path: :mod:`exutorso.geometry` (subject, skin,
+tissue mesh), :mod:`exutorso.mechanics` (joints, tissue, loads, contact),
+:mod:`exutorso.solvers` (Newton, linear solvers), :mod:`exutorso.analysis` (sensitivities),
+:mod:`exutorso.report`; on top of them the run pipeline (:mod:`exutorso.pipeline`),
+studies (:mod:`exutorso.study`) and brace design (:mod:`exutorso.design`).
 """
 
-__version__ = "0.1.0"
-
-import importlib as _importlib
-import importlib.abc as _abc
-import importlib.util as _util
-import sys as _sys
-
-# The package is laid out by layer (geometry, mechanics, solve, analysis, study, report,
-# and the face: case, model, api, cli). The modules that used to sit flat in the package
-# keep their old names: ``import exutorso.mesh`` is ``exutorso.geometry.mesh``, the same
-# module object, so scripts, pickles and plugins written against the old names work.
-MOVED_MODULES = {
-    "anatomy": "geometry.anatomy", "subject": "geometry.subject", "mesh": "geometry.mesh",
-    "refine": "geometry.refine", "skinmap": "geometry.skinmap", "features": "geometry.features",
-    "rotations": "mechanics.rotations", "joints": "mechanics.joints", "params": "mechanics.params",
-    "tissue": "mechanics.tissue", "regions": "mechanics.regions", "loads": "mechanics.loads",
-    "assembly": "mechanics.assembly", "contact": "mechanics.contact", "brace": "mechanics.brace",
-    "linalg": "solve.linalg", "equilibrium": "solve.equilibrium", "linearization": "solve.linearization",
-    "fitting": "solve.fitting", "diagnosis": "solve.diagnosis", "loadpath": "solve.loadpath",
-    "sensitivity": "analysis.sensitivity", "convergence": "study.convergence",
-}
-
-
-class _MovedModuleFinder(_abc.MetaPathFinder, _abc.Loader):
-    """``exutorso.<old name>`` -> the module at its new place (see ``MOVED_MODULES``)."""
-
-    def find_spec(self, fullname, path=None, target=None):
-        head, _, tail = fullname.partition(".")
-        if head == __name__ and tail in MOVED_MODULES:
-            return _util.spec_from_loader(fullname, self)
-        return None
-
-    def create_module(self, spec):
-        module = _importlib.import_module(f"{__name__}.{MOVED_MODULES[spec.name.partition('.')[2]]}")
-        spec.loader_state = module.__spec__     # the import system puts the alias spec on the module
-        return module
-
-    def exec_module(self, module):
-        module.__spec__ = module.__spec__.loader_state  # its own spec back
-
-
-if not any(isinstance(f, _MovedModuleFinder) for f in _sys.meta_path):
-    _sys.meta_path.append(_MovedModuleFinder())
-
-from .case import Case, CaseError, case_from_dict, load_case  # noqa: E402
-from . import study as _study_package  # noqa: E402,F401  (loaded first: et.study below is the function)
-from . import design as _design_module  # noqa: E402,F401  (likewise: et.design below is the function)
-from .api import analyse, build, design, resolve, run, sensitivities, solve, study  # noqa: E402
-from .results import read_results  # noqa: E402
+from ._version import __version__
+from .api import (analyse, build, case_from_dict, load_case, read_results, resolve, run, run_design, run_study,
+                  sensitivities, solve)
+from .errors import CaseError
+from .case import Case
 
 __all__ = ["Case", "CaseError", "load_case", "case_from_dict", "build", "solve", "analyse", "sensitivities", "run",
-           "resolve", "design",
-           "study", "read_results", "__version__"]
+           "resolve", "run_design", "run_study", "read_results", "__version__"]

@@ -23,16 +23,13 @@ from pathlib import Path
 from typing import Any
 
 from . import registry
+from .errors import CaseError
 from .mechanics.params import GROUPED
 from .validation import closest
 
 AXES = ("x", "y", "z")
 BONE_SAMPLE_RATIO = (0.25, 2.0)
 """Valid ``tissue.bone_sample_ratio``: from a quarter of the target edge to twice it."""
-
-
-class CaseError(ValueError):
-    """A case file or an override is invalid."""
 
 
 # Schema: key -> default. A dict default is a table (validated recursively), except the
@@ -118,7 +115,7 @@ SCHEMA: dict[str, Any] = {
         "pcg_rel_tol": 1e-10,
     },
     "output": {"features": True, "tissue_nodes": False, "report": True, "vtk": False},
-    # brace design by adjoint gradients (exutorso/design.py validates it; empty = no design measures)
+    # brace design by adjoint gradients (exutorso/design/table.py validates it; empty = no design measures)
     "design": {},
 }
 _FREE = {("subject", "options"), ("joints", "options"), ("tissue", "options"), ("load", "options"), ("solve", "options"),
@@ -541,7 +538,7 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     support_table(data, where)  # the variant exists and gives a valid table
     _validate_regions(data, where)
     if data["design"]:
-        from .design import validate_table
+        from .design.table import validate_table
 
         data["design"] = validate_table(data["design"], data["load"]["scenario"], where)
     return Case(data=data, path=path)

@@ -27,7 +27,7 @@ from pathlib import Path
 from . import registry
 from .case import CaseError, dumps_toml, load_case
 from .contracts import KINDS
-from .solve.diagnosis import NoEquilibrium
+from .solvers.diagnosis import NoEquilibrium
 from .rundir import Interrupted, OutputError, install_signal_handlers, interrupted, restore_signal_handlers
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_FD_CHECK, EXIT_NO_EQUILIBRIUM, EXIT_OUTPUT = 0, 1, 2, 3, 4, 5
@@ -44,7 +44,7 @@ def _feedback(args) -> None:
 
 
 def _run(args) -> int:
-    from .api import run
+    from .pipeline import run
 
     _feedback(args)
     extra = ["output.vtk=true"] if args.vtk else []
@@ -143,7 +143,7 @@ def _study(args) -> int:
     s = res.summary
     c = s["counts"]
     print(f"study     {args.study}  ->  {args.out}")
-    print(f"design    {st.design['kind']}: {c['runs']} runs ({c['run']} run now, {c['reused']} reused), "
+    print(f"design    {st.plan['kind']}: {c['runs']} runs ({c['run']} run now, {c['reused']} reused), "
           f"{c['ok']} ok, {c['failed']} failed")
     print(f"cluster   {s['cluster']['kind']} {s['cluster']['scheduler']}, {s['cluster']['n_workers']} workers")
     for line in summary_lines(res.analysis):
@@ -155,7 +155,7 @@ def _study(args) -> int:
 
 
 def _design(args) -> int:
-    from .api import design
+    from .design.run import run_design
 
     _feedback(args)
     extra = [f"design.max_iterations={args.max_iterations}"] if args.max_iterations else []
@@ -166,7 +166,7 @@ def _design(args) -> int:
             print(f"  eval {row['evaluation']:3d} it {row['iteration']:3d} {row['status']:24s} "
                   f"objective {row['objective']:.6g} |grad| {row['gradient_norm']:.3g}")
 
-    d = design(case, out_dir=args.out, overwrite=args.overwrite, check_fd=args.check_fd, log=log)
+    d = run_design(case, out_dir=args.out, overwrite=args.overwrite, check_fd=args.check_fd, log=log)
     s = d.summary
     if not args.quiet:
         obj = s["objective"]
@@ -308,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     st.add_argument("study")
     st.add_argument("--out", required=True, help="study directory (re-running it resumes)")
     st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a study value, e.g. design.n=128 or set=['tissue.n_tets=4000'] (repeatable)")
+                    help="override a study value, e.g. plan.n=128 or set=['tissue.n_tets=4000'] (repeatable)")
     st.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="address of an existing Dask scheduler (default: study.scheduler, else a LocalCluster)")
     st.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one per core)")

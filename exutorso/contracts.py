@@ -195,7 +195,7 @@ class EngineBackend(Plugin, Protocol):
     """
 
     def solve(self, model: Any, settings: Any) -> Any:
-        """Return an :class:`exutorso.solve.equilibrium.Equilibrium` for the model under its loads.
+        """Return an :class:`exutorso.solvers.equilibrium.Equilibrium` for the model under its loads.
 
         ``Equilibrium.q`` is in the backend's own coordinates; ``Equilibrium.engine["gradient"]``
         holds the gradient of the potential (the residual) at the solution in the same
@@ -203,7 +203,7 @@ class EngineBackend(Plugin, Protocol):
         """
 
     def linearize(self, model: Any, equilibrium: Any, parameterisation: Any) -> Any:
-        """Return an :class:`exutorso.solve.linearization.Linearization` (tangent, ``dg/dxi`` and
+        """Return an :class:`exutorso.solvers.linearization.Linearization` (tangent, ``dg/dxi`` and
         ``dz/dx`` on the backend's free coordinates) at an equilibrium it computed."""
 
 

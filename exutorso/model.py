@@ -359,7 +359,7 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     supports = _supports(case, names)
     from types import SimpleNamespace
 
-    from .solve.diagnosis import check_supports
+    from .solvers.diagnosis import check_supports
 
     try:
         check_supports(SimpleNamespace(supports=supports, com=com, n_bones=len(names), bone_names=names),

@@ -24,16 +24,16 @@ CORPUS = ROOT / "tests" / "bad_inputs"
 #: bad study files, run through ``exutorso study`` (what they show: the study file's text)
 BASE = ROOT / "cases" / "bone_pads.toml"
 STUDIES = {
-    "misspelt top-level key": f'base = "{BASE}"\nn_worker = 2\n[design]\nkind = "grid"\ngrid = {{ "params.mu" = [1.0] }}\n',
-    "unknown design kind": f'base = "{BASE}"\n[design]\nkind = "sobol"\n',
-    "empty grid": f'base = "{BASE}"\n[design]\nkind = "grid"\n',
-    "grid value the case refuses": f'base = "{BASE}"\n[design]\nkind = "grid"\ngrid = {{ "params.mu" = [1.0, -2.0] }}\n',
-    "misspelt parameter in a grid": f'base = "{BASE}"\n[design]\nkind = "grid"\ngrid = {{ "params.kv_gama" = [1.0] }}\n',
-    "empty range (low > high)": f'base = "{BASE}"\n[design]\nkind = "sample"\nn = 8\nparams = {{ kv_gamma = [1.2, 0.8] }}\n',
-    "ratio range through zero": f'base = "{BASE}"\n[design]\nkind = "sample"\nn = 8\nparams = {{ mu = [-1.0, 1.0] }}\n',
-    "no parameters": f'base = "{BASE}"\n[design]\nkind = "sample"\nn = 8\n',
-    "Sobol size not a power of 2": f'base = "{BASE}"\n[design]\nkind = "sample"\nn = 10\nparams = {{ mu = [0.5, 1.5] }}\n',
-    "missing base case": '[design]\nkind = "grid"\ngrid = { "params.mu" = [1.0] }\n',
+    "misspelt top-level key": f'base = "{BASE}"\nn_worker = 2\n[plan]\nkind = "grid"\ngrid = {{ "params.mu" = [1.0] }}\n',
+    "unknown plan kind": f'base = "{BASE}"\n[plan]\nkind = "sobol"\n',
+    "empty grid": f'base = "{BASE}"\n[plan]\nkind = "grid"\n',
+    "grid value the case refuses": f'base = "{BASE}"\n[plan]\nkind = "grid"\ngrid = {{ "params.mu" = [1.0, -2.0] }}\n',
+    "misspelt parameter in a grid": f'base = "{BASE}"\n[plan]\nkind = "grid"\ngrid = {{ "params.kv_gama" = [1.0] }}\n',
+    "empty range (low > high)": f'base = "{BASE}"\n[plan]\nkind = "sample"\nn = 8\nparams = {{ kv_gamma = [1.2, 0.8] }}\n',
+    "ratio range through zero": f'base = "{BASE}"\n[plan]\nkind = "sample"\nn = 8\nparams = {{ mu = [-1.0, 1.0] }}\n',
+    "no parameters": f'base = "{BASE}"\n[plan]\nkind = "sample"\nn = 8\n',
+    "Sobol size not a power of 2": f'base = "{BASE}"\n[plan]\nkind = "sample"\nn = 10\nparams = {{ mu = [0.5, 1.5] }}\n',
+    "missing base case": '[plan]\nkind = "grid"\ngrid = { "params.mu" = [1.0] }\n',
 }
 
 

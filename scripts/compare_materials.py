@@ -28,7 +28,7 @@ def main() -> None:
     subject = None
     for mat in ("neo_hookean", "st_venant_kirchhoff"):
         case = et.load_case(args.case, overrides=args.set + [f"tissue.material={mat}", "sensitivity.enabled=false"])
-        model = et.api.build_model(case, subject=subject)
+        model = et.pipeline.build_model(case, subject=subject)
         subject = model.subject
         eq = et.solve(model)
         if not eq.converged:

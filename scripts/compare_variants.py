@@ -30,7 +30,7 @@ import exutorso as et
 
 def _one(case_path: str, overrides: list[str], sensitivity: bool, subject=None):
     case = et.load_case(case_path, overrides=overrides + [f"sensitivity.enabled={str(sensitivity).lower()}"])
-    model = et.api.build_model(case, subject=subject)
+    model = et.pipeline.build_model(case, subject=subject)
     eq = et.solve(model)
     if not eq.converged:
         raise SystemExit(f"{overrides}: the equilibrium did not converge ({eq.engine.get('message', '')})")

@@ -108,7 +108,7 @@ def run_experiment(name: str, spec: dict, common: list[str], scoliosis: list[str
             continue
         if spec.get("transform") == "no_axial_moment":
             if r.model.loads.contact is not None:
-                from exutorso.solve.fitting import fixed_field_model
+                from exutorso.solvers.fitting import fixed_field_model
 
                 base = fixed_field_model(r.model, r.equilibrium)
             else:

@@ -14,7 +14,7 @@ from exutorso.analytic import chain_model
 from exutorso.mechanics.assembly import RxyzAssembly
 from exutorso.mechanics.brace import TWO_PI, Axis, BraceShape, Grid, RadialSurface, _ghost, declared_units
 from exutorso.mechanics.contact import BLEND, BraceContact, PointLink
-from exutorso.solve.equilibrium import SolveSettings
+from exutorso.solvers.equilibrium import SolveSettings
 from exutorso.mechanics.loads import Loads
 from exutorso.geometry.mesh import TetMesh
 from exutorso.model import Tissue
@@ -378,7 +378,7 @@ def test_run_brace_files_declare_their_units(brace_run, tmp_path):
 def test_default_brace_follows_the_curve(preset, apex_range, convex, kind):
     """The default design puts the main pad on the convex side at the apex of the main curve
     and the counter pads on the concave side above and below it, inside the trim lines."""
-    from exutorso import anatomy
+    from exutorso.geometry import anatomy
     from exutorso.mechanics.loads import LoadContext
     from plugins.loads.contact_brace import ContactBrace
 
@@ -405,7 +405,7 @@ def _held_brace_fd_errors(model, eq, h):
     import scipy.sparse.linalg as spla
 
     from exutorso.mechanics.assembly import FreeTangent
-    from exutorso.solve.equilibrium import feature_points
+    from exutorso.solvers.equilibrium import feature_points
 
     C = model.loads.contact
     solved = eq.engine["contact_fixed_point"]["solved_history"]  # the history S is taken at
@@ -483,7 +483,7 @@ def test_a_brace_that_does_not_enclose_the_torso_is_refused(brace_run, tmp_path)
 def test_friction_that_does_not_settle_is_diagnosed(monkeypatch):
     """A Coulomb fixed point allowed a single round cannot settle the plate's friction: the
     solve fails with reason contact_not_settled instead of returning an unsettled state."""
-    from exutorso.solve import newton
+    from exutorso.solvers import newton
 
     monkeypatch.setattr(newton.coulomb_fixed_point, "__defaults__", (1, 1e-3))
     model, _ = _plate_model(200.0, 30.0, mu=0.5, friction_law="tresca_rounds")

@@ -55,7 +55,7 @@ def test_load_contract_and_balance(name, coarse, tmp_path):
     if opts is None:
         opts = dict(getattr(registry.get("load", name), "contract_options", {}))
     c = case.with_overrides({"load.scenario": name, "load.options": opts})
-    model = et.api.build_model(c, subject=base.subject)
+    model = et.pipeline.build_model(c, subject=base.subject)
     from exutorso.mechanics.loads import LoadContext, SkinInfo
     from exutorso.geometry.mesh import skin_nodes_and_normals
 

@@ -202,7 +202,7 @@ def test_a_failed_mesh_is_left_out_and_the_study_goes_on(tmp_path, monkeypatch, 
     """One mesh whose mesher gives up and one whose equilibrium does not converge: the study
     runs the others, marks both (row, failed_meshes, the table), analyses without them
     (one asked size remains: no order, said so) and exits with 1, not with a traceback."""
-    real_run = et.run
+    real_run = et.pipeline.run
 
     def run(case, out_dir=None, **kw):
         n = int(case.data["tissue"]["n_tets"])
@@ -212,7 +212,7 @@ def test_a_failed_mesh_is_left_out_and_the_study_goes_on(tmp_path, monkeypatch, 
             case = case.with_overrides({"solve.max_iterations": 1, "solve.options.path_monitor": "off"})
         return real_run(case, out_dir=out_dir, **kw)
 
-    monkeypatch.setattr(et, "run", run)
+    monkeypatch.setattr(et.pipeline, "run", run)
     out = tmp_path / "conv"
     args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "2500", "4500", "--out", str(out),
             "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"]

@@ -11,7 +11,7 @@ import pytest
 
 import exutorso as et
 from exutorso.analysis import decomposition as dec
-from exutorso.solve.equilibrium import feature_points
+from exutorso.solvers.equilibrium import feature_points
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 

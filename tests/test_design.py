@@ -1,4 +1,4 @@
-"""Brace design by adjoint gradients (exutorso/design.py): the [design] table, the adjoint
+"""Brace design by adjoint gradients (exutorso/design/): the [design] table, the adjoint
 gradients against central differences of full solves (pads and contact brace, every
 objective, constraint measure and variable kind), the optimiser, and the re-run of the
 optimised case."""
@@ -12,8 +12,9 @@ import pytest
 
 import exutorso as et
 from exutorso.case import CaseError
-from exutorso.design import (DEFAULT_PRESSURE_LIMIT_KPA, Point, Problem, fd_check, ks, spec_of, spine_reference,
-                             spine_values)
+from exutorso.design import DEFAULT_PRESSURE_LIMIT_KPA, spec_of
+from exutorso.design.measures import ks, spine_reference, spine_values
+from exutorso.design.problem import Point, Problem, fd_check
 
 PADS = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false"]
 MEASURES = ["cobb", "cobb_fixed_ends", "apical_rotation", "kyphosis", "lordosis", "score", "sagittal", "total_force", "pressure_ks"]
@@ -167,7 +168,7 @@ def test_a_failed_contact_step_is_refitted_in_halves(monkeypatch):
     """A contact design step whose warm re-fit fails is taken in halves: frictionless, the
     path does not matter, so the result is the direct solve's; when every solve fails, the
     halving stops after its bound and the failure is kept."""
-    from exutorso.design import solve_by_halves
+    from exutorso.design.optimise import solve_by_halves
 
     P, pt = _contact_point(0.0)
     x = np.array(pt.x, float)
@@ -210,7 +211,7 @@ def test_contact_adjoint_gradients_with_frozen_friction_history():
 # ------------------------------------------------------------------ the optimiser
 def test_design_improves_the_objective_within_the_constraints_and_reruns(tmp_path):
     case = et.load_case("cases/scoliosis_pads.toml", overrides=PADS)
-    d = et.design(case, out_dir=tmp_path / "d", max_iterations=4)
+    d = et.run_design(case, out_dir=tmp_path / "d", max_iterations=4)
     s = d.summary
     obj = s["objective"]
     assert obj == "cobb"
@@ -239,7 +240,7 @@ def test_design_improves_the_objective_within_the_constraints_and_reruns(tmp_pat
 def test_a_failed_solve_is_rejected_not_used(pads_point, monkeypatch):
     """A solve that fails inside the optimiser is recorded as rejected; its state is never the
     result, and the optimiser carries on from the last converged design."""
-    from exutorso.design import optimise
+    from exutorso.design.optimise import optimise
 
     P, pt = pads_point
     real = P.solve

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import exutorso as et
-from exutorso.solve.equilibrium import feature_points
-from exutorso.solve.linearization import rxyz_linearization
+from exutorso.solvers.equilibrium import feature_points
+from exutorso.solvers.linearization import rxyz_linearization
 from exutorso.mechanics.params import parameterisation
 from exutorso.analysis.sensitivity import factorize, sensitivity_matrix
 
@@ -81,7 +81,7 @@ def test_translation_reactions_agree(both):
 def test_sensitivity_matrices_agree(both):
     model, ex, ref, par, lin, _ = both
     S1 = sensitivity_matrix(lin, par).S
-    engine = et.api.engine_of(model, "reference")
+    engine = et.pipeline.engine_of(model, "reference")
     S2 = sensitivity_matrix(engine.linearize(model, ref, par), par).S
     assert np.abs(S1 - S2).max() < 1e-6 * np.abs(S1).max()
 

@@ -1,4 +1,4 @@
-"""The fast path: sparse solvers of exutorso.solve.linalg on real torso tangents, and the
+"""The fast path: sparse solvers of exutorso.solvers.linalg on real torso tangents, and the
 Python-driven Newton loop of the Exudyn backend against Exudyn's own SolveStatic.
 
 Coarse mesh (tissue.n_tets = 2500, ~1.4k dof). No timings are asserted."""
@@ -13,9 +13,9 @@ import pytest
 import scipy.sparse as sp
 
 import exutorso as et
-from exutorso.solve import linalg
+from exutorso.solvers import linalg
 from exutorso.mechanics.assembly import RxyzAssembly
-from exutorso.solve.equilibrium import SolveSettings
+from exutorso.solvers.equilibrium import SolveSettings
 from plugins.engines.exudyn_engine import ExudynEngine
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
@@ -384,7 +384,7 @@ def test_engine_options_validated():
 
 
 def test_linearize_and_sensitivity_after_fast(model, eq_fast):
-    from exutorso.api import sensitivities as sensitivity
+    from exutorso.pipeline import sensitivities as sensitivity
 
     out = sensitivity(model, eq_fast, params=["kv_gamma", "mu"])
     S = out["S"].S
@@ -445,7 +445,7 @@ def test_sensitivity_by_pcg_matches_direct(model, eq_fast):
     gives the S of a fresh direct factorisation; 'pcg' without a held factorisation is an
     error; the method is recorded."""
     from exutorso.analysis import sensitivity as sen
-    from exutorso.api import sensitivities as sensitivity
+    from exutorso.pipeline import sensitivities as sensitivity
 
     held = eq_fast.engine["preconditioner"]
     assert held is not None and held.n == len(np.setdiff1d(np.arange(RxyzAssembly(model).ndof),
@@ -485,7 +485,7 @@ def test_plain_newton_holds_no_factor_for_sensitivities(model, settings):
 
 
 def test_linear_solver_recorded_in_result(model, eq_fast, monkeypatch):
-    from exutorso.api import linear_solver_record
+    from exutorso.pipeline import linear_solver_record
 
     rec = linear_solver_record(eq_fast)
     assert rec["used"] and rec["why"].startswith(next(iter(rec["used"])))
@@ -495,7 +495,7 @@ def test_linear_solver_recorded_in_result(model, eq_fast, monkeypatch):
 
 
 def test_linear_solver_record_says_why_it_fell_back(model, settings, no_optional):
-    from exutorso.api import linear_solver_record
+    from exutorso.pipeline import linear_solver_record
 
     eq = ExudynEngine().solve(model, settings)
     rec = linear_solver_record(eq)

@@ -1,4 +1,4 @@
-"""The force target of a contact brace in the Newton system (exutorso.solve.bordered), warm
+"""The force target of a contact brace in the Newton system (exutorso.solvers.bordered), warm
 re-solves (exutorso.resolve), and the put-on's bad inputs: a target above the published
 range, a brace that never touches."""
 
@@ -13,7 +13,7 @@ import pytest
 
 import exutorso as et
 from exutorso.cli import main
-from exutorso.solve import bordered
+from exutorso.solvers import bordered
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 COARSE = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false"]
@@ -158,6 +158,6 @@ def test_a_study_with_an_unknown_contact_mode_is_refused():
     with pytest.raises(StudyError, match="contact = 'held'; valid: 'fixed_field', 'resolve'"):
         load_study(root / "studies" / "sobol.toml", overrides=['contact="held"'])
     s = load_study(root / "studies" / "sobol.toml", overrides=['contact="resolve"'])
-    from exutorso.study import designs
+    from exutorso.study import plans
 
-    assert all(t["contact"] == "resolve" for t in designs.tasks(s))
+    assert all(t["contact"] == "resolve" for t in plans.tasks(s))

@@ -49,7 +49,7 @@ def test_free_tangent_equals_restricted_hessian(tissue, rng):
 
 def test_element_stiffness_blocks_and_buffer(rng):
     """Blocked evaluation into a caller's buffer equals one whole-array evaluation."""
-    from exutorso import tissue as tis
+    from exutorso.mechanics import tissue as tis
 
     model = et.build(et.load_case(CASE, overrides=["tissue.n_tets=2500"]))
     el = model.tissue.elements

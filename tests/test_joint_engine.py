@@ -7,7 +7,7 @@ import pytest
 from exutorso import registry
 from exutorso.analytic import chain_model, random_frame
 from exutorso.mechanics.assembly import RxyzAssembly
-from exutorso.solve.equilibrium import SolveSettings
+from exutorso.solvers.equilibrium import SolveSettings
 
 K6 = np.array([2.0e5, 1.2e6, 3.0e5, 150.0, 120.0, 90.0])
 

@@ -56,7 +56,7 @@ def test_law_parameters_in_a_case():
     assert m2.joint_law.param_values()["asymmetry_alpha"] == pytest.approx(0.085)
 
     def build(case):
-        return et.api.build_model(case, subject=m.subject)
+        return et.pipeline.build_model(case, subject=m.subject)
 
     with pytest.raises(CaseError, match="outside the valid range"):
         build(base.with_overrides(["params.law.asymmetry_alpha=10.0"]))

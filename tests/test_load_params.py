@@ -24,7 +24,7 @@ def bone_pads():
     out, subject = {}, None
     for backend in ("exudyn", "reference"):
         case = et.load_case(CASES / "bone_pads.toml", overrides=SMALL + [f"solve.backend={backend}"])
-        model = et.api.build_model(case, subject=subject)
+        model = et.pipeline.build_model(case, subject=subject)
         subject = model.subject
         eq = et.solve(model)
         assert eq.converged
@@ -60,16 +60,16 @@ def test_engines_agree_and_the_default_20_are_unchanged(bone_pads):
 
 def test_load_ratio_in_a_case(bone_pads):
     model, _ = bone_pads["reference"]
-    m2 = et.api.build_model(model.case.with_overrides(["params.load.total_N=1.5"]), subject=model.subject)
+    m2 = et.pipeline.build_model(model.case.with_overrides(["params.load.total_N=1.5"]), subject=model.subject)
     assert m2.loads.total() == pytest.approx(150.0)
     np.testing.assert_allclose(m2.loads.bone_force, 1.5 * model.loads.bone_force, rtol=1e-14)
     m3 = m2.with_params({"load.total_N": 0.5})  # ratios apply to the case's options
     assert m3.loads.total() == pytest.approx(50.0)
     assert m3.load_scenario_now().param_values() == {"total_N": 50.0}
     with pytest.raises(CaseError, match="outside the valid range"):
-        et.api.build_model(model.case.with_overrides(["params.load.total_N=1000.0"]), subject=model.subject)
+        et.pipeline.build_model(model.case.with_overrides(["params.load.total_N=1000.0"]), subject=model.subject)
     with pytest.raises(CaseError, match="declares"):
-        et.api.build_model(model.case.with_overrides(["params.load.scale=1.1"]), subject=model.subject)
+        et.pipeline.build_model(model.case.with_overrides(["params.load.scale=1.1"]), subject=model.subject)
     with pytest.raises(ValueError, match="load scenario's"):
         et.sensitivities(model, bone_pads["reference"][1], params=["load.scale"])
 
@@ -136,7 +136,7 @@ def test_a_load_plugin_file_brings_its_parameters_into_s(plugin_folder, bone_pad
     model, _ = bone_pads["reference"]
     case = model.case.with_overrides({"plugins.paths": [str(plugin_folder)], "load.scenario": "side_push",
                                       "load.options": {}, "solve.backend": "reference"})
-    m = et.api.build_model(case, subject=model.subject)
+    m = et.pipeline.build_model(case, subject=model.subject)
     assert m.plugins["load"]["origin"].endswith("side_push.py")
     from exutorso.mechanics.loads import LoadContext
 
@@ -252,7 +252,7 @@ def test_skin_pad_force_column_both_engines():
     for backend in ("exudyn", "reference"):
         case = et.load_case(CASES / "scoliosis_pads.toml", overrides=[
             "tissue.n_tets=2000", "sensitivity.enabled=false", "solve.load_steps=1", f"solve.backend={backend}"])
-        model = et.api.build_model(case, subject=subject)
+        model = et.pipeline.build_model(case, subject=subject)
         subject = model.subject
         eq = et.solve(model)
         assert eq.converged

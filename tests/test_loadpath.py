@@ -1,4 +1,4 @@
-"""The load-path monitor (limit-point / hopeless-path predictor, exutorso.solve.loadpath), the
+"""The load-path monitor (limit-point / hopeless-path predictor, exutorso.solvers.loadpath), the
 inertia of the linear solvers' factorisations and the lowest tangent mode, on problems
 with known answers; and on the pad torso, a hopeless load stopped early."""
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from exutorso.solve import diagnosis, linalg, loadpath
+from exutorso.solvers import diagnosis, linalg, loadpath
 from exutorso.cli import main
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
@@ -299,8 +299,8 @@ def test_a_warm_start_onto_an_unstable_equilibrium_is_not_a_result():
     from dataclasses import replace
 
     import exutorso as et
-    from exutorso import api
-    from exutorso.solve.equilibrium import SolveSettings
+    from exutorso import pipeline as api
+    from exutorso.solvers.equilibrium import SolveSettings
 
     base = et.load_case(CASES / "scoliosis_pads.toml", overrides=["tissue.n_tets=3000"])
     m = api.build(base)

@@ -1,4 +1,4 @@
-"""The Newton driver both engines share (exutorso.solve.newton), on toy problems with known
+"""The Newton driver both engines share (exutorso.solvers.newton), on toy problems with known
 Newton behaviour: quadratic convergence, a line search that rescues a diverging full
 Newton step, a non-symmetric tangent (GMRES with a reused factorisation), adaptive load
 steps and the diagnosis of a load beyond a limit point, the bordered force target, and
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from exutorso.solve import newton
+from exutorso.solvers import newton
 
 
 class Springs(newton.StaticProblem):

@@ -20,9 +20,9 @@ import pytest
 import scipy.sparse.linalg as spla
 
 import exutorso as et
-from exutorso.solve import fitting
-from exutorso.solve.equilibrium import SolveSettings, feature_points
-from exutorso.solve.linearization import rxyz_linearization
+from exutorso.solvers import fitting
+from exutorso.solvers.equilibrium import SolveSettings, feature_points
+from exutorso.solvers.linearization import rxyz_linearization
 from exutorso.mechanics.params import parameterisation
 from exutorso.analysis.sensitivity import sensitivity_matrix
 from plugins.engines.reference import ReferenceEngine, ReferenceSystem

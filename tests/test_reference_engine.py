@@ -26,7 +26,7 @@ import pytest
 from exutorso import registry
 from exutorso.analytic import chain_model, random_frame
 from exutorso.mechanics.assembly import RxyzAssembly
-from exutorso.solve.equilibrium import SolveSettings
+from exutorso.solvers.equilibrium import SolveSettings
 from exutorso.mechanics.loads import Loads
 from exutorso.model import Model, Support, Tissue
 from exutorso.mechanics.tissue import TetElements
@@ -328,7 +328,7 @@ def test_tissue_model_agrees_with_exudyn(rng):
     R = np.array([r["value"] for r in ref.reactions[:3]])
     assert np.allclose(R, -m.loads.total_force(), atol=np.sqrt(2) * ref.residual_norm + 1e-12)
     # both engines check the equilibrium they reached for stability, on their own tangents
-    from exutorso.solve import linalg
+    from exutorso.solvers import linalg
 
     for eq in (ref, exu):
         fs = eq.engine["final_stability"]

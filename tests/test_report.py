@@ -215,13 +215,13 @@ def test_chromium_check_catches_a_broken_image(chromium, tmp_path):
 
 # ---------------------------------------------------------------- exutorso report
 def test_report_command_rebuilds_without_solving(scoliosis_run, tmp_path, monkeypatch, capsys):
-    import exutorso.api
+    import exutorso.pipeline
 
     def no(*a, **k):
         raise AssertionError("exutorso report must not build or solve")
 
-    monkeypatch.setattr(exutorso.api, "build", no)
-    monkeypatch.setattr(exutorso.api, "solve", no)
+    monkeypatch.setattr(exutorso.pipeline, "build", no)
+    monkeypatch.setattr(exutorso.pipeline, "solve", no)
     d = tmp_path / "run"
     shutil.copytree(scoliosis_run, d)
     (d / "report.html").unlink()

@@ -16,7 +16,7 @@ from hypothesis import given, settings, strategies as st
 
 import exutorso as et
 from exutorso import validation
-from exutorso.solve import diagnosis, linalg
+from exutorso.solvers import diagnosis, linalg
 from exutorso.case import CaseError, apply_overrides, case_from_dict, dumps_toml, load_case
 from exutorso.cli import main
 from exutorso.rundir import OutputError, RunDirectory
@@ -380,7 +380,7 @@ def test_study_file_accepts_or_names_the_key(tmp_path_factory, name, lo, hi, n, 
 
     from exutorso.study.spec import StudyError, load_study
 
-    raw = {"base": str(CASES / "bone_pads.toml"), "design": {"kind": "sample", "method": method, "n": n,
+    raw = {"base": str(CASES / "bone_pads.toml"), "plan": {"kind": "sample", "method": method, "n": n,
                                                               "params": {name: [lo, hi]}}}
     try:
         text = dumps_toml(raw)
@@ -394,7 +394,7 @@ def test_study_file_accepts_or_names_the_key(tmp_path_factory, name, lo, hi, n, 
     except StudyError as e:
         assert str(path) in str(e)
         return
-    b = study.design["params"][name]["bounds"]
+    b = study.plan["params"][name]["bounds"]
     assert b == [float(lo), float(hi)] and lo < hi and n >= 2
     assert "." in name or lo > 0
     assert method in ("sobol", "latin", "morris") and (method != "sobol" or n & (n - 1) == 0)
@@ -475,7 +475,7 @@ def test_a_linear_algebra_failure_inside_is_internal_not_bad_input(monkeypatch, 
     """numpy's LinAlgError is a ValueError, but a singular solve inside the code is not bad
     input: exit 1 (internal), with the error's type and the run stage, not exit 2 with a
     bare "Singular matrix" (what a 384k-tet mesher failure printed)."""
-    import exutorso.api as api
+    import exutorso.pipeline as api
 
     def broken(*a, **k):
         raise np.linalg.LinAlgError("Singular matrix")

@@ -10,9 +10,9 @@ import exutorso as et
 from exutorso import registry
 from exutorso.analytic import chain_model, random_frame
 from exutorso.mechanics.assembly import RxyzAssembly
-from exutorso.solve.equilibrium import SolveSettings, feature_points
+from exutorso.solvers.equilibrium import SolveSettings, feature_points
 from exutorso.geometry.features import FeatureLayout
-from exutorso.solve.linearization import dgradient_dparams, feature_jacobian, rxyz_linearization
+from exutorso.solvers.linearization import dgradient_dparams, feature_jacobian, rxyz_linearization
 from exutorso.mechanics.params import parameterisation
 from exutorso.analysis.sensitivity import sensitivity_matrix, sensitivity_tolerance, tolerances, uniform_tolerance
 

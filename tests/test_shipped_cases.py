@@ -15,7 +15,7 @@ CASES = Path(__file__).resolve().parents[1] / "cases"
 
 @pytest.fixture(scope="module")
 def subject():
-    from exutorso import anatomy
+    from exutorso.geometry import anatomy
 
     return anatomy.generate("scoliosis")
 

@@ -153,7 +153,7 @@ def test_skin_scenarios_need_tissue():
 
 def test_user_skin_mesh(tmp_path):
     """A skin given as a mesh file (here the synthetic skin exported to PLY in mm) is meshed the same way."""
-    from exutorso import anatomy
+    from exutorso.geometry import anatomy
     from exutorso.geometry.mesh import synthetic_skin
 
     skin = synthetic_skin(anatomy.generate("scoliosis"))

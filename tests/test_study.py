@@ -17,7 +17,7 @@ import pytest
 
 import exutorso as et
 from exutorso.study import StudyError, load_study, read_table, study_from_dict
-from exutorso.study.designs import tasks
+from exutorso.study.plans import tasks
 
 ROOT = Path(__file__).resolve().parents[1]
 SCOLIOSIS = str(ROOT / "cases" / "scoliosis_pads.toml")  # the runner machinery, on the fast pad case
@@ -43,8 +43,8 @@ def _close(a, b, what):
 
 def test_grid_on_two_workers_matches_serial_runs(client, tmp_path):
     raw = {"base": SCOLIOSIS, "set": COARSE,
-           "design": {"kind": "grid", "grid": {"load.options.total_N": [200.0, 250.0], "kv_beta": [1.1]}}}
-    res = et.study(raw, tmp_path, client=client, progress=False)
+           "plan": {"kind": "grid", "grid": {"load.options.total_N": [200.0, 250.0], "kv_beta": [1.1]}}}
+    res = et.run_study(raw, tmp_path, client=client, progress=False)
     assert res.counts["ok"] == 2 and res.counts["failed"] == 0
     tab = read_table(tmp_path)
     assert len(set(tab["worker"])) == 2  # one model per worker
@@ -71,9 +71,9 @@ def test_grid_on_two_workers_matches_serial_runs(client, tmp_path):
 
 def test_sobol_sample_on_two_workers_matches_serial_runs(client, tmp_path):
     raw = {"base": SCOLIOSIS, "set": COARSE,
-           "design": {"kind": "sample", "method": "sobol", "n": 2, "seed": 3,
+           "plan": {"kind": "sample", "method": "sobol", "n": 2, "seed": 3,
                       "params": {"kv_beta": [0.8, 1.2], "mu": [0.8, 1.2]}}}
-    res = et.study(raw, tmp_path, client=client, progress=False)
+    res = et.run_study(raw, tmp_path, client=client, progress=False)
     assert res.counts["runs"] == 1 + 2 * (2 + 2) and res.counts["failed"] == 0
     tab = read_table(tmp_path)
     smp = tab[tab["group"] == "sample"].sort_values("index")
@@ -100,9 +100,9 @@ def test_sobol_sample_on_two_workers_matches_serial_runs(client, tmp_path):
 
 
 def test_morris_on_the_skeleton(client, tmp_path):
-    raw = {"base": BONE_PADS, "design": {"kind": "sample", "method": "morris", "n": 2, "num_levels": 4, "seed": 0,
+    raw = {"base": BONE_PADS, "plan": {"kind": "sample", "method": "morris", "n": 2, "num_levels": 4, "seed": 0,
                                          "params": {"kv_beta": [0.8, 1.2], "kv_gamma": [0.8, 1.2]}}}
-    res = et.study(raw, tmp_path, client=client, progress=False)
+    res = et.run_study(raw, tmp_path, client=client, progress=False)
     assert res.counts["ok"] == 1 + 2 * 3
     idx = res.analysis["outputs"]["max_vertebra_displacement_mm"]["indices"]
     # mu* (mean |elementary effect|) orders the two ratios as the local ranking of S does
@@ -114,7 +114,7 @@ def test_morris_on_the_skeleton(client, tmp_path):
 
 def _grid_study(tmp_path: Path, values, key="load.options.upper_ribs"):
     p = tmp_path / "grid.toml"
-    p.write_text(f'base = "{BONE_PADS}"\nn_workers = 1\n[design]\nkind = "grid"\n[design.grid]\n'
+    p.write_text(f'base = "{BONE_PADS}"\nn_workers = 1\n[plan]\nkind = "grid"\n[plan.grid]\n'
                  f'"{key}" = {json.dumps(values)}\n')
     return p
 
@@ -122,7 +122,7 @@ def _grid_study(tmp_path: Path, values, key="load.options.upper_ribs"):
 def test_failing_run_is_recorded_and_the_study_goes_on(client, tmp_path):
     study = _grid_study(tmp_path, [[3, 4, 5], [30], [4, 5, 6]])
     out = tmp_path / "out"
-    res = et.study(study, out, client=client, progress=False)
+    res = et.run_study(study, out, client=client, progress=False)
     tab = read_table(out)
     assert list(tab["status"]) == ["ok", "failed", "ok"]
     assert "upper_ribs [30] must be rib numbers 1..12" in tab["error"].iloc[1]
@@ -130,8 +130,8 @@ def test_failing_run_is_recorded_and_the_study_goes_on(client, tmp_path):
     assert summary["counts"] == {"runs": 3, "ok": 2, "failed": 1, "reused": 0, "run": 3}
     assert res.summary["failed"][0]["id"].startswith("grid-00001")
     # a re-run keeps the failure; --retry-failed runs it again (and it fails again)
-    assert et.study(study, out, client=client, progress=False).counts["run"] == 0
-    assert et.study(study, out, client=client, retry_failed=True, progress=False).counts["run"] == 1
+    assert et.run_study(study, out, client=client, progress=False).counts["run"] == 0
+    assert et.run_study(study, out, client=client, retry_failed=True, progress=False).counts["run"] == 1
 
 
 def test_resume_after_a_killed_study(client, tmp_path):
@@ -152,12 +152,12 @@ def test_resume_after_a_killed_study(client, tmp_path):
     first = {p.name: p.read_bytes() for p in (out / "runs").glob("*.json")}
     assert 1 <= len(first) < len(ribs)
     assert not (out / "table.parquet").exists()
-    res = et.study(study, out, client=client, progress=False)
+    res = et.run_study(study, out, client=client, progress=False)
     assert res.counts["reused"] == len(first) and res.counts["run"] == len(ribs) - len(first)
     assert res.counts["ok"] == len(ribs)
     for name, data in first.items():  # finished runs were not redone
         assert (out / "runs" / name).read_bytes() == data
-    again = et.study(study, out, client=client, progress=False)
+    again = et.run_study(study, out, client=client, progress=False)
     assert again.counts["run"] == 0 and again.counts["reused"] == len(ribs)
 
 
@@ -207,12 +207,12 @@ def test_shipped_studies_validate_and_design_their_runs():
                     ("tolerance_check", 1)):
         st = load_study(ROOT / "studies" / f"{name}.toml")
         assert len(tasks(st)) == n, name
-    st = load_study(ROOT / "studies" / "sobol.toml", overrides=["design.method=\"morris\"", "design.n=3"])
+    st = load_study(ROOT / "studies" / "sobol.toml", overrides=["plan.method=\"morris\"", "plan.n=3"])
     assert len(tasks(st)) == 1 + 3 * 21
 
 
 def test_tolerance_boxes_from_a_base_record():
-    st = load_study(ROOT / "studies" / "tolerance_check.toml", overrides=["design.n_corners=4", "design.n_interior=2"])
+    st = load_study(ROOT / "studies" / "tolerance_check.toml", overrides=["plan.n_corners=4", "plan.n_interior=2"])
     params = ["kv_x", "kv_beta"]
     base = {"status": "ok", "sensitivity": {"params": params, "tolerance": {
         "uniform_max": 0.2, "uniform_rmse": 0.4, "max": {"kv_x": 0.3, "kv_beta": 2.0},
@@ -231,18 +231,33 @@ def test_tolerance_boxes_from_a_base_record():
 
 
 @pytest.mark.parametrize("raw, msg", [
-    ({"design": {"kind": "grid", "grid": {"tissue.n_tets": [10]}}}, "tissue.n_tets = 10 is too small"),
-    ({"design": {"kind": "sample", "n": 6, "params": {"kv_x": [0.5, 1.5]}}}, "needs a power of 2"),
-    ({"design": {"kind": "sample", "params": {"kv_q": [0.5, 1.5]}}}, "unknown parameter params.kv_q"),
-    ({"design": {"kind": "sample", "params": {"kv_x": [1.5, 0.5]}}}, "lower bound must be below"),
-    ({"design": {"kind": "cohort", "curve_types": {"a": {"preset": "nope"}}}}, "preset"),
-    ({"design": {"kind": "tolerance_check", "modes": ["worst"]}}, "design.modes"),
-    ({"design": {"kind": "spiral"}}, "design.kind = 'spiral'"),
-    ({"design": {"kind": "grid", "grid": {"kv_x": [1.0]}}, "workers": 2}, "unknown key 'workers'"),
+    ({"plan": {"kind": "grid", "grid": {"tissue.n_tets": [10]}}}, "tissue.n_tets = 10 is too small"),
+    ({"plan": {"kind": "sample", "n": 6, "params": {"kv_x": [0.5, 1.5]}}}, "needs a power of 2"),
+    ({"plan": {"kind": "sample", "params": {"kv_q": [0.5, 1.5]}}}, "unknown parameter params.kv_q"),
+    ({"plan": {"kind": "sample", "params": {"kv_x": [1.5, 0.5]}}}, "lower bound must be below"),
+    ({"plan": {"kind": "cohort", "curve_types": {"a": {"preset": "nope"}}}}, "preset"),
+    ({"plan": {"kind": "tolerance_check", "modes": ["worst"]}}, "plan.modes"),
+    ({"plan": {"kind": "spiral"}}, "plan.kind = 'spiral'"),
+    ({"plan": {"kind": "grid", "grid": {"kv_x": [1.0]}}, "workers": 2}, "unknown key 'workers'"),
 ])
 def test_bad_studies_name_the_key(raw, msg):
     with pytest.raises(StudyError, match=msg.replace("(", r"\(").replace(".", r"\.")):
         study_from_dict({"base": BONE_PADS, **raw})
+
+
+def test_a_study_of_an_earlier_release_names_its_plan_design(tmp_path):
+    """``[design]`` (and ``--set design.*``) of an earlier release is read as ``[plan]``,
+    with a warning that says so; a file with both is refused."""
+    old = {"base": BONE_PADS, "design": {"kind": "grid", "grid": {"params.mu": [1.0, 1.1]}}}
+    with pytest.warns(FutureWarning, match=r"\[design\] is now \[plan\]"):
+        st = study_from_dict(old)
+    assert st.plan["grid"] == {"params.mu": [1.0, 1.1]} and "design" not in st.data
+    p = tmp_path / "s.toml"
+    p.write_text(f'base = "{BONE_PADS}"\n[plan]\nkind = "sample"\nn = 2\nparams = {{ mu = [0.5, 1.5] }}\n')
+    with pytest.warns(FutureWarning, match="is now"):
+        assert load_study(p, overrides=["design.n=4"]).plan["n"] == 4
+    with pytest.raises(StudyError, match=r"both \[design\] and \[plan\]"), pytest.warns(FutureWarning):
+        study_from_dict({**old, "plan": {"kind": "grid", "grid": {"params.mu": [1.0]}}})
 
 
 def test_a_failed_warm_start_falls_back_to_the_load_path_from_rest(monkeypatch):
@@ -250,7 +265,7 @@ def test_a_failed_warm_start_falls_back_to_the_load_path_from_rest(monkeypatch):
     rest in the case's load steps, and the record says so."""
     from dataclasses import replace as _replace
 
-    from exutorso import api
+    from exutorso import pipeline as api
     from exutorso.study import worker
 
     case = et.load_case(BONE_PADS)

@@ -150,7 +150,7 @@ def test_bad_element_name_is_a_case_error():
 def test_failure_diagnosis_reads_quadratic_elements(model, rng):
     """The diagnosis of a failed solve (material stability, smallest det F) takes the
     element's worst quadrature point of a 10-node tet."""
-    from exutorso.solve import diagnosis
+    from exutorso.solvers import diagnosis
 
     el = model.tissue.elements
     x = el.X + 2e-4 * rng.standard_normal(el.X.shape)

@@ -7,7 +7,7 @@ import scipy.sparse.linalg as spla
 from exutorso import registry
 from exutorso.analytic import chain_model
 from exutorso.mechanics.assembly import RxyzAssembly
-from exutorso.solve.equilibrium import SolveSettings
+from exutorso.solvers.equilibrium import SolveSettings
 from exutorso.mechanics.loads import Loads
 from exutorso.model import Tissue, lame
 from exutorso.mechanics.tissue import TetElements

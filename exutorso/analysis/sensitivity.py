@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..solve.linearization import Linearization
+from ..solvers.linearization import Linearization
 from ..mechanics.params import Parameterisation
 from ..report import progress
 
@@ -49,8 +49,8 @@ class Sensitivity:
 def factorize(K):
     """Factorisation of the symmetric tangent ``K`` ``(n_free, n_free)``: an object with
     ``.solve(b)`` (``b`` ``(n_free,)`` or ``(n_free, p)``) and ``.info`` (which solver ran,
-    which were unavailable); :func:`exutorso.solve.linalg.factorize` with ``"auto"``."""
-    from ..solve.linalg import factorize as _factorize
+    which were unavailable); :func:`exutorso.solvers.linalg.factorize` with ``"auto"``."""
+    from ..solvers.linalg import factorize as _factorize
 
     return _factorize(K, "auto")
 
@@ -89,14 +89,14 @@ def sensitivity_matrix(lin: Linearization, par: Parameterisation, precondition=N
                    ``engine['preconditioner']``, the Newton loop's last factor, typically in
                    single precision)
     method       : ``"auto"``: with a usable ``precondition`` (same size as ``K``), the right-hand
-                   sides ``-G`` by block PCG (:func:`exutorso.solve.linalg.pcg_block`) to
+                   sides ``-G`` by block PCG (:func:`exutorso.solvers.linalg.pcg_block`) to
                    ``|K dx + G| <= rel_tol |G|`` per column; columns that do not converge in
                    ``max_iterations`` are solved with a fresh factorisation. Without one: one
                    double-precision factorisation of ``K`` and ``p`` solves. ``"pcg"``: PCG
                    required (``ValueError`` without a usable preconditioner); ``"direct"``: the
                    factorisation always.
     ``timings`` holds the phases, ``info`` what ran (``method``, ``pcg_iterations``)."""
-    from ..solve import linalg
+    from ..solvers import linalg
 
     if method not in LINEAR_SOLVERS:
         raise ValueError(f"sensitivity.linear_solver = {method!r}; valid: " + ", ".join(repr(m) for m in LINEAR_SOLVERS))
@@ -244,12 +244,12 @@ def analyse(S: np.ndarray, params: list[str], bone_names: np.ndarray, bound: flo
 
 # --------------------------------------------------------- checks by re-solving
 def _solve_z(model, params: dict[str, float], solve, settings):
-    from ..solve.equilibrium import feature_points
+    from ..solvers.equilibrium import feature_points
 
     m = model.with_params(params)
     eq = solve(m, settings)
     if not eq.converged:
-        from ..solve.diagnosis import NoEquilibrium
+        from ..solvers.diagnosis import NoEquilibrium
 
         raise NoEquilibrium(f"re-solve with {params} (finite-difference check / validation) did not converge "
                             f"(residual {eq.residual_norm:.3e}, {eq.engine.get('reason', '')}: "
@@ -275,7 +275,7 @@ def fd_check(model, sens: Sensitivity, solve, settings, linearize, par: Paramete
     A parameter passes when ``max |D(h) - S|`` is within twice that bound. The report
     also gives the Richardson-extrapolated quotient's error (fourth order).
     """
-    from ..solve.linearization import current_ratios
+    from ..solvers.linearization import current_ratios
 
     xi0 = current_ratios(model, par)
     names = par.names if which is None else which
@@ -324,7 +324,7 @@ def validate(model, eq0, sens: Sensitivity, solve, settings, steps=(0.01, 0.1)) 
     largest per-vertebra RMS displacement under the brace. Each row:
     ``{'param', 'step', 'max_rel_error', 'per_vertebra': {vertebra: relative error}}``.
     """
-    from ..solve.equilibrium import feature_points, rest_state
+    from ..solvers.equilibrium import feature_points, rest_state
 
     rest = rest_state(model)
     z_rest = feature_points(model, rest.position, rest.rotation)

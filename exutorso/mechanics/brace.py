@@ -337,7 +337,7 @@ class _Frame:
 
 
 #: The last few brace grids (:func:`_frame`): the skin's ray casts cost seconds, and a brace
-#: design that changes only the pads (exutorso/design.py rebuilds the brace per design) reuses them.
+#: design that changes only the pads (exutorso/design/problem.py rebuilds the brace per design) reuses them.
 _FRAMES: dict = {}
 
 

@@ -84,7 +84,7 @@ Force target (a bordered Newton system)
 "Tighten the straps until the skin carries ``N*``" adds the strap tension ``T`` as an
 unknown and ``h = sum_i N_i - N* = 0`` as its equation. :meth:`BraceContact.normal_total`
 gives ``sum_i N_i`` of pair points; an engine differentiates it by the complex step and
-the strap forces are linear in ``T`` (see :mod:`exutorso.solve.bordered`).
+the strap forces are linear in ``T`` (see :mod:`exutorso.solvers.bordered`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Studies: many runs of a case on Dask.
 
-    study.toml  ->  spec (validated)  ->  designs (tasks)  ->  runner (Dask; worker: model
+    study.toml  ->  spec (validated)  ->  plans (tasks)  ->  runner (Dask; worker: model
     reuse, warm start)  ->  records (OUT/runs/)  ->  tables (Parquet, NetCDF)  ->  analysis
 
 ``run_study(load_study("studies/sobol.toml"), "runs/sobol")`` or ``exutorso study

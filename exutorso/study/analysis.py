@@ -30,14 +30,14 @@ from typing import Any
 import numpy as np
 
 from ..results import write_text
-from .designs import problem
+from .plans import problem
 
 OUTPUTS = ("max_vertebra_displacement_mm", "cobb_loaded_deg")
 CONF_LEVEL = 0.95
 
 
 def analyse(study, records: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[str, Any]:
-    kind = study.design["kind"]
+    kind = study.plan["kind"]
     fn = {"sample": _sample, "tolerance_check": _tolerance, "cohort": _cohort, "grid": _grid}[kind]
     return {"kind": kind, **fn(study, records, rows)}
 
@@ -57,7 +57,7 @@ def _local(base, names: list[str]) -> dict[str, dict[str, Any]]:
 
 
 def _sample(study, records, rows) -> dict[str, Any]:
-    d = study.design
+    d = study.plan
     prob = problem(d)
     names = prob["names"]
     smp = sorted((r for r in rows if r["group"] == "sample"), key=lambda r: r["index"])
@@ -78,7 +78,7 @@ def _sample(study, records, rows) -> dict[str, Any]:
         except (ValueError, ZeroDivisionError, FloatingPointError, IndexError) as exc:
             # e.g. RBD-FAST's bootstrap on too few runs: the runs stay, the indices are not given
             res[y] = {"error": f"SALib {d['method']} analysis of {y} failed ({type(exc).__name__}: {exc}); "
-                               "more runs (design.n) are needed"}
+                               "more runs (plan.n) are needed"}
     out["outputs"] = res
     return out
 
@@ -106,7 +106,7 @@ def _indices(d, prob, X, Y) -> dict[str, Any]:
 
 
 def _tolerance(study, records, rows) -> dict[str, Any]:
-    d = study.design
+    d = study.plan
     base = _base(records)
     if base is None:
         return {"error": "the base run failed: no tolerance boxes", "modes": []}
@@ -177,7 +177,7 @@ def _cohort(study, records, rows) -> dict[str, Any]:
 
 
 def _grid(study, records, rows) -> dict[str, Any]:
-    keys = list(study.design["grid"])
+    keys = list(study.plan["grid"])
     pts = [{"id": r["id"], "status": r["status"], **{k: r.get(k) for k in keys},
             **{k: r.get(k) for k in OUTPUTS + ("cobb_rest_deg", "newton_iterations", "time_total_s")}} for r in rows]
     last = pts[-1] if pts and pts[-1]["status"] == "ok" else None

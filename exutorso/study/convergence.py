@@ -360,7 +360,7 @@ def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default
 
     from ..case import dumps_toml
     from ..results import write_json
-    import exutorso as et
+    from .. import pipeline
 
     c = case.with_overrides({"tissue.n_tets": n, "tissue.refine": refine, **overrides,
                              **({} if seed is None else {"tissue.mesh_seed": seed})})
@@ -374,7 +374,7 @@ def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default
         return old, None
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        run = et.run(c, out_dir=run_dir)
+        run = pipeline.run(c, out_dir=run_dir)
     except RuntimeError as exc:  # the mesher gave up (repair did not converge, ...): this mesh only
         total, cpu = time.perf_counter() - t0, time.process_time() - c0
         mr = MeshRun(n_tets_requested=n, n_tets=0, n_nodes=0, n_dof=0, h_m=math.nan,

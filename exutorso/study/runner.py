@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..case import dumps_toml
 from ..results import write_json, write_npz, write_text
-from . import analysis, designs, tables
+from . import analysis, plans, tables
 from .spec import Study
 from .worker import execute
 
@@ -210,10 +210,10 @@ def run_study(study: Study, out_dir: str | Path, scheduler: str | None = None, n
     c, cluster, close = _client(study, scheduler, n_workers, client)
     try:
         cluster["n_workers"] = len(c.scheduler_info().get("workers", {}))
-        task_list = designs.tasks(study)
+        task_list = plans.tasks(study)
         records = _phase(c, task_list, store, retry_failed, progress, counts)
-        if study.design["kind"] == "tolerance_check":
-            task_list = designs.tasks(study, base_record=records[0])
+        if study.plan["kind"] == "tolerance_check":
+            task_list = plans.tasks(study, base_record=records[0])
             records = records[:1] + _phase(c, task_list[1:], store, retry_failed, progress, counts)
     finally:
         close()

@@ -1,7 +1,7 @@
 """Study files: TOML, validated strictly like case files.
 
 A study names a base case (a path relative to the study file), overrides of it, where it
-runs and a design::
+runs and its plan (the runs to make)::
 
     name = "sobol"
     base = "../cases/scoliosis.toml"
@@ -12,18 +12,19 @@ runs and a design::
     contact = "fixed_field"             # a contact brace: its skin field held fixed after one put-on
                                         # (the paper's), or "resolve": the contact solved per sample,
                                         # warm-started from the base put-on
-    [design]
+    [plan]
     kind = "sample"                     # grid | sample | tolerance_check | cohort
     ...
 
-The design tables are described in :mod:`exutorso.study.designs`. Unknown keys and values
+The plan tables are described in :mod:`exutorso.study.plans`. Unknown keys and values
 of the wrong type are errors naming the key and the file; ``--set`` overrides
-(``design.n=128``) apply before validation, as for cases.
+(``plan.n=128``) apply before validation, as for cases.
 """
 
 from __future__ import annotations
 
 import copy
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,10 +39,12 @@ class StudyError(CaseError):
 
 
 TOP = {"name": "", "description": "", "base": "", "set": [], "scheduler": "", "n_workers": 0,
-       "threads_per_worker": 1, "warm_start": True, "contact": "fixed_field", "design": {}}
+       "threads_per_worker": 1, "warm_start": True, "contact": "fixed_field", "plan": {}}
+#: study keys of an earlier release -> their names now (read with a FutureWarning)
+RENAMED = {"design": "plan"}
 #: what a parameter sample of a contact-brace case solves (``contact`` in a study file)
 CONTACT_MODES = ("fixed_field", "resolve")
-DESIGNS = {
+PLANS = {
     "grid": {"kind": "grid", "grid": {}},
     "sample": {"kind": "sample", "method": "sobol", "n": 64, "seed": 0, "calc_second_order": False,
                "num_levels": 4, "params": {}, "reference_sensitivity": True},
@@ -64,8 +67,9 @@ class Study:
     path: Path | None = None
 
     @property
-    def design(self) -> dict[str, Any]:
-        return self.data["design"]
+    def plan(self) -> dict[str, Any]:
+        """The validated ``[plan]`` table: the kind of study and its runs."""
+        return self.data["plan"]
 
 
 def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
@@ -88,7 +92,7 @@ def _merge(schema: dict, given: dict, prefix: str, where: str) -> dict:
 def _param_spec(name: str, spec: Any, where: str) -> dict[str, Any]:
     """``[lo, hi]`` or ``{bounds = [a, b], dist = "unif"}`` (SALib's distributions: the
     bounds are lo/hi for unif, lo/hi/peak-fraction for triang, mean/sd for norm, ...)."""
-    key = f"design.params.{name}"
+    key = f"plan.params.{name}"
     if isinstance(spec, list):
         spec = {"bounds": spec}
     if not isinstance(spec, dict):
@@ -115,57 +119,57 @@ def case_key(name: str) -> str:
     return name if "." in name else f"params.{name}"
 
 
-def _validate_design(d: dict[str, Any], case: Case, where: str) -> dict[str, Any]:
+def _validate_plan(d: dict[str, Any], case: Case, where: str) -> dict[str, Any]:
     kind = d.get("kind")
-    if kind not in DESIGNS:
-        raise StudyError(f"{where}: design.kind = {kind!r}; valid: {list(DESIGNS)}")
-    d = _merge(DESIGNS[kind], d, "design.", where)
+    if kind not in PLANS:
+        raise StudyError(f"{where}: plan.kind = {kind!r}; valid: {list(PLANS)}")
+    d = _merge(PLANS[kind], d, "plan.", where)
     probe: dict[str, Any] = {}
     if kind == "grid":
         if not d["grid"]:
-            raise StudyError(f"{where}: design.grid is empty; give dotted case keys with lists of values, "
+            raise StudyError(f"{where}: plan.grid is empty; give dotted case keys with lists of values, "
                              "e.g. \"tissue.n_tets\" = [5000, 10000]")
         for k, vals in d["grid"].items():
             if not isinstance(vals, list) or not vals:
-                raise StudyError(f"{where}: design.grid.{k} must be a non-empty list of values")
+                raise StudyError(f"{where}: plan.grid.{k} must be a non-empty list of values")
             for v in vals:
-                _probe(case, {case_key(k): v}, f"{where}: design.grid.{k} = {v!r}")
+                _probe(case, {case_key(k): v}, f"{where}: plan.grid.{k} = {v!r}")
     elif kind == "sample":
         if d["method"] not in METHODS:
-            raise StudyError(f"{where}: design.method = {d['method']!r}; valid: {list(METHODS)}")
+            raise StudyError(f"{where}: plan.method = {d['method']!r}; valid: {list(METHODS)}")
         if d["n"] < 2:
-            raise StudyError(f"{where}: design.n = {d['n']} must be >= 2")
+            raise StudyError(f"{where}: plan.n = {d['n']} must be >= 2")
         if d["method"] == "sobol" and d["n"] & (d["n"] - 1):
-            raise StudyError(f"{where}: design.n = {d['n']}: Saltelli's Sobol sequence needs a power of 2")
+            raise StudyError(f"{where}: plan.n = {d['n']}: Saltelli's Sobol sequence needs a power of 2")
         if not d["params"]:
-            raise StudyError(f"{where}: design.params is empty; give e.g. kv_beta = [0.5, 1.5]")
+            raise StudyError(f"{where}: plan.params is empty; give e.g. kv_beta = [0.5, 1.5]")
         d["params"] = {k: _param_spec(k, v, where) for k, v in d["params"].items()}
         for k, spec in d["params"].items():
             if spec["dist"] == "unif":
                 probe[case_key(k)] = 0.5 * (spec["bounds"][0] + spec["bounds"][1])
-        _probe(case, probe, f"{where}: design.params")
+        _probe(case, probe, f"{where}: plan.params")
     elif kind == "tolerance_check":
         bad = [m for m in d["modes"] if m not in MODES]
         if bad or not d["modes"]:
-            raise StudyError(f"{where}: design.modes = {d['modes']!r}; valid entries: {list(MODES)}")
+            raise StudyError(f"{where}: plan.modes = {d['modes']!r}; valid entries: {list(MODES)}")
         if d["n_corners"] < 0 or d["n_interior"] < 0 or d["n_corners"] + d["n_interior"] == 0:
-            raise StudyError(f"{where}: design.n_corners and n_interior must be >= 0, not both 0")
+            raise StudyError(f"{where}: plan.n_corners and n_interior must be >= 0, not both 0")
         if not 0.0 < d["min_ratio"] < 1.0:
-            raise StudyError(f"{where}: design.min_ratio = {d['min_ratio']} must be in (0, 1)")
+            raise StudyError(f"{where}: plan.min_ratio = {d['min_ratio']} must be in (0, 1)")
     elif kind == "cohort":
         if not d["curve_types"]:
-            raise StudyError(f"{where}: design.curve_types is empty; give e.g. [design.curve_types.lenke1] "
+            raise StudyError(f"{where}: plan.curve_types is empty; give e.g. [plan.curve_types.lenke1] "
                              "preset = \"scoliosis\"")
         if not d["cobb_deg"] or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in d["cobb_deg"]):
-            raise StudyError(f"{where}: design.cobb_deg must be a non-empty list of angles [deg]")
+            raise StudyError(f"{where}: plan.cobb_deg must be a non-empty list of angles [deg]")
         if case.data["subject"]["source"] != "synthetic":
             raise StudyError(f"{where}: a cohort generates synthetic subjects; the base case's subject.source "
                              f"is {case.data['subject']['source']!r}")
         for ct, opts in d["curve_types"].items():
             if not isinstance(opts, dict):
-                raise StudyError(f"{where}: design.curve_types.{ct} must be a table of subject options")
+                raise StudyError(f"{where}: plan.curve_types.{ct} must be a table of subject options")
             for c in d["cobb_deg"]:
-                what = f"{where}: design.curve_types.{ct} at cobb_deg = {c}"
+                what = f"{where}: plan.curve_types.{ct} at cobb_deg = {c}"
                 sub = _probe(case, {"subject.options": {**case.data["subject"]["options"], **opts,
                                                         "cobb_deg": float(c)}}, what)
                 try:  # the generator checks its values when created (cheap: nothing is built)
@@ -182,8 +186,28 @@ def _probe(case: Case, overrides: dict[str, Any], where: str) -> Case:
         raise StudyError(f"{where}: {exc}") from None
 
 
+def _renamed(raw: dict[str, Any], overrides: list[str] | None, where: str) -> tuple[dict[str, Any], list[str]]:
+    """``raw`` and ``overrides`` with the keys of an earlier release under their names now
+    (:data:`RENAMED`), each with a warning; a file that gives both names is refused."""
+    overrides = list(overrides or [])
+    for old, new in RENAMED.items():
+        hits = [o for o in overrides if o.split("=", 1)[0].strip().split(".")[0] == old]
+        if old not in raw and not hits:
+            continue
+        warnings.warn(f"{where}: [{old}] is now [{new}] (the study's plan of runs; 'design' means the brace "
+                      f"design); read as [{new}]. Rename it: [{old}] will stop working in a later release",
+                      FutureWarning, stacklevel=3)
+        if old in raw:
+            if new in raw:
+                raise StudyError(f"{where}: both [{old}] and [{new}] are given; [{old}] is the former name of "
+                                 f"[{new}]: keep [{new}] only")
+            raw[new] = raw.pop(old)
+        overrides = [new + o.strip()[len(old):] if o in hits else o for o in overrides]
+    return raw, overrides
+
+
 def validate_study(raw: dict[str, Any], where: str, path: Path | None = None) -> Study:
-    data = _merge(TOP, raw, "", where)
+    data = _merge(TOP, _renamed(dict(raw), None, where)[0], "", where)
     if not data["base"]:
         raise StudyError(f"{where}: 'base' (the base case file, relative to the study file) is required")
     if any(not isinstance(s, str) for s in data["set"]):
@@ -200,18 +224,19 @@ def validate_study(raw: dict[str, Any], where: str, path: Path | None = None) ->
         case = load_case(base, overrides=data["set"])
     except CaseError as exc:
         raise StudyError(f"{where}: base case: {exc}") from None
-    if not isinstance(data["design"], dict) or not data["design"]:
-        raise StudyError(f"{where}: [design] is required (kind = {' | '.join(DESIGNS)})")
-    data["design"] = _validate_design(data["design"], case, where)
+    if not isinstance(data["plan"], dict) or not data["plan"]:
+        raise StudyError(f"{where}: [plan] is required (kind = {' | '.join(PLANS)})")
+    data["plan"] = _validate_plan(data["plan"], case, where)
     if not data["name"]:
-        data["name"] = path.stem if path else data["design"]["kind"]
+        data["name"] = path.stem if path else data["plan"]["kind"]
     return Study(data=data, case=case, path=path)
 
 
 def load_study(path: str | Path, overrides: list[str] | None = None) -> Study:
-    """Read, override (``--set`` style, e.g. ``design.n=128``) and validate a study file."""
+    """Read, override (``--set`` style, e.g. ``plan.n=128``) and validate a study file."""
     path = Path(path)
     raw = read_toml(path, "study file", StudyError)
+    raw, overrides = _renamed(raw, overrides, str(path))
     if overrides:
         apply_overrides(raw, overrides, where=f"{path} (--set)")
     return validate_study(raw, where=str(path), path=path)
@@ -220,7 +245,7 @@ def load_study(path: str | Path, overrides: list[str] | None = None) -> Study:
 def study_from_dict(raw: dict[str, Any], overrides: list[str] | None = None, base_dir: str | Path | None = None
                     ) -> Study:
     """Validate a study given as a dictionary (``base`` relative to ``base_dir`` or the cwd)."""
-    raw = copy.deepcopy(raw)
+    raw, overrides = _renamed(copy.deepcopy(raw), overrides, "<dict>")
     if overrides:
         apply_overrides(raw, overrides, where="<dict> (overrides)")
     raw.setdefault("name", "study")

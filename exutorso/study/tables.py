@@ -82,7 +82,7 @@ def write(out: Path, study, records: list[dict[str, Any]]) -> list[dict[str, Any
     cols = list(dict.fromkeys(k for r in rs for k in r))
     table = pa.Table.from_pylist([{c: r.get(c) for c in cols} for r in rs])
     table = table.replace_schema_metadata({"exutorso.study": json.dumps({"name": study.data["name"],
-                                                                         "kind": study.design["kind"]})})
+                                                                         "kind": study.plan["kind"]})})
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
     _atomic_write(out / "table.parquet", sink.getvalue().to_pybytes())

@@ -7,7 +7,7 @@ With a model goes its equilibrium at the case's own parameter ratios, solved fro
 once; every run with other ratios is ``model.with_params(ratios)`` solved from that
 equilibrium (``SolveSettings.q0``, with ``warm_start``; a contact brace is put on once per model and
 its skin field then held fixed, or with the study's ``contact = "resolve"`` re-solved per sample
-from the brace already on, :func:`exutorso.api.warm_contact_solve`), so a parameter sample costs
+from the brace already on, :func:`exutorso.pipeline.warm_contact_solve`), so a parameter sample costs
 the solve alone, without the subject generator, the mesher or the cold load steps.
 
 :func:`execute` never raises: a run that fails returns a record with ``status =
@@ -31,7 +31,7 @@ import numpy as np
 CACHE_SIZE = 2
 _MODELS: "OrderedDict[str, tuple[Any, Any, float]]" = OrderedDict()
 _NOT_MODEL = ("sensitivity", "output", "name", "description", "design")
-#: the design measures (exutorso/design.py) of a model's own equilibrium, for cases with a [design] table
+#: the design measures (exutorso/design/measures.py) of a model's own equilibrium, for cases with a [design] table
 _DESIGN: dict[str, dict[str, Any]] = {}
 
 
@@ -44,7 +44,7 @@ def _model(case_data: dict[str, Any], contact: str = "fixed_field"):
     """(model at the case's own ratios, its equilibrium, build + solve seconds, reused).
     ``contact``: a contact brace's skin field as the fixed load of the returned model
     (``"fixed_field"``), or the contact model itself (``"resolve"``)."""
-    from .. import api
+    from .. import pipeline
     from ..case import Case
 
     key = model_key(case_data) + ("" if contact == "fixed_field" else f":{contact}")
@@ -54,17 +54,17 @@ def _model(case_data: dict[str, Any], contact: str = "fixed_field"):
         return m, eq, t, True
     t0 = time.perf_counter()
     case = Case(data=case_data)
-    model = api.build(case)
-    eq = api.solve(model)
-    if case_data.get("design") and eq.converged:  # the design measures of this brace (exutorso/design.py)
-        from ..design import run_summary
+    model = pipeline.build(case)
+    eq = pipeline.solve(model)
+    if case_data.get("design") and eq.converged:  # the design measures of this brace (exutorso/design/measures.py)
+        from ..design.measures import run_summary
 
         _DESIGN[key] = run_summary(model, eq)
     if model.loads.contact is not None and eq.converged and contact == "fixed_field":
         # a contact brace: put on once per model, then its skin field is the fixed load of every
         # parameter sample (the paper's assumption, and the one the sensitivities S make), so a
         # sample is a warm-started torso solve, not a new put-on along another friction path
-        model, eq = api.fixed_field(model, eq)
+        model, eq = pipeline.fixed_field(model, eq)
     t = time.perf_counter() - t0
     _MODELS[key] = (model, eq, t)
     while len(_MODELS) > CACHE_SIZE:
@@ -78,9 +78,9 @@ def clear_cache() -> None:
 
 
 def _outputs(model, eq) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    from .. import api
+    from .. import pipeline
 
-    ana = api.analyse(model, eq)
+    ana = pipeline.analyse(model, eq)
     c, s = ana["cobb_deg"], ana["spine"]
     out = {
         "converged": bool(eq.converged),
@@ -98,9 +98,9 @@ def _outputs(model, eq) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 
 def _sensitivity(model, eq) -> dict[str, Any]:
-    from .. import api
+    from .. import pipeline
 
-    sens = api.sensitivities(model, eq, check_fd=False, validate=False)
+    sens = pipeline.sensitivities(model, eq, check_fd=False, validate=False)
     a = sens["analysis"]
     t = a["tolerance"]
     return {
@@ -116,8 +116,8 @@ def _sensitivity(model, eq) -> dict[str, Any]:
 def execute(task: dict[str, Any]) -> dict[str, Any]:
     """Run one task; the record (``status``, ``outputs``, ``timings_s``, ...) and, for a
     successful run, its feature arrays under ``arrays``."""
-    from .. import api
-    from ..solve.equilibrium import SolveSettings
+    from .. import pipeline
+    from ..solvers.equilibrium import SolveSettings
 
     t_all, cpu_all = time.perf_counter(), time.process_time()
     rec: dict[str, Any] = {"id": task["id"], "index": task["index"], "group": task["group"],
@@ -133,9 +133,9 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
         if task["params"] and any(task["params"][k] != model.case.data["params"].get(k) for k in task["params"]):
             m = model.with_params(task["params"])
             settings = SolveSettings.from_case(m.case)
-            engine = api.engine_of(m)
+            engine = pipeline.engine_of(m)
             if m.loads.contact is not None:  # contact = "resolve": the brace adjusted while worn
-                m, eq = api.warm_contact_solve(m, model, eq0, engine) if task["warm_start"] else (m, api.solve(m))
+                m, eq = pipeline.warm_contact_solve(m, model, eq0, engine) if task["warm_start"] else (m, pipeline.solve(m))
                 rec["contact"] = "resolve"
             else:
                 eq = engine.solve(m, replace(settings, q0=eq0.q) if task["warm_start"] else settings)
@@ -144,7 +144,7 @@ def execute(task: dict[str, Any]) -> dict[str, Any]:
                 # Newton from the base equilibrium in one step can leave the basin of a sample far
                 # from the base (seen at ratios of 0.5-0.6) where the load path from rest, in the
                 # case's load steps, still converges: try that before calling the run failed
-                eq = api.solve(m) if m.loads.contact is not None else engine.solve(m, settings)
+                eq = pipeline.solve(m) if m.loads.contact is not None else engine.solve(m, settings)
                 rec["warm_start"] = False
                 rec["warm_start_failed"] = True
         else:

@@ -34,10 +34,10 @@ import exudyn as exu
 from exudyn.utilities import InertiaSphere, ObjectGenericODE2, NodePoint, NodePointGround
 from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 
-from exutorso.solve import newton
+from exutorso.solvers import newton
 from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
-from exutorso.solve.equilibrium import Equilibrium, SolveSettings
-from exutorso.solve.linearization import Linearization, rxyz_linearization
+from exutorso.solvers.equilibrium import Equilibrium, SolveSettings
+from exutorso.solvers.linearization import Linearization, rxyz_linearization
 from exutorso.report import progress
 from exutorso.rundir import check_interrupted
 
@@ -278,7 +278,7 @@ class ExudynResidual:
         self.solver.FinalizeSolver(self.mbs, self.system.settings)
 
 
-#: Failure detection and line searches: :mod:`exutorso.solve.newton` (the driver both
+#: Failure detection and line searches: :mod:`exutorso.solvers.newton` (the driver both
 #: engines share); the names are kept here for scripts that read them.
 ETA_MAX = newton.ETA_MAX
 STALL_WINDOW = newton.STALL_WINDOW
@@ -290,7 +290,7 @@ LINE_SEARCHES = ("energy", "residual")
 
 
 class ExudynProblem(newton.StaticProblem):
-    """The static problem of an :class:`ExudynSystem` for :class:`exutorso.solve.newton.NewtonSolver`:
+    """The static problem of an :class:`ExudynSystem` for :class:`exutorso.solvers.newton.NewtonSolver`:
     Exudyn's residual (:class:`ExudynResidual`) on the free coordinates (the supports are
     linear coordinate constraints ``q_fixed = 0``, eliminated, so their multipliers never
     enter the free rows), the free tangent :attr:`ExudynSystem.free_tangent` (the same
@@ -363,7 +363,7 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
                 reuse: bool = True, factor_precision: str = "single", pcg_max_iterations: int = 30,
                 max_cuts: int = MAX_CUTS, path_monitor: str = "auto", reproducible: bool = True,
                 line_search: str = "energy") -> dict:
-    """Static equilibrium by the shared Newton driver (:class:`exutorso.solve.newton.NewtonSolver`)
+    """Static equilibrium by the shared Newton driver (:class:`exutorso.solvers.newton.NewtonSolver`)
     on Exudyn's residual (:class:`ExudynProblem`); the state reached is written back into
     Exudyn (coordinates, load factor, support multipliers). What the driver does:
 
@@ -386,8 +386,8 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       ``settings.max_iterations`` iterations per step;
     * linear systems, ``reuse = True`` (default): an inexact Newton method. The step
       solves ``K dq = -r`` with the current tangent by conjugate gradients
-      (:func:`exutorso.solve.linalg.pcg`) preconditioned with a factorisation of an earlier
-      tangent (:class:`exutorso.solve.linalg.Solver` with ``linear_solver``, in
+      (:func:`exutorso.solvers.linalg.pcg`) preconditioned with a factorisation of an earlier
+      tangent (:class:`exutorso.solvers.linalg.Solver` with ``linear_solver``, in
       ``factor_precision``; single-precision PARDISO factorises about 1.5x and solves
       about 3.7x faster than double at 100k tets), to the relative residual
       ``eta`` (Eisenstat-Walker choice 2, at most :data:`ETA_MAX`, no tighter than the
@@ -426,15 +426,15 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
       element inversion (every backtracking trial inverts tets), on a tangent that does
       not factorise or a non-finite residual; the load path fails after ``max_cuts``
       consecutive cuts at one load factor. A failed solve is diagnosed at its last
-      equilibrium (:func:`exutorso.solve.diagnosis.stability`: the tangent's eigenvalue nearest
-      zero against the one at rest, and its mode; :func:`exutorso.solve.diagnosis.worst_elements`).
+      equilibrium (:func:`exutorso.solvers.diagnosis.stability`: the tangent's eigenvalue nearest
+      zero against the one at rest, and its mode; :func:`exutorso.solvers.diagnosis.worst_elements`).
 
     The converged coordinates, the load factor and the support multipliers (recovered
     from the residual rows of the fixed coordinates) are written back into Exudyn's
     current state. Returns a dict with ``converged``, ``q`` ``(ndof,)``, ``load_factor``,
     ``iterations``, ``message``, ``linear_solver`` (what ran, what was skipped) and
     per-phase ``timings`` [s]; and the diagnosis: ``status`` (``"converged"`` or
-    ``"failed"``), ``reason`` (a code of :data:`exutorso.solve.diagnosis.CAUSES`, ``""`` when
+    ``"failed"``), ``reason`` (a code of :data:`exutorso.solvers.diagnosis.CAUSES`, ``""`` when
     converged), ``history`` (one record per Newton iteration: load factor, iteration,
     residual, line-search factor), ``adaptive_recoveries`` (cut load steps that then
     converged), ``stability`` and ``worst_elements`` (failed solves).
@@ -491,11 +491,11 @@ class ExudynEngine:
 
     * ``threads``: Exudyn's ``parallel.numberOfThreads`` (C++ object loops);
     * ``newton``: ``"fast"`` (default): a Newton loop driven from Python on Exudyn's
-      residual, with the user-function tangent factorised by :mod:`exutorso.solve.linalg`
+      residual, with the user-function tangent factorised by :mod:`exutorso.solvers.linalg`
       (:func:`newton_fast`); ``"exudyn"``: Exudyn's own ``mbs.SolveStatic`` with
       ``EigenSparse`` (Eigen's SparseLU; ~10-40x slower factorisations on torso meshes);
     * ``linear_solver``: for ``newton = "fast"``: ``"auto"`` or a solver name of
-      :mod:`exutorso.solve.linalg` (``pardiso``, ``cholmod``, ``superlu``, ...); a missing
+      :mod:`exutorso.solvers.linalg` (``pardiso``, ``cholmod``, ``superlu``, ...); a missing
       optional solver falls back (recorded in ``Equilibrium.engine["linear_solver"]``);
     * ``reuse_factorization``: for ``newton = "fast"``: ``true`` (default): inexact
       Newton, each step by conjugate gradients on the current tangent preconditioned
@@ -510,10 +510,10 @@ class ExudynEngine:
     * ``pcg_max_iterations``: PCG iterations allowed per Newton step before the tangent
       is factorised anew (default 30; more than half of them also renews it);
     * ``path_monitor``: for ``newton = "fast"``: the limit-point / hopeless-path predictor
-      of adaptive load stepping (:mod:`exutorso.solve.loadpath`). ``"auto"`` (default): it
+      of adaptive load stepping (:mod:`exutorso.solvers.loadpath`). ``"auto"`` (default): it
       starts probing the path's stiffness at the first failed load step and stops the
       path when smaller steps cannot reach the full load, and it checks the stability of
-      the equilibrium a path reaches (:func:`exutorso.solve.loadpath.final_stability`:
+      the equilibrium a path reaches (:func:`exutorso.solvers.loadpath.final_stability`:
       one more tangent and factorisation; an unstable end fails as ``limit_point`` at the
       last stable equilibrium of the path); ``"always"``: it also probes
       every accepted step of a path that goes well (a record of the stiffness along the
@@ -534,7 +534,7 @@ class ExudynEngine:
       potential either way). See :func:`newton_fast`.
 
     A converged fast Newton solve keeps its last factorisation with the equilibrium
-    (``Equilibrium.engine["preconditioner"]``, an :class:`exutorso.solve.linalg.HeldFactor`,
+    (``Equilibrium.engine["preconditioner"]``, an :class:`exutorso.solvers.linalg.HeldFactor`,
     freed with it; with the final check, that of the final tangent): the preconditioner of
     the sensitivity solves.
     """
@@ -552,7 +552,7 @@ class ExudynEngine:
                  reuse_factorization: bool = True, factor_precision: str = "single",
                  pcg_max_iterations: int = 30, path_monitor: str = "auto", reproducible: bool = True,
                  line_search: str = "energy"):
-        from exutorso.solve import linalg
+        from exutorso.solvers import linalg
 
         if threads < 1:
             raise ValueError(f"exudyn engine: threads = {threads} must be >= 1")

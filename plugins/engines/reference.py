@@ -114,7 +114,7 @@ is reset at the start (anchors where the skin nodes are) unless the straps are b
 re-tensioned on a brace already on (``contact.continuing``); after each converged load
 step the anchors of slipping pairs move onto their slip cones (the former
 ``"tresca_rounds"`` law: the Coulomb fixed point of Tresca problems). With a force target
-the strap tension is one more unknown (:mod:`exutorso.solve.bordered`; the total normal
+the strap tension is one more unknown (:mod:`exutorso.solvers.bordered`; the total normal
 force's gradient and the strap forces' derivative in this backend's increments:
 :meth:`ReferenceSystem.normal_total`, :meth:`ReferenceSystem.strap_gradient`).
 ``SolveSettings.q0`` (reported coordinates) is a warm start.
@@ -142,7 +142,7 @@ with ``G = [e_x, Rx(a) e_y, Rx(a) Ry(b) e_z]``; they equal these moments only wh
 
 Solver
 ------
-The Newton driver both engines share (:class:`exutorso.solve.newton.NewtonSolver`) on this
+The Newton driver both engines share (:class:`exutorso.solvers.newton.NewtonSolver`) on this
 backend's own residual, tangent and retraction (:class:`ReferenceProblem`): ``settings.load_steps``
 equal load steps ``t = s/N`` that are not cut (a step that fails ends the solve with
 ``converged=False`` at the last equilibrium, diagnosed; ``engine["load_factor"]`` the last
@@ -168,9 +168,9 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from exutorso.solve.equilibrium import Equilibrium, SolveSettings
+from exutorso.solvers.equilibrium import Equilibrium, SolveSettings
 from exutorso.mechanics.tissue import InvertedElementError
-from exutorso.solve import linalg, newton
+from exutorso.solvers import linalg, newton
 
 __all__ = [
     "ReferenceEngine",
@@ -784,7 +784,7 @@ class ReferenceSystem:
             vals = np.einsum("nai,na->ni", B[j], D[j, :, c]) * (m.k[j, c] / xi[p])[:, None]
             np.add.at(G, (self.jdofs[j].ravel(), np.repeat(p, 12)), vals.ravel())
         if par.law and self.nj:
-            from exutorso.solve.linearization import add_law_columns
+            from exutorso.solvers.linearization import add_law_columns
 
             def force_dparams(names):
                 u, B = self._joint_B(*self._gather(s))
@@ -793,11 +793,11 @@ class ReferenceSystem:
 
             add_law_columns(m, G, par, xi, self.jdofs, force_dparams)
         if par.region:
-            from exutorso.solve.linearization import add_region_columns
+            from exutorso.solvers.linearization import add_region_columns
 
             add_region_columns(m, G, par, xi, lambda f: self._reduce(s, f), self.nodes(s))
         if par.load:
-            from exutorso.solve.linearization import add_load_columns
+            from exutorso.solvers.linearization import add_load_columns
 
             add_load_columns(m, G, par, xi, lambda loads: self.external_force(s, loads))
         if m.tissue is not None and np.any(par.T):
@@ -855,7 +855,7 @@ def tangent_free(model, eq: Equilibrium) -> tuple[sp.csr_matrix, np.ndarray]:
 
 # ----------------------------------------------------------------------------- engine
 class ReferenceProblem(newton.StaticProblem):
-    """This engine's static problem for :class:`exutorso.solve.newton.NewtonSolver`: the
+    """This engine's static problem for :class:`exutorso.solvers.newton.NewtonSolver`: the
     gradient and tangent of :class:`ReferenceSystem` on the free increments, its retraction
     as the state update, the potential as the merit, its own direct solves, and the contact
     brace's friction history and force target."""
@@ -945,7 +945,7 @@ class ReferenceEngine:
         return spla.splu(K.tocsc()).solve(rhs)
 
     def solve(self, model, settings: SolveSettings | None = None) -> Equilibrium:
-        """Static equilibrium by the shared Newton driver (:class:`exutorso.solve.newton.NewtonSolver`)
+        """Static equilibrium by the shared Newton driver (:class:`exutorso.solvers.newton.NewtonSolver`)
         on this engine's own residual, tangent and state update (:class:`ReferenceProblem`):
         plain Newton (a direct solve of the tangent every iteration, ``linear_solver``), the
         potential's Armijo line search (``line_search = False``: full steps), equal load
@@ -1011,14 +1011,14 @@ class ReferenceEngine:
         )
 
     def linearize(self, model, eq: Equilibrium, par):
-        """:class:`exutorso.solve.linearization.Linearization` on the free increments at ``eq``:
+        """:class:`exutorso.solvers.linearization.Linearization` on the free increments at ``eq``:
         tangent ``K``, ``dg/dxi`` and ``dz/ddelta`` (rotations as global increments).
 
         With a contact brace, the brace is held where it is (``sensitivity.brace =
         "in_contact"``): its increments are eliminated, the contact pairs keep their
         stiffness on the skin nodes (with the friction history the contact model holds,
         which the caller sets to the equilibrium's)."""
-        from exutorso.solve.linearization import Linearization, current_ratios
+        from exutorso.solvers.linearization import Linearization, current_ratios
 
         system = ReferenceSystem(model)
         s = _state_of(system, eq)

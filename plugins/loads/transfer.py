@@ -99,9 +99,10 @@ def _contact_field(src, path):
     """A source with a contact brace: its skin force field is the contact solution's, so the
     source is solved here (put on to its target force with its case's engine backend, as
     ``exutorso run`` does) and carried as a fixed field."""
-    from exutorso import api, fitting
+    from exutorso import pipeline
+    from exutorso.solvers import fitting
 
-    eq = api.solve(src)
+    eq = pipeline.solve(src)
     if not eq.converged:
         raise ValueError(f"transfer: the contact brace of the source case {path} did not reach equilibrium "
                          f"({eq.engine.get('message', '')})")

@@ -154,7 +154,7 @@ def force_target(model) -> float | None:
 
 def put_on_bordered(model, solve: Callable, target_N: float, tol_N: float = 0.5) -> Any:
     """Solve the contact brace with the force target as an equation of the Newton system
-    (the strap tension one more unknown, :mod:`exutorso.solve.bordered`): one engine solve
+    (the strap tension one more unknown, :mod:`exutorso.solvers.bordered`): one engine solve
     (``solve(model, None)``, an engine whose Newton loop takes ``contact.target_N``). Returns
     the equilibrium with ``engine["put_on"]`` as :func:`put_on` records it."""
     C = model.loads.contact

@@ -72,7 +72,7 @@ def why_unavailable(name: str) -> str | None:
     if name not in SOLVERS:
         raise ValueError(f"linear solver {name!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
     if name in DISABLED:
-        return f"{name} disabled (exutorso.solve.linalg.DISABLED)"
+        return f"{name} disabled (exutorso.solvers.linalg.DISABLED)"
     pkg = _PACKAGE.get(name)
     if pkg is not None and importlib.util.find_spec(pkg) is None:
         extra = " (pip install 'exutorso[fast]')" if name == "pardiso" else (

@@ -30,11 +30,11 @@ The algorithm (docs/theory.md, "Static equilibrium and the Newton solver"):
 * **failure**, detected early: stagnation, shrinking steps, inverted elements on every
   trial, a tangent that does not factorise, a non-finite residual; the load path ends after
   ``max_cuts`` cuts at one load factor or when the path monitor predicts a limit point;
-  a failed solve is diagnosed at its last equilibrium (:mod:`exutorso.solve.diagnosis`);
+  a failed solve is diagnosed at its last equilibrium (:mod:`exutorso.solvers.diagnosis`);
 * **contact brace**: after each converged load step the friction history advances
   (:meth:`StaticProblem.accept_load_step`: the return mapping, or the former Tresca
   rounds); with a force target the strap tension is one more unknown (the bordered system
-  of :mod:`exutorso.solve.bordered`), as a phase at the full put-on, through intermediate
+  of :mod:`exutorso.solvers.bordered`), as a phase at the full put-on, through intermediate
   targets, each failed one retried from the last equilibrium half the way first.
 """
 
@@ -459,7 +459,7 @@ class NewtonSolver:
         """Solve ``p`` along its load path from ``x0`` (``warm``: a warm start, the full load at
         once; ``bar``: a progress bar with ``iteration(record)``, ``steps_done(t, residual)``
         and ``close()``). Returns a dict: ``converged``, ``status``, ``reason`` (a code of
-        :data:`exutorso.solve.diagnosis.CAUSES`), ``x``, ``load_factor``, ``iterations``,
+        :data:`exutorso.solvers.diagnosis.CAUSES`), ``x``, ``load_factor``, ``iterations``,
         ``message``, ``history`` (one record per Newton iteration), ``steps`` (one per
         load-step attempt and force-target phase), ``adaptive_recoveries``,
         ``contact_fixed_point``, ``factorizations``, ``line_search_halvings``,

@@ -17,7 +17,7 @@ every engine backend; an engine supplies the tangent and the load derivative):
   structure, falls towards 0 at a limit point and is negative past it. It costs one
   factorisation of ``K`` and one solve per point.
 * **Inertia of the tangent** (Sylvester's law: the signs of the pivots of its
-  ``L D L^T``, free with PARDISO and CHOLMOD, see :mod:`exutorso.solve.linalg`): a stable
+  ``L D L^T``, free with PARDISO and CHOLMOD, see :mod:`exutorso.solvers.linalg`): a stable
   equilibrium has a positive definite tangent; a negative eigenvalue at an accepted
   equilibrium means the path has already passed a limit or bifurcation point.
 * **Reached load against cuts**: the largest load increment that still converges. Near
@@ -94,7 +94,7 @@ CONCAVE_MARGIN = 1.05
 def stiffness_probe(K, f: np.ndarray, factorize: Callable) -> dict[str, Any]:
     """The stiffness along the load at an equilibrium: ``K`` ``(n, n)`` the free tangent
     (``-dr/dq``), ``f`` ``(n,)`` the load derivative ``dr/dt`` on the free coordinates,
-    ``factorize(K)`` a :class:`exutorso.solve.linalg.Factorization`-like object (``solve``,
+    ``factorize(K)`` a :class:`exutorso.solvers.linalg.Factorization`-like object (``solve``,
     ``info['inertia']``). Returns ``{'k', 'work', 'negative', 'direction_norm'}``:
     ``k = f.f / f.v`` with ``v = K^-1 f`` (``inf`` when ``f = 0``), ``work = f.v``,
     ``negative`` the number of negative eigenvalues of ``K`` (``None`` if unknown),

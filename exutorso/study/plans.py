@@ -7,10 +7,10 @@ the run (its columns in the study table) and whether sensitivities are computed.
 is the run's index and a hash of all of that, so a resumed study reuses a finished run
 only when the run is the same.
 
-* ``grid``: ``[design.grid]`` maps dotted case keys (``"tissue.n_tets"``,
+* ``grid``: ``[plan.grid]`` maps dotted case keys (``"tissue.n_tets"``,
   ``"load.options.total_N"``, ``"params.kv_beta"``) to lists of values; the runs are their
   product (``itertools.product``, the last key fastest).
-* ``sample``: SALib designs over ``[design.params]`` (a bare name is a parameter ratio, a
+* ``sample``: SALib designs over ``[plan.params]`` (a bare name is a parameter ratio, a
   dotted name any case key): ``method = "sobol"`` (Saltelli's scheme on a scrambled Sobol
   sequence, ``n (D + 2)`` runs, or ``n (2 D + 2)`` with ``calc_second_order``),
   ``"morris"`` (``n`` trajectories of ``D + 1`` runs on ``num_levels`` levels) or
@@ -24,7 +24,7 @@ only when the run is the same.
   there are no more than ``n_corners``) and at ``n_interior`` uniform random points inside.
   A ratio is kept above ``min_ratio`` of its nominal value (tolerances of several hundred
   per cent would make it negative); runs where that clipped the box are marked.
-* ``cohort``: synthetic subjects, the product of ``[design.curve_types.<name>]`` (subject
+* ``cohort``: synthetic subjects, the product of ``[plan.curve_types.<name>]`` (subject
   options, e.g. ``preset = "lenke5"``) and ``cobb_deg``, each run with the base case's
   load scenario and, with ``sensitivity``, its implicit sensitivities.
 """
@@ -79,7 +79,7 @@ def tasks(study: Study, base_record: dict[str, Any] | None = None) -> list[dict[
 
 
 def _tasks(study: Study, base_record: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    d = study.design
+    d = study.plan
     warm = study.data["warm_start"]
     kind = d["kind"]
     if kind == "grid":
@@ -135,7 +135,7 @@ def sample_matrix(d: dict[str, Any]) -> tuple[list[str], np.ndarray]:
         X = sobol_sample.sample(prob, d["n"], calc_second_order=d["calc_second_order"], seed=d["seed"])
     elif d["method"] == "morris":
         if any(x != "unif" for x in prob["dists"]):
-            raise ValueError("design.method = 'morris' takes uniform ranges only (dist = 'unif')")
+            raise ValueError("plan.method = 'morris' takes uniform ranges only (dist = 'unif')")
         X = morris.sample({k: v for k, v in prob.items() if k != "dists"}, d["n"], num_levels=d["num_levels"],
                           seed=d["seed"])
     else:
@@ -146,7 +146,7 @@ def sample_matrix(d: dict[str, Any]) -> tuple[list[str], np.ndarray]:
 def tolerance_tasks(study: Study, base: dict[str, Any]) -> list[dict[str, Any]]:
     """The box corners and interior points of every tolerance mode, from the base run's
     record (its ``sensitivity.tolerance``)."""
-    d = study.design
+    d = study.plan
     if base.get("status") != "ok":
         raise ValueError(f"tolerance_check: the base run failed ({base.get('error', '?')}); no tolerance boxes")
     tol = base["sensitivity"]["tolerance"]
@@ -154,7 +154,7 @@ def tolerance_tasks(study: Study, base: dict[str, Any]) -> list[dict[str, Any]]:
     names = d["params"] or all_params
     unknown = [p for p in names if p not in all_params]
     if unknown:
-        raise ValueError(f"tolerance_check: design.params {unknown} are not sensitivity parameters of the base "
+        raise ValueError(f"tolerance_check: plan.params {unknown} are not sensitivity parameters of the base "
                          f"case; valid: {all_params}")
     nominal = {p: float(study.case.data["params"].get(p, 1.0)) for p in names}
     rng = np.random.default_rng(d["seed"])

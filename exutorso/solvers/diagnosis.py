@@ -219,7 +219,7 @@ def _mode_description(model, free: np.ndarray, v: np.ndarray, k: int = 4) -> str
 def tangent_modes(K: sp.spmatrix, k: int = 1, factorize=None):
     """``((k,), (n, k))`` eigenvalues of the symmetric ``K`` nearest zero, ascending, and
     their vectors; ``None`` if the shift-invert iteration fails. ``factorize(A)`` returns
-    an object with ``solve(b)`` (default: :func:`exutorso.solve.linalg.factorize`); the shift is
+    an object with ``solve(b)`` (default: :func:`exutorso.solvers.linalg.factorize`); the shift is
     a small negative multiple of the largest diagonal entry, so a singular ``K`` still
     factorises."""
     from scipy.sparse.linalg import LinearOperator, eigsh
@@ -250,7 +250,7 @@ def lowest_mode(K: sp.spmatrix, factorize=None):
     and the number of negative eigenvalues (``None`` if the factorisation does not tell);
     ``None`` if the iteration fails. The eigenvalue nearest zero (:func:`tangent_modes`)
     is the lowest one only while ``K`` has no negative eigenvalue far from zero, so the
-    inertia of an ``L D L^T`` of ``K`` (Sylvester's law, :mod:`exutorso.solve.linalg`) is
+    inertia of an ``L D L^T`` of ``K`` (Sylvester's law, :mod:`exutorso.solvers.linalg`) is
     checked; if it counts negative eigenvalues that the nearest-zero search did not find,
     shift-invert Lanczos is repeated about shifts 10, 100, ... times further below zero
     until one is found."""
@@ -325,7 +325,7 @@ def classify(reason: str, stab: dict[str, Any], material: dict[str, Any], n_inve
     tangent's stability at the last equilibrium (:func:`stability`), the tissue's material
     stability there (:func:`element_stability`), the number of trial steps of the last
     attempt that inverted elements, and whether the load-path monitor
-    (:mod:`exutorso.solve.loadpath`) stopped the path (``predicted``: its ``limit_point`` or
+    (:mod:`exutorso.solvers.loadpath`) stopped the path (``predicted``: its ``limit_point`` or
     ``stagnation`` stands).
 
     * a path that ends where the tangent lost its definiteness is a limit point, whatever

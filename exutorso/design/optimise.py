@@ -1,0 +1,216 @@
+"""The constrained optimisation of a design problem (scipy ``minimize`` on the variables
+scaled to [0, 1]) and what it writes: the history and the optimised case."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..case import dumps_toml
+from .problem import Point, Problem
+
+
+@dataclass
+class DesignResult:
+    """The outcome of :func:`optimise`."""
+
+    problem: Problem
+    start: Point
+    best: Point
+    history: list[dict[str, Any]]
+    message: str
+    success: bool
+    iterations: int
+    seconds: float
+
+
+def solve_by_halves(problem: Problem, x, warm: Point, eq, m, max_halvings: int = 2):
+    """A contact brace whose design step from ``warm`` failed (a jump of the pads into the skin
+    the single warm-started load step cannot follow): the step is taken in halves instead,
+    the brace re-fitted at ``warm.x + (x - warm.x) / 2`` and from there at ``x`` (each half
+    halved again, down to ``2**-max_halvings``). Returns ``(model, eq, why)``: the last
+    solve at ``x`` and a note of the path (empty when no intermediate design converged)."""
+    n_mid = 0
+
+    def go(xa: np.ndarray, pa: Point, depth: int):
+        nonlocal n_mid
+        xm = 0.5 * (pa.x + xa)
+        mm, em = problem.solve(xm, warm=pa)
+        if not em.converged:
+            if depth + 1 >= max_halvings:
+                return None
+            got = go(xm, pa, depth + 1)
+            if got is None:
+                return None
+            mm, em = got
+        n_mid += 1
+        mid = Point(x=xm, model=mm, eq=em, values={})
+        m2, e2 = problem.solve(xa, warm=mid)
+        if not e2.converged and depth + 1 < max_halvings:
+            got = go(xa, mid, depth + 1)
+            if got is not None:
+                return got
+        return m2, e2
+
+    got = go(np.asarray(x, float), warm, 0)
+    if got is None:
+        return m, eq, ""
+    m2, e2 = got
+    return m2, e2, (f"the step re-fitted through {n_mid} intermediate design(s)" if e2.converged else
+                    f"also failed through {n_mid} intermediate design(s)")
+
+
+def optimise(problem: Problem, start: Point, max_iterations: int | None = None, log=None) -> DesignResult:
+    """Minimise the objective over the variables (scaled to [0, 1]) under the constraints, by
+    ``scipy.optimize.minimize`` (``design.method``), each design solved from the last
+    converged one; see the module docstring for failed solves."""
+    from scipy.optimize import Bounds, NonlinearConstraint, minimize
+
+    spec = problem.spec
+    obj = spec["objective"]
+    lo, hi = problem.lower, problem.upper
+    span = hi - lo
+    f0 = abs(start.values[obj]) or 1.0
+    cnames = problem.constraint_names()
+    history: list[dict[str, Any]] = []
+    cache: dict[tuple, dict[str, Any]] = {}
+    state = {"last": start, "best": start, "worst_f": start.values[obj] / f0, "iteration": 0}
+    t_all = time.perf_counter()
+
+    def record(p: Point | None, x, status, f=None, c=None, gnorm=None, why=""):
+        row = {"evaluation": len(history), "iteration": state["iteration"], "status": status,
+               **{v.name: float(xv) for v, xv in zip(problem.variables, x)}}
+        if p is not None:
+            row.update({k: float(p.values[k]) for k in ("cobb", "cobb_fixed_ends", "apical_rotation", "kyphosis", "lordosis", "score",
+                                                        "sagittal", "total_force", "pressure_ks", "peak_pressure")})
+        row["objective"] = float(f) if f is not None else float("nan")
+        for i, n in enumerate(cnames):
+            row[f"c_{n}"] = float(c[i]) if c is not None else float("nan")
+        row["gradient_norm"] = float(gnorm) if gnorm is not None else float("nan")
+        row["seconds"] = float(p.seconds) if p is not None else float("nan")
+        row["why"] = why
+        history.append(row)
+        if log:
+            log(row)
+
+    def evaluate(u):
+        key = tuple(np.round(np.asarray(u, float), 14))
+        if key in cache:
+            return cache[key]
+        x = lo + np.clip(u, 0, 1) * span
+        t0 = time.perf_counter()
+        why = ""
+        try:
+            m, eq = problem.solve(x, warm=state["last"])
+            if not eq.converged and m.loads.contact is not None:
+                m, eq, path_why = solve_by_halves(problem, x, state["last"], eq, m)
+                why = path_why
+            ok = eq.converged
+            if not ok:
+                why = f"{eq.engine.get('reason', '')}: {eq.engine.get('message', '')}" + (f"; {why}" if why else "")
+        except ValueError as exc:  # the scenario refuses the design (e.g. pads that cannot balance)
+            ok, why = False, str(exc)
+        if ok:
+            vals, grads = problem.gradients(x, m, eq)
+            p = Point(x=x, model=m, eq=eq, values=vals, grads=grads, seconds=time.perf_counter() - t0)
+            c, dc = problem.constraints(vals, grads)
+            f = vals[obj] / f0
+            df = grads[obj] / f0 * span
+            out = {"f": f, "df": df, "c": c, "dc": dc * span[None, :], "point": p}
+            state["last"] = p
+            state["worst_f"] = max(state["worst_f"], f)
+            feasible = bool(np.all(c >= -1e-6))
+            best = state["best"]
+            bc, _ = problem.constraints(best.values)
+            if feasible and (not np.all(bc >= -1e-6) or vals[obj] < best.values[obj]):
+                state["best"] = p
+            record(p, x, "converged", f, c, np.linalg.norm(df), why)
+        else:
+            # not used: above every objective seen, every constraint violated, so the line search
+            # steps back; the gradients of the last good point keep SLSQP's model defined
+            last = cache.get("_last_good")
+            out = {"f": state["worst_f"] + 1.0, "df": last["df"] if last else np.zeros(len(x)),
+                   "c": -np.ones(len(cnames)), "dc": last["dc"] if last else np.zeros((len(cnames), len(x))),
+                   "point": None}
+            record(None, x, "rejected (solve failed)", None, None, None, why)
+        cache[key] = out
+        if out["point"] is not None:
+            cache["_last_good"] = out
+        return out
+
+    u0 = (start.x - lo) / span
+    maxit = max_iterations or spec["max_iterations"]
+    # the start design is solved already: its evaluation is the first record
+    c, dc = problem.constraints(start.values, start.grads)
+    df = start.grads[obj] / f0 * span
+    cache[tuple(np.round(u0, 14))] = cache["_last_good"] = {"f": start.values[obj] / f0, "df": df, "c": c,
+                                                             "dc": dc * span[None, :], "point": start}
+    record(start, start.x, "converged", start.values[obj] / f0, c, np.linalg.norm(df), "start")
+
+    def callback(*args):
+        state["iteration"] += 1
+
+    if spec["method"] == "SLSQP":
+        cons = [{"type": "ineq", "fun": lambda u, i=i: evaluate(u)["c"][i],
+                 "jac": lambda u, i=i: evaluate(u)["dc"][i]} for i in range(len(cnames))]
+        res = minimize(lambda u: evaluate(u)["f"], u0, jac=lambda u: evaluate(u)["df"], method="SLSQP",
+                       bounds=[(0.0, 1.0)] * len(u0), constraints=cons, callback=callback,
+                       options={"maxiter": maxit, "ftol": spec["tolerance"]})
+    else:
+        nc = NonlinearConstraint(lambda u: evaluate(u)["c"], 0.0, np.inf, jac=lambda u: evaluate(u)["dc"])
+        res = minimize(lambda u: evaluate(u)["f"], u0, jac=lambda u: evaluate(u)["df"], method="trust-constr",
+                       bounds=Bounds(0.0, 1.0), constraints=[nc], callback=callback,
+                       options={"maxiter": maxit, "gtol": spec["tolerance"]})
+    return DesignResult(problem=problem, start=start, best=state["best"], history=history, message=str(res.message),
+                        success=bool(res.success), iterations=state["iteration"], seconds=time.perf_counter() - t_all)
+
+
+# ------------------------------------------------------------------ outputs
+HISTORY_COLUMNS_HEAD = ["evaluation", "iteration", "status"]
+
+
+def history_csv(history: list[dict[str, Any]]) -> str:
+    cols: list[str] = []
+    for row in history:
+        for k in row:
+            if k not in cols:
+                cols.append(k)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    for row in history:
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def optimised_case_text(problem: Problem, x, note: str) -> str:
+    """The optimised case as TOML (``exutorso run`` re-runs it): the source case with the
+    optimised load options (a contact brace at its optimised strap tension, ``adjust =
+    "none"``) and the resolved ``[design]`` table (so the run reports the design measures)."""
+    data = copy.deepcopy(problem.case.data)
+    data["load"]["options"] = problem.options(x)
+    data["design"] = copy.deepcopy(problem.spec)
+    data["design"]["variables"] = {v.name: [v.lower, v.upper] for v in problem.variables}
+    data["name"] = (data.get("name") or "case") + "_optimised"
+    data.pop("base_dir", None)
+    data["base_dir"] = str(problem.case.base_dir)
+    return "# " + note.replace("\n", "\n# ") + "\n" + dumps_toml(data)
+
+
+def main_pad(problem: Problem, x) -> dict[str, Any]:
+    """Where the main pad sits for design ``x``: level and angle (deg, posterior of lateral)."""
+    info = problem.loads(x).info
+    for p in info["pads"]:
+        if p["pad"] == "main":
+            ang = p["angle_deg"]
+            if problem.scenario == "contact_brace":  # skin-map angle -> posterior of lateral
+                o = problem.options(x)
+                ang = o["main_angle_deg"]
+            return {"level": p["level"], "angle_deg_posterior_of_lateral": float(ang)}
+    return {}

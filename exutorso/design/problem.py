@@ -1,0 +1,363 @@
+"""The design problem of a case: the model built once, the loads rebuilt per design, each
+design solved warm from the last; the adjoint gradients of the measures and their check
+against central differences of full solves (see :mod:`exutorso.design`)."""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from .. import pipeline, registry
+from ..case import Case
+from ..solvers.equilibrium import SolveSettings
+from .measures import derived, load_values, solved_history, spine_reference, spine_values
+from .table import DEFAULT_VARIABLES, SPINE_ALL, SPINE_MEASURES, VARIABLE_KINDS, DesignError, spec_of
+from .variables import Variable, default_variables, get_option, set_option
+
+
+@dataclass
+class Point:
+    """A design evaluated: its variables, model, equilibrium, measures and (on request) their
+    gradients ``d measure / d variable``."""
+
+    x: np.ndarray
+    model: Any
+    eq: Any
+    values: dict[str, float]
+    grads: dict[str, np.ndarray] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+class Problem:
+    """The design problem of a case: the model built once, loads rebuilt per design."""
+
+    def __init__(self, case: Case, model=None, eq=None):
+        from ..mechanics.loads import LoadContext, SkinInfo
+        from ..geometry.mesh import skin_nodes_and_normals
+
+        self.case = case
+        self.where = str(case.path) if case.path is not None else "<case>"
+        self.spec = spec_of(case)
+        self.scenario = case.data["load"]["scenario"]
+        if model is None:
+            model = pipeline.build(case)
+        self.model0 = model
+        if model.tissue is None:
+            raise DesignError(f"{self.where}: design needs the soft tissue (tissue.enabled = true): the brace "
+                              "loads the skin")
+        ids, normals, areas = skin_nodes_and_normals(model.tissue.mesh)
+        skin = SkinInfo(node_ids=ids, points=model.tissue.mesh.nodes[ids], normals=normals, areas=areas)
+        self.ctx = LoadContext(subject=model.subject, bone_names=model.bone_names, com=model.com, skin=skin,
+                               n_nodes=len(model.tissue.mesh.nodes), base_dir=case.base_dir,
+                               skin_surface=model.tissue.skin)
+        self.registry = registry
+        self.options0 = copy.deepcopy(case.data["load"]["options"])
+        if self.scenario == "contact_brace":
+            if self.options0["mesh"]:
+                raise DesignError(f"{self.where}: load.options.mesh = {self.options0['mesh']!r}: a brace read "
+                                  "from a file has no pads to design; design the generated brace (mesh = '')")
+            pads = {p["pad"]: p for p in model.loads.info["pads"]}
+            # the counter pads' levels as placed (offsets from the curve resolved), made explicit
+            self.options0["upper_level"] = float(pads["upper"]["level"])
+            self.options0["lower_level"] = float(pads["lower"]["level"])
+            if eq is not None and eq.converged:
+                self.options0["strap_tension_N"] = float(model.loads.contact.strap_tension)
+            self.options0["adjust"] = "none"
+        else:  # pads: the counter pads' levels as placed from the curve (level 0) made explicit
+            pads = {p["pad"]: p for p in model.loads.info["pads"]}
+            for k in ("upper", "lower"):
+                if not self.options0.get(f"{k}_level"):
+                    self.options0[f"{k}_level"] = float(pads[k]["level"])
+        start = {n: get_option(self.options0, n) for n in VARIABLE_KINDS[self.scenario]}
+        bounds = self.spec["variables"] or {n: b for n, b in
+                                            default_variables(self.scenario, self.options0, model.loads.info,
+                                                              start).items()
+                                            if n in DEFAULT_VARIABLES[self.scenario]}
+        self.variables = []
+        for n, (lo, hi) in bounds.items():
+            s = start[n]
+            if not lo <= s <= hi:
+                raise DesignError(f"{self.where}: the start value {n} = {s:g} lies outside its bounds "
+                                  f"design.variables.{n} = [{lo:g}, {hi:g}]")
+            self.variables.append(Variable(n, VARIABLE_KINDS[self.scenario][n], lo, hi, s))
+        self.ref = spine_reference(model, self.spec)
+        self.engine = pipeline.engine_of(model)
+        self.settings = SolveSettings.from_case(case)
+        self.n_solves = 0
+        self.n_failed = 0
+
+    # -------------------------------------------------------------- designs
+    @property
+    def names(self) -> list[str]:
+        return [v.name for v in self.variables]
+
+    @property
+    def x0(self) -> np.ndarray:
+        return np.array([v.start for v in self.variables])
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([v.lower for v in self.variables])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([v.upper for v in self.variables])
+
+    def options(self, x) -> dict[str, Any]:
+        o = copy.deepcopy(self.options0)
+        for v, val in zip(self.variables, x):
+            set_option(o, v.name, val)
+        return o
+
+    def case_at(self, x) -> Case:
+        data = copy.deepcopy(self.case.data)
+        data["load"]["options"] = self.options(x)
+        data["design"] = copy.deepcopy(self.spec)
+        return Case(data=data, path=self.case.path)
+
+    def scenario_at(self, x):
+        return self.registry.create("load", self.scenario, self.options(x), f"{self.where} [load]")
+
+    def loads(self, x, scen=None):
+        from ..mechanics.params import with_load_values
+
+        scen = self.scenario_at(x) if scen is None else scen
+        return with_load_values(scen, self.case.data["params"]).build(self.ctx)
+
+    def model_at(self, x):
+        scen = self.scenario_at(x)
+        return replace(self.model0, loads=self.loads(x, scen), case=self.case_at(x), load_scenario=scen,
+                       load_context=self.ctx)
+
+    # -------------------------------------------------------------- solves
+    def solve(self, x, warm=None, frozen: bool = False):
+        """The equilibrium of design ``x``: from the equilibrium ``warm`` (a :class:`Point`;
+        for the contact brace the brace already on, its straps re-tensioned and its pads
+        reshaped, with its friction state; ``frozen``: that friction history held, no Coulomb
+        update) or, for the pads, from rest. Returns ``(model, eq)``; ``eq.converged`` False
+        (or a ValueError of the scenario, re-raised as such) for a failed solve."""
+        m = self.model_at(x)
+        settings = replace(self.settings)
+        C = m.loads.contact
+        if C is not None:
+            if warm is None:
+                raise ValueError("design: the contact brace is solved from a brace already on (a warm start)")
+            Cw = warm.model.loads.contact
+            C.set_history(solved_history(warm.eq) if frozen else warm.eq.engine["contact_history"])
+            C.links.T_from = float(Cw.strap_tension)
+            if frozen:
+                C.update_thresholds = lambda y, s=1.0, _C=C: {"threshold_change_N": 0.0,
+                                                             "max_threshold_N": float(_C.threshold.max(initial=0.0))}
+        if warm is not None:
+            settings = replace(settings, q0=warm.eq.q, load_steps=1)
+        try:
+            eq = self.engine.solve(m, settings)
+        finally:
+            if C is not None:
+                C.links.T_from = None
+                if frozen:
+                    del C.update_thresholds
+        self.n_solves += 1
+        if not eq.converged:
+            self.n_failed += 1
+        return m, eq
+
+    # -------------------------------------------------------------- measures
+    def values(self, m, eq) -> dict[str, float]:
+        """Every measure at an equilibrium (no gradients)."""
+        return self._measure(m, eq, gradients=False)[0]
+
+    def _measure(self, m, eq, gradients: bool):
+        asm = eq.engine["system"].asm
+        q = eq.q
+        nb = m.n_bones
+        ang = np.asarray(q[: 6 * nb]).reshape(nb, 6)[:, 3:]
+        sv = spine_values(m, ang, self.ref)
+        vals = {k: float(np.real(v)) for k, v in sv.items()}
+        C = m.loads.contact
+        if C is not None:
+            C.set_history(solved_history(eq))
+        lv = load_values(m, asm, q, self.spec["ks_rho_per_kPa"], gradients)
+        vals.update({k: v[0] for k, v in lv.items()})
+        der = derived(vals, self.ref, self.spec)
+        vals["score"], vals["sagittal"] = der["score"], der["sagittal"]
+        if not gradients:
+            return vals, None
+        dq: dict[str, np.ndarray] = {}
+        h = 1e-30
+        for k in SPINE_ALL:
+            dq[k] = np.zeros(asm.ndof)
+        for i, b in enumerate(m.vertebrae):
+            for a in range(3):
+                angc = ang.astype(complex)
+                angc[b, a] += 1j * h
+                sc = spine_values(m, angc, self.ref)
+                for k in SPINE_ALL:
+                    dq[k][6 * b + 3 + a] = np.imag(sc[k]) / h
+        for k in ("score", "sagittal"):
+            dq[k] = sum(der[f"_d_{k}"][s] * dq[s] for s in SPINE_MEASURES)
+        for k, (_, g) in lv.items():
+            dq[k] = g
+        return vals, (dq, der)
+
+    def residual_load_part(self, m, asm, q, loads):
+        """``(ndof,)`` the part of ``g = dPi/dq`` at ``q`` that the design changes, for the loads
+        ``loads`` of another design at the same state: ``-T^T f_ext`` (pads) or the contact
+        and link forces (contact brace), and the load measures there."""
+        rho = self.spec["ks_rho_per_kPa"]
+        if loads.contact is None:
+            g = -asm._reduce(loads.node_force, q)
+            mm = replace(m, loads=loads)
+            return g, {k: v[0] for k, v in load_values(mm, asm, q, rho).items()}
+        C_old = asm.contact
+        Cn = loads.contact
+        if not (np.array_equal(Cn.pair_node, C_old.pair_node) and np.array_equal(Cn.pair_half, C_old.pair_half)):
+            raise RuntimeError("design: the contact pairs changed with the design; explicit partials need the same pairs")
+        Cn.set_history(C_old.copy_history())
+        asm.contact = Cn
+        try:
+            g = asm.contact_force(q, 1.0)
+            mm = replace(m, loads=loads)
+            meas = {k: v[0] for k, v in load_values(mm, asm, q, rho, gradients=False).items()}
+        finally:
+            asm.contact = C_old
+        return g, meas
+
+    def gradients(self, x, m, eq, names: list[str] | None = None) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+        """Measures and their total derivatives by the adjoint at the equilibrium ``eq`` of design
+        ``x``: one factorisation of the tangent, one adjoint solve per measure, explicit
+        partials by central differences of the residual and the measures (``h`` =
+        ``fd_rel_step`` x 0.1 of each variable's range; the loads are rebuilt, nothing is
+        re-solved)."""
+        from ..solvers.linalg import factorize, is_symmetric, solve_unsymmetric
+
+        names = names or ["cobb", "apical_rotation", "kyphosis", "lordosis", "score", "sagittal", "total_force",
+                          "pressure_ks"]
+        system = eq.engine["system"]
+        asm = system.asm
+        q = eq.q
+        C = m.loads.contact
+        if C is not None:
+            C.set_history(solved_history(eq))  # the Tresca problem the equilibrium was solved as
+        vals, (dq, _) = self._measure(m, eq, gradients=True)
+        ft = system.free_tangent
+        free = ft.free
+        K = ft(q, 1.0)
+        B = np.column_stack([dq[k][free] for k in names])
+        if is_symmetric(K):
+            F = factorize(K, "auto")
+            lam = F.solve(B)
+        else:  # Coulomb friction's consistent tangent: the adjoint solves with K^T
+            lam = solve_unsymmetric(K.T, B)
+        lam = lam.reshape(len(free), len(names))
+        nv = len(self.variables)
+        dg = np.zeros((len(free), nv))
+        dm_explicit = {k: np.zeros(nv) for k in names}
+        for j, v in enumerate(self.variables):
+            h = 0.1 * self.spec["fd_rel_step"] * v.span
+            parts = []
+            for sgn in (1.0, -1.0):
+                xs = np.array(x, float)
+                xs[j] += sgn * h
+                parts.append(self.residual_load_part(m, asm, q, self.loads(xs)))
+            dg[:, j] = (parts[0][0] - parts[1][0])[free] / (2 * h)
+            for k in ("total_force", "pressure_ks"):
+                if k in dm_explicit:
+                    dm_explicit[k][j] = (parts[0][1][k] - parts[1][1][k]) / (2 * h)
+        if C is not None:
+            C.set_history(eq.engine["contact_history"])  # as the engine left it (the next solve starts there)
+        grads = {k: dm_explicit[k] - lam[:, i] @ dg for i, k in enumerate(names)}
+        return vals, grads
+
+    # -------------------------------------------------------------- objective, constraints
+    def constraint_names(self) -> list[str]:
+        out = ["force_budget", "pressure_limit"]
+        if self.spec["sagittal_tolerance_deg"] > 0:
+            out += ["kyphosis_above", "kyphosis_below", "lordosis_above", "lordosis_below"]
+        return out
+
+    def constraints(self, vals: dict[str, float], grads: dict[str, np.ndarray] | None = None):
+        """Constraint values ``c >= 0`` (normalised: 1 = the whole margin) and their gradients."""
+        sp = self.spec
+        r = self.ref["rest"]
+        tol = sp["sagittal_tolerance_deg"]
+        c = [(sp["budget_N"] - vals["total_force"]) / sp["budget_N"],
+             (sp["pressure_limit_kPa"] - vals["pressure_ks"]) / sp["pressure_limit_kPa"]]
+        dc = None
+        if grads is not None:
+            dc = [-grads["total_force"] / sp["budget_N"], -grads["pressure_ks"] / sp["pressure_limit_kPa"]]
+        if tol > 0:
+            for k in ("kyphosis", "lordosis"):
+                d = vals[k] - r[k]
+                c += [(tol - d) / tol, (tol + d) / tol]
+                if grads is not None:
+                    dc += [-grads[k] / tol, grads[k] / tol]
+        return np.array(c), (np.array(dc) if dc is not None else None)
+
+
+# ------------------------------------------------------------------ checks
+def fd_check(problem: Problem, point: Point, names: list[str] | None = None, rel_step: float | None = None,
+             which: list[int] | None = None, richardson: bool = True) -> dict[str, Any]:
+    """The adjoint gradients at ``point`` against central differences of full nonlinear solves
+    (each from ``point``'s equilibrium; a contact brace with its friction history frozen, see
+    the module docstring), variable by variable: ``D(h)`` with ``h = rel_step`` x the
+    variable's range and, with ``richardson``, ``D(2h)`` for the truncation error
+    ``|D(2h) - D(h)| / 3``. A derivative passes when ``|adjoint - D(h)| <= 2 trunc + 1e-3
+    max_j |D_j(h)|`` (the last term: the solver tolerance's share, relative to the
+    measure's gradient). With friction the Coulomb re-solve (thresholds updated) is
+    compared too (``coulomb``), for information."""
+    names = names or list(point.grads)
+    rel_step = rel_step or problem.spec["fd_rel_step"]
+    which = list(range(len(problem.variables))) if which is None else which
+    frozen = point.model.loads.contact is not None
+    friction = frozen and point.model.loads.contact.mu > 0
+    t0 = time.perf_counter()
+    D1, D2, DC = {}, {}, {}
+    for j in which:
+        v = problem.variables[j]
+        h = rel_step * v.span
+        vals = {}
+        steps = (1, -1, 2, -2) if richardson else (1, -1)
+        for k in steps:
+            xs = np.array(point.x, float)
+            xs[j] += k * h
+            m, eq = problem.solve(xs, warm=point, frozen=frozen)
+            if not eq.converged:
+                raise RuntimeError(f"design fd check: the solve at {v.name} {'+' if k > 0 else '-'}{abs(k)}h did not "
+                                   f"converge ({eq.engine.get('reason', '')}: {eq.engine.get('message', '')})")
+            vals[k] = problem.values(m, eq)
+        D1[j] = {n: (vals[1][n] - vals[-1][n]) / (2 * h) for n in names}
+        if richardson:
+            D2[j] = {n: (vals[2][n] - vals[-2][n]) / (4 * h) for n in names}
+        if friction:
+            cv = {}
+            for k in (1, -1):
+                xs = np.array(point.x, float)
+                xs[j] += k * h
+                m, eq = problem.solve(xs, warm=point, frozen=False)
+                cv[k] = problem.values(m, eq) if eq.converged else None
+            DC[j] = ({n: (cv[1][n] - cv[-1][n]) / (2 * h) for n in names} if cv[1] and cv[-1] else None)
+    out: dict[str, Any] = {"rel_step": rel_step, "frozen_friction_history": frozen, "measures": {}, "passed": True}
+    for n in names:
+        scale = max(abs(D1[j][n]) for j in which)
+        rows = {}
+        for j in which:
+            a = float(point.grads[n][j])
+            d = D1[j][n]
+            trunc = abs(D2[j][n] - d) / 3 if richardson else 0.0
+            err = abs(a - d)
+            bound = 2 * trunc + 1e-3 * scale + 1e-12
+            row = {"adjoint": a, "fd": d, "abs_error": err, "rel_error": err / max(scale, 1e-300),
+                   "truncation": trunc, "bound": bound, "passed": bool(err <= bound)}
+            if j in DC and DC[j] is not None:
+                row["fd_coulomb"] = DC[j][n]
+                row["coulomb_rel_difference"] = abs(a - DC[j][n]) / max(scale, 1e-300)
+            rows[problem.variables[j].name] = row
+            out["passed"] &= row["passed"]
+        out["measures"][n] = rows
+    out["time_s"] = time.perf_counter() - t0
+    return out

@@ -1,0 +1,132 @@
+"""``exutorso design CASE --out DIR`` as a whole (:func:`run_design`): the start design run
+as ``exutorso run`` runs it, the optimisation, and the optimised design run from its case
+file (see :mod:`exutorso.design`)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._version import __version__
+from ..case import Case, load_case
+from ..pipeline import Run, run_into
+from ..report import progress, write_report
+from ..results import write_json, write_text
+from ..rundir import RunDirectory
+from .optimise import history_csv, main_pad, optimise, optimised_case_text
+from .problem import Point, Problem, fd_check
+from .table import spec_of
+
+
+@dataclass
+class DesignRun:
+    """A finished brace design: the optimisation (:class:`exutorso.design.DesignResult`),
+    the runs of the start and the optimised design, and the summary written to design.json."""
+
+    result: Any
+    start_run: Run
+    optimised_run: Run
+    summary: dict[str, Any]
+    out_dir: Path | None
+
+
+def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = False, check_fd: bool = False,
+           max_iterations: int | None = None, log=None) -> DesignRun:
+    """Optimise the brace of a case by adjoint gradients (:mod:`exutorso.design`).
+
+    1. The start design is run as ``exutorso run`` runs it (a contact brace is put on and its
+       straps fitted to the target force): ``OUT/start/``;
+    2. (``check_fd``) the adjoint gradients at the start against central differences of full
+       solves;
+    3. the constrained optimisation (``design.method``), each design solved from the last one;
+    4. the best feasible design is written as a case (``OUT/case.optimised.toml``) and run from
+       it as ``exutorso run`` would (``OUT/optimised/``: result.json with the design measures,
+       the brace mesh, the skin force field, sensitivities and report);
+    5. ``OUT/design.json`` (variables, measures before and after, constraints, counts of
+       solves, the check), ``OUT/history.csv`` / ``history.json`` (every evaluation: design,
+       objective, constraints, gradient norm, status) and ``OUT/report.html`` (start and
+       optimised side by side).
+
+    ``out_dir`` is written as a whole (:class:`exutorso.rundir.RunDirectory`)."""
+    if out_dir is None:
+        raise ValueError("design: give out_dir (the design folder to write)")
+    spec_of(case)  # a bad [design] table is refused before any work
+    t_all = time.perf_counter()
+    with RunDirectory(out_dir, overwrite) as stage:
+        stage = Path(stage)
+        spec = spec_of(case)
+        data0 = dict(case.data)
+        data0["design"] = spec
+        case0 = Case(data=data0, path=case.path)
+        with progress.stage("the start design (as exutorso run runs it)"):
+            r0 = run_into(case0, stage / "start")
+        if not r0.equilibrium.converged:
+            from ..solvers.diagnosis import NoEquilibrium
+
+            raise NoEquilibrium(f"design: the start design of {case.path} has no equilibrium "
+                                f"({r0.summary['solver'].get('diagnosis', '')})")
+        problem = Problem(case0, r0.model, r0.equilibrium)
+        n_start = len(r0.equilibrium.engine.get("put_on", {}).get("solves", [])) or 1
+        t0 = time.perf_counter()
+        vals, grads = problem.gradients(problem.x0, r0.model, r0.equilibrium)
+        start = Point(x=problem.x0, model=r0.model, eq=r0.equilibrium, values=vals, grads=grads,
+                         seconds=time.perf_counter() - t0)
+        fd = None
+        if check_fd:
+            with progress.stage("finite-difference check of the design gradients"):
+                fd = fd_check(problem, start)
+        n_fd = problem.n_solves
+        with progress.stage("optimising the brace"):
+            res = optimise(problem, start, max_iterations, log=log)
+        best = res.best
+        note = (f"Brace optimised by exutorso design from {case.path}: objective {spec['objective']} "
+                f"{start.values[spec['objective']]:.6g} -> {best.values[spec['objective']]:.6g} "
+                f"(in the optimiser's solve); re-run with: exutorso run case.optimised.toml --out DIR")
+        text = optimised_case_text(problem, best.x, note)
+        write_text(stage / "case.optimised.toml", text)
+        case1 = load_case(stage / "case.optimised.toml")
+        with progress.stage("the optimised design (run from its case file)"):
+            r1 = run_into(case1, stage / "optimised")
+        obj = spec["objective"]
+        c0, _ = problem.constraints(start.values)
+        c1, _ = problem.constraints(best.values)
+        rerun = r1.summary.get("design", {})
+        summary: dict[str, Any] = {
+            "exutorso_version": __version__,
+            "case": str(case.path) if case.path is not None else "",
+            "scenario": problem.scenario,
+            "objective": obj,
+            "spec": spec,
+            "variables": [{"name": v.name, "kind": v.kind, "bounds": [v.lower, v.upper], "start": float(x0),
+                           "optimised": float(x1)} for v, x0, x1 in zip(problem.variables, start.x, best.x)],
+            "start": {"values": start.values, "constraints": dict(zip(problem.constraint_names(), c0.tolist())),
+                      "gradients": {k: g.tolist() for k, g in start.grads.items()}},
+            "optimised": {"values": best.values, "constraints": dict(zip(problem.constraint_names(), c1.tolist())),
+                          "gradients": {k: g.tolist() for k, g in best.grads.items()},
+                          "feasible": bool(np.all(c1 >= -1e-6))},
+            "rerun": {"objective_value": rerun.get("objective_value"), "measures": rerun.get("measures"),
+                      "objective_difference": (rerun.get("objective_value", float("nan"))
+                                               - best.values[obj]) if rerun else None,
+                      "note": ("the optimised case run from rest as exutorso run runs it; a contact brace with "
+                               "friction is put on along another friction path than the optimiser's re-fits")},
+            "main_pad": {"start": main_pad(problem, start.x), "optimised": main_pad(problem, best.x)},
+            "optimiser": {"method": spec["method"], "message": res.message, "success": res.success,
+                          "iterations": res.iterations, "evaluations": len(res.history),
+                          "rejected": sum(1 for h in res.history if h["status"] != "converged")},
+            "solves": {"start": n_start, "fd_check": n_fd, "optimiser": problem.n_solves - n_fd,
+                       "optimiser_failed": problem.n_failed, "rerun": len(r1.equilibrium.engine.get(
+                           "put_on", {}).get("solves", [])) or 1},
+            "timings_s": {"optimise": res.seconds, "total": time.perf_counter() - t_all},
+        }
+        if fd is not None:
+            summary["fd_check"] = fd
+        write_json(stage / "design.json", summary)
+        write_json(stage / "history.json", res.history)
+        write_text(stage / "history.csv", history_csv(res.history))
+        if case.data["output"]["report"] and r0.out_dir is not None:
+            write_report([stage / "start", stage / "optimised"], out=stage / "report.html")
+    return DesignRun(result=res, start_run=r0, optimised_run=r1, summary=summary, out_dir=Path(out_dir))

@@ -1,0 +1,8 @@
+"""Solving: equilibrium and its linearisation.
+
+Data path: sparse factorisations (:mod:`~exutorso.solvers.linalg`) -> the engine-neutral
+equilibrium driver and its result (:mod:`~exutorso.solvers.equilibrium`; failures
+explained by :mod:`~exutorso.solvers.diagnosis`) -> fitting the brace to its target force
+(:mod:`~exutorso.solvers.fitting`) -> the tangent and parameter derivatives at
+equilibrium (:mod:`~exutorso.solvers.linearization`).
+"""
