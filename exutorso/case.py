@@ -63,8 +63,9 @@ SCHEMA: dict[str, Any] = {
         "skin_spacing": 0.0,
         "skin_relax": 0,
         # how the tissue holds the bones: "cavity" (every node of a bone cavity's faces moves
-        # with its bone, moved onto the bone surface) or "samples" (only the bone samples, the
-        # bond of exutorso <= 0.9; see exutorso/geometry/bone_samples.py, bond_cavity_nodes)
+        # with its bone, moved onto the bone surface; exutorso/geometry/bone_samples.py,
+        # bond_cavity_nodes). The former "samples" (only the bone samples) is removed: it does
+        # not converge (tests/test_bone_bond.py)
         "bone_bond": "cavity",
         # seed of the mesher's random choices (skin samples, late repair moves): another seed
         # is another realisation of the same mesh size (scatter studies, scripts/convergence.py)
@@ -498,9 +499,13 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
                         "iterations of the skin nodes on the skin; 0: the raw Poisson-disk skin)")
     from .geometry.bone_samples import BONE_BONDS
 
+    if t["bone_bond"] == "samples":
+        raise CaseError(f"{where}: tissue.bone_bond = 'samples' (the bond at the bone samples only, a former "
+                        "default) is removed: its answers do not converge with the mesh. Use 'cavity' (the "
+                        "default: every node of a bone cavity moves with its bone), or leave the key out")
     if t["bone_bond"] not in BONE_BONDS:
         raise CaseError(f"{where}: tissue.bone_bond = {t['bone_bond']!r}; valid: 'cavity' (every node of a bone "
-                        "cavity moves with its bone) or 'samples' (only the bone samples do)")
+                        "cavity moves with its bone)")
     _validate_carved(t, raw.get("tissue", {}) if isinstance(raw.get("tissue"), dict) else {}, where)
     if t["element"] not in ("tet4", "tet10"):
         raise CaseError(f"{where}: tissue.element = {t['element']!r}; valid: 'tet4' (linear), 'tet10' (quadratic)")

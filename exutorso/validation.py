@@ -6,19 +6,15 @@
   2306 MiB peak RSS at 18.9k, 49.5k and 104k tets: 470 MiB + 18 kB per tet), with a
   factor 1.5 for the sensitivity solves; a mesh that will not fit in the memory
   available is refused before meshing.
-* :func:`validate_study`: a study names case parameters (``params.<name>`` ratios or any
-  numeric case key) with a range ``[low, high]`` (``low < high``) or a non-empty list of
-  values; unknown parameters get the closest valid name.
 """
 
 from __future__ import annotations
 
 import difflib
-import math
 
 import numpy as np
 import os
-from typing import Any, Iterable
+from typing import Iterable
 
 #: Peak-memory model of a run [MiB] = BASE + PER_TET * n_tets (see the module docstring).
 MEMORY_BASE_MIB = 470.0
@@ -59,80 +55,6 @@ def check_memory(n_tets: int, where: str, available_mib: float | None = None) ->
         raise ValueError(f"{where}: tissue.n_tets = {n_tets} needs about {need / 1024:.1f} GiB "
                          f"(estimated), but only {have / 1024:.1f} GiB are available; at most about "
                          f"{fit} tets fit (the default is 20000)")
-
-
-class StudyError(ValueError):
-    """A study file is invalid."""
-
-
-def _number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def study_parameter_names(case_data: dict[str, Any]) -> list[str]:
-    """Every parameter a study may vary: ``params.<ratio>`` and every numeric case key
-    (dotted), plugin options included."""
-    out: list[str] = []
-
-    def walk(node: Any, prefix: str) -> None:
-        if isinstance(node, dict):
-            for k, v in node.items():
-                walk(v, f"{prefix}{k}.")
-        elif _number(node):
-            out.append(prefix[:-1])
-
-    walk({k: v for k, v in case_data.items() if k not in ("resolved_case",)}, "")
-    return out
-
-
-def validate_study(study: dict[str, Any], case_data: dict[str, Any], where: str = "<study>") -> dict[str, Any]:
-    """Check a study's ``parameters`` table against a resolved case.
-
-    study     : ``{"parameters": {name: [low, high] | {"range": [low, high]} | {"values": [...]}}}``;
-                a bare name (``kv_gamma``) means ``params.kv_gamma``
-    case_data : the resolved case (:attr:`exutorso.case.Case.data`)
-    Returns ``{dotted name: {"range": (low, high)} | {"values": [...]}}``; raises
-    :class:`StudyError` naming the file, the parameter and what would be valid.
-    """
-    if not isinstance(study, dict):
-        raise StudyError(f"{where}: a study must be a table")
-    params = study.get("parameters")
-    if not isinstance(params, dict) or not params:
-        raise StudyError(f"{where}: give a non-empty [parameters] table, e.g. parameters.kv_gamma = [0.8, 1.2]")
-    valid = study_parameter_names(case_data)
-    ratios = [v for v in valid if v.startswith("params.")]
-    out: dict[str, Any] = {}
-    for name, spec in params.items():
-        dotted = name if "." in name else f"params.{name}"
-        if dotted not in valid and not dotted.startswith("params.k."):
-            short = [r.split(".", 1)[1] for r in ratios]
-            hint = closest(name, short + valid)
-            raise StudyError(f"{where}: unknown parameter {name!r}{hint}; valid: the ratios {short} "
-                             "or a numeric case key such as load.options.total_N")
-        if isinstance(spec, list):
-            spec = {"range": spec}
-        if not isinstance(spec, dict) or set(spec) - {"range", "values"} or len(spec) != 1:
-            raise StudyError(f"{where}: parameters.{name} must be [low, high], {{range = [low, high]}} or "
-                             f"{{values = [...]}}, got {spec!r}")
-        if "range" in spec:
-            r = spec["range"]
-            if not (isinstance(r, list) and len(r) == 2 and all(_number(x) for x in r)):
-                raise StudyError(f"{where}: parameters.{name} range {r!r} must be two finite numbers [low, high]")
-            if not r[0] < r[1]:
-                raise StudyError(f"{where}: parameters.{name} range {r!r} is empty (need low < high)")
-            if dotted.startswith("params.") and r[0] <= 0:
-                raise StudyError(f"{where}: parameters.{name} range {r!r}: a parameter ratio must stay > 0")
-            out[dotted] = {"range": (float(r[0]), float(r[1]))}
-        else:
-            v = spec["values"]
-            if not isinstance(v, list) or not v:
-                raise StudyError(f"{where}: parameters.{name} values {v!r} must be a non-empty list")
-            if not all(_number(x) for x in v):
-                raise StudyError(f"{where}: parameters.{name} values {v!r} must be finite numbers")
-            if dotted.startswith("params.") and min(v) <= 0:
-                raise StudyError(f"{where}: parameters.{name} values {v!r}: a parameter ratio must stay > 0")
-            out[dotted] = {"values": [float(x) for x in v]}
-    return out
 
 
 def segments_cross(o, d, v0, v1, v2, eps=1e-9, inside: float = 0.0):

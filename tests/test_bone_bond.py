@@ -174,3 +174,5 @@ def test_bone_bond_is_a_checked_case_option():
     assert load_case("cases/scoliosis.toml").data["tissue"]["bone_bond"] == "cavity"
     with pytest.raises(CaseError, match="tissue.bone_bond = 'glue'; valid: 'cavity'"):
         load_case("cases/scoliosis.toml", ["tissue.bone_bond=glue"])
+    with pytest.raises(CaseError, match="'samples' .* is removed: .* Use 'cavity'"):
+        load_case("cases/scoliosis.toml", ["tissue.bone_bond=samples"])

@@ -17,7 +17,7 @@ from hypothesis import given, settings, strategies as st
 import exutorso as et
 from exutorso import validation
 from exutorso.solvers import diagnosis, linalg
-from exutorso.case import CaseError, apply_overrides, case_from_dict, dumps_toml, load_case
+from exutorso.case import CaseError, case_from_dict, dumps_toml, load_case
 from exutorso.cli import main
 from exutorso.rundir import OutputError, RunDirectory
 
@@ -398,50 +398,6 @@ def test_study_file_accepts_or_names_the_key(tmp_path_factory, name, lo, hi, n, 
     assert b == [float(lo), float(hi)] and lo < hi and n >= 2
     assert "." in name or lo > 0
     assert method in ("sobol", "latin", "morris") and (method != "sobol" or n & (n - 1) == 0)
-
-
-# ----------------------------------------------------------------- study validation
-_CASE_DATA = case_from_dict({}).data
-
-@pytest.fixture(scope="module")
-def case_data():
-    return case_from_dict({}).data
-
-
-def test_study_valid(case_data):
-    got = validation.validate_study({"parameters": {"kv_gamma": [0.8, 1.2], "load.options.total_N":
-                                                    {"values": [100, 250]}}}, case_data, "s.toml")
-    assert got == {"params.kv_gamma": {"range": (0.8, 1.2)}, "load.options.total_N": {"values": [100.0, 250.0]}}
-
-
-@pytest.mark.parametrize("params, words", [
-    ({"kv_gama": [0.8, 1.2]}, ["unknown parameter 'kv_gama'", "did you mean 'kv_gamma'"]),
-    ({"kv_gamma": [1.2, 0.8]}, ["empty", "low < high"]),
-    ({"kv_gamma": [1.0, 1.0]}, ["empty"]),
-    ({"kv_gamma": {"values": []}}, ["non-empty list"]),
-    ({"mu": [-1.0, 1.0]}, ["ratio must stay > 0"]),
-    ({"kv_gamma": [0.8]}, ["two finite numbers"]),
-    ({}, ["non-empty [parameters]"]),
-])
-def test_study_invalid(case_data, params, words):
-    with pytest.raises(validation.StudyError) as e:
-        validation.validate_study({"parameters": params}, case_data, "s.toml")
-    assert "s.toml" in str(e.value)
-    for w in words:
-        assert w in str(e.value)
-
-
-@settings(max_examples=80, deadline=None)
-@given(st.floats(allow_nan=True, allow_infinity=True), st.floats(allow_nan=True, allow_infinity=True))
-def test_study_range_property(lo, hi):
-    data = _CASE_DATA
-    spec = {"parameters": {"load.options.total_N": [lo, hi]}}
-    ok = np.isfinite(lo) and np.isfinite(hi) and lo < hi
-    if ok:
-        assert validation.validate_study(spec, data)["load.options.total_N"]["range"] == (lo, hi)
-    else:
-        with pytest.raises(validation.StudyError):
-            validation.validate_study(spec, data)
 
 
 def test_memory_estimate_refuses_and_suggests():

@@ -113,7 +113,7 @@ def sample_bones(
 
 
 #: Values of ``tissue.bone_bond`` (:func:`bond_cavity_nodes`).
-BONE_BONDS = ("cavity", "samples")
+BONE_BONDS = ("cavity",)
 
 
 def bond_cavity_nodes(mesh, bone_meshes, *, snap: bool = True):
