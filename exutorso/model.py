@@ -217,13 +217,22 @@ def _embedded_mesh(case: Case, subject: Subject, skin):
         raise CaseError(f"{case.path}: tissue.skin_spacing = {t['skin_spacing']!r} m; valid: 0 or a spacing "
                         f"between a quarter of and twice the mesh's target edge ({edge:.4g} m for tissue.n_tets = "
                         f"{t['n_tets']}), i.e. {lo * edge:.4g}-{hi * edge:.4g} m")
-    pts, bidx = meshing.sample_bones(subject, spacing)
-    tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
-                                   seed=t["mesh_seed"], skin_spacing=t["skin_spacing"] or None,
-                                   skin_relax=t["skin_relax"])
-    tmesh.quality["mesher"] = "embedded"
-    if t["bone_bond"] == "cavity":  # the bond is the cavity surface, not the sample points
-        tmesh = meshing.bond_cavity_nodes(tmesh, [b.mesh for b in subject.bones])
+    from .geometry.mesh_cache import embedded_mesh_cached
+
+    def make():
+        pts, bidx = meshing.sample_bones(subject, spacing)
+        tmesh = meshing.tetrahedralize(skin, pts, bidx, target_edge=edge, bone_meshes=[b.mesh for b in subject.bones],
+                                       seed=t["mesh_seed"], skin_spacing=t["skin_spacing"] or None,
+                                       skin_relax=t["skin_relax"])
+        tmesh.quality["mesher"] = "embedded"
+        if t["bone_bond"] == "cavity":  # the bond is the cavity surface, not the sample points
+            tmesh = meshing.bond_cavity_nodes(tmesh, [b.mesh for b in subject.bones])
+        return tmesh
+
+    settings = {"edge": edge, "spacing": spacing, "seed": t["mesh_seed"], "skin_spacing": t["skin_spacing"],
+                "skin_relax": t["skin_relax"], "bone_bond": t["bone_bond"]}
+    tmesh, rec = embedded_mesh_cached(skin, subject, settings, make)
+    tmesh.quality["cache"] = rec
     return tmesh
 
 

@@ -579,3 +579,35 @@ def test_bone_sample_ratio_scales_the_bone_spacing_with_the_edge():
     assert 2.0 < m2.quality["n_bone_samples_in"] / m1.quality["n_bone_samples_in"] < 4.5
     with pytest.raises(et.CaseError, match="both set the bone samples' spacing"):
         et.load_case(case, overrides=base + ["tissue.bone_sample_ratio=0.5", "tissue.bone_sample_spacing=0.01"])
+
+
+def test_the_embedded_mesh_cache_gives_the_mesh_it_stored(tmp_path, monkeypatch):
+    """A second build of the same subject at the same settings loads the embedded mesh from
+    the cache, array for array the mesh the mesher made; other settings are another key; a
+    damaged entry is meshed again, never used; ``EXUTORSO_MESH_CACHE=off`` keeps none."""
+    import json
+
+    import exutorso as et
+    from exutorso.geometry import mesh_cache
+
+    monkeypatch.setenv("EXUTORSO_MESH_CACHE", str(tmp_path / "cache"))
+    case = et.load_case(Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml",
+                        overrides=["tissue.n_tets=2000"])
+    a = et.build(case).tissue.mesh
+    b = et.build(case).tissue.mesh
+    assert a.quality["cache"]["hit"] is False and b.quality["cache"]["hit"] is True
+    for f in ("nodes", "tets", "bone", "skin_faces", "sample_node"):
+        x, y = getattr(a, f), getattr(b, f)
+        assert x.dtype == y.dtype and np.array_equal(x, y), f
+    strip = lambda q: json.dumps({k: v for k, v in q.items() if k != "cache"}, sort_keys=True)  # noqa: E731
+    assert strip(a.quality) == strip(b.quality)
+    c = et.build(case.with_overrides({"tissue.mesh_seed": 1})).tissue.mesh
+    assert c.quality["cache"]["hit"] is False and c.quality["cache"]["key"] != a.quality["cache"]["key"]
+    Path(a.quality["cache"]["path"]).write_bytes(b"not an npz")
+    d = et.build(case).tissue.mesh
+    assert d.quality["cache"]["hit"] is False and np.array_equal(d.nodes, a.nodes)
+    monkeypatch.setenv("EXUTORSO_MESH_CACHE", "off")
+    e = et.build(case).tissue.mesh
+    assert e.quality["cache"] == {"hit": False, "key": None, "path": None, "make_s": e.quality["cache"]["make_s"]}
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == sorted(
+        Path(m.quality["cache"]["path"]).name for m in (a, c))

@@ -247,7 +247,8 @@ def test_concurrent_runs_do_not_mix(tmp_path):
     assert res["resolved_case"]["solve"]["load_steps"] == 40 and res["load"]["total_N"] == 250.0
 
 
-def test_bit_for_bit_reproducible(tmp_path):
+def test_bit_for_bit_reproducible(tmp_path, monkeypatch):
+    monkeypatch.setenv("EXUTORSO_MESH_CACHE", "off")  # the mesher itself, twice
     case = load_case(CASES / "scoliosis_pads.toml", overrides=["tissue.n_tets=2000", "sensitivity.enabled=false"])
     et.run(case, out_dir=tmp_path / "a")
     et.run(case, out_dir=tmp_path / "b")

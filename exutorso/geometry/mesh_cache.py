@@ -1,4 +1,4 @@
-"""Carved tissue meshes cached on disk, keyed by everything they depend on.
+"""Tissue meshes cached on disk, keyed by everything they depend on.
 
 A carved mesh (:mod:`~exutorso.geometry.carve`) takes a minute or more to make and is the
 same, bit for bit, for the same input and library versions. It is stored once under
@@ -8,6 +8,11 @@ scikit-image, NumPy, SciPy, trimesh and the pipeline), and every later run, stud
 or test with the same key loads it (well under a second). A file is written to a temporary
 name and renamed, so a cache entry is whole or absent; two processes that make the same
 mesh at once both write it, and the last rename wins with the same bytes.
+
+The embedded mesh (the paper's, :func:`embedded_mesh_cached`) takes about a second at the
+default size, and every run, test or study sample of the same subject at the same mesh
+settings makes the same one; its key adds the source of the geometry package (so any change
+to the mesher is a new key) to the inputs, the settings and the library versions.
 
 ``EXUTORSO_MESH_CACHE`` names the folder (default: ``$XDG_CACHE_HOME/exutorso/meshes``,
 else ``~/.cache/exutorso/meshes``); ``EXUTORSO_MESH_CACHE=off`` turns the cache off.
@@ -35,6 +40,89 @@ def cache_dir() -> Path | None:
         return Path(env).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "exutorso" / "meshes"
+
+
+def _store(path: Path, arrays: dict[str, np.ndarray], rec: dict) -> None:
+    """Write ``arrays`` to ``path`` whole or not at all (a temporary name, then a rename);
+    a failure is logged and noted in ``rec``, never raised."""
+    # written here, not by exutorso.results (its atomic writer is a layer above geometry)
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:12]}-", suffix=".npz")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except OSError as exc:  # a read-only or full disk costs the next run a mesh, nothing else
+        if tmp is not None and os.path.exists(tmp):  # no half-written entry left behind
+            os.unlink(tmp)
+        log.warning("mesh cache: could not store %s (%s)", path, exc)
+        rec["store_error"] = str(exc)
+
+
+def _source_digest() -> str:
+    """SHA-256 of the geometry package's source: the embedded mesher's code, in its key."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def embedded_key(skin, subject, settings: dict) -> str:
+    """SHA-256 over everything the embedded mesh depends on: the skin's and every bone's
+    vertices and faces (bit for bit), the bones' names and kinds, the mesher ``settings``
+    (target edge, bone spacing, seed, skin spacing and relaxation, bond), the geometry
+    package's source and the versions of NumPy, SciPy and trimesh."""
+    import hashlib
+    from importlib.metadata import version
+
+    h = hashlib.sha256(b"embedded|")
+    for arr in (np.asarray(skin.vertices, dtype=np.float64), np.asarray(skin.faces, dtype=np.int64)):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    for b in subject.bones:
+        h.update(f"{b.name}|{b.kind}|".encode())
+        h.update(np.ascontiguousarray(np.asarray(b.mesh.vertices, dtype=np.float64)).tobytes())
+        h.update(np.ascontiguousarray(np.asarray(b.mesh.faces, dtype=np.int64)).tobytes())
+    libs = {pkg: version(pkg) for pkg in ("numpy", "scipy", "trimesh")}
+    h.update(json.dumps({"settings": settings, "libs": libs, "source": _source_digest()}, sort_keys=True,
+                        default=float).encode())
+    return h.hexdigest()
+
+
+def embedded_mesh_cached(skin, subject, settings: dict, make):
+    """``(TetMesh, cache record)`` of the embedded mesh of ``subject`` in ``skin`` at
+    ``settings``: loaded from the cache when its key (:func:`embedded_key`) is there, else
+    ``make()`` and stored. The record says ``hit``, ``key``, ``path`` and ``load_s`` or
+    ``make_s``."""
+    import time
+
+    from .tetmesh import TetMesh
+
+    folder = cache_dir()
+    key = embedded_key(skin, subject, settings) if folder is not None else None
+    path = folder / f"{key}.npz" if folder is not None else None
+    t0 = time.perf_counter()
+    if path is not None and path.exists():
+        try:
+            with np.load(path) as z:
+                mesh = TetMesh(nodes=z["nodes"], tets=z["tets"], bone=z["bone"], skin_faces=z["skin_faces"],
+                               quality=json.loads(bytes(z["quality"]).decode()), sample_node=z["sample_node"])
+            return mesh, {"hit": True, "key": key, "path": str(path), "load_s": time.perf_counter() - t0}
+        except Exception as exc:  # a damaged entry is made again (and replaced), never used
+            log.warning("mesh cache: %s is unreadable (%s); meshing again", path, exc)
+    mesh = make()
+    rec = {"hit": False, "key": key, "path": str(path) if path else None, "make_s": time.perf_counter() - t0}
+    if path is not None:
+        _store(path, dict(nodes=np.asarray(mesh.nodes, dtype=np.float64), tets=np.asarray(mesh.tets, dtype=np.int64),
+                          bone=np.asarray(mesh.bone, dtype=np.int64),
+                          skin_faces=np.asarray(mesh.skin_faces, dtype=np.int64),
+                          sample_node=np.asarray(mesh.sample_node, dtype=np.int64),
+                          quality=np.frombuffer(json.dumps(mesh.quality, sort_keys=True).encode(), dtype=np.uint8)),
+               rec)
+    return mesh, rec
 
 
 def _pack(mesh, surfaces) -> dict[str, np.ndarray]:
@@ -93,17 +181,5 @@ def carved_mesh_cached(skin, subject, sizes, *, gap: float | None = None):
     mesh, surfaces = carve.carved_mesh(skin, subject, sizes, gap=gap)
     rec = {"hit": False, "key": key, "path": str(path) if path else None, "make_s": time.perf_counter() - t0}
     if path is not None:
-        # written here, not by exutorso.results (its atomic writer is a layer above geometry)
-        tmp = None
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{key[:12]}-", suffix=".npz")
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **_pack(mesh, surfaces))
-            os.replace(tmp, path)
-        except OSError as exc:  # a read-only or full disk costs the next run a mesh, nothing else
-            if tmp is not None and os.path.exists(tmp):  # no half-written entry left behind
-                os.unlink(tmp)
-            log.warning("mesh cache: could not store %s (%s)", path, exc)
-            rec["store_error"] = str(exc)
+        _store(path, _pack(mesh, surfaces), rec)
     return mesh, surfaces, rec
