@@ -485,7 +485,7 @@ def test_plain_newton_holds_no_factor_for_sensitivities(model, settings):
 
 
 def test_linear_solver_recorded_in_result(model, eq_fast, monkeypatch):
-    from exutorso.pipeline import linear_solver_record
+    from exutorso.summary import linear_solver_record
 
     rec = linear_solver_record(eq_fast)
     assert rec["used"] and rec["why"].startswith(next(iter(rec["used"])))
@@ -495,7 +495,7 @@ def test_linear_solver_recorded_in_result(model, eq_fast, monkeypatch):
 
 
 def test_linear_solver_record_says_why_it_fell_back(model, settings, no_optional):
-    from exutorso.pipeline import linear_solver_record
+    from exutorso.summary import linear_solver_record
 
     eq = ExudynEngine().solve(model, settings)
     rec = linear_solver_record(eq)

@@ -186,7 +186,7 @@ def derived(values: dict[str, float], ref: dict[str, Any], spec: dict[str, Any])
             "_d_sagittal": {"cobb": 0.0, "apical_rotation": 0.0, "kyphosis": 2 * dk, "lordosis": 2 * dl}}
 
 
-def run_summary(model, eq) -> dict[str, Any]:
+def design_summary(model, eq) -> dict[str, Any]:
     """The design measures of a run whose case has a ``[design]`` table (``result.json``'s
     ``design``): objective and every measure, with the same definitions as the optimiser."""
     case = model.case

@@ -57,9 +57,9 @@ def _model(case_data: dict[str, Any], contact: str = "fixed_field"):
     model = pipeline.build(case)
     eq = pipeline.solve(model)
     if case_data.get("design") and eq.converged:  # the design measures of this brace (exutorso/design/measures.py)
-        from ..design.measures import run_summary
+        from ..design.measures import design_summary
 
-        _DESIGN[key] = run_summary(model, eq)
+        _DESIGN[key] = design_summary(model, eq)
     if model.loads.contact is not None and eq.converged and contact == "fixed_field":
         # a contact brace: put on once per model, then its skin field is the fixed load of every
         # parameter sample (the paper's assumption, and the one the sensitivities S make), so a
