@@ -130,7 +130,7 @@ def worker(args) -> dict:
 
     if args.plain and out["n_tets"] <= args.plain_max_tets and getattr(engine, "newton", None) == "fast":
         # plain Newton on the same engine: a double factorisation and a direct solve per iteration
-        from plugins.engines.exudyn_engine import ExudynEngine
+        from exutorso_plugins.engines.exudyn_engine import ExudynEngine
 
         e1 = ExudynEngine(newton="fast", linear_solver=engine.linear_solver,
                           reuse_factorization=False).solve(model, settings)
@@ -281,7 +281,7 @@ def worker(args) -> dict:
 
     if default_mesh and args.exudyn_reference:
         # Exudyn's own Newton (mbs.SolveStatic, EigenSparse) on the same model, for reference
-        from plugins.engines.exudyn_engine import ExudynEngine
+        from exutorso_plugins.engines.exudyn_engine import ExudynEngine
 
         e2 = ExudynEngine(newton="exudyn").solve(model, settings)
         out["exudyn_solvestatic"] = {
@@ -296,7 +296,7 @@ def worker(args) -> dict:
         # the same inexact Newton without PARDISO's reproducibility mode (solve.options.reproducible
         # = false: parallel solves), median of the same number of repeats; last, so that
         # peak_rss_MiB above is that of the measured path alone
-        from plugins.engines.exudyn_engine import ExudynEngine
+        from exutorso_plugins.engines.exudyn_engine import ExudynEngine
 
         fast = ExudynEngine(**{**{k: getattr(engine, k) for k in ExudynEngine.options}, "reproducible": False})
         _free_preconditioner(eq)  # the measured solve's factor: the variant's own memory

@@ -13,8 +13,8 @@ import trimesh
 from exutorso.geometry import anatomy
 from exutorso.geometry.features import axial_rotation, cobb_angle, frontal_tilt, sagittal_angle
 from exutorso.geometry.subject import RIBS, VERTEBRAE
-from plugins.subjects.meshes import MeshSubject, load_landmarks, write_example
-from plugins.subjects.synthetic import SyntheticSubject
+from exutorso_plugins.subjects.meshes import MeshSubject, load_landmarks, write_example
+from exutorso_plugins.subjects.synthetic import SyntheticSubject
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "cases" / "user_meshes_example"

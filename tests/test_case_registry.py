@@ -133,16 +133,18 @@ def test_runtime_registration_duplicates_and_validation():
 
 
 def test_plugins_never_import_the_engine():
-    """Joint, material, load and subject plugins are pure physics (only engines import exudyn)."""
+    """Joint, material, load, subject and support plugins are pure physics, and the reference
+    engine is independent of Exudyn: only the Exudyn backend imports exudyn."""
     import pathlib
 
-    root = pathlib.Path(__file__).resolve().parents[1]
+    import exutorso
+    import exutorso_plugins
+
+    allowed = pathlib.Path(exutorso_plugins.__file__).parent / "engines" / "exudyn_engine.py"
     offenders = []
-    for folder in ("joints", "materials", "loads", "subjects"):
-        for f in (root / "plugins" / folder).glob("*.py"):
-            if "import exudyn" in f.read_text() or "from exudyn" in f.read_text():
+    for root in (pathlib.Path(exutorso_plugins.__file__).parent, pathlib.Path(exutorso.__file__).parent):
+        for f in sorted(root.rglob("*.py")):
+            text = f.read_text()
+            if f != allowed and ("import exudyn" in text or "from exudyn" in text):
                 offenders.append(str(f))
-    for f in (root / "exutorso").glob("*.py"):
-        if "import exudyn" in f.read_text() or "from exudyn" in f.read_text():
-            offenders.append(str(f))
     assert offenders == []

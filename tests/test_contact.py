@@ -20,8 +20,8 @@ from exutorso.geometry.mesh import TetMesh
 from exutorso.model import Tissue
 from exutorso.registry import create
 from exutorso.mechanics.tissue import TetElements
-from plugins.engines.exudyn_engine import ExudynEngine
-from plugins.materials.neo_hookean import NeoHookean
+from exutorso_plugins.engines.exudyn_engine import ExudynEngine
+from exutorso_plugins.materials.neo_hookean import NeoHookean
 
 # ------------------------------------------------------------------ a plate on a block
 R_BIG = 1.0e4  # radius of the (locally flat) brace surface [m]
@@ -165,7 +165,7 @@ def test_skin_nodes_inside_the_brace_at_rest_are_recorded(brace_model, caplog):
     default) put them on the skin, apart from those the Jacobian floor holds back: fewer
     and shallower."""
     assert brace_model.loads.info["rest_overlap"] == {"n_nodes": 0, "max_depth_m": 0.0}
-    with caplog.at_level("WARNING", logger="plugins.loads.contact_brace"):
+    with caplog.at_level("WARNING", logger="exutorso_plugins.loads.contact_brace"):
         m10 = et.build(et.load_case("cases/scoliosis.toml", overrides=COARSE + ["tissue.element=tet10",
                                                                                "tissue.curved=false"]))
     ov = m10.loads.info["rest_overlap"]
@@ -380,7 +380,7 @@ def test_default_brace_follows_the_curve(preset, apex_range, convex, kind):
     and the counter pads on the concave side above and below it, inside the trim lines."""
     from exutorso import anatomy
     from exutorso.mechanics.loads import LoadContext
-    from plugins.loads.contact_brace import ContactBrace
+    from exutorso_plugins.loads.contact_brace import ContactBrace
 
     sub = anatomy.generate(preset)
     ctx = LoadContext(subject=sub, bone_names=sub.names, com=np.array([b.com for b in sub.bones]), skin=None,

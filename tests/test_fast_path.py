@@ -16,7 +16,7 @@ import exutorso as et
 from exutorso.solve import linalg
 from exutorso.mechanics.assembly import RxyzAssembly
 from exutorso.solve.equilibrium import SolveSettings
-from plugins.engines.exudyn_engine import ExudynEngine
+from exutorso_plugins.engines.exudyn_engine import ExudynEngine
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
 OVERRIDES = ["tissue.enabled=true", "load.scenario=three_point_brace", "tissue.n_tets=2500"]

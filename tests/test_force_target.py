@@ -103,7 +103,7 @@ def test_resolve_refuses_what_it_cannot_change_warm(brace_run):
 
 
 def test_a_target_above_the_published_range_is_warned_about(caplog):
-    with caplog.at_level(logging.WARNING, logger="plugins.loads.contact_brace"):
+    with caplog.at_level(logging.WARNING, logger="exutorso_plugins.loads.contact_brace"):
         et.build(et.load_case(CASES / "scoliosis.toml", overrides=COARSE + ["load.options.total_N=700.0"]))
     assert "above the published range" in caplog.text and "Chase et al. 1989" in caplog.text
     assert "100-600 N" in caplog.text

@@ -75,7 +75,7 @@ def test_neo_hookean_closed_form_element_stiffness(rng):
     """The Neo-Hookean closed form equals V G C G^T contracted from its tangent, is
     exactly symmetric, and TetElements uses it (same result as the generic path)."""
     from exutorso.mechanics.tissue import TetElements
-    from plugins.materials.neo_hookean import NeoHookean
+    from exutorso_plugins.materials.neo_hookean import NeoHookean
 
     nh = NeoHookean()
     n = 64

@@ -16,8 +16,8 @@ SMALL = ["sensitivity.enabled=false", "load.options.total_N=100.0", "solve.load_
 
 
 def test_exponential_law_stiffens_and_reduces_to_linear():
-    from plugins.joints.exponential import ExponentialStiffening
-    from plugins.joints.linear import LinearAxisAngle
+    from exutorso_plugins.joints.exponential import ExponentialStiffening
+    from exutorso_plugins.joints.linear import LinearAxisAngle
 
     law, lin = ExponentialStiffening(), LinearAxisAngle()
     k = np.array([[2e5, 1e6, 2e5, 150.0, 140.0, 150.0]])

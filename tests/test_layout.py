@@ -64,3 +64,42 @@ def test_old_flat_module_names_are_the_moved_modules():
     from exutorso.mesh import TetMesh                    # a name through the old path
     from exutorso.geometry.mesh import TetMesh as T2
     assert TetMesh is T2
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_package_folder_is_installed():
+    """pyproject.toml lists the packages by hand (the folder plugins/ installs as
+    exutorso_plugins, which packages.find cannot map): the list names every package folder."""
+    import tomllib
+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    dirs = {name: ROOT / folder for name, folder in tool["package-dir"].items()} | {"exutorso": PKG}
+    found = set()
+    for top, folder in dirs.items():
+        for init in folder.rglob("__init__.py"):
+            rel = init.parent.relative_to(folder).parts
+            found.add(".".join((top, *rel)))
+    assert found == set(tool["packages"]), (f"missing from [tool.setuptools] packages: {sorted(found - set(tool['packages']))}; "
+                                            f"listed but not a package folder: {sorted(set(tool['packages']) - found)}")
+
+
+def test_plugins_install_as_exutorso_plugins():
+    """The built-in plugins are the package exutorso_plugins (a top-level "plugins" would clash
+    with other distributions): every entry point names it, and no file imports "plugins"."""
+    from importlib.metadata import distribution
+
+    import exutorso_plugins
+
+    assert Path(exutorso_plugins.__file__).parent.name in ("plugins", "exutorso_plugins")
+    eps = [ep for ep in distribution("exutorso").entry_points if ep.group.startswith("exutorso.")]
+    assert eps and all(ep.value.startswith("exutorso_plugins.") for ep in eps), [ep.value for ep in eps]
+    bad = []
+    for folder in ("exutorso", "plugins", "tests", "scripts", "benchmarks"):
+        for f in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(f.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                         [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+                bad += [f"{f.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] == "plugins"]
+    assert bad == [], f"import the built-in plugins as exutorso_plugins: {bad}"

@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from exutorso.contracts import TissueMaterial
-from plugins.materials.neo_hookean import NeoHookean
-from plugins.materials.stvk import StVenantKirchhoff
+from exutorso_plugins.materials.neo_hookean import NeoHookean
+from exutorso_plugins.materials.stvk import StVenantKirchhoff
 
 MATERIALS = [NeoHookean, StVenantKirchhoff]
 

@@ -46,7 +46,7 @@ PLUGINS = {
                 return D
     ''',
     "my_material.py": '''
-        from plugins.materials.neo_hookean import NeoHookean
+        from exutorso_plugins.materials.neo_hookean import NeoHookean
 
         class TPNeoHookean(NeoHookean):
             """Neo-Hookean, re-registered by a third party."""
@@ -86,7 +86,7 @@ PLUGINS = {
                         "pelvis": {"translation": ["x", "y", "z"], "rotation": ["x", "y", "z"]}}
     ''',
     "my_engine.py": '''
-        from plugins.engines.reference import ReferenceEngine
+        from exutorso_plugins.engines.reference import ReferenceEngine
 
         class TPEngine(ReferenceEngine):
             """The reference solver under another name."""
@@ -95,7 +95,7 @@ PLUGINS = {
             version = "9.9"
     ''',
     "my_subject.py": '''
-        from plugins.subjects.synthetic import SyntheticSubject
+        from exutorso_plugins.subjects.synthetic import SyntheticSubject
 
         class TPSubject(SyntheticSubject):
             """The synthetic adolescent, from a plugin file."""
@@ -236,7 +236,7 @@ BROKEN = {
     ''', "kind"),
     "import_error": ("import not_a_module_anywhere\n", "not_a_module_anywhere"),
     "param_fields": ('''
-        from plugins.joints.bilinear import BilinearAsymmetric
+        from exutorso_plugins.joints.bilinear import BilinearAsymmetric
 
         class NoUnit(BilinearAsymmetric):
             kind = "joint_law"
@@ -244,7 +244,7 @@ BROKEN = {
             parameters = {"asymmetry_alpha": {"default": 0.17, "range": [0, 1], "description": "r"}}
     ''', "unit"),
     "param_method": ('''
-        from plugins.joints.linear import LinearAxisAngle
+        from exutorso_plugins.joints.linear import LinearAxisAngle
 
         class NoDerivative(LinearAxisAngle):
             kind = "joint_law"

@@ -25,7 +25,7 @@ from exutorso.solve.equilibrium import SolveSettings, feature_points
 from exutorso.solve.linearization import rxyz_linearization
 from exutorso.mechanics.params import parameterisation
 from exutorso.analysis.sensitivity import sensitivity_matrix
-from plugins.engines.reference import ReferenceEngine, ReferenceSystem
+from exutorso_plugins.engines.reference import ReferenceEngine, ReferenceSystem
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 BASE = ["tissue.n_tets=2000", 'load.scenario="contact_brace"', "sensitivity.enabled=false"]

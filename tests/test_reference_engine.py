@@ -31,7 +31,7 @@ from exutorso.mechanics.loads import Loads
 from exutorso.model import Model, Support, Tissue
 from exutorso.mechanics.tissue import TetElements
 from exutorso.mechanics.joints import JointSet
-from plugins.engines.reference import (
+from exutorso_plugins.engines.reference import (
     ReferenceEngine,
     ReferenceSystem,
     exp_so3,
@@ -41,7 +41,7 @@ from plugins.engines.reference import (
     log_so3,
     tangent_free,
 )
-from plugins.materials.neo_hookean import NeoHookean
+from exutorso_plugins.materials.neo_hookean import NeoHookean
 
 K6 = np.array([2.0e5, 1.2e6, 3.0e5, 150.0, 120.0, 90.0])
 TIGHT = SolveSettings(load_steps=2, rel_tol=1e-12, abs_tol=1e-10, max_iterations=40)

@@ -15,7 +15,7 @@ import exutorso as et
 from exutorso.geometry.mesh import TetMesh, mesh_quality
 from exutorso.geometry.refine import refine, refine_uniform
 from exutorso.mechanics.tissue import Tet10Elements, TetElements, tet10_connectivity
-from plugins.materials.neo_hookean import NeoHookean
+from exutorso_plugins.materials.neo_hookean import NeoHookean
 from tests.test_tissue import KUHN, LAM, MU, cube_mesh
 
 

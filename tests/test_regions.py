@@ -11,8 +11,8 @@ import exutorso as et
 from exutorso.case import CaseError
 from exutorso.mechanics.regions import Region, RegionalTetElements
 from exutorso.mechanics.tissue import TetElements
-from plugins.materials.neo_hookean import NeoHookean
-from plugins.materials.stvk import StVenantKirchhoff
+from exutorso_plugins.materials.neo_hookean import NeoHookean
+from exutorso_plugins.materials.stvk import StVenantKirchhoff
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 MU, LAM = 10.7e3, 42.9e3

@@ -49,7 +49,7 @@ def test_three_point_brace_totals(scol):
 
 
 def test_unbalanced_brace_keeps_the_ratio(scol):
-    from plugins.loads.skin_brace import SkinThreePointBrace
+    from exutorso_plugins.loads.skin_brace import SkinThreePointBrace
 
     L = SkinThreePointBrace(total_N=180.0, ratio=[2.0, 1.0, 1.0], balance="none").build(_context(scol, CASES))
     f = np.array([p["force_N"] for p in L.info["pads"]])
@@ -59,7 +59,7 @@ def test_unbalanced_brace_keeps_the_ratio(scol):
 
 
 def test_force_file_round_trip_preserves_force_and_moment(scol, tmp_path):
-    from plugins.loads.force_file import ForceFile
+    from exutorso_plugins.loads.force_file import ForceFile
 
     L = scol.loads
     ids = np.flatnonzero(np.linalg.norm(L.node_force, axis=1) > 0)
@@ -83,7 +83,7 @@ def test_force_file_round_trip_preserves_force_and_moment(scol, tmp_path):
 
 
 def test_transfer_preserves_total_force(scol):
-    from plugins.loads.transfer import transfer_forces
+    from exutorso_plugins.loads.transfer import transfer_forces
 
     healthy = et.build(et.load_case(CASES / "healthy.toml", overrides=COARSE + ["load.scenario=none", "load.options={}"]))
     ids = np.flatnonzero(np.linalg.norm(scol.loads.node_force, axis=1) > 0)
@@ -109,7 +109,7 @@ def test_transfer_in_the_skin_frame(scol):
     unchanged; carried to the healthy skin, each force keeps its magnitude and its normal
     (pressure) and tangential parts relative to the skin it lands on, and the frames are
     orthonormal and right-handed."""
-    from plugins.loads.transfer import skin_frames, transfer_forces
+    from exutorso_plugins.loads.transfer import skin_frames, transfer_forces
 
     ids, normals, _ = skin_nodes_and_normals(scol.tissue.mesh)
     pts = scol.tissue.mesh.nodes[ids]
@@ -141,7 +141,7 @@ def test_transfer_in_the_skin_frame(scol):
                            healthy.com, k=1)
     assert not np.allclose(glob, one)  # the two readings differ on another skin
     with pytest.raises(ValueError, match="directions"):
-        from plugins.loads.transfer import TransferredField
+        from exutorso_plugins.loads.transfer import TransferredField
 
         TransferredField(source_case="scoliosis.toml", directions="local")
 
@@ -173,7 +173,7 @@ def test_pads_follow_the_main_curve_for_a_thoracic_and_a_lumbar_curve(scol):
     """The default pads (counter levels 0) follow the main curve: for Lenke 1 they are the
     fixed levels of version 0.1 (3 and 15) and the same forces; for Lenke 5 the main pad goes
     to the thoracolumbar apex on the convex (left) side, the counter pads to the right."""
-    from plugins.loads.skin_brace import SkinThreePointBrace
+    from exutorso_plugins.loads.skin_brace import SkinThreePointBrace
 
     kw = dict(main_size_m=[0.14, 0.16], upper_size_m=[0.12, 0.14], lower_size_m=[0.12, 0.16])
     auto = SkinThreePointBrace(**kw).build(_context(scol, CASES))
@@ -212,7 +212,7 @@ def test_pads_follow_the_main_curve_for_a_thoracic_and_a_lumbar_curve(scol):
     ({"upper_offset": 12.0}, ["upper_offset = 12.0", "[-8, 8]"]),
 ])
 def test_bad_pad_placement_is_refused_with_the_key(opts, words):
-    from plugins.loads.skin_brace import SkinThreePointBrace
+    from exutorso_plugins.loads.skin_brace import SkinThreePointBrace
 
     with pytest.raises(ValueError) as err:
         SkinThreePointBrace(**opts)

@@ -10,8 +10,8 @@ import pytest
 import scipy.sparse.linalg as spla
 
 from exutorso.mechanics.tissue import TET10_QUAD_POINTS, Tet10Elements, TetElements, tet10_connectivity, tet10_shape
-from plugins.materials.neo_hookean import NeoHookean
-from plugins.materials.stvk import StVenantKirchhoff
+from exutorso_plugins.materials.neo_hookean import NeoHookean
+from exutorso_plugins.materials.stvk import StVenantKirchhoff
 from tests.test_tissue import LAM, MU, cube_mesh
 
 MATERIALS = [NeoHookean, StVenantKirchhoff]

@@ -8,8 +8,8 @@ import scipy.sparse as sp
 from scipy.spatial import Delaunay
 
 from exutorso.mechanics.tissue import InvertedElementError, TetElements
-from plugins.materials.neo_hookean import NeoHookean
-from plugins.materials.stvk import StVenantKirchhoff
+from exutorso_plugins.materials.neo_hookean import NeoHookean
+from exutorso_plugins.materials.stvk import StVenantKirchhoff
 
 MATERIALS = [NeoHookean, StVenantKirchhoff]
 MU = 30e3 / (2 * 1.4)  # docs/theory.md, "Soft tissue": E = 30 kPa, nu = 0.4 [Pa]

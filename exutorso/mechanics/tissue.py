@@ -198,7 +198,7 @@ class TetElements(_ElementSet):
     ----------
     X : (n_nodes, 3) float - rest positions [m].
     tets : (n_tets, 4) int - node indices of each tet (any orientation, see ``orient``).
-    material : TissueMaterial - e.g. ``plugins.materials.neo_hookean.NeoHookean()``.
+    material : TissueMaterial - e.g. ``exutorso_plugins.materials.neo_hookean.NeoHookean()``.
     orient : {"flip", "raise"} - what to do with a negatively oriented tet: reorder its
         nodes (default; indices recorded in :attr:`flipped`) or raise ``ValueError``.
 

@@ -23,7 +23,7 @@ Sensitivities (linear in the parameters)::
 The energy itself is finite for any ``F``, but St. Venant-Kirchhoff is known to
 lose stability under strong compression and to resist inversion only weakly; an
 inverted tissue element is a modelling failure, not a state. For the same contract
-as :mod:`plugins.materials.neo_hookean`, every method raises :class:`ValueError`
+as :mod:`exutorso_plugins.materials.neo_hookean`, every method raises :class:`ValueError`
 (number of offending deformation gradients, smallest ``J``) when ``J = det F <= 0``.
 """
 
@@ -33,7 +33,7 @@ import numpy as np
 
 from exutorso.contracts import LAME_PARAMETERS
 
-from plugins.materials.neo_hookean import check_jacobian
+from exutorso_plugins.materials.neo_hookean import check_jacobian
 
 
 def _checked(F: np.ndarray, who: str) -> np.ndarray:

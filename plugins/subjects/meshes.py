@@ -107,7 +107,7 @@ class MeshSubject:
         lm = options.get("landmarks", "")
         if not isinstance(lm, str) or not lm:
             raise ValueError("meshes subject: option 'landmarks' must name a landmark TOML file (see the "
-                             "plugins.subjects.meshes docstring for the format)")
+                             "exutorso_plugins.subjects.meshes docstring for the format)")
         self.landmarks = lm
 
     def build(self, base_dir: Path | str | None = None) -> Subject:
@@ -224,7 +224,7 @@ def write_example(subject: Subject, directory: Path | str, units: str = "mm", bi
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     k = 1.0 / _UNITS[units]
-    lines = [f"# bones of subject {subject.name!r} exported by plugins.subjects.meshes.write_example",
+    lines = [f"# bones of subject {subject.name!r} exported by exutorso_plugins.subjects.meshes.write_example",
              f'units = "{units}"', ""]
     for b in subject.bones:
         m = b.mesh.copy()
