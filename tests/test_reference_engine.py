@@ -1,4 +1,4 @@
-"""The reference engine (plugins/engines/reference.py): its own SO(3) maps and
+"""The reference engine (plugins/engines/reference/): its own SO(3) maps and
 derivatives, closed-form cases, and agreement with the Exudyn backend.
 
 Tolerances of the backend comparisons (derived, not tuned): each solver stops at a
