@@ -82,7 +82,7 @@ def engine_of(model: Model, backend: str | None = None):
     own = case.data["solve"]["backend"] if case is not None else "exudyn"
     name = backend or own
     opts = case.data["solve"]["options"] if (case is not None and name == own) else {}
-    return registry.create("engine", name, opts, "[solve]")
+    return registry.create("engine", name, opts, "[solve]", prefix="solve.options.")
 
 
 def sensitivities(model: Model, eq: Equilibrium, params: list[str] | None = None, mode: str | None = None,
@@ -584,7 +584,7 @@ def resolve(previous: Run, changes: dict[str, Any] | list[str], backend: str | N
         if model.load_context is None:
             raise ValueError("resolve: the previous model keeps no load context to rebuild its loads with")
         ld = case.data["load"]
-        scen = registry.create("load", ld["scenario"], ld["options"], f"{case.path} [load]")
+        scen = registry.create("load", ld["scenario"], ld["options"], f"{case.path} [load]", prefix="load.options.")
         m = replace(m, loads=with_load_values(scen, case.data["params"]).build(model.load_context),
                     load_scenario=scen)
     m = replace(m, case=case)

@@ -390,7 +390,8 @@ def support_table(data: dict[str, Any], where: str) -> dict[str, dict[str, list[
     """Fixed axes per bone of a resolved case: the variant's set, then the case's bone tables."""
     sup = data["supports"]
     try:
-        plugin = registry.create("support", sup["variant"], sup["options"], f"{where} [supports]")
+        plugin = registry.create("support", sup["variant"], sup["options"], f"{where} [supports]",
+                                 prefix="supports.options.")
         base = plugin.fixed(skeleton_bones())
     except registry.PluginError as exc:
         raise CaseError(str(exc)) from None
@@ -437,7 +438,7 @@ def _validate_regions(data: dict[str, Any], where: str) -> None:
         if full["material"]:
             try:
                 full["options"] = registry.resolve_options("material", full["material"], full["options"],
-                                                           f"{where} [{w}]")
+                                                           f"{where} [{w}]", prefix=f"{w}.options.", values=False)
             except registry.PluginError as exc:
                 raise CaseError(str(exc)) from None
         regions[name] = full
@@ -535,7 +536,8 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     for kind, (table, key) in _PLUGIN_SLOTS.items():
         name = data[table][key]
         try:
-            data[table]["options"] = registry.resolve_options(kind, name, data[table]["options"], f"{where} [{table}]")
+            data[table]["options"] = registry.resolve_options(kind, name, data[table]["options"], f"{where} [{table}]",
+                                                               prefix=f"{table}.options.", values=False)
         except registry.PluginError as exc:
             raise CaseError(str(exc)) from None
     support_table(data, where)  # the variant exists and gives a valid table

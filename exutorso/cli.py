@@ -2,7 +2,8 @@
 ``exutorso design CASE --out DIR`` (optimise the brace by adjoint gradients),
 ``exutorso report DIR [DIR ...]`` (rebuild a run's report, or compare runs, without
 re-solving), ``exutorso study STUDY --out DIR`` (many runs on Dask), ``exutorso plugins
-[--json]``, ``exutorso case CASE`` (print the resolved case). ``--quiet`` / ``--verbose`` on ``run`` and ``report``: progress bars (on a terminal
+[NAME ...] [--options] [--json] [--markdown]`` (the plugins, and their options), ``exutorso
+case CASE`` (print the resolved case). ``--quiet`` / ``--verbose`` on ``run`` and ``report``: progress bars (on a terminal
 only) and the summary off, or the log and the timings on. Every command takes
 ``--plugin-path DIR`` (repeatable): folders of plugin files to load first.
 
@@ -26,7 +27,8 @@ from pathlib import Path
 
 from . import registry
 from .case import CaseError, dumps_toml, load_case
-from .contracts import KINDS
+from .contracts import KINDS, option_defaults, option_schema
+from .validation import closest
 from .solve.diagnosis import NoEquilibrium
 from .rundir import Interrupted, OutputError, install_signal_handlers, interrupted, restore_signal_handlers
 
@@ -209,8 +211,10 @@ def _plugin_rows() -> list[dict]:
         for name in registry.available(kind):
             cls = registry.get(kind, name)
             params = getattr(cls, "parameters", None) or {}
+            schema = option_schema(cls)
             rows.append({"kind": kind, "name": name, "version": cls.version, "origin": registry.origin(kind, name),
-                         "description": registry.description(cls), "options": cls.options,
+                         "description": registry.description(cls), "options": option_defaults(cls),
+                         "option_specs": {k: o.spec() for k, o in schema.items()},
                          "parameters": list(params), "parameter_specs": params})
     return rows
 
@@ -232,14 +236,40 @@ def _short_origin(origin: str) -> str:
     return origin
 
 
+def _named_plugins(names: list[str]) -> list[tuple[str, str]]:
+    """``(kind, name)`` of each name (``kind:name`` picks one kind); an unknown name lists the
+    available ones."""
+    out = []
+    for given in names:
+        kind, _, name = given.rpartition(":")
+        kinds = [kind] if kind else list(KINDS)
+        found = [(k, name) for k in kinds if name in registry.available(k)]
+        if not found:
+            every = sorted({n for k in kinds for n in registry.available(k)})
+            raise registry.PluginError(f"exutorso plugins: no plugin named {name!r}{closest(name, every)}; "
+                                       f"available: {every}")
+        out += found
+    return out
+
+
 def _plugins(args) -> int:
+    from . import plugin_docs
+
+    if args.markdown:
+        print(plugin_docs.reference(), end="")
+        return 0
     if args.json:
         out: dict = {kind: {} for kind in KINDS}
         for r in _plugin_rows():
             out[r["kind"]][r["name"]] = {"version": r["version"], "options": r["options"], "origin": r["origin"],
-                                         "description": r["description"], "parameters": r["parameters"],
-                                         "parameter_specs": r["parameter_specs"]}
+                                         "description": r["description"], "option_specs": r["option_specs"],
+                                         "parameters": r["parameters"], "parameter_specs": r["parameter_specs"]}
         print(json.dumps(out, indent=2, default=str))
+        return 0
+    if args.names or args.options:
+        pairs = (_named_plugins(args.names) if args.names
+                 else [(k, n) for k in plugin_docs.ORDER for n in registry.available(k)])
+        print("\n".join(plugin_docs.option_table(k, n) for k, n in pairs), end="")
         return 0
     rows = _plugin_rows()
     cols = ("kind", "name", "version", "origin", "description", "parameters")
@@ -260,6 +290,7 @@ def _plugins(args) -> int:
     print(fmt(["-" * w for w in width]))
     for row in cells:
         print(fmt(row))
+    print("\nthe options of a plugin (default, unit, valid values): exutorso plugins NAME; of all: --options")
     return 0
 
 
@@ -326,8 +357,16 @@ def main(argv: list[str] | None = None) -> int:
     dz.add_argument("--overwrite", action="store_true", help="replace an existing design folder as a whole")
     dz.set_defaults(func=_design)
     pl = sub.add_parser("plugins", parents=[common],
-                        help="list the registered plugins: kind, name, version, origin, description, parameters")
-    pl.add_argument("--json", action="store_true", help="machine-readable: versions, options, origins")
+                        help="list the registered plugins: kind, name, version, origin, description, parameters; "
+                             "with names, their options")
+    pl.add_argument("names", nargs="*", metavar="NAME",
+                    help="print the options of these plugins (name, default, unit, valid values, description); "
+                         "KIND:NAME picks one kind")
+    pl.add_argument("--options", action="store_true", help="print the options of every plugin")
+    pl.add_argument("--json", action="store_true",
+                    help="machine-readable: versions, options (defaults and option_specs), origins, parameters")
+    pl.add_argument("--markdown", action="store_true",
+                    help="the option reference of the built-in plugins (docs/plugins-reference.md)")
     pl.set_defaults(func=_plugins)
     p.add_argument("--verbose", action="store_true", help="show the traceback of an error")
     args = p.parse_args(argv)

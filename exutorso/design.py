@@ -581,7 +581,8 @@ class Problem:
         return Case(data=data, path=self.case.path)
 
     def scenario_at(self, x):
-        return self.registry.create("load", self.scenario, self.options(x), f"{self.where} [load]")
+        return self.registry.create("load", self.scenario, self.options(x), f"{self.where} [load]",
+                                    prefix="load.options.")
 
     def loads(self, x, scen=None):
         from .mechanics.params import with_load_values

@@ -127,7 +127,8 @@ class Model:
         if any(k.startswith("law.") for k in full):
             if self.case is not None:  # ratios apply to the case's law options, not to ratios applied before
                 j = self.case.data["joints"]
-                law = registry.create("joint_law", j["law"], j["options"], f"{self.case.path} [joints]")
+                law = registry.create("joint_law", j["law"], j["options"], f"{self.case.path} [joints]",
+                                      prefix="joints.options.")
             law = law.with_param_values(**law_values(law, full))
         mu, lam = self.mu, self.lam
         tissue = self.tissue
@@ -330,7 +331,8 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     data = case.data
     plugins: dict[str, dict[str, str]] = {}
     t0 = time.perf_counter()
-    src = registry.create("subject", data["subject"]["source"], data["subject"]["options"], f"{case.path} [subject]")
+    src = registry.create("subject", data["subject"]["source"], data["subject"]["options"], f"{case.path} [subject]",
+                          prefix="subject.options.")
     plugins["subject"] = registry.describe(src, "subject")
     if subject is None:
         try:
@@ -344,7 +346,8 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     t0 = time.perf_counter()
     joints = build_joints(subject)
     timings["joints_s"] = time.perf_counter() - t0
-    law = registry.create("joint_law", data["joints"]["law"], data["joints"]["options"], f"{case.path} [joints]")
+    law = registry.create("joint_law", data["joints"]["law"], data["joints"]["options"], f"{case.path} [joints]",
+                          prefix="joints.options.")
     plugins["joint_law"] = registry.describe(law, "joint_law")
     try:
         mult = joint_ratio_matrix(data["params"], joints.names, joints.types)
@@ -371,8 +374,8 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
     mu = lam = 0.0
     if data["tissue"]["enabled"]:
         material = registry.create(
-            "material", data["tissue"]["material"], data["tissue"]["options"], f"{case.path} [tissue]"
-        )
+            "material", data["tissue"]["material"], data["tissue"]["options"], f"{case.path} [tissue]",
+            prefix="tissue.options.")
         plugins["material"] = registry.describe(material, "material")
         tissue, tm = build_tissue(case, subject, material)
         timings.update({f"tissue_{k}": v for k, v in tm.items()})
@@ -386,7 +389,8 @@ def build_model(case: Case, subject: Subject | None = None) -> Model:
         ids, normals, areas = skin_nodes_and_normals(tissue.mesh)
         skin = SkinInfo(node_ids=ids, points=tissue.mesh.nodes[ids], normals=normals, areas=areas)
         n_nodes = len(tissue.mesh.nodes)
-    scen = registry.create("load", data["load"]["scenario"], data["load"]["options"], f"{case.path} [load]")
+    scen = registry.create("load", data["load"]["scenario"], data["load"]["options"], f"{case.path} [load]",
+                           prefix="load.options.")
     plugins["load"] = registry.describe(scen, "load")
     t0 = time.perf_counter()
     ctx = LoadContext(subject=subject, bone_names=names, com=com, skin=skin, n_nodes=n_nodes, base_dir=case.base_dir,

@@ -12,8 +12,11 @@ that kind, named by its ``name``.
 A name declared twice (by two distributions, two files, or an entry point and a file or
 :func:`register`) is an error; an unknown name lists the available ones. Each plugin
 class is validated against its protocol in :mod:`exutorso.contracts` when it is loaded:
-class attributes, methods, and that each method accepts the contract's arguments. A
-failure names the plugin's origin (its file) and the missing member.
+class attributes, methods, that each method accepts the contract's arguments, and its
+option schema (each :class:`~exutorso.contracts.Option` valid, its default included; a
+:class:`~exutorso.contracts.Configurable` takes every option in ``configure``). A failure
+names the plugin's origin (its file) and the missing member. A case's options are checked
+against the schema by :func:`resolve_options`, with the case file's key in the message.
 
 Scripts may add plugins at run time with :func:`register` (for example a joint law
 defined in a notebook); they then go through the same validation.
@@ -110,7 +113,15 @@ def validate(kind: str, cls: type, origin: str | None = None) -> type:
     if not isinstance(cls.name, str) or not cls.name:
         raise PluginError(f"{label}: 'name' must be a non-empty string")
     if not isinstance(cls.options, dict):
-        raise PluginError(f"{label}: 'options' must be a dict of defaults")
+        raise PluginError(f"{label}: 'options' must be a dict name -> Option (or -> default)")
+    for key, opt in cls.options.items():
+        if isinstance(opt, contracts.Option):
+            why = opt.declaration_problem()
+            if why is not None:
+                raise PluginError(f"{label}: option {key!r}: {why}")
+    why = contracts.configure_problem(cls)
+    if why is not None:
+        raise PluginError(f"{label}: {why}")
     declared = getattr(cls, "kind", kind)
     if declared != kind:
         raise PluginError(f"{label} declares kind {declared!r} but is registered as a {kind} plugin")
@@ -345,6 +356,16 @@ def origin(kind: str, name: str) -> str:
     raise PluginError(f"no {kind} plugin named {name!r}; available: {available(kind)}")
 
 
+def distribution(kind: str, name: str) -> str | None:
+    """The name of the distribution whose entry point declares a plugin (``None`` for a
+    plugin file or a run-time registration)."""
+    if name in _runtime[kind] or name in _files[kind]:
+        return None
+    ep = _declared(kind).get(name)
+    dist = getattr(ep, "dist", None) if ep is not None else None
+    return dist.name if dist is not None else None
+
+
 def unregister(kind: str, name: str) -> None:
     """Remove a plugin registered with :func:`register`."""
     _check_kind(kind)
@@ -380,44 +401,45 @@ def get(kind: str, name: str) -> type:
     return cls
 
 
-def resolve_options(kind: str, name: str, given: dict[str, Any] | None, where: str) -> dict[str, Any]:
-    """The plugin's defaults updated with ``given``; unknown keys and wrong types are errors.
+def resolve_options(kind: str, name: str, given: dict[str, Any] | None, where: str,
+                    prefix: str = "", values: bool = True) -> dict[str, Any]:
+    """Every option of the plugin: its defaults updated with ``given``, each value checked
+    against the plugin's schema (:class:`exutorso.contracts.Option`: type, allowed values,
+    range; with ``values = False`` only the type, as a case file's options are checked when
+    the case is read: the values are checked when the plugin is made, :func:`create`). An
+    unknown key raises :class:`PluginError`, a refused value :class:`PluginOptionError`.
 
-    ``where`` names the case file and table for error messages.
+    ``where`` names the case file and table for error messages, ``prefix`` the case file's
+    key of the options (``"load.options."``): a refused value is named by its full key.
     """
     cls = get(kind, name)
+    schema = contracts.option_schema(cls)
     given = dict(given or {})
-    out = dict(cls.options)
+    out = contracts.option_defaults(cls)
     for key, val in given.items():
-        if key not in cls.options:
+        if key not in schema:
             raise PluginError(
-                f"{where}: unknown option {key!r}{closest(key, cls.options)} for {kind} plugin {name!r}; "
-                f"valid: {sorted(cls.options)}"
+                f"{where}: unknown option {key!r}{closest(key, schema)} for {kind} plugin {name!r}; "
+                f"valid: {sorted(schema)}"
             )
-        default = cls.options[key]
-        if default is not None and not type_ok(default, val):
-            raise PluginError(
-                f"{where}: option {key!r} of {kind} plugin {name!r} must be {type(default).__name__}, got {val!r}"
-            )
+        why = schema[key].problem(val) if values else schema[key].type_problem(val)
+        if why is not None:
+            err = contracts.OptionError(f"{kind} plugin {name!r}", key, val, schema[key], why)
+            raise PluginOptionError(f"{where}: {err.message(prefix + key if prefix else f'option {key}')}")
         out[key] = val
     return out
 
 
 def type_ok(default: Any, val: Any) -> bool:
-    """Whether ``val`` may replace the default ``default`` of an option (a float accepts an
+    """Whether ``val`` may replace the default ``default`` of a setting (a float accepts an
     int, a bool is not a number)."""
-    if isinstance(default, bool):
-        return isinstance(val, bool)
-    if isinstance(default, float):
-        return isinstance(val, (int, float)) and not isinstance(val, bool)
-    if isinstance(default, int):
-        return isinstance(val, int) and not isinstance(val, bool)
-    return isinstance(val, type(default))
+    return contracts.Option(default).type_problem(val) is None
 
 
-def create(kind: str, name: str, options: dict[str, Any] | None = None, where: str = "<script>") -> Any:
-    """Instantiate a plugin with validated options."""
-    opts = resolve_options(kind, name, options, where)
+def create(kind: str, name: str, options: dict[str, Any] | None = None, where: str = "<script>",
+           prefix: str = "") -> Any:
+    """Instantiate a plugin with every option, checked (:func:`resolve_options`)."""
+    opts = resolve_options(kind, name, options, where, prefix)
     try:
         return get(kind, name)(**opts)
     except ValueError as exc:  # an option value the plugin refuses: say where it came from

@@ -30,7 +30,12 @@ What is checked, per kind:
   equilibrium the support reactions balance their resultant force
   (:func:`check_load_balance`);
 * support sets: a table of known bones and axes, no single fixed rotation axis, and
-  constraints that remove every rigid motion of the skeleton (rank 6).
+  constraints that remove every rigid motion of the skeleton (rank 6);
+* the options of every kind (:func:`check_options`): each declared
+  :class:`~exutorso.contracts.Option` is valid (its default passes its own schema) and
+  described, and a value outside its schema (a wrong type, a value not among the choices,
+  a number outside the range, a list of the wrong length) is refused with a message that
+  names the option, the value, the plugin and what is valid.
 
 Sample points are drawn with ``np.random.default_rng(seed)``; displacements stay away
 from zero by a fifth of their scale, so a law with a kink at zero (the bilinear one)
@@ -101,7 +106,9 @@ def parametrize(kind: str):
 
 def check_plugin(kind: str, name: str) -> None:
     """Every check of a plugin's contract that needs no model (joint laws, materials,
-    supports); loads need a model (:func:`check_load`, :func:`check_load_balance`)."""
+    supports, and the options of each); loads need a model (:func:`check_load`,
+    :func:`check_load_balance`)."""
+    check_options(kind, name)
     obj = instance(kind, name)
     if kind == "joint_law":
         check_joint_law(obj)
@@ -113,6 +120,91 @@ def check_plugin(kind: str, name: str) -> None:
     else:
         raise ValueError(f"check_plugin: {kind} plugins need a model; use check_load / check_load_balance, "
                          "or solve a case with the engine")
+
+
+# ------------------------------------------------------------------ options
+def _bad_values(opt: Any) -> list[Any]:
+    """Values the schema of an option must refuse (none for an option that takes anything)."""
+    t, bad = opt.value_type(), []
+    if t is list:
+        bad.append("not a list")
+        if isinstance(opt.length, int):
+            bad.append([opt.default[0] if opt.default else 0.0] * (opt.length + 1))
+        item = opt.item_type()
+        if opt.range is not None:
+            lo, hi = opt.range
+            v = lo - 1.0 if lo is not None else hi + 1.0
+            n = opt.length if isinstance(opt.length, int) else max(len(opt.default), 1)
+            bad.append([v] * n)
+        elif item in (float, int, str):
+            n = opt.length if isinstance(opt.length, int) else max(len(opt.default), 1)
+            bad.append([{float: "x", int: 0.5, str: 1.0}[item]] * n)
+        return bad
+    if opt.choices is not None:
+        return ["<not one of the choices>", 1.5]
+    if t is bool:
+        return ["yes", 1]
+    if t in (int, float):
+        bad.append("x")
+        if t is int:
+            bad.append(0.5)
+        if opt.range is not None:
+            lo, hi = opt.range
+            bad.append(lo - 1 if lo is not None else hi + 1)
+            bad.append(float("nan"))
+        return bad
+    if t is str:
+        return [1.0]
+    return []
+
+
+def check_options(kind: str, name: str) -> None:
+    """The plugin's option schema: every option declared as an
+    :class:`~exutorso.contracts.Option` (or, in the older form, a plain default) is valid and,
+    as an Option, described; the defaults resolve; and values outside the schema are
+    refused, by the registry with the case file's key (and by a
+    :class:`~exutorso.contracts.Configurable` constructed directly) in a message that names
+    the option, the value, the plugin and what is valid."""
+    from .contracts import Configurable, Option, OptionError, configure_problem, option_defaults, option_schema
+
+    cls = registry.get(kind, name)
+    what = f"{kind} plugin {name!r}"
+    if not isinstance(cls.options, dict):
+        _fail(what, f"options must be a dict name -> Option, got {type(cls.options).__name__}")
+    for key, opt in cls.options.items():
+        if not isinstance(opt, Option):
+            continue  # a plain default: its type is the schema
+        why = opt.declaration_problem()
+        if why is not None:
+            _fail(what, f"option {key!r}: {why}")
+        if not opt.description.strip():
+            _fail(what, f"option {key!r} has no description (the documentation and the error messages show it)")
+    why = configure_problem(cls)
+    if why is not None:
+        _fail(what, why)
+    resolved = registry.resolve_options(kind, name, {}, f"contract suite ({what})")
+    if resolved != option_defaults(cls):
+        _fail(what, f"the defaults resolve to {resolved}, the schema says {option_defaults(cls)}")
+    for key, opt in option_schema(cls).items():
+        for bad in _bad_values(opt):
+            try:
+                registry.resolve_options(kind, name, {key: bad}, "case.toml [table]", prefix="table.options.")
+            except registry.PluginOptionError as exc:
+                msg = str(exc)
+                for word in (f"table.options.{key} = {bad!r}", repr(name), opt.valid() if opt.problem(bad)[0] != ";"
+                             else "valid: "):
+                    if word not in msg:
+                        _fail(what, f"the error for option {key} = {bad!r} does not say {word!r}: {msg}")
+            else:
+                _fail(what, f"option {key} = {bad!r} is outside its schema ({opt.valid()}) but was accepted")
+            if isinstance(cls, type) and issubclass(cls, Configurable):
+                try:
+                    cls(**{key: bad})
+                except OptionError as exc:
+                    if exc.key != key:
+                        _fail(what, f"constructed with {key} = {bad!r}, it refused option {exc.key!r}")
+                else:
+                    _fail(what, f"constructed with {key} = {bad!r} (outside its schema), it did not refuse it")
 
 
 # ------------------------------------------------------------------ joint laws

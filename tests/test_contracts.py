@@ -23,6 +23,16 @@ def test_support_contract(name):
     testing.check_plugin("support", name)
 
 
+ALL_PLUGINS = [(kind, name) for kind in registry.contracts.KINDS for name in registry.available(kind)]
+
+
+@pytest.mark.parametrize("kind, name", ALL_PLUGINS, ids=[f"{k}-{n}" for k, n in ALL_PLUGINS])
+def test_option_schema(kind, name):
+    """Every plugin of every kind: its options are a valid, described schema, and values outside
+    it are refused with the key, the value, the plugin and what is valid."""
+    testing.check_options(kind, name)
+
+
 @pytest.fixture(scope="module")
 def coarse():
     """A coarse scoliosis model (2000 tets) to build loads on: its case and subject."""

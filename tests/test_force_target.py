@@ -98,7 +98,7 @@ def test_resolve_refuses_what_it_cannot_change_warm(brace_run):
         et.resolve(brace_run, {"tissue.n_tets": 3000})
     from exutorso.registry import PluginOptionError
 
-    with pytest.raises(PluginOptionError, match=r"friction = 5.0 must be in \[0, 2\]"):
+    with pytest.raises(PluginOptionError, match=r"load.options.friction = 5.0 must be a number in \[0, 2\]"):
         et.resolve(brace_run, {"load.options.friction": 5.0})
 
 

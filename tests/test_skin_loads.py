@@ -205,8 +205,8 @@ def test_pads_follow_the_main_curve_for_a_thoracic_and_a_lumbar_curve(scol):
 
 
 @pytest.mark.parametrize("opts, words", [
-    ({"apex": "L7"}, ["apex = 'L7'", "T1", "L5", "''"]),
-    ({"apex": "t8"}, ["apex = 't8'", "T12, L1"]),
+    ({"apex": "L7"}, ["apex = 'L7'", "'T1'", "'L5'", "''"]),
+    ({"apex": "t8"}, ["apex = 't8'", "'T12', 'L1'"]),
     ({"lower_level": 21.0}, ["lower_level = 21.0", "[0.5, 20]", "0 to place it"]),
     ({"upper_level": 0.2}, ["upper_level = 0.2", "[0.5, 20]"]),
     ({"upper_offset": 12.0}, ["upper_offset = 12.0", "[-8, 8]"]),
@@ -226,4 +226,4 @@ def test_bad_apex_in_a_case_names_the_file():
     with pytest.raises(PluginOptionError) as err:
         et.build(et.load_case(CASES / "lenke5_pads.toml", overrides=COARSE + ["load.options.apex=L7"]))
     msg = str(err.value)
-    assert "lenke5_pads.toml" in msg and "apex = 'L7'" in msg and "L5" in msg
+    assert "lenke5_pads.toml" in msg and "load.options.apex = 'L7'" in msg and "'L5'" in msg

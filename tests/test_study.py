@@ -125,7 +125,7 @@ def test_failing_run_is_recorded_and_the_study_goes_on(client, tmp_path):
     res = et.study(study, out, client=client, progress=False)
     tab = read_table(out)
     assert list(tab["status"]) == ["ok", "failed", "ok"]
-    assert "upper_ribs [30] must be rib numbers 1..12" in tab["error"].iloc[1]
+    assert "load.options.upper_ribs = [30] must be a list of integers, each in [1, 12]" in tab["error"].iloc[1]
     summary = json.loads((out / "study.json").read_text())
     assert summary["counts"] == {"runs": 3, "ok": 2, "failed": 1, "reused": 0, "run": 3}
     assert res.summary["failed"][0]["id"].startswith("grid-00001")

@@ -34,7 +34,8 @@ import exudyn as exu
 from exudyn.utilities import InertiaSphere, ObjectGenericODE2, NodePoint, NodePointGround
 from exudyn.utilities import MarkerNodeCoordinate, CoordinateConstraint
 
-from exutorso.solve import newton
+from exutorso.contracts import Configurable, Option
+from exutorso.solve import linalg, newton
 from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
 from exutorso.solve.equilibrium import Equilibrium, SolveSettings
 from exutorso.solve.linearization import Linearization, rxyz_linearization
@@ -484,10 +485,10 @@ def newton_fast(system: "ExudynSystem", settings: SolveSettings, linear_solver: 
     return {**out, "q": q, "lambda": lam, "residual_ode2": r[:n]}
 
 
-class ExudynEngine:
-    """Exudyn backend.
+class ExudynEngine(Configurable):
+    """Exudyn backend: the model as Exudyn bodies, user-function forces and constraints, solved by Newton.
 
-    Options:
+    Options (declared with their defaults in :attr:`options`), in more detail:
 
     * ``threads``: Exudyn's ``parallel.numberOfThreads`` (C++ object loops);
     * ``newton``: ``"fast"`` (default): a Newton loop driven from Python on Exudyn's
@@ -539,50 +540,44 @@ class ExudynEngine:
     the sensitivity solves.
     """
 
+    kind = "engine"
     name = "exudyn"
     version = "0.9.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's coordinates) is honoured
     warm_start = True
-    options = {"threads": 1, "newton": "fast", "linear_solver": "auto", "reuse_factorization": True,
-               "factor_precision": "single", "pcg_max_iterations": 30, "path_monitor": "auto",
-               "reproducible": True, "line_search": "energy"}
+    options = {
+        "threads": Option(1, "Exudyn's parallel.numberOfThreads (its C++ object loops)", range=(1, None)),
+        "newton": Option("fast", "'fast': a Newton loop driven from Python on Exudyn's residual; 'exudyn': "
+                         "Exudyn's own SolveStatic (EigenSparse)", choices=("fast", "exudyn")),
+        "linear_solver": Option("auto", "factorisation of the tangent (newton = 'fast'); a missing optional solver "
+                                "falls back, recorded in result.json", choices=("auto",) + linalg.SOLVERS),
+        "reuse_factorization": Option(True, "inexact Newton: each step by PCG preconditioned with an earlier "
+                                      "factorisation (false: a factorisation per iteration)"),
+        "factor_precision": Option("single", "precision of the preconditioner's factorisation (PARDISO only)",
+                                   choices=linalg.PRECISIONS),
+        "pcg_max_iterations": Option(30, "PCG iterations per Newton step before the tangent is factorised anew",
+                                     range=(2, None)),
+        "path_monitor": Option("auto", "limit-point predictor of adaptive load stepping: 'auto' from the first "
+                               "failed step, 'always' at every step, 'off'", choices=("auto", "always", "off")),
+        "reproducible": Option(True, "PARDISO's conditional numerical reproducibility (bit-identical runs; false: "
+                               "faster preconditioner solves)"),
+        "line_search": Option("energy", "accept a Newton step by Armijo's rule on the potential ('energy') or "
+                              "unless the residual grows tenfold ('residual')", choices=LINE_SEARCHES),
+    }
     parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
 
-    def __init__(self, threads: int = 1, newton: str = "fast", linear_solver: str = "auto",
-                 reuse_factorization: bool = True, factor_precision: str = "single",
-                 pcg_max_iterations: int = 30, path_monitor: str = "auto", reproducible: bool = True,
-                 line_search: str = "energy"):
-        from exutorso.solve import linalg
-
-        if threads < 1:
-            raise ValueError(f"exudyn engine: threads = {threads} must be >= 1")
-        if newton not in ("fast", "exudyn"):
-            raise ValueError(f"exudyn engine: newton = {newton!r}; valid: 'fast', 'exudyn'")
-        if linear_solver != "auto" and linear_solver not in linalg.SOLVERS:
-            raise ValueError(f"exudyn engine: linear_solver = {linear_solver!r}; valid: 'auto', "
-                             + ", ".join(repr(x) for x in linalg.SOLVERS))
+    def configure(self, threads, newton, linear_solver, reuse_factorization, factor_precision, pcg_max_iterations,
+                  path_monitor, reproducible, line_search):
         self.threads = threads
         self.newton = newton
         #: a contact brace's force target is solved in the Newton system (``contact.target_N``)
         self.force_target = newton == "fast"
         self.linear_solver = linear_solver
         self.reuse_factorization = bool(reuse_factorization)
-        if factor_precision not in linalg.PRECISIONS:
-            raise ValueError(f"exudyn engine: factor_precision = {factor_precision!r}; valid: "
-                             + ", ".join(repr(p) for p in linalg.PRECISIONS))
         self.factor_precision = factor_precision
-        if not isinstance(pcg_max_iterations, int) or isinstance(pcg_max_iterations, bool) or pcg_max_iterations < 2:
-            raise ValueError(f"exudyn engine: pcg_max_iterations = {pcg_max_iterations!r} must be an integer >= 2")
         self.pcg_max_iterations = pcg_max_iterations
-        if path_monitor not in ("auto", "always", "off"):
-            raise ValueError(f"exudyn engine: path_monitor = {path_monitor!r}; valid: 'auto', 'always', 'off'")
         self.path_monitor = path_monitor
-        if not isinstance(reproducible, bool):
-            raise ValueError(f"exudyn engine: reproducible = {reproducible!r} must be true or false")
         self.reproducible = reproducible
-        if line_search not in LINE_SEARCHES:
-            raise ValueError(f"exudyn engine: line_search = {line_search!r}; valid: "
-                             + ", ".join(repr(x) for x in LINE_SEARCHES))
         self.line_search = line_search
 
     def build(self, model, settings: SolveSettings | None = None) -> ExudynSystem:

@@ -19,26 +19,32 @@ from __future__ import annotations
 
 import numpy as np
 
+from exutorso.contracts import Configurable, Option
+
 AXES = ("x", "y", "z", "alpha", "beta", "gamma")
 
+#: the asymmetry ratios per joint axis; 0.17 on the flexion/extension axis (docs/theory.md, "Joint law")
+ASYMMETRY = Option([0.0, 0.0, 0.0, 0.17, 0.0, 0.0],
+                   "relative stiffness asymmetry r per joint axis [x, y, z, alpha, beta, gamma]: k (1 + r) for "
+                   "positive, k (1 - r) for negative displacement", unit="-", length=6, range=(0.0, 1.0), bounds="[)")
 
-class BilinearAsymmetric:
+
+class BilinearAsymmetric(Configurable):
     """An asymmetric (bilinear) joint law: stiffness ``k (1 + r)`` for positive, ``k (1 - r)`` for negative displacement."""
 
+    kind = "joint_law"
     name = "bilinear_asymmetric"
     version = "0.2.0"
-    options = {"asymmetry": [0.0, 0.0, 0.0, 0.17, 0.0, 0.0]}
+    options = {"asymmetry": ASYMMETRY}
+    #: the six ratios of ``asymmetry`` (a parameter's range is closed: up to 0.99)
     parameters = {
         f"asymmetry_{a}": {"unit": "-", "default": d, "range": [0.0, 0.99],
                            "description": f"relative stiffness asymmetry on axis {a}"}
-        for a, d in zip(AXES, (0.0, 0.0, 0.0, 0.17, 0.0, 0.0))
+        for a, d in zip(AXES, ASYMMETRY.default)
     }
 
-    def __init__(self, asymmetry=(0.0, 0.0, 0.0, 0.17, 0.0, 0.0)):
-        r = np.asarray(asymmetry, dtype=float)
-        if r.shape != (6,) or np.any(r < 0) or np.any(r >= 1):
-            raise ValueError(f"bilinear_asymmetric: 'asymmetry' must be six numbers in [0, 1), got {asymmetry!r}")
-        self.r = r
+    def configure(self, asymmetry):
+        self.r = np.asarray(asymmetry, dtype=float)
 
     def param_values(self):
         return {f"asymmetry_{a}": float(r) for a, r in zip(AXES, self.r)}

@@ -26,29 +26,30 @@ from __future__ import annotations
 
 import numpy as np
 
+from exutorso.contracts import Configurable, Option
+
 _ACOSH2 = float(np.arccosh(2.0))
 AXES = ("x", "y", "z", "alpha", "beta", "gamma")
-_DEFAULT = (2e-3, 2e-3, 2e-3, 0.05, 0.05, 0.05)
+DOUBLING = Option([2e-3, 2e-3, 2e-3, 0.05, 0.05, 0.05],
+                  "displacement at which the tangent doubles, per joint axis [x, y, z, alpha, beta, gamma] "
+                  "(0: linear on that axis)", unit="m, m, m, rad, rad, rad", length=6, range=(0.0, None))
 
 
-class ExponentialStiffening:
+class ExponentialStiffening(Configurable):
     """Exponential (cosh) law: the stiffness grows with displacement, doubling at ``doubling``."""
 
     kind = "joint_law"
     name = "exponential_stiffening"
     version = "0.1.0"
-    options = {"doubling": list(_DEFAULT)}
+    options = {"doubling": DOUBLING}
     parameters = {
         f"doubling_{a}": {"unit": "m" if i < 3 else "rad", "default": d, "range": [0.0, 1.0 if i < 3 else 3.0],
                           "description": f"displacement at which the tangent on axis {a} doubles (0: linear)"}
-        for i, (a, d) in enumerate(zip(AXES, _DEFAULT))
+        for i, (a, d) in enumerate(zip(AXES, DOUBLING.default))
     }
 
-    def __init__(self, doubling=_DEFAULT):
+    def configure(self, doubling):
         d = np.asarray(doubling, dtype=float)
-        if d.shape != (6,) or not np.all(np.isfinite(d)) or np.any(d < 0):
-            raise ValueError(f"exponential_stiffening: 'doubling' must be six numbers >= 0 [m, m, m, rad, rad, rad], "
-                             f"got {doubling!r}")
         self.doubling = d
         self.b = np.where(d > 0, _ACOSH2 / np.where(d > 0, d, 1.0), 0.0)
         self._nl = self.b > 0

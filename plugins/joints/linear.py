@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from exutorso.contracts import Configurable
 
-class LinearAxisAngle:
+
+class LinearAxisAngle(Configurable):
+    kind = "joint_law"
     name = "linear_axis_angle"
     version = "0.1.0"
     options: dict = {}
     parameters: dict = {}  # only the stiffness k, which every law receives (kv_*, kr_*, ks_*, k.<...>)
-
-    def __init__(self, **options):
-        pass
 
     def energy(self, u: np.ndarray, k: np.ndarray) -> np.ndarray:
         return 0.5 * np.sum(k * u * u, axis=-1)

@@ -33,7 +33,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from exutorso.contracts import Configurable, Option
 from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
+
+THORACIC = tuple(f"T{i}" for i in range(1, 13))
 
 
 def spine_curve_side(context: LoadContext) -> tuple[str, str]:
@@ -49,46 +52,41 @@ def spine_curve_side(context: LoadContext) -> tuple[str, str]:
     return names[k], ("left" if dev[k] > 0 else "right")
 
 
-class BonePads(LinearInParameters):
+class BonePads(LinearInParameters, Configurable):
+    kind = "load"
     name = "bone_pads"
     version = "0.1.0"
-    parameters = {"total_N": {"unit": "N", "default": 250.0, "range": [0.0, 1e4],
-                              "description": "total brace force, the sum of the pad forces"}}
-    parameter_attributes = {"total_N": "total"}
     options = {
-        "total_N": 250.0,
-        "ratio": [2.0, 1.0, 1.0],
-        "apex": "",
-        "side": "auto",
-        "main_offsets": [-1, 0, 1],
-        "upper_ribs": [3, 4, 5],
-        "direction_deg": 0.0,
-        "contact": "coronal",
-        "coronal_band_m": 0.01,
+        "total_N": Option(250.0, "total brace force, the sum of the pad forces", unit="N", range=(0.0, None)),
+        "ratio": Option([2.0, 1.0, 1.0], "pad forces main : upper : lower; the main pad balances the two counter "
+                        "pads (main = upper + lower)", unit="-", length=3, range=(0.0, None)),
+        "apex": Option("", "apical vertebra of the main thoracic curve ('': the vertebra farthest from the T1-T12 "
+                       "chord)", choices=("",) + THORACIC),
+        "side": Option("auto", "convex side of the main curve, where the main pad pushes ('auto': from the spine)",
+                       choices=("auto", "left", "right")),
+        "main_offsets": Option([-1, 0, 1], "levels of the main pad's ribs relative to the apex"),
+        "upper_ribs": Option([3, 4, 5], "ribs of the upper counter pad (concave side)", range=(1, 12)),
+        "direction_deg": Option(0.0, "push turned from lateral towards anterior in the transverse plane",
+                                unit="deg"),
+        "contact": Option("coronal", "where each pad force acts on a bone: 'coronal', the most lateral surface point "
+                          "near the coronal plane through the spine (no axial torque); 'support', the surface "
+                          "point facing the pad", choices=("coronal", "support")),
+        "coronal_band_m": Option(0.01, "half-width of the band about the coronal plane searched for the contact "
+                                 "point", unit="m", range=(0.0, None), bounds="()"),
     }
+    parameters = {"total_N": options["total_N"].parameter(range=(0.0, 1e4))}
+    parameter_attributes = {"total_N": "total"}
 
-    def __init__(self, total_N=250.0, ratio=(2.0, 1.0, 1.0), apex="", side="auto", main_offsets=(-1, 0, 1),
-                 upper_ribs=(3, 4, 5), direction_deg=0.0, contact="coronal", coronal_band_m=0.01):
-        if contact not in ("coronal", "support"):
-            raise ValueError(f"bone_pads: contact = {contact!r}; valid: 'coronal', 'support'")
-        if coronal_band_m <= 0:
-            raise ValueError(f"bone_pads: coronal_band_m = {coronal_band_m} must be > 0")
+    def configure(self, total_N, ratio, apex, side, main_offsets, upper_ribs, direction_deg, contact,
+                  coronal_band_m):
         self.contact, self.band = contact, float(coronal_band_m)
-        if total_N < 0:
-            raise ValueError(f"bone_pads: total_N = {total_N} must be >= 0")
         ratio = np.asarray(ratio, dtype=float)
-        if ratio.shape != (3,) or np.any(ratio < 0) or ratio.sum() <= 0:
-            raise ValueError(f"bone_pads: ratio = {list(ratio)} must be three non-negative numbers (main, upper, lower)")
+        if ratio.sum() <= 0:
+            raise ValueError(f"bone_pads: ratio = {list(ratio)} must be three non-negative numbers (main, upper, lower), "
+                             "not all zero")
         if ratio[0] != ratio[1] + ratio[2]:
             raise ValueError(f"bone_pads: ratio = {list(ratio)}: the main pad must balance the two counter pads "
                              "(main = upper + lower)")
-        if side not in ("auto", "left", "right"):
-            raise ValueError(f"bone_pads: side = {side!r}; valid: 'auto', 'left', 'right'")
-        if apex and apex not in [f"T{i}" for i in range(1, 13)]:
-            raise ValueError(f"bone_pads: apex = {apex!r}; give a thoracic vertebra T1..T12 or '' for automatic")
-        for r in upper_ribs:
-            if not 1 <= int(r) <= 12:
-                raise ValueError(f"bone_pads: upper_ribs {list(upper_ribs)} must be rib numbers 1..12")
         self.total, self.ratio = float(total_N), ratio
         self.apex, self.side = apex, side
         self.main_offsets, self.upper_ribs = [int(o) for o in main_offsets], [int(r) for r in upper_ribs]

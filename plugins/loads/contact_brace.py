@@ -42,6 +42,7 @@ import logging
 
 import numpy as np
 
+from exutorso.contracts import Configurable, Option
 from exutorso.mechanics.brace import BRACE_UNITS, Pad, design_brace, read_brace_radius
 from exutorso.mechanics.contact import FRICTION_LAWS, BraceContact, PointLink
 from exutorso.geometry.features import cobb_angle
@@ -79,99 +80,91 @@ def main_curve(context: LoadContext) -> dict:
 PUBLISHED_MAX_N = 600.0
 
 
-class ContactBrace:
+def _pad(pad: str, side: str, size: list[float], depth: float, angle: float = 0.0) -> dict[str, Option]:
+    """The options of one pad: its turn from lateral, size and depth."""
+    return {
+        f"{pad}_angle_deg": Option(angle, f"{pad} pad ({side} side) turned from lateral towards posterior",
+                                   unit="deg"),
+        f"{pad}_size_m": Option(size, f"{pad} pad size [height, width]", unit="m", length=2, range=(0.0, None),
+                                bounds="()"),
+        f"{pad}_depth_m": Option(depth, f"{pad} pad depth, pushed in during the put-on", unit="m",
+                                 range=(0.0, 0.08)),
+    }
+
+
+def _positive(default: float, description: str, unit: str) -> Option:
+    return Option(default, description, unit=unit, range=(0.0, None), bounds="()")
+
+
+class ContactBrace(Configurable):
+    """A Boston-type brace shell in frictional contact with the skin: the skin forces come from the contact solve."""
+
+    kind = "load"
     name = "contact_brace"
     version = "0.2.0"
     parameters: dict = {}  # see the module docstring: the brace acts through the contact element
     options = {
-        "total_N": 250.0,
-        "adjust": "strap_tension",
-        "strap_tension_N": 70.0,
-        "friction": 0.5,
-        "friction_law": "coulomb",
-        "mesh": "",
-        "mesh_units": "auto",
-        "liner_gap_m": 0.003,
-        "trim_levels": [2.5, 19.5],
-        "opening_deg": 30.0,
-        "opening_angle_deg": -90.0,
-        "strap_levels": [6.0, 11.0, 16.0],
-        "apex": "",
-        "side": "auto",
-        "main_offset": 0.0,
-        "main_angle_deg": 20.0,
-        "main_size_m": [0.14, 0.16],
-        "main_depth_m": 0.025,
-        "upper_level": 0.0,
-        "upper_offset": -2.0,
-        "upper_angle_deg": 0.0,
-        "upper_size_m": [0.12, 0.14],
-        "upper_depth_m": 0.015,
-        "lower_level": 0.0,
-        "lower_offset": 3.0,
-        "lower_angle_deg": 0.0,
-        "lower_size_m": [0.12, 0.16],
-        "lower_depth_m": 0.015,
-        "reliefs": False,
-        "relief_depth_m": 0.03,
-        "penalty_pa_per_m": 2e7,
-        "penalty_depth_m": 2e-4,
-        "stick_penalty_pa_per_m": 2e7,
-        "stick_floor_m": 1e-4,
-        "hinge_stiffness_N_per_m": 1e6,
-        "positioning_stiffness_N_per_m": 2e3,
-        "grid_dy_m": 0.01,
-        "grid_nphi": 120,
+        "total_N": _positive(250.0, "target total normal force of the brace on the skin", "N"),
+        "adjust": Option("strap_tension", "how the target is reached: 'strap_tension' adjusts the strap tension, "
+                         "'none' keeps strap_tension_N as given", choices=("strap_tension", "none")),
+        "strap_tension_N": _positive(70.0, "strap tension (with adjust = 'strap_tension': where the adjustment "
+                                     "starts)", "N"),
+        "friction": Option(0.5, "friction coefficient of skin against the liner", unit="-", range=(0.0, 2.0)),
+        "friction_law": Option("coulomb", "'coulomb': friction inside the Newton iteration; 'tresca_rounds': the "
+                               "former fixed point of Tresca problems", choices=FRICTION_LAWS),
+        "mesh": Option("", "a brace shell read from this mesh file, relative to the case file ('': generated from "
+                       "the skin)"),
+        "mesh_units": Option("auto", "length unit of the brace mesh ('auto': from its size)", choices=BRACE_UNITS),
+        "liner_gap_m": Option(0.003, "gap between the skin and the generated shell's inner surface", unit="m",
+                              range=(0.0, 0.03)),
+        "trim_levels": Option([2.5, 19.5], "trim lines [top, bottom] in vertebral levels (1 = T1 ... 17 = L5, "
+                              "18.5 about the pelvis), top < bottom", unit="level", length=2, range=(-2.0, 22.0)),
+        "opening_deg": Option(30.0, "width of the posterior opening", unit="deg", range=(0.0, 120.0),
+                              bounds="()"),
+        "opening_angle_deg": Option(-90.0, "where the opening is centred, about the trunk axis (0 left, 90 "
+                                    "anterior, -90 posterior)", unit="deg"),
+        "strap_levels": Option([6.0, 11.0, 16.0], "vertebral levels of the straps across the opening",
+                               unit="level", length=(1, None)),
+        "apex": Option("", "vertebra of the main pad ('': the main curve's apex)", choices=("",) + tuple(VERTEBRAE)),
+        "side": Option("auto", "convex side of the main curve, where the main pad sits ('auto': the main curve's)",
+                       choices=("auto", "left", "right")),
+        "main_offset": Option(0.0, "main pad's level relative to the apex (positive: caudal)", unit="level"),
+        **_pad("main", "convex", [0.14, 0.16], 0.025, angle=20.0),
+        "upper_level": Option(0.0, "vertebral level of the upper pad (0: upper_offset levels from the main curve's "
+                              "upper end vertebra)", unit="level"),
+        "upper_offset": Option(-2.0, "with upper_level = 0: the upper pad's level relative to the main curve's upper "
+                               "end vertebra (positive: caudal; kept inside the trim lines)", unit="level"),
+        **_pad("upper", "concave", [0.12, 0.14], 0.015),
+        "lower_level": Option(0.0, "vertebral level of the lower pad (0: lower_offset levels from the main curve's "
+                              "lower end vertebra)", unit="level"),
+        "lower_offset": Option(3.0, "with lower_level = 0: the lower pad's level relative to the main curve's lower "
+                               "end vertebra (positive: caudal; kept inside the trim lines)", unit="level"),
+        **_pad("lower", "concave", [0.12, 0.16], 0.015),
+        "reliefs": Option(False, "an outward relief (window) opposite each pad"),
+        "relief_depth_m": Option(0.03, "depth of the reliefs", unit="m"),
+        "penalty_pa_per_m": _positive(2e7, "normal contact stiffness k_n (the compliance of the foam liner)",
+                                      "Pa/m"),
+        "penalty_depth_m": _positive(2e-4, "regularisation depth eps of the normal contact", "m"),
+        "stick_penalty_pa_per_m": _positive(2e7, "tangential stiffness k_t of sticking pairs (the liner's "
+                                            "tangential compliance)", "Pa/m"),
+        "stick_floor_m": Option(1e-4, "least elastic slip s_floor before a pair slides (pre-sliding of the liner)",
+                                unit="m", range=(0.0, 1e-3)),
+        "hinge_stiffness_N_per_m": _positive(1e6, "stiffness of the anterior hinge joining the two halves", "N/m"),
+        "positioning_stiffness_N_per_m": _positive(2e3, "stiffness of the soft springs that hold the halves in "
+                                                   "place against rigid motion", "N/m"),
+        "grid_dy_m": Option(0.01, "height step of the shell's radial grid", unit="m", range=(0.002, 0.05)),
+        "grid_nphi": Option(120, "angular samples of the shell's radial grid", range=(24, 720)),
     }
 
-    def __init__(self, **opts):
-        o = dict(self.options) | opts
-        checks = [
-            ("total_N", o["total_N"] > 0, "must be > 0 [N]"),
-            ("strap_tension_N", o["strap_tension_N"] > 0, "must be > 0 [N]"),
-            ("friction", 0 <= o["friction"] <= 2, "must be in [0, 2]"),
-            ("liner_gap_m", 0 <= o["liner_gap_m"] <= 0.03, "must be in [0, 0.03] m"),
-            ("opening_deg", 0 < o["opening_deg"] < 120, "must be in (0, 120) deg"),
-            ("penalty_pa_per_m", o["penalty_pa_per_m"] > 0, "must be > 0 [Pa/m]"),
-            ("penalty_depth_m", o["penalty_depth_m"] > 0, "must be > 0 [m]"),
-            ("stick_penalty_pa_per_m", o["stick_penalty_pa_per_m"] > 0, "must be > 0 [Pa/m]"),
-            ("stick_floor_m", 0 <= o["stick_floor_m"] <= 1e-3, "must be in [0, 1e-3] m"),
-            ("hinge_stiffness_N_per_m", o["hinge_stiffness_N_per_m"] > 0, "must be > 0 [N/m]"),
-            ("positioning_stiffness_N_per_m", o["positioning_stiffness_N_per_m"] > 0, "must be > 0 [N/m]"),
-            ("grid_dy_m", 0.002 <= o["grid_dy_m"] <= 0.05, "must be in [0.002, 0.05] m"),
-            ("grid_nphi", isinstance(o["grid_nphi"], int) and 24 <= o["grid_nphi"] <= 720, "must be an integer in [24, 720]"),
-        ]
-        for key, ok, why in checks:
-            if not ok:
-                raise ValueError(f"contact_brace: {key} = {o[key]!r} {why}")
+    def configure(self, **o):
         if o["total_N"] > PUBLISHED_MAX_N:
             log.warning("contact_brace: total_N = %g N is above the published range of brace forces: Boston braces "
                         "measured 58 +- 18 N in all (Chase et al. 1989, Spine 14:636), and the modelling study this "
                         "tool follows cites 100-600 N", o["total_N"])
-        if o["friction_law"] not in FRICTION_LAWS:
-            raise ValueError(f"contact_brace: friction_law = {o['friction_law']!r}; valid: "
-                             + ", ".join(repr(v) for v in FRICTION_LAWS))
-        if o["adjust"] not in ("strap_tension", "none"):
-            raise ValueError(f"contact_brace: adjust = {o['adjust']!r}; valid: 'strap_tension', 'none'")
-        if o["side"] not in ("auto", "left", "right"):
-            raise ValueError(f"contact_brace: side = {o['side']!r}; valid: 'auto', 'left', 'right'")
-        if o["apex"] and o["apex"] not in VERTEBRAE:
-            raise ValueError(f"contact_brace: apex = {o['apex']!r}; give T1..L5 or '' for the main curve's apex")
-        if o["mesh_units"] not in BRACE_UNITS:
-            raise ValueError(f"contact_brace: mesh_units = {o['mesh_units']!r}; valid: "
-                             + ", ".join(repr(u) for u in BRACE_UNITS))
         tl = o["trim_levels"]
-        if len(tl) != 2 or not -2.0 <= tl[0] < tl[1] <= 22.0:
+        if not tl[0] < tl[1]:
             raise ValueError(f"contact_brace: trim_levels = {list(tl)} must be [top, bottom] vertebral levels "
                              "(1 = T1 ... 17 = L5, 18.5 about the pelvis) with top < bottom")
-        for k in ("main", "upper", "lower"):
-            sz = o[f"{k}_size_m"]
-            if len(sz) != 2 or min(sz) <= 0:
-                raise ValueError(f"contact_brace: {k}_size_m = {list(sz)} must be [height, width] > 0 in metres")
-            if not 0 <= o[f"{k}_depth_m"] <= 0.08:
-                raise ValueError(f"contact_brace: {k}_depth_m = {o[k + '_depth_m']} must be in [0, 0.08] m")
-        if len(o["strap_levels"]) < 1:
-            raise ValueError("contact_brace: strap_levels must name at least one strap level")
         self.o = o
 
     def design(self, context: LoadContext) -> tuple[list[Pad], dict]:

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from exutorso.contracts import Configurable, Option
 from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 
 
@@ -54,15 +55,23 @@ def read_force_field(path: Path, units: str = "m") -> tuple[np.ndarray, np.ndarr
     return pts * scale, frc
 
 
-class ForceFile(LinearInParameters):
+class ForceFile(LinearInParameters, Configurable):
+    """A nodal force field read from a file (.npz or .csv), each force on the nearest skin node."""
+
+    kind = "load"
     name = "force_file"
     version = "0.1.0"
-    parameters = {"scale": {"unit": "-", "default": 1.0, "range": [0.0, 1e3],
-                            "description": "magnitude ratio of the field (every force times scale)"}}
+    options = {
+        "path": Option("", "the force field file (.npz with points and forces, or .csv with the header "
+                       "x,y,z,fx,fy,fz), relative to the case file; required"),
+        "units": Option("m", "length unit of the file's points", choices=("m", "mm")),
+        "max_distance_m": Option(0.005, "largest distance of a point from the skin node it goes to", unit="m"),
+        "scale": Option(1.0, "magnitude ratio of the field (every force times scale)", unit="-"),
+    }
+    parameters = {"scale": options["scale"].parameter(range=(0.0, 1e3))}
     parameter_attributes = {"scale": "scale"}
-    options = {"path": "", "units": "m", "max_distance_m": 0.005, "scale": 1.0}
 
-    def __init__(self, path="", units="m", max_distance_m=0.005, scale=1.0):
+    def configure(self, path, units, max_distance_m, scale):
         if not path:
             raise ValueError("force_file: give the option 'path' (an .npz or .csv force field)")
         self.path, self.units, self.max_d, self.scale = path, units, float(max_distance_m), float(scale)

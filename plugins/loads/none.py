@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
+from exutorso.contracts import Configurable
 from exutorso.mechanics.loads import LoadContext, Loads
 
 
-class NoLoad:
+class NoLoad(Configurable):
+    kind = "load"
     name = "none"
     version = "0.1.0"
     options: dict = {}
     parameters: dict = {}
-
-    def __init__(self, **options):
-        pass
 
     def build(self, context: LoadContext) -> Loads:
         return Loads(info={"pads": []})

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from exutorso.contracts import Configurable, Option
 from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
 from exutorso.geometry.subject import VERTEBRAE
@@ -61,57 +62,60 @@ from .contact_brace import main_curve
 COUNTER_LEVELS = (1.0, 18.0)
 
 
-class SkinThreePointBrace(LinearInParameters):
+def _size(pad: str, default: list[float]) -> Option:
+    return Option(default, f"{pad} pad size [height, width]", unit="m", length=2, range=(0.0, None), bounds="()")
+
+
+def _level(pad: str) -> Option:
+    return Option(0.0, f"vertebral level of the {pad} pad (1 = T1, 17 = L5, about 18.5 the pelvis): 0 places it "
+                  f"from the main curve's {pad} end vertebra, else a level in [0.5, 20]", unit="level")
+
+
+def _offset(pad: str, default: float) -> Option:
+    return Option(default, f"with {pad}_level = 0: the {pad} pad's level relative to the main curve's {pad} end "
+                  "vertebra (positive: caudal; kept in levels [1, 18])", unit="level", range=(-8.0, 8.0))
+
+
+def _angle(pad: str, side: str) -> Option:
+    return Option(0.0, f"{pad} pad ({side} side) turned from lateral towards posterior", unit="deg")
+
+
+class SkinThreePointBrace(LinearInParameters, Configurable):
+    kind = "load"
     name = "three_point_brace"
     version = "0.2.0"
-    parameters = {"total_N": {"unit": "N", "default": 250.0, "range": [0.0, 1e4],
-                              "description": "total brace force, the sum of the pad resultants"}}
-    parameter_attributes = {"total_N": "total"}
     options = {
-        "total_N": 250.0,
-        "ratio": [2.0, 1.0, 1.0],
-        "apex": "",
-        "side": "auto",
-        "main_offset": 0.0,
-        "main_angle_deg": 0.0,
-        "main_size_m": [0.10, 0.12],
-        "upper_level": 0.0,
-        "upper_offset": -2.0,
-        "upper_angle_deg": 0.0,
-        "upper_size_m": [0.08, 0.10],
-        "lower_level": 0.0,
-        "lower_offset": 3.0,
-        "lower_angle_deg": 0.0,
-        "lower_size_m": [0.10, 0.12],
-        "balance": "lateral",
+        "total_N": Option(250.0, "total brace force, the sum of the pad resultants", unit="N", range=(0.0, None)),
+        "ratio": Option([2.0, 1.0, 1.0], "pad resultants main : upper : lower (with balance = 'lateral' only "
+                        "upper : lower is kept)", unit="-", length=3, range=(0.0, None), bounds="()"),
+        "apex": Option("", "vertebra of the main pad ('': the main curve's apex)", choices=("",) + tuple(VERTEBRAE)),
+        "side": Option("auto", "convex side of the main curve, where the main pad pushes ('auto': the main "
+                       "curve's)", choices=("auto", "left", "right")),
+        "main_offset": Option(0.0, "main pad's level relative to the apex (positive: caudal)", unit="level"),
+        "main_angle_deg": _angle("main", "convex"),
+        "main_size_m": _size("main", [0.10, 0.12]),
+        "upper_level": _level("upper"),
+        "upper_offset": _offset("upper", -2.0),
+        "upper_angle_deg": _angle("upper", "concave"),
+        "upper_size_m": _size("upper", [0.08, 0.10]),
+        "lower_level": _level("lower"),
+        "lower_offset": _offset("lower", 3.0),
+        "lower_angle_deg": _angle("lower", "concave"),
+        "lower_size_m": _size("lower", [0.10, 0.12]),
+        "balance": Option("lateral", "'lateral': the main pad's share makes the brace's lateral resultant vanish; "
+                          "'none': the shares of ratio", choices=("lateral", "none")),
     }
+    parameters = {"total_N": options["total_N"].parameter(range=(0.0, 1e4))}
+    parameter_attributes = {"total_N": "total"}
 
-    def __init__(self, total_N=250.0, ratio=(2.0, 1.0, 1.0), apex="", side="auto", main_offset=0.0,
-                 main_angle_deg=0.0, main_size_m=(0.10, 0.12), upper_level=0.0, upper_offset=-2.0,
-                 upper_angle_deg=0.0, upper_size_m=(0.08, 0.10), lower_level=0.0, lower_offset=3.0,
-                 lower_angle_deg=0.0, lower_size_m=(0.10, 0.12), balance="lateral"):
-        if total_N < 0:
-            raise ValueError(f"three_point_brace: total_N = {total_N} must be >= 0")
+    def configure(self, total_N, ratio, apex, side, main_offset, main_angle_deg, main_size_m, upper_level,
+                  upper_offset, upper_angle_deg, upper_size_m, lower_level, lower_offset, lower_angle_deg,
+                  lower_size_m, balance):
         ratio = np.asarray(ratio, dtype=float)
-        if ratio.shape != (3,) or np.any(ratio <= 0):
-            raise ValueError(f"three_point_brace: ratio = {list(ratio)} must be three positive numbers")
-        if side not in ("auto", "left", "right"):
-            raise ValueError(f"three_point_brace: side = {side!r}; valid: 'auto', 'left', 'right'")
-        if apex and apex not in VERTEBRAE:
-            raise ValueError(f"three_point_brace: apex = {apex!r} is not a vertebra; valid: "
-                             f"{', '.join(VERTEBRAE)}, or '' for the main curve's apex")
-        if balance not in ("lateral", "none"):
-            raise ValueError(f"three_point_brace: balance = {balance!r}; valid: 'lateral', 'none'")
-        for nm, sz in (("main_size_m", main_size_m), ("upper_size_m", upper_size_m), ("lower_size_m", lower_size_m)):
-            if len(sz) != 2 or min(sz) <= 0:
-                raise ValueError(f"three_point_brace: {nm} = {list(sz)} must be [height, width] > 0 in metres")
         for nm, lv in (("upper_level", upper_level), ("lower_level", lower_level)):
             if not (lv == 0.0 or 0.5 <= lv <= 20.0):
                 raise ValueError(f"three_point_brace: {nm} = {lv} must be a vertebral level in [0.5, 20] "
                                  "(1 = T1, 17 = L5, about 18.5 the pelvis), or 0 to place it from the main curve")
-        for nm, off in (("upper_offset", upper_offset), ("lower_offset", lower_offset)):
-            if not -8.0 <= off <= 8.0:
-                raise ValueError(f"three_point_brace: {nm} = {off} must be in [-8, 8] vertebral levels")
         self.counter = {"upper": (float(upper_level), float(upper_offset)),
                         "lower": (float(lower_level), float(lower_offset))}
         self.total, self.ratio, self.apex, self.side, self.balance = float(total_N), ratio, apex, side, balance

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from exutorso.contracts import Configurable, Option
 from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
 
@@ -110,24 +111,31 @@ def _contact_field(src, path):
                                                                           "strap_tension_N", "peak_pressure_kPa")}
 
 
-class TransferredField(LinearInParameters):
+class TransferredField(LinearInParameters, Configurable):
+    """A brace force field carried from another case's skin through the anatomical correspondence."""
+
+    kind = "load"
     name = "transfer"
     version = "0.2.0"
-    options = {"source_case": "", "source_overrides": [], "k": 4, "radius_m": 0.1, "scale": 1.0,
-               "directions": "global"}
-    parameters = {"scale": {"unit": "-", "default": 1.0, "range": [0.0, 1e3],
-                            "description": "magnitude ratio of the carried field (every force times scale)"}}
+    options = {
+        "source_case": Option("", "the case file whose skin forces are carried over, relative to this case file; "
+                              "required"),
+        "source_overrides": Option([], "overrides of the source case, e.g. [\"tissue.n_tets=5000\"]", item=str),
+        "k": Option(4, "target skin nodes each source force is split over (inverse-distance weights)",
+                    range=(1, None)),
+        "radius_m": Option(0.1, "radius R of the embedding (level h, R cos(angle), R sin(angle)) of the skin "
+                           "correspondence", unit="m", range=(0.0, None), bounds="()"),
+        "scale": Option(1.0, "magnitude ratio of the carried field (every force times scale)", unit="-",
+                        range=(0.0, 1e3)),
+        "directions": Option("global", "how a force's direction is carried: 'global' keeps it, 'skin_frame' carries "
+                             "it in the skin's local frame", choices=DIRECTIONS),
+    }
+    parameters = {"scale": options["scale"].parameter()}
     parameter_attributes = {"scale": "scale"}
 
-    def __init__(self, source_case="", source_overrides=(), k=4, radius_m=0.1, scale=1.0, directions="global"):
+    def configure(self, source_case, source_overrides, k, radius_m, scale, directions):
         if not source_case:
             raise ValueError("transfer: give 'source_case', the case file whose skin forces are carried over")
-        if k < 1 or radius_m <= 0:
-            raise ValueError("transfer: k must be >= 1 and radius_m > 0")
-        if not 0.0 <= scale <= 1e3:
-            raise ValueError(f"transfer: scale = {scale} must be in [0, 1000]")
-        if directions not in DIRECTIONS:
-            raise ValueError(f"transfer: directions = {directions!r} is not one of {', '.join(DIRECTIONS)}")
         self.directions = directions
         self.source, self.k, self.radius = source_case, int(k), float(radius_m)
         self.source_overrides = [str(o) for o in source_overrides]

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from exutorso.contracts import LAME_PARAMETERS
+from exutorso.contracts import LAME_PARAMETERS, Configurable
 
 
 def _det_inv(F: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray]:
@@ -78,25 +78,18 @@ def check_jacobian(J: np.ndarray, who: str) -> None:
         )
 
 
-class NeoHookean:
+class NeoHookean(Configurable):
     """Compressible Neo-Hookean material, ``Psi = mu/2 (I1-3) - mu ln J + lam/2 ln^2 J``.
 
     No options. ``mu``, ``lam`` are Lame constants [Pa] (docs/theory.md:
     ``mu = 10.714 kPa``, ``lam = 42.857 kPa``).
     """
 
+    kind = "material"
     name = "neo_hookean"
     version = "0.2.0"
     options: dict = {}
     parameters = LAME_PARAMETERS
-
-    def __init__(self, **options):
-        unknown = sorted(set(options) - set(self.options))
-        if unknown:
-            raise ValueError(
-                f"material {self.name!r}: unknown option(s) {unknown}; valid options: "
-                f"{sorted(self.options) or 'none'}"
-            )
 
     def energy_density(self, F: np.ndarray, mu: float, lam: float) -> np.ndarray:
         """``(...)`` strain energy per reference volume [J/m^3] of ``F : (..., 3, 3)``."""

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from exutorso.contracts import LAME_PARAMETERS
+from exutorso.contracts import LAME_PARAMETERS, Configurable
 
 from exutorso_plugins.materials.neo_hookean import check_jacobian
 
@@ -55,24 +55,17 @@ def _green(F: np.ndarray) -> np.ndarray:
     return 0.5 * (np.swapaxes(F, -1, -2) @ F - np.eye(3))
 
 
-class StVenantKirchhoff:
+class StVenantKirchhoff(Configurable):
     """St. Venant-Kirchhoff material, ``Psi = mu tr(E^2) + lam/2 (tr E)^2``.
 
     No options. ``mu``, ``lam`` are Lame constants [Pa].
     """
 
+    kind = "material"
     name = "st_venant_kirchhoff"
     version = "0.1.0"
     options: dict = {}
     parameters = LAME_PARAMETERS
-
-    def __init__(self, **options):
-        unknown = sorted(set(options) - set(self.options))
-        if unknown:
-            raise ValueError(
-                f"material {self.name!r}: unknown option(s) {unknown}; valid options: "
-                f"{sorted(self.options) or 'none'}"
-            )
 
     def energy_density(self, F: np.ndarray, mu: float, lam: float) -> np.ndarray:
         """``(...)`` strain energy per reference volume [J/m^3] of ``F : (..., 3, 3)``."""

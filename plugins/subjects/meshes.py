@@ -41,6 +41,7 @@ from typing import Any, ClassVar
 import numpy as np
 import trimesh
 
+from exutorso.contracts import Configurable, Option
 from exutorso.geometry.subject import RIBS, VERTEBRAE, Bone, Subject
 
 BONE_NAMES = tuple(VERTEBRAE) + ("pelvis", "sternum") + tuple(RIBS)
@@ -93,19 +94,22 @@ def _obb_axes(mesh: trimesh.Trimesh) -> np.ndarray:
     return T[:3, :3]
 
 
-class MeshSubject:
+class MeshSubject(Configurable):
+    """The user's own bone meshes plus a small landmark file."""
+
+    kind: ClassVar[str] = "subject"
     name: ClassVar[str] = "meshes"
     version: ClassVar[str] = "0.1.0"
-    options: ClassVar[dict[str, Any]] = {"landmarks": ""}
+    options: ClassVar[dict[str, Option]] = {
+        "landmarks": Option("", "the landmark file (TOML: units, the bone meshes, optional endplate normals), "
+                            "relative to the case file; required"),
+    }
     #: none: the geometry is the mesh files (a study varies subjects by giving other files)
     parameters: ClassVar[dict[str, dict]] = {}
 
-    def __init__(self, **options: Any) -> None:
-        unknown = sorted(set(options) - set(self.options))
-        if unknown:
-            raise ValueError(f"meshes subject: unknown option(s) {unknown}; valid: {sorted(self.options)}")
-        lm = options.get("landmarks", "")
-        if not isinstance(lm, str) or not lm:
+    def configure(self, landmarks: str) -> None:
+        lm = landmarks
+        if not lm:
             raise ValueError("meshes subject: option 'landmarks' must name a landmark TOML file (see the "
                              "exutorso_plugins.subjects.meshes docstring for the format)")
         self.landmarks = lm

@@ -14,13 +14,15 @@ the variant plus per-bone lines.
 
 from __future__ import annotations
 
+from exutorso.contracts import Configurable
+
 PAPER = {
     "T1": {"translation": ["x", "z"], "rotation": []},
     "pelvis": {"translation": ["x", "y", "z"], "rotation": ["y", "z"]},
 }
 
 
-class TableSupports:
+class TableSupports(Configurable):
     """Base class: a fixed per-bone table (class attribute ``table``)."""
 
     kind = "support"
@@ -28,9 +30,6 @@ class TableSupports:
     #: none: a support set is a set of kinematic constraints (exutorso.contracts.SupportSet)
     parameters: dict = {}
     table: dict[str, dict[str, list[str]]] = {}
-
-    def __init__(self, **options):
-        pass
 
     def fixed(self, bone_names: list[str]) -> dict[str, dict[str, list[str]]]:
         missing = [b for b in self.table if b not in bone_names]

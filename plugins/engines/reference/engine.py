@@ -27,6 +27,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from exutorso.contracts import Configurable, Option
 from exutorso.solve.equilibrium import Equilibrium, SolveSettings
 from exutorso.mechanics.tissue import InvertedElementError
 from exutorso.solve import linalg, newton
@@ -102,33 +103,26 @@ class ReferenceProblem(newton.StaticProblem):
         return self.sysm.rest_state()
 
 
-class ReferenceEngine:
-    """Independent static solver (module docstring). Options: ``line_search`` (bool),
-    ``linear_solver`` in ``{"splu", "spsolve", "dense"}``."""
+class ReferenceEngine(Configurable):
+    """An independent Lie-group Newton solver of the same equilibrium, without Exudyn (an engine comparison)."""
 
+    kind = "engine"
     name = "reference"
     version = "0.4.0"
     #: ``SolveSettings.q0`` (a warm start in this engine's reported coordinates) is honoured
     warm_start = True
     #: a contact brace's force target is solved in the Newton system (``contact.target_N``)
     force_target = True
-    options = {"line_search": True, "linear_solver": "splu"}
+    options = {
+        "line_search": Option(True, "backtracking line search on the potential (false: full Newton steps)"),
+        "linear_solver": Option("splu", "SciPy solve of the Newton steps: a sparse LU, spsolve, or dense",
+                                choices=("splu", "spsolve", "dense")),
+    }
     parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
-    _SOLVERS = ("splu", "spsolve", "dense")
 
-    def __init__(self, **options):
-        unknown = set(options) - set(self.options)
-        if unknown:
-            raise ValueError(f"reference engine: unknown option(s) {sorted(unknown)}; valid: {sorted(self.options)}")
-        opts = {**self.options, **options}
-        if not isinstance(opts["line_search"], bool):
-            raise ValueError(f"reference engine: line_search must be a bool, got {opts['line_search']!r}")
-        if opts["linear_solver"] not in self._SOLVERS:
-            raise ValueError(
-                f"reference engine: linear_solver {opts['linear_solver']!r}; valid: {list(self._SOLVERS)}"
-            )
-        self.line_search = opts["line_search"]
-        self.linear_solver = opts["linear_solver"]
+    def configure(self, line_search, linear_solver):
+        self.line_search = line_search
+        self.linear_solver = linear_solver
 
     def build(self, model) -> ReferenceSystem:
         return ReferenceSystem(model)
