@@ -98,12 +98,12 @@ def test_resolve_refuses_what_it_cannot_change_warm(brace_run):
         et.resolve(brace_run, {"tissue.n_tets": 3000})
     from exutorso.registry import PluginOptionError
 
-    with pytest.raises(PluginOptionError, match=r"friction = 5.0 must be in \[0, 2\]"):
+    with pytest.raises(PluginOptionError, match=r"load.options.friction = 5.0 must be a number in \[0, 2\]"):
         et.resolve(brace_run, {"load.options.friction": 5.0})
 
 
 def test_a_target_above_the_published_range_is_warned_about(caplog):
-    with caplog.at_level(logging.WARNING, logger="plugins.loads.contact_brace"):
+    with caplog.at_level(logging.WARNING, logger="exutorso_plugins.loads.contact_brace"):
         et.build(et.load_case(CASES / "scoliosis.toml", overrides=COARSE + ["load.options.total_N=700.0"]))
     assert "above the published range" in caplog.text and "Chase et al. 1989" in caplog.text
     assert "100-600 N" in caplog.text

@@ -23,7 +23,7 @@ Sensitivities (linear in the parameters)::
 The energy itself is finite for any ``F``, but St. Venant-Kirchhoff is known to
 lose stability under strong compression and to resist inversion only weakly; an
 inverted tissue element is a modelling failure, not a state. For the same contract
-as :mod:`plugins.materials.neo_hookean`, every method raises :class:`ValueError`
+as :mod:`exutorso_plugins.materials.neo_hookean`, every method raises :class:`ValueError`
 (number of offending deformation gradients, smallest ``J``) when ``J = det F <= 0``.
 """
 
@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from exutorso.contracts import LAME_PARAMETERS
+from exutorso.contracts import LAME_PARAMETERS, Configurable
 
-from plugins.materials.neo_hookean import check_jacobian
+from exutorso_plugins.materials.neo_hookean import check_jacobian
 
 
 def _checked(F: np.ndarray, who: str) -> np.ndarray:
@@ -55,24 +55,17 @@ def _green(F: np.ndarray) -> np.ndarray:
     return 0.5 * (np.swapaxes(F, -1, -2) @ F - np.eye(3))
 
 
-class StVenantKirchhoff:
+class StVenantKirchhoff(Configurable):
     """St. Venant-Kirchhoff material, ``Psi = mu tr(E^2) + lam/2 (tr E)^2``.
 
     No options. ``mu``, ``lam`` are Lame constants [Pa].
     """
 
+    kind = "material"
     name = "st_venant_kirchhoff"
     version = "0.1.0"
     options: dict = {}
     parameters = LAME_PARAMETERS
-
-    def __init__(self, **options):
-        unknown = sorted(set(options) - set(self.options))
-        if unknown:
-            raise ValueError(
-                f"material {self.name!r}: unknown option(s) {unknown}; valid options: "
-                f"{sorted(self.options) or 'none'}"
-            )
 
     def energy_density(self, F: np.ndarray, mu: float, lam: float) -> np.ndarray:
         """``(...)`` strain energy per reference volume [J/m^3] of ``F : (..., 3, 3)``."""
