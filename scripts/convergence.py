@@ -29,22 +29,38 @@ machine, e.g. quadratic tets above 50k, which need more than 24 GiB each):
     .venv/bin/python scripts/convergence.py cases/scoliosis.toml --sizes 20000 40000 80000 --seeds 3 \\
         --scheduler tcp://SCHEDULER:8786 --out runs/convergence_cluster --set sensitivity.enabled=false
 
-Writes DIR/convergence.csv, DIR/convergence.json and (with --keep-runs) each mesh's run
-directory DIR/runs/n<N>; prints the table. With --keep-runs --reuse a mesh already solved
-for the same resolved case in DIR/runs is read back (to add a finer mesh to a study).
+The script is a study of [plan] kind = "convergence" run by the studies runner
+(exutorso.run_study; the same study as a file: exutorso study studies/convergence.toml
+--out DIR). It writes DIR/convergence.csv and DIR/convergence.json, the runner's
+DIR/table.parquet, DIR/study.json and one record per mesh in DIR/runs/, and prints the
+table. What the runner changed in the options:
+
+* --jobs J: J worker processes of a Dask LocalCluster on this machine (with
+  --nested too); each has its share of the cores for the linear solver.
+* --scheduler ADDRESS: also with --nested (the default mesh first, then the levels).
+* --keep-runs: each mesh's run directory is DIR/runs/<run id>/ (it was DIR/runs/n<N>),
+  beside the mesh's record DIR/runs/<run id>.json.
+* --reuse: accepted, and now always on, with or without --keep-runs: a re-run into the
+  same DIR reads back every mesh already solved there for the same resolved case (the
+  runner's resume, by run id; a run is named by its mesh, so a study with one more size
+  reuses the others). A mesh that failed is solved again. To solve everything afresh,
+  give a new DIR.
+* the progress of each mesh is printed when the study ends (a progress bar on a
+  terminal while it runs).
 
 A mesh whose mesher or equilibrium fails is left out (its row says why, convergence.json
 lists it under failed_meshes) and the study goes on with the others; the exit status is
-then 1 (0: every mesh gave a result; 2: bad input).
+then 1 (0: every mesh gave a result; 2: bad input, or no Dask scheduler at ADDRESS).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import exutorso as et
-from exutorso.study.convergence import convergence_study, format_table, write_study
+from exutorso.study.convergence import MeshRun, progress_line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                         "with the default mesh's bone samples")
     ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2], metavar="K",
                     help="refinement levels of the nested sequence (default 0 1 2; each level 8x the tets)")
-    ap.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    ap.add_argument("--out", required=True, metavar="DIR", help="output folder (a re-run into it resumes)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="case override (as for exutorso run), repeatable")
     ap.add_argument("--realisations", type=int, default=1, metavar="K",
@@ -69,33 +85,51 @@ def main(argv: list[str] | None = None) -> int:
                          "with the uncertainty of the limit and the probability that the default mesh is within "
                          "the target (default 1)")
     ap.add_argument("--jobs", type=int, default=1, metavar="J",
-                    help="with --sizes: solve J meshes at once, in separate processes (default 1)")
+                    help="solve J meshes at once, in J worker processes on this machine (default 1)")
     ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="with --sizes: run every mesh as a task on the Dask cluster at ADDRESS (e.g. "
-                         "tcp://10.0.0.5:8786) instead of on this machine; its workers need exutorso installed "
-                         "and, with --keep-runs, the output folder on a shared file system")
-    ap.add_argument("--keep-runs", action="store_true", help="also write each mesh's run directory")
+                    help="run every mesh as a task on the Dask cluster at ADDRESS (e.g. tcp://10.0.0.5:8786) "
+                         "instead of on this machine; its workers need exutorso installed and the output folder "
+                         "on a shared file system")
+    ap.add_argument("--keep-runs", action="store_true",
+                    help="also write each mesh's run directory (DIR/runs/<run id>/)")
     ap.add_argument("--reuse", action="store_true",
-                    help="with --keep-runs: read back a mesh whose run directory holds the same resolved case")
+                    help="accepted for older command lines: a re-run into the same DIR always reads back the "
+                         "meshes solved there for the same resolved case")
     args = ap.parse_args(argv)
+    if args.jobs < 1:
+        print(f"convergence: --jobs {args.jobs} must be an integer >= 1", file=sys.stderr)
+        return 2
+    if args.scheduler is not None and args.jobs > 1:
+        print("convergence: give --jobs (worker processes on this machine) or --scheduler (a Dask cluster), "
+              "not both", file=sys.stderr)
+        return 2
+    if args.scheduler is not None and not args.scheduler:
+        print("convergence: --scheduler needs a Dask scheduler address (e.g. tcp://10.0.0.5:8786)", file=sys.stderr)
+        return 2
+    plan: dict = {"kind": "convergence", "realisations": args.realisations, "seeds": args.seeds,
+                  "keep_runs": args.keep_runs}
+    if args.sizes is not None:
+        plan["sizes"] = args.sizes
+    else:
+        plan.update(nested=args.nested, levels=args.levels)
+    study = {"name": "convergence", "base": str(Path(args.case).resolve()), "set": list(args.set),
+             "n_workers": args.jobs, "scheduler": args.scheduler or "", "plan": plan}
     try:
-        case = et.load_case(args.case, overrides=args.set)
-        if args.reuse and not args.keep_runs:
-            raise ValueError("--reuse needs --keep-runs (the run directories are what is reused)")
-        study = convergence_study(case, args.sizes, nested=args.nested, levels=args.levels, out_dir=args.out if args.keep_runs else None,
-                                  progress=lambda m: print(m, flush=True), reuse=args.reuse,
-                                  realisations=args.realisations, seeds=args.seeds, jobs=args.jobs,
-                                  scheduler=args.scheduler)
-    except (et.CaseError, ValueError, RuntimeError) as exc:
+        res = et.run_study(study, args.out, retry_failed=True)
+    except (et.CaseError, ValueError, RuntimeError, OSError) as exc:
         print(f"convergence: {exc}", file=sys.stderr)
         return 2
-    csv_path, json_path = write_study(study, args.out)
+    for rec in res.records:
+        read_from = res.out_dir / "runs" / f"{rec['id']}.json" if rec["id"] in res.reused else None
+        print(progress_line(MeshRun.from_record(rec), read_from), flush=True)
+    ana = res.analysis
     print()
-    print(format_table(study))
-    print(f"\nwrote {csv_path} and {json_path}")
-    if study.failed:  # the table stands on the other meshes; the exit status says it is incomplete
-        print(f"convergence: {len(study.failed)} mesh(es) failed and are left out: "
-              + "; ".join(f"{r.key}: {r.failure[:300]}" for r in study.failed), file=sys.stderr)
+    print("\n".join(ana["lines"]))
+    print(f"\nwrote {res.out_dir / 'convergence.csv'} and {res.out_dir / 'convergence.json'}")
+    failed = ana["failed_meshes"]
+    if failed:  # the table stands on the other meshes; the exit status says it is incomplete
+        print(f"convergence: {len(failed)} mesh(es) failed and are left out: "
+              + "; ".join(f"{f['mesh']}: {f['failure'][:300]}" for f in failed), file=sys.stderr)
         return 1
     return 0
 

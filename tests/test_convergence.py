@@ -1,10 +1,14 @@
-"""Mesh convergence study: the order/Richardson arithmetic on manufactured sequences and
-scripts/convergence.py end to end on a tiny mesh sequence of the scoliosis case."""
+"""Mesh convergence study: the order/Richardson arithmetic on manufactured sequences, the
+study's plan (its meshes, the nested sequence's two phases, the errors that name the
+key) and scripts/convergence.py end to end through the studies runner on a tiny mesh
+sequence of the pad case."""
 
 from __future__ import annotations
 
 import csv
 import json
+import os
+import re
 import runpy
 import sys
 from pathlib import Path
@@ -58,6 +62,16 @@ def test_richardson_input_errors():
         richardson([1.0, 0.0, 2.0], [1.0, 2.0, 3.0])
 
 
+@pytest.fixture(scope="module")
+def cluster():
+    """Two worker processes for the scripts' studies (--scheduler; the studies with --jobs
+    and without either start a LocalCluster of their own, as on the command line)."""
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as c:
+        yield c
+
+
 def _script(args, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["convergence.py", *args])
     with pytest.raises(SystemExit) as exc:
@@ -65,27 +79,35 @@ def _script(args, monkeypatch):
     return exc.value.code
 
 
-def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
+def test_script_end_to_end_tiny_meshes(cluster, tmp_path, monkeypatch, capsys):
     out = tmp_path / "conv"
     args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
-            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--keep-runs"]
+            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--keep-runs",
+            "--scheduler", cluster.scheduler_address]
     code = _script(args, monkeypatch)
     assert code == 0
     text = capsys.readouterr().out
-    assert (out / "runs" / "n4500" / "result.json").is_file()
+    assert len(list(out.glob("runs/mesh-n*-*/result.json"))) == 3  # --keep-runs: beside each record
+    assert len(list(out.glob("runs/mesh-n4500-*/result.json"))) == 1
     first = (out / "convergence.csv").read_text()
-    # --reuse reads the three meshes back (nothing solved again) and gives the same table
+    # a re-run (--reuse, as the runner's resume) reads the three meshes back (nothing solved
+    # again) and gives the same table
     assert _script(args + ["--reuse"], monkeypatch) == 0
     assert capsys.readouterr().out.count("read from") == 3
     assert (out / "convergence.csv").read_text() == first
-    # a run directory of another case (here another load) is not reused
-    from exutorso.case import dumps_toml
-    from exutorso.study.convergence import _mesh_record
-    other = et.load_case(ROOT / "cases" / "scoliosis_pads.toml", overrides=[
-        "sensitivity.enabled=false", "tissue.n_tets=4500", "load.options.total_N=200.0"])
-    same = other.with_overrides({"load.options.total_N": 250.0})
-    assert _mesh_record(out / "runs" / "n4500", dumps_toml(other.data)) is None
-    assert _mesh_record(out / "runs" / "n4500", dumps_toml(same.data)) is not None
+    # a run is reused by its id, the resolved case of its mesh: a study of another case (here
+    # another load) reuses none of the runs, the same case with its load written out all of them
+    from exutorso.study import study_from_dict
+    from exutorso.study.plans import tasks
+
+    def ids(load_N):
+        st = study_from_dict({"base": args[0], "set": ["sensitivity.enabled=false", "tissue.n_tets=3000",
+                                                         f"load.options.total_N={load_N}"],
+                              "plan": {"kind": "convergence", "sizes": [2000, 3000, 4500]}})
+        return {t["id"] for t in tasks(st)}
+
+    stored = {p.stem for p in (out / "runs").glob("*.json")}
+    assert len(stored) == 3 and ids(200.0).isdisjoint(stored) and ids(250.0) == stored
     assert "max_vertebra_displacement_mm" in text and "cobb_loaded_deg" in text
     rows = list(csv.DictReader((out / "convergence.csv").read_text().splitlines()))
     assert [int(r["n_tets_requested"]) for r in rows] == [2000, 3000, 4500]
@@ -105,6 +127,110 @@ def test_script_end_to_end_tiny_meshes(tmp_path, monkeypatch, capsys):
             assert a["default_within_target"] in (True, False)
     disp = [float(r["max_vertebra_displacement_mm"]) for r in rows]
     assert all(d > 0 for d in disp)
+    # the study's own files: the runner's table and summary, whose analysis is the table
+    # (exutorso study prints its lines: the table the script printed)
+    from exutorso.study import read_table
+    from exutorso.study.analysis import summary_lines
+
+    tab = read_table(out)
+    assert list(tab["mesh"]) == ["2000", "3000", "4500"] and list(tab["n_tets"]) == [int(r["n_tets"]) for r in rows]
+    summary = json.loads((out / "study.json").read_text())
+    assert summary["analysis"]["kind"] == "convergence" and summary["study"]["plan"]["sizes"] == [2000, 3000, 4500]
+    assert "\n".join(summary_lines(summary["analysis"])) in text
+    assert {k: summary["analysis"][k] for k in data} == data
+
+
+def _plan(plan, *set_):
+    from exutorso.study import study_from_dict
+
+    return study_from_dict({"base": str(ROOT / "cases" / "scoliosis_pads.toml"),
+                            "set": ["sensitivity.enabled=false", "tissue.n_tets=3000", *set_],
+                            "plan": {"kind": "convergence", **plan}})
+
+
+def test_the_meshes_of_a_study_in_the_order_of_its_table():
+    """sizes: every size (with its seeds) and the default mesh among them by size, then the
+    default mesh's other realisations; each run named by its mesh and its case the base
+    case on that mesh."""
+    from exutorso.study.plans import needs_base, tasks
+
+    st = _plan({"sizes": [4500, 2000, 2000, 4000], "realisations": 3})
+    ts = tasks(st)
+    assert not needs_base(st)
+    assert [t["values"]["mesh"] for t in ts] == ["2000", "3000", "4000", "4500", "3000s1", "3000s2"]
+    assert [t["values"]["default"] for t in ts] == [False, True, False, False, False, False]
+    assert [t["values"]["sequence"] for t in ts] == [True, False, True, True, False, False]
+    assert [t["index"] for t in ts] == list(range(6)) and ts[4]["id"].startswith("mesh-n3000s1-")
+    assert [t["case"]["tissue"]["mesh_seed"] for t in ts] == [0, 0, 0, 0, 1, 2]
+    assert [t["case"]["tissue"]["n_tets"] for t in ts] == [2000, 3000, 4000, 4500, 3000, 3000]
+    assert all(t["case"]["tissue"]["refine"] == 0 and not t["keep_run"] for t in ts)
+    ens = tasks(_plan({"sizes": [2000, 3000, 4500], "seeds": 2}))
+    assert [(t["values"]["mesh"], t["values"]["default"]) for t in ens] == [
+        ("2000", False), ("2000s1", False), ("3000", True), ("3000s1", False), ("4500", False), ("4500s1", False)]
+    # one more size: the other runs keep their ids (a resumed study reuses them)
+    more = {t["id"] for t in tasks(_plan({"sizes": [2000, 3000, 4500, 6000]}))}
+    assert {t["id"] for t in tasks(_plan({"sizes": [2000, 3000, 4500]}))} < more
+
+
+def test_a_nested_sequence_takes_its_bone_spacing_from_the_default_mesh():
+    """nested: the default mesh (and its realisations) first; the levels, with the bone
+    sample spacing of the default mesh measured by its run, once its record is there; the
+    first phase's runs are the same runs in the whole study."""
+    from exutorso.geometry.mesh import edge_for_tets
+    from exutorso.study.plans import needs_base, tasks
+
+    st = _plan({"nested": 400, "levels": [2, 0, 1], "realisations": 2})
+    assert st.plan["levels"] == [0, 1, 2] and needs_base(st)
+    first = tasks(st)
+    assert [(t["index"], t["values"]["mesh"]) for t in first] == [(0, "3000"), (4, "3000s1")]
+    vol = 0.0213
+    ts = tasks(st, base_record={"status": "ok", "skin_volume_m3": vol})
+    assert [t["values"]["mesh"] for t in ts] == ["3000", "400", "400r1", "400r2", "3000s1"]
+    assert [t["id"] for t in first] == [ts[0]["id"], ts[4]["id"]]
+    spacing = edge_for_tets(vol, 3000)  # bone_sample_ratio 1 of the case
+    for t, k in zip(ts[1:4], (0, 1, 2)):
+        tissue = t["case"]["tissue"]
+        assert (tissue["n_tets"], tissue["refine"], tissue["bone_sample_ratio"]) == (400, k, 1.0)
+        assert tissue["bone_sample_spacing"] == pytest.approx(spacing, rel=1e-15)
+        assert t["values"]["sequence"] and not t["values"]["default"]
+    with pytest.raises(ValueError, match="set tissue.bone_sample_spacing"):
+        tasks(st, base_record={"status": "failed", "error": "MeshingError: repair (test)"})
+    # a spacing of the case's own: one phase, that spacing
+    fixed = _plan({"nested": 400}, "tissue.bone_sample_spacing=0.03")
+    assert not needs_base(fixed)
+    assert [t["case"]["tissue"]["bone_sample_spacing"] for t in tasks(fixed)] == [0.03] * 4
+
+
+@pytest.mark.parametrize("plan, set_, msg", [
+    ({"sizes": [2000, 3000, 4500], "nested": 400}, [], "plan.sizes (the tissue.n_tets of meshes generated afresh) "
+                                                       "or plan.nested"),
+    ({}, [], "give plan.sizes"),
+    ({"sizes": [2000, 3000, 3000]}, [], "plan.sizes = [2000, 3000, 3000]: give at least three distinct mesh sizes"),
+    ({"sizes": [50, 3000, 4500]}, [], "mesh sizes must be >= 100 tets"),
+    ({"sizes": [2000, 3000, 4500.0]}, [], "plan.sizes = [2000, 3000, 4500.0] must be a list of integers"),
+    ({"nested": 400, "levels": [0, 1]}, [], "plan.levels = [0, 1]: give at least three distinct refinement levels"),
+    ({"nested": 400, "levels": [0, 1, 5]}, [], "levels in 0-4"),
+    ({"nested": 50}, [], "plan.nested = 50: the nested base mesh needs >= 100 tets"),
+    ({"nested": 400, "seeds": 2}, [], "plan.seeds works with plan.sizes"),
+    ({"sizes": [2000, 3000, 4500], "seeds": 0}, [], "plan.seeds = 0 must be an integer >= 1"),
+    ({"sizes": [2000, 3000, 4500], "seeds": 2, "realisations": 2}, [], "would repeat them"),
+    ({"sizes": [2000, 3000, 4500], "jobs": 2}, [], "unknown key 'plan.jobs'"),
+    ({"sizes": [2000, 3000, 4500]}, ["tissue.refine=1"], "tissue.refine = 1: a convergence study sets"),
+    ({"sizes": [2000, 3000, 4500]}, ["tissue.enabled=false"], "tissue.enabled = false"),
+])
+def test_a_bad_convergence_plan_names_the_key(plan, set_, msg):
+    from exutorso.study import StudyError
+
+    with pytest.raises(StudyError, match=re.escape(msg)):
+        _plan(plan, *set_)
+
+
+def test_a_convergence_study_runs_whole_cases_not_contact_samples():
+    from exutorso.study import StudyError, study_from_dict
+
+    with pytest.raises(StudyError, match="contact = 'resolve' applies to parameter samples"):
+        study_from_dict({"base": str(ROOT / "cases" / "scoliosis_pads.toml"), "contact": "resolve",
+                         "plan": {"kind": "convergence", "sizes": [2000, 3000, 4500]}})
 
 
 def test_script_needs_three_sizes(tmp_path, monkeypatch, capsys):
@@ -114,12 +240,13 @@ def test_script_needs_three_sizes(tmp_path, monkeypatch, capsys):
     assert "at least three distinct mesh sizes" in capsys.readouterr().err
 
 
-def test_realisations_of_the_default_mesh(tmp_path, monkeypatch, capsys):
+def test_realisations_of_the_default_mesh(cluster, tmp_path, monkeypatch, capsys):
     """--realisations 3: the default size with mesher seeds 0, 1, 2; their spread is
     reported and each is compared with the extrapolation like the default mesh."""
     out = tmp_path / "conv"
     args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
-            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--realisations", "3"]
+            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--scheduler",
+            cluster.scheduler_address, "--realisations", "3"]
     assert _script(args, monkeypatch) == 0
     text = capsys.readouterr().out
     rows = list(csv.DictReader((out / "convergence.csv").read_text().splitlines()))
@@ -186,6 +313,9 @@ def test_script_ensemble_of_seeds_in_parallel(tmp_path, monkeypatch, capsys):
     assert sorted((r["n_tets_requested"], r["mesh_seed"]) for r in rows) == [
         (2000, 0), (2000, 1), (3000, 0), (3000, 1), (4500, 0), (4500, 1)]
     assert sum(r["default"] for r in rows) == 1
+    cl = json.loads((out / "study.json").read_text())["cluster"]  # --jobs 2: two worker processes here
+    assert cl["kind"] == "LocalCluster" and cl["n_workers"] == 2
+    assert cl["blas_threads"] == max(1, (os.cpu_count() or 1) // 2)
     a = data["quantities"]["max_vertebra_displacement_mm"]
     assert [g["n"] for g in a["sizes"]] == [2, 2, 2]
     for g in a["sizes"]:
@@ -216,7 +346,11 @@ def test_a_failed_mesh_is_left_out_and_the_study_goes_on(tmp_path, monkeypatch, 
     out = tmp_path / "conv"
     args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "2500", "4500", "--out", str(out),
             "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"]
-    assert _script(args, monkeypatch) == 1
+    from dask.distributed import LocalCluster
+
+    # a worker in this process (threads), which sees the patched pipeline.run
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+        assert _script(args + ["--scheduler", cluster.scheduler_address], monkeypatch) == 1
     cap = capsys.readouterr()
     assert "2 mesh(es) failed" in cap.err and "2500: RuntimeError: tetrahedralize" in cap.err
     assert cap.out.count("FAILED, left out") >= 2
@@ -233,25 +367,63 @@ def test_a_failed_mesh_is_left_out_and_the_study_goes_on(tmp_path, monkeypatch, 
         assert a["meshes_used"] == [4500]
 
 
-def test_script_on_a_dask_cluster_gives_the_local_answers(tmp_path, monkeypatch, capsys):
-    """--scheduler ADDRESS: every mesh is a task on that Dask cluster; the rows are those of
-    the same study solved here, in the same order; an unreachable scheduler and a scheduler
-    with --jobs or --nested are input errors (exit 2)."""
+def test_a_nested_sequence_runs_after_its_default_mesh(tmp_path, monkeypatch, capsys):
+    """--nested: the default mesh is run first, alone; its skin volume gives the levels the
+    default mesh's bone sample spacing (the refined levels here fail at once, to keep the
+    test small: they are left out, and the default mesh's row stands)."""
     from dask.distributed import LocalCluster
 
+    from exutorso.geometry.mesh import edge_for_tets
+
+    real_run = et.pipeline.run
+    seen = []
+
+    def run(case, out_dir=None, **kw):
+        t = case.data["tissue"]
+        seen.append((t["n_tets"], t["refine"], t["bone_sample_spacing"], t["bone_sample_ratio"]))
+        if t["refine"]:
+            raise RuntimeError("a refined mesh (test): not solved")
+        return real_run(case, out_dir=out_dir, **kw)
+
+    monkeypatch.setattr(et.pipeline, "run", run)
+    out = tmp_path / "nested"
+    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--nested", "400", "--levels", "0", "1", "2", "--out",
+            str(out), "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=2000"]
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+        assert _script(args + ["--scheduler", cluster.scheduler_address], monkeypatch) in (0, 1)
+    data = json.loads((out / "convergence.json").read_text())
+    default = json.loads(next((out / "runs").glob("mesh-n2000-*.json")).read_text())
+    spacing = edge_for_tets(default["skin_volume_m3"], 2000)  # bone_sample_ratio 1 of the case
+    assert data["nested"] == {"base_n_tets": 400, "levels": [0, 1, 2], "bone_sample_spacing_m": spacing}
+    assert seen[0] == (2000, 0, 0.0, 1.0)
+    assert sorted(seen[1:]) == [(400, k, spacing, 1.0) for k in (0, 1, 2)]
+    rows = data["meshes"]
+    assert [r["mesh"] for r in rows] == [2000, 400, "400r1", "400r2"]
+    assert rows[0]["default"] and rows[0]["failure"] == "" and default["mesh"]["values"]["cobb_loaded_deg"] > 0
+    failed = {f["mesh"]: f["failure"] for f in data["failed_meshes"]}
+    assert "a refined mesh (test)" in failed["400r1"] and "a refined mesh (test)" in failed["400r2"]
+    assert "nested sequence: the mesh for n_tets = 400 refined [0, 1, 2] times" in capsys.readouterr().out
+
+
+def test_script_on_a_dask_cluster_gives_the_local_answers(cluster, tmp_path, monkeypatch, capsys):
+    """--scheduler ADDRESS: every mesh is a task on that Dask cluster; the rows are those of
+    the same study solved on this machine's own cluster (no --scheduler), in the same
+    order; an unreachable scheduler and a scheduler with --jobs are input errors (exit 2)."""
     args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500",
             "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"]
     assert _script(args + ["--out", str(tmp_path / "here")], monkeypatch) == 0
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
-        assert _script(args + ["--out", str(tmp_path / "there"), "--scheduler", cluster.scheduler_address],
-                       monkeypatch) == 0
-        assert _script(args + ["--out", str(tmp_path / "x"), "--scheduler", cluster.scheduler_address, "--jobs", "2"],
-                       monkeypatch) == 2
-        assert "not both" in capsys.readouterr().err
+    assert json.loads((tmp_path / "here" / "study.json").read_text())["cluster"]["kind"] == "LocalCluster"
+    assert _script(args + ["--out", str(tmp_path / "there"), "--scheduler", cluster.scheduler_address],
+                   monkeypatch) == 0
+    assert json.loads((tmp_path / "there" / "study.json").read_text())["cluster"] == {
+        "kind": "existing", "scheduler": cluster.scheduler_address, "n_workers": 2}
+    assert _script(args + ["--out", str(tmp_path / "x"), "--scheduler", cluster.scheduler_address, "--jobs", "2"],
+                   monkeypatch) == 2
+    assert "not both" in capsys.readouterr().err
     here, there = ([(r["n_tets_requested"], r["n_tets"], r["max_vertebra_displacement_mm"], r["cobb_loaded_deg"])
                     for r in json.loads((tmp_path / d / "convergence.json").read_text())["meshes"]]
                    for d in ("here", "there"))
     assert there == here and len(here) == 3
-    monkeypatch.setattr(sys.modules["exutorso.study.convergence"], "SCHEDULER_TIMEOUT", "2s")
+    monkeypatch.setattr(sys.modules["exutorso.study.runner"], "SCHEDULER_TIMEOUT", "2s")
     assert _script(args + ["--out", str(tmp_path / "y"), "--scheduler", "tcp://127.0.0.1:9"], monkeypatch) == 2
     assert "no Dask scheduler at 'tcp://127.0.0.1:9'" in capsys.readouterr().err

@@ -203,10 +203,15 @@ def test_study_on_an_existing_scheduler_and_worker(tmp_path):
 
 
 def test_shipped_studies_validate_and_design_their_runs():
-    for name, n in (("convergence", 4), ("sobol", 1 + 64 * 22), ("sobol_narrow", 1 + 16 * 22), ("cohort", 8),
-                    ("tolerance_check", 1)):
+    for name, n in (("convergence", 4), ("mesh_grid", 4), ("sobol", 1 + 64 * 22), ("sobol_narrow", 1 + 16 * 22),
+                    ("cohort", 8), ("tolerance_check", 1)):
         st = load_study(ROOT / "studies" / f"{name}.toml")
         assert len(tasks(st)) == n, name
+    # the nested sequence of convergence.toml: its default mesh first (the levels take its bone spacing)
+    st = load_study(ROOT / "studies" / "convergence.toml", overrides=["plan.sizes=[]", "plan.nested=4000"])
+    assert [t["values"]["mesh"] for t in tasks(st)] == ["20000"]
+    assert [t["values"]["mesh"] for t in tasks(st, base_record={"skin_volume_m3": 0.02})] == [
+        "20000", "4000", "4000r1", "4000r2"]
     st = load_study(ROOT / "studies" / "sobol.toml", overrides=["plan.method=\"morris\"", "plan.n=3"])
     assert len(tasks(st)) == 1 + 3 * 21
 

@@ -15,11 +15,17 @@
   the top of the ranking; per curve type the correction against the Cobb angle (a
   least-squares line), the range of the uniform tolerance and how often each parameter
   leads the ranking;
-* ``grid``: the outputs per grid point, with their change against the last point (the
-  finest mesh of a convergence study).
+* ``grid``: the outputs per grid point, with their change against the last point (for a
+  grid over ``tissue.n_tets``, the finest mesh);
+* ``convergence``: the convergence table of the meshes (:mod:`exutorso.study.convergence`):
+  per quantity the observed order and the Richardson-extrapolated value of the sequence
+  (a failed mesh left out, with its reason), each mesh's difference from it, whether the
+  default mesh is within the target, and the spread of the default mesh's realisations or
+  the ensemble limit's uncertainty; the printed table under ``lines``.
 
 The analysis goes to ``study.json`` and to CSV tables (``sobol.csv``, ``morris.csv``,
-``rbd_fast.csv``, ``tolerance_check.csv``, ``cohort.csv``, ``grid.csv``).
+``rbd_fast.csv``, ``tolerance_check.csv``, ``cohort.csv``, ``grid.csv``;
+``convergence.csv`` with ``convergence.json``).
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ from typing import Any
 import numpy as np
 
 from ..results import write_text
-from .plans import problem
+from . import convergence
+from .plans import nested_spacing, problem
 
 OUTPUTS = ("max_vertebra_displacement_mm", "cobb_loaded_deg")
 CONF_LEVEL = 0.95
@@ -38,7 +45,8 @@ CONF_LEVEL = 0.95
 
 def analyse(study, records: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[str, Any]:
     kind = study.plan["kind"]
-    fn = {"sample": _sample, "tolerance_check": _tolerance, "cohort": _cohort, "grid": _grid}[kind]
+    fn = {"sample": _sample, "tolerance_check": _tolerance, "cohort": _cohort, "grid": _grid,
+          "convergence": _convergence}[kind]
     return {"kind": kind, **fn(study, records, rows)}
 
 
@@ -189,6 +197,21 @@ def _grid(study, records, rows) -> dict[str, Any]:
     return {"keys": keys, "points": pts}
 
 
+def _convergence(study, records, rows) -> dict[str, Any]:
+    d = study.plan
+    tissue = study.case.data["tissue"]
+    runs = [convergence.MeshRun.from_record(r) for r in records]
+    sequence = [m for m, r in zip(runs, records) if r["values"]["sequence"]]
+    nested = None
+    if d["nested"]:
+        nested = {"base_n_tets": d["nested"], "levels": d["levels"],
+                  "bone_sample_spacing_m": nested_spacing(study, records[0])}
+    table = convergence.analyse_runs(runs, sequence, ensemble=d["seeds"] > 1, case=str(study.case.data["name"]),
+                                     element=str(tissue.get("element", "tet4")),
+                                     default_n_tets=int(tissue["n_tets"]), nested=nested)
+    return {**table.to_dict(), "lines": convergence.format_table(table).splitlines()}
+
+
 def _csv(rows: list[dict[str, Any]]) -> str:
     cols = list(dict.fromkeys(k for r in rows for k in r))
 
@@ -220,6 +243,8 @@ def write(out: Path, study, ana: dict[str, Any]) -> None:
         write_text(out / "cohort.csv", _csv([{k: v for k, v in r.items() if k != "ranking"} for r in ana["subjects"]]))
     elif kind == "grid":
         write_text(out / "grid.csv", _csv(ana["points"]))
+    elif kind == "convergence":
+        convergence.write_files(ana, out)
 
 
 def summary_lines(ana: dict[str, Any]) -> list[str]:
@@ -249,6 +274,8 @@ def summary_lines(ana: dict[str, Any]) -> list[str]:
         for ct, e in ana["curve_types"].items():
             lines.append(f"cohort    {ct}: {e['ok']}/{e['n']} subjects, correction "
                          f"{e.get('correction_pct_mean', float('nan')):.1f} % mean")
+    elif kind == "convergence":
+        lines = list(ana["lines"])
     elif kind == "grid":
         for p in ana["points"]:
             lines.append("grid      " + ", ".join(f"{k}={p[k]}" for k in ana["keys"]) + f": {p['status']}"

@@ -1,13 +1,18 @@
 r"""Mesh convergence of a case: the same case at several tissue mesh sizes, the observed
 order of convergence and a Richardson-extrapolated value of each quantity.
 
-Data path: case -> (``tissue.n_tets`` overridden per size, or ``tissue.refine`` per level
-of a nested sequence) -> :func:`exutorso.run` -> ``result.json`` quantities per mesh ->
-:func:`richardson` on the three finest meshes -> table.
+A study of ``[plan] kind = "convergence"`` (:mod:`exutorso.study.plans`). Data path:
+study (``plan.sizes``, or ``plan.nested`` and ``plan.levels``) -> one run per mesh
+(``tissue.n_tets`` overridden per size, ``tissue.refine`` per level of a nested sequence;
+:func:`exutorso.pipeline.run` on a worker, :mod:`exutorso.study.worker`) -> its row
+(:class:`MeshRun`, the ``result.json`` quantities of :data:`QUANTITIES`) -> :func:`richardson`
+on the three finest meshes -> :class:`ConvergenceTable` (``convergence.csv``,
+``convergence.json``).
 
 Cost. Per mesh the wall time of the equilibrium solve (``solve_s``), of the whole run
 (``total_s``: mesh, model, solve, analysis) and the CPU time of the run (``cpu_s``, all
-threads; on a shared machine the wall times depend on the load, the CPU time much less).
+threads of the worker process; on a shared machine the wall times depend on the load, the
+CPU time much less).
 
 Mesh size. Meshes generated afresh for each target ``n_tets`` are not nested; a nested
 sequence is one mesh refined uniformly (:mod:`exutorso.geometry.refine`, ``h`` halves per level).
@@ -38,15 +43,15 @@ for displacements and contact totals and absolute (degrees) for the Cobb angle.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from scipy.optimize import brentq
 
-__all__ = ["QUANTITIES", "Quantity", "richardson", "convergence_study", "format_table", "write_study"]
+__all__ = ["QUANTITIES", "ConvergenceTable", "MeshRun", "Quantity", "analyse_runs", "ensemble_richardson",
+           "format_table", "richardson", "write_files"]
 
 P_MIN = 0.05
 P_MAX = 12.0
@@ -183,6 +188,23 @@ def _lookup(result: dict, dotted: str) -> float | None:
     return float(node)
 
 
+def quantity_values(result: dict) -> dict[str, float | None]:
+    """The :data:`QUANTITIES` of a run's ``result.json`` (None where the case has none)."""
+    return {q.key: _lookup(result, q.path) for q in QUANTITIES}
+
+
+def mesh_key(n_tets_requested: int, refine: int = 0, mesh_seed: int = 0) -> int | str:
+    """A mesh's name in the tables: its requested ``n_tets``, ``"<n>r<k>"`` for the
+    ``k``-th uniform refinement of that mesh, each with ``"s<j>"`` appended when it was
+    generated with a mesher seed ``j != 0`` (``tissue.mesh_seed``)."""
+    key = n_tets_requested if refine == 0 else f"{n_tets_requested}r{refine}"
+    return key if not mesh_seed else f"{key}s{mesh_seed}"
+
+
+#: the float fields of a :class:`MeshRun` (NaN when unknown)
+_FLOATS = ("h_m", "solve_s", "total_s", "cpu_s")
+
+
 @dataclass
 class MeshRun:
     """One mesh of the study: requested and actual size, the quantities, run time."""
@@ -206,16 +228,33 @@ class MeshRun:
 
     @property
     def key(self) -> int | str:
-        """The mesh's name in the tables: its requested ``n_tets``, ``"<n>r<k>"`` for the
-        ``k``-th uniform refinement of that mesh, each with ``"s<j>"`` appended when it was
-        generated with a mesher seed ``j != 0`` (``tissue.mesh_seed``)."""
-        key = self.n_tets_requested if self.refine == 0 else f"{self.n_tets_requested}r{self.refine}"
-        return key if not self.mesh_seed else f"{key}s{self.mesh_seed}"
+        """The mesh's name in the tables (:func:`mesh_key`)."""
+        return mesh_key(self.n_tets_requested, self.refine, self.mesh_seed)
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any]) -> "MeshRun":
+        """The row of a convergence study's run record (its ``mesh``, written by the
+        worker), or, for a run that left no row (its worker died), a failed row from the
+        task's values and the record's error."""
+        v = record["values"]
+        row = record.get("mesh")
+        if row is None:
+            return cls(n_tets_requested=int(v["n_tets_requested"]), n_tets=0, n_nodes=0, n_dof=0, h_m=math.nan,
+                       values={q.key: None for q in QUANTITIES}, converged=False, solve_s=math.nan,
+                       total_s=math.nan, is_default=bool(v["default"]), refine=int(v["refine"]),
+                       mesh_seed=int(v["mesh_seed"]), failure=record.get("error") or "no result")
+        # a record read back from its JSON file has None for the NaN it was written with
+        return cls(**{k: (math.nan if val is None and k in _FLOATS else val) for k, val in row.items()})
+
+
+#: the keys of ConvergenceTable.to_dict (the content of convergence.json)
+TABLE_KEYS = ("case", "element", "default_n_tets", "nested", "meshes", "realisations", "failed_meshes", "quantities")
 
 
 @dataclass
-class Study:
-    """The convergence table of a case (:func:`convergence_study`)."""
+class ConvergenceTable:
+    """The convergence table of a case: its meshes, and per quantity the order, the
+    extrapolated value and each mesh's difference from it (:func:`analyse_runs`)."""
 
     case: str
     element: str
@@ -252,6 +291,7 @@ class Study:
         return out
 
     def to_dict(self) -> dict[str, Any]:
+        """The table as plain data (the content of ``convergence.json``, keys :data:`TABLE_KEYS`)."""
         return {"case": self.case, "element": self.element, "default_n_tets": self.default_n_tets,
                 "nested": self.nested, "meshes": self.rows(), "realisations": self.realisations,
                 "failed_meshes": [{"mesh": r.key, "failure": r.failure} for r in self.failed],
@@ -329,85 +369,6 @@ def _analyse_ensemble(runs: list[MeshRun]) -> dict[str, dict[str, Any]]:
     return analysis
 
 
-def _mesh_record(path: Path, case_text: str) -> MeshRun | None:
-    """The :class:`MeshRun` stored in a run directory by an earlier study of the same case
-    (its ``case.resolved.toml`` resolves, with today's defaults for keys added since, to the
-    same case), or None."""
-    import json
-    import tomllib
-
-    from ..case import dumps_toml, validate
-
-    rec, toml = path / "convergence_mesh.json", path / "case.resolved.toml"
-    if not (rec.is_file() and toml.is_file() and (path / "result.json").is_file()):
-        return None
-    text = toml.read_text()
-    if text != case_text:
-        try:  # an older run: a key added later (with its default) is the same case
-            text = dumps_toml(validate(tomllib.loads(text), where=str(toml), path=toml).data)
-        except Exception:  # noqa: BLE001 - a case that no longer validates is not the same case
-            return None
-        if text != case_text:
-            return None
-    return MeshRun(**json.loads(rec.read_text()))
-
-
-def _solve_mesh(case, n: int, refine: int, overrides: dict[str, Any], is_default: bool, run_dir: Path | None,
-                reuse: bool, progress: Callable[[str], None] | None, seed: int | None = None) -> tuple[MeshRun, Any]:
-    """Run ``case`` on one mesh (``tissue.n_tets = n`` refined ``refine`` times); returns the
-    row and the run (None when read back from ``run_dir``)."""
-    from dataclasses import asdict
-
-    from ..case import dumps_toml
-    from ..results import write_json
-    from .. import pipeline
-
-    c = case.with_overrides({"tissue.n_tets": n, "tissue.refine": refine, **overrides,
-                             **({} if seed is None else {"tissue.mesh_seed": seed})})
-    seed = int(c.data["tissue"]["mesh_seed"])
-    label = f"n_tets {n:>7d}" + (f" refined {refine}x" if refine else "") + (f" mesh seed {seed}" if seed else "")
-    old = _mesh_record(run_dir, dumps_toml(c.data)) if (reuse and run_dir is not None) else None
-    if old is not None:
-        old.is_default = is_default
-        if progress is not None:
-            progress(f"{label} -> {old.n_tets} tets: read from {run_dir}")
-        return old, None
-    t0, c0 = time.perf_counter(), time.process_time()
-    try:
-        run = pipeline.run(c, out_dir=run_dir)
-    except RuntimeError as exc:  # the mesher gave up (repair did not converge, ...): this mesh only
-        total, cpu = time.perf_counter() - t0, time.process_time() - c0
-        mr = MeshRun(n_tets_requested=n, n_tets=0, n_nodes=0, n_dof=0, h_m=math.nan,
-                     values={q.key: None for q in QUANTITIES}, converged=False, solve_s=math.nan, total_s=total,
-                     cpu_s=cpu, is_default=is_default, refine=refine, mesh_seed=seed,
-                     failure=f"{type(exc).__name__}: {exc}")
-        if progress is not None:
-            progress(f"{label} -> FAILED, left out of the study: {mr.failure}")
-        return mr, None
-    total, cpu = time.perf_counter() - t0, time.process_time() - c0
-    s = run.summary
-    el = run.model.tissue.elements
-    volume = float(el.volume)
-    mr = MeshRun(n_tets_requested=n, n_tets=int(el.n_tets), n_nodes=int(el.n_nodes),
-                 n_dof=int(s["model"]["n_dof"]), h_m=(volume / el.n_tets) ** (1.0 / 3.0),
-                 values={q.key: _lookup(s, q.path) for q in QUANTITIES},
-                 converged=bool(run.equilibrium.converged),
-                 solve_s=float(run.equilibrium.timings.get("solve_s", math.nan)), total_s=total,
-                 cpu_s=cpu, is_default=is_default, refine=refine, mesh_seed=seed)
-    if not mr.converged:  # no result of this mesh: the study goes on without it
-        mr.values = {q.key: None for q in QUANTITIES}
-        mr.failure = f"the equilibrium did not converge: {run.equilibrium.engine.get('message', '')}"
-        if progress is not None:
-            progress(f"{label} -> {mr.n_tets} tets: FAILED, left out of the study: {mr.failure}")
-        return mr, run
-    if run_dir is not None:
-        write_json(run_dir / "convergence_mesh.json", asdict(mr))
-    if progress is not None:
-        progress(f"{label} -> {mr.n_tets} tets, {mr.n_dof} dof, h = {1e3 * mr.h_m:.2f} mm, "
-                 f"solve {mr.solve_s:.1f} s, total {total:.1f} s (CPU {cpu:.1f} s)")
-    return mr, run
-
-
 def _compare_default(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]) -> None:
     """Differences of the meshes outside the extrapolation (the default mesh) from it."""
     for r in runs:
@@ -452,211 +413,64 @@ def _realisation_spread(analysis: dict[str, dict[str, Any]], runs: list[MeshRun]
     return out
 
 
-def _solve_row(case, n: int, seed: int, is_default: bool, run_dir: Path | None,
-               reuse: bool) -> tuple[MeshRun, list[str]]:
-    """:func:`_solve_mesh` without the run, with its progress messages (for a worker process)."""
-    msgs: list[str] = []
-    return _solve_mesh(case, n, 0, {}, is_default, run_dir, reuse, msgs.append, seed=seed)[0], msgs
+def analyse_runs(runs: list[MeshRun], sequence: list[MeshRun], *, ensemble: bool, case: str, element: str,
+                 default_n_tets: int, nested: dict[str, Any] | None = None) -> ConvergenceTable:
+    """The convergence table of the meshes ``runs`` (in the table's order), of which
+    ``sequence`` (the same objects) are the asked-for sequence: the meshes of the order and
+    the extrapolation. The others (the case's default mesh, unless it is one of the
+    sequence, and its realisations with other mesher seeds) are compared with the
+    extrapolated value. A failed mesh (:attr:`MeshRun.failure`) enters no analysis.
 
-
-def _solve_all(case, todo: list[tuple[int, int]], default: int, seed0: int, rdir, reuse: bool,
-               progress: Callable[[str], None] | None, jobs: int, scheduler: str | None = None) -> list[MeshRun]:
-    """The meshes ``todo`` (``(n_tets, mesh seed)``), ``jobs`` at a time (or on the Dask
-    cluster at ``scheduler``), returned in that order."""
-    args = [(n, sd, n == default and sd == seed0, rdir(n, 0, sd), reuse) for n, sd in todo]
-    if scheduler:
-        return _solve_on_cluster(case, args, scheduler, progress)
-    if jobs == 1 or len(args) == 1:
-        return [_solve_mesh(case, n, 0, {}, dflt, d, re, progress, seed=sd)[0] for n, sd, dflt, d, re in args]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        futs = {pool.submit(_solve_row, case, *a): i for i, a in enumerate(args)}
-        return _gather(futs, as_completed, progress)
-
-
-def _gather(futs: dict, as_completed, progress: Callable[[str], None] | None) -> list[MeshRun]:
-    """The runs of the futures ``futs`` (future -> index into the study's meshes) as they
-    complete (``as_completed`` of their executor), with each one's progress messages,
-    returned in the study's order."""
-    out: dict[int, MeshRun] = {}
-    for f in as_completed(list(futs)):
-        out[futs[f]], msgs = f.result()
-        if progress is not None:
-            for m in msgs:
-                progress(m)
-    return [out[i] for i in range(len(futs))]
-
-
-SCHEDULER_TIMEOUT = "30s"
-"""How long the study waits for a Dask scheduler to answer before it gives up."""
-
-
-def _solve_on_cluster(case, args: list[tuple], scheduler: str, progress: Callable[[str], None] | None) -> list[MeshRun]:
-    """Every mesh of ``args`` as one task on the Dask cluster at ``scheduler`` (its workers
-    need this package and, for run directories, the file system of ``out_dir``); the
-    largest meshes are submitted first, so that they do not come last on a busy cluster."""
-    from dask.distributed import Client, as_completed
-
-    try:
-        client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
-    except OSError as exc:
-        raise RuntimeError(f"convergence study: no Dask scheduler at {scheduler!r} ({exc})") from None
-    try:
-        order = sorted(range(len(args)), key=lambda i: -args[i][0])
-        # pure=False: every submission its own task, never a result cached under the same key
-        futs = {client.submit(_solve_row, case, *args[i], pure=False): i for i in order}
-        return _gather(futs, as_completed, progress)
-    finally:
-        client.close()
-
-
-def convergence_study(case, sizes: Sequence[int] | None = None, *, nested: int | None = None,
-                      levels: Sequence[int] = (0, 1, 2), out_dir: str | Path | None = None,
-                      progress: Callable[[str], None] | None = None, reuse: bool = False,
-                      realisations: int = 1, seeds: int = 1, jobs: int = 1,
-                      scheduler: str | None = None) -> Study:
-    """Run ``case`` (an :class:`exutorso.Case`) on a sequence of tissue meshes and analyse
-    the convergence.
-
-    Two kinds of sequence:
-
-    * ``sizes``: meshes generated afresh for each target ``tissue.n_tets`` (at least three
-      distinct sizes). They are not nested, so their answers also carry the scatter of
-      one mesh realisation against another.
-    * ``nested = N``: one mesh generated for ``tissue.n_tets = N`` and refined uniformly
-      ``levels`` times (each level 8x the tets, :mod:`exutorso.geometry.refine`): a nested
-      sequence ``h, h/2, h/4``. Its bone samples are those of the case's default mesh
-      (``tissue.bone_sample_spacing`` fixed to the default mesh's spacing unless the case
-      sets it), so every mesh of the sequence discretises the same tissue-bone
-      attachment as the default mesh, and the default mesh is compared with the
-      extrapolated limit of the sequence.
-
-    The case's own ``tissue.n_tets`` (its default mesh) is run as well; it is marked
-    ``is_default`` and, in the ``sizes`` mode, enters the order and the extrapolation only
-    if it is among the three finest asked-for meshes. With ``out_dir`` each mesh's run
-    directory is written to ``out_dir/runs/n<N>`` (``n<N>r<k>`` for refined meshes; with
-    the mesh's row in ``convergence_mesh.json``); with ``reuse`` as well, a mesh whose
-    run directory holds the same resolved case (``case.resolved.toml``) from an earlier
-    study is read back instead of solved again.
-
-    ``realisations = K > 1`` also runs the default mesh's size with ``K - 1`` other mesher
-    seeds (``tissue.mesh_seed`` = the case's seed + 1, + 2, ...): other realisations of
-    the same mesh size, compared with the extrapolated value like the default mesh. The
-    study then reports their spread (``Study.realisations``): how far one mesh of that
-    size may be from the limit by the chance of its realisation.
-
-    ``seeds = K > 1`` (with ``sizes``) runs every asked size with ``K`` mesher seeds (the
-    case's seed, + 1, ...) and extrapolates the per-size means
-    (:func:`ensemble_richardson`): the limit of the mesh ensemble, with the uncertainty
-    the realisations' scatter leaves in it, and the probability that the default mesh is
-    within the target of that limit (``default_probability_within_target``). ``jobs``
-    runs that many meshes at once (separate processes; ``sizes`` mode); ``scheduler`` (a
-    Dask scheduler address, ``sizes`` mode) runs every mesh as a task on that cluster
-    instead, for ensembles of meshes larger than one machine solves in a session.
-    """
-    if not case.data["tissue"]["enabled"]:
-        raise ValueError(f"{case.path or '<case>'}: tissue.enabled = false: there is no tissue mesh to refine")
-    if (sizes is None) == (nested is None):
-        raise ValueError("convergence study: give either mesh sizes or a nested base mesh size, not both")
-    default = int(case.data["tissue"]["n_tets"])
-    if int(case.data["tissue"].get("refine", 0)):
-        raise ValueError(f"{case.path or '<case>'}: tissue.refine = {case.data['tissue']['refine']}: the study "
-                         "sets the refinement itself; run it on the case without tissue.refine")
-
-    for name, val in (("seeds", seeds), ("jobs", jobs)):
-        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
-            raise ValueError(f"convergence study: {name} = {val!r} must be an integer >= 1")
-    if seeds > 1 and realisations > 1:
-        raise ValueError("convergence study: with seeds > 1 every size has its realisations; realisations "
-                         "(the default size only) would repeat them")
-    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler):
-        raise ValueError(f"convergence study: scheduler = {scheduler!r} must be a Dask scheduler address "
-                         "(e.g. 'tcp://10.0.0.5:8786')")
-    if scheduler and jobs > 1:
-        raise ValueError("convergence study: give jobs (local processes) or a scheduler (a Dask cluster), not both")
-    if nested is not None and (seeds > 1 or jobs > 1 or scheduler):
-        raise ValueError("convergence study: seeds, jobs and a scheduler work with mesh sizes (--sizes), not with a nested "
-                         "sequence (run one nested study per base seed with --set tissue.mesh_seed=K)")
-    if isinstance(realisations, bool) or not isinstance(realisations, int) or realisations < 1:
-        raise ValueError(f"convergence study: realisations = {realisations!r} must be an integer >= 1 (the "
-                         "default mesh and realisations - 1 other mesher seeds)")
-
-    seed0 = int(case.data["tissue"]["mesh_seed"])
-
-    def rdir(n: int, r: int = 0, seed: int = 0) -> Path | None:
-        return None if out_dir is None else Path(out_dir) / "runs" / (
-            f"n{n}" + (f"r{r}" if r else "") + (f"s{seed}" if seed else ""))
-
-    nested_info = None
-    if sizes is not None:
-        sizes = [int(s) for s in sizes]
-        if len(set(sizes)) < 3:
-            raise ValueError(f"convergence study: give at least three distinct mesh sizes, got {sizes}")
-        if min(sizes) < 100:
-            raise ValueError(f"convergence study: mesh sizes must be >= 100 tets, got {sizes}")
-        todo = [(n, seed0 + j) for n in sorted(set(sizes) | {default})
-                for j in range(seeds if n in sizes else 1)]
-        runs = _solve_all(case, todo, default, seed0, rdir, reuse, progress, jobs, scheduler)
-        asked = [r for r in runs if r.n_tets_requested in sizes]
-    else:
-        levels = sorted({int(k) for k in levels})
-        if len(levels) < 3 or levels[0] < 0 or levels[-1] > 4:
-            raise ValueError(f"convergence study: give at least three distinct refinement levels in 0-4, got "
-                             f"{list(levels)}")
-        if int(nested) < 100:
-            raise ValueError(f"convergence study: the nested base mesh needs >= 100 tets, got {nested}")
-        dflt, run = _solve_mesh(case, default, 0, {}, True, rdir(default), reuse, progress)
-        spacing = float(case.data["tissue"]["bone_sample_spacing"] or 0.0)
-        if not spacing:
-            from ..geometry.mesh import edge_for_tets
-            if run is None:  # read back: the skin volume from the subject
-                from ..model import build_model
-                run_model = build_model(case)
-                vol = float(run_model.tissue.skin.volume)
-            else:
-                vol = float(run.model.tissue.skin.volume)
-            spacing = float(case.data["tissue"]["bone_sample_ratio"]) * edge_for_tets(vol, default)
-        over = {"tissue.bone_sample_spacing": spacing, "tissue.bone_sample_ratio": 1.0}
-        seq = [_solve_mesh(case, int(nested), k, over, False, rdir(int(nested), k), reuse, progress)[0]
-               for k in levels]
-        runs = [dflt, *seq]
-        asked = seq
-        nested_info = {"base_n_tets": int(nested), "levels": levels, "bone_sample_spacing_m": spacing}
-    others = [_solve_mesh(case, default, 0, {}, False, rdir(default, 0, seed0 + j), reuse, progress,
-                          seed=seed0 + j)[0] for j in range(1, realisations)]
-    runs += others
-    good = [r for r in asked if not r.failure]  # a failed mesh enters no analysis
-    if seeds > 1:
+    ``ensemble``: every size of the sequence has several realisations (mesher seeds);
+    Richardson on the per-size means (:func:`ensemble_richardson`). ``nested``: the
+    description of a nested sequence (``base_n_tets``, ``levels``,
+    ``bone_sample_spacing_m``), or None."""
+    in_seq = {id(r) for r in sequence}
+    good = [r for r in sequence if not r.failure]
+    if ensemble:
         analysis = _analyse_ensemble(good)
         _compare_default(analysis, runs)
     else:
         analysis = _analyse(good)
-        _compare_default(analysis, [r for r in runs if r not in asked])
+        _compare_default(analysis, [r for r in runs if id(r) not in in_seq])
     for a in analysis.values():
         a.pop("_draws", None)
+    default = next((r for r in runs if r.is_default), None)
+    others = [r for r in runs if id(r) not in in_seq and not r.is_default]
     spread = None
-    if others:
-        spread = _realisation_spread(analysis, [r for r in [next(r for r in runs if r.is_default), *others]
-                                                if not r.failure])
-    return Study(case=str(case.data["name"]), element=str(case.data["tissue"].get("element", "tet4")),
-                 default_n_tets=default, runs=runs, analysis=analysis, nested=nested_info, realisations=spread)
+    if others and default is not None:
+        spread = _realisation_spread(analysis, [r for r in [default, *others] if not r.failure])
+    return ConvergenceTable(case=case, element=element, default_n_tets=default_n_tets, runs=runs,
+                            analysis=analysis, nested=nested, realisations=spread)
 
 
-def format_table(study: Study) -> str:
+def progress_line(run: MeshRun, read_from: str | Path | None = None) -> str:
+    """One line on a mesh of a study: its size, its cost, or why it failed; ``read_from``:
+    the record it was read back from (a resumed study)."""
+    label = (f"n_tets {run.n_tets_requested:>7d}" + (f" refined {run.refine}x" if run.refine else "")
+             + (f" mesh seed {run.mesh_seed}" if run.mesh_seed else ""))
+    if run.failure:
+        got = f" -> {run.n_tets} tets:" if run.n_tets else " ->"
+        return f"{label}{got} FAILED, left out of the study: {run.failure}"
+    if read_from is not None:
+        return f"{label} -> {run.n_tets} tets: read from {read_from}"
+    return (f"{label} -> {run.n_tets} tets, {run.n_dof} dof, h = {1e3 * run.h_m:.2f} mm, "
+            f"solve {run.solve_s:.1f} s, total {run.total_s:.1f} s (CPU {run.cpu_s:.1f} s)")
+
+
+def format_table(table: ConvergenceTable) -> str:
     """A readable table of the study: one row per mesh, then order and extrapolation."""
-    qs = [q for q in QUANTITIES if q.key in study.analysis]
+    qs = [q for q in QUANTITIES if q.key in table.analysis]
     head = f"{'mesh':>9} {'actual':>8} {'dof':>8} {'h mm':>6} {'solve s':>8} {'CPU s':>7}"
     for q in qs:
         head += f" | {q.key + ' [' + q.unit + ']':>34} {'diff':>8}"
-    lines = [f"case {study.case!r}, tissue element {study.element}, default mesh n_tets = {study.default_n_tets}"]
-    if study.nested:
-        lines.append(f"nested sequence: the mesh for n_tets = {study.nested['base_n_tets']} refined "
-                     f"{study.nested['levels']} times (8x the tets each), bone samples at "
-                     f"{1e3 * study.nested['bone_sample_spacing_m']:.2f} mm as in the default mesh")
+    lines = [f"case {table.case!r}, tissue element {table.element}, default mesh n_tets = {table.default_n_tets}"]
+    if table.nested:
+        lines.append(f"nested sequence: the mesh for n_tets = {table.nested['base_n_tets']} refined "
+                     f"{table.nested['levels']} times (8x the tets each), bone samples at "
+                     f"{1e3 * table.nested['bone_sample_spacing_m']:.2f} mm as in the default mesh")
     lines += [head, "-" * len(head)]
-    for r in sorted(study.runs, key=lambda r: (math.isnan(r.h_m), -r.h_m if not math.isnan(r.h_m) else 0.0)):
+    for r in sorted(table.runs, key=lambda r: (math.isnan(r.h_m), -r.h_m if not math.isnan(r.h_m) else 0.0)):
         s = (f"{str(r.key):>9} {r.n_tets:>8d} {r.n_dof:>8d} {1e3 * r.h_m:>6.2f} {r.solve_s:>8.2f}"
              f" {r.cpu_s:>7.1f}")
         if r.failure:
@@ -664,16 +478,16 @@ def format_table(study: Study) -> str:
             continue
         for q in qs:
             v = r.values[q.key]
-            d = study.analysis[q.key]["difference"].get(r.key)
+            d = table.analysis[q.key]["difference"].get(r.key)
             ds = "-" if d is None else (f"{100 * d:+.2f}%" if q.relative else f"{d:+.3f}")
             s += f" | {'-' if v is None else f'{v:.6g}':>34} {ds:>8}"
         lines.append(s + ("  <- default" if r.is_default else ""))
     lines.append("")
-    if study.failed:
-        lines.append(f"{len(study.failed)} of {len(study.runs)} meshes gave no result and are left out of the "
-                     f"analysis: " + ", ".join(str(r.key) for r in study.failed))
+    if table.failed:
+        lines.append(f"{len(table.failed)} of {len(table.runs)} meshes gave no result and are left out of the "
+                     f"analysis: " + ", ".join(str(r.key) for r in table.failed))
     for q in qs:
-        a = study.analysis[q.key]
+        a = table.analysis[q.key]
         ex = "-" if a["extrapolated"] is None else f"{a['extrapolated']:.6g} {q.unit}"
         order = "cannot be estimated" if a["order"] is None else f"{a['order']:.2f}"
         line = f"{q.key}: observed order {order}, extrapolated {ex} (meshes {a['meshes_used']})"
@@ -701,7 +515,7 @@ def format_table(study: Study) -> str:
             elif "valid_fraction" in a:
                 lines.append(f"    limit over the means' standard errors: only {100 * a['valid_fraction']:.0f} % of "
                              f"{a['samples']} draws give an order; no uncertainty band")
-    for key, rec in (study.realisations or {}).items():
+    for key, rec in (table.realisations or {}).items():
         q = next(q for q in QUANTITIES if q.key == key)
         sd = f"sd {100 * rec['sd_rel']:.1f} %" if rec.get("sd_rel") is not None else f"sd {rec['sd']:.3g} {q.unit}"
         line = (f"{key}: {rec['n']} realisations of the default mesh (mesh seeds {rec['seeds']}): mean "
@@ -715,21 +529,23 @@ def format_table(study: Study) -> str:
     return "\n".join(lines)
 
 
-def write_study(study: Study, out_dir: str | Path) -> tuple[Path, Path]:
+def write_files(table: dict[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``convergence.csv`` (one row per mesh) and ``convergence.json`` (rows, orders,
-    extrapolations, targets) into ``out_dir``; returns both paths."""
+    extrapolations, targets) into ``out_dir`` from ``table``, a
+    :meth:`ConvergenceTable.to_dict` (or a study's analysis, which holds its keys); returns
+    both paths."""
     import csv
     import io
 
     from ..results import write_json, write_text
 
     out = Path(out_dir)
-    rows = study.rows()
+    rows = table["meshes"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
     w.writeheader()
     for row in rows:
         w.writerow({k: ("" if v is None else v) for k, v in row.items()})
     write_text(out / "convergence.csv", buf.getvalue())
-    write_json(out / "convergence.json", study.to_dict())
+    write_json(out / "convergence.json", {k: table[k] for k in TABLE_KEYS})
     return out / "convergence.csv", out / "convergence.json"

@@ -27,6 +27,19 @@ only when the run is the same.
 * ``cohort``: synthetic subjects, the product of ``[plan.curve_types.<name>]`` (subject
   options, e.g. ``preset = "lenke5"``) and ``cobb_deg``, each run with the base case's
   load scenario and, with ``sensitivity``, its implicit sensitivities.
+* ``convergence``: one whole run of the case per tissue mesh (:mod:`exutorso.study.convergence`):
+  ``sizes`` (three or more ``tissue.n_tets`` of meshes generated afresh) or ``nested = N``
+  (the mesh for ``tissue.n_tets = N`` refined uniformly ``tissue.refine = k`` times for each
+  of ``levels``, each level 8x the tets); the case's own mesh (its default) is run as well.
+  A nested sequence keeps the bone samples of the default mesh (``tissue.bone_sample_spacing``
+  fixed to the default mesh's spacing unless the case sets it), so every mesh of it
+  discretises the same tissue-bone attachment; that spacing is measured on the default
+  mesh's run, which is therefore run first (:func:`needs_base`). ``realisations = K``
+  also runs the default mesh's size with the mesher seeds (``tissue.mesh_seed``) of the case
+  + 1, ..., + K - 1; ``seeds = K`` runs every size with the case's seed, + 1, ..., + K - 1.
+  Such a run is named by its mesh (``mesh-n4500-<hash>``, ``mesh-n4000r1-<hash>``,
+  ``mesh-n3000s1-<hash>``), so that a study with one more size reuses the others; with
+  ``keep_runs`` each run also writes its run directory ``OUT/runs/<id>/``.
 """
 
 from __future__ import annotations
@@ -38,16 +51,18 @@ from typing import Any
 
 import numpy as np
 
+from .convergence import mesh_key
 from .spec import Study, case_key
 
 
 def _task(index: int, group: str, case_data: dict, params: dict[str, float], values: dict[str, Any],
-          sensitivity: bool, warm_start: bool, contact: str = "fixed_field") -> dict[str, Any]:
+          sensitivity: bool, warm_start: bool, contact: str = "fixed_field", name: str = "") -> dict[str, Any]:
+    """A task; its id is ``<group>-<name or index>-<hash of what is run>``."""
     body = {"case": case_data, "params": params, "sensitivity": sensitivity}
     if contact != "fixed_field":  # (the ids of the default mode as before)
         body["contact"] = contact
     h = hashlib.sha1(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:10]
-    return {"id": f"{group}-{index:05d}-{h}", "index": index, "group": group, "case": case_data,
+    return {"id": f"{group}-{name or f'{index:05d}'}-{h}", "index": index, "group": group, "case": case_data,
             "params": dict(params), "values": values, "sensitivity": sensitivity, "warm_start": warm_start,
             "contact": contact}
 
@@ -65,14 +80,26 @@ def _base(study: Study, index: int = 0) -> dict[str, Any]:
     return _task(index, "base", data, {}, {}, True, False)
 
 
+def needs_base(study: Study) -> bool:
+    """Whether the runs of ``study`` depend on a first run's record (:func:`tasks`): a
+    tolerance check's boxes on its base run's sensitivities, a nested convergence
+    sequence's bone sample spacing on its default mesh (when the case does not set one)."""
+    d = study.plan
+    if d["kind"] == "tolerance_check":
+        return True
+    return d["kind"] == "convergence" and bool(d["nested"]) and not study.case.data["tissue"]["bone_sample_spacing"]
+
+
 def tasks(study: Study, base_record: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """The runs of a study. ``tolerance_check`` needs the record of its base run (with
-    sensitivities) for its boxes: without it only the base run is returned. With the
-    study's ``contact = "resolve"`` every task re-solves a contact brace per sample (its id
-    says so)."""
+    """The runs of a study. Where they depend on a first run (:func:`needs_base`) and
+    ``base_record`` (that run's record, the first of the returned tasks) is not given,
+    only the runs that do not are returned: ``tolerance_check`` needs the record of its
+    base run (with sensitivities) for its boxes, a nested ``convergence`` sequence the
+    record of its default mesh for the bone sample spacing. With the study's ``contact =
+    "resolve"`` every task re-solves a contact brace per sample (its id says so)."""
     out = _tasks(study, base_record)
     mode = study.data.get("contact", "fixed_field")
-    if mode == "fixed_field":
+    if mode == "fixed_field" or study.plan["kind"] == "convergence":
         return out
     return [_task(t["index"], t["group"], t["case"], t["params"], t["values"], t["sensitivity"], t["warm_start"], mode)
             for t in out]
@@ -115,7 +142,66 @@ def _tasks(study: Study, base_record: dict[str, Any] | None = None) -> list[dict
                                  bool(d["sensitivity"]), False))
                 i += 1
         return out
+    if kind == "convergence":
+        return convergence_tasks(study, base_record)
     raise ValueError(f"unknown design kind {kind!r}")  # pragma: no cover - validated
+
+
+def nested_spacing(study: Study, default_record: dict[str, Any] | None) -> float:
+    """The bone sample spacing [m] of a nested convergence sequence: the case's
+    ``tissue.bone_sample_spacing``, or when that is 0 the spacing of the default mesh,
+    ``bone_sample_ratio`` times the target edge of ``tissue.n_tets`` tets in the skin volume
+    measured by the default mesh's run (``default_record``)."""
+    t = study.case.data["tissue"]
+    if t["bone_sample_spacing"]:
+        return float(t["bone_sample_spacing"])
+    from ..geometry.mesh import edge_for_tets
+
+    vol = (default_record or {}).get("skin_volume_m3")
+    if vol is None:
+        why = (default_record or {}).get("error") or "it has not run"
+        raise ValueError(f"convergence: the default mesh (tissue.n_tets = {t['n_tets']}) gave no skin volume "
+                         f"({why}); the nested sequence takes its bone sample spacing from it: set "
+                         "tissue.bone_sample_spacing [m] to run the sequence without it")
+    return float(t["bone_sample_ratio"]) * edge_for_tets(float(vol), int(t["n_tets"]))
+
+
+def convergence_tasks(study: Study, default_record: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """The meshes of a convergence study, in the order of its table: the sequence of sizes
+    (each with its seeds) and the default mesh among them by size, or the default mesh and
+    the nested sequence's levels; then the default mesh's other realisations. A nested
+    sequence without ``default_record`` (and without a spacing set by the case) gives the
+    runs that do not need it, the default mesh first."""
+    d = study.plan
+    t = study.case.data["tissue"]
+    default, seed0 = int(t["n_tets"]), int(t["mesh_seed"])
+    # (n_tets, refine, mesh seed, further overrides, is the default mesh, is of the sequence)
+    meshes: list[tuple[int, int, int, dict[str, Any] | None, bool, bool]] = []
+    if d["sizes"]:
+        sizes = set(d["sizes"])
+        meshes += [(n, 0, seed0 + j, {}, n == default and j == 0, n in sizes)
+                   for n in sorted(sizes | {default}) for j in range(d["seeds"] if n in sizes else 1)]
+    else:
+        meshes.append((default, 0, seed0, {}, True, False))
+        over = None
+        if default_record is not None or not needs_base(study):
+            over = {"tissue.bone_sample_spacing": nested_spacing(study, default_record),
+                    "tissue.bone_sample_ratio": 1.0}
+        meshes += [(int(d["nested"]), k, seed0, over, False, True) for k in d["levels"]]
+    meshes += [(default, 0, seed0 + j, {}, False, False) for j in range(1, d["realisations"])]
+    out = []
+    for i, (n, k, seed, over, is_default, in_seq) in enumerate(meshes):
+        if over is None:  # a level of a nested sequence whose spacing is not known yet
+            continue
+        data = study.case.with_overrides({"tissue.n_tets": n, "tissue.refine": k, **over,
+                                          "tissue.mesh_seed": seed}).data
+        key = mesh_key(n, k, seed)
+        task = _task(i, "mesh", data, {}, {"mesh": str(key), "n_tets_requested": n, "refine": k, "mesh_seed": seed,
+                                           "default": is_default, "sequence": in_seq}, False, False, name=f"n{key}")
+        task["priority"] = n * 8**k  # the largest meshes first, so that they do not come last on a cluster
+        task["keep_run"] = bool(d["keep_runs"])
+        out.append(task)
+    return out
 
 
 def problem(d: dict[str, Any]) -> dict[str, Any]:

@@ -1,14 +1,20 @@
 """Running a study on Dask.
 
 Every run is a task on ``dask.distributed``: by default on a ``LocalCluster`` of one
-single-threaded worker process per core, or on an existing cluster given by its
+worker process per core, or on an existing cluster given by its
 scheduler address (``--scheduler`` / ``study.scheduler``) or as a ``Client``.
 Results come back to the client as they finish and are written at once, one record per
 run, atomically, in ``OUT/runs/`` (``<id>.json`` and, for a successful run, its feature
 arrays ``<id>.npz``). That is what makes a study resumable: a re-run loads the records
 of the runs it already has (same id: same case, ratios and analysis) and submits only
 the others (and, with ``retry_failed``, the failed ones). A run that fails is recorded
-with its error; a worker that dies is recorded as the failure of its run.
+with its error; a worker that dies is recorded as the failure of its run. Where the runs
+depend on a first run (:func:`exutorso.study.plans.needs_base`: a tolerance check's base
+run, a nested convergence sequence's default mesh) the study has two phases: the runs that
+do not, then the others. A LocalCluster's workers share the machine's cores: each has
+``threads_per_worker`` task threads, and each of those ``cores // (n_workers *
+threads_per_worker)`` threads for its linear algebra (MKL, OpenMP; at least one: one at the
+default of one worker per core, all of them for a single worker, as a run on its own has).
 
 At the end the records of the design are gathered into ``table.parquet``,
 ``features.nc`` and the analyses (:mod:`exutorso.study.tables`,
@@ -36,15 +42,24 @@ from .spec import Study
 from .worker import execute
 
 
+#: How long a study waits for a Dask scheduler (``scheduler``) to answer before it gives up.
+SCHEDULER_TIMEOUT = "30s"
+#: The environment variables of the linear algebra libraries' thread counts (a LocalCluster's
+#: workers get their share of the cores in them).
+BLAS_THREADS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
 @dataclass
 class StudyResult:
-    """A finished study: its records (in design order), the analysis and the folder."""
+    """A finished study: its records (in design order), the analysis and the folder;
+    ``reused``: the ids of the runs read back from the folder (a resumed study)."""
 
     study: Study
     records: list[dict[str, Any]]
     analysis: dict[str, Any]
     summary: dict[str, Any]
     out_dir: Path
+    reused: frozenset[str] = frozenset()
 
     @property
     def counts(self) -> dict[str, int]:
@@ -111,18 +126,24 @@ def _client(study: Study, scheduler: str | None, n_workers: int | None, client):
         return client, {"kind": "client", "scheduler": client.scheduler.address}, lambda: None
     address = scheduler if scheduler is not None else study.data["scheduler"]
     if address:
-        c = Client(address, timeout="30s")
+        try:
+            c = Client(address, timeout=SCHEDULER_TIMEOUT)
+        except OSError as exc:
+            raise ConnectionError(f"no Dask scheduler at {address!r} ({exc})") from None
         return c, {"kind": "existing", "scheduler": address}, c.close
-    n = n_workers or study.data["n_workers"] or os.cpu_count() or 1
+    cores = os.cpu_count() or 1
+    n = n_workers or study.data["n_workers"] or cores
+    blas = max(1, cores // (n * study.data["threads_per_worker"]))
+    # in each worker process before it loads the solver's libraries (Dask's default is 1)
     cluster = LocalCluster(n_workers=n, threads_per_worker=study.data["threads_per_worker"], processes=True,
-                           dashboard_address=":0")
+                           dashboard_address=":0", env={k: str(blas) for k in BLAS_THREADS})
     c = Client(cluster)
 
     def close():
         c.close()
         cluster.close()
 
-    return c, {"kind": "LocalCluster", "scheduler": cluster.scheduler_address}, close
+    return c, {"kind": "LocalCluster", "scheduler": cluster.scheduler_address, "blas_threads": blas}, close
 
 
 def _placement(client, todo: list[dict[str, Any]]) -> list[list[str] | None]:
@@ -144,7 +165,9 @@ def _submit(client, todo: list[dict[str, Any]], store: RecordStore, progress: _P
 
     if not todo:
         return []
-    futures = [client.submit(execute, t, key=f"exutorso-run-{t['id']}", pure=False,
+    # a task that keeps its run directory writes it beside its record (OUT/runs/<id>/)
+    todo = [{**t, "run_dir": str(store.dir / t["id"])} if t.get("keep_run") else t for t in todo]
+    futures = [client.submit(execute, t, key=f"exutorso-run-{t['id']}", pure=False, priority=t.get("priority", 0),
                              **({"workers": w, "allow_other_workers": True} if w else {}))
                for t, w in zip(todo, _placement(client, todo))]
     by_key = {f.key: t for f, t in zip(futures, todo)}
@@ -165,10 +188,11 @@ def _submit(client, todo: list[dict[str, Any]], store: RecordStore, progress: _P
 
 
 def _phase(client, tasks: list[dict[str, Any]], store: RecordStore, retry_failed: bool, show: bool | None,
-           counts: dict[str, int]) -> list[dict[str, Any]]:
+           counts: dict[str, int], reused: set[str]) -> list[dict[str, Any]]:
     have = {t["id"]: store.get(t["id"]) for t in tasks}
     todo = [t for t in tasks if have[t["id"]] is None or (retry_failed and have[t["id"]]["status"] != "ok")]
     counts["reused"] += len(tasks) - len(todo)
+    reused.update(set(have) - {t["id"] for t in todo})
     progress = _Progress(len(todo), show)
     try:
         fresh = {r["id"]: r for r in _submit(client, todo, store, progress)}
@@ -207,14 +231,19 @@ def run_study(study: Study, out_dir: str | Path, scheduler: str | None = None, n
     write_text(out / "case.resolved.toml", dumps_toml(study.case.data))
     store = RecordStore(out)
     counts = {"reused": 0, "run": 0}
+    reused: set[str] = set()
     c, cluster, close = _client(study, scheduler, n_workers, client)
     try:
         cluster["n_workers"] = len(c.scheduler_info().get("workers", {}))
         task_list = plans.tasks(study)
-        records = _phase(c, task_list, store, retry_failed, progress, counts)
-        if study.plan["kind"] == "tolerance_check":
+        records = _phase(c, task_list, store, retry_failed, progress, counts, reused)
+        if plans.needs_base(study):  # the runs that depend on the first one (records[0])
+            first = {r["id"]: r for r in records}
             task_list = plans.tasks(study, base_record=records[0])
-            records = records[:1] + _phase(c, task_list[1:], store, retry_failed, progress, counts)
+            rest = _phase(c, [t for t in task_list if t["id"] not in first], store, retry_failed, progress, counts,
+                          reused)
+            more = {r["id"]: r for r in rest}
+            records = [first[t["id"]] if t["id"] in first else more[t["id"]] for t in task_list]
     finally:
         close()
     t_runs = time.perf_counter() - t_start
@@ -237,4 +266,5 @@ def run_study(study: Study, out_dir: str | Path, scheduler: str | None = None, n
         "resolved_case": study.case.data,
     }
     write_json(out / "study.json", summary)
-    return StudyResult(study=study, records=records, analysis=ana, summary=summary, out_dir=out)
+    return StudyResult(study=study, records=records, analysis=ana, summary=summary, out_dir=out,
+                       reused=frozenset(reused))

@@ -13,7 +13,7 @@ runs and its plan (the runs to make)::
                                         # (the paper's), or "resolve": the contact solved per sample,
                                         # warm-started from the base put-on
     [plan]
-    kind = "sample"                     # grid | sample | tolerance_check | cohort
+    kind = "sample"                     # grid | sample | tolerance_check | cohort | convergence
     ...
 
 The plan tables are described in :mod:`exutorso.study.plans`. Unknown keys and values
@@ -51,6 +51,8 @@ PLANS = {
     "tolerance_check": {"kind": "tolerance_check", "modes": ["uniform_max", "uniform_rmse", "max", "rmse"],
                         "n_corners": 32, "n_interior": 16, "seed": 0, "min_ratio": 0.05, "params": []},
     "cohort": {"kind": "cohort", "cobb_deg": [20.0, 30.0, 40.0], "curve_types": {}, "sensitivity": True},
+    "convergence": {"kind": "convergence", "sizes": [], "nested": 0, "levels": [0, 1, 2], "realisations": 1,
+                    "seeds": 1, "keep_runs": False},
 }
 METHODS = ("sobol", "morris", "latin")
 MODES = ("uniform_max", "uniform_rmse", "max", "rmse")
@@ -176,7 +178,62 @@ def _validate_plan(d: dict[str, Any], case: Case, where: str) -> dict[str, Any]:
                     registry.create("subject", "synthetic", sub.data["subject"]["options"], what)
                 except (ValueError, registry.PluginError) as exc:
                     raise StudyError(f"{what}: {exc}") from None
+    elif kind == "convergence":
+        _validate_convergence(d, case, where)
     return d
+
+
+def _ints(d: dict[str, Any], key: str, where: str) -> list[int]:
+    vals = d[key]
+    if any(isinstance(v, bool) or not isinstance(v, int) for v in vals):
+        raise StudyError(f"{where}: plan.{key} = {vals!r} must be a list of integers")
+    return [int(v) for v in vals]
+
+
+def _validate_convergence(d: dict[str, Any], case: Case, where: str) -> None:
+    """A mesh convergence study (:mod:`exutorso.study.convergence`): ``sizes`` (three or
+    more distinct ``tissue.n_tets`` of meshes generated afresh) or ``nested`` (the base
+    mesh's ``tissue.n_tets``) refined ``levels`` times; ``realisations`` (the default mesh
+    and that many - 1 other mesher seeds) or ``seeds`` (every size with that many seeds)."""
+    t = case.data["tissue"]
+    if not t["enabled"]:
+        raise StudyError(f"{where}: plan.kind = 'convergence' but the base case has tissue.enabled = false: there "
+                         "is no tissue mesh to refine")
+    if int(t["refine"]):
+        raise StudyError(f"{where}: the base case has tissue.refine = {t['refine']}: a convergence study sets the "
+                         "refinement itself; run it on the case without tissue.refine")
+    sizes = _ints(d, "sizes", where)
+    if bool(sizes) == bool(d["nested"]):
+        raise StudyError(f"{where}: give plan.sizes (the tissue.n_tets of meshes generated afresh) or "
+                         "plan.nested (the tissue.n_tets of one mesh refined plan.levels times)"
+                         + (", not both" if sizes else ""))
+    for key in ("realisations", "seeds"):
+        if d[key] < 1:
+            raise StudyError(f"{where}: plan.{key} = {d[key]!r} must be an integer >= 1"
+                             + (" (the default mesh and realisations - 1 other mesher seeds)"
+                                if key == "realisations" else " (mesher seeds per size)"))
+    if d["seeds"] > 1 and d["realisations"] > 1:
+        raise StudyError(f"{where}: with plan.seeds > 1 every size has its realisations; plan.realisations (the "
+                         "default size only) would repeat them")
+    if sizes:
+        if len(set(sizes)) < 3:
+            raise StudyError(f"{where}: plan.sizes = {sizes}: give at least three distinct mesh sizes")
+        if min(sizes) < 100:
+            raise StudyError(f"{where}: plan.sizes = {sizes}: mesh sizes must be >= 100 tets")
+        for n in sorted(set(sizes)):
+            _probe(case, {"tissue.n_tets": n}, f"{where}: plan.sizes: {n}")
+    else:
+        levels = sorted(set(_ints(d, "levels", where)))
+        if len(levels) < 3 or levels[0] < 0 or levels[-1] > 4:
+            raise StudyError(f"{where}: plan.levels = {d['levels']}: give at least three distinct refinement "
+                             "levels in 0-4")
+        if d["nested"] < 100:
+            raise StudyError(f"{where}: plan.nested = {d['nested']}: the nested base mesh needs >= 100 tets")
+        if d["seeds"] > 1:
+            raise StudyError(f"{where}: plan.seeds works with plan.sizes, not with a nested sequence (run one "
+                             "nested study per base seed, with set = ['tissue.mesh_seed=K'])")
+        _probe(case, {"tissue.n_tets": d["nested"], "tissue.refine": levels[-1]}, f"{where}: plan.nested")
+        d["levels"] = levels
 
 
 def _probe(case: Case, overrides: dict[str, Any], where: str) -> Case:
@@ -227,6 +284,10 @@ def validate_study(raw: dict[str, Any], where: str, path: Path | None = None) ->
     if not isinstance(data["plan"], dict) or not data["plan"]:
         raise StudyError(f"{where}: [plan] is required (kind = {' | '.join(PLANS)})")
     data["plan"] = _validate_plan(data["plan"], case, where)
+    if data["plan"]["kind"] == "convergence" and data["contact"] != "fixed_field":
+        raise StudyError(f"{where}: contact = {data['contact']!r} applies to parameter samples; a convergence "
+                         "study makes every mesh a whole run of the case (its brace put on by the case's own "
+                         "solve): leave contact out")
     if not data["name"]:
         data["name"] = path.stem if path else data["plan"]["kind"]
     return Study(data=data, case=case, path=path)

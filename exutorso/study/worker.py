@@ -10,6 +10,12 @@ its skin field then held fixed, or with the study's ``contact = "resolve"`` re-s
 from the brace already on, :func:`exutorso.pipeline.warm_contact_solve`), so a parameter sample costs
 the solve alone, without the subject generator, the mesher or the cold load steps.
 
+A mesh of a convergence study (group ``mesh``) is instead one whole run of its case
+(:func:`exutorso.pipeline.run`: subject, mesh, model, solve, analysis, and with the
+study's ``keep_runs`` its run directory), recorded with the study's row of that mesh
+(``mesh``: the fields of :class:`exutorso.study.convergence.MeshRun`) and the skin volume of
+its model (``skin_volume_m3``).
+
 :func:`execute` never raises: a run that fails returns a record with ``status =
 "failed"`` and the error, and the study goes on.
 """
@@ -113,64 +119,112 @@ def _sensitivity(model, eq) -> dict[str, Any]:
     }
 
 
-def execute(task: dict[str, Any]) -> dict[str, Any]:
-    """Run one task; the record (``status``, ``outputs``, ``timings_s``, ...) and, for a
-    successful run, its feature arrays under ``arrays``."""
+def _mesh_run(task: dict[str, Any], rec: dict[str, Any]) -> None:
+    """A mesh of a convergence study into ``rec``: the whole run of its case, its row
+    (``mesh``), its outputs and status. A mesh whose mesher or solve fails is a failed
+    record with the reason (its row says it too); the study goes on without it."""
+    from .. import pipeline
+    from ..case import Case
+    from .convergence import QUANTITIES, quantity_values
+
+    v = task["values"]
+    row: dict[str, Any] = {"n_tets_requested": v["n_tets_requested"], "n_tets": 0, "n_nodes": 0, "n_dof": 0,
+                           "h_m": float("nan"), "values": {q.key: None for q in QUANTITIES}, "converged": False,
+                           "solve_s": float("nan"), "total_s": float("nan"), "cpu_s": float("nan"),
+                           "is_default": bool(v["default"]), "refine": v["refine"], "mesh_seed": v["mesh_seed"],
+                           "failure": ""}
+    t0, c0 = time.perf_counter(), time.process_time()
+    run = None
+    try:
+        run = pipeline.run(Case(data=task["case"]), out_dir=task.get("run_dir"), overwrite=True)
+    except Exception as exc:  # noqa: BLE001 - the mesher gave up (repair did not converge, ...): this mesh only
+        row["failure"] = f"{type(exc).__name__}: {exc}"
+    row.update(total_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+    if run is not None:
+        el = run.model.tissue.elements
+        row.update(n_tets=int(el.n_tets), n_nodes=int(el.n_nodes), n_dof=int(run.summary["model"]["n_dof"]),
+                   h_m=(float(el.volume) / el.n_tets) ** (1.0 / 3.0), converged=bool(run.equilibrium.converged),
+                   solve_s=float(run.equilibrium.timings.get("solve_s", float("nan"))))
+        rec["plugins"] = run.model.plugins
+        rec["skin_volume_m3"] = float(run.model.tissue.skin.volume)
+        if row["converged"]:
+            row["values"] = quantity_values(run.summary)
+        else:  # no result of this mesh: the study goes on without it
+            row["failure"] = f"the equilibrium did not converge: {run.equilibrium.engine.get('message', '')}"
+    rec["mesh"] = row
+    rec["outputs"] = {k: row[k] for k in ("n_tets", "n_nodes", "n_dof", "h_m", "converged")} | row["values"]
+    rec["timings_s"] = {"solve": row["solve_s"], "run": row["total_s"]}
+    rec["status"] = "failed" if row["failure"] else "ok"
+    rec["error"] = row["failure"]
+
+
+def _sample_run(task: dict[str, Any], rec: dict[str, Any]) -> None:
+    """A run of a model kept by this worker (:func:`_model`) at the task's parameter
+    ratios into ``rec``; raises when it fails."""
     from .. import pipeline
     from ..solvers.equilibrium import SolveSettings
 
+    mode = task.get("contact", "fixed_field")
+    model, eq0, t_model, reused = _model(task["case"], mode)
+    rec["model_reused"] = reused
+    rec["plugins"] = model.plugins
+    rec["timings_s"] = {"model": 0.0 if reused else t_model}
+    t0 = time.perf_counter()
+    if task["params"] and any(task["params"][k] != model.case.data["params"].get(k) for k in task["params"]):
+        m = model.with_params(task["params"])
+        settings = SolveSettings.from_case(m.case)
+        engine = pipeline.engine_of(m)
+        if m.loads.contact is not None:  # contact = "resolve": the brace adjusted while worn
+            m, eq = pipeline.warm_contact_solve(m, model, eq0, engine) if task["warm_start"] else (m, pipeline.solve(m))
+            rec["contact"] = "resolve"
+        else:
+            eq = engine.solve(m, replace(settings, q0=eq0.q) if task["warm_start"] else settings)
+        rec["warm_start"] = bool(task["warm_start"])
+        if task["warm_start"] and not eq.converged:
+            # Newton from the base equilibrium in one step can leave the basin of a sample far
+            # from the base (seen at ratios of 0.5-0.6) where the load path from rest, in the
+            # case's load steps, still converges: try that before calling the run failed
+            eq = pipeline.solve(m) if m.loads.contact is not None else engine.solve(m, settings)
+            rec["warm_start"] = False
+            rec["warm_start_failed"] = True
+    else:
+        m, eq = model, eq0
+        rec["warm_start"] = False
+    if m is not model:
+        rec["timings_s"]["solve"] = time.perf_counter() - t0
+    else:  # the model's own equilibrium: solved with the model (0 when it was kept from before)
+        rec["timings_s"]["solve"] = 0.0 if reused else eq0.timings.get("solve_s", 0.0)
+    out, arrays = _outputs(m, eq)
+    d = _DESIGN.get(model_key(task["case"])) if m is model else None
+    if d is not None:  # the brace design's objective and measures (design.* of a case with [design])
+        out["design_objective"] = float(d["objective_value"])
+        out.update({f"design_{k}": float(v) for k, v in d["measures"].items()})
+    rec["outputs"] = out
+    if not eq.converged:
+        raise RuntimeError(f"the static solve did not converge: {eq.engine.get('message', '')}".rstrip(": "))
+    if task["sensitivity"]:
+        case = task["case"]
+        m2 = m if m.case.data["sensitivity"] == case["sensitivity"] else replace(
+            m, case=type(m.case)(data={**m.case.data, "sensitivity": case["sensitivity"]}))
+        rec["sensitivity"] = _sensitivity(m2, eq)
+        rec["timings_s"]["sensitivity"] = rec["sensitivity"]["time_s"]
+    rec["status"] = "ok"
+    rec["error"] = ""
+    rec["arrays"] = arrays
+
+
+def execute(task: dict[str, Any]) -> dict[str, Any]:
+    """Run one task; the record (``status``, ``outputs``, ``timings_s``, ...) and, for a
+    successful run, its feature arrays under ``arrays``."""
     t_all, cpu_all = time.perf_counter(), time.process_time()
     rec: dict[str, Any] = {"id": task["id"], "index": task["index"], "group": task["group"],
                            "values": task["values"], "params": task["params"],
                            "worker": f"{socket.gethostname()}:{os.getpid()}", "started_at": time.time()}
     try:
-        mode = task.get("contact", "fixed_field")
-        model, eq0, t_model, reused = _model(task["case"], mode)
-        rec["model_reused"] = reused
-        rec["plugins"] = model.plugins
-        rec["timings_s"] = {"model": 0.0 if reused else t_model}
-        t0 = time.perf_counter()
-        if task["params"] and any(task["params"][k] != model.case.data["params"].get(k) for k in task["params"]):
-            m = model.with_params(task["params"])
-            settings = SolveSettings.from_case(m.case)
-            engine = pipeline.engine_of(m)
-            if m.loads.contact is not None:  # contact = "resolve": the brace adjusted while worn
-                m, eq = pipeline.warm_contact_solve(m, model, eq0, engine) if task["warm_start"] else (m, pipeline.solve(m))
-                rec["contact"] = "resolve"
-            else:
-                eq = engine.solve(m, replace(settings, q0=eq0.q) if task["warm_start"] else settings)
-            rec["warm_start"] = bool(task["warm_start"])
-            if task["warm_start"] and not eq.converged:
-                # Newton from the base equilibrium in one step can leave the basin of a sample far
-                # from the base (seen at ratios of 0.5-0.6) where the load path from rest, in the
-                # case's load steps, still converges: try that before calling the run failed
-                eq = pipeline.solve(m) if m.loads.contact is not None else engine.solve(m, settings)
-                rec["warm_start"] = False
-                rec["warm_start_failed"] = True
+        if task["group"] == "mesh":  # a mesh of a convergence study: a whole run
+            _mesh_run(task, rec)
         else:
-            m, eq = model, eq0
-            rec["warm_start"] = False
-        if m is not model:
-            rec["timings_s"]["solve"] = time.perf_counter() - t0
-        else:  # the model's own equilibrium: solved with the model (0 when it was kept from before)
-            rec["timings_s"]["solve"] = 0.0 if reused else eq0.timings.get("solve_s", 0.0)
-        out, arrays = _outputs(m, eq)
-        d = _DESIGN.get(model_key(task["case"])) if m is model else None
-        if d is not None:  # the brace design's objective and measures (design.* of a case with [design])
-            out["design_objective"] = float(d["objective_value"])
-            out.update({f"design_{k}": float(v) for k, v in d["measures"].items()})
-        rec["outputs"] = out
-        if not eq.converged:
-            raise RuntimeError(f"the static solve did not converge: {eq.engine.get('message', '')}".rstrip(": "))
-        if task["sensitivity"]:
-            case = task["case"]
-            m2 = m if m.case.data["sensitivity"] == case["sensitivity"] else replace(
-                m, case=type(m.case)(data={**m.case.data, "sensitivity": case["sensitivity"]}))
-            rec["sensitivity"] = _sensitivity(m2, eq)
-            rec["timings_s"]["sensitivity"] = rec["sensitivity"]["time_s"]
-        rec["status"] = "ok"
-        rec["error"] = ""
-        rec["arrays"] = arrays
+            _sample_run(task, rec)
     except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
         rec["status"] = "failed"
         rec["error"] = f"{type(exc).__name__}: {exc}"
