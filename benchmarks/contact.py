@@ -153,7 +153,8 @@ def _coulomb(pairs: dict, mu: float) -> dict:
 
 
 SOURCES = ("exutorso/pipeline.py", "exutorso/mechanics/contact.py", "plugins/loads/contact_brace.py",
-           "plugins/engines/exudyn_engine.py", "exutorso/solvers/fitting.py", "exutorso/solvers/bordered.py",
+           "plugins/engines/exudyn_engine/system.py", "plugins/engines/exudyn_engine/driver.py",
+           "plugins/engines/exudyn_engine/engine.py", "exutorso/solvers/fitting.py", "exutorso/solvers/bordered.py",
            "exutorso/solvers/equilibrium.py", "exutorso/geometry/anatomy.py")
 
 

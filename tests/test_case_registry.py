@@ -140,11 +140,11 @@ def test_plugins_never_import_the_engine():
     import exutorso
     import exutorso_plugins
 
-    allowed = pathlib.Path(exutorso_plugins.__file__).parent / "engines" / "exudyn_engine.py"
+    allowed = pathlib.Path(exutorso_plugins.__file__).parent / "engines" / "exudyn_engine"
     offenders = []
     for root in (pathlib.Path(exutorso_plugins.__file__).parent, pathlib.Path(exutorso.__file__).parent):
         for f in sorted(root.rglob("*.py")):
             text = f.read_text()
-            if f != allowed and ("import exudyn" in text or "from exudyn" in text):
+            if allowed not in f.parents and ("import exudyn" in text or "from exudyn" in text):
                 offenders.append(str(f))
     assert offenders == []

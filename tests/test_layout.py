@@ -163,7 +163,8 @@ def test_only_the_exudyn_backend_imports_the_engine():
                  if not mod.startswith(ENGINE_MODULES)
                  and any(n.split(".")[0] == "exudyn" for n in _imported(f, mod))]
     assert offenders == []
-    assert any(n.split(".")[0] == "exudyn" for n in _imported(MODULES[ENGINE_MODULES[0]], ENGINE_MODULES[0]))
+    assert any(n.split(".")[0] == "exudyn" for mod, f in MODULES.items() if mod.startswith(ENGINE_MODULES)
+               for n in _imported(f, mod))
 
 
 def test_no_import_hook_and_no_shadowed_subpackage():
