@@ -92,6 +92,7 @@ nav:
       - api/index.md
       - exutorso: api/exutorso.md
       - exutorso.api: api/api.md
+      - exutorso.pipeline: api/pipeline.md
       - exutorso.case: api/case.md
       - exutorso.results: api/results.md
       - exutorso.study: api/study.md
