@@ -7,7 +7,7 @@ instantiates it with the options of the case file, validated against the class's
 errors). The same schema fills in the defaults, is printed by ``exutorso plugins NAME`` and
 makes the option reference of the documentation (docs/plugins-reference.md).
 
-Conventions shared by all kinds (see also the README):
+Conventions shared by all kinds (see also docs/index.md, "Conventions"):
 
 * SI units and float64 inside: m, N, N*m, Pa, rad. Millimetres and degrees only at
   input and output, and labelled there.

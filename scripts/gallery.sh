@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerate the README's figure gallery (docs/gallery/) from the shipped cases:
+# Regenerate the figure gallery (docs/gallery/, shown in docs/tutorial.md and the README) from the shipped cases:
 #   bash scripts/gallery.sh
 # Runs scoliosis (with --validate for Fig. 4) and healthy, then compares them with
 # `exutorso report`, which re-solves nothing.
