@@ -74,11 +74,13 @@ def _workdir(tmp_path: Path) -> tuple[Path, dict]:
     for name in COPIED:
         shutil.copytree(ROOT / name, work / name, ignore=shutil.ignore_patterns("__pycache__"))
     (work / ".venv").symlink_to(sys.prefix, target_is_directory=True)
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("EXUTORSO_", "PYTEST_"))}
+    # the run's own mesh cache (tests/conftest.py) is kept: the pages mesh the same subjects
+    env = {k: v for k, v in os.environ.items()
+           if k == "EXUTORSO_MESH_CACHE" or not k.startswith(("EXUTORSO_", "PYTEST_"))}
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
     env["PYTHONPATH"] = os.pathsep.join(p for p in [str(ROOT), env.get("PYTHONPATH", "")] if p)
     env["MPLBACKEND"] = "Agg"
-    env["EXUTORSO_MESH_CACHE"] = str(tmp_path / "mesh-cache")
+    env.setdefault("EXUTORSO_MESH_CACHE", str(tmp_path / "mesh-cache"))
     env["CI"] = "true"
     return work, env
 
