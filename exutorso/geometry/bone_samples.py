@@ -145,8 +145,8 @@ def bond_cavity_nodes(mesh, bone_meshes, *, snap: bool = True):
     ``bond_unsnapped`` and ``bond_cavity_area_bonded`` (share of the cavity area whose
     three corners lie on one bone, after bonding).
     """
-    from .refine import _signed_volumes
-    from .tetmesh import TetMesh, _tet_geometry, mesh_quality
+    from .tet_geometry import _signed_volumes, _tet_geometry
+    from .tetmesh import TetMesh, mesh_quality
 
     x = np.asarray(mesh.nodes, dtype=float).copy()
     tets = np.asarray(mesh.tets, dtype=np.int64)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import Delaunay
 
-from .tetmesh import _TET_FACES, _orient_tets
+from .tet_geometry import _TET_FACES, _orient_tets
 
 _MAX_POINTS = 2**20  # face keys a * N^2 + b * N + c stay below 2^63
 

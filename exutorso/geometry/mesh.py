@@ -15,6 +15,9 @@ The parts, one job each:
 * :mod:`~exutorso.geometry.tetmesh`: the mesh and its quality (:class:`TetMesh`,
   :func:`mesh_quality`, :func:`edge_for_tets`, :func:`skin_nodes_and_normals`,
   :func:`quadratic_mesh`);
+* :mod:`~exutorso.geometry.tet_geometry`: the geometry of tets and of their edges (volume,
+  radius ratio, dihedral angles, mid-edge nodes on the true surfaces), shared by the mesh,
+  the meshers and the refinement;
 * :mod:`~exutorso.geometry.surface`: closed-surface helpers (inside test, sampling, checks).
 
 This module puts them together (:func:`mesh_subject`) and keeps every name of the parts

@@ -50,7 +50,8 @@ from scipy.spatial import Delaunay, cKDTree
 
 from .local_delaunay import retriangulate
 from .surface import _check_closed, _dense_surface_sample, _InsideTest, _poisson_select, _UnionInsideTest
-from .tetmesh import _TET_FACES, RADIUS_RATIO_FLOOR, TetMesh, _orient_tets, mesh_quality
+from .tet_geometry import _TET_FACES, _orient_tets
+from .tetmesh import RADIUS_RATIO_FLOOR, TetMesh, mesh_quality
 
 log = logging.getLogger(__name__)
 

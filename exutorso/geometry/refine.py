@@ -42,6 +42,11 @@ from typing import Sequence
 
 import numpy as np
 
+from .tet_geometry import (  # noqa: F401  (boundary_edges, surface_targets: importable from here as before)
+    _edge_index, _signed_volumes, _tet_geometry, boundary_edges, surface_targets, tet10_connectivity,
+)
+from .tetmesh import TetMesh, mesh_quality
+
 __all__ = ["refine_uniform", "refine", "surface_targets", "boundary_edges"]
 
 # local numbering of the mid-edge nodes: m01, m02, m03, m12, m13, m23 (nodes 4-9)
@@ -64,82 +69,9 @@ def _inner(diagonal: int) -> np.ndarray:
 _INNER = [_inner(d) for d in range(3)]
 
 
-def _signed_volumes(x: np.ndarray, t: np.ndarray) -> np.ndarray:
-    a, b, c, d = (x[t[:, i]] for i in range(4))
-    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
-
-
-# columns of :func:`exutorso.geometry.tetmesh.tet10_connectivity` (corners, then the edges
+# columns of :func:`exutorso.geometry.tet_geometry.tet10_connectivity` (corners, then the edges
 # 01, 12, 02, 03, 13, 23) in the local numbering above
 _FROM_TET10 = np.array([0, 1, 2, 3, 4, 6, 7, 5, 8, 9])
-
-
-def _edge_index(keys: np.ndarray, pairs: np.ndarray, n: int, what: str) -> np.ndarray:
-    p = np.sort(pairs, axis=-1)
-    k = p[..., 0] * n + p[..., 1]
-    pos = np.searchsorted(keys, k)
-    if np.any(pos >= len(keys)) or np.any(keys[np.minimum(pos, len(keys) - 1)] != k):
-        raise ValueError(f"refine: a {what} edge is not an edge of the tets (inconsistent TetMesh)")
-    return pos
-
-
-def _closest(surface, points: np.ndarray) -> np.ndarray:
-    import trimesh
-
-    if len(points) == 0:
-        return points
-    q, _, _ = trimesh.proximity.closest_point(surface, points)
-    return np.asarray(q, dtype=float)
-
-
-def boundary_edges(mesh, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices into ``edges`` (sorted corner pairs, the order of
-    :func:`exutorso.geometry.tetmesh.tet10_connectivity`) of the skin edges and of the edges
-    of the other boundary faces (bone cavities) that are not skin edges."""
-    tets = np.asarray(mesh.tets, dtype=np.int64)[:, :4]
-    n = len(mesh.nodes)
-    edges = np.asarray(edges, dtype=np.int64)
-    keys = edges[:, 0] * n + edges[:, 1]
-    sf = np.asarray(mesh.skin_faces, dtype=np.int64)[:, :3]
-    skin_e = np.unique(_edge_index(keys, sf[:, [[0, 1], [1, 2], [2, 0]]], n, "skin face"))
-    faces = np.sort(tets[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
-    fk, cnt = np.unique(faces[:, 0] * n * n + faces[:, 1] * n + faces[:, 2], return_counts=True)
-    bnd = fk[cnt == 1]
-    bnd = np.stack([bnd // (n * n), (bnd // n) % n, bnd % n], axis=1)
-    sk = np.sort(sf, axis=1)
-    is_skin = np.isin(bnd[:, 0] * n * n + bnd[:, 1] * n + bnd[:, 2], sk[:, 0] * n * n + sk[:, 1] * n + sk[:, 2])
-    cav = bnd[~is_skin]
-    cav_e = np.unique(_edge_index(keys, cav[:, [[0, 1], [1, 2], [2, 0]]], n, "cavity face")) if len(cav) else \
-        np.zeros(0, dtype=np.int64)
-    return skin_e, np.setdiff1d(cav_e, skin_e)
-
-
-def surface_targets(mesh, edges: np.ndarray, *, skin=None, bone_meshes: Sequence | None = None) -> np.ndarray:
-    """``(n_edges, 3)`` where the mid-edge node of each edge of a linear ``mesh`` belongs:
-    the closest point of ``skin`` for a skin edge, of its bone's surface (``bone_meshes``)
-    for a bone-cavity edge (both ends on one bone, on a boundary face that is not skin),
-    and the edge midpoint otherwise (or without the surfaces). ``edges`` are the sorted
-    corner pairs of :func:`exutorso.geometry.tetmesh.tet10_connectivity` (its order).
-    Shared by :func:`refine_uniform` and the curved 10-node mesh
-    (:func:`exutorso.geometry.tetmesh.quadratic_mesh`)."""
-    x = np.asarray(mesh.nodes, dtype=float)
-    edges = np.asarray(edges, dtype=np.int64)
-    mid = 0.5 * (x[edges[:, 0]] + x[edges[:, 1]])
-    target = mid.copy()
-    if skin is None and bone_meshes is None:
-        return target
-    b = np.asarray(mesh.bone, dtype=np.int64)
-    same = (b[edges[:, 0]] == b[edges[:, 1]]) & (b[edges[:, 0]] >= 0)
-    skin_e, cav_e = boundary_edges(mesh, edges)
-    cav_e = cav_e[same[cav_e]]                       # both ends on one bone
-    if skin is not None:
-        target[skin_e] = _closest(skin, mid[skin_e])
-    if bone_meshes is not None and len(cav_e):
-        owner = b[edges[cav_e, 0]]
-        for k in np.unique(owner):
-            sel = cav_e[owner == k]
-            target[sel] = _closest(bone_meshes[int(k)], mid[sel])
-    return target
 
 
 def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
@@ -149,8 +81,6 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     ``mesh.bone``'s indices) are the true surfaces; mid-edge nodes of skin and cavity
     edges are moved onto them (see the module docstring). Without them the new nodes stay
     at the edge midpoints. Returns the refined TetMesh (8x the tets, 4x the skin faces)."""
-    from .tetmesh import TetMesh, mesh_quality, tet10_connectivity
-
     t0 = time.perf_counter()
     tets = np.asarray(mesh.tets, dtype=np.int64)
     if tets.ndim != 2 or tets.shape[1] != 4:
@@ -187,8 +117,6 @@ def refine_uniform(mesh, *, skin=None, bone_meshes: Sequence | None = None):
     moved = np.flatnonzero(np.any(target != mid, axis=1))
     unsnapped = 0
     if len(moved):
-        from .tetmesh import _tet_geometry
-
         rho0 = _tet_geometry(xn, T)[1]
         floor = np.minimum(0.5 * rho0, rho0.min())       # a tet may not get worse than this
         frac = np.ones(len(moved))

@@ -18,6 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from .tet_geometry import (  # noqa: F401  (the element geometry, importable from here as before)
+    _TET_FACES, TET10_EDGES, _dihedral_angles, _orient_tets, _tet_geometry, surface_targets, tet10_connectivity,
+)
+
 RADIUS_RATIO_FLOOR = 0.1
 """Default lower bound of the radius ratio 3 r_in / R_circ of every final tet."""
 DEGENERATE_RADIUS_RATIO = 1e-3
@@ -27,63 +31,6 @@ TETS_PER_EDGE_CUBE = 9.6
 samples at spacing h. Measured 10.6-11.2 without ``bone_meshes`` and 8.1-9.0 with them (stand-in
 and exutorso.geometry.anatomy torsos, 5k-100k tets); 9.6 keeps both within about 15 %. An ideal BCC fill
 alone gives 12 / h^3."""
-
-# face j of a positively oriented tet (v0, v1, v2, v3) is opposite vertex j, outward winding
-_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-
-
-def _tet_geometry(nodes: np.ndarray, tets: np.ndarray):
-    """Signed volume (m,), radius ratio (m,), circumcentre (m,3) of each tet (on the cores
-    for many tets: :func:`exutorso.geometry.surface.split_rows`)."""
-    from .surface import split_rows
-
-    return split_rows(_tet_geometry_rows, tets, nodes)
-
-
-def _tet_geometry_rows(tets: np.ndarray, nodes: np.ndarray):
-    p = nodes[tets]
-    e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    det = np.einsum("ij,ij->i", e1, np.cross(e2, e3))
-    vol = det / 6.0
-    # face areas
-    faces = p[:, _TET_FACES]  # (m,4,3,3)
-    fa = 0.5 * np.linalg.norm(np.cross(faces[:, :, 1] - faces[:, :, 0], faces[:, :, 2] - faces[:, :, 0]), axis=2)
-    area = fa.sum(axis=1)
-    # circumcentre relative to p0: solve [e1;e2;e3] c = 0.5 |e|^2
-    rhs = 0.5 * np.stack([np.einsum("ij,ij->i", e, e) for e in (e1, e2, e3)], axis=1)
-    num = (rhs[:, 0:1] * np.cross(e2, e3) + rhs[:, 1:2] * np.cross(e3, e1) + rhs[:, 2:3] * np.cross(e1, e2))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cc_rel = num / det[:, None]
-        R = np.linalg.norm(cc_rel, axis=1)
-        r_in = 3.0 * np.abs(vol) / area
-        rho = np.where(det != 0, 3.0 * r_in / R, 0.0)
-    rho = np.where(np.isfinite(rho), rho, 0.0) * np.sign(det)
-    return vol, rho, p[:, 0] + np.where(np.isfinite(cc_rel), cc_rel, 0.0)
-
-
-def _orient_tets(nodes: np.ndarray, tets: np.ndarray, neighbors: np.ndarray | None = None):
-    """Orient ``tets`` positively in place (swapping vertices 0 and 1 flips a tet; the
-    ``neighbors``, indexed by opposite vertex, are swapped with them) and return their
-    volume, radius ratio (both positive) and circumcentre."""
-    vol, rho, cc = _tet_geometry(nodes, tets)
-    neg = vol < 0
-    tets[neg] = tets[neg][:, [1, 0, 2, 3]]
-    if neighbors is not None:
-        neighbors[neg] = neighbors[neg][:, [1, 0, 2, 3]]
-    return np.abs(vol), np.abs(rho), cc
-
-
-def _dihedral_angles(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(m, 6) interior dihedral angles [deg]."""
-    p = nodes[tets]
-    faces = p[:, _TET_FACES]
-    n = np.cross(faces[:, :, 1] - faces[:, :, 0], faces[:, :, 2] - faces[:, :, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
-    out = []
-    for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
-        c = np.clip(-np.einsum("ij,ij->i", n[:, a], n[:, b]), -1.0, 1.0)
-        out.append(np.degrees(np.arccos(c)))
-    return np.stack(out, axis=1)
 
 
 def mesh_quality(nodes: np.ndarray, tets: np.ndarray, skin_volume: float | None = None) -> dict[str, Any]:
@@ -220,8 +167,6 @@ def lumped_skin_areas(nodes: np.ndarray, skin_faces: np.ndarray) -> np.ndarray:
     return np.bincount(tri.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
 
 
-#: Corner pairs of the mid-edge nodes 4..9 of a 10-node tet (VTK / Gmsh order).
-TET10_EDGES = np.array([[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]])
 
 
 #: Barycentric coordinates ``(4, 4)`` and weights ``(4,)`` (fractions of the element volume)
@@ -283,22 +228,6 @@ def tet10_scaled_jacobians(X: np.ndarray, tets10: np.ndarray) -> np.ndarray:
     return np.linalg.det(tet10_jacobians(X, tets10, TET10_CHECK_POINTS)[0]) / v6[:, None]
 
 
-def tet10_connectivity(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mid-edge nodes of a linear tet mesh.
-
-    ``tets : (m, 4) int`` corner connectivity over ``n_nodes`` nodes. Returns
-    ``(tets10, edges)``: ``tets10 : (m, 10) int`` (corners, then the mid-edge nodes of
-    :data:`TET10_EDGES`), and ``edges : (n_edges, 2) int`` the corner pair of each new node
-    ``n_nodes + k`` (each mesh edge once, sorted pair).
-    """
-    tets = np.asarray(tets, dtype=np.intp)
-    pairs = np.sort(tets[:, TET10_EDGES], axis=2)                # (m, 6, 2)
-    key = pairs[..., 0] * n_nodes + pairs[..., 1]
-    uniq, inv = np.unique(key.ravel(), return_inverse=True)
-    edges = np.stack(np.divmod(uniq, n_nodes), axis=1)
-    return np.concatenate([tets, n_nodes + inv.reshape(-1, 6)], axis=1), edges
-
-
 #: Smallest scaled Jacobian (``det J / (6 V)`` of the corner tet) that :func:`quadratic_mesh`
 #: lets a curved element have at any of :data:`TET10_CHECK_POINTS`.
 CURVED_JACOBIAN_FLOOR = 0.5
@@ -348,8 +277,6 @@ def quadratic_mesh(mesh: TetMesh, *, skin=None, bone_meshes=None,
     info: dict[str, Any] = {"curved": bool(curved), "curved_moved": 0, "curved_unsnapped": 0,
                             "curved_max_move_m": 0.0, "curved_min_scaled_jacobian": 1.0}
     if curved:
-        from .refine import surface_targets
-
         target = surface_targets(mesh, edges, skin=skin, bone_meshes=bone_meshes)
         moved = np.flatnonzero(np.any(target != mid, axis=1))
         if len(moved):
