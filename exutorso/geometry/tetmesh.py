@@ -167,8 +167,6 @@ def lumped_skin_areas(nodes: np.ndarray, skin_faces: np.ndarray) -> np.ndarray:
     return np.bincount(tri.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(x))
 
 
-
-
 #: Barycentric coordinates ``(4, 4)`` and weights ``(4,)`` (fractions of the element volume)
 #: of the 4-point Gauss rule for tetrahedra, exact for polynomials of degree 2.
 _QA, _QB = 0.5854101966249685, 0.1381966011250105
