@@ -217,7 +217,7 @@ def _pardiso_call(ps, phase: int, A: sp.csr_matrix, ia: np.ndarray, ja: np.ndarr
 def _upper(K: sp.csr_matrix, cache: dict | None) -> sp.csr_matrix:
     """The upper triangle of ``K`` (sorted CSR). With a cache, the selection of the
     entries is kept for the next ``K`` with the same ``indices``/``indptr`` arrays (as
-    :class:`exutorso.mechanics.assembly.FreeTangent` returns them)."""
+    :class:`exutorso.mechanics.free_tangent.FreeTangent` returns them)."""
     held = cache.get("K_arrays") if cache is not None else None
     if held is not None and held[0] is K.indices and held[1] is K.indptr:
         sel, indices, indptr = cache["upper"]

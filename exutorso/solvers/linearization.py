@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..mechanics.assembly import FreeTangent, RxyzAssembly
+from ..mechanics.assembly import RxyzAssembly
+from ..mechanics.free_tangent import FreeTangent
 from ..mechanics.params import LOAD_PREFIX, Parameterisation
 from ..mechanics.rotations import rxyz, rxyz_G, skew
 
@@ -151,7 +152,7 @@ def feature_jacobian(model, asm: RxyzAssembly, q: np.ndarray) -> sp.csr_matrix:
 def rxyz_linearization(model, q: np.ndarray, par: Parameterisation, tangent=None,
                        K: sp.csr_matrix | None = None) -> Linearization:
     """The linearization of an equilibrium ``q`` in Rxyz coordinates. ``tangent``: a
-    :class:`~exutorso.mechanics.assembly.FreeTangent` of this model to reuse (else one is built);
+    :class:`~exutorso.mechanics.free_tangent.FreeTangent` of this model to reuse (else one is built);
     ``K``: its matrix at ``(q, 1)`` when already assembled (by the equilibrium's stability check)."""
     asm = tangent.asm if tangent is not None else RxyzAssembly(model)
     if tangent is None:
