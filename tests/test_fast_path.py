@@ -13,7 +13,7 @@ import pytest
 import scipy.sparse as sp
 
 import exutorso as et
-from exutorso.solvers import linalg
+from exutorso.solvers import krylov, linalg
 from exutorso.mechanics.assembly import RxyzAssembly
 from exutorso.solvers.equilibrium import SolveSettings
 from exutorso_plugins.engines.exudyn_engine import ExudynEngine
@@ -319,7 +319,7 @@ def test_double_precision_preconditioner(model, settings, tangent, eq_direct):
 def test_inexact_newton_falls_back_when_pcg_fails(model, settings, tangent, eq_direct, monkeypatch):
     """When PCG never converges (as on an indefinite tangent), the single-precision factor
     is replaced by a double one and the steps are its direct solves: plain Newton."""
-    monkeypatch.setattr(linalg, "pcg", lambda K, b, precondition, eta, maxit: (None, 1))
+    monkeypatch.setattr(krylov, "pcg", lambda K, b, precondition, eta, maxit: (None, 1))
     eq = ExudynEngine().solve(model, settings)
     k = eq.engine["krylov"]
     assert eq.converged and k["accepted"] == 0 and k["direct_solves"] == eq.newton_iterations

@@ -89,14 +89,14 @@ def sensitivity_matrix(lin: Linearization, par: Parameterisation, precondition=N
                    ``engine['preconditioner']``, the Newton loop's last factor, typically in
                    single precision)
     method       : ``"auto"``: with a usable ``precondition`` (same size as ``K``), the right-hand
-                   sides ``-G`` by block PCG (:func:`exutorso.solvers.linalg.pcg_block`) to
+                   sides ``-G`` by block PCG (:func:`exutorso.solvers.krylov.pcg_block`) to
                    ``|K dx + G| <= rel_tol |G|`` per column; columns that do not converge in
                    ``max_iterations`` are solved with a fresh factorisation. Without one: one
                    double-precision factorisation of ``K`` and ``p`` solves. ``"pcg"``: PCG
                    required (``ValueError`` without a usable preconditioner); ``"direct"``: the
                    factorisation always.
     ``timings`` holds the phases, ``info`` what ran (``method``, ``pcg_iterations``)."""
-    from ..solvers import linalg
+    from ..solvers import krylov, linalg
 
     if method not in LINEAR_SOLVERS:
         raise ValueError(f"sensitivity.linear_solver = {method!r}; valid: " + ", ".join(repr(m) for m in LINEAR_SOLVERS))
@@ -121,7 +121,7 @@ def sensitivity_matrix(lin: Linearization, par: Parameterisation, precondition=N
     elif usable and method != "direct":
         B = -G
         limit = PCG_HELD_ITERATIONS if hasattr(precondition, "refactorize") else None
-        dx, ok, its = linalg.pcg_block(lin.K, B, precondition.solve, rel_tol, max_iterations, predict_limit=limit)
+        dx, ok, its = krylov.pcg_block(lin.K, B, precondition.solve, rel_tol, max_iterations, predict_limit=limit)
         info.update(method="pcg", pcg_iterations=int(its), pcg_rel_tol=float(rel_tol),
                     preconditioner=f"{precondition.info.get('solver')} ({precondition.info.get('precision')})")
         if not ok.all() and hasattr(precondition, "refactorize"):
@@ -133,7 +133,7 @@ def sensitivity_matrix(lin: Linearization, par: Parameterisation, precondition=N
             bad = np.flatnonzero(~ok)
             R = B[:, bad] - lin.K @ dx[:, bad]
             eta = rel_tol * np.linalg.norm(B[:, bad], axis=0) / np.maximum(np.linalg.norm(R, axis=0), 1e-300)
-            d2, ok2, its2 = linalg.pcg_block(lin.K, R, precondition.solve, np.minimum(eta, 1.0), max_iterations)
+            d2, ok2, its2 = krylov.pcg_block(lin.K, R, precondition.solve, np.minimum(eta, 1.0), max_iterations)
             dx[:, bad] += d2
             ok[bad] = ok2
             info.update(refactorized=True, pcg_iterations_after=int(its2),

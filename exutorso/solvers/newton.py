@@ -1,8 +1,9 @@
 """One Newton solver for every engine backend: a static problem's load path, line search,
 convergence tests, failure diagnosis, factorisation reuse and inexact solves.
 
-An engine backend states its problem as a :class:`StaticProblem` (residual, tangent, merit,
-state update, and the contact brace's hooks) and :class:`NewtonSolver` solves it. The
+An engine backend states its problem as a :class:`~exutorso.solvers.problem.StaticProblem`
+(residual, tangent, merit, state update, and the contact brace's hooks) and
+:class:`NewtonSolver` solves it. The
 residuals and tangents stay the engines' own (Exudyn's assembly against the reference
 backend's), so that comparing the engines still compares two independent assemblies; the
 driver on top is shared and tested on its own (``tests/test_newton.py``, toy problems).
@@ -22,17 +23,17 @@ The algorithm (docs/theory.md, "Static equilibrium and the Newton solver"):
   friction the Tresca potential frozen at the iterate) with halvings, or, without a merit
   (``line_search = "residual"``), the full step unless the residual grows more than
   ``max_growth`` times;
-* **linear solves**: with ``reuse``, conjugate gradients (GMRES for a non-symmetric
-  tangent) preconditioned with a factorisation of an earlier tangent (its symmetric frozen
-  part), renewed when the Krylov solve gets slow (Eisenstat-Walker forcing terms, at most
-  :data:`ETA_MAX`); without, a direct solve each iteration (the problem's own, when it has
-  one);
+* **linear solves** (:mod:`~exutorso.solvers.newton_linear`): with ``reuse``, conjugate
+  gradients (GMRES for a non-symmetric tangent) preconditioned with a factorisation of an
+  earlier tangent (its symmetric frozen part), renewed when the Krylov solve gets slow
+  (Eisenstat-Walker forcing terms, at most :data:`ETA_MAX`); without, a direct solve each
+  iteration (the problem's own, when it has one);
 * **failure**, detected early: stagnation, shrinking steps, inverted elements on every
   trial, a tangent that does not factorise, a non-finite residual; the load path ends after
   ``max_cuts`` cuts at one load factor or when the path monitor predicts a limit point;
   a failed solve is diagnosed at its last equilibrium (:mod:`exutorso.solvers.diagnosis`);
 * **contact brace**: after each converged load step the friction history advances
-  (:meth:`StaticProblem.accept_load_step`: the return mapping, or the former Tresca
+  (:meth:`~exutorso.solvers.problem.StaticProblem.accept_load_step`: the return mapping, or the former Tresca
   rounds); with a force target the strap tension is one more unknown (the bordered system
   of :mod:`exutorso.solvers.bordered`), as a phase at the full put-on, through intermediate
   targets, each failed one retried from the last equilibrium half the way first.
@@ -42,11 +43,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from . import bordered, diagnosis, linalg, loadpath
+from .newton_linear import LinearSteps
+from .problem import (  # noqa: F401  (importable from here as before)
+    Inadmissible, StaticProblem, accept_contact_step, coulomb_fixed_point,
+)
 
 #: Largest relative residual of an inexact Newton step (``reuse``): a PCG iteration costs
 #: a few percent of a Newton iteration on the torso, so the linear solves are kept tight.
@@ -72,114 +77,6 @@ def _norm(v) -> float:
     with np.errstate(over="ignore", invalid="ignore"):
         e = float(np.linalg.norm(v))
     return e if np.isfinite(e) else np.inf
-
-
-class Inadmissible(Exception):
-    """A trial state the problem refuses (inverted tissue elements, a joint rotation a plugin
-    cannot take): the line search shortens the step. ``inverted``: it was element inversion."""
-
-    def __init__(self, why: str, inverted: bool = False):
-        super().__init__(why)
-        self.inverted = inverted
-
-
-class StaticProblem:
-    """What :class:`NewtonSolver` needs of a static problem ``r(x, t) = 0`` (``t`` the load
-    factor). ``x`` is the problem's state (a vector, or a state object with its own update),
-    vectors are on the free unknowns. An engine subclasses it; the defaults are those of a
-    problem without a contact brace.
-
-    Attributes: ``contact`` (the :class:`exutorso.mechanics.contact.BraceContact` or None),
-    ``symmetric`` (the tangent; False for Coulomb friction), ``model`` (for the diagnosis),
-    ``free`` (the free coordinates' indices, for the diagnosis)."""
-
-    contact = None
-    symmetric = True
-    model = None
-    free = None
-
-    def residual(self, x, t: float) -> np.ndarray:
-        """``r = -dPi/dx`` on the free unknowns; raises :class:`Inadmissible` for a state it refuses."""
-        raise NotImplementedError
-
-    def tangent(self, x, t: float):
-        """``K = -dr/dx`` (sparse)."""
-        raise NotImplementedError
-
-    def frozen_tangent(self, K, x, t: float):
-        """The symmetric matrix to factorise as the preconditioner and whose inertia the
-        stability checks count (with Coulomb friction: the Tresca problem frozen at ``x``)."""
-        return K
-
-    def merit(self, x, t: float, scale: bool = False):
-        """The potential whose gradient is ``-r`` (``scale``: ``(value, sum of the magnitudes of
-        its terms)``); a problem without one returns None and is solved with ``line_search =
-        "residual"`` or ``"none"`` (``"energy"``, and any contact brace, use it)."""
-        return None
-
-    def pair_points(self, x):
-        """``(P, 3)`` brace-frame points of the contact pairs at ``x`` (a contact brace)."""
-        raise NotImplementedError
-
-    def before_line_search(self, x, t: float) -> None:
-        """Called at each iterate before its line search: with Coulomb friction, the merit
-        (thresholds and tangent planes) frozen there."""
-        if self.contact is not None and self.contact.coulomb:
-            self.contact.freeze(self.pair_points(x), t)
-
-    def advance(self, x, dx: np.ndarray, alpha: float):
-        """The state ``x + alpha dx``."""
-        raise NotImplementedError
-
-    def predict(self, prev, x, t_done: float, t: float):
-        """A start for the load step to ``t`` from the equilibria ``prev = (x_prev, t_prev)``
-        and ``(x, t_done)``, or None (start at ``x``)."""
-        return None
-
-    def direct_solve(self, K, rhs: np.ndarray) -> np.ndarray | None:
-        """The problem's own direct solve of ``K dx = rhs`` for ``reuse = False`` (None: the
-        driver's)."""
-        return None
-
-    def accept_load_step(self, x, t: float, solve_step: Callable, record: dict):
-        """After a converged load step: advance the contact's friction history
-        (:func:`accept_contact_step`). Returns ``(ok, x, why, iterations)`` (the Tresca rounds
-        may re-solve the step)."""
-        if self.contact is None:
-            return True, x, "", 0
-        return accept_contact_step(self, self.pair_points, x, t, solve_step, record)
-
-    def iteration_record(self, x, t: float) -> dict:
-        """What an iteration's history record shows of the problem (the contact's progress)."""
-        return {} if self.contact is None else self.contact.progress(self.pair_points(x), t)
-
-    # force target (a contact brace): the strap tension one more unknown
-    def force_error(self, x, t: float, target: float) -> float:
-        """The total normal force of the contact pairs minus ``target`` [N]."""
-        return self.contact.normal_total(self.pair_points(x), t) - target
-
-    def force_rows(self, x, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(c, b)``: the total normal force's gradient and ``-dr/dT`` on the free unknowns."""
-        raise NotImplementedError
-
-    # the friction history, saved with each equilibrium of the path
-    def history(self):
-        return self.contact.copy_history() if self.contact is not None else None
-
-    def set_history(self, h) -> None:
-        if self.contact is not None and h is not None:
-            self.contact.set_history(h)
-
-    # diagnosis of a failed solve
-    def tissue_nodes(self, x):
-        return None
-
-    def rest(self):
-        """The state at rest (the tangent there is the diagnosis's reference)."""
-        raise NotImplementedError
-
-    def check_interrupted(self) -> None:
-        """Raise if a signal arrived whose exception a user function swallowed."""
 
 
 @dataclass
@@ -210,89 +107,6 @@ class NewtonOptions:
             raise ValueError(f"newton: path_monitor = {self.path_monitor!r}; valid: 'auto', 'always', 'off'")
 
 
-class _Linear:
-    """The Newton steps' linear solves: factorisation reuse and Krylov solves, or direct."""
-
-    def __init__(self, problem: StaticProblem, o: NewtonOptions, tm: dict):
-        self.p, self.o, self.tm = problem, o, tm
-        precision = o.factor_precision if o.reuse else "double"
-        self.solver = linalg.Solver(o.linear_solver, precision, o.reproducible)
-        self.F = None
-        self.aged = True
-        self.factorizations = 0
-        self.used: dict[str, int] = {}
-        self.skipped: dict[str, str] = {}
-        self.kry = {"solves": 0, "iterations": 0, "refused": 0, "precision": precision, "direct": 0}
-
-    def factorize(self, K):
-        t1 = time.perf_counter()
-        F = self.solver.factorize(K)
-        self.tm["factorize_s"] += time.perf_counter() - t1
-        self.factorizations += 1
-        self.used[F.solver] = self.used.get(F.solver, 0) + 1
-        self.skipped.update({k: v for k, v in F.info["skipped"]})
-        self.F, self.aged = F, False
-        if not self.kry["precision"].endswith("fell short)"):
-            self.kry["precision"] = F.info["precision"]
-        return F
-
-    def _krylov(self, K, rhs, eta):
-        t0 = time.perf_counter()
-        method = linalg.pcg if self.p.symmetric else linalg.gmres
-        x, its = method(K, rhs, self.F.solve, eta, self.o.pcg_max_iterations)
-        self.tm["krylov_s"] += time.perf_counter() - t0
-        self.kry["iterations"] += its
-        self.kry["solves" if x is not None else "refused"] += 1
-        # the preconditioner only ages: once a step needs more than half the iterations
-        # allowed, the next one factorises
-        self.aged = x is None or its > self.o.pcg_max_iterations // 2
-        return x
-
-    def _direct(self, K, rhs):
-        t0 = time.perf_counter()
-        dx = self.p.direct_solve(K, rhs)
-        if dx is None:
-            dx = linalg.solve_unsymmetric(K, rhs) if not self.p.symmetric else self.factorize(K).solve(rhs)
-        self.tm["linear_solve_s"] += time.perf_counter() - t0
-        return dx
-
-    def step(self, K, rhs, eta, Ks: Callable):
-        """``K^-1 rhs``: ``(dx, why)``, ``dx = None`` if ``K`` could not be factorised."""
-        try:
-            if not self.o.reuse:
-                self.kry["direct"] += 1
-                return self._direct(K, rhs), ""
-            if self.F is not None and not self.aged:
-                dx = self._krylov(K, rhs, eta)
-                if dx is not None:
-                    return dx, ""
-            self.factorize(Ks())
-            dx = self._krylov(K, rhs, eta)
-            if dx is None and self.F.info["precision"] == "single":
-                # not a good enough preconditioner in single precision: double from here on
-                self.solver.close()
-                self.solver = linalg.Solver(self.o.linear_solver, "double", self.o.reproducible)
-                self.kry["precision"] = "double (single fell short)"
-                self.factorize(Ks())
-                dx = self._krylov(K, rhs, eta)
-            if dx is None:  # K not positive definite (or not symmetric): the exact solve
-                self.kry["direct"] += 1
-                t0 = time.perf_counter()
-                dx = self.F.solve(rhs) if self.p.symmetric else linalg.solve_unsymmetric(K, rhs)
-                self.tm["linear_solve_s"] += time.perf_counter() - t0
-            return dx, ""
-        except (linalg.LinalgError, RuntimeError, ValueError, np.linalg.LinAlgError) as err:
-            return None, f"tangent not factorisable: {err}"
-
-    def record(self) -> dict:
-        return {"used": self.used, "skipped": self.skipped}
-
-    def krylov_record(self) -> dict:
-        k = self.kry
-        return {"reuse": self.o.reuse, "accepted": k["solves"], "refused": k["refused"],
-                "pcg_iterations": k["iterations"], "factor_precision": k["precision"], "direct_solves": k["direct"]}
-
-
 class _Silent:
     """No progress bar (an engine passes its own: :class:`exutorso.report.progress.LoadSteps`)."""
 
@@ -313,7 +127,7 @@ class NewtonSolver:
         self.o = options or NewtonOptions()
 
     # ------------------------------------------------------------------ one load step
-    def _step(self, p: StaticProblem, lin: _Linear, x0, t: float, target: float | None, st: dict):
+    def _step(self, p: StaticProblem, lin: LinearSteps, x0, t: float, target: float | None, st: dict):
         """Newton at load factor ``t`` from ``x0``: ``(ok, x, iterations, residual, why)``;
         ``target``: the force target as one more equation, the strap tension one more
         unknown (the tension takes its whole step, ``x`` is searched on the merit at it)."""
@@ -475,7 +289,7 @@ class NewtonSolver:
             if not C.continuing:  # a new put-on: anchors where the skin is, no friction
                 C.reset(p.pair_points(x0))
         tm = {"tangent_s": 0.0, "factorize_s": 0.0, "linear_solve_s": 0.0, "krylov_s": 0.0}
-        lin = _Linear(p, o, tm)
+        lin = LinearSteps(p, o, tm)
         st = {"history": [], "halvings": 0, "tm": tm, "step_residuals": [],
               "failure": {"reason": "", "inverted": None, "refused": "", "n_inverted": 0},
               "bar": bar or _Silent()}
@@ -712,48 +526,3 @@ class NewtonSolver:
             suffix += f" (trial states refused: {failure['refused'].strip()})"
         return {"reason": reason, "message_suffix": suffix, "stability": stab, "worst_elements": worst,
                 "material_stability": mat, "diagnosis_s": time.perf_counter() - t0}
-
-
-def coulomb_fixed_point(p: StaticProblem, pair_points: Callable, x, t: float, solve_step: Callable, record: dict,
-                        max_rounds: int = 40, rel_tol: float = 1e-3):
-    """The former friction law (``friction_law = "tresca_rounds"``): Coulomb friction in one
-    load step as successive Tresca problems. From the step's solution ``x`` at ``t``, set the
-    thresholds to ``mu N`` and solve the step again (``solve_step(x, t)``, the anchors kept)
-    until the thresholds change by less than ``rel_tol`` of the largest one (the thresholds
-    ``x`` was solved with are kept, so forces and state agree exactly); then the return
-    mapping. Appends to ``record``; returns ``(ok, x, why, iterations)``."""
-    C = p.contact
-    its = 0
-    for k in range(max_rounds):
-        solved_with = C.copy_history()
-        ch = C.update_thresholds(pair_points(x), t)
-        record["threshold_change_N"].append(ch["threshold_change_N"])
-        if ch["threshold_change_N"] <= rel_tol * max(ch["max_threshold_N"], 1e-12) + 1e-9:
-            C.set_history(solved_with)  # keep the thresholds x was solved with (consistent forces)
-            break
-        good, x_new, it, e, why = solve_step(x, t)
-        its += it
-        record["rounds"] += 1
-        if not good:
-            return False, x, f"friction round {k + 1} at load factor {t:.4g}: {why}", its
-        x = x_new
-    else:
-        return False, x, (f"friction did not settle in {max_rounds} rounds at load factor {t:.4g} (threshold "
-                          f"change {record['threshold_change_N'][-1]:.3g} N)"), its
-    # the friction history this step's state was solved with (before the return mapping moves the
-    # anchors of slipping pairs onto their slip cones): the Tresca problem of the equilibrium
-    record["solved_history"] = C.copy_history()
-    record["anchor_change_m"].append(C.return_map(pair_points(x), t))
-    return True, x, "", its
-
-
-def accept_contact_step(p: StaticProblem, pair_points: Callable, x, t: float, solve_step: Callable, record: dict):
-    """:meth:`StaticProblem.accept_load_step` of a contact brace: with Coulomb friction inside
-    Newton the anchors of slipping pairs move onto their slip cones (the force unchanged);
-    with the former Tresca rounds, :func:`coulomb_fixed_point`."""
-    C = p.contact
-    if C.coulomb:
-        record["solved_history"] = C.copy_history()
-        record["anchor_change_m"].append(C.return_map(pair_points(x), t))
-        return True, x, "", 0
-    return coulomb_fixed_point(p, pair_points, x, t, solve_step, record)
