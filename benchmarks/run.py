@@ -184,9 +184,6 @@ def worker(args) -> dict:
             if name == "dense" and K.shape[0] > 4000:
                 table[name] = {"skipped": "n > 4000"}
                 continue
-            if name == "superlu_colamd" and K.shape[0] > 30000:
-                table[name] = {"skipped": "n > 30000 (minutes)"}
-                continue
             reps = args.fact_repeats if name == "pardiso" else 1
             Fs = []
             tf, runs = _median_time(lambda: Fs.append(linalg.factorize(K, name)), reps)

@@ -515,6 +515,13 @@ def validate(raw: dict[str, Any], where: str, path: Path | None = None) -> Case:
     s = data["solve"]
     if s["load_steps"] < 1 or s["max_iterations"] < 1 or s["rel_tol"] <= 0 or s["abs_tol"] <= 0:
         raise CaseError(f"{where}: solve.load_steps, max_iterations >= 1 and tolerances > 0 required")
+    if s["backend"] == "exudyn":  # option values of the Exudyn engine that were removed
+        from .solvers.linalg import REMOVED as removed_solvers
+        from .solvers.newton import REMOVED_LINE_SEARCHES
+
+        for key, removed in (("linear_solver", removed_solvers), ("line_search", REMOVED_LINE_SEARCHES)):
+            if isinstance(s["options"].get(key), str) and s["options"][key] in removed:
+                raise CaseError(f"{where}: solve.options.{key} = {s['options'][key]!r}: {removed[s['options'][key]]}")
     sen = data["sensitivity"]
     if sen["mode"] not in ("grouped", "ungrouped"):
         raise CaseError(f"{where}: sensitivity.mode = {sen['mode']!r}; valid: 'grouped', 'ungrouped'")

@@ -210,6 +210,13 @@ def test_linalg_errors():
     F = linalg.factorize(sp.identity(3))
     with pytest.raises(ValueError, match="rows"):
         F.solve(np.ones(4))
+    # the former default is gone, and the message says what to use
+    assert "superlu_colamd" not in linalg.SOLVERS and "superlu_colamd" not in linalg.available()
+    for call in (lambda: linalg.factorize(sp.identity(3), "superlu_colamd"), lambda: linalg.Solver("superlu_colamd"),
+                 lambda: linalg.why_unavailable("superlu_colamd")):
+        with pytest.raises(ValueError, match="'superlu_colamd': SuperLU with the COLAMD ordering.* was removed; "
+                                             "use 'superlu'"):
+            call()
 
 
 def test_sensitivity_factorize_uses_linalg(tangent):

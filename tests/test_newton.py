@@ -111,7 +111,7 @@ def test_the_line_search_rescues_a_diverging_newton_step():
 
 def test_a_non_symmetric_tangent_is_solved_by_gmres_with_a_reused_factor():
     p = Springs(n=6, skew=0.4)
-    out = _solve(p, reuse=True, linear_solver="superlu", line_search="residual")
+    out = _solve(p, reuse=True, linear_solver="superlu", line_search="none")  # no merit: full steps
     assert out["converged"]
     assert np.abs(p.residual(out["x"], 1.0)).max() < 1e-12
     k = out["krylov"]
@@ -211,6 +211,9 @@ def test_the_force_target_is_met_by_the_bordered_system(target):
 def test_bad_options_are_refused():
     with pytest.raises(ValueError, match="line_search = 'armijo'"):
         newton.NewtonOptions(line_search="armijo")
+    with pytest.raises(ValueError, match="line_search = 'residual': the former residual-growth rule .* was "
+                                         "removed; use 'energy'"):
+        newton.NewtonOptions(line_search="residual")
     with pytest.raises(ValueError, match="path_monitor"):
         newton.NewtonOptions(path_monitor="sometimes")
     p = Tensioned()

@@ -18,8 +18,6 @@ Solvers (``solver=`` by name, or ``"auto"``):
   (a non-positive-definite matrix falls through to the next solver);
 * ``"superlu"``: ``scipy.sparse.linalg.splu`` with the ``MMD_AT_PLUS_A`` ordering
   (symmetric mode): always available, the fallback;
-* ``"superlu_colamd"``: the same with ``COLAMD`` (the former default, kept for
-  comparison);
 * ``"dense"``: LAPACK LU of the dense matrix (tests and tiny systems only).
 
 :class:`Solver` does the same for a sequence of matrices with one sparsity pattern (the
@@ -52,7 +50,13 @@ from .krylov import gmres, pcg, pcg_block  # noqa: F401  (importable from here a
 AUTO_ORDER: tuple[str, ...] = ("pardiso", "cholmod", "superlu")
 
 #: Every solver name :func:`factorize` accepts (besides ``"auto"``).
-SOLVERS: tuple[str, ...] = ("pardiso", "cholmod", "superlu", "superlu_colamd", "dense")
+SOLVERS: tuple[str, ...] = ("pardiso", "cholmod", "superlu", "dense")
+
+#: Solver names that were removed, and what to use instead.
+REMOVED: dict[str, str] = {
+    "superlu_colamd": "SuperLU with the COLAMD ordering, the former default, was removed; use 'superlu' "
+                      "(SuperLU with the MMD_AT_PLUS_A ordering) or 'auto'",
+}
 
 #: Factorisation precisions :class:`Solver` accepts. ``"single"`` (PARDISO only; the
 #: other solvers factorise in double precision) halves the factor's memory traffic and is
@@ -69,10 +73,18 @@ class LinalgError(RuntimeError):
     """No requested solver could factorise the matrix."""
 
 
+def _check_name(name: str, auto: bool = True) -> None:
+    """``ValueError`` for a solver name :func:`factorize` does not take (``auto``: ``"auto"`` is
+    one it takes), saying what to use instead of a removed one."""
+    if name in REMOVED:
+        raise ValueError(f"linear solver {name!r}: {REMOVED[name]}")
+    if name not in SOLVERS and not (auto and name == "auto"):
+        raise ValueError(f"linear solver {name!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+
+
 def why_unavailable(name: str) -> str | None:
     """``None`` if solver ``name`` can be used here, else the reason (a sentence)."""
-    if name not in SOLVERS:
-        raise ValueError(f"linear solver {name!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+    _check_name(name, auto=False)
     if name in DISABLED:
         return f"{name} disabled (exutorso.solvers.linalg.DISABLED)"
     pkg = _PACKAGE.get(name)
@@ -367,11 +379,10 @@ def _cholmod(K: sp.csr_matrix, cache: dict | None = None):
     return solve, None
 
 
-def _superlu(K: sp.csr_matrix, cache: dict | None = None, permc: str = "MMD_AT_PLUS_A"):
-    opts = {"SymmetricMode": True} if permc == "MMD_AT_PLUS_A" else {}
+def _superlu(K: sp.csr_matrix, cache: dict | None = None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", sp.SparseEfficiencyWarning)
-        lu = spla.splu(K.tocsc(), permc_spec=permc, diag_pivot_thresh=0.1 if opts else 1.0, options=opts)
+        lu = spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1, options={"SymmetricMode": True})
     return lu.solve, None
 
 
@@ -392,7 +403,6 @@ _FACTOR = {
     "pardiso": _pardiso,
     "cholmod": _cholmod,
     "superlu": _superlu,
-    "superlu_colamd": lambda K, cache=None: _superlu(K, cache, "COLAMD"),
     "dense": _dense,
 }
 
@@ -424,8 +434,7 @@ class Solver:
     """
 
     def __init__(self, solver: str = "auto", precision: str = "double", reproducible: bool = True):
-        if solver != "auto" and solver not in SOLVERS:
-            raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+        _check_name(solver)
         if precision not in PRECISIONS:
             raise ValueError(f"precision {precision!r}; valid: " + ", ".join(repr(p) for p in PRECISIONS))
         self.solver = solver
@@ -496,8 +505,7 @@ class HeldFactor:
 
 def _factorize(K, solver: str, caches: dict | None, precision: str = "double",
                reproducible: bool = True) -> Factorization:
-    if solver != "auto" and solver not in SOLVERS:
-        raise ValueError(f"linear solver {solver!r}; valid: 'auto', " + ", ".join(repr(s) for s in SOLVERS))
+    _check_name(solver)
     if not (sp.issparse(K) and K.format == "csr" and K.dtype == np.float64):
         K = sp.csr_matrix(K, dtype=float)  # (a CSR float matrix is kept: its pattern arrays identify it)
     if K.shape[0] != K.shape[1]:

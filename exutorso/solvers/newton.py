@@ -20,9 +20,9 @@ The algorithm (docs/theory.md, "Static equilibrium and the Newton solver"):
   r_ref`` (2-norm; ``r_ref`` the larger of the residual at the start of the step and after
   its first iteration), at most ``max_iterations`` iterations;
 * **line search**: Armijo's rule on the problem's merit (the total potential; with Coulomb
-  friction the Tresca potential frozen at the iterate) with halvings, or, without a merit
-  (``line_search = "residual"``), the full step unless the residual grows more than
-  ``max_growth`` times;
+  friction the Tresca potential frozen at the iterate) with halvings (``line_search =
+  "energy"``), or none (``"none"``: the full Newton step, halved only where the trial state
+  is refused or not finite; a problem without a merit needs it);
 * **linear solves** (:mod:`~exutorso.solvers.newton_linear`): with ``reuse``, conjugate
   gradients (GMRES for a non-symmetric tangent) preconditioned with a factorisation of an
   earlier tangent (its symmetric frozen part), renewed when the Krylov solve gets slow
@@ -67,9 +67,14 @@ STALL_WINDOW = loadpath.STALL_WINDOW
 SHRINK_ALPHA = 1.0 / 16.0
 SHRINK_COUNT = 3
 MAX_CUTS = 5
-#: Newton step acceptance: Armijo on the merit (the potential), the residual-growth rule, or
-#: none (full Newton steps, unless the trial state is refused or not finite).
-LINE_SEARCHES = ("energy", "residual", "none")
+#: Newton step acceptance: Armijo on the merit (the potential), or none (full Newton steps,
+#: unless the trial state is refused or not finite).
+LINE_SEARCHES = ("energy", "none")
+#: Line searches that were removed, and what to use instead.
+REMOVED_LINE_SEARCHES = {
+    "residual": "the former residual-growth rule (the full step unless the residual grew more than tenfold) "
+                "was removed; use 'energy' (Armijo on the total potential, the default)",
+}
 
 
 def _norm(v) -> float:
@@ -88,6 +93,8 @@ class NewtonOptions:
     max_iterations: int = 25
     line_search: str = "energy"
     max_halvings: int = 30
+    #: not used: the residual-growth rule it bounded (``line_search = "residual"``) was removed;
+    #: still accepted, as callers pass it
     max_growth: float = 10.0
     max_load_steps: int = 200
     max_cuts: int = MAX_CUTS
@@ -100,6 +107,9 @@ class NewtonOptions:
     adaptive: bool = True  # cut failed load steps (False: a failed step ends the path)
 
     def __post_init__(self):
+        if self.line_search in REMOVED_LINE_SEARCHES:
+            raise ValueError(f"newton: line_search = {self.line_search!r}: "
+                             f"{REMOVED_LINE_SEARCHES[self.line_search]}")
         if self.line_search not in LINE_SEARCHES:
             raise ValueError(f"newton: line_search = {self.line_search!r}; valid: "
                              + ", ".join(repr(x) for x in LINE_SEARCHES))
@@ -155,7 +165,7 @@ class NewtonSolver:
         it, short = 0, 0
         errs = [e]
         st["history"].append({"load_factor": t, "iteration": 0, "residual": e, "step_length": None})
-        merit = (o.line_search == "energy" or C is not None) and o.line_search != "none"
+        merit = o.line_search == "energy"
 
         def fail(reason, why):
             fail_info["reason"] = reason
@@ -239,7 +249,7 @@ class NewtonSolver:
                     # below rounding of the merit, a smaller residual decides
                     if En <= E0 + 1e-4 * alpha * slope or (abs(En - E0) <= 1e-13 * E_scale and en < e):
                         break
-                elif not merit and (o.line_search == "none" and np.isfinite(en) or en <= o.max_growth * e):
+                elif not merit and np.isfinite(en):  # line_search = "none": the first admissible trial
                     break
                 alpha *= 0.5
                 st["halvings"] += 1
@@ -250,8 +260,8 @@ class NewtonSolver:
                 if merit:
                     return fail("shrinking_steps", f"line search failed: no decrease of the potential along the "
                                                    f"Newton step after {o.max_halvings} halvings (residual {e:.3e})")
-                return fail("shrinking_steps", f"backtracking failed: residual above {o.max_growth:g} x {e:.3e} "
-                                               f"after {o.max_halvings} halvings")
+                return fail("shrinking_steps", f"backtracking failed: no admissible trial state (refused or not "
+                                               f"finite) after {o.max_halvings} halvings (residual {e:.3e})")
             short = short + 1 if alpha <= SHRINK_ALPHA else 0
             x, r, e, e_prev, h = xn, rn, en, e, hn
             errs.append(e)

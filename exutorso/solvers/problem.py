@@ -54,7 +54,7 @@ class StaticProblem:
     def merit(self, x, t: float, scale: bool = False):
         """The potential whose gradient is ``-r`` (``scale``: ``(value, sum of the magnitudes of
         its terms)``); a problem without one returns None and is solved with ``line_search =
-        "residual"`` or ``"none"`` (``"energy"``, and any contact brace, use it)."""
+        "none"`` (``"energy"`` uses it)."""
         return None
 
     def pair_points(self, x):
