@@ -6,6 +6,8 @@
   2306 MiB peak RSS at 18.9k, 49.5k and 104k tets: 470 MiB + 18 kB per tet), with a
   factor 1.5 for the sensitivity solves; a mesh that will not fit in the memory
   available is refused before meshing.
+* :func:`self_intersections`: the faces of a triangle surface that cross each other, the
+  one test of the skin check, the carved mesher's bone surfaces and the brace-mesh check.
 """
 
 from __future__ import annotations
@@ -76,60 +78,47 @@ def segments_cross(o, d, v0, v1, v2, eps=1e-9, inside: float = 0.0):
     return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9) & (t < 1 - 1e-9)
 
 
+def self_intersections(vertices, faces, limit: int | None = 5) -> list[tuple[int, int]]:
+    """Pairs of faces ``(i, j)``, ``i < j``, of the triangle surface ``(vertices, faces)`` that
+    cross each other (an edge of one passes through the inside of the other), sorted, at most
+    ``limit`` (``None``: all); empty for a surface without self-intersections. Vertices
+    closer than 1e-9 of the surface's size count as one (a shell of parts that meet, e.g.
+    two halves at a hinge line, or a surface read from STL), an edge is not tested against
+    the triangles it shares a vertex with, and only crossings inside a triangle count, not on
+    its edges or at an edge's ends: parts that touch (a vertex of one on an edge of the
+    other) do not cross, and neither are an edge exactly through an edge and coplanar
+    overlaps detected (configurations of measure zero). The candidates are
+    found with an R-tree of the triangles' bounding boxes, queried with every edge's box; the
+    segment-triangle test is :func:`segments_cross`. Used by the skin check, the carved
+    mesher's bone surfaces and the brace-mesh check."""
+    from rtree import index
 
-
-def _sphere_pairs(c: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """``(m, 2)`` index pairs ``i < j`` of the spheres (centres ``c``, radii ``r``) that may
-    overlap: a superset of ``|c_i - c_j| <= r_i + r_j`` in which every pair is within
-    ``2 r_small`` or involves a large sphere. The faces up to four times the median radius
-    are paired by one k-d tree query at twice that radius; each larger face is paired with
-    every face within its own radius plus the largest. (One query at twice the largest
-    radius, as before, paired every face with every other on a surface with a few large
-    faces, such as the flat cap of a cylinder: at 35k faces that took 24 GB.)"""
-    from scipy.spatial import cKDTree
-
-    n = len(c)
-    if n < 2:
-        return np.zeros((0, 2), dtype=np.int64)
-    r_small = 4.0 * float(np.median(r))
-    small = np.flatnonzero(r <= r_small)
-    big = np.flatnonzero(r > r_small)
-    out = []
-    if len(small) >= 2:
-        ps = cKDTree(c[small]).query_pairs(2.0 * r_small, output_type="ndarray")
-        out.append(small[ps])
-    if len(big):
-        tree = cKDTree(c)
-        r_max = float(r.max())
-        for b, near in zip(big, tree.query_ball_point(c[big], r[big] + r_max)):
-            near = np.asarray(near, dtype=np.int64)
-            near = near[near != b]
-            out.append(np.stack([np.minimum(near, b), np.maximum(near, b)], axis=1))
-    pairs = np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
-    return np.unique(pairs.astype(np.int64), axis=0) if len(pairs) else pairs.reshape(0, 2).astype(np.int64)
-
-
-def self_intersections(vertices, faces, limit: int = 5) -> list[tuple[int, int]]:
-    """Pairs of faces ``(i, j)`` of a triangle surface that cross each other (an edge of
-    one passes through the other), at most ``limit``; empty for a surface without
-    self-intersections. Candidate pairs are the faces whose bounding spheres overlap
-    (:func:`_sphere_pairs`); faces sharing a vertex are not tested (coplanar overlaps
-    are not detected)."""
     V = np.asarray(vertices, dtype=float)
-    F = np.asarray(faces, dtype=int)
-    T = V[F]                                                    # (n, 3, 3)
-    c = T.mean(axis=1)
-    r = np.linalg.norm(T - c[:, None], axis=2).max(axis=1)
-    pairs = _sphere_pairs(c, r)
-    if len(pairs) == 0:
+    F = np.asarray(faces, dtype=np.int64)
+    if len(F) == 0:
         return []
-    i, j = pairs[:, 0], pairs[:, 1]
-    near = np.linalg.norm(c[i] - c[j], axis=1) <= r[i] + r[j]
-    share = (F[i][:, :, None] == F[j][:, None, :]).any(axis=(1, 2))
-    i, j = i[near & ~share], j[near & ~share]
-    hit = np.zeros(len(i), dtype=bool)
-    for a, b in ((i, j), (j, i)):
-        for k in range(3):
-            o, d = T[a, k], T[a, (k + 1) % 3] - T[a, k]
-            hit |= segments_cross(o, d, T[b, 0], T[b, 1], T[b, 2])
-    return [(int(x), int(y)) for x, y in zip(i[hit][:limit], j[hit][:limit])]
+    scale = float(np.ptp(V, axis=0).max()) or 1.0
+    # coincident vertices are one (a shell of parts that meet, e.g. two halves at a hinge line)
+    _, first, weld = np.unique(np.round(V / (1e-9 * scale)), axis=0, return_index=True, return_inverse=True)
+    F = np.asarray(first[weld.ravel()][F], np.int64)
+    T = V[F]
+    lo, hi = T.min(axis=1), T.max(axis=1)
+    eps = 1e-12 * scale
+    prop = index.Property()
+    prop.dimension = 3
+    tree = index.Index(((i, (*lo[i] - eps, *hi[i] + eps), None) for i in range(len(F))), properties=prop)
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    ids, counts = tree.intersection_v(np.minimum(a, b), np.maximum(a, b))
+    edge = np.repeat(np.arange(len(E)), np.asarray(counts, np.int64))
+    tri = np.asarray(ids, np.int64)
+    shared = np.any(F[tri] == E[edge, 0][:, None], axis=1) | np.any(F[tri] == E[edge, 1][:, None], axis=1)
+    edge, tri = edge[~shared], tri[~shared]
+    if not len(tri):
+        return []
+    p0 = V[E[edge, 0]]
+    hit = segments_cross(p0, V[E[edge, 1]] - p0, T[tri, 0], T[tri, 1], T[tri, 2], eps=1e-14, inside=1e-9)
+    # the triangle of each crossing edge that owns it: report triangle pairs
+    owner = {tuple(sorted(k)): i for i, f in enumerate(F) for k in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+    pairs = sorted({tuple(sorted((owner[tuple(E[e])], int(t)))) for e, t in zip(edge[hit], tri[hit])})
+    return [(int(x), int(y)) for x, y in pairs[:limit]]

@@ -499,7 +499,7 @@ def test_a_brace_mesh_that_intersects_itself_is_refused(brace_run, tmp_path, cap
     import trimesh
 
     from exutorso.cli import main
-    from exutorso.mechanics.brace import self_intersections
+    from exutorso.validation import self_intersections
 
     r, _ = brace_run
     shell = r.model.loads.contact.shape.trimesh(1.0)

@@ -458,32 +458,36 @@ def test_union_inside_test_is_the_or_of_overlapping_surfaces():
     assert not _UnionInsideTest([])(q).any()
 
 
-def test_self_intersection_candidates_with_a_few_large_faces():
-    """The candidate face pairs of the self-intersection check are every pair whose bounding
-    spheres overlap, also on a surface with a few large faces (a fine sphere inside a box of
-    12 triangles), without pairing every face with every other; a crossing is found."""
-    from exutorso.validation import _sphere_pairs, self_intersections
+def test_self_intersections():
+    """The one self-intersection test (the skin check, the carved mesher, the brace-mesh
+    check): none on closed surfaces, also with a few large faces (a fine sphere inside a box
+    of 12 triangles) or with every vertex repeated per face (a surface read from STL); the
+    crossings of two overlapping spheres, at most ``limit`` of them; a fold of two triangles
+    through their shared vertex; no crossing where two parts meet along a seam of coincident
+    vertices (an open shell of two halves) or touch (a vertex of one on an edge of the other)."""
+    from exutorso.validation import self_intersections
 
     ball = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
     box = trimesh.creation.box(extents=[0.5, 0.5, 0.5])
     surf = trimesh.util.concatenate([ball, box])
-    T = surf.vertices[surf.faces]
-    c = T.mean(axis=1)
-    r = np.linalg.norm(T - c[:, None], axis=2).max(axis=1)
-    got = {tuple(p) for p in _sphere_pairs(c, r).tolist()}
-    want = set()
-    for s0 in range(0, len(c), 500):
-        d = np.linalg.norm(c[s0:s0 + 500, None] - c[None], axis=2)
-        i, j = np.nonzero(d <= r[s0:s0 + 500, None] + r[None])
-        i = i + s0
-        want |= {(int(x), int(y)) for x, y in zip(i, j) if x < y}
-    assert want <= got
-    assert len(got) < 0.1 * len(c) ** 2 / 2
     assert self_intersections(surf.vertices, surf.faces) == []
+    loose = ball.vertices[ball.faces].reshape(-1, 3)
+    assert self_intersections(loose, np.arange(len(loose)).reshape(-1, 3)) == []
     other = ball.copy()
-    other.apply_translation([0.05, 0.0, 0.0])
+    other.apply_translation([0.05, 0.013, 0.007])  # (not a mirror image: edges would cross exactly on edges)
     both = trimesh.util.concatenate([ball, other])
-    assert self_intersections(both.vertices, both.faces)
+    every = self_intersections(both.vertices, both.faces, limit=None)
+    assert len(every) > 5 and every == sorted(every) and all(i < j for i, j in every)
+    assert all(i < len(ball.faces) <= j for i, j in every)            # one face of each sphere
+    assert self_intersections(both.vertices, both.faces) == every[:5]  # the default limit
+    assert self_intersections(both.vertices, both.faces, limit=1) == every[:1]
+    fold = np.array([[0, 0, 0], [2, -1, 0], [2, 1, 0], [1.5, 0, -1], [1.5, 0.2, 1]], dtype=float)
+    assert self_intersections(fold, [[0, 1, 2], [0, 3, 4]]) == [(0, 1)]
+    seam = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, 1.0]])
+    assert self_intersections(seam, [[0, 1, 2], [3, 4, 5]]) == []
+    assert self_intersections(seam, np.zeros((0, 3), dtype=int)) == []
+    touch = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.5, 0.5, 0], [1, 1, 0.3], [0.5, 0.5, 1]])
+    assert self_intersections(touch, [[0, 1, 2], [3, 4, 5]]) == []
 
 
 def test_finer_skin_spacing_grades_the_mesh_towards_the_skin(skin, samples, tm):

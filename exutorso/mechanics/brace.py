@@ -42,6 +42,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from ..geometry.skinmap import level_height, ring_centres, vertebra_heights
+from ..validation import self_intersections
 
 TWO_PI = 2.0 * np.pi
 
@@ -501,44 +502,6 @@ def declared_units(path: str | Path) -> str | None:
     return None
 
 
-def self_intersections(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """``(k, 2)`` pairs of triangles of the surface ``(V, F)`` that cross each other (an edge
-    of one passes through the other; triangles that share a vertex are not compared), found
-    with an R-tree of the triangles' bounding boxes and a vectorised segment-triangle test
-    (Moller-Trumbore); vertices closer than 1e-9 of the surface's size count as one. Empty
-    for a surface that does not intersect itself."""
-    from rtree import index
-
-    V = np.asarray(V, float)
-    scale = float(np.ptp(V, axis=0).max()) or 1.0
-    # coincident vertices are one (a shell of parts that meet, e.g. two halves at a hinge line)
-    _, first, weld = np.unique(np.round(V / (1e-9 * scale)), axis=0, return_index=True, return_inverse=True)
-    F = np.asarray(first[weld.ravel()][np.asarray(F, np.int64)], np.int64)
-    T = V[F]
-    lo, hi = T.min(axis=1), T.max(axis=1)
-    eps = 1e-12 * scale
-    prop = index.Property()
-    prop.dimension = 3
-    tree = index.Index(((i, (*lo[i] - eps, *hi[i] + eps), None) for i in range(len(F))), properties=prop)
-    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
-    a, b = V[E[:, 0]], V[E[:, 1]]
-    ids, counts = tree.intersection_v(np.minimum(a, b), np.maximum(a, b))
-    edge = np.repeat(np.arange(len(E)), np.asarray(counts, np.int64))
-    tri = np.asarray(ids, np.int64)
-    shared = np.any(F[tri] == E[edge, 0][:, None], axis=1) | np.any(F[tri] == E[edge, 1][:, None], axis=1)
-    edge, tri = edge[~shared], tri[~shared]
-    if not len(tri):
-        return np.zeros((0, 2), np.int64)
-    from ..validation import segments_cross
-
-    p0 = V[E[edge, 0]]
-    hit = segments_cross(p0, V[E[edge, 1]] - p0, T[tri, 0], T[tri, 1], T[tri, 2], eps=1e-14, inside=1e-9)
-    # the triangle of each crossing edge that owns it: report triangle pairs
-    owner = {tuple(sorted(k)): i for i, f in enumerate(F) for k in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
-    pairs = {tuple(sorted((owner[tuple(E[e])], int(t)))) for e, t in zip(edge[hit], tri[hit])}
-    return np.array(sorted(pairs), np.int64).reshape(-1, 2)
-
-
 def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str], com: np.ndarray,
                       trim_levels: tuple[float, float], grid_dy: float = 0.01, grid_nphi: int = 120,
                       flare_m: float = 0.02) -> np.ndarray:
@@ -574,7 +537,7 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
         raise ValueError(f"brace mesh {path}: its size is {ratio.max():.3g} times the skin's along an axis (read "
                          f"in {units!r}); check the brace units ('m' or 'mm')")
     mesh = trimesh.Trimesh(V, np.asarray(mesh.faces), process=False)
-    crossing = self_intersections(mesh.vertices, mesh.faces)
+    crossing = self_intersections(mesh.vertices, mesh.faces, limit=None)
     if len(crossing):
         i, j = crossing[0]
         at = 1e3 * mesh.vertices[mesh.faces[i]].mean(axis=0)
