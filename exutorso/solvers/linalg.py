@@ -89,7 +89,7 @@ def why_unavailable(name: str) -> str | None:
         return f"{name} disabled (exutorso.solvers.linalg.DISABLED)"
     pkg = _PACKAGE.get(name)
     if pkg is not None and importlib.util.find_spec(pkg) is None:
-        extra = " (pip install 'exutorso[fast]')" if name == "pardiso" else (
+        extra = " (pip install pypardiso, where the mkl wheels exist: x86_64 Linux and 64-bit Windows, where it comes with exutorso)" if name == "pardiso" else (
             " (needs libsuitesparse-dev; pip install 'scikit-sparse<0.5')")
         return f"{name}: python package {pkg!r} not installed{extra}"
     if name == "pardiso":

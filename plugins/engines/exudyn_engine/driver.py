@@ -23,7 +23,7 @@ SHRINK_ALPHA = newton.SHRINK_ALPHA
 SHRINK_COUNT = newton.SHRINK_COUNT
 MAX_CUTS = newton.MAX_CUTS
 #: the engine's ``line_search`` option (the driver also takes "none", which this engine does not offer)
-LINE_SEARCHES = ("energy", "residual")
+LINE_SEARCHES = ("energy",)
 
 
 class ExudynProblem(newton.StaticProblem):

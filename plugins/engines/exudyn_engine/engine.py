@@ -61,10 +61,10 @@ class ExudynEngine(Configurable):
       ``benchmarks/README.md``), and
       two runs agree to the solver tolerance but not in every bit. For large meshes and
       studies where bit-identity does not matter;
-    * ``line_search``: for ``newton = "fast"``: ``"energy"`` (default) accepts a Newton step
-      by Armijo's rule on the total potential, ``"residual"`` takes the full step unless the
-      residual grows more than tenfold (the rule before engine 0.8; a contact brace uses the
-      potential either way). See :func:`newton_fast`.
+    * ``line_search``: for ``newton = "fast"``: ``"energy"`` (the only value) accepts a Newton
+      step by Armijo's rule on the total potential. The former ``"residual"`` (the full step
+      unless the residual grew tenfold) is removed; a case that names it is refused, saying
+      so. See :func:`newton_fast`.
 
     A converged fast Newton solve keeps its last factorisation with the equilibrium
     (``Equilibrium.engine["preconditioner"]``, an :class:`exutorso.solvers.linalg.HeldFactor`,
@@ -93,8 +93,8 @@ class ExudynEngine(Configurable):
                                "failed step, 'always' at every step, 'off'", choices=("auto", "always", "off")),
         "reproducible": Option(True, "PARDISO's conditional numerical reproducibility (bit-identical runs; false: "
                                "faster preconditioner solves)"),
-        "line_search": Option("energy", "accept a Newton step by Armijo's rule on the potential ('energy') or "
-                              "unless the residual grows tenfold ('residual')", choices=LINE_SEARCHES),
+        "line_search": Option("energy", "accept a Newton step by Armijo's rule on the potential",
+                              choices=LINE_SEARCHES),
     }
     parameters: dict = {}  # a solver: see exutorso.contracts.EngineBackend
 
