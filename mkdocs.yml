@@ -1,5 +1,5 @@
 # The documentation site: `mkdocs serve` to preview, `mkdocs build --strict` to build
-# (tests/test_docs.py builds it so, and runs every example of the pages). The tools are
+# (tests/e2e/test_docs.py builds it so, and runs every example of the pages). The tools are
 # the `docs` extra of pyproject.toml.
 site_name: exutorso
 site_description: Computational scoliosis-brace design on the Exudyn multibody engine

@@ -65,7 +65,7 @@ SCHEMA: dict[str, Any] = {
         # how the tissue holds the bones: "cavity" (every node of a bone cavity's faces moves
         # with its bone, moved onto the bone surface; exutorso/geometry/bone_samples.py,
         # bond_cavity_nodes). The former "samples" (only the bone samples) is removed: it does
-        # not converge (tests/test_bone_bond.py)
+        # not converge (tests/unit/test_bone_bond.py)
         "bone_bond": "cavity",
         # seed of the mesher's random choices (skin samples, late repair moves): another seed
         # is another realisation of the same mesh size (scatter studies, scripts/convergence.py)

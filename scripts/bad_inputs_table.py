@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/bad_inputs_table.py [--markdown] [--study]
 
-Runs ``exutorso run`` on each case file of ``tests/bad_inputs/`` (as the corpus test
+Runs ``exutorso run`` on each case file of ``tests/e2e/bad_inputs/`` (as the corpus test
 does) and prints one row per file: the file, its exit code, whether the code and the key
 words in its ``# expect:`` header held, and the one ``error:`` message the user sees.
 ``--study`` adds bad study files run through ``exutorso study`` (misspelt keys, unknown
@@ -19,7 +19,7 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CORPUS = ROOT / "tests" / "bad_inputs"
+CORPUS = ROOT / "tests" / "e2e" / "bad_inputs"
 
 #: bad study files, run through ``exutorso study`` (what they show: the study file's text)
 BASE = ROOT / "cases" / "bone_pads.toml"

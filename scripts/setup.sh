@@ -11,7 +11,7 @@ PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[test,carve,docs]"
-# a headless browser for the report test (tests/test_report.py): Debian's chromium package
+# a headless browser for the report test (tests/e2e/test_report.py): Debian's chromium package
 if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
     if command -v apt-get >/dev/null 2>&1; then
         SUDO=""

@@ -1,7 +1,27 @@
+"""The test suite in three folders, each a marker (``pytest -m unit``):
+
+* ``unit/``: one function or class against an analytic answer, finite differences or a
+  toy problem (seconds in all);
+* ``integration/``: models built and solved, engines against each other, sensitivities
+  and gradients against finite differences of full solves;
+* ``e2e/``: the command line, run folders, reports, studies on Dask, the shipped cases, the
+  bad-input corpus and the documentation's examples.
+"""
+
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
+
+LAYERS = ("unit", "integration", "e2e")
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        layer = Path(str(item.fspath)).parent.name
+        if layer in LAYERS:
+            item.add_marker(getattr(pytest.mark, layer))
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -1,7 +1,7 @@
 """The free-coordinate tangent of a :class:`~exutorso.mechanics.assembly.RxyzAssembly`,
 assembled directly into one fixed sparse pattern (:class:`FreeTangent`): what the Newton
 loop factorises every iteration and the sensitivity solves reuse. It equals
-``RxyzAssembly.hessian(q, t)[free][:, free]`` to rounding (``tests/test_free_tangent.py``),
+``RxyzAssembly.hessian(q, t)[free][:, free]`` to rounding (``tests/integration/test_free_tangent.py``),
 from the assembly's element matrices, without its sparse products.
 """
 

@@ -269,7 +269,7 @@ def _pardiso_params(ps, single: bool, reproducible: bool = True) -> None:
     (``iparm[33]`` = the number of threads): with threads, the default mode sums in an order
     that depends on the thread timing, so two runs of one case differed in the last bits
     from Newton iteration 3 on; in CNR mode they are bit-identical for a fixed thread count
-    (``tests/test_robustness.py``). CNR costs speed: it makes the solve phase sequential
+    (``tests/e2e/test_robustness.py``). CNR costs speed: it makes the solve phase sequential
     (measured on 2 cores at 213k tets, single precision: a solve 54 ms against 25 ms, a
     factorisation 1.87 s against 1.56 s). ``reproducible = False`` turns it off and uses the
     parallel forward/backward solve (``iparm[24] = 2``): faster, and two runs then differ in

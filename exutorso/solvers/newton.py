@@ -6,7 +6,7 @@ An engine backend states its problem as a :class:`~exutorso.solvers.problem.Stat
 :class:`NewtonSolver` solves it. The
 residuals and tangents stay the engines' own (Exudyn's assembly against the reference
 backend's), so that comparing the engines still compares two independent assemblies; the
-driver on top is shared and tested on its own (``tests/test_newton.py``, toy problems).
+driver on top is shared and tested on its own (``tests/unit/test_newton.py``, toy problems).
 Modelled on DOLFINx's ``NewtonSolver`` over a ``NonlinearProblem``.
 
 The algorithm (docs/theory.md, "Static equilibrium and the Newton solver"):

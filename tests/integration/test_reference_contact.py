@@ -27,7 +27,7 @@ from exutorso.mechanics.params import parameterisation
 from exutorso.analysis.sensitivity import sensitivity_matrix
 from exutorso_plugins.engines.reference import ReferenceEngine, ReferenceSystem
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 BASE = ["tissue.n_tets=2000", 'load.scenario="contact_brace"', "sensitivity.enabled=false"]
 
 

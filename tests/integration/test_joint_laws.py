@@ -11,7 +11,7 @@ import exutorso as et
 from exutorso.case import CaseError
 from exutorso.mechanics.params import joint_ratio_matrix, parameterisation, select
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 SMALL = ["sensitivity.enabled=false", "load.options.total_N=100.0", "solve.load_steps=3"]
 
 

@@ -16,7 +16,7 @@ from exutorso.geometry.subject import RIBS, VERTEBRAE
 from exutorso_plugins.subjects.meshes import MeshSubject, load_landmarks, write_example
 from exutorso_plugins.subjects.synthetic import SyntheticSubject
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "cases" / "user_meshes_example"
 NAMES = list(VERTEBRAE) + ["pelvis", "sternum"] + list(RIBS)
 

@@ -24,7 +24,7 @@ from exutorso.report.rundata import VERTEBRAE, read_run
 
 from chromium_page import Page, find_chromium
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 VALIDATED = ["kv_beta", "mu", "kv_gamma", "kv_alpha", "lambda", "kv_x"]
 
 

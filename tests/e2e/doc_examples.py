@@ -2,7 +2,7 @@
 
 Every fenced block of a page has a language. ``python`` and shell blocks (``bash``,
 ``sh``, ``shell``, ``console``: its ``$ `` lines) are examples: the test suite runs them
-(tests/test_docs.py), each page's blocks in the order of the page, in one working folder
+(tests/e2e/test_docs.py), each page's blocks in the order of the page, in one working folder
 (a temporary copy of the repository's case, study and script folders) and with one Python
 namespace for the page's Python blocks, as a reader who types them one after the other
 would. Output is shown in ``text`` blocks; ``toml``, ``json`` and the like are data.
@@ -32,7 +32,7 @@ import traceback
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PYTHON = ("python", "py")
 SHELL = ("bash", "sh", "shell", "console")
 DATA = ("text", "toml", "json", "yaml", "csv", "ini", "html")

@@ -8,7 +8,7 @@ import pytest
 import exutorso as et
 from exutorso.case import CaseError, case_from_dict, dumps_toml, load_case
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 
 
 def test_variants_give_the_paper_tables():

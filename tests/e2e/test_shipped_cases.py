@@ -10,7 +10,7 @@ import exutorso as et
 from exutorso.mechanics.joints import JOINT_TYPES, TABLE1, build_joints
 from exutorso.geometry.subject import VERTEBRAE
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ from exutorso.solvers.linearization import rxyz_linearization
 from exutorso.mechanics.params import parameterisation
 from exutorso.analysis.sensitivity import factorize, sensitivity_matrix
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ import exutorso as et
 from exutorso.cli import main
 from exutorso.solvers import bordered
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 COARSE = ["tissue.n_tets=2500", "sensitivity.enabled=false", "output.report=false"]
 
 
@@ -154,7 +154,7 @@ def test_a_study_sample_can_re_solve_the_contact_warm():
 def test_a_study_with_an_unknown_contact_mode_is_refused():
     from exutorso.study.spec import StudyError, load_study
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     with pytest.raises(StudyError, match="contact = 'held'; valid: 'fixed_field', 'resolve'"):
         load_study(root / "studies" / "sobol.toml", overrides=['contact="held"'])
     s = load_study(root / "studies" / "sobol.toml", overrides=['contact="resolve"'])

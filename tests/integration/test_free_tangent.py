@@ -12,7 +12,7 @@ import pytest
 import exutorso as et
 from exutorso.mechanics.assembly import FreeTangent, RxyzAssembly
 
-CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
+CASE = Path(__file__).resolve().parents[2] / "cases" / "scoliosis_pads.toml"
 
 
 def _state(asm, model, rng):

@@ -19,7 +19,7 @@ import pytest
 import exutorso as et
 from exutorso.study.convergence import richardson
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("p", [0.7, 1.0, 2.0, 3.5])

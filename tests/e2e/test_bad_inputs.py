@@ -1,4 +1,4 @@
-"""The bad-input corpus: one small case file per failure (``tests/bad_inputs/``), each
+"""The bad-input corpus: one small case file per failure (``tests/e2e/bad_inputs/``), each
 headed ``# expect: <exit code> | <key word> | ...``. Every file must make ``exutorso run``
 exit with that code and one message (no traceback) holding every key word."""
 
@@ -38,7 +38,7 @@ def test_bad_input(path, tmp_path, capsys):
 
 def test_landmarks_missing_level(tmp_path, capsys):
     """A landmark file without one vertebra's table names the missing level."""
-    src = Path(__file__).resolve().parents[1] / "cases" / "user_meshes_example"
+    src = Path(__file__).resolve().parents[2] / "cases" / "user_meshes_example"
     text = (src / "landmarks.toml").read_text()
     start = text.index("[bones.T7]")
     end = text.index("[bones.", start + 1)

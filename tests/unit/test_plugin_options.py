@@ -14,7 +14,7 @@ from exutorso.case import CaseError, load_case
 from exutorso.cli import main
 from exutorso.contracts import Configurable, Option, OptionError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("opt, good, bad, valid", [

@@ -103,7 +103,7 @@ def test_mesher_is_the_same_with_and_without_local_updates(monkeypatch):
     one made with a full Delaunay every round (the stand-in torso of test_mesh)."""
     from exutorso.geometry import mesh as M
     from exutorso.geometry import mesher
-    from tests.test_mesh import H, stand_in_subject
+    from tests.integration.test_mesh import H, stand_in_subject
 
     subject = stand_in_subject()
     skin = M.synthetic_skin(subject)

@@ -18,7 +18,7 @@ from exutorso.mechanics.assembly import RxyzAssembly
 from exutorso.solvers.equilibrium import SolveSettings
 from exutorso_plugins.engines.exudyn_engine import ExudynEngine
 
-CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
+CASE = Path(__file__).resolve().parents[2] / "cases" / "scoliosis_pads.toml"
 OVERRIDES = ["tissue.enabled=true", "load.scenario=three_point_brace", "tissue.n_tets=2500"]
 
 

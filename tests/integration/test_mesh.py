@@ -519,7 +519,7 @@ def test_finer_skin_spacing_grades_the_mesh_towards_the_skin(skin, samples, tm):
 def test_mesh_spacings_are_checked_in_the_case(key, value, msg):
     import exutorso as et
 
-    case = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
+    case = Path(__file__).resolve().parents[2] / "cases" / "scoliosis_pads.toml"
     with pytest.raises(et.CaseError, match=f"tissue.{key} {msg}"):
         et.load_case(case, overrides=[f"tissue.{key}={value}"])
 
@@ -557,7 +557,7 @@ def test_skin_spacing_far_from_the_target_edge_is_a_case_error(value):
     the value and the valid range for this n_tets."""
     import exutorso as et
 
-    case = et.load_case(Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml",
+    case = et.load_case(Path(__file__).resolve().parents[2] / "cases" / "scoliosis_pads.toml",
                         overrides=["tissue.n_tets=2000", f"tissue.skin_spacing={value}"])
     with pytest.raises(et.CaseError, match=r"tissue.skin_spacing = .*between a quarter of and twice .*n_tets = 2000"):
         et.build(case)
@@ -571,7 +571,7 @@ def test_bone_sample_ratio_scales_the_bone_spacing_with_the_edge():
     from exutorso.geometry.mesh import edge_for_tets
     from exutorso.model import build_model
 
-    case = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
+    case = Path(__file__).resolve().parents[2] / "cases" / "scoliosis_pads.toml"
     base = ["tissue.n_tets=4000", "sensitivity.enabled=false"]
     m1 = build_model(et.load_case(case, overrides=base)).tissue.mesh
     half = build_model(et.load_case(case, overrides=base + ["tissue.bone_sample_ratio=0.5"]))
@@ -595,7 +595,7 @@ def test_the_embedded_mesh_cache_gives_the_mesh_it_stored(tmp_path, monkeypatch)
     from exutorso.geometry import mesh_cache
 
     monkeypatch.setenv("EXUTORSO_MESH_CACHE", str(tmp_path / "cache"))
-    case = et.load_case(Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml",
+    case = et.load_case(Path(__file__).resolve().parents[2] / "cases" / "scoliosis_pads.toml",
                         overrides=["tissue.n_tets=2000"])
     a = et.build(case).tissue.mesh
     b = et.build(case).tissue.mesh

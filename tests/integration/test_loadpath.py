@@ -12,7 +12,7 @@ import scipy.sparse as sp
 from exutorso.solvers import diagnosis, linalg, loadpath
 from exutorso.cli import main
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 
 
 class Spring:

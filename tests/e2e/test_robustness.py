@@ -21,7 +21,7 @@ from exutorso.case import CaseError, case_from_dict, dumps_toml, load_case
 from exutorso.cli import main
 from exutorso.rundir import OutputError, RunDirectory
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CASES = ROOT / "cases"
 EXE = [sys.executable, "-m", "exutorso.cli"]
 

@@ -53,7 +53,7 @@ def _load_options(name, model, tmp_path):
         (tmp_path / "f.csv").write_text("\n".join(rows) + "\n")
         return {"path": str(tmp_path / "f.csv")}
     if name == "transfer":
-        return {"source_case": str(et.case.Path(__file__).parents[1] / "cases" / "scoliosis_pads.toml"),
+        return {"source_case": str(et.case.Path(__file__).parents[2] / "cases" / "scoliosis_pads.toml"),
                 "source_overrides": ["tissue.n_tets=2000", "sensitivity.enabled=false"]}
     return None
 

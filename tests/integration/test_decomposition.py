@@ -13,7 +13,7 @@ import exutorso as et
 from exutorso.analysis import decomposition as dec
 from exutorso.solvers.equilibrium import feature_points
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import scipy.sparse.linalg as spla
 from exutorso.mechanics.tissue import TET10_QUAD_POINTS, Tet10Elements, TetElements, tet10_connectivity, tet10_shape
 from exutorso_plugins.materials.neo_hookean import NeoHookean
 from exutorso_plugins.materials.stvk import StVenantKirchhoff
-from tests.test_tissue import LAM, MU, cube_mesh
+from tests.unit.test_tissue import LAM, MU, cube_mesh
 
 MATERIALS = [NeoHookean, StVenantKirchhoff]
 
@@ -164,7 +164,7 @@ def test_cantilever_quadratic_converges_faster_than_linear():
         idx = np.arange(len(X)).reshape(nx + 1, ny + 1, nz + 1)
         c = np.stack([idx[:-1, :-1, :-1], idx[1:, :-1, :-1], idx[1:, 1:, :-1], idx[:-1, 1:, :-1],
                       idx[:-1, :-1, 1:], idx[1:, :-1, 1:], idx[1:, 1:, 1:], idx[:-1, 1:, 1:]], -1).reshape(-1, 8)
-        from tests.test_tissue import KUHN
+        from tests.unit.test_tissue import KUHN
         return X, c[:, KUHN].reshape(-1, 4)
 
     def tip(X, tets, quadratic):

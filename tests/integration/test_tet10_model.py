@@ -18,7 +18,7 @@ from exutorso.geometry.mesh import skin_nodes_and_normals
 from exutorso.mechanics.tissue import TET10_EDGES, Tet10Elements
 from exutorso_plugins.engines.reference import ReferenceSystem
 
-CASE = Path(__file__).resolve().parents[1] / "cases" / "scoliosis_pads.toml"
+CASE = Path(__file__).resolve().parents[2] / "cases" / "scoliosis_pads.toml"
 COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false", "tissue.element=tet10"]
 
 

@@ -16,7 +16,7 @@ from exutorso.solvers.linearization import dgradient_dparams, feature_jacobian, 
 from exutorso.mechanics.params import parameterisation
 from exutorso.analysis.sensitivity import sensitivity_matrix, sensitivity_tolerance, tolerances, uniform_tolerance
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false", "solve.rel_tol=1e-10", "solve.abs_tol=1e-10"]
 
 

@@ -16,7 +16,7 @@ from exutorso.geometry.mesh import TetMesh, mesh_quality
 from exutorso.geometry.refine import refine, refine_uniform
 from exutorso.mechanics.tissue import Tet10Elements, TetElements, tet10_connectivity
 from exutorso_plugins.materials.neo_hookean import NeoHookean
-from tests.test_tissue import KUHN, LAM, MU, cube_mesh
+from tests.unit.test_tissue import KUHN, LAM, MU, cube_mesh
 
 
 def _boundary_faces(tets: np.ndarray) -> np.ndarray:

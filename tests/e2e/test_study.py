@@ -19,7 +19,7 @@ import exutorso as et
 from exutorso.study import StudyError, load_study, read_table, study_from_dict
 from exutorso.study.plans import tasks
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCOLIOSIS = str(ROOT / "cases" / "scoliosis_pads.toml")  # the runner machinery, on the fast pad case
 BONE_PADS = str(ROOT / "cases" / "bone_pads.toml")
 COARSE = ["tissue.n_tets=2500", "sensitivity.enabled=false"]

@@ -14,7 +14,7 @@ from exutorso import registry, testing
 from exutorso.case import CaseError
 from exutorso.mechanics.params import GROUPED
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 SMALL = ["sensitivity.enabled=false", "load.options.total_N=100.0", "solve.load_steps=3"]
 
 

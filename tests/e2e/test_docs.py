@@ -1,5 +1,5 @@
 """The documentation: README.md and docs/ build with MkDocs without a warning, and every
-Python and shell example in them runs (tests/doc_examples.py says how examples are found
+Python and shell example in them runs (tests/e2e/doc_examples.py says how examples are found
 and marked).
 
 Each page's examples run in a fresh temporary copy of the folders they use (cases/,

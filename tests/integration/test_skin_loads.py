@@ -9,7 +9,7 @@ import exutorso as et
 from exutorso.mechanics.loads import LoadContext, SkinInfo
 from exutorso.geometry.mesh import skin_nodes_and_normals
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 COARSE = ["tissue.n_tets=2000", "sensitivity.enabled=false"]
 
 

@@ -14,7 +14,7 @@ from exutorso.mechanics.tissue import TetElements
 from exutorso_plugins.materials.neo_hookean import NeoHookean
 from exutorso_plugins.materials.stvk import StVenantKirchhoff
 
-CASES = Path(__file__).resolve().parents[1] / "cases"
+CASES = Path(__file__).resolve().parents[2] / "cases"
 MU, LAM = 10.7e3, 42.9e3
 
 
