@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from exutorso.geometry import carve  # noqa: E402
 from exutorso.geometry import mesh as meshing  # noqa: E402
 from exutorso.geometry.anatomy import generate  # noqa: E402
+from exutorso.geometry import mesh_cache  # noqa: E402
 from exutorso.geometry.mesh_cache import carved_mesh_cached  # noqa: E402
 from exutorso.geometry.surface import _UnionInsideTest  # noqa: E402
 
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
                 "load_s": round(hit["load_s"], 3), "steps_s": {k: round(v, 2) for k, v in mesh.quality["time_s"].items()}}))
             print(json.dumps(rows[-1]), flush=True)
     out = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
-           "libraries": carve.library_versions(), "rows": rows,
+           "libraries": mesh_cache.library_versions(), "rows": rows,
            "command": "python benchmarks/carve.py " + " ".join(argv if argv is not None else sys.argv[1:])}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=1) + "\n")

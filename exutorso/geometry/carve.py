@@ -29,9 +29,7 @@ import logging
 import os
 import tempfile
 import time
-from dataclasses import asdict
 
-import numpy as np
 import trimesh
 
 from .carve_bones import (  # noqa: F401  (the names of the parts, importable from here)
@@ -119,40 +117,9 @@ def carve(skin: trimesh.Trimesh, subject, sizes: MeshSizes, *, gap: float = GAP_
 # ----------------------------------------------------------------------------------------------
 
 
-def library_versions() -> dict[str, str]:
-    """The versions of the libraries whose output the carved mesh depends on."""
-    from importlib.metadata import version
-
-    out = {"exutorso.carve": MESHER_VERSION}
-    for pkg in ("netgen-mesher", "scikit-image", "numpy", "scipy", "trimesh"):
-        try:
-            out[pkg] = version(pkg)
-        except Exception:  # not installed: the mesher will say so when it runs
-            out[pkg] = "missing"
-    return out
-
-
-def cache_key(skin: trimesh.Trimesh, subject, sizes: MeshSizes, gap: float = GAP_M) -> str:
-    """SHA-256 over everything the carved mesh depends on: the skin's and every bone's
-    vertices and faces (bit for bit), the bones' names and kinds, the size field, the gap
-    and the library versions."""
-    import hashlib
-    import json
-
-    h = hashlib.sha256()
-    for arr in (np.asarray(skin.vertices, dtype=np.float64), np.asarray(skin.faces, dtype=np.int64)):
-        h.update(np.ascontiguousarray(arr).tobytes())
-    for b in subject.bones:
-        h.update(f"{b.name}|{b.kind}|".encode())
-        h.update(np.ascontiguousarray(np.asarray(b.mesh.vertices, dtype=np.float64)).tobytes())
-        h.update(np.ascontiguousarray(np.asarray(b.mesh.faces, dtype=np.int64)).tobytes())
-    h.update(json.dumps({"sizes": asdict(sizes), "gap": gap, "libs": library_versions()}, sort_keys=True).encode())
-    return h.hexdigest()
-
-
 __all__ = ["MeshSizes", "SIZE_TIERS", "BoneSurface", "CarveError", "bone_surfaces", "skin_surface", "carved_mesh", "carve",
            "grid_occupancy", "tissue_cover",
-           "cache_key", "library_versions", "level_heights", "GAP_M", "MIN_DIHEDRAL_DEG",
+           "level_heights", "GAP_M", "MIN_DIHEDRAL_DEG",
            "MESHER_VERSION"]
 
 

@@ -2,7 +2,7 @@
 geometry: the size field (:class:`MeshSizes`, the named tiers :data:`SIZE_TIERS`), the
 clearance between bone surfaces (:data:`GAP_M`) and the version of the pipeline
 (:data:`MESHER_VERSION`): with the skin, the bones and the library versions, everything the
-cache key (:func:`exutorso.geometry.carve.cache_key`) hashes. And the mesher's error,
+cache key (:func:`exutorso.geometry.mesh_cache.cache_key`) hashes. And the mesher's error,
 :class:`CarveError`.
 """
 

@@ -2,7 +2,7 @@
 
 A carved mesh (:mod:`~exutorso.geometry.carve`) takes a minute or more to make and is the
 same, bit for bit, for the same input and library versions. It is stored once under
-:func:`cache_dir` as ``<key>.npz`` (:func:`~exutorso.geometry.carve.cache_key`: the skin's
+:func:`cache_dir` as ``<key>.npz`` (:func:`cache_key`: the skin's
 and every bone's vertices and faces, the size field, the gap and the versions of Netgen,
 scikit-image, NumPy, SciPy, trimesh and the pipeline), and every later run, study sample
 or test with the same key loads it (well under a second). A file is written to a temporary
@@ -60,6 +60,48 @@ def _store(path: Path, arrays: dict[str, np.ndarray], rec: dict) -> None:
         rec["store_error"] = str(exc)
 
 
+def _hash_geometry(h, skin, subject) -> None:
+    """Feed ``h`` the skin's and every bone's vertices and faces (bit for bit) and the bones'
+    names and kinds: the geometry every tissue mesh is made of."""
+    for arr in (np.asarray(skin.vertices, dtype=np.float64), np.asarray(skin.faces, dtype=np.int64)):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    for b in subject.bones:
+        h.update(f"{b.name}|{b.kind}|".encode())
+        h.update(np.ascontiguousarray(np.asarray(b.mesh.vertices, dtype=np.float64)).tobytes())
+        h.update(np.ascontiguousarray(np.asarray(b.mesh.faces, dtype=np.int64)).tobytes())
+
+
+def library_versions() -> dict[str, str]:
+    """The versions of the libraries whose output the carved mesh depends on."""
+    from importlib.metadata import version
+
+    from .carve_spec import MESHER_VERSION
+
+    out = {"exutorso.carve": MESHER_VERSION}
+    for pkg in ("netgen-mesher", "scikit-image", "numpy", "scipy", "trimesh"):
+        try:
+            out[pkg] = version(pkg)
+        except Exception:  # not installed: the mesher will say so when it runs
+            out[pkg] = "missing"
+    return out
+
+
+def cache_key(skin, subject, sizes, gap: float | None = None) -> str:
+    """SHA-256 over everything the carved mesh depends on: the skin's and every bone's
+    vertices and faces (bit for bit), the bones' names and kinds, the size field
+    (:class:`~exutorso.geometry.carve_spec.MeshSizes`), the gap and the library versions."""
+    import hashlib
+    from dataclasses import asdict
+
+    from .carve_spec import GAP_M
+
+    h = hashlib.sha256()
+    _hash_geometry(h, skin, subject)
+    h.update(json.dumps({"sizes": asdict(sizes), "gap": GAP_M if gap is None else gap, "libs": library_versions()},
+                        sort_keys=True).encode())
+    return h.hexdigest()
+
+
 def _source_digest() -> str:
     """SHA-256 of the geometry package's source: the embedded mesher's code, in its key."""
     import hashlib
@@ -80,12 +122,7 @@ def embedded_key(skin, subject, settings: dict) -> str:
     from importlib.metadata import version
 
     h = hashlib.sha256(b"embedded|")
-    for arr in (np.asarray(skin.vertices, dtype=np.float64), np.asarray(skin.faces, dtype=np.int64)):
-        h.update(np.ascontiguousarray(arr).tobytes())
-    for b in subject.bones:
-        h.update(f"{b.name}|{b.kind}|".encode())
-        h.update(np.ascontiguousarray(np.asarray(b.mesh.vertices, dtype=np.float64)).tobytes())
-        h.update(np.ascontiguousarray(np.asarray(b.mesh.faces, dtype=np.int64)).tobytes())
+    _hash_geometry(h, skin, subject)
     libs = {pkg: version(pkg) for pkg in ("numpy", "scipy", "trimesh")}
     h.update(json.dumps({"settings": settings, "libs": libs, "source": _source_digest()}, sort_keys=True,
                         default=float).encode())
@@ -166,7 +203,7 @@ def carved_mesh_cached(skin, subject, sizes, *, gap: float | None = None):
     from . import carve
 
     gap = carve.GAP_M if gap is None else gap
-    key = carve.cache_key(skin, subject, sizes, gap)
+    key = cache_key(skin, subject, sizes, gap)
     folder = cache_dir()
     names, kinds = [b.name for b in subject.bones], [b.kind for b in subject.bones]
     path = folder / f"{key}.npz" if folder is not None else None

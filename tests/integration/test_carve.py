@@ -141,23 +141,23 @@ def test_deterministic(carved):
 
 def test_cache_key_changes_with_every_input(monkeypatch):
     skin, subject = _subject()
-    base = carve.cache_key(skin, subject, SIZES)
-    assert carve.cache_key(skin, subject, SIZES) == base
+    base = mesh_cache.cache_key(skin, subject, SIZES)
+    assert mesh_cache.cache_key(skin, subject, SIZES) == base
     s2 = skin.copy()
     s2.vertices[0, 0] += 1e-12
-    assert carve.cache_key(s2, subject, SIZES) != base
+    assert mesh_cache.cache_key(s2, subject, SIZES) != base
     _, sub2 = _subject()
     sub2.bones[2].mesh.vertices[3, 1] += 1e-12
-    assert carve.cache_key(skin, sub2, SIZES) != base
+    assert mesh_cache.cache_key(skin, sub2, SIZES) != base
     _, sub3 = _subject()
     sub3.bones[0] = dataclasses.replace(sub3.bones[0], name="T3")
-    assert carve.cache_key(skin, sub3, SIZES) != base
-    assert carve.cache_key(skin, subject, SIZES.scaled(0.9)) != base
-    assert carve.cache_key(skin, subject, dataclasses.replace(SIZES, grading=0.5)) != base
-    assert carve.cache_key(skin, subject, SIZES, gap=0.003) != base
-    libs = carve.library_versions()
-    monkeypatch.setattr(carve, "library_versions", lambda: dict(libs, **{"netgen-mesher": "0.0"}))
-    assert carve.cache_key(skin, subject, SIZES) != base
+    assert mesh_cache.cache_key(skin, sub3, SIZES) != base
+    assert mesh_cache.cache_key(skin, subject, SIZES.scaled(0.9)) != base
+    assert mesh_cache.cache_key(skin, subject, dataclasses.replace(SIZES, grading=0.5)) != base
+    assert mesh_cache.cache_key(skin, subject, SIZES, gap=0.003) != base
+    libs = mesh_cache.library_versions()
+    monkeypatch.setattr(mesh_cache, "library_versions", lambda: dict(libs, **{"netgen-mesher": "0.0"}))
+    assert mesh_cache.cache_key(skin, subject, SIZES) != base
 
 
 def test_cache_round_trip(tmp_path, monkeypatch, carved):
