@@ -10,6 +10,13 @@ overrides (a dotted key and a TOML value; a bare word is taken as a string) befo
 validation. The resolved case (:attr:`Case.data`) is plain data and can be written back
 with :func:`dumps_toml` and re-run as it is; relative paths resolve against
 ``base_dir`` (by default the case file's folder).
+
+The module is one job at about 600 lines on purpose: the schema (every key with its default
+and a comment that documents it) and the checks of those keys sit together, so that a
+key's default, its meaning and what is valid are read in one place. The checks that belong
+to a part of the model live with it and are called from here: a plugin's options
+(:class:`exutorso.contracts.Option`), the ``[design]`` table
+(:mod:`exutorso.design.table`), the carved mesh's sizes (:mod:`exutorso.geometry.carve_spec`).
 """
 
 from __future__ import annotations
