@@ -145,7 +145,7 @@ def _study(args) -> int:
     s = res.summary
     c = s["counts"]
     print(f"study     {args.study}  ->  {args.out}")
-    print(f"design    {st.plan['kind']}: {c['runs']} runs ({c['run']} run now, {c['reused']} reused), "
+    print(f"plan      {st.plan['kind']}: {c['runs']} runs ({c['run']} run now, {c['reused']} reused), "
           f"{c['ok']} ok, {c['failed']} failed")
     print(f"cluster   {s['cluster']['kind']} {s['cluster']['scheduler']}, {s['cluster']['n_workers']} workers")
     for line in summary_lines(res.analysis):
