@@ -309,7 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     fb = argparse.ArgumentParser(add_help=False)
     g = fb.add_mutually_exclusive_group()
     g.add_argument("--quiet", "-q", action="store_true", help="no progress bars and no summary (errors only)")
-    g.add_argument("--verbose", "-v", action="store_true", help="also the log and the timings of every phase")
+    g.add_argument("--verbose", "-v", action="store_true", default=argparse.SUPPRESS,
+                   help="also the log and the timings of every phase (before or after the command)")
     r = sub.add_parser("run", parents=[common, fb], help="build, solve and analyse a case; write results to --out")
     r.add_argument("case")
     r.add_argument("--out", required=True, help="result directory")
@@ -385,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _stage(tb) -> str:
-    """The run stage a traceback was in (the innermost exutorso.api step)."""
+    """The run stage a traceback was in (the innermost step of the run pipeline, exutorso.pipeline)."""
     names = {"build": "building the model", "solve": "solving", "analyse": "analysing",
              "sensitivities": "computing sensitivities", "_write_sensitivity": "writing results",
              "write_json": "writing results", "write_npz": "writing results", "write_text": "writing results"}

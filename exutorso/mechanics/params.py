@@ -20,7 +20,7 @@ ratio multiplies the group ratio (one line of a case's ``[params]`` table):
   ``all``.
 
 For example ``"k.T6..T10.all" = 1.5`` stiffens the apical curve, ``"k.T8-T9.beta" =
-2.0`` one apical segment in lateral bending. The same keys may be sensitivity
+2.0`` one apical segment in axial rotation (``gamma`` is lateral bending; docs/theory.md, "Joint law"). The same keys may be sensitivity
 parameters (``sensitivity.params``).
 
 Plugins bring parameters of their own: a joint law's declared ``parameters`` are the

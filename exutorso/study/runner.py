@@ -38,7 +38,7 @@ from .._version import __version__
 from ..case import dumps_toml
 from ..results import write_json, write_npz, write_text
 from . import analysis, plans, tables
-from .spec import Study
+from .spec import Study, StudyError
 from .worker import execute
 
 
@@ -49,9 +49,14 @@ SCHEDULER_TIMEOUT = "30s"
 BLAS_THREADS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
+class SchedulerUnreachable(StudyError, ConnectionError):
+    """The study names a Dask scheduler that does not answer: bad input (exit 2), and a
+    :class:`ConnectionError` for code that catches those."""
+
+
 @dataclass
 class StudyResult:
-    """A finished study: its records (in design order), the analysis and the folder;
+    """A finished study: its records (in the plan's order), the analysis and the folder;
     ``reused``: the ids of the runs read back from the folder (a resumed study)."""
 
     study: Study
@@ -129,7 +134,8 @@ def _client(study: Study, scheduler: str | None, n_workers: int | None, client):
         try:
             c = Client(address, timeout=SCHEDULER_TIMEOUT)
         except OSError as exc:
-            raise ConnectionError(f"no Dask scheduler at {address!r} ({exc})") from None
+            raise SchedulerUnreachable(f"no Dask scheduler at {address!r} ({exc}); start one (dask scheduler) or "
+                                       "give another address (scheduler = ... in the study, --scheduler)") from None
         return c, {"kind": "existing", "scheduler": address}, c.close
     cores = os.cpu_count() or 1
     n = n_workers or study.data["n_workers"] or cores

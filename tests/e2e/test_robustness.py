@@ -442,3 +442,14 @@ def test_a_linear_algebra_failure_inside_is_internal_not_bad_input(monkeypatch, 
     err = capsys.readouterr().err
     assert code == 1
     assert "internal error LinAlgError while building the model: Singular matrix" in err
+
+
+@pytest.mark.parametrize("argv", [["--verbose", "run", "{case}", "--out", "{out}"],
+                                  ["run", "{case}", "--out", "{out}", "--verbose"]])
+def test_verbose_before_or_after_the_command_shows_the_traceback(argv, tmp_path, capsys):
+    """``exutorso --verbose run ...`` and ``exutorso run ... --verbose`` both show the
+    traceback of an error (the subcommand's own flag no longer overrides the first)."""
+    args = [a.format(case=tmp_path / "missing.toml", out=tmp_path / "out") for a in argv]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "missing.toml does not exist" in err

@@ -297,3 +297,19 @@ def test_a_failed_warm_start_falls_back_to_the_load_path_from_rest(monkeypatch):
     m = et.build(case).with_params({"kv_beta": 1.1})
     ana = et.analyse(m, et.solve(m))
     assert abs(rec["outputs"]["max_vertebra_displacement_mm"] - ana["spine"]["max_vertebra_displacement_mm"]) < 1e-6
+
+
+def test_an_unreachable_scheduler_is_bad_input(tmp_path, monkeypatch, capsys):
+    """A study that names a Dask scheduler nobody serves ends in exit 2 with the address,
+    not in an internal error."""
+    from exutorso.cli import main
+    from exutorso.study import runner
+
+    monkeypatch.setattr(runner, "SCHEDULER_TIMEOUT", "2s")
+    p = tmp_path / "s.toml"
+    p.write_text(f'base = "{BONE_PADS}"\nscheduler = "tcp://127.0.0.1:9"\n[plan]\nkind = "grid"\n'
+                 'grid = { "params.mu" = [1.0] }\n')
+    assert main(["study", str(p), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "no Dask scheduler at 'tcp://127.0.0.1:9'" in err and "internal error" not in err
+    assert not (tmp_path / "out" / "table.parquet").exists()
