@@ -35,8 +35,9 @@ def main(dirs: list[str]) -> None:
         runs.append((res["case"] or d.name, tol, res))
     head = f"{'param':10s}" + "".join(f" {name[:10]:>10s} max {'RMSE':>6s}" for name, _, _ in runs)
     print(head + f"   {'paper max':>9s} {'RMSE':>6s}")
-    for p in PAPER:
-        row = f"{p:10s}" + "".join(f" {t[p][0]:14.1f} {t[p][1]:6.1f}" for _, t, _ in runs)
+    for p in PAPER:  # a run that did not vary a parameter shows "-" for it
+        row = f"{p:10s}" + "".join(f" {t[p][0]:14.1f} {t[p][1]:6.1f}" if p in t else f" {'-':>14s} {'-':>6s}"
+                                   for _, t, _ in runs)
         print(row + f"   {PAPER[p][0]:9d} {PAPER[p][1]:6d}")
     print(f"\n{'top 6':10s} paper: {', '.join(PAPER_RANKING)}")
     for name, _, res in runs:
@@ -48,7 +49,8 @@ def main(dirs: list[str]) -> None:
         val = s.get("validation_max_rel_error", {})
         print(f"\n{name}: Cobb {res['cobb_deg']['rest']:.2f} -> {res['cobb_deg']['loaded']:.2f} deg; "
               f"max vertebra displacement {res['spine']['max_vertebra_displacement_mm']:.2f} mm; "
-              f"kv_beta rank {rank.index('kv_beta') + 1} of {len(rank)}")
+              + (f"kv_beta rank {rank.index('kv_beta') + 1} of {len(rank)}" if "kv_beta" in rank
+                 else "kv_beta not among its parameters"))
         if val:
             print("  validation (max over vertebrae and parameters): "
                   + ", ".join(f"{100 * float(k):g} % step: {100 * v:.2f} %" for k, v in val.items()))
