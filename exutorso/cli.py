@@ -13,7 +13,8 @@ mesher cannot mesh); 3 the finite-difference
 check of the sensitivities failed; 4 the static solve did not reach equilibrium
 (``result.json`` says why, ``failed_state.npz`` holds the last state); 5 the output folder
 cannot be used (it holds an older run and ``--overwrite`` was not given, or another run
-is writing it); 130 / 143 interrupted by SIGINT (Ctrl-C) / SIGTERM (nothing written).
+is writing it); 130 / 143 interrupted by SIGINT (Ctrl-C) / SIGTERM (nothing written); 141
+the reader of the output closed the pipe (no message).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ from .solvers.diagnosis import NoEquilibrium
 from .rundir import Interrupted, OutputError, install_signal_handlers, interrupted, restore_signal_handlers
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_FD_CHECK, EXIT_NO_EQUILIBRIUM, EXIT_OUTPUT = 0, 1, 2, 3, 4, 5
+#: the output's reader closed the pipe (128 + SIGPIPE, as a shell reports a command killed by it)
+EXIT_BROKEN_PIPE = 141
 EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
 
 
@@ -377,6 +380,12 @@ def main(argv: list[str] | None = None) -> int:
         for folder in args.plugin_path:
             registry.load_path(folder, where="--plugin-path")
         return args.func(args)
+    except BrokenPipeError:  # the reader of the output went away (``exutorso plugins | head``): no error
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # Python's flush at exit would raise again
+        return EXIT_BROKEN_PIPE
     except BaseException as exc:  # noqa: BLE001 - every error ends in one message and an exit code
         if verbose:
             traceback.print_exc()

@@ -453,3 +453,16 @@ def test_verbose_before_or_after_the_command_shows_the_traceback(argv, tmp_path,
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "Traceback" in err and "missing.toml does not exist" in err
+
+
+def test_a_closed_pipe_is_not_an_error():
+    """``exutorso plugins --json | head -c 10``: the reader leaves early; the command stops
+    quietly with 141 (128 + SIGPIPE), no "internal error"."""
+    exe = str(Path(sys.executable).parent / "exutorso")
+    p = subprocess.Popen([exe, "plugins", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.read(10)
+    p.stdout.close()  # more than a pipe's buffer is still to come (about 68 kB)
+    err = p.stderr.read().decode()
+    p.stderr.close()
+    assert p.wait(timeout=60) == 141, err
+    assert "internal error" not in err and "Traceback" not in err
