@@ -457,11 +457,14 @@ def test_verbose_before_or_after_the_command_shows_the_traceback(argv, tmp_path,
 
 def test_a_closed_pipe_is_not_an_error():
     """``exutorso plugins --json | head -c 10``: the reader leaves early; the command stops
-    quietly with 141 (128 + SIGPIPE), no "internal error"."""
+    quietly with 141 (128 + SIGPIPE), no "internal error". The reader here is gone before
+    the command writes (it needs a second to start), so its one large write (about 68 kB, in
+    the command, not at exit) meets a closed pipe whatever the pipe's buffer."""
     exe = str(Path(sys.executable).parent / "exutorso")
-    p = subprocess.Popen([exe, "plugins", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    p.stdout.read(10)
-    p.stdout.close()  # more than a pipe's buffer is still to come (about 68 kB)
+    r, w = os.pipe()
+    p = subprocess.Popen([exe, "plugins", "--json"], stdout=w, stderr=subprocess.PIPE)
+    os.close(w)
+    os.close(r)
     err = p.stderr.read().decode()
     p.stderr.close()
     assert p.wait(timeout=60) == 141, err
