@@ -20,6 +20,7 @@ else ``~/.cache/exutorso/meshes``); ``EXUTORSO_MESH_CACHE=off`` turns the cache 
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -102,8 +103,10 @@ def cache_key(skin, subject, sizes, gap: float | None = None) -> str:
     return h.hexdigest()
 
 
+@functools.lru_cache(maxsize=1)
 def _source_digest() -> str:
-    """SHA-256 of the geometry package's source: the embedded mesher's code, in its key."""
+    """SHA-256 of the geometry package's source: the embedded mesher's code, in its key (read
+    once per process: the code that runs is the code that was imported)."""
     import hashlib
 
     h = hashlib.sha256()
@@ -129,46 +132,60 @@ def embedded_key(skin, subject, settings: dict) -> str:
     return h.hexdigest()
 
 
-def embedded_mesh_cached(skin, subject, settings: dict, make):
-    """``(TetMesh, cache record)`` of the embedded mesh of ``subject`` in ``skin`` at
-    ``settings``: loaded from the cache when its key (:func:`embedded_key`) is there, else
-    ``make()`` and stored. The record says ``hit``, ``key``, ``path`` and ``load_s`` or
-    ``make_s``."""
+def _through_cache(key: str | None, make, pack, unpack):
+    """``(value, record)``: ``unpack(npz)`` of the entry ``key`` when the cache holds it, else
+    ``make()``, stored as ``pack(value)``. No cache folder or no key: made, not stored. A
+    damaged entry is made again (and replaced), never used. The record says ``hit``, ``key``,
+    ``path`` and ``load_s`` or ``make_s``."""
     import time
 
-    from .tetmesh import TetMesh
-
     folder = cache_dir()
-    key = embedded_key(skin, subject, settings) if folder is not None else None
-    path = folder / f"{key}.npz" if folder is not None else None
+    path = folder / f"{key}.npz" if (folder is not None and key is not None) else None
     t0 = time.perf_counter()
     if path is not None and path.exists():
         try:
             with np.load(path) as z:
-                mesh = TetMesh(nodes=z["nodes"], tets=z["tets"], bone=z["bone"], skin_faces=z["skin_faces"],
-                               quality=json.loads(bytes(z["quality"]).decode()), sample_node=z["sample_node"])
-            return mesh, {"hit": True, "key": key, "path": str(path), "load_s": time.perf_counter() - t0}
+                value = unpack(z)
+            return value, {"hit": True, "key": key, "path": str(path), "load_s": time.perf_counter() - t0}
         except Exception as exc:  # a damaged entry is made again (and replaced), never used
             log.warning("mesh cache: %s is unreadable (%s); meshing again", path, exc)
-    mesh = make()
+    value = make()
     rec = {"hit": False, "key": key, "path": str(path) if path else None, "make_s": time.perf_counter() - t0}
     if path is not None:
-        _store(path, dict(nodes=np.asarray(mesh.nodes, dtype=np.float64), tets=np.asarray(mesh.tets, dtype=np.int64),
-                          bone=np.asarray(mesh.bone, dtype=np.int64),
-                          skin_faces=np.asarray(mesh.skin_faces, dtype=np.int64),
-                          sample_node=np.asarray(mesh.sample_node, dtype=np.int64),
-                          quality=np.frombuffer(json.dumps(mesh.quality, sort_keys=True).encode(), dtype=np.uint8)),
-               rec)
-    return mesh, rec
+        _store(path, pack(value), rec)
+    return value, rec
+
+
+def _tet_arrays(mesh) -> dict[str, np.ndarray]:
+    """A :class:`~exutorso.geometry.tetmesh.TetMesh` as the arrays of a cache entry."""
+    return dict(nodes=np.asarray(mesh.nodes, dtype=np.float64), tets=np.asarray(mesh.tets, dtype=np.int64),
+                bone=np.asarray(mesh.bone, dtype=np.int64), skin_faces=np.asarray(mesh.skin_faces, dtype=np.int64),
+                sample_node=np.asarray(mesh.sample_node, dtype=np.int64),
+                quality=np.frombuffer(json.dumps(mesh.quality, sort_keys=True).encode(), dtype=np.uint8))
+
+
+def _tet_mesh(z):
+    """The :class:`~exutorso.geometry.tetmesh.TetMesh` of a cache entry (:func:`_tet_arrays`)."""
+    from .tetmesh import TetMesh
+
+    return TetMesh(nodes=z["nodes"], tets=z["tets"], bone=z["bone"], skin_faces=z["skin_faces"],
+                   quality=json.loads(bytes(z["quality"]).decode()), sample_node=z["sample_node"])
+
+
+def embedded_mesh_cached(skin, subject, settings: dict, make):
+    """``(TetMesh, cache record)`` of the embedded mesh of ``subject`` in ``skin`` at
+    ``settings``: loaded from the cache when its key (:func:`embedded_key`) is there, else
+    ``make()`` and stored (:func:`_through_cache`; with the cache off, the record's key is
+    None)."""
+    key = embedded_key(skin, subject, settings) if cache_dir() is not None else None
+    return _through_cache(key, make, _tet_arrays, _tet_mesh)
 
 
 def _pack(mesh, surfaces) -> dict[str, np.ndarray]:
     sv = [np.asarray(s.vertices, dtype=np.float64) for s in surfaces]
     sf = [np.asarray(s.faces, dtype=np.int64) for s in surfaces]
     return dict(
-        nodes=np.asarray(mesh.nodes, dtype=np.float64), tets=np.asarray(mesh.tets, dtype=np.int64),
-        bone=np.asarray(mesh.bone, dtype=np.int64), skin_faces=np.asarray(mesh.skin_faces, dtype=np.int64),
-        quality=np.frombuffer(json.dumps(mesh.quality, sort_keys=True).encode(), dtype=np.uint8),
+        **_tet_arrays(mesh),
         surf_vertices=np.concatenate(sv) if sv else np.zeros((0, 3)),
         surf_faces=np.concatenate(sf) if sf else np.zeros((0, 3), dtype=np.int64),
         surf_nv=np.array([len(v) for v in sv], dtype=np.int64), surf_nf=np.array([len(f) for f in sf], dtype=np.int64),
@@ -178,10 +195,9 @@ def _pack(mesh, surfaces) -> dict[str, np.ndarray]:
 
 def _unpack(z, names, kinds):
     from .carve import BoneSurface
-    from .tetmesh import TetMesh
 
-    q = json.loads(bytes(z["quality"]).decode())
-    mesh = TetMesh(nodes=z["nodes"], tets=z["tets"], bone=z["bone"], skin_faces=z["skin_faces"], quality=q)
+    mesh = _tet_mesh(z)
+    q = mesh.quality
     surfaces, ov, of = [], 0, 0
     for i, nv, nf in zip(z["surf_index"], z["surf_nv"], z["surf_nf"]):
         info = q.get("bone_surfaces", {}).get(names[i], {})
@@ -198,25 +214,11 @@ def carved_mesh_cached(skin, subject, sizes, *, gap: float | None = None):
     ``skin``: loaded from the cache when its key is there, else made
     (:func:`~exutorso.geometry.carve.carved_mesh`) and stored. The record says
     ``hit``, ``key``, ``path`` and ``load_s`` or ``make_s``."""
-    import time
-
     from . import carve
 
     gap = carve.GAP_M if gap is None else gap
-    key = cache_key(skin, subject, sizes, gap)
-    folder = cache_dir()
     names, kinds = [b.name for b in subject.bones], [b.kind for b in subject.bones]
-    path = folder / f"{key}.npz" if folder is not None else None
-    t0 = time.perf_counter()
-    if path is not None and path.exists():
-        try:
-            with np.load(path) as z:
-                mesh, surfaces = _unpack(z, names, kinds)
-            return mesh, surfaces, {"hit": True, "key": key, "path": str(path), "load_s": time.perf_counter() - t0}
-        except Exception as exc:  # a damaged entry is made again (and replaced), never used
-            log.warning("mesh cache: %s is unreadable (%s); meshing again", path, exc)
-    mesh, surfaces = carve.carved_mesh(skin, subject, sizes, gap=gap)
-    rec = {"hit": False, "key": key, "path": str(path) if path else None, "make_s": time.perf_counter() - t0}
-    if path is not None:
-        _store(path, _pack(mesh, surfaces), rec)
+    (mesh, surfaces), rec = _through_cache(cache_key(skin, subject, sizes, gap),
+                                           lambda: carve.carved_mesh(skin, subject, sizes, gap=gap),
+                                           lambda v: _pack(*v), lambda z: _unpack(z, names, kinds))
     return mesh, surfaces, rec
