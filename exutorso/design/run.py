@@ -54,11 +54,10 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
     ``out_dir`` is written as a whole (:class:`exutorso.rundir.RunDirectory`)."""
     if out_dir is None:
         raise ValueError("design: give out_dir (the design folder to write)")
-    spec_of(case)  # a bad [design] table is refused before any work
+    spec = spec_of(case)  # a bad [design] table is refused before any work
     t_all = time.perf_counter()
     with RunDirectory(out_dir, overwrite) as stage:
         stage = Path(stage)
-        spec = spec_of(case)
         data0 = dict(case.data)
         data0["design"] = spec
         case0 = Case(data=data0, path=case.path)
