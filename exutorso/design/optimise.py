@@ -28,6 +28,15 @@ class DesignResult:
     success: bool
     iterations: int
     seconds: float
+    #: one record per start of the multi-start (``design.starts``): where it began, its best
+    #: objective, solves, and why it ended
+    starts: list[dict[str, Any]] = None
+    #: every feasible design evaluated, best objective first
+    ranked_feasible: list[Point] = None
+
+
+class _SolveBudget(Exception):
+    """The optimiser's full solves (``design.max_solves``) are used up."""
 
 
 def solve_by_halves(problem: Problem, x, warm: Point, eq, m, max_halvings: int = 2):
@@ -66,10 +75,25 @@ def solve_by_halves(problem: Problem, x, warm: Point, eq, m, max_halvings: int =
                     f"also failed through {n_mid} intermediate design(s)")
 
 
+def start_points(problem: Problem, u_start: np.ndarray, n: int, seed: int) -> list[np.ndarray]:
+    """The starts of a multi-start, in [0, 1] scaled variables: the start design, then ``n - 1``
+    points of a Latin hypercube of the design space (``scipy.stats.qmc``, seeded: the same
+    case gives the same starts)."""
+    from scipy.stats import qmc
+
+    pts = [np.asarray(u_start, float)]
+    if n > 1:
+        pts += list(qmc.LatinHypercube(d=len(u_start), seed=seed).random(n - 1))
+    return pts
+
+
 def optimise(problem: Problem, start: Point, max_iterations: int | None = None, log=None) -> DesignResult:
     """Minimise the objective over the variables (scaled to [0, 1]) under the constraints, by
     ``scipy.optimize.minimize`` (``design.method``), each design solved from the last
-    converged one; see the module docstring for failed solves."""
+    converged one; see the module docstring for failed solves. With ``design.starts`` > 1,
+    the optimiser runs again from Latin-hypercube points of the design space (each warm-started
+    from the best design so far), sharing ``design.max_solves`` full solves among the starts
+    (every start and every halving counted); the result is the best feasible design of all."""
     from scipy.optimize import Bounds, NonlinearConstraint, minimize
 
     spec = problem.spec
@@ -80,11 +104,12 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
     cnames = problem.constraint_names()
     history: list[dict[str, Any]] = []
     cache: dict[tuple, dict[str, Any]] = {}
-    state = {"last": start, "best": start, "worst_f": start.values[obj] / f0, "iteration": 0}
+    state = {"last": start, "best": start, "worst_f": start.values[obj] / f0, "iteration": 0, "start": 0,
+             "solves0": problem.n_solves, "budget": spec["max_solves"], "warm_from_last": True, "feasible": []}
     t_all = time.perf_counter()
 
     def record(p: Point | None, x, status, f=None, c=None, gnorm=None, why=""):
-        row = {"evaluation": len(history), "iteration": state["iteration"], "status": status,
+        row = {"evaluation": len(history), "start": state["start"], "iteration": state["iteration"], "status": status,
                **{v.name: float(xv) for v, xv in zip(problem.variables, x)}}
         if p is not None:
             row.update({k: float(p.values[k]) for k in ("cobb", "cobb_fixed_ends", "apical_rotation", "kyphosis", "lordosis", "score",
@@ -104,13 +129,16 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
         key = tuple(np.round(np.asarray(u, float), 14))
         if key in cache:
             return cache[key]
+        if problem.n_solves - state["solves0"] >= state["budget"]:
+            raise _SolveBudget
         x = lo + np.clip(u, 0, 1) * span
         t0 = time.perf_counter()
         why = ""
         try:
-            m, eq = problem.solve(x, warm=state["last"])
-            if not eq.converged and m.contact is not None:
-                m, eq, path_why = solve_by_halves(problem, x, state["last"], eq, m)
+            m, eq = problem.solve(x, warm=state["last"] if state["warm_from_last"] else state["best"])
+            if not eq.converged and m.contact is not None:  # (one halving: a failed design costs 3 solves)
+                m, eq, path_why = solve_by_halves(problem, x, state["last"] if state["warm_from_last"] else
+                                                  state["best"], eq, m, max_halvings=1)
                 why = path_why
             ok = eq.converged
             if not ok:
@@ -131,6 +159,8 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
             bc, _ = problem.constraints(best.values)
             if feasible and (not np.all(bc >= -1e-6) or vals[obj] < best.values[obj]):
                 state["best"] = p
+            if feasible:
+                state["feasible"].append(p)
             record(p, x, "converged", f, c, np.linalg.norm(df), why)
         else:
             # not used: above every objective seen, every constraint violated, so the line search
@@ -157,19 +187,56 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
     def callback(*args):
         state["iteration"] += 1
 
-    if spec["method"] == "SLSQP":
-        cons = [{"type": "ineq", "fun": lambda u, i=i: evaluate(u)["c"][i],
-                 "jac": lambda u, i=i: evaluate(u)["dc"][i]} for i in range(len(cnames))]
-        res = minimize(lambda u: evaluate(u)["f"], u0, jac=lambda u: evaluate(u)["df"], method="SLSQP",
-                       bounds=[(0.0, 1.0)] * len(u0), constraints=cons, callback=callback,
-                       options={"maxiter": maxit, "ftol": spec["tolerance"]})
-    else:
+    def run_from(u_begin):
+        if spec["method"] == "SLSQP":
+            cons = [{"type": "ineq", "fun": lambda u, i=i: evaluate(u)["c"][i],
+                     "jac": lambda u, i=i: evaluate(u)["dc"][i]} for i in range(len(cnames))]
+            return minimize(lambda u: evaluate(u)["f"], u_begin, jac=lambda u: evaluate(u)["df"], method="SLSQP",
+                            bounds=[(0.0, 1.0)] * len(u_begin), constraints=cons, callback=callback,
+                            options={"maxiter": maxit, "ftol": spec["tolerance"]})
         nc = NonlinearConstraint(lambda u: evaluate(u)["c"], 0.0, np.inf, jac=lambda u: evaluate(u)["dc"])
-        res = minimize(lambda u: evaluate(u)["f"], u0, jac=lambda u: evaluate(u)["df"], method="trust-constr",
-                       bounds=Bounds(0.0, 1.0), constraints=[nc], callback=callback,
-                       options={"maxiter": maxit, "gtol": spec["tolerance"]})
-    return DesignResult(problem=problem, start=start, best=state["best"], history=history, message=str(res.message),
-                        success=bool(res.success), iterations=state["iteration"], seconds=time.perf_counter() - t_all)
+        return minimize(lambda u: evaluate(u)["f"], u_begin, jac=lambda u: evaluate(u)["df"], method="trust-constr",
+                        bounds=Bounds(0.0, 1.0), constraints=[nc], callback=callback,
+                        options={"maxiter": maxit, "gtol": spec["tolerance"]})
+
+    starts = start_points(problem, u0, spec["starts"], spec["seed"])
+    records: list[dict[str, Any]] = []
+    messages, success = [], False
+    for k, u_begin in enumerate(starts):
+        used = problem.n_solves - state["solves0"]
+        left = spec["max_solves"] - used
+        if left <= 0:
+            records.append({"start": k, "u": u_begin.tolist(), "message": "not run: no solves left", "solves": 0})
+            continue
+        state.update(start=k, budget=used + (left if k == len(starts) - 1 else max(1, left // (len(starts) - k))))
+        # a new start is solved from the best design so far; within a start, from the last one
+        state["warm_from_last"] = k == 0
+        n_before, best_before = problem.n_solves, state["best"]
+        try:
+            if k > 0:
+                first = evaluate(u_begin)
+                if first["point"] is None:
+                    raise RuntimeError("its first design did not solve")
+                state["last"] = first["point"]
+                state["warm_from_last"] = True
+            res = run_from(u_begin)
+            msg, ok = str(res.message), bool(res.success)
+        except _SolveBudget:
+            msg, ok = f"solve budget of this start used ({state['budget'] - used} of design.max_solves = " \
+                      f"{spec['max_solves']})", False
+        except RuntimeError as exc:
+            msg, ok = f"start skipped: {exc}", False
+        success |= ok
+        messages.append(msg)
+        rows = [h for h in history if h["start"] == k and h["status"] == "converged"]
+        records.append({"start": k, "u": np.asarray(u_begin).tolist(), "message": msg, "success": ok,
+                        "solves": problem.n_solves - n_before,
+                        "best_objective": (min(h["objective"] for h in rows) * f0) if rows else None,
+                        "improved_best": state["best"] is not best_before})
+    message = messages[0] if len(messages) == 1 else "; ".join(f"start {r['start']}: {r['message']}" for r in records)
+    return DesignResult(problem=problem, start=start, best=state["best"], history=history, message=message,
+                        success=success, iterations=state["iteration"], seconds=time.perf_counter() - t_all,
+                        starts=records, ranked_feasible=sorted(state["feasible"], key=lambda p: p.values[obj]))
 
 
 # ------------------------------------------------------------------ outputs

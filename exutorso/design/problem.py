@@ -68,21 +68,34 @@ class Problem:
             # the counter pads' levels as placed (offsets from the curve resolved), made explicit
             self.options0["upper_level"] = float(pads["upper"]["level"])
             self.options0["lower_level"] = float(pads["lower"]["level"])
+            chosen = list(self.spec["variables"]) or DEFAULT_VARIABLES[self.scenario]
+            _check_straps(chosen, self.options0, self.where)
+            _check_trims(chosen, self.spec, self.options0, self.where)
             if eq is not None and eq.converged:
                 self.options0["strap_tension_N"] = float(model.contact.strap_tension)
+                if self.options0["strap_tensions_N"] or any(n.startswith("strap_tensions_N[") for n in chosen):
+                    self.options0["strap_tensions_N"] = model.contact.strap_tensions.tolist()
             self.options0["adjust"] = "none"
         else:  # pads: the counter pads' levels as placed from the curve (level 0) made explicit
             pads = {p["pad"]: p for p in model.loads.info["pads"]}
             for k in ("upper", "lower"):
                 if not self.options0.get(f"{k}_level"):
                     self.options0[f"{k}_level"] = float(pads[k]["level"])
-        start = {n: get_option(self.options0, n) for n in VARIABLE_KINDS[self.scenario]}
+        start = {}
+        for n in VARIABLE_KINDS[self.scenario]:
+            try:
+                start[n] = get_option(self.options0, n)
+            except IndexError:  # a strap the brace does not have, or straps not given one by one
+                pass
         bounds = self.spec["variables"] or {n: b for n, b in
                                             default_variables(self.scenario, self.options0, model.loads.info,
                                                               start).items()
                                             if n in DEFAULT_VARIABLES[self.scenario]}
         self.variables = []
         for n, (lo, hi) in bounds.items():
+            if n not in start:
+                raise DesignError(f"{self.where}: design.variables.{n}: the brace has "
+                                  f"{len(self.options0['strap_levels'])} straps (load.options.strap_levels)")
             s = start[n]
             if not lo <= s <= hi:
                 raise DesignError(f"{self.where}: the start value {n} = {s:g} lies outside its bounds "
@@ -157,7 +170,7 @@ class Problem:
                 raise ValueError("design: the contact brace is solved from a brace already on (a warm start)")
             Cw = warm.model.contact
             C.set_history(solved_history(warm.eq) if frozen else warm.eq.engine["contact_history"])
-            C.links.T_from = float(Cw.strap_tension)
+            C.links.T_from = Cw.links.value.copy()  # each strap from its tension there
             if frozen:
                 C.update_thresholds = lambda y, s=1.0, _C=C: {"threshold_change_N": 0.0,
                                                              "max_threshold_N": float(_C.threshold.max(initial=0.0))}
@@ -198,6 +211,8 @@ class Problem:
         vals.update({k: v[0] for k, v in lv.items()})
         der = derived(vals, self.ref, self.spec)
         vals["score"], vals["sagittal"] = der["score"], der["sagittal"]
+        if self.scenario == "contact_brace":
+            vals.update(shell_slopes(m.case.data["load"]["options"]))
         if not gradients:
             return vals, None
         dq: dict[str, np.ndarray] = {}
@@ -273,23 +288,43 @@ class Problem:
         dm_explicit = {k: np.zeros(nv) for k in names}
         for j, v in enumerate(self.variables):
             h = 0.1 * self.spec["fd_rel_step"] * v.span
+            steps = _fd_steps(x[j], h, v)  # central, or one-sided at a bound (a relief of depth 0)
             parts = []
-            for sgn in (1.0, -1.0):
+            for sgn in steps:
                 xs = np.array(x, float)
                 xs[j] += sgn * h
                 parts.append(self.residual_load_part(m, asm, q, self.loads(xs)))
-            dg[:, j] = (parts[0][0] - parts[1][0])[free] / (2 * h)
+            dh = (steps[0] - steps[1]) * h
+            dg[:, j] = (parts[0][0] - parts[1][0])[free] / dh
             for k in ("total_force", "pressure_ks", "patch_pressure_ks"):
                 if k in dm_explicit:
-                    dm_explicit[k][j] = (parts[0][1][k] - parts[1][1][k]) / (2 * h)
+                    dm_explicit[k][j] = (parts[0][1][k] - parts[1][1][k]) / dh
         if C is not None:
             C.set_history(eq.engine["contact_history"])  # as the engine left it (the next solve starts there)
         grads = {k: dm_explicit[k] - lam[:, i] @ dg for i, k in enumerate(names)}
+        if self.scenario == "contact_brace":  # the shell's slopes: of the design alone, no state
+            grads.update(self._slope_gradients(x))
         return vals, grads
+
+    def _slope_gradients(self, x) -> dict[str, np.ndarray]:
+        out = {k: np.zeros(len(self.variables)) for k in SLOPES}
+        for j, v in enumerate(self.variables):
+            h = 0.1 * self.spec["fd_rel_step"] * v.span
+            steps = _fd_steps(x[j], h, v)
+            vs = []
+            for sgn in steps:
+                xs = np.array(x, float)
+                xs[j] += sgn * h
+                vs.append(shell_slopes(self.options(xs)))
+            for k in SLOPES:
+                out[k][j] = (vs[0][k] - vs[1][k]) / ((steps[0] - steps[1]) * h)
+        return out
 
     # -------------------------------------------------------------- objective, constraints
     def constraint_names(self) -> list[str]:
         out = ["force_budget", "pressure_limit"]
+        if self.scenario == "contact_brace":
+            out += [f"shell_{k}" for k in SLOPES]
         if self.spec["sagittal_tolerance_deg"] > 0:
             out += ["kyphosis_above", "kyphosis_below", "lordosis_above", "lordosis_below"]
         return out
@@ -304,6 +339,10 @@ class Problem:
         dc = None
         if grads is not None:
             dc = [-grads["total_force"] / sp["budget_N"], -grads["patch_pressure_ks"] / sp["pressure_limit_kPa"]]
+        if self.scenario == "contact_brace":  # the shell's slopes at most design.max_shell_slope
+            c += [1.0 - vals[k] / sp["max_shell_slope"] for k in SLOPES]
+            if grads is not None:
+                dc += [-grads[k] / sp["max_shell_slope"] for k in SLOPES]
         if tol > 0:
             for k in ("kyphosis", "lordosis"):
                 d = vals[k] - r[k]
@@ -313,6 +352,92 @@ class Problem:
         return np.array(c), (np.array(dc) if dc is not None else None)
 
 
+#: The shell's slope measures (:func:`shell_slopes`).
+SLOPES = tuple(f"slope_{k}{r}" for k in ("main", "upper", "lower") for r in ("", "_relief"))
+
+
+def shell_slopes(o: dict[str, Any]) -> dict[str, float]:
+    """The steepest incline of each pad and relief of a contact brace's shell (its ``cos^2``
+    profile of depth ``d`` over the size ``a x b`` slopes by ``pi d / min(a, b)`` at most; here
+    the smooth bound ``pi d (a^-8 + b^-8)^(1/8)``, 1 = 45 deg), for the manufacturable-shell
+    constraints (docs/theory.md, "Brace design")."""
+    out = {}
+    for k in ("main", "upper", "lower"):
+        a, b = o[f"{k}_size_m"]
+        inv = (a ** -8.0 + b ** -8.0) ** 0.125
+        relief = o[f"{k}_relief_depth_m"] or (o["relief_depth_m"] if o["reliefs"] else 0.0)
+        out[f"slope_{k}"] = float(np.pi * o[f"{k}_depth_m"] * inv)
+        out[f"slope_{k}_relief"] = float(np.pi * relief * inv / 1.2)  # a relief is 1.2 times its pad
+    return out
+
+
+def _fd_steps(xj: float, h: float, v: Variable, reach: int = 1) -> tuple[float, float]:
+    """The two steps (in units of ``h``) of a difference at ``xj``: central ``(+1, -1)``, or
+    one-sided ``(+1, 0)`` / ``(0, -1)`` where ``xj -/+ reach h`` leaves the bounds (the
+    scenario refuses designs outside its options' ranges, e.g. a relief deeper than 0)."""
+    if xj - reach * h < v.lower - 1e-15:
+        return (1.0, 0.0)
+    if xj + reach * h > v.upper + 1e-15:
+        return (0.0, -1.0)
+    return (1.0, -1.0)
+
+
+def _check_straps(chosen: list[str], options: dict[str, Any], where: str) -> None:
+    """Strap variables that can be designed together: each strap's own tension
+    (``strap_tensions_N[i]``, i below the number of straps) or the common ``strap_tension_N``."""
+    per_strap = [n for n in chosen if n.startswith("strap_tensions_N[")]
+    n_straps = len(options["strap_levels"])
+    for n in per_strap:
+        if int(n[len("strap_tensions_N["):-1]) >= n_straps:
+            raise DesignError(f"{where}: design.variables.{n}: the brace has {n_straps} straps "
+                              f"(load.options.strap_levels = {list(options['strap_levels'])}); valid: "
+                              f"strap_tensions_N[0] ... strap_tensions_N[{n_straps - 1}]")
+    if "strap_tension_N" in chosen and (per_strap or options["strap_tensions_N"]):
+        raise DesignError(f"{where}: design.variables.strap_tension_N: the straps are tensioned one by one "
+                          "(load.options.strap_tensions_N or design.variables.strap_tensions_N[i]), which replaces "
+                          "strap_tension_N; design strap_tensions_N[i] instead")
+
+
+def trim_grid_levels(chosen: list[str], spec: dict[str, Any], options: dict[str, Any]) -> list[float] | None:
+    """The grid levels ``[top, bottom]`` a design of the trim lines needs (the span of their
+    bounds: one grid and one set of contact pairs for every design), or None without trims."""
+    if not any(n.startswith("trim_levels[") for n in chosen):
+        return None
+    t0, t1 = options["trim_levels"]
+    b0 = spec["variables"].get("trim_levels[0]", [max(t0 - 1.0, 1.0), t0 + 1.0]) if "trim_levels[0]" in chosen \
+        else [t0, t0]
+    b1 = spec["variables"].get("trim_levels[1]", [t1 - 1.0, t1 + 1.0]) if "trim_levels[1]" in chosen else [t1, t1]
+    return [float(min(b0[0], t0)), float(max(b1[1], t1))]
+
+
+def _check_trims(chosen: list[str], spec: dict[str, Any], options: dict[str, Any], where: str) -> None:
+    need = trim_grid_levels(chosen, spec, options)
+    if need is None:
+        return
+    have = options["grid_levels"]
+    if not (have and have[0] <= need[0] and have[1] >= need[1]):
+        raise DesignError(f"{where}: a design of the trim lines needs one grid for all its designs: "
+                          f"load.options.grid_levels = {need} (the span of the trim lines' bounds; "
+                          f"given: {list(have)}); exutorso design sets it itself")
+
+
+def prepared_case(case: Case) -> Case:
+    """The case a design starts from: a contact brace whose trim lines are designed gets the
+    grid levels spanning their bounds (:func:`trim_grid_levels`), so that the start design
+    and every later one share the brace's grid and contact pairs."""
+    spec = spec_of(case)
+    if case.data["load"]["scenario"] != "contact_brace":
+        return case
+    o = case.data["load"]["options"]
+    chosen = list(spec["variables"]) or DEFAULT_VARIABLES["contact_brace"]
+    need = trim_grid_levels(chosen, spec, o)
+    if need is None or (o["grid_levels"] and o["grid_levels"][0] <= need[0] and o["grid_levels"][1] >= need[1]):
+        return case
+    data = copy.deepcopy(case.data)
+    data["load"]["options"]["grid_levels"] = need
+    return Case(data=data, path=case.path)
+
+
 # ------------------------------------------------------------------ checks
 def fd_check(problem: Problem, point: Point, names: list[str] | None = None, rel_step: float | None = None,
              which: list[int] | None = None, richardson: bool = True) -> dict[str, Any]:
@@ -320,7 +445,8 @@ def fd_check(problem: Problem, point: Point, names: list[str] | None = None, rel
     (each from ``point``'s equilibrium; a contact brace with its friction history frozen, see
     the module docstring), variable by variable: ``D(h)`` with ``h = rel_step`` x the
     variable's range and, with ``richardson``, ``D(2h)`` for the truncation error
-    ``|D(2h) - D(h)| / 3``. A derivative passes when ``|adjoint - D(h)| <= 2 trunc + 1e-3
+    ``|D(2h) - D(h)| / 3`` (at a bound, e.g. a relief of depth 0: one-sided differences, and
+    ``|D(2h) - D(h)|``). A derivative passes when ``|adjoint - D(h)| <= 2 trunc + 1e-3
     max_j |D_j(h)|`` (the last term: the solver tolerance's share, relative to the
     measure's gradient). With friction the Coulomb re-solve (thresholds updated) is
     compared too (``coulomb``), for information."""
@@ -331,11 +457,18 @@ def fd_check(problem: Problem, point: Point, names: list[str] | None = None, rel
     friction = frozen and point.model.contact.mu > 0
     t0 = time.perf_counter()
     D1, D2, DC = {}, {}, {}
+    one_sided: dict[int, int] = {}
     for j in which:
         v = problem.variables[j]
         h = rel_step * v.span
         vals = {}
-        steps = (1, -1, 2, -2) if richardson else (1, -1)
+        side = _fd_steps(point.x[j], h, v, reach=2 if richardson else 1)
+        one_sided[j] = 0 if side == (1.0, -1.0) else int(side[0] or side[1])
+        sg = one_sided[j]
+        if sg:  # at a bound: forward (backward) differences, D(2h) - D(h) their truncation error
+            steps = (0, sg, 2 * sg) if richardson else (0, sg)
+        else:
+            steps = (1, -1, 2, -2) if richardson else (1, -1)
         for k in steps:
             xs = np.array(point.x, float)
             xs[j] += k * h
@@ -344,10 +477,15 @@ def fd_check(problem: Problem, point: Point, names: list[str] | None = None, rel
                 raise RuntimeError(f"design fd check: the solve at {v.name} {'+' if k > 0 else '-'}{abs(k)}h did not "
                                    f"converge ({eq.engine.get('reason', '')}: {eq.engine.get('message', '')})")
             vals[k] = problem.values(m, eq)
-        D1[j] = {n: (vals[1][n] - vals[-1][n]) / (2 * h) for n in names}
-        if richardson:
-            D2[j] = {n: (vals[2][n] - vals[-2][n]) / (4 * h) for n in names}
-        if friction:
+        if sg:
+            D1[j] = {n: (vals[sg][n] - vals[0][n]) / (sg * h) for n in names}
+            if richardson:
+                D2[j] = {n: (vals[2 * sg][n] - vals[0][n]) / (2 * sg * h) for n in names}
+        else:
+            D1[j] = {n: (vals[1][n] - vals[-1][n]) / (2 * h) for n in names}
+            if richardson:
+                D2[j] = {n: (vals[2][n] - vals[-2][n]) / (4 * h) for n in names}
+        if friction and not sg:
             cv = {}
             for k in (1, -1):
                 xs = np.array(point.x, float)
@@ -362,11 +500,12 @@ def fd_check(problem: Problem, point: Point, names: list[str] | None = None, rel
         for j in which:
             a = float(point.grads[n][j])
             d = D1[j][n]
-            trunc = abs(D2[j][n] - d) / 3 if richardson else 0.0
+            trunc = (abs(D2[j][n] - d) / (1 if one_sided[j] else 3)) if richardson else 0.0
             err = abs(a - d)
             bound = 2 * trunc + 1e-3 * scale + 1e-12
             row = {"adjoint": a, "fd": d, "abs_error": err, "rel_error": err / max(scale, 1e-300),
-                   "truncation": trunc, "bound": bound, "passed": bool(err <= bound)}
+                   "truncation": trunc, "bound": bound, "passed": bool(err <= bound),
+                   "difference": {0: "central", 1: "forward", -1: "backward"}[one_sided[j]]}
             if j in DC and DC[j] is not None:
                 row["fd_coulomb"] = DC[j][n]
                 row["coulomb_rel_difference"] = abs(a - DC[j][n]) / max(scale, 1e-300)

@@ -4,6 +4,7 @@ file (see :mod:`exutorso.design`)."""
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,7 @@ from ..report import progress, write_report
 from ..results import write_json, write_text
 from ..rundir import RunDirectory
 from .optimise import history_csv, main_pad, optimise, optimised_case_text
-from .problem import Point, Problem, fd_check
+from .problem import Point, Problem, fd_check, prepared_case
 from .table import spec_of
 
 
@@ -58,7 +59,7 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
     t_all = time.perf_counter()
     with RunDirectory(out_dir, overwrite) as stage:
         stage = Path(stage)
-        data0 = dict(case.data)
+        data0 = dict(prepared_case(case).data)
         data0["design"] = spec
         case0 = Case(data=data0, path=case.path)
         with progress.stage("the start design (as exutorso run runs it)"):
@@ -81,16 +82,31 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
         n_fd = problem.n_solves
         with progress.stage("optimising the brace"):
             res = optimise(problem, start, max_iterations, log=log)
-        best = res.best
-        note = (f"Brace optimised by exutorso design from {case.path}: objective {spec['objective']} "
-                f"{start.values[spec['objective']]:.6g} -> {best.values[spec['objective']]:.6g} "
-                f"(in the optimiser's solve); re-run with: exutorso run case.optimised.toml --out DIR")
-        text = optimised_case_text(problem, best.x, note)
-        write_text(stage / "case.optimised.toml", text)
-        case1 = load_case(stage / "case.optimised.toml")
-        with progress.stage("the optimised design (run from its case file)"):
-            r1 = run_into(case1, stage / "optimised")
+        # the best design that exutorso run puts on from rest: a design the optimiser reached by
+        # re-fitting the brace already on may have no put-on path from rest; then the next
+        # best feasible one (design.rerun_attempts in all), and at last the start design
         obj = spec["objective"]
+        candidates = [res.best] + [p for p in res.ranked_feasible if p is not res.best][: spec["rerun_attempts"] - 1]
+        if all(p is not start for p in candidates):
+            candidates.append(start)
+        attempts = []
+        for k, best in enumerate(candidates):
+            note = (f"Brace optimised by exutorso design from {case.path}: objective {obj} "
+                    f"{start.values[obj]:.6g} -> {best.values[obj]:.6g} (in the optimiser's solve)"
+                    + (f"; the optimiser's {k} better design(s) could not be put on from rest" if k else "")
+                    + "; re-run with: exutorso run case.optimised.toml --out DIR")
+            write_text(stage / "case.optimised.toml", optimised_case_text(problem, best.x, note))
+            case1 = load_case(stage / "case.optimised.toml")
+            if (stage / "optimised").exists():
+                shutil.rmtree(stage / "optimised")
+            with progress.stage("the optimised design (run from its case file)"):
+                r1 = run_into(case1, stage / "optimised")
+            ok = bool(r1.equilibrium.converged)
+            attempts.append({"objective_in_optimiser": float(best.values[obj]), "converged": ok,
+                             "is_start": best is start,
+                             "diagnosis": "" if ok else str(r1.summary.get("solver", {}).get("diagnosis", ""))[:2000]})
+            if ok:
+                break
         c0, _ = problem.constraints(start.values)
         c1, _ = problem.constraints(best.values)
         rerun = r1.summary.get("design", {})
@@ -108,6 +124,7 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
                           "gradients": {k: g.tolist() for k, g in best.grads.items()},
                           "feasible": bool(np.all(c1 >= -1e-6))},
             "rerun": {"objective_value": rerun.get("objective_value"), "measures": rerun.get("measures"),
+                      "attempts": attempts,
                       "objective_difference": (rerun.get("objective_value", float("nan"))
                                                - best.values[obj]) if rerun else None,
                       "note": ("the optimised case run from rest as exutorso run runs it; a contact brace with "
@@ -115,10 +132,10 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
             "main_pad": {"start": main_pad(problem, start.x), "optimised": main_pad(problem, best.x)},
             "optimiser": {"method": spec["method"], "message": res.message, "success": res.success,
                           "iterations": res.iterations, "evaluations": len(res.history),
-                          "rejected": sum(1 for h in res.history if h["status"] != "converged")},
+                          "rejected": sum(1 for h in res.history if h["status"] != "converged"),
+                          "starts": res.starts, "max_solves": spec["max_solves"]},
             "solves": {"start": n_start, "fd_check": n_fd, "optimiser": problem.n_solves - n_fd,
-                       "optimiser_failed": problem.n_failed, "rerun": len(r1.equilibrium.engine.get(
-                           "put_on", {}).get("solves", [])) or 1},
+                       "optimiser_failed": problem.n_failed, "rerun": len(attempts)},
             "timings_s": {"optimise": res.seconds, "total": time.perf_counter() - t_all},
         }
         if fd is not None:

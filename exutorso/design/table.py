@@ -34,12 +34,20 @@ DEFAULTS: dict[str, Any] = {
     "pressure_patch_cm2": DEFAULT_PATCH_AREA_CM2,
     "ks_rho_per_kPa": 1.0,
     "sagittal_tolerance_deg": 5.0,
+    "max_shell_slope": 1.0,
     "method": "SLSQP",
     "max_iterations": 20,
+    "max_solves": 30,
+    "starts": 1,
+    "seed": 0,
+    "rerun_attempts": 3,
     "tolerance": 1e-4,
     "fd_rel_step": 1e-3,
     "variables": {},
 }
+
+#: Straps a design may tension one by one (``strap_tensions_N[i]``, i < the brace's straps).
+MAX_STRAPS = 6
 
 #: Design variables per scenario: option key (``key[i]`` an element of a list option) -> kind.
 VARIABLE_KINDS: dict[str, dict[str, str]] = {
@@ -55,15 +63,21 @@ VARIABLE_KINDS: dict[str, dict[str, str]] = {
         "main_angle_deg": "angle", "upper_angle_deg": "angle", "lower_angle_deg": "angle",
         **{f"{p}_size_m[{i}]": "size" for p in ("main", "upper", "lower") for i in (0, 1)},
         **{f"{p}_depth_m": "depth" for p in ("main", "upper", "lower")},
+        **{f"{p}_relief_depth_m": "relief" for p in ("main", "upper", "lower")},
+        "trim_levels[0]": "trim", "trim_levels[1]": "trim",
         "strap_tension_N": "force",
+        **{f"strap_tensions_N[{i}]": "strap" for i in range(MAX_STRAPS)},
     },
 }
 
 #: Variables of a case without ``design.variables``.
 DEFAULT_VARIABLES = {
     "three_point_brace": ["main_offset", "main_angle_deg", "upper_level", "lower_level", "ratio[1]", "total_N"],
-    "contact_brace": ["main_offset", "main_angle_deg", "main_depth_m", "upper_level", "lower_level",
-                      "upper_depth_m", "lower_depth_m", "strap_tension_N"],
+    # the variables whose gradient at the default brace moves the Cobb angle or the patch
+    # pressure most at the fixed total force (docs/design.md, "Which variables matter")
+    "contact_brace": ["main_offset", "main_angle_deg", "main_depth_m", "main_size_m[0]", "main_size_m[1]",
+                      "main_relief_depth_m", "upper_level", "upper_depth_m", "lower_level", "lower_depth_m",
+                      "lower_relief_depth_m", "strap_tension_N"],
 }
 
 
@@ -100,7 +114,7 @@ def validate_table(table: dict[str, Any], scenario: str, where: str) -> dict[str
         if not _num(v) or v < 0:
             raise DesignError(f"{where}: design.weights.{k} = {v!r} must be a number >= 0")
     positive = ("sagittal_scale_deg", "budget_N", "pressure_limit_kPa", "pressure_patch_cm2", "ks_rho_per_kPa",
-                "tolerance")
+                "tolerance", "max_shell_slope")
     for k in positive:
         if not _num(out[k]) or out[k] <= 0:
             raise DesignError(f"{where}: design.{k} = {out[k]!r} must be a number > 0")
@@ -118,11 +132,12 @@ def validate_table(table: dict[str, Any], scenario: str, where: str) -> dict[str
     out["cobb_rho_per_deg"] = float(out["cobb_rho_per_deg"])
     if out["method"] not in ("SLSQP", "trust-constr"):
         raise DesignError(f"{where}: design.method = {out['method']!r}; valid: 'SLSQP', 'trust-constr'")
-    mi = out["max_iterations"]
-    if not isinstance(mi, int) or isinstance(mi, bool) or mi < 1:
-        raise DesignError(f"{where}: design.max_iterations = {mi!r} must be an integer >= 1")
+    for k, least in (("max_iterations", 1), ("max_solves", 1), ("starts", 1), ("seed", 0), ("rerun_attempts", 1)):
+        v = out[k]
+        if not isinstance(v, int) or isinstance(v, bool) or v < least:
+            raise DesignError(f"{where}: design.{k} = {v!r} must be an integer >= {least}")
     for k in ("sagittal_scale_deg", "budget_N", "pressure_limit_kPa", "pressure_patch_cm2", "ks_rho_per_kPa", "tolerance",
-              "sagittal_tolerance_deg", "fd_rel_step"):
+              "sagittal_tolerance_deg", "fd_rel_step", "max_shell_slope"):
         out[k] = float(out[k])
     out["weights"] = {k: float(v) for k, v in out["weights"].items()}
     if scenario not in SCENARIOS:

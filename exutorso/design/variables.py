@@ -52,8 +52,9 @@ def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[s
     """Anatomical bounds of the default variables: pad levels within 2 vertebral levels of the
     start design and inside levels 1-18 (pads: T1 to the top of the pelvis) or the trim lines
     (contact brace), the main pad within 2 levels of the apex; angles from 10 deg anterior to 50 deg posterior of lateral;
-    sizes 0.06-0.22 m; depths 5-45 mm; the shares of the counter pads 0.3-3 x the main
-    pad's; total pad force 50-300 N; strap tension 10-300 N."""
+    sizes 0.06-0.22 m; depths 5-45 mm; relief depths 0-50 mm; trim lines a level up or down;
+    the shares of the counter pads 0.3-3 x the main pad's; total pad force 50-300 N; strap
+    tensions 10-300 N."""
     out: dict[str, list[float]] = {}
     if scenario == "contact_brace":
         t0, t1 = options["trim_levels"]
@@ -62,6 +63,8 @@ def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[s
         lo_lv, hi_lv = 1.0, 18.0
     for name in VARIABLE_KINDS[scenario]:
         kind = VARIABLE_KINDS[scenario][name]
+        if name not in start:  # (a strap the brace does not have)
+            continue
         s = start[name]
         if name == "main_offset":
             b = [-2.0, 2.0]
@@ -75,6 +78,10 @@ def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[s
             b = [0.005, 0.045]
         elif kind == "share":
             b = [0.3, 3.0]
+        elif kind == "relief":
+            b = [0.0, 0.05]
+        elif kind == "trim":  # a level up or down, the top trim above T1's lower half
+            b = [max(s - 1.0, 1.0), s + 1.0] if name.endswith("[0]") else [s - 1.0, s + 1.0]
         elif name == "total_N":
             b = [50.0, 300.0]
         else:  # strap tension

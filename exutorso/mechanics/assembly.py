@@ -559,14 +559,14 @@ class RxyzAssembly:
 
     def strap_gradient(self, q, s: float = 1.0) -> np.ndarray:
         """``(ndof,)`` derivative of :meth:`contact_force` in the strap tension (per newton of
-        every strap's tension): the strap forces are linear in it."""
+        the strap tension, each strap at its share): the strap forces are linear in it."""
         L = self.contact.links
         held = L.value.copy()
         qb = self.brace_coordinates(q).ravel()
         try:
-            L.value = np.where(L.kind == 1, 1.0, held)
+            L.value = L.tensions(1.0)
             g1 = self._link_gen(qb, s)[1]
-            L.value = np.where(L.kind == 1, 0.0, held)
+            L.value = L.tensions(0.0)
             g0 = self._link_gen(qb, s)[1]
         finally:
             L.value = held

@@ -406,16 +406,22 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
                  trim_levels: tuple[float, float] = (2.5, 19.5), opening_deg: float = 30.0,
                  opening_angle_deg: float = -90.0, strap_levels=(6.0, 11.0, 16.0), flare_m: float = 0.02,
                  grid_dy: float = 0.01, grid_nphi: int = 120, thickness: float = 0.004,
-                 inner_radius: np.ndarray | None = None) -> BraceShape:
+                 inner_radius: np.ndarray | None = None, grid_levels: tuple[float, float] | None = None) -> BraceShape:
     """A Boston-type brace around a skin surface (``trimesh``), see the module docstring.
+
+    ``grid_levels``: the levels ``[top, bottom]`` the grid spans (plus 5 cm; default the trim
+    lines), so that a design that moves the trim lines keeps one grid.
 
     ``inner_radius``: samples ``(ny, nphi)`` of the inner surface on the brace grid (a brace
     read from a file) instead of ``R_skin + liner_gap``; where it lies inside ``R_skin +
     liner_gap`` the difference is taken as its pads (pushed in with the put-on factor).
     """
-    fr = _frame(skin, bone_names, com, trim_levels, grid_dy, grid_nphi)
-    grid, axis, Rs, YY, PP, y_top, y_bot, heights = (fr.grid, fr.axis, fr.Rs, fr.YY, fr.PP, fr.y_top, fr.y_bot,
-                                                     fr.heights)
+    fr = _frame(skin, bone_names, com, grid_levels or trim_levels, grid_dy, grid_nphi)
+    grid, axis, Rs, YY, PP, heights = fr.grid, fr.axis, fr.Rs, fr.YY, fr.PP, fr.heights
+    y_top, y_bot = level_height(trim_levels[0], heights), level_height(trim_levels[1], heights)
+    if grid_levels and not (fr.y_bot - 1e-9 <= y_bot < y_top <= fr.y_top + 1e-9):
+        raise ValueError(f"brace: trim_levels = {list(trim_levels)} must lie within grid_levels = "
+                         f"{list(grid_levels)}")
     base0 = Rs + liner_gap
     pad_field = np.zeros_like(Rs)
     if inner_radius is not None:
@@ -461,6 +467,7 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
             raise ValueError(f"brace: strap level {lv} lies outside the trim levels {list(trim_levels)}")
         straps.append([surf_point(lv, oc + o / 2 + 0.02, thickness), surf_point(lv, oc - o / 2 - 0.02, thickness)])
     info = {"liner_gap_m": liner_gap, "trim_levels": list(trim_levels), "opening_deg": opening_deg,
+            "grid_levels": list(grid_levels or trim_levels),
             "opening_angle_deg": opening_angle_deg, "strap_levels": list(strap_levels), "pads": info_pads,
             "grid": {"dy_m": grid.dy, "n_y": grid.ny, "n_phi": grid.nphi}}
     return BraceShape(halves=halves, half_ranges=ranges, hinge_points=hinge, strap_points=np.array(straps),

@@ -149,7 +149,10 @@ def friction_profile(u, blend: float = BLEND):
 class PointLink:
     """Point-to-point links of the brace: ``body_a``/``body_b`` (0 or 1, ``-1`` = ground), rest
     points ``X_a``, ``X_b`` (m, 3) [m], ``kind`` ``"spring"`` (``value`` = k [N/m], scaled by
-    ``scale(s)``) or ``"tension"`` (``value`` = T [N])."""
+    ``scale(s)``) or ``"tension"`` (``value`` = T [N]). Each strap carries its ``share`` of the
+    brace's strap tension ``T`` (``value = share T``; all 1: every strap at ``T``), so that the
+    force target adjusts one unknown and keeps the straps' ratios (docs/theory.md, "Brace
+    design")."""
 
     body_a: np.ndarray
     body_b: np.ndarray
@@ -157,8 +160,19 @@ class PointLink:
     X_b: np.ndarray
     kind: np.ndarray  # 0 hinge spring, 1 strap tension, 2 positioning spring (fades)
     value: np.ndarray
-    #: re-tensioning from this strap tension (the brace already on), or None (the put-on)
-    T_from: float | None = None
+    #: re-tensioning from this strap tension (the brace already on; a number: the common
+    #: tension, times each strap's share; an ``(m,)`` array: each link's tension), or None (the put-on)
+    T_from: float | np.ndarray | None = None
+    #: ``(m,)`` each strap's share of the strap tension (ignored for the other links); None: all 1
+    share: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.share is None:
+            self.share = np.ones(len(self.kind))
+
+    def tensions(self, T: float) -> np.ndarray:
+        """``value`` with every strap at its share of the strap tension ``T`` [N]."""
+        return np.where(self.kind == 1, self.share * float(T), self.value)
 
     def energy_and_force(self, d, s: float):
         """Energy ``(m,)`` and ``dW/dd`` ``(m, 3)`` of links with separation ``d = x_a - x_b``
@@ -169,7 +183,11 @@ class PointLink:
         strap = self.kind == 1
         on = self.T_from is not None  # re-tensioning: no positioning, tension from T_from to value
         k = np.where(hinge, self.value, np.where(strap, 0.0, 0.0 if on else (1.0 - s) * self.value))
-        T = np.where(strap, (self.T_from + s * (self.value - self.T_from)) if on else s * self.value, 0.0)
+        if on:
+            Tf = self.share * self.T_from if np.ndim(self.T_from) == 0 else np.asarray(self.T_from, float)
+            T = np.where(strap, Tf + s * (self.value - Tf), 0.0)
+        else:
+            T = np.where(strap, s * self.value, 0.0)
         W = 0.5 * k * n2 + T * n
         f = k[:, None] * d + (T / n)[:, None] * d
         return W, f
@@ -187,7 +205,8 @@ class BraceContact:
     k_n, eps, k_t, mu : normal penalty [Pa/m], regularisation depth [m], stick penalty [Pa/m],
                   friction coefficient [-]
     links       : :class:`PointLink` (hinge, straps, positioning)
-    strap_tension : tension of each strap at the end of the put-on [N]
+    strap_tension : the strap tension at the end of the put-on [N] (each strap at its
+                  ``links.share`` of it)
     law         : friction law, one of :data:`FRICTION_LAWS` (module docstring)
     anchor, normal_a, threshold : friction history (P, 3), (P, 3), (P,) [m, -, N]; with
                   ``law = "coulomb"`` only the anchors carry history, and ``normal_a``,
@@ -244,9 +263,14 @@ class BraceContact:
         return self.links.T_from is not None
 
     def set_strap_tension(self, T: float) -> None:
-        """Tension of every strap at the end of the put-on [N]."""
+        """The strap tension at the end of the put-on [N]: each strap at its share of ``T``."""
         self.strap_tension = float(T)
-        self.links.value = np.where(self.links.kind == 1, float(T), self.links.value)
+        self.links.value = self.links.tensions(T)
+
+    @property
+    def strap_tensions(self) -> np.ndarray:
+        """Each strap's tension [N]."""
+        return self.links.value[self.links.kind == 1].copy()
 
     def copy_history(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.anchor.copy(), self.normal_a.copy(), self.threshold.copy()
@@ -507,4 +531,5 @@ class BraceContact:
             "friction_coefficient": self.mu,
             "friction_law": self.law,
             "strap_tension_N": self.strap_tension,
+            "strap_tensions_N": self.strap_tensions.tolist(),
         }

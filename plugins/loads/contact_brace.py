@@ -47,7 +47,7 @@ from exutorso.mechanics.brace import BRACE_UNITS, Pad, design_brace, read_brace_
 from exutorso.mechanics.contact import FRICTION_LAWS, BraceContact, PointLink
 from exutorso.geometry.features import cobb_angle
 from exutorso.mechanics.loads import LoadContext, Loads
-from exutorso.geometry.skinmap import skin_coordinates
+from exutorso.geometry.skinmap import level_height, skin_coordinates, vertebra_heights
 from exutorso.geometry.subject import VERTEBRAE
 
 log = logging.getLogger(__name__)
@@ -101,7 +101,7 @@ class ContactBrace(Configurable):
 
     kind = "load"
     name = "contact_brace"
-    version = "0.2.0"
+    version = "0.3.0"
     parameters: dict = {}  # see the module docstring: the brace acts through the contact element
     options = {
         "total_N": _positive(250.0, "target total normal force of the brace on the skin", "N"),
@@ -109,6 +109,10 @@ class ContactBrace(Configurable):
                          "'none' keeps strap_tension_N as given", choices=("strap_tension", "none")),
         "strap_tension_N": _positive(70.0, "strap tension (with adjust = 'strap_tension': where the adjustment "
                                      "starts)", "N"),
+        "strap_tensions_N": Option([], "each strap's own tension, one per strap level ([]: every strap at "
+                                   "strap_tension_N); given, it replaces strap_tension_N, and adjust = "
+                                   "'strap_tension' scales the straps together, their ratios kept",
+                                   unit="N", item=float, length=(0, None), range=(0.0, None), bounds="()"),
         "friction": Option(0.5, "friction coefficient of skin against the liner", unit="-", range=(0.0, 2.0)),
         "friction_law": Option("coulomb", "'coulomb': friction inside the Newton iteration, stick and slip joined "
                                "by a smooth blend; 'active_set': inside the Newton iteration, the unregularised "
@@ -121,6 +125,9 @@ class ContactBrace(Configurable):
                               range=(0.0, 0.03)),
         "trim_levels": Option([2.5, 19.5], "trim lines [top, bottom] in vertebral levels (1 = T1 ... 17 = L5, "
                               "18.5 about the pelvis), top < bottom", unit="level", length=2, range=(-2.0, 22.0)),
+        "grid_levels": Option([], "levels [top, bottom] the shell's grid and its contact pairs span ([]: the "
+                              "trim lines); a design that moves the trim lines keeps one grid and one set of pairs",
+                              unit="level", length=(0, 2), range=(-2.0, 22.0)),
         "opening_deg": Option(30.0, "width of the posterior opening", unit="deg", range=(0.0, 120.0),
                               bounds="()"),
         "opening_angle_deg": Option(-90.0, "where the opening is centred, about the trunk axis (0 left, 90 "
@@ -142,8 +149,13 @@ class ContactBrace(Configurable):
         "lower_offset": Option(3.0, "with lower_level = 0: the lower pad's level relative to the main curve's lower "
                                "end vertebra (positive: caudal; kept inside the trim lines)", unit="level"),
         **_pad("lower", "concave", [0.12, 0.16], 0.015),
-        "reliefs": Option(False, "an outward relief (window) opposite each pad"),
-        "relief_depth_m": Option(0.03, "depth of the reliefs", unit="m"),
+        "reliefs": Option(False, "an outward relief (window) opposite each pad, relief_depth_m deep (a pad's own "
+                          "<pad>_relief_depth_m, when not 0, sets its relief instead)"),
+        "relief_depth_m": Option(0.03, "depth of the reliefs with reliefs = true", unit="m", range=(0.0, 0.08)),
+        **{f"{k}_relief_depth_m": Option(0.0, f"depth of the relief (window, 1.2 times the pad's size) opposite "
+                                         f"the {k} pad, the shell pushed out (0: none, or relief_depth_m with "
+                                         "reliefs = true)", unit="m", range=(0.0, 0.08))
+           for k in ("main", "upper", "lower")},
         "penalty_pa_per_m": _positive(2e7, "normal contact stiffness k_n (the compliance of the foam liner)",
                                       "Pa/m"),
         "penalty_depth_m": _positive(2e-4, "regularisation depth eps of the normal contact", "m"),
@@ -167,6 +179,15 @@ class ContactBrace(Configurable):
         if not tl[0] < tl[1]:
             raise ValueError(f"contact_brace: trim_levels = {list(tl)} must be [top, bottom] vertebral levels "
                              "(1 = T1 ... 17 = L5, 18.5 about the pelvis) with top < bottom")
+        gl = o["grid_levels"]
+        if gl and not (len(gl) == 2 and gl[0] <= tl[0] < tl[1] <= gl[1]):
+            raise ValueError(f"contact_brace: grid_levels = {list(gl)} must be [top, bottom] levels spanning the "
+                             f"trim lines {list(tl)} (or [] for the trim lines)")
+        st = o["strap_tensions_N"]
+        if len(st) not in (0, len(o["strap_levels"])):
+            raise ValueError(f"contact_brace: strap_tensions_N = {list(st)} has {len(st)} tensions for "
+                             f"{len(o['strap_levels'])} straps (strap_levels = {list(o['strap_levels'])}); give one "
+                             "per strap, or [] for every strap at strap_tension_N")
         self.o = o
 
     def design(self, context: LoadContext) -> tuple[list[Pad], dict]:
@@ -191,9 +212,10 @@ class ContactBrace(Configurable):
             theta = -ang if side == "left" else np.pi + ang  # lateral, turned towards posterior
             pads.append(Pad(k, levels[k], float(np.angle(np.exp(1j * theta))), tuple(o[f"{k}_size_m"]),
                             o[f"{k}_depth_m"]))
-            if o["reliefs"]:
+            relief = o[f"{k}_relief_depth_m"] or (o["relief_depth_m"] if o["reliefs"] else 0.0)
+            if relief > 0:
                 pads.append(Pad(f"{k}_relief", levels[k], float(np.angle(np.exp(1j * (theta + np.pi)))),
-                                tuple(1.2 * np.asarray(o[f"{k}_size_m"])), -o["relief_depth_m"]))
+                                tuple(1.2 * np.asarray(o[f"{k}_size_m"])), -relief))
         curve.update({"brace_apex_level": apex_level, "brace_convex_side": convex})
         return pads, curve
 
@@ -209,7 +231,7 @@ class ContactBrace(Configurable):
         pads, curve = self.design(context)
         kw = dict(liner_gap=o["liner_gap_m"], trim_levels=tuple(o["trim_levels"]), opening_deg=o["opening_deg"],
                   opening_angle_deg=o["opening_angle_deg"], strap_levels=tuple(o["strap_levels"]),
-                  grid_dy=o["grid_dy_m"], grid_nphi=o["grid_nphi"])
+                  grid_dy=o["grid_dy_m"], grid_nphi=o["grid_nphi"], grid_levels=self._grid_levels())
         inner = None
         if o["mesh"]:
             inner = read_brace_radius(context.base_dir / o["mesh"], o["mesh_units"], context.skin_surface,
@@ -220,6 +242,9 @@ class ContactBrace(Configurable):
         sk = context.skin
         y = sk.points[:, 1]
         lo, hi = shape.y_range
+        if o["grid_levels"]:  # the pairs of the grid's span, whatever the trim lines
+            heights = vertebra_heights(context.bone_names, context.com)
+            hi, lo = (level_height(v, heights) for v in o["grid_levels"])
         near = np.flatnonzero((y > lo - 0.03) & (y < hi + 0.03))
         if len(near) == 0:
             raise ValueError("contact_brace: no skin node lies between the trim lines")
@@ -227,15 +252,15 @@ class ContactBrace(Configurable):
         pair_node = np.concatenate([sk.node_ids[near], sk.node_ids[near]])
         pair_half = np.repeat([0, 1], P)
         pair_area = np.concatenate([sk.areas[near], sk.areas[near]])
-        c0 = []
+        c0 = []  # (with grid levels: over the grid's span, so that moving a trim line does not move it)
         for h, rng in zip(shape.halves, shape.half_ranges):
-            V, _ = h.mesh(0.0, shape.y_range, rng)
+            V, _ = h.mesh(0.0, (lo, hi) if o["grid_levels"] else shape.y_range, rng)
             c0.append(V.mean(axis=0))
         c0 = np.array(c0)
         links = self._links(shape, c0)
         contact = BraceContact(shape=shape, c0=c0, pair_node=pair_node, pair_half=pair_half, pair_area=pair_area,
                                k_n=o["penalty_pa_per_m"], eps=o["penalty_depth_m"], k_t=o["stick_penalty_pa_per_m"],
-                               mu=o["friction"], links=links, strap_tension=o["strap_tension_N"],
+                               mu=o["friction"], links=links, strap_tension=self._strap_scale(),
                                law=o["friction_law"], s_floor=o["stick_floor_m"])
         # skin nodes already inside the brace when it is put on (pads not pushed in): mid-edge
         # skin nodes of 10-node tets that lie on chords (straight-sided, or moved only part of
@@ -257,16 +282,32 @@ class ContactBrace(Configurable):
                 "skin_levels": [float(level.min()), float(level.max())]}
         return Loads(info=info), contact
 
+    def _grid_levels(self) -> tuple[float, float] | None:
+        return tuple(self.o["grid_levels"]) or None
+
+    def _strap_scale(self) -> float:
+        """The strap tension the force target adjusts [N]: strap_tension_N, or the mean of
+        strap_tensions_N (each strap then at its share of it)."""
+        st = self.o["strap_tensions_N"]
+        return float(np.mean(st)) if len(st) else float(self.o["strap_tension_N"])
+
     def _links(self, shape, c0) -> PointLink:
         o = self.o
-        ba, bb, Xa, Xb, kind, val = [], [], [], [], [], []
+        T = self._strap_scale()
+        shares = np.asarray(o["strap_tensions_N"], float) / T if len(o["strap_tensions_N"]) else np.ones(
+            len(shape.strap_points))
+        ba, bb, Xa, Xb, kind, val, share = [], [], [], [], [], [], []
         for X in shape.hinge_points:
             ba.append(0), bb.append(1), Xa.append(X), Xb.append(X), kind.append(0), val.append(o["hinge_stiffness_N_per_m"])
-        for a, b in shape.strap_points:
-            ba.append(0), bb.append(1), Xa.append(a), Xb.append(b), kind.append(1), val.append(o["strap_tension_N"])
+            share.append(1.0)
+        for (a, b), w in zip(shape.strap_points, shares):
+            ba.append(0), bb.append(1), Xa.append(a), Xb.append(b), kind.append(1), val.append(w * T)
+            share.append(float(w))
         for h in (0, 1):
             for off in ([0.0, 0.1, 0.0], [0.0, -0.1, 0.0], [0.05, 0.0, 0.05]):
                 X = c0[h] + np.array(off)
                 ba.append(h), bb.append(-1), Xa.append(X), Xb.append(X), kind.append(2)
                 val.append(o["positioning_stiffness_N_per_m"])
-        return PointLink(np.array(ba), np.array(bb), np.array(Xa), np.array(Xb), np.array(kind), np.array(val, float))
+                share.append(1.0)
+        return PointLink(np.array(ba), np.array(bb), np.array(Xa), np.array(Xb), np.array(kind), np.array(val, float),
+                         share=np.array(share))

@@ -298,3 +298,133 @@ def test_no_feasible_design_is_said_not_hidden(tmp_path, capsys):
     s = json.loads((out / "design.json").read_text())
     assert not s["optimised"]["feasible"] and s["optimised"]["constraints"]["pressure_limit"] < 0
     assert "no design the optimiser evaluated met every constraint" in err and "pressure_limit" in err
+
+
+# ------------------------------------------------------------------ the orthotist's design space
+ORTHOTIST_VARS = {"main_relief_depth_m": [0.0, 0.05], "lower_relief_depth_m": [0.0, 0.05],
+                  "trim_levels[0]": [1.5, 3.5], "trim_levels[1]": [18.5, 20.5],
+                  "strap_tensions_N[0]": [10.0, 300.0], "strap_tensions_N[2]": [10.0, 300.0]}
+
+
+def _orthotist_point(friction=0.0, variables=ORTHOTIST_VARS, extra=()):
+    from exutorso.design.problem import prepared_case
+
+    text = "{" + ", ".join(f"'{k}' = {v}" for k, v in variables.items()) + "}"
+    case = et.load_case("cases/scoliosis.toml", overrides=CONTACT + [
+        f"load.options.friction={friction}", "load.options.main_relief_depth_m=0.01",
+        "load.options.strap_tensions_N=[50.0, 65.0, 80.0]", f"design.variables={text}", *extra])
+    case = prepared_case(case)  # the grid spanning the trim lines' bounds
+    model = et.build(case)
+    eq = et.solve(model)
+    assert eq.converged
+    P = Problem(case, model, eq)
+    vals, grads = P.gradients(P.x0, model, eq, MEASURES)
+    return P, Point(P.x0, model, eq, vals, grads)
+
+
+def test_relief_trim_and_strap_gradients_match_fd_of_the_full_solve():
+    """The orthotist's variables (a relief window's depth, from inside and from its bound at 0;
+    the trim lines; each strap's tension), frictionless: the adjoint gradient against central
+    (at the bound: one-sided) differences of full solves, every measure."""
+    P, pt = _orthotist_point()
+    assert {v.kind for v in P.variables} == {"relief", "trim", "strap"}
+    assert pt.model.contact.strap_tensions.tolist() == pytest.approx([50.0, 65.0, 80.0])
+    fd = fd_check(P, pt, MEASURES)
+    assert fd["passed"], {n: {k: r["rel_error"] for k, r in rows.items()} for n, rows in fd["measures"].items()}
+    rows = fd["measures"]["cobb"]
+    assert rows["lower_relief_depth_m"]["difference"] == "forward"  # from depth 0: one-sided
+    assert rows["main_relief_depth_m"]["difference"] == "central"
+    for n in ("cobb", "total_force"):  # every variable kind moves the measure
+        for k in ("main_relief_depth_m", "trim_levels[0]", "strap_tensions_N[0]"):
+            assert abs(fd["measures"][n][k]["fd"]) > 1e-6, (n, k)
+
+
+def test_shell_slope_constraint_and_its_gradient():
+    """The manufacturable-shell constraints: each pad's and relief's steepest incline pi d
+    (a^-8 + b^-8)^(1/8) at most design.max_shell_slope; analytic in the design, its gradient
+    by differences of that formula, checked here against a direct difference."""
+    from exutorso.design.problem import SLOPES, shell_slopes
+
+    P, pt = _orthotist_point(variables={"main_depth_m": [0.005, 0.045], "main_size_m[0]": [0.06, 0.22],
+                                        "main_relief_depth_m": [0.0, 0.05]})
+    o = P.options(pt.x)
+    s = shell_slopes(o)
+    a, b = o["main_size_m"]
+    assert s["slope_main"] == pytest.approx(np.pi * o["main_depth_m"] * (a ** -8 + b ** -8) ** 0.125)
+    assert np.pi * o["main_depth_m"] / min(a, b) <= s["slope_main"] <= np.pi * o["main_depth_m"] / min(a, b) * 2 ** 0.125
+    assert s["slope_main_relief"] == pytest.approx(np.pi * 0.01 * (a ** -8 + b ** -8) ** 0.125 / 1.2)
+    names = P.constraint_names()
+    c, dc = P.constraints(pt.values, pt.grads)
+    i = names.index("shell_slope_main")
+    assert c[i] == pytest.approx(1.0 - s["slope_main"] / P.spec["max_shell_slope"])
+    for j, v in enumerate(P.variables):
+        h = 1e-6 * v.span
+        xp, xm = np.array(pt.x), np.array(pt.x)
+        xp[j] += h
+        xm[j] -= h
+        d = (shell_slopes(P.options(xp))["slope_main"] - shell_slopes(P.options(xm))["slope_main"]) / (2 * h)
+        assert pt.grads["slope_main"][j] == pytest.approx(d, rel=1e-6, abs=1e-9)
+    assert set(SLOPES) <= set(pt.values)
+
+
+def test_strap_tensions_keep_their_ratios_under_the_force_target():
+    """Each strap's own tension: the force target scales them together (their ratios kept);
+    the wrong number of tensions is refused naming the option."""
+    case = et.load_case("cases/scoliosis.toml", overrides=["tissue.n_tets=2500", "sensitivity.enabled=false",
+                                                            "load.options.strap_tensions_N=[20.0, 60.0, 100.0]"])
+    model = et.build(case)
+    eq = et.solve(model)
+    assert eq.converged
+    T = model.contact.strap_tensions
+    assert T / T[1] == pytest.approx([1 / 3, 1.0, 5 / 3], rel=1e-12)
+    assert model.contact.strap_tension == pytest.approx(T.mean(), rel=1e-12)
+    from exutorso.registry import PluginOptionError
+
+    with pytest.raises(PluginOptionError, match="strap_tensions_N.*2 tensions for 3 straps"):
+        et.build(et.load_case("cases/scoliosis.toml", overrides=["tissue.n_tets=2500",
+                                                                  "load.options.strap_tensions_N=[20.0, 60.0]"]))
+
+
+def test_per_pad_reliefs_are_the_reliefs_option():
+    """reliefs = true with relief_depth_m is a relief of that depth opposite every pad; the
+    per-pad depths give the same shell."""
+    from exutorso.mechanics.loads import build_loads  # noqa: F401  (the plugin builds through it)
+
+    a = et.build(et.load_case("cases/scoliosis.toml", overrides=[
+        "tissue.n_tets=2500", "load.options.reliefs=true", "load.options.relief_depth_m=0.02"]))
+    b = et.build(et.load_case("cases/scoliosis.toml", overrides=[
+        "tissue.n_tets=2500", *[f"load.options.{k}_relief_depth_m=0.02" for k in ("main", "upper", "lower")]]))
+    pa, pb = a.loads.info["pads"], b.loads.info["pads"]
+    assert [p["pad"] for p in pa] == [p["pad"] for p in pb] and sum(p["pad"].endswith("_relief") for p in pa) == 3
+    assert pa == pb
+
+
+def test_trim_lines_outside_the_grid_are_refused():
+    from exutorso.registry import PluginOptionError
+
+    with pytest.raises(PluginOptionError, match="grid_levels"):
+        et.build(et.load_case("cases/scoliosis.toml", overrides=[
+            "tissue.n_tets=2500", "load.options.grid_levels=[3.0, 19.5]"]))
+
+
+def test_multi_start_shares_the_solve_budget():
+    """design.starts = 2: the second start is a seeded Latin-hypercube point, solved from the
+    best design so far; both starts together use at most design.max_solves full solves."""
+    from exutorso.design.optimise import optimise, start_points
+
+    P, pt = _contact_point(0.0)
+    P.spec.update(starts=2, max_solves=6, seed=3)
+    u0 = (pt.x - P.lower) / (P.upper - P.lower)
+    s1, s2 = start_points(P, u0, 2, 3), start_points(P, u0, 2, 3)
+    assert np.array_equal(s1[1], s2[1]) and not np.allclose(s1[1], u0)
+    n0 = P.n_solves
+    res = optimise(P, pt, max_iterations=5)
+    assert P.n_solves - n0 <= 6
+    assert [r["start"] for r in res.starts] == [0, 1]
+    assert {h["start"] for h in res.history} == {0, 1}
+    # the best design is the start or a feasible one, the best feasible of both starts
+    feasible = [h for h in res.history if h["status"] == "converged"
+                and all(h[f"c_{n}"] >= -1e-6 for n in P.constraint_names())]
+    if res.best is not pt:
+        assert np.all(P.constraints(res.best.values)[0] >= -1e-6)
+        assert res.best.values["cobb"] == pytest.approx(min(h["cobb"] for h in feasible))

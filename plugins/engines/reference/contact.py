@@ -202,9 +202,9 @@ class ContactTerms:
         L = self.contact.links
         held = L.value.copy()
         try:
-            L.value = np.where(L.kind == 1, 1.0, held)
+            L.value = L.tensions(1.0)
             g1 = self.contact_gradient(s, t)
-            L.value = np.where(L.kind == 1, 0.0, held)
+            L.value = L.tensions(0.0)
             g0 = self.contact_gradient(s, t)
         finally:
             L.value = held
