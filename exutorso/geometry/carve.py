@@ -5,7 +5,8 @@ meshed by Netgen with the bone surfaces as internal boundaries (docs/theory.md, 
 Pipeline (:func:`carved_mesh`), a module for each part:
     1. **Bone surfaces** (:mod:`~exutorso.geometry.carve_bones`, :func:`bone_surfaces`): one
        clean closed surface per bone, clear of every other bone by :data:`GAP_M`, contoured
-       from its signed distance on a fixed grid and remeshed by Netgen's surface mesher.
+       from its signed distance on a fixed grid and remeshed to the bone's size (isotropic
+       remeshing, gpytoolbox), then moved onto the level that keeps its volume and covers it.
     2. **Skin** (:mod:`~exutorso.geometry.carve_volume`, :func:`skin_surface`): remeshed by
        Netgen's surface mesher, finer in a band of vertebral levels.
     3. **Volume** (:func:`volume_mesh`): Netgen's volume mesher fills the region between the
@@ -33,8 +34,7 @@ import time
 import trimesh
 
 from .carve_bones import (  # noqa: F401  (the names of the parts, importable from here)
-    CLOSE_SIZE_GAPS, CONTOUR_STEP, FALLBACK_SIZES, MAX_CONTOURS, REBUILD_PITCH_M, SMOOTH_SIGMA, VOLUME_TOLERANCE,
-    BoneSurface, _pieces, bone_surfaces, grid_occupancy,
+    COVER_TARGET, REBUILD_PITCH_M, SMOOTH_SIGMA, VOLUME_EXCESS, VOLUME_TOLERANCE, BoneSurface, _pieces, bone_surfaces, grid_occupancy,
 )
 from .carve_spec import GAP_M, MESHER_VERSION, SIZE_TIERS, CarveError, MeshSizes  # noqa: F401
 from .carve_volume import MIN_DIHEDRAL_DEG, level_heights, skin_surface, tissue_cover, volume_mesh  # noqa: F401
@@ -52,7 +52,7 @@ def carved_mesh(skin: trimesh.Trimesh, subject, sizes: MeshSizes, *, gap: float 
     import sys
 
     sizes.check("tissue.size")
-    missing = [pkg for mod, pkg in (("netgen", "netgen-mesher"), ("skimage", "scikit-image"))
+    missing = [pkg for mod, pkg in (("netgen", "netgen-mesher"), ("skimage", "scikit-image"), ("gpytoolbox", "gpytoolbox"))
                if importlib.util.find_spec(mod) is None]
     if missing:
         raise CarveError(f"the carved mesh (tissue.bones = 'carved') needs {' and '.join(missing)}: "

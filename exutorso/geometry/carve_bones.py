@@ -3,18 +3,22 @@ carved tissue mesh"), the bone surfaces it carves out of the tissue.
 
 **Bone surfaces** (:func:`bone_surfaces`): one clean closed surface per bone, clear of every
 other bone by :data:`GAP_M`, whatever the bone's mesh was (the synthetic bones are
-overlapping closed pieces; L4/L5 and T12/L1 touch). The union of its pieces is sampled on a
-grid of :data:`REBUILD_PITCH_M` (one ray per grid column, :func:`grid_occupancy`), turned
-into a signed distance (Euclidean distance transform), smoothed by a Gaussian of
-:data:`SMOOTH_SIGMA` grid steps (by kind), separated from the other bones by the gap (``psi
-= max(phi, (phi - phi_other + gap) / 2)``: a point belongs to the bone only where it is
-nearer to it than to any other bone by the gap), contoured at the level that keeps the
-separated union's volume (marching cubes, scikit-image), Taubin-smoothed, and remeshed at
-the bone's size by Netgen's surface mesher; if the remeshed surface lost more than
-:data:`VOLUME_TOLERANCE` of the volume (its flat triangles cut the corners of the curved
-surface), it is contoured once more, further out by the deficit over the area, and remeshed.
-The grid and the smoothing do not depend on the mesh sizes: a refinement family meshes one
-geometry.
+overlapping closed pieces; L4/L5 and T12/L1 touch), with triangles of the bone's size and
+no finer, so that a scaled size field is a refinement family. The union of its pieces is
+sampled on a grid of :data:`REBUILD_PITCH_M` (one ray per grid column,
+:func:`grid_occupancy`), turned into a signed distance (Euclidean distance transform),
+smoothed by a Gaussian of :data:`SMOOTH_SIGMA` grid steps (by kind), separated from the
+other bones by the gap (``max(psi - c, (psi - psi_other + gap) / 2)``: a point belongs to
+the bone only where it is nearer to it than to any other bone by the gap, whatever the
+level ``c``), contoured at the level that keeps the separated union's volume (marching
+cubes, scikit-image, then Taubin smoothing) and remeshed to edges of the bone's size by
+Botsch and Kobbelt's isotropic remeshing (gpytoolbox). The remeshed surface's flat triangles
+cut the corners of the curved one, so its vertices are then moved onto other levels of the
+field (Newton steps, no remeshing): first to keep the volume within
+:data:`VOLUME_TOLERANCE`, then further out until it leaves at most :data:`COVER_TARGET` of
+the bone's grid volume outside, as long as it encloses at most :data:`VOLUME_EXCESS` more
+than the bone and moves at most :data:`MAX_LEVEL_SHIFT_M`. The grid and the smoothing do
+not depend on the mesh sizes: a refinement family meshes one geometry.
 """
 
 from __future__ import annotations
@@ -25,34 +29,39 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from .carve_netgen import _NetgenAborted, _stage, _surface_mesh
+from .carve_netgen import _stage
 from .carve_spec import GAP_M, CarveError, MeshSizes
 
 REBUILD_PITCH_M = 0.001
 """Grid step of a rebuilt bone's signed distance [m]; fixed, so that a bone's rebuilt shape
 does not depend on the mesh sizes (a refinement family meshes one geometry)."""
-SMOOTH_SIGMA = {"rib": 1.0, "default": 2.0}
+SMOOTH_SIGMA = {"sternum": 2.0, "default": 1.0}
 """Gaussian smoothing of a rebuilt bone's signed distance, in grid steps, by bone kind. One
-step left wrinkles of a grid step on the marching-cubes surface that Netgen's surface mesher
-resolved: the rebuilt T10 took 2,766 triangles at 8 mm against 1,006 with two steps. The
-ribs (a 5 x 10 mm section) keep one step: two rounded them off their section."""
-CONTOUR_STEP = 2
-"""Marching cubes samples the smoothed distance every this many grid steps: smoothed over two
-steps, it changes little between them, and Netgen's surface mesher takes about as long as its
-input has triangles (the rebuilt sternum: 20 s from 130k triangles at one step). Where Netgen
-aborts on that contour, the full grid's is taken."""
-FALLBACK_SIZES = (0.85, 0.7)
-"""Where Netgen's surface mesher aborts on a bone's contour (it does so on a few inputs, e.g.
-the rebuilt rib_L11 at 4 mm) or its mesh crosses itself, the bone is meshed again at these
-fractions of its size."""
-CLOSE_SIZE_GAPS = 1.5
-"""A bone's surface is meshed at this many gaps where it is nearer than its size to another
-bone (the pair that touched is then :data:`GAP_M` apart, filled by tets of about that size)."""
+step keeps the box-shaped processes of the synthetic vertebrae and the ribs' 5 x 10 mm
+section (two left 8.9 % of the vertebrae outside their surfaces); the sternum with its
+costal cartilages keeps two: at one, the remeshed surface crossed itself at every try."""
+REMESH_TRIES = ((10, 1.0), (5, 1.0), (20, 1.0), (10, 0.9), (10, 0.8))
+"""The isotropic remeshing of a bone's contour (:func:`_remesh`): (rounds, fraction of the
+size), tried in turn until the surface does not cross itself (the first one nearly always)."""
 VOLUME_TOLERANCE = 0.01
 """A bone's remeshed surface may enclose this much less or more than its volume (relative)
 before it is contoured again further out or in."""
-MAX_CONTOURS = 3
-"""At most this many contours of a bone are remeshed in search of its volume."""
+VOLUME_PASSES = 4
+"""At most this many levels of a bone's surface are tried in search of its volume."""
+MAX_LEVEL_SHIFT_M = 0.001
+"""A bone's surface moves at most this far [m] from the level that keeps its unsmoothed volume
+(in search of the volume or the cover): a part thinner than its size (a rib at 8 mm) is not
+blown up to keep a volume its few triangles cannot hold."""
+PROJECT_STEPS = 3
+"""Newton steps that move a remeshed bone surface onto another level of its field (:func:`_onto_level`)."""
+COVER_TARGET = 0.04
+"""The share of a bone's (gap-separated) volume its remeshed surface may leave outside: past
+it, the contour is moved out (:data:`COVER_PASSES` times at most, :data:`COVER_STEP` of the
+size at a time at most) while the enclosed volume stays within :data:`VOLUME_EXCESS` of the
+bone's."""
+COVER_PASSES = 6
+COVER_STEP = 0.05
+VOLUME_EXCESS = 0.1
 
 
 @dataclass
@@ -67,7 +76,8 @@ class BoneSurface:
     volume_ratio: float  # volume of this surface / volume of the bone's gap-separated union
     time_s: float = 0.0
     passes: int = 1  # surface meshes made (a second one further out if the first lost volume)
-    size_m: float = float("nan")  # the surface mesh's size (smaller than asked where Netgen aborted)
+    size_m: float = float("nan")  # the surface's size (the edge length it was remeshed to)
+    cover: float = float("nan")  # share of the bone's volume outside this surface (sampled on its grid)
 
 
 def grid_occupancy(meshes, lo: np.ndarray, shape: tuple[int, int, int], p: float) -> np.ndarray:
@@ -109,6 +119,20 @@ def grid_occupancy(meshes, lo: np.ndarray, shape: tuple[int, int, int], p: float
     return occ
 
 
+def _boxed_occupancy(mesh, lo: np.ndarray, shape: tuple[int, int, int], p: float) -> np.ndarray:
+    """:func:`grid_occupancy` of one closed surface, computed on the part of the grid its
+    bounding box spans (the same points, far fewer columns and cells for a small piece)."""
+    V = np.asarray(mesh.vertices, dtype=float)
+    i0 = np.clip(np.floor((V.min(axis=0) - lo) / p).astype(int) - 1, 0, np.array(shape))
+    i1 = np.clip(np.ceil((V.max(axis=0) - lo) / p).astype(int) + 2, 0, np.array(shape))
+    out = np.zeros(shape, dtype=bool)
+    if np.any(i1 <= i0):
+        return out
+    sub = grid_occupancy([mesh], lo + p * i0, tuple(int(k) for k in i1 - i0), p)
+    out[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]] = sub
+    return out
+
+
 def _pieces(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
     return mesh.split(only_watertight=False) if mesh.body_count > 1 else [mesh]
 
@@ -140,8 +164,9 @@ def _sdf(occ: np.ndarray, p: float) -> np.ndarray:
 
 def _implicit(bi: int, subject, gap: float, neighbours: list[int]):
     """The smoothed signed distances of bone ``bi`` and of its neighbours on the bone's grid
-    (module docstring, step 1): ``(field, lo, pitch, target volume [m^3], level)``, where
-    the level (:func:`_level_field`) keeps the volume of the unsmoothed, separated union."""
+    (module docstring, step 1): ``(field, lo, pitch, target volume [m^3], level, region)``,
+    where the level (:func:`_level_field`) keeps the volume of the unsmoothed, separated
+    union, and ``region`` is that union's occupancy on the grid (what the surface must cover)."""
     from scipy import ndimage
 
     bone = subject.bones[bi]
@@ -152,10 +177,11 @@ def _implicit(bi: int, subject, gap: float, neighbours: list[int]):
     lo = V.min(axis=0) - margin
     shape = tuple(int(s) for s in np.ceil((V.max(axis=0) + margin - lo) / p).astype(int) + 1)
     pieces = _pieces(bone.mesh)
-    occupied = [grid_occupancy([pc], lo, shape, p) for pc in pieces]
+    occupied = [_boxed_occupancy(pc, lo, shape, p) for pc in pieces]
     phi = _sdf(np.logical_or.reduce(occupied), p)
     others = [pc for j in neighbours for pc in _pieces(subject.bones[j].mesh)]
-    phi_o = _sdf(grid_occupancy(others, lo, shape, p), p) if others else np.full(shape, np.inf)
+    phi_o = _sdf(np.logical_or.reduce([_boxed_occupancy(pc, lo, shape, p) for pc in others]), p) if others \
+        else np.full(shape, np.inf)
     separated = np.isfinite(phi_o).any()
     raw = np.maximum(phi, 0.5 * (phi - phi_o + gap)) if separated else phi
     # the volume to keep: the pieces' exact volumes less what the grid counts twice (their
@@ -171,19 +197,19 @@ def _implicit(bi: int, subject, gap: float, neighbours: list[int]):
         return float(np.clip(0.5 - _level_field(field, c) / p, 0.0, 1.0).sum()) * p ** 3
 
     a, b = -0.25 * gap, 0.5 * gap
-    for _ in range(40):
+    for _ in range(24):  # to 1e-10 m
         c = 0.5 * (a + b)
         a, b = (c, b) if vol(c) < target_volume else (a, c)
-    return field, lo, p, target_volume, 0.5 * (a + b)
+    return field, lo, p, target_volume, 0.5 * (a + b), raw < 0
 
 
 def _level_field(field, level: float) -> np.ndarray:
     """The bone's region at ``level`` is where this is negative: its own smoothed distance
     less the level (a positive level grows it), cut back to the gap from the other bones
-    whatever the level (``max(d, (d - d_other + gap) / 2)``)."""
+    whatever the level (``max(psi - level, (psi - psi_other + gap) / 2)``)."""
     psi, po, gap = field
     d = psi - level
-    return d if po is None else np.maximum(d, 0.5 * (d - po + gap))
+    return d if po is None else np.maximum(d, 0.5 * (psi - po + gap))
 
 
 def _contour(field, lo: np.ndarray, p: float, level: float, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -208,69 +234,128 @@ def _neighbours(boxes: np.ndarray, i: int, reach: float) -> list[int]:
             and np.all(boxes[j, 0] <= boxes[i, 1] + reach) and np.all(boxes[i, 0] <= boxes[j, 1] + reach)]
 
 
-def _close(field, lo: np.ndarray, p: float, V: np.ndarray, h: float, gap: float):
-    """Where a bone's surface comes within its size ``h`` of another bone: ``(points [mm],
-    size [mm])`` for Netgen's ``RestrictH``, the size :data:`CLOSE_SIZE_GAPS` gaps there
-    (else the tets that fill the gap are flat), or ``None``."""
-    po = field[1]
-    if po is None or CLOSE_SIZE_GAPS * gap >= h:
-        return None
-    idx = np.clip(np.rint((V - lo) / p).astype(np.int64), 0, np.array(po.shape) - 1)
-    near = V[po[idx[:, 0], idx[:, 1], idx[:, 2]] < h]
-    return (near[:: max(1, len(near) // 4000)] * 1e3, CLOSE_SIZE_GAPS * gap * 1e3) if len(near) else None
+def _remesh(V_mm: np.ndarray, F: np.ndarray, h_mm: float, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """The closed surface ``(V_mm, F)`` remeshed to edges of ``h_mm`` (Botsch and Kobbelt's
+    isotropic remeshing, gpytoolbox: ``iterations`` rounds of splits, collapses, flips and
+    tangential smoothing, the vertices projected back onto the input surface), outward."""
+    import gpytoolbox
+
+    U, G = gpytoolbox.remesh_botsch(np.ascontiguousarray(V_mm, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int32),
+                                    int(iterations), float(h_mm), project=True)
+    U, G = np.asarray(U, dtype=float), np.asarray(G, dtype=np.int64)
+    if trimesh.Trimesh(U, G, process=False).volume < 0:
+        G = G[:, ::-1]
+    return U, G
 
 
-def _surface_with_fallbacks(field, lo, p, level, step, h, gap, what):
-    """Netgen's surface mesh of the bone's contour at ``level``; where Netgen aborts or the
-    mesh crosses itself, the full grid's contour (if ``step`` was coarser), then sizes of
-    0.85 and 0.7 ``h``. Returns ``(P mm, T, step, h used)``; raises the last failure."""
-    tries = ([(step, h)] + ([(1, h)] if step > 1 else []) + [(1, FALLBACK_SIZES[0] * h), (1, FALLBACK_SIZES[1] * h)])
+def _remesh_clean(V_mm, F, h_mm, what):
+    """:func:`_remesh`, tried with the rounds and sizes of :data:`REMESH_TRIES` until the
+    surface does not cross itself (the remeshing's flips now and then fold a thin part
+    through itself): ``(P mm, T, size used mm)``; raises :class:`CarveError` if every try crosses."""
     from ..validation import self_intersections
 
-    for k, (st, hh) in enumerate(tries):
-        try:
-            V, F = _contour(field, lo, p, level, st)
-            P, T = _surface_mesh(V * 1e3, F, hh * 1e3, what, _close(field, lo, p, V, hh, gap))
-        except _NetgenAborted:
-            if k == len(tries) - 1:
-                raise
-            continue
-        # a surface mesh that crosses itself (opposite sides of a part thinner than the size
-        # drawn through each other, as the rebuilt rib_R11 at 5 mm) would stop the volume mesher
+    for it, f in REMESH_TRIES:
+        P, T = _remesh(V_mm, F, f * h_mm, it)
         if not self_intersections(P, T, limit=1):
-            return P, T, st, hh
-        if k == len(tries) - 1:
-            raise CarveError(f"{what}: the surface mesh crosses itself at every size tried "
-                             f"({', '.join(f'{t[1] * 1e3:.2f} mm' for t in tries)})")
+            return P, T, f * h_mm
+    raise CarveError(f"{what}: the remeshed surface crosses itself at every try ({len(REMESH_TRIES)}; a part of the "
+                     "bone thinner than the size); give this bone kind a smaller size (tissue.mesh_sizes)")
+
+
+def _level_at(field, lo: np.ndarray, p: float, level: float, X: np.ndarray) -> np.ndarray:
+    """:func:`_level_field` at the points ``X`` [m] (trilinear in the grid's fields)."""
+    from scipy import ndimage
+
+    psi, po, gap = field
+    idx = ((X - lo) / p).T
+    d = ndimage.map_coordinates(psi, idx, order=1, mode="nearest") - level
+    if po is None:
+        return d
+    return np.maximum(d, 0.5 * (d + level - ndimage.map_coordinates(po, idx, order=1, mode="nearest") + gap))
+
+
+def _onto_level(field, lo: np.ndarray, p: float, level: float, X: np.ndarray) -> np.ndarray:
+    """The points ``X`` [m] moved onto the bone's region boundary at ``level`` (Newton steps
+    along the field's gradient, by central differences of half a grid step): a remeshed
+    surface offset to another level without remeshing it again."""
+    e = 0.5 * p * np.eye(3)
+    for _ in range(PROJECT_STEPS):
+        f = _level_at(field, lo, p, level, X)
+        g = np.stack([(_level_at(field, lo, p, level, X + e[k]) - _level_at(field, lo, p, level, X - e[k])) / p
+                      for k in range(3)], axis=1)
+        n2 = np.maximum((g * g).sum(axis=1), 1e-6)
+        X = X - (f / n2)[:, None] * g
+    return X
 
 
 def _one_bone(subject, i: int, sizes: MeshSizes, gap: float, near: list[int]) -> BoneSurface:
-    """The surface of bone ``i`` (module docstring, step 1): contoured at the level that
-    keeps the volume, remeshed by Netgen, and contoured once more further out if the
-    remeshed surface (whose flat triangles cut the curved surface's corners) lost more than
-    :data:`VOLUME_TOLERANCE` of that volume."""
+    """The surface of bone ``i`` (module docstring, step 1): the contour at the level that keeps
+    the bone's volume, remeshed once at the bone's size; its vertices then moved onto other
+    levels (:func:`_onto_level`) in search of the volume, and of the cover."""
     t0 = time.perf_counter()
     b = subject.bones[i]
     h = sizes.of_kind(b.kind)
-    what = f"bone {b.name!r} (surface mesh at {h * 1e3:.2f} mm)"
+    what = f"bone {b.name!r} (surface at {h * 1e3:.2f} mm)"
     _stage(f"bone {b.name!r} (signed distance)")
-    field, lo, p, target, level = _implicit(i, subject, gap, near)
-    tried: list[tuple[float, float]] = []  # (level, volume) of the surfaces made
-    step = CONTOUR_STEP if SMOOTH_SIGMA.get(b.kind, SMOOTH_SIGMA["default"]) >= CONTOUR_STEP else 1
-    for _ in range(MAX_CONTOURS):
-        P, T, step, hs = _surface_with_fallbacks(field, lo, p, level, step, h, gap, what)
-        m = trimesh.Trimesh(P * 1e-3, T, process=False)
-        tried.append((level, float(m.volume)))
-        if abs(target - tried[-1][1]) <= VOLUME_TOLERANCE * target:
+    field, lo, p, target, level, region = _implicit(i, subject, gap, near)
+    n_region = max(int(region.sum()), 1)
+    _stage(what)
+    V, F = _contour(field, lo, p, level)
+    P0, T, hs = _remesh_clean(V * 1e3, F, h * 1e3, what)
+    X0 = P0 * 1e-3
+
+    def surface(c):
+        c = float(np.clip(c, level - MAX_LEVEL_SHIFT_M, level + MAX_LEVEL_SHIFT_M))
+        X = _onto_level(field, lo, p, c, X0)
+        m = trimesh.Trimesh(X, T, process=False)
+        cover = float((region & ~grid_occupancy([m], lo, region.shape, p)).sum()) / n_region
+        return dict(level=c, X=X, volume=float(m.volume), area=float(m.area), cover=cover)
+
+    tried = [surface(level)]
+    # the volume: psi is about a distance, so move out (or in) by the deficit over the area, then by secant
+    for _ in range(VOLUME_PASSES - 1):
+        s = tried[-1]
+        if abs(target - s["volume"]) <= VOLUME_TOLERANCE * target:
             break
-        if len(tried) == 1:  # psi is about a distance: move out (or in) by the deficit over the area
-            level += (target - tried[-1][1]) / float(m.area)
-        else:  # secant on the last two
-            (l0, v0), (l1, v1) = tried[-2], tried[-1]
-            level = l1 + (target - v1) * (l1 - l0) / (v1 - v0) if v1 != v0 else l1
-    passes = len(tried)
-    return BoneSurface(i, b.name, b.kind, np.asarray(m.vertices), np.asarray(m.faces, dtype=np.int64),
-                       float(m.volume) / target, time.perf_counter() - t0, passes, hs)
+        if len(tried) == 1:
+            c = s["level"] + (target - s["volume"]) / s["area"]
+        else:
+            a, s = tried[-2], tried[-1]
+            c = s["level"] + (target - s["volume"]) * (s["level"] - a["level"]) / (s["volume"] - a["volume"]) \
+                if s["volume"] != a["volume"] else s["level"]
+        tried.append(surface(c))
+    best = min(tried, key=lambda s: abs(target - s["volume"]))
+    # the cover: the level raised (secant on the cover) until the surface leaves at most COVER_TARGET of the bone
+    # outside, while the volume stays within VOLUME_EXCESS of the bone's
+    cur = best
+    for _ in range(COVER_PASSES):
+        if cur["cover"] <= COVER_TARGET:
+            break
+        prev = [s for s in tried if s["level"] < cur["level"] and s["cover"] > cur["cover"]]
+        c = cur["level"] + COVER_STEP * h
+        if prev:
+            a = max(prev, key=lambda s: s["level"])
+            c = min(c, cur["level"] + (cur["cover"] - COVER_TARGET) * (cur["level"] - a["level"])
+                    / (a["cover"] - cur["cover"]))
+        nxt = surface(c)
+        tried.append(nxt)
+        if nxt["volume"] > (1.0 + VOLUME_EXCESS) * target:
+            break
+        cur = nxt
+    if cur["cover"] < best["cover"]:
+        best = cur
+    from ..validation import self_intersections
+
+    X = best["X"]
+    if self_intersections(X, T, limit=1):  # the move folded a thin part: remeshed at that level instead
+        V, F = _contour(field, lo, p, best["level"])
+        P, T, hs = _remesh_clean(V * 1e3, F, h * 1e3, what)
+        X = P * 1e-3
+        m = trimesh.Trimesh(X, T, process=False)
+        best.update(volume=float(m.volume), cover=float((region & ~grid_occupancy([m], lo, region.shape, p)).sum())
+                    / n_region)
+    return BoneSurface(i, b.name, b.kind, X, T, best["volume"] / target,
+                       time.perf_counter() - t0, len(tried), hs * 1e-3, best["cover"])
 
 
 def bone_surfaces(subject, sizes: MeshSizes, *, gap: float = GAP_M, workers: int = 1) -> list[BoneSurface]:

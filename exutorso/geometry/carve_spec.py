@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-MESHER_VERSION = "4"
+MESHER_VERSION = "5"
 """Version of the carved mesher's pipeline; part of the cache key (bump on any change of its output)."""
 GAP_M = 0.002
 """Least clearance between two bone surfaces [m] after rebuilding (the synthetic L4/L5 and
@@ -34,9 +34,9 @@ class MeshSizes:
     band_skin_m: float = 0.012
     band_levels: tuple[float, float] = (2.0, 20.0)
     rib_m: float = 0.004
-    vertebra_m: float = 0.005
-    sternum_m: float = 0.004
-    pelvis_m: float = 0.008
+    vertebra_m: float = 0.004
+    sternum_m: float = 0.003
+    pelvis_m: float = 0.006
     grading: float = 0.4
     optsteps3d: int = 5
 
@@ -64,11 +64,11 @@ _LENGTHS = ("global_m", "skin_m", "band_skin_m", "rib_m", "vertebra_m", "sternum
 
 #: Named size tiers (``tissue.size``). ``default``: the shipped cases; ``coarse``: tests and
 #: quick looks (the vertebrae, sternum and pelvis carved, the ribs at 8 mm only partly);
-#: ``fine``: every size halved but the bulk's.
+#: ``fine``: every surface size about 0.7 times the default's.
 SIZE_TIERS: dict[str, MeshSizes] = {
     "default": MeshSizes(),
-    "coarse": MeshSizes(global_m=0.03, skin_m=0.025, band_skin_m=0.02, rib_m=0.008, vertebra_m=0.008,
-                        sternum_m=0.004, pelvis_m=0.012, grading=0.5),
+    "coarse": MeshSizes(global_m=0.03, skin_m=0.025, band_skin_m=0.02, rib_m=0.008, vertebra_m=0.006,
+                        sternum_m=0.005, pelvis_m=0.01, grading=0.5),
     "fine": MeshSizes(global_m=0.02, skin_m=0.012, band_skin_m=0.008, rib_m=0.0025, vertebra_m=0.003,
-                      sternum_m=0.0025, pelvis_m=0.005),
+                      sternum_m=0.0025, pelvis_m=0.004),
 }

@@ -4,7 +4,7 @@ A carved mesh (:mod:`~exutorso.geometry.carve`) takes a minute or more to make a
 same, bit for bit, for the same input and library versions. It is stored once under
 :func:`cache_dir` as ``<key>.npz`` (:func:`cache_key`: the skin's
 and every bone's vertices and faces, the size field, the gap and the versions of Netgen,
-scikit-image, NumPy, SciPy, trimesh and the pipeline), and every later run, study sample
+scikit-image, gpytoolbox, NumPy, SciPy, trimesh and the pipeline), and every later run, study sample
 or test with the same key loads it (well under a second). A file is written to a temporary
 name and renamed, so a cache entry is whole or absent; two processes that make the same
 mesh at once both write it, and the last rename wins with the same bytes.
@@ -79,7 +79,7 @@ def library_versions() -> dict[str, str]:
     from .carve_spec import MESHER_VERSION
 
     out = {"exutorso.carve": MESHER_VERSION}
-    for pkg in ("netgen-mesher", "scikit-image", "numpy", "scipy", "trimesh"):
+    for pkg in ("netgen-mesher", "scikit-image", "gpytoolbox", "numpy", "scipy", "trimesh"):
         try:
             out[pkg] = version(pkg)
         except Exception:  # not installed: the mesher will say so when it runs

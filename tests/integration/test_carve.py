@@ -13,6 +13,7 @@ import trimesh
 
 pytest.importorskip("netgen")
 pytest.importorskip("skimage")
+pytest.importorskip("gpytoolbox")
 
 from exutorso.geometry import carve  # noqa: E402
 from exutorso.geometry import mesh_cache  # noqa: E402
