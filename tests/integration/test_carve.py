@@ -274,3 +274,23 @@ def test_memory_is_checked_on_the_carved_mesh_itself(monkeypatch, carved):
     monkeypatch.setattr(subject, "skin", skin)
     with pytest.raises(CaseError, match=f"the carved mesh has {mesh.n_tets} tets"):
         model.build_tissue(case, subject, None)
+
+
+def test_bone_surfaces_follow_their_sizes():
+    """The bone surfaces are meshed at the asked size and no finer: edges about the size, the
+    triangles about the area over sqrt(3) h^2 / 4, and a scaled size field scales them by the
+    scale to the power -2 (a refinement family; Netgen's STL mesher gave the same triangles
+    at 5 and 8 mm)."""
+    _, subject = _subject()
+    sizes = dataclasses.replace(SIZES, rib_m=0.003, vertebra_m=0.004)
+    counts = {}
+    for sc in (1.0, 0.8):
+        surfaces = carve.bone_surfaces(subject, sizes.scaled(sc))
+        for s in surfaces:
+            h = sizes.scaled(sc).of_kind(s.kind)
+            m = trimesh.Trimesh(s.vertices, s.faces, process=False)
+            assert np.median(m.edges_unique_length) == pytest.approx(h, rel=0.15), (s.name, sc)
+            assert len(s.faces) == pytest.approx(m.area / (np.sqrt(3) / 4 * h * h), rel=0.25), (s.name, sc)
+            counts[s.name, sc] = len(s.faces)
+    for name in ("T1", "T2", "rib_L1"):
+        assert counts[name, 0.8] / counts[name, 1.0] == pytest.approx(0.8 ** -2, rel=0.15), name
