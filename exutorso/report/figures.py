@@ -23,6 +23,7 @@ subject's left, Y cranially, Z anteriorly).
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -44,11 +45,35 @@ def _fig(n_cols: int, n_rows: int = 1, w: float = 4.2, h: float = 4.2) -> Figure
     return Figure(figsize=(w * n_cols, h * n_rows), layout="constrained")
 
 
+def _wrap(text: str, width_in: float, fontsize: float = 10.0) -> str:
+    """``text`` broken into lines that fit ``width_in`` inches at ``fontsize`` (at most 0.6
+    em per character in DejaVu Sans; long words, such as folder names, are broken too)."""
+    n = max(8, int(width_in * 72.0 / (0.6 * fontsize)))
+    return "\n".join(textwrap.wrap(str(text), n, break_long_words=True, break_on_hyphens=False)) or str(text)
+
+
+def _run_columns(fig: Figure, runs: list[RunData], width_in: float) -> list:
+    """One subfigure per run, side by side, each titled with its run's label (wrapped to
+    its ``width_in``), so that panel titles stay short and never run into the next run's."""
+    sfs = fig.subfigures(1, len(runs), squeeze=False)[0]
+    for sf, run in zip(sfs, runs):
+        sf.suptitle(_wrap(run.label, width_in - 0.3, 10.5), fontsize=10.5, fontweight="bold")
+    return list(sfs)
+
+
+def _text_panel(ax, lines: list[str], fontsize: float = 7.5) -> None:
+    """Lines of totals in a panel of their own (no axes), from its top left, beside the
+    panel they describe instead of over its data."""
+    ax.axis("off")
+    ax.text(0.0, 1.0, "\n".join(lines), transform=ax.transAxes, ha="left", va="top", fontsize=fontsize,
+            family="monospace")
+
+
 def _back_view(ax, title: str) -> None:
     """Axes in mm, seen from the back (subject's left on the left)."""
     ax.set_aspect("equal")
     ax.invert_xaxis()
-    ax.set_xlabel("X [mm]   (<- subject's left | right ->)")
+    ax.set_xlabel("X [mm]\n(<- subject's left | right ->)")
     ax.set_ylabel("Y [mm] (cranial)")
     ax.set_title(title, fontsize=10)
 
@@ -95,14 +120,15 @@ def _vertebra_names(geo: dict) -> list[str]:
     return [str(geo["bone_names"][i]) for i in geo["vertebra_index"]]
 
 
-def _cobb_lines(ax, run: RunData, loaded: bool) -> None:
-    """The end plates that define the Cobb angle, extended, and the angle."""
+def _cobb_lines(ax, run: RunData, loaded: bool) -> str:
+    """The end plates that define the Cobb angle, extended; returns the angle as text for
+    the panel's title ('' without one)."""
     geo = run.geometry
     cobb = run.result.get("cobb_deg", {})
     key = "loaded" if loaded else "rest"
     ends = cobb.get(f"{key}_end_vertebrae")
     if not ends or cobb.get(key) is None:
-        return
+        return ""
     names = _vertebra_names(geo)
     pos = geo["position"] if loaded else geo["com_rest"]
     for name, plate in zip(ends, ("endplate_sup", "endplate_inf")):
@@ -119,9 +145,7 @@ def _cobb_lines(ax, run: RunData, loaded: bool) -> None:
         seg = 1e3 * np.array([c - 0.09 * d, c + 0.09 * d])
         ax.plot(seg[:, 0], seg[:, 1], color="crimson", lw=1.6, zorder=5)
         ax.annotate(name, 1e3 * (c + 0.095 * d), color="crimson", fontsize=8, zorder=6, ha="center", va="center")
-    ax.text(0.03, 0.97, f"Cobb {cobb[key]:.1f}\N{DEGREE SIGN} ({ends[0]}-{ends[1]})", transform=ax.transAxes,
-            ha="left", va="top", fontsize=10, color="crimson", fontweight="bold", zorder=7,
-            bbox=dict(facecolor="white", alpha=0.8, edgecolor="none"))
+    return f"Cobb {cobb[key]:.1f}\N{DEGREE SIGN} ({ends[0]}-{ends[1]})"
 
 
 def fig_spine(runs: list[RunData]) -> Figure | None:
@@ -129,10 +153,15 @@ def fig_spine(runs: list[RunData]) -> Figure | None:
     runs = [r for r in runs if r.geometry is not None]
     if not runs:
         return None
-    fig = _fig(2 * len(runs), w=3.6, h=5.4)
-    axes = fig.subplots(1, 2 * len(runs), sharey=True, squeeze=False)[0]
+    fig = _fig(2 * len(runs), w=3.6, h=5.6)
     cmap = colormaps[DISP_CMAP]
-    for k, run in enumerate(runs):
+    first = None
+    for k, (sf, run) in enumerate(zip(_run_columns(fig, runs, 7.2), runs)):
+        axes = sf.subplots(1, 2, sharey=True)
+        if first is None:
+            first = axes[0]
+        else:
+            axes[0].sharey(first)
         geo = run.geometry
         disp = run.result.get("spine", {}).get("vertebra_rms_corner_displacement_mm", {})
         vmax = max(disp.values()) if disp else 1.0
@@ -140,7 +169,7 @@ def fig_spine(runs: list[RunData]) -> Figure | None:
         owner = geo["bone_vertex_bone"][geo["bone_faces"][:, 0]]
         names = geo["bone_names"]
         for col, loaded in enumerate((False, True)):
-            ax = axes[2 * k + col]
+            ax = axes[col]
             skin = _skin_surface(geo, loaded)
             if skin is not None:
                 _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.32,
@@ -152,12 +181,12 @@ def fig_spine(runs: list[RunData]) -> Figure | None:
                     if str(name) in disp:
                         colors[owner == b] = cmap(norm(disp[str(name)]))[:3]
             _draw_mesh(ax, V, geo["bone_faces"], colors)
-            _cobb_lines(ax, run, loaded)
-            _back_view(ax, f"{run.label}: {'in the brace' if loaded else 'at rest'}")
+            cobb = _cobb_lines(ax, run, loaded)
+            _back_view(ax, ("in the brace" if loaded else "at rest") + (f"\n{cobb}" if cobb else ""))
             ax.autoscale_view()
             if col == 1:
                 sm = _scalar_mappable(cmap, norm)
-                fig.colorbar(sm, ax=ax, shrink=0.6, label="vertebra displacement [mm] (RMS of box corners)")
+                sf.colorbar(sm, ax=ax, shrink=0.6, label="vertebra displacement [mm]\n(RMS of box corners)")
             if k > 0 or col > 0:
                 ax.set_ylabel("")
     fig.suptitle("Spine and torso from the back (Fig. 3)", fontsize=11)
@@ -233,9 +262,9 @@ def fig_skin_pressure(runs: list[RunData]) -> Figure | None:
     data = [(r, d) for r, d in data if d is not None]
     if not data:
         return None
-    fig = _fig(len(data), w=5.6, h=5.4)
-    axes = fig.subplots(1, len(data), squeeze=False)[0]
-    for ax, (run, d) in zip(axes, data):
+    fig = _fig(len(data), w=7.4, h=5.4)
+    for sf, (run, d) in zip(_run_columns(fig, [r for r, _ in data], 7.4), data):
+        ax, a_text = sf.subplots(1, 2, width_ratios=[3.0, 1.0])
         geo = run.geometry
         X, F, p = d["nodes"], d["facets"], d["pressure_kPa"]
         centre = geo["com_rest"][geo["vertebra_index"]].mean(axis=0)
@@ -244,8 +273,6 @@ def fig_skin_pressure(runs: list[RunData]) -> Figure | None:
         vmax = max(float(p.max()), 1e-9)
         ax.tripcolor(uv[:, 0], uv[:, 1], F[keep], facecolors=p[keep], cmap=PRESSURE_CMAP, vmin=0.0, vmax=vmax,
                      rasterized=True)
-        fig.colorbar(_scalar_mappable(colormaps[PRESSURE_CMAP], Normalize(0.0, vmax)), ax=ax, shrink=0.7,
-                     label="facet pressure [kPa]")
         from matplotlib.patches import Ellipse
 
         from ..mechanics.skin_pressure import patch_radius_m
@@ -257,14 +284,16 @@ def fig_skin_pressure(runs: list[RunData]) -> Figure | None:
         ax.add_patch(Ellipse(pc, 2 * np.degrees(r / rho), 2e3 * r, fill=False, ec="tab:cyan", lw=2.0, zorder=6))
         c = run.result.get("load", {}).get("contact") or {}
         peak = c.get("peak_pressure_kPa")
-        lines = [f"patch {d['patch_area_cm2']:g} cm2  {d['patch_pressure_kPa']:.1f} kPa (circle)",
-                 f"facet max        {p.max():.1f} kPa",
-                 f"raw peak         {_fmt(peak)} kPa" if peak is not None else f"source: {d['source']}"]
-        _totals_box(ax, lines)
+        lines = [f"patch {d['patch_area_cm2']:g} cm2", f"  {d['patch_pressure_kPa']:.1f} kPa (circle)",
+                 "facet max", f"  {p.max():.1f} kPa",
+                 *(("raw peak", f"  {_fmt(peak)} kPa") if peak is not None else ("source", f"  {d['source']}"))]
+        _text_panel(a_text, lines)
         ax.set_xlim(180, -180)
         ax.set_xticks([180, 90, 0, -90, -180], ["front", "left", "back", "right", "front"])
         ax.set_ylabel("Y [mm] (cranial)")
-        ax.set_title(f"{run.label}: skin pressure per facet", fontsize=10)
+        ax.set_title("skin pressure per facet", fontsize=10)
+        sf.colorbar(_scalar_mappable(colormaps[PRESSURE_CMAP], Normalize(0.0, vmax)), ax=ax, shrink=0.7,
+                    label="facet pressure [kPa]")
     fig.suptitle("Skin pressure field and the patch measure", fontsize=11)
     return fig
 
@@ -285,15 +314,15 @@ def _contact_lines(c: dict) -> list[str]:
     def f(k, scale=1.0, fmt=".1f"):
         return _fmt(c.get(k), fmt, scale)
 
-    return [f"normal force      {f('total_normal_N')} N", f"tangential force  {f('total_tangential_N')} N",
-            f"contact area      {f('contact_area_m2', 1e4, '.0f')} cm2",
-            f"peak pressure     {f('peak_pressure_kPa')} kPa", f"mean pressure     {f('mean_pressure_kPa')} kPa",
-            f"active nodes      {c.get('n_active_nodes', '-')}", f"slip fraction     {f('slip_fraction', 1, '.2f')}",
-            f"strap tension     {f('strap_tension_N')} N", f"friction coeff.   {f('friction_coefficient', 1, '.2f')}",
-            f"converged         {c.get('converged', '-')}"]
+    return ["normal force", f"  {f('total_normal_N')} N", "tangential force", f"  {f('total_tangential_N')} N",
+            "contact area", f"  {f('contact_area_m2', 1e4, '.0f')} cm2", "peak pressure", f"  {f('peak_pressure_kPa')} kPa",
+            "patch pressure", f"  {f('patch_pressure_kPa')} kPa", "mean pressure", f"  {f('mean_pressure_kPa')} kPa",
+            "active nodes", f"  {c.get('n_active_nodes', '-')}", "slip fraction", f"  {f('slip_fraction', 1, '.2f')}",
+            "strap tension", f"  {f('strap_tension_N')} N", "friction coeff.", f"  {f('friction_coefficient', 1, '.2f')}",
+            "converged", f"  {c.get('converged', '-')}"]
 
 
-def _pad_totals(ax, run: RunData) -> None:
+def _pad_totals(ax, run: RunData) -> list[str]:
     """Bars of the pad forces, each with its peak pressure and area."""
     load = run.result.get("load", {})
     pads = load.get("pads", [])
@@ -313,7 +342,8 @@ def _pad_totals(ax, run: RunData) -> None:
     ax.set_yticks(y, names, fontsize=8)
     ax.invert_yaxis()
     ax.set_xlabel("pad force [N]")
-    ax.set_title(f"{run.label}:\npad totals, {load.get('total_N', float('nan')):.0f} N in all", fontsize=10)
+    ax.set_title(f"pad totals, {load.get('total_N', float('nan')):.0f} N in all", fontsize=10)
+    return []
 
 
 def fig_pressure(runs: list[RunData]) -> Figure | None:
@@ -322,10 +352,15 @@ def fig_pressure(runs: list[RunData]) -> Figure | None:
     runs = [r for r in runs if r.geometry is not None]
     if not runs:
         return None
-    fig = _fig(2 * len(runs), w=4.4, h=5.0)
-    axes = fig.subplots(1, 2 * len(runs), squeeze=False)[0]
-    for k, run in enumerate(runs):
-        a_map, a_side = axes[2 * k], axes[2 * k + 1]
+    texts = [bool(r.brace and (r.result.get("load", {}).get("contact") or {}))
+             or bool(r.result.get("load", {}).get("source_contact")) for r in runs]
+    width = [10.4 if t else 8.8 for t in texts]
+    fig = Figure(figsize=(sum(width), 5.4), layout="constrained")
+    sfs = fig.subfigures(1, len(runs), squeeze=False, width_ratios=width)[0]
+    for sf, run, text, w in zip(sfs, runs, texts, width):
+        sf.suptitle(_wrap(run.label, w - 0.3, 10.5), fontsize=10.5, fontweight="bold")
+        axes = sf.subplots(1, 3 if text else 2, width_ratios=[4.6, 3.8, 1.6] if text else [1.0, 1.0])
+        a_map, a_side = axes[0], axes[1]
         geo = run.geometry
         sp = skin_pressure(run)
         if sp is not None:
@@ -338,7 +373,7 @@ def fig_pressure(runs: list[RunData]) -> Figure | None:
             a_map.tripcolor(uv[:, 0], uv[:, 1], F[keep], p, shading="gouraud", cmap=PRESSURE_CMAP,
                             vmin=0.0, vmax=vmax, rasterized=True)
             sm = _scalar_mappable(colormaps[PRESSURE_CMAP], Normalize(0.0, vmax))
-            fig.colorbar(sm, ax=a_map, shrink=0.7, label="skin pressure [kPa]")
+            sf.colorbar(sm, ax=a_map, shrink=0.7, label="skin pressure [kPa]")
             for pad in run.result.get("load", {}).get("pads", []):
                 if "centre" in pad:  # a transferred field has no pad centres to label
                     c = _unwrap(np.array([pad["centre"]]), centre)[0]
@@ -347,7 +382,7 @@ def fig_pressure(runs: list[RunData]) -> Figure | None:
             a_map.set_xlim(180, -180)
             a_map.set_xticks([180, 90, 0, -90, -180], ["front", "left", "back", "right", "front"])
             a_map.set_ylabel("Y [mm] (cranial)")
-            a_map.set_title(f"{run.label}: skin pressure (unwrapped)", fontsize=10)
+            a_map.set_title("skin pressure (unwrapped)", fontsize=10)
         else:
             _draw_mesh(a_map, geo["bone_vertices"], geo["bone_faces"],
                        np.tile(BONE_GREY, (len(geo["bone_faces"]), 1)))
@@ -355,14 +390,16 @@ def fig_pressure(runs: list[RunData]) -> Figure | None:
             if len(P):
                 a_map.quiver(P[:, 0] - 0.5 * Fo[:, 0], P[:, 1] - 0.5 * Fo[:, 1], Fo[:, 0], Fo[:, 1],
                              angles="xy", scale_units="xy", scale=2.0, color="tab:red", width=0.012, zorder=5)
-            _back_view(a_map, f"{run.label}: pad forces on the bones\n(arrow length: 0.5 mm per N)")
+            _back_view(a_map, "pad forces on the bones\n(arrow length: 0.5 mm per N)")
             a_map.autoscale_view()
         if run.brace:
-            _draw_brace(a_side, run)
+            lines = _draw_brace(a_side, run)
         elif run.result.get("load", {}).get("source_contact"):
-            _carried_contact(a_side, run)
+            lines = _carried_contact(a_side, run)
         else:
-            _pad_totals(a_side, run)
+            lines = _pad_totals(a_side, run)
+        if text:
+            _text_panel(axes[2], lines)
     fig.suptitle("Brace load on the torso", fontsize=11)
     return fig
 
@@ -374,43 +411,36 @@ def _draw_loaded_skin(ax, geo: dict) -> None:
         _draw_mesh(ax, skin[0], skin[1], np.tile([0.93, 0.80, 0.72], (len(skin[1]), 1)), alpha=0.5, zorder=1)
 
 
-def _carried_contact(ax, run: RunData) -> None:
-    """A contact field carried from another subject (``transfer``): this skin from the back
-    with the field's totals beside the source's. The field is self-equilibrated (the brace
-    is a free body), so its resultant, which pad bars would show, is zero."""
+def _carried_contact(ax, run: RunData) -> list[str]:
+    """A contact field carried from another subject (``transfer``): this skin from the back;
+    returns the field's totals beside the source's (for a text panel). The field is
+    self-equilibrated (the brace is a free body), so its resultant, which pad bars would
+    show, is zero."""
     load = run.result.get("load", {})
     _draw_loaded_skin(ax, run.geometry)
-    _back_view(ax, f"{run.label}: contact field carried from\n{load.get('source_subject', '?')}")
+    _back_view(ax, _wrap(f"contact field carried from {load.get('source_subject', '?')}", 3.4))
     ax.autoscale_view()
     src = load.get("source_contact") or {}
     n = sum(int(p.get("n_nodes", 0)) for p in load.get("pads", []))
-    _totals_box(ax, ["carried field", f"  sum |f|         {_fmt(load.get('total_N'))} N", f"  skin nodes      {n}",
-                     f"  directions      {load.get('directions', '-')}", "source contact",
-                     f"  sum |f|         {_fmt(load.get('source_total_N'))} N",
-                     f"  normal force    {_fmt(src.get('total_normal_N'))} N",
-                     f"  tangential      {_fmt(src.get('total_tangential_N'))} N",
-                     f"  peak pressure   {_fmt(src.get('peak_pressure_kPa'))} kPa",
-                     f"  strap tension   {_fmt(src.get('strap_tension_N'))} N"])
+    return ["carried field", f" sum |f|    {_fmt(load.get('total_N'))} N", f" skin nodes {n}",
+            f" directions {load.get('directions', '-')}", "", "source contact",
+            f" sum |f|    {_fmt(load.get('source_total_N'))} N", f" normal     {_fmt(src.get('total_normal_N'))} N",
+            f" tangential {_fmt(src.get('total_tangential_N'))} N",
+            f" peak       {_fmt(src.get('peak_pressure_kPa'))} kPa",
+            f" straps     {_fmt(src.get('strap_tension_N'))} N"]
 
 
-def _draw_brace(ax, run: RunData) -> None:
-    """The brace shell (loaded if present, else at rest) over the skin, from the back, with
-    the contact totals written below."""
+def _draw_brace(ax, run: RunData) -> list[str]:
+    """The brace shell (loaded if present, else at rest) over the skin, from the back;
+    returns the contact totals (for a text panel beside it)."""
     _draw_loaded_skin(ax, run.geometry)
     mesh = run.brace.get("loaded", run.brace.get("rest"))
     V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
     _draw_mesh(ax, V, F, np.tile([0.25, 0.45, 0.85], (len(F), 1)), alpha=0.55, zorder=3)
-    _back_view(ax, f"{run.label}: brace shell ({'loaded' if 'loaded' in run.brace else 'rest'})")
+    _back_view(ax, f"brace shell ({'in place' if 'loaded' in run.brace else 'as designed'})")
     ax.autoscale_view()
     c = run.result.get("load", {}).get("contact") or {}
-    if c:
-        _totals_box(ax, _contact_lines(c))
-
-
-def _totals_box(ax, lines: list[str]) -> None:
-    """Lines of totals in a white box at the panel's lower left."""
-    ax.text(0.02, 0.02, "\n".join(lines), transform=ax.transAxes, ha="left", va="bottom", fontsize=7,
-            family="monospace", zorder=8, bbox=dict(facecolor="white", alpha=0.85, lw=0))
+    return _contact_lines(c) if c else []
 
 
 def _validation_matrix(run: RunData, step: float, params: list[str]) -> np.ndarray | None:
@@ -440,14 +470,15 @@ def fig_validation(runs: list[RunData]) -> Figure | None:
     steps = sorted({r["step"] for run in runs for r in run.validation})
     allv = [v for run in runs for r in run.validation for v in r["per_vertebra"].values() if v > 0]
     norm = LogNorm(max(min(allv), 1e-6), max(allv))
-    fig = _fig(len(steps) * len(runs), w=4.6, h=3.4)
-    axes = fig.subplots(1, len(steps) * len(runs), squeeze=False)[0]
-    im = None
-    for k, run in enumerate(runs):
+    fig = _fig(len(steps) * len(runs), w=4.6, h=3.6)
+    im, all_axes = None, []
+    for sf, run in zip(_run_columns(fig, runs, 4.6 * len(steps)), runs):
+        axes = sf.subplots(1, len(steps), squeeze=False)[0]
+        all_axes += list(axes)
         validated = list(dict.fromkeys(r["param"] for r in run.validation))
         params = [p for p in _top_params(run, len(validated)) if p in validated][:N_TOP] or validated[:N_TOP]
         for j, step in enumerate(steps):
-            ax = axes[k * len(steps) + j]
+            ax = axes[j]
             M = _validation_matrix(run, step, params)
             if M is None:
                 ax.axis("off")
@@ -455,9 +486,9 @@ def fig_validation(runs: list[RunData]) -> Figure | None:
             im = ax.imshow(np.where(M > 0, M, np.nan), norm=norm, cmap="magma", aspect="auto")
             ax.set_yticks(range(len(params)), params)
             ax.set_xticks(range(M.shape[1]), VERTEBRAE[: M.shape[1]], rotation=90, fontsize=7)
-            ax.set_title(f"{run.label}: {100 * step:g} % change", fontsize=10)
-    if im is not None:
-        fig.colorbar(im, ax=list(axes), shrink=0.9, label="error / max displacement [-]")
+            ax.set_title(f"{100 * step:g} % change", fontsize=10)
+        if im is not None:
+            sf.colorbar(im, ax=list(axes), shrink=0.9, label="error / max\ndisplacement [-]")
     fig.suptitle("Linearisation error per vertebra (Fig. 4)", fontsize=11)
     return fig
 
@@ -479,7 +510,7 @@ def fig_displacement(runs: list[RunData]) -> Figure | None:
             ax.plot(x, 1e3 * s["per_bone_rms"][:, params.index(p)], marker="o", ms=3, label=p)
         ax.set_xticks(x, bones, rotation=90, fontsize=8)
         ax.set_ylabel("RMS displacement of box corners [mm]")
-        ax.set_title(f"{run.label}", fontsize=10)
+        ax.set_title(_wrap(run.label, 4.4), fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, title="100 % change of", title_fontsize=8)
     fig.suptitle("Per-vertebra displacement for a 100 % parameter change (Fig. 5)", fontsize=11)
@@ -504,7 +535,7 @@ def fig_modes(runs: list[RunData], n_modes: int = 4) -> Figure | None:
             ax.axhline(0, color="k", lw=0.5)
             ax.set_ylabel(f"mode {j + 1} [mm]", fontsize=8)
             if j == 0:
-                ax.set_title(f"{run.label}", fontsize=10)
+                ax.set_title(_wrap(run.label, 5.2), fontsize=10)
         axes[-1, c].set_xticks(range(len(params)), params, rotation=90, fontsize=8)
     fig.suptitle("First right singular vectors x singular value / sqrt(n corners) (Fig. 6)", fontsize=11)
     return fig
@@ -525,12 +556,11 @@ def fig_tolerances(runs: list[RunData]) -> Figure | None:
         ax.barh(y - 0.2, [r["max_5mm_pct"] for r in rows], height=0.4, label="5 mm max", color="tab:blue")
         ax.barh(y + 0.2, [r["rmse_5mm_pct"] for r in rows], height=0.4, label="5 mm RMSE", color="tab:green")
         ax.set_xscale("log")
-        ax.axvline(100.0, color="crimson", ls="--", lw=1.2)
-        ax.text(100.0, -0.9, " linear-regime limit (100 %)", color="crimson", fontsize=8, va="bottom")
+        ax.axvline(100.0, color="crimson", ls="--", lw=1.2, label="linear-regime limit (100 %)")
         ax.set_yticks(y, names, fontsize=8)
         ax.invert_yaxis()
         ax.set_xlabel("tolerance on the parameter [%]")
-        ax.set_title(run.label, fontsize=10)
+        ax.set_title(_wrap(run.label, 3.6), fontsize=10)
         ax.grid(axis="x", which="both", alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     fig.suptitle("Parameter tolerances for a 5 mm bound (Table 2)", fontsize=11)
@@ -562,7 +592,7 @@ def fig_convergence(runs: list[RunData]) -> Figure | None:
             ax.text(0, tol, " abs_tol", color="grey", fontsize=7, va="bottom")
         ax.set_xlabel("Newton iterate (all load steps)")
         ax.set_ylabel("residual norm [N, N m]")
-        ax.set_title(run.label, fontsize=10)
+        ax.set_title(_wrap(run.label, 4.0), fontsize=10)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     fig.suptitle("Solver convergence", fontsize=11)
@@ -594,7 +624,7 @@ def fig_decomposition(runs: list[RunData]) -> Figure | None:
             left += w
         ax.set_yticks(np.arange(len(names)), names, fontsize=8)
         ax.set_xlabel("relative weight, split by share of |S_j|^2")
-        ax.set_title(run.label, fontsize=10)
+        ax.set_title(_wrap(run.label, 4.2), fontsize=10)
         ax.grid(alpha=0.3, axis="x")
         ax.legend(fontsize=7, loc="lower right")
         if with_levels:
@@ -609,6 +639,115 @@ def fig_decomposition(runs: list[RunData]) -> Figure | None:
     fig.suptitle("The parts of each column of S" + ("; the field's twist per level" if with_levels else ""),
                  fontsize=10)
     return fig
+
+
+# ------------------------------------------------------------------ layout check
+def _text_artists(fig: Figure) -> list[tuple[str, str, object]]:
+    """``(name, group, artist)`` of every visible, non-empty text artist of ``fig``: the
+    figure's and subfigures' titles and texts, each axes' titles, axis labels, offset texts
+    and drawn tick labels (those inside the view interval), texts, annotations, legends and
+    tables. Tick labels of one axis share a group (the axis spaces them itself); a legend or
+    table is one artist."""
+    from matplotlib.text import Text
+
+    out: list[tuple[str, str, object]] = []
+    seen: set[int] = set()
+
+    def add(name, group, a):
+        if a is None or id(a) in seen or not a.get_visible():
+            return
+        if isinstance(a, Text) and not a.get_text().strip():
+            return
+        seen.add(id(a))
+        out.append((name, group, a))
+
+    def figure_texts(f, tag):
+        add(f"{tag} suptitle", f"{tag}", getattr(f, "_suptitle", None))
+        for t in f.texts:
+            add(f"{tag} text {t.get_text()[:30]!r}", f"{tag}text{id(t)}", t)
+        for leg in f.legends:
+            add(f"{tag} legend", f"{tag}legend{id(leg)}", leg)
+        for k, sf in enumerate(getattr(f, "subfigs", [])):
+            figure_texts(sf, f"{tag}.sub{k}")
+
+    figure_texts(fig, "figure")
+    for i, ax in enumerate(fig.get_axes()):
+        if not ax.get_visible():
+            continue
+        tag = f"axes {i} ({ax.get_title()[:30]!r})"
+        for loc, t in (("left", ax._left_title), ("center", ax.title), ("right", ax._right_title)):
+            add(f"{tag} {loc} title", f"{i}title{loc}", t)
+        if ax.axison:
+            for w, axis in (("x", ax.xaxis), ("y", ax.yaxis)):
+                add(f"{tag} {w} label", f"{i}{w}label", axis.label)
+                add(f"{tag} {w} offset text", f"{i}{w}ticks", axis.get_offset_text())
+                lo, hi = sorted(axis.get_view_interval())
+                eps = 1e-9 * max(abs(lo), abs(hi), 1e-300)
+                for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                    if lo - eps <= tick.get_loc() <= hi + eps:
+                        for lab in (tick.label1, tick.label2):
+                            if lab.get_visible():
+                                add(f"{tag} {w} tick label {lab.get_text()!r}", f"{i}{w}ticks", lab)
+        for t in ax.texts:
+            add(f"{tag} text {t.get_text()[:30]!r}", f"{i}text{id(t)}", t)
+        leg = ax.get_legend()
+        if leg is not None:
+            add(f"{tag} legend", f"{i}legend", leg)
+        for tb in ax.tables:
+            add(f"{tag} table", f"{i}table{id(tb)}", tb)
+    return out
+
+
+def layout_problems(fig: Figure, tol_px: float = 0.5) -> list[str]:
+    """What is wrong with the layout of ``fig`` after a draw, as sentences (empty: nothing):
+
+    * two text artists (:func:`_text_artists`: titles, axis labels, tick labels of different
+      axes, texts, annotations, legends, tables) whose window extents overlap by more than
+      ``tol_px`` in both directions;
+    * a text artist that reaches outside the figure;
+    * a table or a boxed text (a text with a background box, as a table of totals) over the
+      drawn data of an axes (the window extent of its lines, collections, patches and images).
+      Annotations (labels that point at their data) and legends are exempt."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.table import Table
+    from matplotlib.transforms import Bbox
+    from matplotlib.text import Annotation, Text
+
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    canvas.draw()
+    r = canvas.get_renderer()
+    arts = _text_artists(fig)
+    boxes = [(n, g, a, a.get_window_extent(r)) for n, g, a in arts]
+    W, H = fig.bbox.width, fig.bbox.height
+    out = []
+
+    def overlap(b1, b2):
+        return (min(b1.x1, b2.x1) - max(b1.x0, b2.x0) > tol_px) and (min(b1.y1, b2.y1) - max(b1.y0, b2.y0) > tol_px)
+
+    for n, _, _, b in boxes:
+        if b.x0 < -tol_px or b.y0 < -tol_px or b.x1 > W + tol_px or b.y1 > H + tol_px:
+            out.append(f"{n} reaches outside the figure (its box {b.x0:.0f}..{b.x1:.0f} x {b.y0:.0f}..{b.y1:.0f} px, "
+                       f"the figure 0..{W:.0f} x 0..{H:.0f})")
+    for i in range(len(boxes)):
+        for j in range(i + 1, len(boxes)):
+            (n1, g1, _, b1), (n2, g2, _, b2) = boxes[i], boxes[j]
+            if g1 != g2 and overlap(b1, b2):
+                out.append(f"{n1} overlaps {n2}")
+    data = []  # the region each axes draws its data in: its data limits on screen, inside the axes
+    for ax in fig.get_axes():
+        lim = ax.dataLim
+        if not (ax.get_visible() and np.all(np.isfinite(lim.get_points()))):
+            continue
+        b = Bbox.intersection(lim.transformed(ax.transData), ax.bbox)
+        if b is not None:
+            data.append((ax, b))
+    for n, _, a, b in boxes:
+        boxed = isinstance(a, Table) or (isinstance(a, Text) and not isinstance(a, Annotation)
+                                         and a.get_bbox_patch() is not None)
+        for ax, bd in data if boxed else []:
+            if overlap(b, bd):
+                out.append(f"{n} covers the data drawn in axes {ax.get_title()[:30]!r}")
+    return out
 
 
 FIGURES = {

@@ -600,3 +600,63 @@ def test_skin_pressure_map_of_a_contact_run(contact_run):
     assert _share_cmap(img[:, : int(0.8 * w)], "magma_r", 0.2, 0.8) > 0.005
     page = (contact_run / "report.html").read_text()
     assert "skin_pressure" in page and "patch_pressure_kPa" in page
+
+
+# ---------------------------------------------------------------- figure layout
+@pytest.fixture(scope="module")
+def layout_runs(scoliosis_run, contact_run, bone_pads_run, tmp_path_factory) -> dict[str, list]:
+    """The runs every figure is drawn for: a pad run (sensitivities, Fig. 4), a contact run
+    (the brace shell), a skeleton-only run, and two runs side by side under folder names as
+    long as a study's or a design's (the panel titles carry the run's label)."""
+    d = tmp_path_factory.mktemp("layout")
+    (d / "scoliosis_pads_mirrored_convex_left").symlink_to(scoliosis_run, target_is_directory=True)
+    (d / "scoliosis_contact_brace_optimised").symlink_to(contact_run, target_is_directory=True)
+    return {"pads": [read_run(scoliosis_run)], "contact": [read_run(contact_run)],
+            "skeleton": [read_run(bone_pads_run)],
+            "side by side": [read_run(d / "scoliosis_pads_mirrored_convex_left"),
+                             read_run(d / "scoliosis_contact_brace_optimised")]}
+
+
+@pytest.mark.parametrize("key", list(FIGURES))
+def test_no_figure_has_overlapping_clipped_or_covering_text(key, layout_runs):
+    """Every report figure, for one run and for two side by side: no two text artists
+    (titles, axis labels, tick labels of different axes, texts, legends, tables) overlap,
+    none reaches outside the figure, and no table of totals covers the drawn data."""
+    from exutorso.report.figures import layout_problems
+
+    drawn, problems = 0, {}
+    for name, runs in layout_runs.items():
+        fig = FIGURES[key][1](runs)
+        if fig is None:
+            continue
+        drawn += 1
+        problems[name] = layout_problems(fig)
+    assert drawn >= 2, key  # each figure is drawn for a single run and for the pair
+    assert all(not p for p in problems.values()), "\n".join(f"{key} figure, {name} runs: {p}"
+                                                             for name, ps in problems.items() for p in ps)
+
+
+def test_the_layout_check_sees_overlap_clipping_and_covered_data():
+    """The check itself can fail: a title wider than the figure, two titles that run into
+    each other, and a box of totals over the data are each reported; a clean figure is not."""
+    from matplotlib.figure import Figure
+
+    from exutorso.report.figures import layout_problems
+
+    fig = Figure(figsize=(4, 3), layout="constrained")
+    a, b = fig.subplots(1, 2)
+    a.plot([0, 1], [0, 1])
+    a.set_title("a title long enough to reach into the next panel")
+    b.set_title("and this one off the figure's right edge, beyond it")
+    a.text(0.5, 0.5, "totals", transform=a.transAxes, bbox=dict(facecolor="white"))
+    problems = layout_problems(fig)
+    assert any("overlaps" in p and "title" in p for p in problems), problems
+    assert any("reaches outside the figure" in p for p in problems), problems
+    assert any("'totals'" in p and "covers the data" in p for p in problems), problems
+    fig = Figure(figsize=(4, 3), layout="constrained")
+    ax = fig.subplots()
+    ax.plot([0, 1], [0, 1], label="line")
+    ax.set_title("short")
+    ax.set_xlabel("x [mm]")
+    ax.legend()
+    assert layout_problems(fig) == []
