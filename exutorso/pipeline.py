@@ -349,18 +349,42 @@ class WornBrace:
     def write(self, out: Path, model: Model, eq: Equilibrium) -> None:
         """The brace's inner surface as designed (``brace_rest.ply``) and in place
         (``brace_loaded.ply``), and the contact pairs (``contact_pairs.npz``)."""
-        from .mechanics.brace import ply_with_units
         from .results import write_bytes
         from .solvers.fitting import contact_pairs
 
         C = model.contact
         p, A = eq.engine["brace_pose"]
-        rest = C.shape.trimesh(1.0)
         placed = C.shape.trimesh(1.0, poses=[(p[h], A[h], C.c0[h]) for h in (0, 1)])
         # in metres, declared in the header: read back as a user brace (load.options.mesh) as they are
-        write_bytes(out / "brace_rest.ply", ply_with_units(rest.export(file_type="ply"), "m"))
-        write_bytes(out / "brace_loaded.ply", ply_with_units(placed.export(file_type="ply"), "m"))
+        write_bytes(out / "brace_rest.ply", brace_file_bytes(designed_brace(model), "ply", "m"))
+        write_bytes(out / "brace_loaded.ply", brace_file_bytes(placed, "ply", "m"))
         write_npz(out / "contact_pairs.npz", **contact_pairs(model, eq))
+
+
+def designed_brace(model: Model):
+    """The inner surface of a contact brace's shell as designed: its two halves with the pads
+    pushed in, in the rest frame of the subject, before it is put on (``trimesh``, metres)."""
+    if model.contact is None:
+        raise ValueError("designed_brace: the model has no brace in contact (load.scenario = 'contact_brace')")
+    return model.contact.shape.trimesh(1.0)
+
+
+def brace_file_bytes(mesh, fmt: str, units: str) -> bytes:
+    """A brace surface (``trimesh`` in metres) as the bytes of a binary STL or PLY file with
+    its coordinates in ``units`` ('m' or 'mm'). A PLY file declares them in its header
+    (``comment units mm``); an STL file cannot (``load.options.mesh`` reads a file that
+    declares none in millimetres, ``mesh_units = "auto"``)."""
+    from .mechanics.brace import ply_with_units
+
+    if units not in ("m", "mm"):
+        raise ValueError(f"brace_file_bytes: units = {units!r}; valid: 'm', 'mm'")
+    if fmt not in ("stl", "ply"):
+        raise ValueError(f"brace_file_bytes: fmt = {fmt!r}; valid: 'stl', 'ply'")
+    m = mesh.copy()
+    if units == "mm":
+        m.apply_scale(1e3)
+    data = m.export(file_type=fmt)
+    return ply_with_units(data, units) if fmt == "ply" else data
 
 
 @dataclass

@@ -418,11 +418,14 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
                                                      fr.heights)
     base0 = Rs + liner_gap
     pad_field = np.zeros_like(Rs)
+    file_pads = 0.0
     if inner_radius is not None:
         # a shell read from a file: where it reaches inside the skin plus the liner gap, that is
-        # its pads (pushed in during the put-on like the generated ones); elsewhere its surface
+        # its pads (pushed in during the put-on like the generated ones); elsewhere its surface.
+        # Its pads are as the file has them between the trim lines (not tapered again, as the
+        # generated pads are below) and end at them: beyond, the shell is the flare of its edge
         R_file = np.asarray(inner_radius, float)
-        pad_field = np.maximum(base0 - R_file, 0.0)
+        file_pads = np.maximum(base0 - R_file, 0.0) * ((YY >= y_bot) & (YY <= y_top))
         base0 = np.maximum(R_file, base0)
     # trims: flare above the top and below the bottom trim line
     base0 = base0 + _flare(YY - y_top, flare_m) + _flare(y_bot - YY, flare_m)
@@ -435,7 +438,7 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
         info_pads.append({"pad": pad.name, "level": pad.level, "angle_deg": float(np.degrees(pad.angle)),
                           "size_m": list(pad.size), "depth_m": pad.depth})
     # pads end at the trim lines (tapered over the last 1.5 cm inside the shell)
-    pad_field *= _window(YY, y_bot, y_top, 0.015)
+    pad_field = pad_field * _window(YY, y_bot, y_top, 0.015) + file_pads
     o = np.radians(opening_deg)
     oc = np.radians(opening_angle_deg)
     ant = oc + np.pi  # the hinge, opposite the opening
@@ -547,7 +550,9 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
                          "it again")
     fr = _frame(skin, bone_names, com, trim_levels, grid_dy, grid_nphi)
     grid, Rs, YY, y_top, y_bot = fr.grid, fr.Rs, fr.YY, fr.y_top, fr.y_bot
-    R = ray_radius(mesh, *_radial_rays(fr.axis, grid)).reshape(YY.shape)
+    origins, directions = _radial_rays(fr.axis, grid)
+    R = ray_radius(mesh, origins, directions)
+    R = _grazing_hits(mesh, origins, directions, R).reshape(YY.shape)
     inside = (YY <= y_top) & (YY >= y_bot)
     hit = ~np.isnan(R) & inside
     if hit.sum() < 0.3 * inside.sum():
@@ -560,12 +565,37 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
     return _fill_misses(R, grid, Rs, flare_m)
 
 
+#: how far a ray that misses the shell is moved to see whether it grazed an edge [m]
+GRAZE_M = 1e-6
+
+
+def _grazing_hits(mesh, origins: np.ndarray, directions: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``R`` with the rays that missed the shell by less than :data:`GRAZE_M` counted as hits:
+    each missed ray is cast again moved by that much up, down and sideways, and the nearest of
+    its hits is kept. A shell whose edges lie on the sampling grid (a brace written by this
+    tool and read back: its trim rows and half edges are grid rows and angles) otherwise loses
+    rays to the rounding of its coordinates (float32 in STL and PLY)."""
+    miss = np.flatnonzero(np.isnan(R))
+    if len(miss) == 0:
+        return R
+    side = np.cross(directions[miss], [0.0, 1.0, 0.0])
+    shifts = [np.array([0.0, s, 0.0]) for s in (GRAZE_M, -GRAZE_M)] + [s * side for s in (GRAZE_M, -GRAZE_M)]
+    tries = np.stack([ray_radius(mesh, origins[miss] + d, directions[miss]) for d in shifts])
+    out = R.copy()
+    with np.errstate(invalid="ignore"):
+        out[miss] = np.where(np.isnan(tries).all(axis=0), np.nan, np.nanmin(np.where(np.isnan(tries), np.inf, tries),
+                                                                           axis=0))
+    return out
+
+
 def _fill_misses(R: np.ndarray, grid: Grid, Rs: np.ndarray, flare_m: float) -> np.ndarray:
-    """Continue a sampled shell smoothly where the rays missed it: rows with hits take the
-    nearest hit around the trunk plus the edge flare at that arc distance; rows without any
-    hit copy the nearest row with hits (the trim flares are added by :func:`design_brace`)."""
-    R = R.copy()
-    ok = ~np.isnan(R)
+    """Continue a sampled shell smoothly where the rays missed it, at the gap to the skin
+    of the nearest hit (parallel to the skin, as the generated shell runs at its liner gap):
+    rows with hits take the nearest hit's gap around the trunk plus the edge flare at that
+    arc distance; rows without any hit take the gap of the nearest row with hits, angle by
+    angle (the trim flares are added by :func:`design_brace`)."""
+    gap = R - Rs
+    ok = ~np.isnan(gap)
     j = np.arange(grid.nphi)
     for i in np.flatnonzero(ok.any(axis=1) & ~ok.all(axis=1)):
         hits = np.flatnonzero(ok[i])
@@ -573,9 +603,8 @@ def _fill_misses(R: np.ndarray, grid: Grid, Rs: np.ndarray, flare_m: float) -> n
         dist = np.minimum(dj, grid.nphi - dj)
         k = np.argmin(dist, axis=1)
         miss = ~ok[i]
-        src = hits[k[miss]]
-        R[i, miss] = R[i, src] + _flare(dist[miss, k[miss]] * grid.dphi * Rs[i, miss], flare_m)
+        gap[i, miss] = gap[i, hits[k[miss]]] + _flare(dist[miss, k[miss]] * grid.dphi * Rs[i, miss], flare_m)
     rows = np.flatnonzero(ok.any(axis=1))
     for i in np.flatnonzero(~ok.any(axis=1)):
-        R[i] = R[rows[np.argmin(np.abs(rows - i))]]
-    return R
+        gap[i] = gap[rows[np.argmin(np.abs(rows - i))]]
+    return Rs + gap

@@ -332,8 +332,9 @@ def test_brace_reaches_the_target_and_balances(brace_run):
 def test_brace_from_a_mesh_file_matches_the_generated_one(tmp_path):
     """The generated brace exported as an STL (mm) and read back gives the same solution.
     The design is the plugin's default (main pad turned 20 deg posteriorly), on which the
-    tolerances were set; a lateral main pad (main_angle_deg = 0) reads back within 0.051 deg
-    of loaded Cobb at this coarse mesh (the pads' edges resampled on the 1 cm grid)."""
+    tolerances were set; a lateral main pad (main_angle_deg = 0) reads back within 0.002 deg
+    of loaded Cobb at this coarse mesh (0.051 deg before the reader counted rays grazing the
+    shell's edges as hits and stopped tapering a file's pads a second time at the trims)."""
     design = COARSE + ["load.options.main_angle_deg=20.0"]
     r = et.run(et.load_case("cases/scoliosis.toml", overrides=design))
     C = r.model.contact
