@@ -1,15 +1,19 @@
-"""The run report: one self-contained HTML file (figures embedded as PNG data, no script,
-no external resource), readable offline, built from the files of run folders only.
+"""The run report: one self-contained HTML file, readable offline, built from the files of
+run folders only. Everything it shows is inside it: the figures as PNG data, the 3D view's
+models (glTF) and its script (three.js, vendored, as ``data:`` modules; :mod:`.view3d`). It
+loads nothing from anywhere else, not even from the files beside it.
 
-One folder gives ``DIR/report.html`` (figures also as PNG and SVG in ``DIR/figures/``);
-several folders give a comparison: the summary with one column per run and every
-figure with the runs side by side (default ``report_<a>_vs_<b>.html`` in the current
-folder, figures in ``<that name>_figures/``).
+One folder gives ``DIR/report.html`` (figures also as PNG and SVG, the 3D models as glTF,
+in ``DIR/figures/``); several folders give a comparison: the summary with one column per
+run, every figure with the runs side by side and their 3D views turning together (default
+``report_<a>_vs_<b>.html`` in the current folder, figures in ``<that name>_figures/``). A
+design folder (``exutorso design``: it holds ``design.json``) gives the design report
+(:mod:`.design`).
 
-Sections: summary (model, load, Cobb angles, solver), the figures, mesh quality, solver
-convergence (every load step with its Newton residual history), the brace contact or
-pad totals, sensitivities (ranking, tolerance table, finite-difference check, Fig. 4
-validation), timings, provenance (versions, plugins, the resolved case).
+Sections: summary (model, load, Cobb angles, solver), the figures, the 3D view, mesh
+quality, solver convergence (every load step with its Newton residual history), the brace
+contact or pad totals, sensitivities (ranking, tolerance table, finite-difference check,
+Fig. 4 validation), timings, provenance (versions, plugins, the resolved case).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from typing import Any
 
 from ..results import write_text
 from .rundata import RunData, read_run
+from .view3d import VIEW_CSS
 
 CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2em auto; max-width: 1280px;
@@ -274,24 +279,43 @@ def _img(path: Path) -> str:
     return f'<img alt="{_e(Path(path).stem)}" src="data:image/png;base64,{data}">'
 
 
-def render_html(runs: list[RunData], figures: dict[str, dict]) -> str:
-    """The report page of ``runs`` with the rendered ``figures`` (see :func:`.figures.render_all`)."""
+def cobb_line(run: RunData) -> str:
+    """'<label>: Cobb angle .. deg at rest, .. deg in the brace' (HTML), or that the run
+    reached no equilibrium."""
+    c = run.result.get("cobb_deg", {})
+    if c.get("rest") is None:
+        return ""
+    loaded = (f"{c['loaded']:.1f} deg in the brace" if isinstance(c.get("loaded"), (int, float))
+              else '<span class="bad">no equilibrium in the brace</span>')
+    return f"<strong>{_e(run.label)}</strong>: Cobb angle {c['rest']:.1f} deg at rest, {loaded}"
+
+
+def figure_html(key: str, f: dict, caption: str) -> str:
+    """A rendered figure (:func:`.figures.render_all`) as an embedded PNG with its caption."""
+    return (f'<figure id="fig-{key}">{_img(f["png"])}<figcaption><strong>{_e(f["title"])}.</strong> '
+            f'{_e(caption)} (SVG: <code>{_e(Path(f["svg"]).name)}</code>)</figcaption></figure>')
+
+
+def render_html(runs: list[RunData], figures: dict[str, dict], view: str = "", title: str | None = None,
+                intro: str = "") -> str:
+    """The report page of ``runs`` with the rendered ``figures`` (see :func:`.figures.render_all`),
+    the 3D ``view`` (:func:`.view3d.view_html`) and, before the summary, ``intro`` (HTML);
+    ``title`` by default names the run or the runs compared."""
     names = [r.label for r in runs]
-    title = f"exutorso report: {names[0]}" if len(runs) == 1 else "exutorso comparison: " + " vs ".join(names)
+    if title is None:
+        title = f"exutorso report: {names[0]}" if len(runs) == 1 else "exutorso comparison: " + " vs ".join(names)
+    css = CSS + (VIEW_CSS if view else "")
     parts = [f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{_e(title)}</title>",
-             f"<style>{CSS}</style></head><body>", f"<h1>{_e(title)}</h1>"]
-    cobb = []
-    for r in runs:
-        c = r.result.get("cobb_deg", {})
-        if c.get("rest") is not None:
-            cobb.append(f"<strong>{_e(r.label)}</strong>: Cobb angle {c['rest']:.1f} deg at rest, "
-                        f"{c['loaded']:.1f} deg in the brace")
+             f"<style>{css}</style></head><body>", f"<h1>{_e(title)}</h1>"]
+    cobb = [line for line in map(cobb_line, runs) if line]
     parts.append('<p class="cobb" id="cobb">' + "<br>".join(cobb) + "</p>")
+    parts.append(intro)
     parts.append("<h2>Summary</h2>" + _table(_summary_rows(runs), [""] + names if len(runs) > 1 else None))
     parts.append("<h2>Figures</h2>")
     for key, f in figures.items():
-        parts.append(f'<figure id="fig-{key}">{_img(f["png"])}<figcaption><strong>{_e(f["title"])}.</strong> '
-                     f'{_e(CAPTIONS.get(key, ""))} (SVG: <code>{_e(Path(f["svg"]).name)}</code>)</figcaption></figure>')
+        parts.append(figure_html(key, f, CAPTIONS.get(key, "")))
+    if view:
+        parts.append("<h2>3D view</h2>" + view)
     missing = [t for k, (t, _) in _figure_titles().items() if k not in figures]
     if missing:
         parts.append('<p class="note">Not drawn, for want of data in the run folder: ' + _e("; ".join(missing))
@@ -335,6 +359,9 @@ def write_report(dirs, out: str | Path | None = None, figures_dir: str | Path | 
         out = out / ("report.html" if len(runs) == 1 else "report_" + "_vs_".join(d.name for d in dirs) + ".html")
     if figures_dir is None:
         figures_dir = out.parent / "figures" if len(runs) == 1 else out.parent / f"{out.stem}_figures"
+    from .view3d import view_html, write_models
+
     figures = render_all(runs, figures_dir)
-    write_text(out, render_html(runs, figures))
+    view = view_html(write_models(runs, figures_dir))
+    write_text(out, render_html(runs, figures, view))
     return out

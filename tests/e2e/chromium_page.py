@@ -1,8 +1,9 @@
 """Open a local HTML file in headless Chromium (the Debian package, found on PATH) and
 drive it over the DevTools protocol with websocket-client: console messages, uncaught
-exceptions and failed loads are collected, JavaScript is evaluated in the page, and a
-full-page screenshot is taken. No network: only ``file://`` pages and the browser's own
-loopback DevTools port."""
+exceptions and failed loads are collected, so is the URL of every request the page makes,
+JavaScript is evaluated in the page, and a full-page screenshot is taken. No network: only
+``file://`` pages and the browser's own loopback DevTools port. WebGL draws in software
+(SwiftShader: headless, no GPU)."""
 
 from __future__ import annotations
 
@@ -33,13 +34,14 @@ class Page:
         self.binary, self.timeout = binary, timeout
         self.width, self.height = width, height
         self.errors: list[str] = []
+        self.requests: list[str] = []
         self._id = 0
 
     def __enter__(self) -> "Page":
         import websocket
 
         self._profile = tempfile.mkdtemp(prefix="exutorso-chromium-")
-        args = [self.binary, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+        args = [self.binary, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--no-first-run",
                 "--disable-extensions", "--disable-background-networking", "--disable-sync",
                 "--remote-debugging-port=0", "--remote-allow-origins=*", f"--user-data-dir={self._profile}",
                 f"--window-size={self.width},{self.height}", "about:blank"]
@@ -84,6 +86,8 @@ class Page:
             self.errors.append("log: " + p["entry"].get("text", ""))
         elif m == "Network.loadingFailed":
             self.errors.append(f"load failed: {p.get('errorText')} ({p.get('type')})")
+        elif m == "Network.requestWillBeSent":
+            self.requests.append(p.get("request", {}).get("url", ""))
 
     def call(self, method: str, session: bool = False, **params) -> dict:
         self._id += 1
@@ -121,6 +125,14 @@ class Page:
         if "exceptionDetails" in r:
             raise RuntimeError(f"page script failed: {r['exceptionDetails']}")
         return r["result"].get("value")
+
+    def wait_for(self, expression: str, timeout: float | None = None) -> None:
+        """Evaluate ``expression`` until it is true (events are collected meanwhile)."""
+        t0 = time.monotonic()
+        while not self.evaluate(expression):
+            if time.monotonic() - t0 > (timeout or self.timeout):
+                raise TimeoutError(f"page: {expression} not true after {timeout or self.timeout} s")
+            time.sleep(0.1)
 
     def screenshot(self, path: str | os.PathLike, full_page: bool = True) -> Path:
         params = {"format": "png"}

@@ -146,12 +146,36 @@ def test_load_steps_and_their_residual_history_are_in_result_json(scoliosis_run)
 
 
 # ---------------------------------------------------------------- html
+def assert_self_contained(page: str) -> None:
+    """A report page loads nothing from outside itself: every src and href is a data: URL
+    or an anchor in the page, there is no stylesheet link or import, and its scripts are
+    inline: the 3D view's import map (modules as data: URLs), its inline module, and the
+    models as data blocks (glTF, base64)."""
+    import re
+
+    assert "http://" not in page and "https://" not in page
+    assert "<link" not in page and "@import" not in page
+    for attr, value in re.findall(r'\b(src|href)="([^"]*)"', page):
+        assert value.startswith("data:") or (attr == "href" and value.startswith("#")), (attr, value[:80])
+    scripts = re.findall(r"<script([^>]*)>", page)
+    for head in scripts:
+        kind = re.search(r'type="([^"]+)"', head)
+        assert kind and kind.group(1) in ("importmap", "module", "model/gltf-binary"), head
+        assert "src=" not in head, head
+    maps = re.findall(r'<script type="importmap">(.*?)</script>', page, flags=re.S)
+    assert len(maps) <= 1
+    for m in maps:
+        urls = json.loads(m)["imports"].values()
+        assert urls and all(u.startswith("data:text/javascript;base64,") for u in urls)
+
+
 def test_report_html_is_self_contained(scoliosis_run):
     page = (scoliosis_run / "report.html").read_text()
     res = json.loads((scoliosis_run / "result.json").read_text())
-    assert "http://" not in page and "https://" not in page and "<script" not in page
+    assert_self_contained(page)
     srcs = page.split('src="')[1:]
     assert len(srcs) == len(FIGURES) and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert page.count('class="exutorso-model"') == 1  # the run's 3D model
     c = res["cobb_deg"]
     assert f"Cobb angle {c['rest']:.1f} deg at rest, {c['loaded']:.1f} deg in the brace" in page
     for section in ("Mesh quality", "Solver convergence", "Brace pad totals", "Ranking", "Tolerances for a 5 mm",
@@ -180,9 +204,15 @@ def test_report_in_headless_chromium(scoliosis_run, chromium, tmp_path):
                                      " return r.width > 0 && r.height > 0 && r.top < window.innerHeight; })()")
         box = page.evaluate("(() => { const r = document.querySelector('#fig-spine img').getBoundingClientRect();"
                             " return [r.left + window.scrollX, r.top + window.scrollY, r.width, r.height]; })()")
+        page.wait_for("window.exutorsoView3d && window.exutorsoView3d.done")
+        view = page.evaluate("window.exutorsoView3d")
         shot = page.screenshot(tmp_path / "report.png")
-        errors = list(page.errors)
+        errors, requests = list(page.errors), list(page.requests)
     assert errors == []
+    assert view["ready"] == 1 and view["failed"] == 0, view
+    # nothing is fetched but the page itself and its own data: URLs (figures, modules, models)
+    page_url = (scoliosis_run / "report.html").resolve().as_uri()
+    assert requests and all(u == page_url or u.startswith("data:") for u in requests), set(requests) - {page_url}
     assert len(images) == len(FIGURES)
     assert all(ok and width > 300 for _, ok, width in images), images
     c = res["cobb_deg"]
