@@ -13,9 +13,9 @@ import numpy as np
 
 from .._version import __version__
 from ..case import Case, load_case
-from ..pipeline import Run, run_into
+from ..pipeline import Run, brace_file_bytes, designed_brace, run_into
 from ..report import progress, write_report
-from ..results import write_json, write_text
+from ..results import write_bytes, write_json, write_text
 from ..rundir import RunDirectory
 from .optimise import history_csv, main_pad, optimise, optimised_case_text
 from .problem import Point, Problem, fd_check
@@ -34,6 +34,31 @@ class DesignRun:
     out_dir: Path | None
 
 
+#: what design.json says of the brace files (``brace_mesh``)
+BRACE_MESH_NOTE = ("the inner surface of the brace shell as designed (its two halves, the pads pushed in), in the "
+                   "subject's frame at rest before the brace is put on (X to the subject's left, Y cranial, Z "
+                   "anterior), in millimetres; an open surface without thickness. The PLY file declares its units "
+                   "('comment units mm'), the STL file cannot: load.options.mesh reads it in millimetres "
+                   "(mesh_units = 'auto')")
+
+
+def write_brace_meshes(out: Path, scenario: str, runs: dict[str, Run]) -> dict[str, Any]:
+    """``out/brace.<run>.stl`` and ``.ply`` for each run of a contact brace: the shell as
+    designed (:func:`exutorso.pipeline.designed_brace`, the surface of the run folder's
+    ``brace_rest.ply``) in millimetres; returns the ``brace_mesh`` record of design.json. A
+    pad brace has no shell: no files, and the record says so."""
+    if scenario != "contact_brace":
+        return {"files": {}, "note": f"a {scenario} brace is pressure pads on the skin, not a shell: no brace mesh"}
+    files = {}
+    for name, run in runs.items():
+        mesh = designed_brace(run.model)
+        files[name] = []
+        for fmt in ("stl", "ply"):
+            write_bytes(out / f"brace.{name}.{fmt}", brace_file_bytes(mesh, fmt, "mm"))
+            files[name].append(f"brace.{name}.{fmt}")
+    return {"files": files, "units": "mm", "note": BRACE_MESH_NOTE}
+
+
 def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = False, check_fd: bool = False,
            max_iterations: int | None = None, log=None) -> DesignRun:
     """Optimise the brace of a case by adjoint gradients (:mod:`exutorso.design`).
@@ -48,8 +73,11 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
        the brace mesh, the skin force field, sensitivities and report);
     5. ``OUT/design.json`` (variables, measures before and after, constraints, counts of
        solves, the check), ``OUT/history.csv`` / ``history.json`` (every evaluation: design,
-       objective, constraints, gradient norm, status) and ``OUT/report.html`` (start and
-       optimised side by side).
+       objective, constraints, gradient norm, status), for a contact brace the shells as
+       designed, ``OUT/brace.start.stl`` / ``.ply`` and ``OUT/brace.optimised.stl`` / ``.ply``
+       (millimetres, :func:`write_brace_meshes`), and ``OUT/report.html``, the design report
+       (:mod:`exutorso.report.design`: the design's figures, the 3D view, the two runs side
+       by side).
 
     ``out_dir`` is written as a whole (:class:`exutorso.rundir.RunDirectory`)."""
     if out_dir is None:
@@ -123,9 +151,11 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
         }
         if fd is not None:
             summary["fd_check"] = fd
+        summary["brace_mesh"] = write_brace_meshes(stage, problem.scenario, {"start": r0, "optimised": r1})
         write_json(stage / "design.json", summary)
         write_json(stage / "history.json", res.history)
         write_text(stage / "history.csv", history_csv(res.history))
         if case.data["output"]["report"] and r0.out_dir is not None:
-            write_report([stage / "start", stage / "optimised"], out=stage / "report.html")
+            with progress.stage("the design report"):
+                write_report(stage, out=stage / "report.html")
     return DesignRun(result=res, start_run=r0, optimised_run=r1, summary=summary, out_dir=Path(out_dir))

@@ -34,6 +34,7 @@ class RunData:
     validation  : rows of validation.csv ({'param', 'step', 'max_rel_error', 'per_vertebra'}) or None
     case_toml   : text of case.resolved.toml or ""
     brace       : {'rest': trimesh, 'loaded': trimesh} from brace_rest.ply / brace_loaded.ply, or {}
+    title       : the label to show instead of the case and folder names ('' : those)
     """
 
     path: Path
@@ -47,6 +48,7 @@ class RunData:
     validation: list[dict[str, Any]] | None = None
     case_toml: str = ""
     brace: dict[str, Any] = field(default_factory=dict)
+    title: str = ""
 
     @property
     def name(self) -> str:
@@ -54,7 +56,9 @@ class RunData:
 
     @property
     def label(self) -> str:
-        """A short label: the case name, and the folder when it differs."""
+        """A short label: the case name, and the folder when it differs (or the ``title``)."""
+        if self.title:
+            return self.title
         folder = self.path.name
         m = re.fullmatch(r"\.(.+)\.partial-\d+", folder)  # a run still in its staging folder
         folder = m.group(1) if m else folder
