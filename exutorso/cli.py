@@ -389,8 +389,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="replace an existing result folder as a whole (default: refuse)")
     r.set_defaults(func=_run)
     rp = sub.add_parser("report", parents=[common, fb], help="rebuild the report of a run folder, or compare "
-                        "several, from their files (no solve)")
-    rp.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="run folders (written by exutorso run)")
+                        "several, or rebuild a design folder's report, from their files (no solve)")
+    rp.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="run folders (written by exutorso run), or "
+                    "one design folder (written by exutorso design: it holds design.json)")
     rp.add_argument("--out", type=Path, default=None, help="the HTML file to write, or an existing folder to "
                     "write it into (default: DIR/report.html for one folder, report_<a>_vs_<b>.html here for several)")
     rp.add_argument("--vtk", action="store_true", help="also write each folder's ParaView files (DIR/vtk/)")

@@ -178,7 +178,8 @@ def test_design_figures_have_no_overlapping_clipped_or_covering_text(which, desi
 def test_the_shell_map_shows_the_main_pad_pushing_in(design_dir):
     """The design figure colours the shell by its signed gap to the rest skin: the deepest
     point is the main pad, about its depth minus the liner gap inside the skin (the skin is
-    the coarse tissue mesh's, so within a few mm), and elsewhere the shell clears the skin."""
+    the coarse tissue mesh's, so within a few mm), and elsewhere the shell stands off the
+    skin by the liner gap."""
     from exutorso.geometry.skinmap import skin_coordinates
 
     run = read_run(design_dir / "optimised")
@@ -194,7 +195,9 @@ def test_the_shell_map_shows_the_main_pad_pushing_in(design_dir):
     level, angle = skin_coordinates(V[[np.argmin(gap)]], names, geo["com_rest"], skin_points=skin)
     assert abs(level[0] - pad["level"]) < 1.0
     assert abs(np.angle(np.exp(1j * (angle[0] - np.radians(pad["angle_deg"]))))) < np.radians(15)
-    assert np.median(gap) > 0.0
+    # elsewhere the shell stands off the skin by the liner gap (3 mm; measured median 3.3 mm:
+    # the coarse mesh's flat facets lie a little inside the smooth skin the brace is built on)
+    assert abs(np.median(gap) - 1e3 * o["liner_gap_m"]) < 1.0
 
 
 def test_the_history_figure_marks_a_failed_solve(design_dir):
@@ -284,3 +287,25 @@ def test_a_broken_or_incomplete_model_is_caught(design_dir, chromium, tmp_path):
             errors = list(page.errors)
         assert view["failed"] == 1 and view["ready"] == 1 and states == ["error", "ready"], (name, view, states)
         assert words in shown and any(words in e for e in errors), (name, shown, errors)
+
+
+def test_the_report_says_when_the_optimised_design_did_not_re_run(design_dir, tmp_path):
+    """An optimised case that reaches no equilibrium when re-run from rest (its folder has a
+    failed result.json and no geometry) is reported as such, with the start design's
+    figures and 3D view; the report does not fail on the missing loaded Cobb angle."""
+    d = tmp_path / "design"
+    shutil.copytree(design_dir, d, ignore=shutil.ignore_patterns("report.html", "figures"))
+    res = json.loads((d / "optimised" / "result.json").read_text())
+    res["solver"].update(converged=False, status="failed", diagnosis="no equilibrium at load factor 0.88")
+    res["cobb_deg"].pop("loaded"), res["cobb_deg"].pop("loaded_end_vertebrae")
+    (d / "optimised" / "result.json").write_text(json.dumps(res))
+    for f in ("geometry.npz", "features.npz", "skin_forces.npz", "contact_pairs.npz"):
+        (d / "optimised" / f).unlink()
+    assert main(["report", str(d), "-q"]) == 0
+    page = (d / "report.html").read_text()
+    assert "did not reach equilibrium" in page and "no equilibrium at load factor 0.88" in page
+    assert "no equilibrium in the brace" in page
+    assert len(re.findall(r'<script type="model/gltf-binary" class="exutorso-model"', page)) == 1
+    assert "No 3D model of optimised design" in page
+    for key in DESIGN_FIGURES:
+        assert (d / "figures" / f"{key}.png").is_file(), key
