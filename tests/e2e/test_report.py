@@ -146,12 +146,36 @@ def test_load_steps_and_their_residual_history_are_in_result_json(scoliosis_run)
 
 
 # ---------------------------------------------------------------- html
+def assert_self_contained(page: str) -> None:
+    """A report page loads nothing from outside itself: every src and href is a data: URL
+    or an anchor in the page, there is no stylesheet link or import, and its scripts are
+    inline: the 3D view's import map (modules as data: URLs), its inline module, and the
+    models as data blocks (glTF, base64)."""
+    import re
+
+    assert "http://" not in page and "https://" not in page
+    assert "<link" not in page and "@import" not in page
+    for attr, value in re.findall(r'\b(src|href)="([^"]*)"', page):
+        assert value.startswith("data:") or (attr == "href" and value.startswith("#")), (attr, value[:80])
+    scripts = re.findall(r"<script([^>]*)>", page)
+    for head in scripts:
+        kind = re.search(r'type="([^"]+)"', head)
+        assert kind and kind.group(1) in ("importmap", "module", "model/gltf-binary"), head
+        assert "src=" not in head, head
+    maps = re.findall(r'<script type="importmap">(.*?)</script>', page, flags=re.S)
+    assert len(maps) <= 1
+    for m in maps:
+        urls = json.loads(m)["imports"].values()
+        assert urls and all(u.startswith("data:text/javascript;base64,") for u in urls)
+
+
 def test_report_html_is_self_contained(scoliosis_run):
     page = (scoliosis_run / "report.html").read_text()
     res = json.loads((scoliosis_run / "result.json").read_text())
-    assert "http://" not in page and "https://" not in page and "<script" not in page
+    assert_self_contained(page)
     srcs = page.split('src="')[1:]
     assert len(srcs) == len(FIGURES) and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert page.count('class="exutorso-model"') == 1  # the run's 3D model
     c = res["cobb_deg"]
     assert f"Cobb angle {c['rest']:.1f} deg at rest, {c['loaded']:.1f} deg in the brace" in page
     for section in ("Mesh quality", "Solver convergence", "Brace pad totals", "Ranking", "Tolerances for a 5 mm",
@@ -180,9 +204,15 @@ def test_report_in_headless_chromium(scoliosis_run, chromium, tmp_path):
                                      " return r.width > 0 && r.height > 0 && r.top < window.innerHeight; })()")
         box = page.evaluate("(() => { const r = document.querySelector('#fig-spine img').getBoundingClientRect();"
                             " return [r.left + window.scrollX, r.top + window.scrollY, r.width, r.height]; })()")
+        page.wait_for("window.exutorsoView3d && window.exutorsoView3d.done")
+        view = page.evaluate("window.exutorsoView3d")
         shot = page.screenshot(tmp_path / "report.png")
-        errors = list(page.errors)
+        errors, requests = list(page.errors), list(page.requests)
     assert errors == []
+    assert view["ready"] == 1 and view["failed"] == 0, view
+    # nothing is fetched but the page itself and its own data: URLs (figures, modules, models)
+    page_url = (scoliosis_run / "report.html").resolve().as_uri()
+    assert requests and all(u == page_url or u.startswith("data:") for u in requests), set(requests) - {page_url}
     assert len(images) == len(FIGURES)
     assert all(ok and width > 300 for _, ok, width in images), images
     c = res["cobb_deg"]
@@ -600,3 +630,63 @@ def test_skin_pressure_map_of_a_contact_run(contact_run):
     assert _share_cmap(img[:, : int(0.8 * w)], "magma_r", 0.2, 0.8) > 0.005
     page = (contact_run / "report.html").read_text()
     assert "skin_pressure" in page and "patch_pressure_kPa" in page
+
+
+# ---------------------------------------------------------------- figure layout
+@pytest.fixture(scope="module")
+def layout_runs(scoliosis_run, contact_run, bone_pads_run, tmp_path_factory) -> dict[str, list]:
+    """The runs every figure is drawn for: a pad run (sensitivities, Fig. 4), a contact run
+    (the brace shell), a skeleton-only run, and two runs side by side under folder names as
+    long as a study's or a design's (the panel titles carry the run's label)."""
+    d = tmp_path_factory.mktemp("layout")
+    (d / "scoliosis_pads_mirrored_convex_left").symlink_to(scoliosis_run, target_is_directory=True)
+    (d / "scoliosis_contact_brace_optimised").symlink_to(contact_run, target_is_directory=True)
+    return {"pads": [read_run(scoliosis_run)], "contact": [read_run(contact_run)],
+            "skeleton": [read_run(bone_pads_run)],
+            "side by side": [read_run(d / "scoliosis_pads_mirrored_convex_left"),
+                             read_run(d / "scoliosis_contact_brace_optimised")]}
+
+
+@pytest.mark.parametrize("key", list(FIGURES))
+def test_no_figure_has_overlapping_clipped_or_covering_text(key, layout_runs):
+    """Every report figure, for one run and for two side by side: no two text artists
+    (titles, axis labels, tick labels of different axes, texts, legends, tables) overlap,
+    none reaches outside the figure, and no table of totals covers the drawn data."""
+    from exutorso.report.figures import layout_problems
+
+    drawn, problems = 0, {}
+    for name, runs in layout_runs.items():
+        fig = FIGURES[key][1](runs)
+        if fig is None:
+            continue
+        drawn += 1
+        problems[name] = layout_problems(fig)
+    assert drawn >= 2, key  # each figure is drawn for a single run and for the pair
+    assert all(not p for p in problems.values()), "\n".join(f"{key} figure, {name} runs: {p}"
+                                                             for name, ps in problems.items() for p in ps)
+
+
+def test_the_layout_check_sees_overlap_clipping_and_covered_data():
+    """The check itself can fail: a title wider than the figure, two titles that run into
+    each other, and a box of totals over the data are each reported; a clean figure is not."""
+    from matplotlib.figure import Figure
+
+    from exutorso.report.figures import layout_problems
+
+    fig = Figure(figsize=(4, 3), layout="constrained")
+    a, b = fig.subplots(1, 2)
+    a.plot([0, 1], [0, 1])
+    a.set_title("a title long enough to reach into the next panel")
+    b.set_title("and this one off the figure's right edge, beyond it")
+    a.text(0.5, 0.5, "totals", transform=a.transAxes, bbox=dict(facecolor="white"))
+    problems = layout_problems(fig)
+    assert any("overlaps" in p and "title" in p for p in problems), problems
+    assert any("reaches outside the figure" in p for p in problems), problems
+    assert any("'totals'" in p and "covers the data" in p for p in problems), problems
+    fig = Figure(figsize=(4, 3), layout="constrained")
+    ax = fig.subplots()
+    ax.plot([0, 1], [0, 1], label="line")
+    ax.set_title("short")
+    ax.set_xlabel("x [mm]")
+    ax.legend()
+    assert layout_problems(fig) == []
