@@ -136,7 +136,8 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
         why = ""
         try:
             m, eq = problem.solve(x, warm=state["last"] if state["warm_from_last"] else state["best"])
-            if not eq.converged and m.contact is not None:  # (one halving: a failed design costs 3 solves)
+            room = state["budget"] - (problem.n_solves - state["solves0"])
+            if not eq.converged and m.contact is not None and room >= 2:  # (one halving: 2 more solves)
                 m, eq, path_why = solve_by_halves(problem, x, state["last"] if state["warm_from_last"] else
                                                   state["best"], eq, m, max_halvings=1)
                 why = path_why
@@ -157,7 +158,22 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
             feasible = bool(np.all(c >= -1e-6))
             best = state["best"]
             bc, _ = problem.constraints(best.values)
-            if feasible and (not np.all(bc >= -1e-6) or vals[obj] < best.values[obj]):
+            improves = feasible and (not np.all(bc >= -1e-6) or vals[obj] < best.values[obj])
+            cold_why = ""
+            if improves and spec["put_on_check"] and m.contact is not None \
+                    and problem.n_solves - state["solves0"] < state["budget"]:
+                # a new best design must go on from rest, as exutorso run puts its case on
+                worn, cold_why = problem.puts_on(x)
+                if not worn:
+                    state["last"] = p  # (its re-fit is still a good warm start)
+                    last = cache.get("_last_good")
+                    out = {"f": state["worst_f"] + 1.0, "df": last["df"] if last else np.zeros(len(x)),
+                           "c": -np.ones(len(cnames)),
+                           "dc": last["dc"] if last else np.zeros((len(cnames), len(x))), "point": None}
+                    record(p, x, "rejected (no put-on from rest)", f, c, np.linalg.norm(df), cold_why)
+                    cache[key] = out
+                    return out
+            if improves:
                 state["best"] = p
             if feasible:
                 state["feasible"].append(p)

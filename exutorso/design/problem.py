@@ -192,6 +192,20 @@ class Problem:
             self.n_failed += 1
         return m, eq
 
+    def puts_on(self, x) -> tuple[bool, str]:
+        """Whether design ``x`` is put on from rest as ``exutorso run`` of its case puts it on
+        (a contact brace: the pads pushed in along the load path, no warm start; one counted
+        full solve), and why not. A design the optimiser reached by re-fitting the brace
+        already on can lack that path (measured on the shipped case at the default mesh: the
+        put-on stalls at a load factor of about 0.73)."""
+        m = self.model_at(x)
+        eq = self.engine.solve(m, replace(self.settings))
+        self.n_solves += 1
+        if not eq.converged:
+            self.n_failed += 1
+        return bool(eq.converged), ("" if eq.converged else
+                                    f"{eq.engine.get('reason', '')}: {eq.engine.get('message', '')}")
+
     # -------------------------------------------------------------- measures
     def values(self, m, eq) -> dict[str, float]:
         """Every measure at an equilibrium (no gradients)."""

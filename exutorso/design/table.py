@@ -41,6 +41,7 @@ DEFAULTS: dict[str, Any] = {
     "starts": 1,
     "seed": 0,
     "rerun_attempts": 3,
+    "put_on_check": True,
     "tolerance": 1e-4,
     "fd_rel_step": 1e-3,
     "variables": {},
@@ -130,6 +131,8 @@ def validate_table(table: dict[str, Any], scenario: str, where: str) -> dict[str
     if not _num(out["cobb_rho_per_deg"]) or out["cobb_rho_per_deg"] <= 0:
         raise DesignError(f"{where}: design.cobb_rho_per_deg = {out['cobb_rho_per_deg']!r} must be a number > 0")
     out["cobb_rho_per_deg"] = float(out["cobb_rho_per_deg"])
+    if not isinstance(out["put_on_check"], bool):
+        raise DesignError(f"{where}: design.put_on_check = {out['put_on_check']!r} must be true or false")
     if out["method"] not in ("SLSQP", "trust-constr"):
         raise DesignError(f"{where}: design.method = {out['method']!r}; valid: 'SLSQP', 'trust-constr'")
     for k, least in (("max_iterations", 1), ("max_solves", 1), ("starts", 1), ("seed", 0), ("rerun_attempts", 1)):

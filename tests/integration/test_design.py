@@ -428,3 +428,25 @@ def test_multi_start_shares_the_solve_budget():
     if res.best is not pt:
         assert np.all(P.constraints(res.best.values)[0] >= -1e-6)
         assert res.best.values["cobb"] == pytest.approx(min(h["cobb"] for h in feasible))
+
+
+def test_a_best_design_that_cannot_be_put_on_from_rest_is_not_the_result(monkeypatch):
+    """design.put_on_check: a design that would become the best is first put on from rest (as
+    exutorso run puts its case on); one that cannot is recorded as rejected, never the result."""
+    from exutorso.design.optimise import optimise
+
+    P, pt = _contact_point(0.0)
+    P.spec.update(max_solves=8)
+    calls = []
+
+    def never(x):
+        calls.append(np.array(x))
+        P.n_solves += 1
+        return False, "made to fail"
+
+    monkeypatch.setattr(P, "puts_on", never)
+    res = optimise(P, pt, max_iterations=3)
+    status = [h["status"] for h in res.history]
+    assert calls and "rejected (no put-on from rest)" in status
+    assert res.best is pt  # every candidate for the best failed its put-on from rest
+    assert all(h["why"] == "made to fail" for h in res.history if h["status"] == "rejected (no put-on from rest)")
