@@ -394,24 +394,10 @@ DESIGN_CAPTIONS = {
 
 
 def render_design_figures(d: DesignData, out_dir: str | Path, dpi: int = 110) -> dict[str, dict]:
-    """Render :data:`DESIGN_FIGURES` into ``out_dir`` as PNG and SVG (as :func:`.figures.render_all`)."""
-    import io
+    """Render :data:`DESIGN_FIGURES` into ``out_dir`` as PNG and SVG (:func:`.figures.render_figures`)."""
+    from .figures import render_figures
 
-    from ..results import _atomic_write
-
-    done = {}
-    for key, (title, fn) in DESIGN_FIGURES.items():
-        fig = fn(d)
-        if fig is None:
-            continue
-        paths = {}
-        for fmt in ("png", "svg"):
-            buf = io.BytesIO()
-            fig.savefig(buf, format=fmt, dpi=dpi, metadata={"Date": None} if fmt == "svg" else None)
-            paths[fmt] = Path(out_dir) / f"{key}.{fmt}"
-            _atomic_write(paths[fmt], buf.getvalue())
-        done[key] = {"title": title, **paths}
-    return done
+    return render_figures(DESIGN_FIGURES, d, out_dir, dpi)
 
 
 # ------------------------------------------------------------------ page

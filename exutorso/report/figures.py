@@ -763,17 +763,18 @@ FIGURES = {
 }
 
 
-def render_all(runs: list[RunData], out_dir: str | Path, dpi: int = 110) -> dict[str, dict]:
-    """Render every figure the runs have data for into ``out_dir`` as ``<key>.png`` and
-    ``<key>.svg``; ``{key: {'title', 'png', 'svg'}}`` in the order of :data:`FIGURES`
-    (figures without data are left out)."""
+def render_figures(figures: dict, data, out_dir: str | Path, dpi: int = 110) -> dict[str, dict]:
+    """Render each figure ``figures = {key: (title, fn)}`` of ``fn(data)`` into ``out_dir`` as
+    ``<key>.png`` and ``<key>.svg`` (written whole; the SVG without a date, so the same data
+    give the same file); ``{key: {'title', 'png', 'svg'}}`` in their order (a figure without
+    data, ``fn`` returning None, is left out)."""
     from ..results import _atomic_write
     import io
 
     out = Path(out_dir)
     done: dict[str, dict] = {}
-    for key, (title, fn) in FIGURES.items():
-        fig = fn(runs)
+    for key, (title, fn) in figures.items():
+        fig = fn(data)
         if fig is None:
             continue
         paths = {}
@@ -784,3 +785,8 @@ def render_all(runs: list[RunData], out_dir: str | Path, dpi: int = 110) -> dict
             _atomic_write(paths[fmt], buf.getvalue())
         done[key] = {"title": title, **paths}
     return done
+
+
+def render_all(runs: list[RunData], out_dir: str | Path, dpi: int = 110) -> dict[str, dict]:
+    """Render every figure the runs have data for (:data:`FIGURES`, :func:`render_figures`)."""
+    return render_figures(FIGURES, runs, out_dir, dpi)

@@ -157,10 +157,13 @@ CONTACT_VARS = {"main_offset": [-2.0, 2.0], "main_angle_deg": [-10.0, 50.0], "ma
                 "main_size_m[1]": [0.08, 0.22], "upper_level": [3.0, 6.0], "strap_tension_N": [10.0, 300.0]}
 
 
-def _contact_point(friction):
-    text = "{" + ", ".join(f"'{k}' = {v}" for k, v in CONTACT_VARS.items()) + "}"
+def _contact_point(friction, variables=CONTACT_VARS, extra=()):
+    from exutorso.design.problem import prepared_case
+
+    text = "{" + ", ".join(f"'{k}' = {v}" for k, v in variables.items()) + "}"
     case = et.load_case("cases/scoliosis.toml", overrides=CONTACT + [f"load.options.friction={friction}",
-                                                                     f"design.variables={text}"])
+                                                                     f"design.variables={text}", *extra])
+    case = prepared_case(case)  # (a design of the trim lines: the grid spanning their bounds)
     model = et.build(case)
     eq = et.solve(model)
     assert eq.converged
@@ -306,20 +309,9 @@ ORTHOTIST_VARS = {"main_relief_depth_m": [0.0, 0.05], "lower_relief_depth_m": [0
                   "strap_tensions_N[0]": [10.0, 300.0], "strap_tensions_N[2]": [10.0, 300.0]}
 
 
-def _orthotist_point(friction=0.0, variables=ORTHOTIST_VARS, extra=()):
-    from exutorso.design.problem import prepared_case
-
-    text = "{" + ", ".join(f"'{k}' = {v}" for k, v in variables.items()) + "}"
-    case = et.load_case("cases/scoliosis.toml", overrides=CONTACT + [
-        f"load.options.friction={friction}", "load.options.main_relief_depth_m=0.01",
-        "load.options.strap_tensions_N=[50.0, 65.0, 80.0]", f"design.variables={text}", *extra])
-    case = prepared_case(case)  # the grid spanning the trim lines' bounds
-    model = et.build(case)
-    eq = et.solve(model)
-    assert eq.converged
-    P = Problem(case, model, eq)
-    vals, grads = P.gradients(P.x0, model, eq, MEASURES)
-    return P, Point(P.x0, model, eq, vals, grads)
+def _orthotist_point(variables=ORTHOTIST_VARS):
+    return _contact_point(0.0, variables, ["load.options.main_relief_depth_m=0.01",
+                                           "load.options.strap_tensions_N=[50.0, 65.0, 80.0]"])
 
 
 def test_relief_trim_and_strap_gradients_match_fd_of_the_full_solve():
