@@ -345,6 +345,8 @@ def classify(reason: str, stab: dict[str, Any], material: dict[str, Any], n_inve
 
 #: ``solver.reason`` codes and what a modeller can do about each.
 CAUSES = {
+    "inadmissible_start": "the state a load step starts from is refused by the model (a warm start from another "
+                          "design's or parameter set's equilibrium): solve from rest instead",
     "limit_point": "the load is beyond what the model can carry: the tangent stiffness at the last "
                    "equilibrium is (nearly) singular or indefinite, a limit point or buckling of the torso "
                    "under this load. Lower the load, spread it over larger pads, or stiffen the tissue",

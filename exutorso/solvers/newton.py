@@ -160,7 +160,11 @@ class NewtonSolver:
                 h_ = 0.0
             return r, (e if np.isfinite(e) else np.inf), h_
 
-        r, e, h = residual(x)
+        try:
+            r, e, h = residual(x)
+        except Inadmissible as err:  # the state the step starts from (a warm start of another design)
+            fail_info["reason"] = "element_inversion" if err.inverted else "inadmissible_start"
+            return False, x, 0, np.inf, f"the step's start state is not admissible at load factor {t:.4g}: {err}"
         e_ref, e_prev = e, np.inf
         st["step_residuals"] = [e]
         eta = ETA_MAX
