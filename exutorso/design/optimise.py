@@ -163,7 +163,7 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
             if improves and spec["put_on_check"] and m.contact is not None \
                     and problem.n_solves - state["solves0"] < state["budget"]:
                 # a new best design must go on from rest, as exutorso run puts its case on
-                worn, cold_why = problem.puts_on(x)
+                worn, cold_why = problem.puts_on(x, vals["total_force"])
                 if not worn:
                     state["last"] = p  # (its re-fit is still a good warm start)
                     last = cache.get("_last_good")
@@ -273,12 +273,16 @@ def history_csv(history: list[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
-def optimised_case_text(problem: Problem, x, note: str) -> str:
+def optimised_case_text(problem: Problem, x, note: str, total_N: float | None = None) -> str:
     """The optimised case as TOML (``exutorso run`` re-runs it): the source case with the
-    optimised load options (a contact brace at its optimised strap tension, ``adjust =
-    "none"``) and the resolved ``[design]`` table (so the run reports the design measures)."""
+    optimised load options and the resolved ``[design]`` table (so the run reports the design
+    measures). A contact brace is put on at the design's total force ``total_N`` (at most
+    the budget), its straps fitted to it from their optimised tensions (``adjust =
+    "strap_tension"``): re-run from rest, its friction path differs from the optimiser's
+    re-fits, and at the optimised tensions the force would miss the budget (measured on the
+    Lenke 5 subject: 261.5 N)."""
     data = copy.deepcopy(problem.case.data)
-    data["load"]["options"] = problem.options(x)
+    data["load"]["options"] = problem.options(x, total_N if problem.scenario == "contact_brace" else None)
     data["design"] = copy.deepcopy(problem.spec)
     data["design"]["variables"] = {v.name: [v.lower, v.upper] for v in problem.variables}
     data["name"] = (data.get("name") or "case") + "_optimised"

@@ -124,20 +124,25 @@ class Problem:
     def upper(self) -> np.ndarray:
         return np.array([v.upper for v in self.variables])
 
-    def options(self, x) -> dict[str, Any]:
+    def options(self, x, total_N: float | None = None) -> dict[str, Any]:
+        """The load options of design ``x``; with ``total_N`` (a contact brace) the straps fitted
+        to that total force from the design's tensions (``adjust = "strap_tension"``), as the
+        designed case is run."""
         o = copy.deepcopy(self.options0)
         for v, val in zip(self.variables, x):
             set_option(o, v.name, val)
+        if total_N is not None:
+            o["adjust"], o["total_N"] = "strap_tension", float(total_N)
         return o
 
-    def case_at(self, x) -> Case:
+    def case_at(self, x, total_N: float | None = None) -> Case:
         data = copy.deepcopy(self.case.data)
-        data["load"]["options"] = self.options(x)
+        data["load"]["options"] = self.options(x, total_N)
         data["design"] = copy.deepcopy(self.spec)
         return Case(data=data, path=self.case.path)
 
-    def scenario_at(self, x):
-        return self.registry.create("load", self.scenario, self.options(x), f"{self.where} [load]",
+    def scenario_at(self, x, total_N: float | None = None):
+        return self.registry.create("load", self.scenario, self.options(x, total_N), f"{self.where} [load]",
                                     prefix="load.options.")
 
     def loads(self, x, scen=None):
@@ -148,10 +153,10 @@ class Problem:
         scen = self.scenario_at(x) if scen is None else scen
         return build_loads(with_load_values(scen, self.case.data["params"]), self.ctx)
 
-    def model_at(self, x):
-        scen = self.scenario_at(x)
+    def model_at(self, x, total_N: float | None = None):
+        scen = self.scenario_at(x, total_N)
         loads, contact = self.loads(x, scen)
-        return replace(self.model0, loads=loads, contact=contact, case=self.case_at(x), load_scenario=scen,
+        return replace(self.model0, loads=loads, contact=contact, case=self.case_at(x, total_N), load_scenario=scen,
                        load_context=self.ctx)
 
     # -------------------------------------------------------------- solves
@@ -192,14 +197,14 @@ class Problem:
             self.n_failed += 1
         return m, eq
 
-    def puts_on(self, x) -> tuple[bool, str]:
-        """Whether design ``x`` is put on from rest as ``exutorso run`` of its case puts it on
-        (a contact brace: the pads pushed in along the load path, no warm start; one counted
-        full solve), and why not. A design the optimiser reached by re-fitting the brace
-        already on can lack that path (measured on the shipped case at the default mesh: the
-        put-on stalls at a load factor of about 0.73)."""
-        m = self.model_at(x)
-        eq = self.engine.solve(m, replace(self.settings))
+    def puts_on(self, x, total_N: float) -> tuple[bool, str]:
+        """Whether design ``x`` is put on from rest as ``exutorso run`` of its designed case puts
+        it on (a contact brace: the pads pushed in along the load path and the straps fitted to
+        ``total_N``, no warm start; one counted full solve), and why not. A design the
+        optimiser reached by re-fitting the brace already on can lack that path (measured on
+        the shipped case at the default mesh: the put-on stalls at a load factor of about 0.73)."""
+        m = self.model_at(x, total_N)
+        eq = pipeline.solve(m, settings=replace(self.settings))
         self.n_solves += 1
         if not eq.converged:
             self.n_failed += 1

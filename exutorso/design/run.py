@@ -123,7 +123,8 @@ def run_design(case: Case, out_dir: str | Path | None = None, overwrite: bool = 
                     f"{start.values[obj]:.6g} -> {best.values[obj]:.6g} (in the optimiser's solve)"
                     + (f"; the optimiser's {k} better design(s) could not be put on from rest" if k else "")
                     + "; re-run with: exutorso run case.optimised.toml --out DIR")
-            write_text(stage / "case.optimised.toml", optimised_case_text(problem, best.x, note))
+            write_text(stage / "case.optimised.toml",
+                       optimised_case_text(problem, best.x, note, best.values["total_force"]))
             case1 = load_case(stage / "case.optimised.toml")
             if (stage / "optimised").exists():
                 shutil.rmtree(stage / "optimised")

@@ -431,8 +431,8 @@ def test_a_best_design_that_cannot_be_put_on_from_rest_is_not_the_result(monkeyp
     P.spec.update(max_solves=8)
     calls = []
 
-    def never(x):
-        calls.append(np.array(x))
+    def never(x, total_N):
+        calls.append((np.array(x), total_N))
         P.n_solves += 1
         return False, "made to fail"
 
