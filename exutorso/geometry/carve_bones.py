@@ -18,7 +18,10 @@ field (Newton steps, no remeshing): first to keep the volume within
 :data:`VOLUME_TOLERANCE`, then further out until it leaves at most :data:`COVER_TARGET` of
 the bone's grid volume outside, as long as it encloses at most :data:`VOLUME_EXCESS` more
 than the bone and moves at most :data:`MAX_LEVEL_SHIFT_M`. The grid and the smoothing do
-not depend on the mesh sizes: a refinement family meshes one geometry.
+not depend on the mesh sizes: a refinement family meshes one geometry. A rib's size is at
+most its thickness (:data:`RIB_SIZE_OF_THICKNESS`), and a surface that still collapses
+(encloses less than :data:`MIN_VOLUME_RATIO` of its bone) is refused and made finer, so that
+no bone reaches the volume mesher as a flat sheet.
 """
 
 from __future__ import annotations
@@ -40,9 +43,21 @@ SMOOTH_SIGMA = {"sternum": 2.0, "default": 1.0}
 step keeps the box-shaped processes of the synthetic vertebrae and the ribs' 5 x 10 mm
 section (two left 8.9 % of the vertebrae outside their surfaces); the sternum with its
 costal cartilages keeps two: at one, the remeshed surface crossed itself at every try."""
-REMESH_TRIES = ((10, 1.0), (5, 1.0), (20, 1.0), (10, 0.9), (10, 0.8))
+REMESH_TRIES = ((10, 1.0), (5, 1.0), (20, 1.0), (15, 1.0), (8, 1.0), (30, 1.0), (10, 0.9), (10, 0.8))
 """The isotropic remeshing of a bone's contour (:func:`_remesh`): (rounds, fraction of the
-size), tried in turn until the surface does not cross itself (the first one nearly always)."""
+size), tried in turn until the surface does not cross itself (the first one nearly always).
+Every count of rounds at the asked size comes before a smaller size: a surface made finer
+than asked breaks the refinement family (the sternum at 1.1 times the coarse sizes did)."""
+RIB_SIZE_OF_THICKNESS = 1.0
+"""A rib's surface size is at most this times the rib's thickness (twice the depth of its
+smoothed signed distance, 4.4-4.8 mm on the synthetic 5 x 10 mm ribs: about half their
+height): a surface with edges longer than the section is thick collapses onto a sheet."""
+MIN_VOLUME_RATIO = 0.5
+"""A bone surface that encloses less than this share of its bone's volume has collapsed (a
+part thinner than its size): it is refused and remeshed at :data:`COLLAPSE_SHRINK` times the
+size, :data:`COLLAPSE_TRIES` times at most, then a :class:`CarveError` names the bone."""
+COLLAPSE_SHRINK = 0.7
+COLLAPSE_TRIES = 4
 VOLUME_TOLERANCE = 0.01
 """A bone's remeshed surface may enclose this much less or more than its volume (relative)
 before it is contoured again further out or in."""
@@ -290,15 +305,37 @@ def _onto_level(field, lo: np.ndarray, p: float, level: float, X: np.ndarray) ->
 
 def _one_bone(subject, i: int, sizes: MeshSizes, gap: float, near: list[int]) -> BoneSurface:
     """The surface of bone ``i`` (module docstring, step 1): the contour at the level that keeps
-    the bone's volume, remeshed once at the bone's size; its vertices then moved onto other
-    levels (:func:`_onto_level`) in search of the volume, and of the cover."""
+    the bone's volume, remeshed once at the bone's size (a rib's at most
+    :data:`RIB_SIZE_OF_THICKNESS` times its thickness); its vertices then moved onto other
+    levels (:func:`_onto_level`) in search of the volume, and of the cover. A surface that
+    encloses less than :data:`MIN_VOLUME_RATIO` of the bone's volume is made again finer."""
     t0 = time.perf_counter()
     b = subject.bones[i]
     h = sizes.of_kind(b.kind)
-    what = f"bone {b.name!r} (surface at {h * 1e3:.2f} mm)"
     _stage(f"bone {b.name!r} (signed distance)")
     field, lo, p, target, level, region = _implicit(i, subject, gap, near)
+    if b.kind == "rib":
+        h = min(h, RIB_SIZE_OF_THICKNESS * 2.0 * max(level - float(field[0].min()), p))
+    passes = 0
+    for attempt in range(COLLAPSE_TRIES + 1):
+        X, T, hs, best, n = _surface_at(b.name, field, lo, p, target, level, region, h)
+        passes += n
+        if best["volume"] >= MIN_VOLUME_RATIO * target:
+            break
+        if attempt == COLLAPSE_TRIES:
+            raise CarveError(f"bone {b.name!r}: its surface at {hs:.2f} mm encloses {best['volume'] / target:.2f} "
+                             f"of the bone's volume (at least {MIN_VOLUME_RATIO} needed) after {COLLAPSE_TRIES} finer "
+                             "tries; give this bone kind a smaller size (tissue.mesh_sizes)")
+        h = COLLAPSE_SHRINK * hs * 1e-3
+    return BoneSurface(i, b.name, b.kind, X, T, best["volume"] / target,
+                       time.perf_counter() - t0, passes, hs * 1e-3, best["cover"])
+
+
+def _surface_at(name, field, lo, p, target, level, region, h):
+    """One try of :func:`_one_bone` at size ``h`` [m]: ``(X [m], T, size used [mm], the chosen
+    level's record, levels tried)``."""
     n_region = max(int(region.sum()), 1)
+    what = f"bone {name!r} (surface at {h * 1e3:.2f} mm)"
     _stage(what)
     V, F = _contour(field, lo, p, level)
     P0, T, hs = _remesh_clean(V * 1e3, F, h * 1e3, what)
@@ -354,8 +391,7 @@ def _one_bone(subject, i: int, sizes: MeshSizes, gap: float, near: list[int]) ->
         m = trimesh.Trimesh(X, T, process=False)
         best.update(volume=float(m.volume), cover=float((region & ~grid_occupancy([m], lo, region.shape, p)).sum())
                     / n_region)
-    return BoneSurface(i, b.name, b.kind, X, T, best["volume"] / target,
-                       time.perf_counter() - t0, len(tried), hs * 1e-3, best["cover"])
+    return X, T, hs, best, len(tried)
 
 
 def bone_surfaces(subject, sizes: MeshSizes, *, gap: float = GAP_M, workers: int = 1) -> list[BoneSurface]:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-MESHER_VERSION = "5"
+MESHER_VERSION = "6"
 """Version of the carved mesher's pipeline; part of the cache key (bump on any change of its output)."""
 GAP_M = 0.002
 """Least clearance between two bone surfaces [m] after rebuilding (the synthetic L4/L5 and
@@ -63,11 +63,13 @@ class MeshSizes:
 _LENGTHS = ("global_m", "skin_m", "band_skin_m", "rib_m", "vertebra_m", "sternum_m", "pelvis_m")
 
 #: Named size tiers (``tissue.size``). ``default``: the shipped cases; ``coarse``: tests and
-#: quick looks (the vertebrae, sternum and pelvis carved, the ribs at 8 mm only partly);
+#: quick looks (the vertebrae, sternum and pelvis coarser than the default; the ribs at 4 mm
+#: as there: a rib is meshed at most at its thickness, about 4.5 mm, so that 4 mm keeps the
+#: coarse tier scaled by up to 1.1 a refinement family; at 8 mm the ribs collapsed);
 #: ``fine``: every surface size about 0.7 times the default's.
 SIZE_TIERS: dict[str, MeshSizes] = {
     "default": MeshSizes(),
-    "coarse": MeshSizes(global_m=0.03, skin_m=0.025, band_skin_m=0.02, rib_m=0.008, vertebra_m=0.006,
+    "coarse": MeshSizes(global_m=0.03, skin_m=0.025, band_skin_m=0.02, rib_m=0.004, vertebra_m=0.006,
                         sternum_m=0.005, pelvis_m=0.01, grading=0.5),
     "fine": MeshSizes(global_m=0.02, skin_m=0.012, band_skin_m=0.008, rib_m=0.0025, vertebra_m=0.003,
                       sternum_m=0.0025, pelvis_m=0.004),

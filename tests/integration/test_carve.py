@@ -294,3 +294,28 @@ def test_bone_surfaces_follow_their_sizes():
             counts[s.name, sc] = len(s.faces)
     for name in ("T1", "T2", "rib_L1"):
         assert counts[name, 0.8] / counts[name, 1.0] == pytest.approx(0.8 ** -2, rel=0.15), name
+
+
+def test_a_rib_is_meshed_no_coarser_than_its_thickness():
+    """A rib asked at a size above its thickness (the small rib: 6 mm across) is meshed at its
+    thickness at most, and keeps its volume (at 15 mm its surface would be a sheet)."""
+    _, subject = _subject()
+    sizes = dataclasses.replace(SIZES, rib_m=0.015)
+    (rib,) = [s for s in carve.bone_surfaces(subject, sizes) if s.kind == "rib"]
+    assert 0.004 <= rib.size_m <= 0.0061
+    assert rib.volume_ratio == pytest.approx(1.0, abs=0.1)
+
+
+def test_a_collapsed_bone_surface_is_made_finer(monkeypatch):
+    """Without the rib's cap, its surface at 15 mm encloses less than half the rib: it is
+    refused and made again finer until it holds the volume (or a CarveError names the bone)."""
+    from exutorso.geometry import carve_bones
+
+    _, subject = _subject()
+    monkeypatch.setattr(carve_bones, "RIB_SIZE_OF_THICKNESS", 100.0)
+    sizes = dataclasses.replace(SIZES, rib_m=0.015)
+    rib = carve_bones._one_bone(subject, 2, sizes, carve.GAP_M, [])
+    assert rib.size_m < 0.015 and rib.volume_ratio >= carve_bones.MIN_VOLUME_RATIO
+    monkeypatch.setattr(carve_bones, "COLLAPSE_TRIES", 0)
+    with pytest.raises(carve.CarveError, match="bone 'rib_L1': its surface at .* encloses"):
+        carve_bones._one_bone(subject, 2, sizes, carve.GAP_M, [])
