@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-MESHER_VERSION = "6"
+MESHER_VERSION = "7"
 """Version of the carved mesher's pipeline; part of the cache key (bump on any change of its output)."""
 GAP_M = 0.002
 """Least clearance between two bone surfaces [m] after rebuilding (the synthetic L4/L5 and

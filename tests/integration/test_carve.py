@@ -319,3 +319,21 @@ def test_a_collapsed_bone_surface_is_made_finer(monkeypatch):
     monkeypatch.setattr(carve_bones, "COLLAPSE_TRIES", 0)
     with pytest.raises(carve.CarveError, match="bone 'rib_L1': its surface at .* encloses"):
         carve_bones._one_bone(subject, 2, sizes, carve.GAP_M, [])
+
+
+def test_interior_slivers_are_smoothed_away():
+    """A free node pushed near the boundary of its star (an octahedron around it) makes
+    slivers; :func:`_smooth_slivers` moves it back and the boundary nodes stay."""
+    from exutorso.geometry import carve_volume
+    from exutorso.geometry.tet_geometry import _dihedral_angles, _orient_tets
+
+    ring = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], dtype=float)
+    nodes = np.vstack([ring, [[0, 0, 1], [0, 0, -1], [0.02, 0.01, 0.93]]])
+    tets = np.array([[i, (i + 1) % 4, pole, 6] for pole in (4, 5) for i in range(4)])
+    _orient_tets(nodes, tets)
+    owner = np.array([-2] * 6 + [-1])
+    assert _dihedral_angles(nodes, tets).min() < carve_volume.MIN_DIHEDRAL_DEG
+    moved, n = carve_volume._smooth_slivers(nodes, tets, owner)
+    assert n >= 1
+    assert np.array_equal(moved[:6], nodes[:6])
+    assert _dihedral_angles(moved, tets).min() >= carve_volume.MIN_DIHEDRAL_DEG
