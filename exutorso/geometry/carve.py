@@ -6,12 +6,15 @@ Pipeline (:func:`carved_mesh`), a module for each part:
     1. **Bone surfaces** (:mod:`~exutorso.geometry.carve_bones`, :func:`bone_surfaces`): one
        clean closed surface per bone, clear of every other bone by :data:`GAP_M`, contoured
        from its signed distance on a fixed grid and remeshed to the bone's size (isotropic
-       remeshing, gpytoolbox), then moved onto the level that keeps its volume and covers it.
+       remeshing, gpytoolbox; a rib's at most its thickness, a collapsed surface made again
+       finer), then moved onto the level that keeps its volume and covers it.
     2. **Skin** (:mod:`~exutorso.geometry.carve_volume`, :func:`skin_surface`): remeshed by
        Netgen's surface mesher, finer in a band of vertebral levels.
     3. **Volume** (:func:`volume_mesh`): Netgen's volume mesher fills the region between the
-       skin and the bone surfaces with the surface triangles as they are.
-    4. **Boundary slivers**: a flat tet on one boundary is peeled off.
+       skin and the bone surfaces with the surface triangles as they are, its size
+       restricted across narrow gaps between two boundaries.
+    4. **Slivers**: a flat tet on one boundary is peeled off; the free nodes of any other
+       are moved to raise its smallest dihedral angle.
     5. **TetMesh**: the nodes of each bone's surface move with that bone.
 
 The size field, the gap between bones and the pipeline's version are
