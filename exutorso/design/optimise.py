@@ -125,22 +125,31 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
         if log:
             log(row)
 
+    def used() -> int:  # full solves of the optimiser so far
+        return problem.n_solves - state["solves0"]
+
+    def rejected(x) -> dict[str, Any]:
+        # not used: above every objective seen, every constraint violated, so the line search
+        # steps back; the gradients of the last good point keep SLSQP's model defined
+        last = cache.get("_last_good")
+        return {"f": state["worst_f"] + 1.0, "df": last["df"] if last else np.zeros(len(x)),
+                "c": -np.ones(len(cnames)), "dc": last["dc"] if last else np.zeros((len(cnames), len(x))),
+                "point": None}
+
     def evaluate(u):
         key = tuple(np.round(np.asarray(u, float), 14))
         if key in cache:
             return cache[key]
-        if problem.n_solves - state["solves0"] >= state["budget"]:
+        if used() >= state["budget"]:
             raise _SolveBudget
         x = lo + np.clip(u, 0, 1) * span
         t0 = time.perf_counter()
         why = ""
+        warm = state["last"] if state["warm_from_last"] else state["best"]
         try:
-            m, eq = problem.solve(x, warm=state["last"] if state["warm_from_last"] else state["best"])
-            room = state["budget"] - (problem.n_solves - state["solves0"])
-            if not eq.converged and m.contact is not None and room >= 2:  # (one halving: 2 more solves)
-                m, eq, path_why = solve_by_halves(problem, x, state["last"] if state["warm_from_last"] else
-                                                  state["best"], eq, m, max_halvings=1)
-                why = path_why
+            m, eq = problem.solve(x, warm=warm)
+            if not eq.converged and m.contact is not None and state["budget"] - used() >= 2:  # (one halving: 2 more)
+                m, eq, why = solve_by_halves(problem, x, warm, eq, m, max_halvings=1)
             ok = eq.converged
             if not ok:
                 why = f"{eq.engine.get('reason', '')}: {eq.engine.get('message', '')}" + (f"; {why}" if why else "")
@@ -159,19 +168,12 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
             best = state["best"]
             bc, _ = problem.constraints(best.values)
             improves = feasible and (not np.all(bc >= -1e-6) or vals[obj] < best.values[obj])
-            cold_why = ""
-            if improves and spec["put_on_check"] and m.contact is not None \
-                    and problem.n_solves - state["solves0"] < state["budget"]:
+            if improves and spec["put_on_check"] and m.contact is not None and used() < state["budget"]:
                 # a new best design must go on from rest, as exutorso run puts its case on
                 worn, cold_why = problem.puts_on(x, vals["total_force"])
-                if not worn:
-                    state["last"] = p  # (its re-fit is still a good warm start)
-                    last = cache.get("_last_good")
-                    out = {"f": state["worst_f"] + 1.0, "df": last["df"] if last else np.zeros(len(x)),
-                           "c": -np.ones(len(cnames)),
-                           "dc": last["dc"] if last else np.zeros((len(cnames), len(x))), "point": None}
+                if not worn:  # (state["last"] stays p: its re-fit is still a good warm start)
                     record(p, x, "rejected (no put-on from rest)", f, c, np.linalg.norm(df), cold_why)
-                    cache[key] = out
+                    cache[key] = out = rejected(x)
                     return out
             if improves:
                 state["best"] = p
@@ -179,12 +181,7 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
                 state["feasible"].append(p)
             record(p, x, "converged", f, c, np.linalg.norm(df), why)
         else:
-            # not used: above every objective seen, every constraint violated, so the line search
-            # steps back; the gradients of the last good point keep SLSQP's model defined
-            last = cache.get("_last_good")
-            out = {"f": state["worst_f"] + 1.0, "df": last["df"] if last else np.zeros(len(x)),
-                   "c": -np.ones(len(cnames)), "dc": last["dc"] if last else np.zeros((len(cnames), len(x))),
-                   "point": None}
+            out = rejected(x)
             record(None, x, "rejected (solve failed)", None, None, None, why)
         cache[key] = out
         if out["point"] is not None:
@@ -219,12 +216,12 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
     records: list[dict[str, Any]] = []
     messages, success = [], False
     for k, u_begin in enumerate(starts):
-        used = problem.n_solves - state["solves0"]
-        left = spec["max_solves"] - used
+        n_used = used()
+        left = spec["max_solves"] - n_used
         if left <= 0:
             records.append({"start": k, "u": u_begin.tolist(), "message": "not run: no solves left", "solves": 0})
             continue
-        state.update(start=k, budget=used + (left if k == len(starts) - 1 else max(1, left // (len(starts) - k))))
+        state.update(start=k, budget=n_used + (left if k == len(starts) - 1 else max(1, left // (len(starts) - k))))
         # a new start is solved from the best design so far; within a start, from the last one
         state["warm_from_last"] = k == 0
         n_before, best_before = problem.n_solves, state["best"]
@@ -238,7 +235,7 @@ def optimise(problem: Problem, start: Point, max_iterations: int | None = None, 
             res = run_from(u_begin)
             msg, ok = str(res.message), bool(res.success)
         except _SolveBudget:
-            msg, ok = f"solve budget of this start used ({state['budget'] - used} of design.max_solves = " \
+            msg, ok = f"solve budget of this start used ({state['budget'] - n_used} of design.max_solves = " \
                       f"{spec['max_solves']})", False
         except RuntimeError as exc:
             msg, ok = f"start skipped: {exc}", False

@@ -231,7 +231,7 @@ class Problem:
         der = derived(vals, self.ref, self.spec)
         vals["score"], vals["sagittal"] = der["score"], der["sagittal"]
         if self.scenario == "contact_brace":
-            vals.update(shell_slopes(m.case.data["load"]["options"]))
+            vals.update(shell_slopes(m.loads.info["pads"]))
         if not gradients:
             return vals, None
         dq: dict[str, np.ndarray] = {}
@@ -305,39 +305,31 @@ class Problem:
         nv = len(self.variables)
         dg = np.zeros((len(free), nv))
         dm_explicit = {k: np.zeros(nv) for k in names}
+        slopes = self.scenario == "contact_brace"  # the shell's slopes: of the design alone, no state
+        d_slopes = {k: np.zeros(nv) for k in SLOPES} if slopes else {}
         for j, v in enumerate(self.variables):
             h = 0.1 * self.spec["fd_rel_step"] * v.span
             steps = _fd_steps(x[j], h, v)  # central, or one-sided at a bound (a relief of depth 0)
-            parts = []
+            parts, shells = [], []
             for sgn in steps:
                 xs = np.array(x, float)
                 xs[j] += sgn * h
-                parts.append(self.residual_load_part(m, asm, q, self.loads(xs)))
+                built = self.loads(xs)
+                parts.append(self.residual_load_part(m, asm, q, built))
+                if slopes:
+                    shells.append(shell_slopes(built[0].info["pads"]))
             dh = (steps[0] - steps[1]) * h
             dg[:, j] = (parts[0][0] - parts[1][0])[free] / dh
             for k in ("total_force", "pressure_ks", "patch_pressure_ks"):
                 if k in dm_explicit:
                     dm_explicit[k][j] = (parts[0][1][k] - parts[1][1][k]) / dh
+            for k in d_slopes:
+                d_slopes[k][j] = (shells[0][k] - shells[1][k]) / dh
         if C is not None:
             C.set_history(eq.engine["contact_history"])  # as the engine left it (the next solve starts there)
         grads = {k: dm_explicit[k] - lam[:, i] @ dg for i, k in enumerate(names)}
-        if self.scenario == "contact_brace":  # the shell's slopes: of the design alone, no state
-            grads.update(self._slope_gradients(x))
+        grads.update(d_slopes)
         return vals, grads
-
-    def _slope_gradients(self, x) -> dict[str, np.ndarray]:
-        out = {k: np.zeros(len(self.variables)) for k in SLOPES}
-        for j, v in enumerate(self.variables):
-            h = 0.1 * self.spec["fd_rel_step"] * v.span
-            steps = _fd_steps(x[j], h, v)
-            vs = []
-            for sgn in steps:
-                xs = np.array(x, float)
-                xs[j] += sgn * h
-                vs.append(shell_slopes(self.options(xs)))
-            for k in SLOPES:
-                out[k][j] = (vs[0][k] - vs[1][k]) / ((steps[0] - steps[1]) * h)
-        return out
 
     # -------------------------------------------------------------- objective, constraints
     def constraint_names(self) -> list[str]:
@@ -375,18 +367,17 @@ class Problem:
 SLOPES = tuple(f"slope_{k}{r}" for k in ("main", "upper", "lower") for r in ("", "_relief"))
 
 
-def shell_slopes(o: dict[str, Any]) -> dict[str, float]:
-    """The steepest incline of each pad and relief of a contact brace's shell (its ``cos^2``
-    profile of depth ``d`` over the size ``a x b`` slopes by ``pi d / min(a, b)`` at most; here
-    the smooth bound ``pi d (a^-8 + b^-8)^(1/8)``, 1 = 45 deg), for the manufacturable-shell
-    constraints (docs/theory.md, "Brace design")."""
-    out = {}
-    for k in ("main", "upper", "lower"):
-        a, b = o[f"{k}_size_m"]
-        inv = (a ** -8.0 + b ** -8.0) ** 0.125
-        relief = o[f"{k}_relief_depth_m"] or (o["relief_depth_m"] if o["reliefs"] else 0.0)
-        out[f"slope_{k}"] = float(np.pi * o[f"{k}_depth_m"] * inv)
-        out[f"slope_{k}_relief"] = float(np.pi * relief * inv / 1.2)  # a relief is 1.2 times its pad
+def shell_slopes(pads: list[dict[str, Any]]) -> dict[str, float]:
+    """The steepest incline of each pad and relief of a contact brace's shell, from the pads
+    its load plugin placed (``loads.info["pads"]``; a relief is a pad of negative depth named
+    ``<pad>_relief``, and a missing one has no slope): the ``cos^2`` profile of depth ``d`` over
+    the size ``a x b`` slopes by ``pi |d| / min(a, b)`` at most; here the smooth bound ``pi |d|
+    (a^-8 + b^-8)^(1/8)``, 1 = 45 deg, for the manufacturable-shell constraints
+    (docs/theory.md, "Brace design")."""
+    out = dict.fromkeys(SLOPES, 0.0)
+    for p in pads:
+        a, b = p["size_m"]
+        out[f"slope_{p['pad']}"] = float(np.pi * abs(p["depth_m"]) * (a ** -8.0 + b ** -8.0) ** 0.125)
     return out
 
 
@@ -429,12 +420,17 @@ def trim_grid_levels(chosen: list[str], spec: dict[str, Any], options: dict[str,
     return [float(min(b0[0], t0)), float(max(b1[1], t1))]
 
 
+def _spans(have: list[float], need: list[float]) -> bool:
+    """Whether grid levels ``have`` (``[]``: none) span the levels ``need``."""
+    return bool(have) and have[0] <= need[0] and have[1] >= need[1]
+
+
 def _check_trims(chosen: list[str], spec: dict[str, Any], options: dict[str, Any], where: str) -> None:
     need = trim_grid_levels(chosen, spec, options)
     if need is None:
         return
     have = options["grid_levels"]
-    if not (have and have[0] <= need[0] and have[1] >= need[1]):
+    if not _spans(have, need):
         raise DesignError(f"{where}: a design of the trim lines needs one grid for all its designs: "
                           f"load.options.grid_levels = {need} (the span of the trim lines' bounds; "
                           f"given: {list(have)}); exutorso design sets it itself")
@@ -450,7 +446,7 @@ def prepared_case(case: Case) -> Case:
     o = case.data["load"]["options"]
     chosen = list(spec["variables"]) or DEFAULT_VARIABLES["contact_brace"]
     need = trim_grid_levels(chosen, spec, o)
-    if need is None or (o["grid_levels"] and o["grid_levels"][0] <= need[0] and o["grid_levels"][1] >= need[1]):
+    if need is None or _spans(o["grid_levels"], need):
         return case
     data = copy.deepcopy(case.data)
     data["load"]["options"]["grid_levels"] = need

@@ -261,6 +261,8 @@ class BraceShape:
     strap_points: (m, 2, 3) each strap's attachment on the left and right half [m]
     y_range     : (Y_bottom, Y_top) of the trim lines [m]
     info        : JSON-able design record (levels, angles in degrees, sizes, depths)
+    grid_range  : (Y_bottom, Y_top) of the levels the grid spans (``grid_levels``; None: the
+                  trim lines), see :attr:`span`
     """
 
     halves: list[RadialSurface]
@@ -270,6 +272,13 @@ class BraceShape:
     y_range: tuple[float, float]
     info: dict[str, Any] = field(default_factory=dict)
     thickness: float = 0.004
+    grid_range: tuple[float, float] | None = None
+
+    @property
+    def span(self) -> tuple[float, float]:
+        """``(Y_bottom, Y_top)`` of the grid's levels: the trim lines, or the wider grid levels of
+        a design that moves them (its contact pairs and reference points do not move then)."""
+        return self.grid_range or self.y_range
 
     def trimesh(self, s: float = 1.0, poses=None):
         """The shell's inner surface as one ``trimesh.Trimesh`` (both halves), optionally
@@ -474,7 +483,8 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
             "opening_angle_deg": opening_angle_deg, "strap_levels": list(strap_levels), "pads": info_pads,
             "grid": {"dy_m": grid.dy, "n_y": grid.ny, "n_phi": grid.nphi}}
     return BraceShape(halves=halves, half_ranges=ranges, hinge_points=hinge, strap_points=np.array(straps),
-                      y_range=(y_bot, y_top), info=info, thickness=thickness)
+                      y_range=(y_bot, y_top), info=info, thickness=thickness,
+                      grid_range=(fr.y_bot, fr.y_top) if grid_levels else None)
 
 
 #: the ``mesh_units`` a brace file may be read in: ``"auto"`` takes the units the file declares
@@ -514,10 +524,11 @@ def declared_units(path: str | Path) -> str | None:
 
 def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str], com: np.ndarray,
                       trim_levels: tuple[float, float], grid_dy: float = 0.01, grid_nphi: int = 120,
-                      flare_m: float = 0.02) -> np.ndarray:
+                      flare_m: float = 0.02, grid_levels: tuple[float, float] | None = None) -> np.ndarray:
     """Inner-surface samples ``(ny, nphi)`` of a brace shell read from an STL/OBJ/PLY file,
     on the grid :func:`design_brace` uses for this skin (rays from the trunk axis; the
-    nearest hit outside the skin is the inner surface). Where a ray misses the shell
+    nearest hit outside the skin is the inner surface; the grid over ``grid_levels``, default
+    the trim lines, as :func:`design_brace` takes it). Where a ray misses the shell
     (the opening, beyond the rims) the surface is flared away from the skin."""
     import trimesh
 
@@ -555,8 +566,9 @@ def read_brace_radius(path: str | Path, units: str, skin, bone_names: list[str],
                          f"e.g. triangles {i} and {j} near [{at[0]:.1f}, {at[1]:.1f}, {at[2]:.1f}] mm); a brace shell "
                          "must be a surface without self-intersections (an open shell is fine): repair it and read "
                          "it again")
-    fr = _frame(skin, bone_names, com, trim_levels, grid_dy, grid_nphi)
-    grid, Rs, YY, y_top, y_bot = fr.grid, fr.Rs, fr.YY, fr.y_top, fr.y_bot
+    fr = _frame(skin, bone_names, com, grid_levels or trim_levels, grid_dy, grid_nphi)
+    grid, Rs, YY = fr.grid, fr.Rs, fr.YY
+    y_top, y_bot = level_height(trim_levels[0], fr.heights), level_height(trim_levels[1], fr.heights)
     origins, directions = _radial_rays(fr.axis, grid)
     R = ray_radius(mesh, origins, directions)
     R = _grazing_hits(mesh, origins, directions, R).reshape(YY.shape)

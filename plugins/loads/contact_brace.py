@@ -47,7 +47,7 @@ from exutorso.mechanics.brace import BRACE_UNITS, Pad, design_brace, read_brace_
 from exutorso.mechanics.contact import FRICTION_LAWS, BraceContact, PointLink
 from exutorso.geometry.features import cobb_angle
 from exutorso.mechanics.loads import LoadContext, Loads
-from exutorso.geometry.skinmap import level_height, skin_coordinates, vertebra_heights
+from exutorso.geometry.skinmap import skin_coordinates
 from exutorso.geometry.subject import VERTEBRAE
 
 log = logging.getLogger(__name__)
@@ -236,15 +236,12 @@ class ContactBrace(Configurable):
         if o["mesh"]:
             inner = read_brace_radius(context.base_dir / o["mesh"], o["mesh_units"], context.skin_surface,
                                       context.bone_names, context.com, tuple(o["trim_levels"]), o["grid_dy_m"],
-                                      o["grid_nphi"])
+                                      o["grid_nphi"], grid_levels=self._grid_levels())
             pads = [p for p in pads if False]  # a brace read from a file carries its own pads
         shape = design_brace(context.skin_surface, context.bone_names, context.com, pads, inner_radius=inner, **kw)
         sk = context.skin
         y = sk.points[:, 1]
-        lo, hi = shape.y_range
-        if o["grid_levels"]:  # the pairs of the grid's span, whatever the trim lines
-            heights = vertebra_heights(context.bone_names, context.com)
-            hi, lo = (level_height(v, heights) for v in o["grid_levels"])
+        lo, hi = shape.span  # (with grid levels: the pairs of the grid's span, whatever the trim lines)
         near = np.flatnonzero((y > lo - 0.03) & (y < hi + 0.03))
         if len(near) == 0:
             raise ValueError("contact_brace: no skin node lies between the trim lines")
@@ -252,9 +249,9 @@ class ContactBrace(Configurable):
         pair_node = np.concatenate([sk.node_ids[near], sk.node_ids[near]])
         pair_half = np.repeat([0, 1], P)
         pair_area = np.concatenate([sk.areas[near], sk.areas[near]])
-        c0 = []  # (with grid levels: over the grid's span, so that moving a trim line does not move it)
+        c0 = []  # (over the grid's span, so that moving a trim line within grid levels does not move it)
         for h, rng in zip(shape.halves, shape.half_ranges):
-            V, _ = h.mesh(0.0, (lo, hi) if o["grid_levels"] else shape.y_range, rng)
+            V, _ = h.mesh(0.0, shape.span, rng)
             c0.append(V.mean(axis=0))
         c0 = np.array(c0)
         links = self._links(shape, c0)

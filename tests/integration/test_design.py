@@ -340,7 +340,7 @@ def test_shell_slope_constraint_and_its_gradient():
     P, pt = _orthotist_point(variables={"main_depth_m": [0.005, 0.045], "main_size_m[0]": [0.06, 0.22],
                                         "main_relief_depth_m": [0.0, 0.05]})
     o = P.options(pt.x)
-    s = shell_slopes(o)
+    s = shell_slopes(P.loads(pt.x)[0].info["pads"])
     a, b = o["main_size_m"]
     assert s["slope_main"] == pytest.approx(np.pi * o["main_depth_m"] * (a ** -8 + b ** -8) ** 0.125)
     assert np.pi * o["main_depth_m"] / min(a, b) <= s["slope_main"] <= np.pi * o["main_depth_m"] / min(a, b) * 2 ** 0.125
@@ -354,7 +354,8 @@ def test_shell_slope_constraint_and_its_gradient():
         xp, xm = np.array(pt.x), np.array(pt.x)
         xp[j] += h
         xm[j] -= h
-        d = (shell_slopes(P.options(xp))["slope_main"] - shell_slopes(P.options(xm))["slope_main"]) / (2 * h)
+        d = (shell_slopes(P.loads(xp)[0].info["pads"])["slope_main"]
+             - shell_slopes(P.loads(xm)[0].info["pads"])["slope_main"]) / (2 * h)
         assert pt.grads["slope_main"][j] == pytest.approx(d, rel=1e-6, abs=1e-9)
     assert set(SLOPES) <= set(pt.values)
 
