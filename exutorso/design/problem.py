@@ -68,6 +68,7 @@ class Problem:
             # the counter pads' levels as placed (offsets from the curve resolved), made explicit
             self.options0["upper_level"] = float(pads["upper"]["level"])
             self.options0["lower_level"] = float(pads["lower"]["level"])
+            self.options0["derotation_level"] = float(model.loads.info["brace"]["curve"]["derotation_level"])
             chosen = list(self.spec["variables"]) or DEFAULT_VARIABLES[self.scenario]
             _check_straps(chosen, self.options0, self.where)
             _check_trims(chosen, self.spec, self.options0, self.where)
@@ -309,22 +310,29 @@ class Problem:
         d_slopes = {k: np.zeros(nv) for k in SLOPES} if slopes else {}
         for j, v in enumerate(self.variables):
             h = 0.1 * self.spec["fd_rel_step"] * v.span
-            steps = _fd_steps(x[j], h, v)  # central, or one-sided at a bound (a relief of depth 0)
+            # central; at a bound (a relief or an optional pad of depth 0) the one-sided
+            # difference of second order, (-3 f(0) + 4 f(h) - f(2h)) / 2h: a first-order one is
+            # off by O(h / eps) where a pad starts to press (eps the contact's regularisation)
+            c = _fd_steps(x[j], h, v, reach=2)
+            if c == (1.0, -1.0):
+                steps, w = (1.0, -1.0), (0.5, -0.5)
+            else:
+                sgn = c[0] - c[1]
+                steps, w = (0.0, sgn, 2 * sgn), (-1.5 * sgn, 2.0 * sgn, -0.5 * sgn)
             parts, shells = [], []
-            for sgn in steps:
+            for st in steps:
                 xs = np.array(x, float)
-                xs[j] += sgn * h
+                xs[j] += st * h
                 built = self.loads(xs)
                 parts.append(self.residual_load_part(m, asm, q, built))
                 if slopes:
                     shells.append(shell_slopes(built[0].info["pads"]))
-            dh = (steps[0] - steps[1]) * h
-            dg[:, j] = (parts[0][0] - parts[1][0])[free] / dh
+            dg[:, j] = sum(wi * p[0] for wi, p in zip(w, parts))[free] / h
             for k in ("total_force", "pressure_ks", "patch_pressure_ks"):
                 if k in dm_explicit:
-                    dm_explicit[k][j] = (parts[0][1][k] - parts[1][1][k]) / dh
+                    dm_explicit[k][j] = sum(wi * p[1][k] for wi, p in zip(w, parts)) / h
             for k in d_slopes:
-                d_slopes[k][j] = (shells[0][k] - shells[1][k]) / dh
+                d_slopes[k][j] = sum(wi * sh[k] for wi, sh in zip(w, shells)) / h
         if C is not None:
             C.set_history(eq.engine["contact_history"])  # as the engine left it (the next solve starts there)
         grads = {k: dm_explicit[k] - lam[:, i] @ dg for i, k in enumerate(names)}
@@ -364,20 +372,22 @@ class Problem:
 
 
 #: The shell's slope measures (:func:`shell_slopes`).
-SLOPES = tuple(f"slope_{k}{r}" for k in ("main", "upper", "lower") for r in ("", "_relief"))
+SLOPES = (*(f"slope_{k}{r}" for k in ("main", "upper", "lower") for r in ("", "_relief")), "slope_derotation")
 
 
 def shell_slopes(pads: list[dict[str, Any]]) -> dict[str, float]:
     """The steepest incline of each pad and relief of a contact brace's shell, from the pads
     its load plugin placed (``loads.info["pads"]``; a relief is a pad of negative depth named
     ``<pad>_relief``, and a missing one has no slope): the ``cos^2`` profile of depth ``d`` over
-    the size ``a x b`` slopes by ``pi |d| / min(a, b)`` at most; here the smooth bound ``pi |d|
-    (a^-8 + b^-8)^(1/8)``, 1 = 45 deg, for the manufacturable-shell constraints
+    the size ``a x b`` slopes by ``pi |d| / min(a, b)`` at most, and by ``1 / (1 - p)`` times
+    that with a plateau ``p`` (its rim is ``1 - p`` as wide); here the smooth bound ``pi |d|
+    (a^-8 + b^-8)^(1/8) / (1 - p)``, 1 = 45 deg, for the manufacturable-shell constraints
     (docs/theory.md, "Brace design")."""
     out = dict.fromkeys(SLOPES, 0.0)
     for p in pads:
         a, b = p["size_m"]
-        out[f"slope_{p['pad']}"] = float(np.pi * abs(p["depth_m"]) * (a ** -8.0 + b ** -8.0) ** 0.125)
+        rim = 1.0 - p.get("plateau", 0.0)
+        out[f"slope_{p['pad']}"] = float(np.pi * abs(p["depth_m"]) * (a ** -8.0 + b ** -8.0) ** 0.125 / rim)
     return out
 
 

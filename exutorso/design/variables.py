@@ -52,7 +52,8 @@ def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[s
     """Anatomical bounds of the default variables: pad levels within 2 vertebral levels of the
     start design and inside levels 1-18 (pads: T1 to the top of the pelvis) or the trim lines
     (contact brace), the main pad within 2 levels of the apex; angles from 10 deg anterior to 50 deg posterior of lateral;
-    sizes 0.06-0.22 m; depths 5-45 mm; relief depths 0-50 mm; trim lines a level up or down;
+    sizes 0.06-0.22 m; depths 5-45 mm; relief depths 0-50 mm; pad plateaus 0-0.8 of the pad's
+    size; the derotation pad's depth 0 (none) to 45 mm; trim lines a level up or down;
     the shares of the counter pads 0.3-3 x the main pad's; total pad force 50-300 N; strap
     tensions 10-300 N."""
     out: dict[str, list[float]] = {}
@@ -80,6 +81,10 @@ def default_variables(scenario: str, options: dict[str, Any], loads_info: dict[s
             b = [0.3, 3.0]
         elif kind == "relief":
             b = [0.0, 0.05]
+        elif kind == "plateau":
+            b = [0.0, 0.8]
+        elif kind == "optional_depth":  # 0: no such pad
+            b = [0.0, 0.045]
         elif kind == "trim":  # a level up or down, the top trim above T1's lower half
             b = [max(s - 1.0, 1.0), s + 1.0] if name.endswith("[0]") else [s - 1.0, s + 1.0]
         elif name == "total_N":

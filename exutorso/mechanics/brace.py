@@ -248,6 +248,7 @@ class Pad:
     angle: float
     size: tuple[float, float]
     depth: float
+    plateau: float = 0.0
 
 
 @dataclass
@@ -404,11 +405,13 @@ def _flare(dist: np.ndarray, flare_m: float) -> np.ndarray:
 
 
 def pad_profile(Y, phi, R0, pad: Pad, heights: np.ndarray) -> np.ndarray:
-    """``cos^2(pi r / 2)`` profile of a pad on the grid (0 outside)."""
+    """The profile of a pad on the grid: 1 over its plateau (``r <= p``), ``cos^2(pi t / 2)``
+    with ``t = (r - p) / (1 - p)`` on its rim, 0 outside (``p = 0``: the plain ``cos^2``)."""
     yc = level_height(pad.level, heights)
     ds = np.angle(np.exp(1j * (phi - pad.angle))) * R0
     r = np.sqrt(((Y - yc) / (pad.size[0] / 2)) ** 2 + (ds / (pad.size[1] / 2)) ** 2)
-    return np.where(r < 1, np.cos(0.5 * np.pi * r) ** 2, 0.0)
+    t = np.clip((r - pad.plateau) / (1.0 - pad.plateau), 0.0, None)
+    return np.where(t < 1, np.cos(0.5 * np.pi * t) ** 2, 0.0)
 
 
 def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], *, liner_gap: float = 0.003,
@@ -451,7 +454,7 @@ def design_brace(skin, bone_names: list[str], com: np.ndarray, pads: list[Pad], 
             raise ValueError(f"brace: pad {pad.name!r} at level {pad.level:.2f} covers no grid point; enlarge it")
         pad_field += pad.depth * prof
         info_pads.append({"pad": pad.name, "level": pad.level, "angle_deg": float(np.degrees(pad.angle)),
-                          "size_m": list(pad.size), "depth_m": pad.depth})
+                          "size_m": list(pad.size), "depth_m": pad.depth, "plateau": pad.plateau})
     # pads end at the trim lines (tapered over the last 1.5 cm inside the shell)
     pad_field = pad_field * _window(YY, y_bot, y_top, 0.015) + file_pads
     o = np.radians(opening_deg)

@@ -89,6 +89,9 @@ def _pad(pad: str, side: str, size: list[float], depth: float, angle: float = 0.
                                 bounds="()"),
         f"{pad}_depth_m": Option(depth, f"{pad} pad depth, pushed in during the put-on", unit="m",
                                  range=(0.0, 0.08)),
+        f"{pad}_plateau": Option(0.0, f"{pad} pad's flat top, a share of its size (0: the plain cos^2 bump; "
+                                 "p: full depth out to p of the way to its edge, then the cos^2 rim)", unit="-",
+                                 range=(0.0, 0.9)),
     }
 
 
@@ -101,7 +104,7 @@ class ContactBrace(Configurable):
 
     kind = "load"
     name = "contact_brace"
-    version = "0.3.0"
+    version = "0.4.0"
     parameters: dict = {}  # see the module docstring: the brace acts through the contact element
     options = {
         "total_N": _positive(250.0, "target total normal force of the brace on the skin", "N"),
@@ -149,6 +152,18 @@ class ContactBrace(Configurable):
         "lower_offset": Option(3.0, "with lower_level = 0: the lower pad's level relative to the main curve's lower "
                                "end vertebra (positive: caudal; kept inside the trim lines)", unit="level"),
         **_pad("lower", "concave", [0.12, 0.16], 0.015),
+        "derotation_level": Option(0.0, "vertebral level of the derotation pad (0: derotation_offset levels from the "
+                                   "main pad)", unit="level"),
+        "derotation_offset": Option(2.0, "with derotation_level = 0: the derotation pad's level relative to the main "
+                                    "pad (positive: caudal; kept inside the trim lines)", unit="level"),
+        "derotation_angle_deg": Option(50.0, "derotation pad (concave side) turned from lateral towards anterior",
+                                       unit="deg"),
+        "derotation_size_m": Option([0.12, 0.14], "derotation pad size [height, width]", unit="m", length=2,
+                                    range=(0.0, None), bounds="()"),
+        "derotation_depth_m": Option(0.0, "derotation pad depth, pushed in during the put-on (0: no derotation pad)",
+                                     unit="m", range=(0.0, 0.08)),
+        "derotation_plateau": Option(0.0, "derotation pad's flat top, a share of its size (as main_plateau)",
+                                     unit="-", range=(0.0, 0.9)),
         "reliefs": Option(False, "an outward relief (window) opposite each pad, relief_depth_m deep (a pad's own "
                           "<pad>_relief_depth_m, when not 0, sets its relief instead)"),
         "relief_depth_m": Option(0.03, "depth of the reliefs with reliefs = true", unit="m", range=(0.0, 0.08)),
@@ -211,12 +226,19 @@ class ContactBrace(Configurable):
             ang = np.radians(o[f"{k}_angle_deg"])
             theta = -ang if side == "left" else np.pi + ang  # lateral, turned towards posterior
             pads.append(Pad(k, levels[k], float(np.angle(np.exp(1j * theta))), tuple(o[f"{k}_size_m"]),
-                            o[f"{k}_depth_m"]))
+                            o[f"{k}_depth_m"], o[f"{k}_plateau"]))
             relief = o[f"{k}_relief_depth_m"] or (o["relief_depth_m"] if o["reliefs"] else 0.0)
             if relief > 0:
                 pads.append(Pad(f"{k}_relief", levels[k], float(np.angle(np.exp(1j * (theta + np.pi)))),
                                 tuple(1.2 * np.asarray(o[f"{k}_size_m"])), -relief))
-        curve.update({"brace_apex_level": apex_level, "brace_convex_side": convex})
+        lv = o["derotation_level"] or float(np.clip(levels["main"] + o["derotation_offset"], *inside))
+        if o["derotation_depth_m"] > 0:  # on the concave side, turned towards anterior: with the main pad
+            # (convex, posterolateral) a couple about the trunk axis against the curve's rotation
+            ang = np.radians(o["derotation_angle_deg"])
+            theta = ang if concave == "left" else np.pi - ang
+            pads.append(Pad("derotation", lv, float(np.angle(np.exp(1j * theta))), tuple(o["derotation_size_m"]),
+                            o["derotation_depth_m"], o["derotation_plateau"]))
+        curve.update({"brace_apex_level": apex_level, "brace_convex_side": convex, "derotation_level": lv})
         return pads, curve
 
     def build(self, context: LoadContext) -> Loads:
@@ -275,7 +297,7 @@ class ContactBrace(Configurable):
                                  "max_depth_m": float(max(psi0.max(), 0.0))},
                 "target_total_normal_N": o["total_N"], "adjust": o["adjust"],
                 "pads": [{"pad": p.name, "level": p.level, "angle_deg": float(np.degrees(p.angle)),
-                          "size_m": list(p.size), "depth_m": p.depth} for p in pads],
+                          "size_m": list(p.size), "depth_m": p.depth, "plateau": p.plateau} for p in pads],
                 "skin_levels": [float(level.min()), float(level.max())]}
         return Loads(info=info), contact
 

@@ -412,6 +412,34 @@ def test_default_brace_follows_the_curve(preset, apex_range, convex, kind):
     assert t0 < upper.level < main.level < lower.level < t1
 
 
+@pytest.mark.parametrize("preset", ["scoliosis", "lenke5"])
+def test_derotation_pad_sits_anterior_on_the_concave_side(preset):
+    """The derotation pad (none at depth 0, the default) sits on the concave side, turned
+    derotation_angle_deg towards anterior, derotation_offset levels below the main pad; with
+    the main pad (convex, posterolateral) it makes a couple about the trunk axis."""
+    from exutorso.geometry import anatomy
+    from exutorso.mechanics.loads import LoadContext
+    from exutorso_plugins.loads.contact_brace import ContactBrace
+
+    sub = anatomy.generate(preset)
+    ctx = LoadContext(subject=sub, bone_names=sub.names, com=np.array([b.com for b in sub.bones]), skin=None,
+                      n_nodes=0, base_dir=".")
+    plugin = ContactBrace()
+    assert [p.name for p in plugin.design(ctx)[0]] == ["main", "upper", "lower"]
+    plugin = ContactBrace(derotation_depth_m=0.02, derotation_angle_deg=40.0)
+    pads, curve = plugin.design(ctx)
+    main, derot = pads[0], pads[-1]
+    assert derot.name == "derotation" and derot.depth == 0.02
+    assert derot.level == pytest.approx(main.level + 2.0) == pytest.approx(curve["derotation_level"])
+    concave = 0.0 if curve["convex_side"] == "right" else np.pi  # skin-map angle: 0 left, pi/2 anterior
+    toward_anterior = 1.0 if concave == 0.0 else -1.0
+    turn = np.angle(np.exp(1j * (derot.angle - concave)))
+    assert turn == pytest.approx(toward_anterior * np.radians(40.0))
+    # main pad posterior, derotation pad anterior: opposite sides in both directions
+    assert np.sin(main.angle) < 0 < np.sin(derot.angle)
+    assert np.cos(main.angle) * np.cos(derot.angle) < 0
+
+
 def _held_brace_fd_errors(model, eq, h):
     """Relative max errors of S (brace held, sensitivity.brace = "in_contact") against
     central differences of the full nonlinear solve of that problem: the brace pose fixed,

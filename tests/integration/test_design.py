@@ -331,6 +331,32 @@ def test_relief_trim_and_strap_gradients_match_fd_of_the_full_solve():
             assert abs(fd["measures"][n][k]["fd"]) > 1e-6, (n, k)
 
 
+SHELL_VARS = {"main_plateau": [0.0, 0.8], "derotation_depth_m": [0.0, 0.045], "derotation_angle_deg": [10.0, 60.0]}
+
+
+def test_plateau_and_derotation_pad_gradients_match_fd_of_the_full_solve():
+    """A pad's flat top and the derotation pad (its depth from inside
+    and from its bound at 0, where there is no pad, and its angle), frictionless: the adjoint
+    gradient against central (at the bound: one-sided) differences of full solves, every
+    measure."""
+    P, pt = _contact_point(0.0, SHELL_VARS, ["load.options.main_plateau=0.3", "load.options.derotation_depth_m=0.01"])
+    assert {v.kind for v in P.variables} == {"plateau", "optional_depth", "angle"}
+    assert any(p["pad"] == "derotation" for p in pt.model.loads.info["pads"])
+    fd = fd_check(P, pt, MEASURES)
+    assert fd["passed"], {n: {k: r["rel_error"] for k, r in rows.items()} for n, rows in fd["measures"].items()}
+    for n in ("cobb", "total_force"):  # every variable moves the measure
+        for k in SHELL_VARS:
+            assert abs(fd["measures"][n][k]["fd"]) > 1e-6, (n, k)
+    # from no pad at all (depth 0, the bound): one-sided, and the pad's angle does nothing
+    P0, pt0 = _contact_point(0.0, {"derotation_depth_m": [0.0, 0.045], "derotation_angle_deg": [10.0, 60.0]})
+    assert not any(p["pad"] == "derotation" for p in pt0.model.loads.info["pads"])
+    fd0 = fd_check(P0, pt0, ["cobb", "total_force"])
+    assert fd0["passed"], fd0["measures"]
+    assert fd0["measures"]["cobb"]["derotation_depth_m"]["difference"] == "forward"
+    assert abs(fd0["measures"]["total_force"]["derotation_depth_m"]["fd"]) > 1e-3
+    assert fd0["measures"]["cobb"]["derotation_angle_deg"]["fd"] == 0.0
+
+
 def test_shell_slope_constraint_and_its_gradient():
     """The manufacturable-shell constraints: each pad's and relief's steepest incline pi d
     (a^-8 + b^-8)^(1/8) at most design.max_shell_slope; analytic in the design, its gradient
