@@ -67,6 +67,9 @@ def _run(args) -> int:
     print(f"case      {args.case}  ->  {args.out}")
     print(f"model     {s['model']['n_bodies']} bodies, {s['model']['n_joints']} joints, "
           f"{s['model']['n_dof']} dof" + (f", {s['model']['n_tets']} tets" if "n_tets" in s["model"] else ""))
+    for path, rec in s["model"].get("surface_repairs", {}).items():
+        print(f"repaired  {path}: " + ", ".join(f"{k.replace('_', ' ')} {len(v) if isinstance(v, list) else v}"
+                                                for k, v in rec.items() if not k.endswith("_s")))
     v = s["solver"]
     if "total_N" in s["load"]:  # (a contact put-on that failed has no total)
         print(f"load      {s['load']['total_N']:.1f} N ({case.data['load']['scenario']})")

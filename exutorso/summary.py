@@ -163,6 +163,8 @@ def summarise(model: Model, eq: Equilibrium, ana: dict[str, Any], timings: dict[
         "timings_s": timings,
         "plugins": model.plugins,
     }
+    if model.subject is not None and model.subject.meta.get("repairs"):  # a user's meshes, repaired on reading
+        res["model"]["surface_repairs"] = model.subject.meta["repairs"]
     if model.tissue is not None:
         q = model.tissue.mesh.quality
         res["model"].update({"n_tets": int(model.tissue.elements.n_tets), "n_nodes": int(len(model.tissue.mesh.nodes)),

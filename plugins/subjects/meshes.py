@@ -69,23 +69,14 @@ def _vec(val: Any, where: str) -> np.ndarray:
     return v / n
 
 
-def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
-    if not path.is_file():
-        raise ValueError(f"{where}: mesh file {str(path)!r} not found")
-    try:
-        mesh = trimesh.load(path, force="mesh")
-    except Exception as e:  # trimesh raises many types
-        raise ValueError(f"{where}: cannot read mesh file {str(path)!r}: {e}") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ValueError(f"{where}: {str(path)!r} holds no triangle mesh")
-    mesh = mesh.copy()
-    mesh.vertices = np.asarray(mesh.vertices, dtype=np.float64) * scale
-    if not mesh.is_watertight:
-        raise ValueError(f"{where}: mesh {str(path)!r} is not closed (watertight); bones must be closed surfaces")
-    if mesh.volume <= 0:
-        mesh.invert()
-        if mesh.volume <= 0:
-            raise ValueError(f"{where}: mesh {str(path)!r} has no positive volume")
+def _load_mesh(path: Path, scale: float, where: str, repairs: dict, *, skin: bool = False) -> trimesh.Trimesh:
+    """The repaired closed surface of one mesh file (exutorso.geometry.repair), its repairs
+    recorded in ``repairs`` under the file's path."""
+    from exutorso.geometry.repair import read_surface
+
+    mesh, rec = read_surface(path, scale, where, one_part=skin)
+    if rec:
+        repairs[str(path)] = rec
     return mesh
 
 
@@ -149,7 +140,7 @@ def load_landmarks(path: Path | str) -> Subject:
     if missing:
         raise ValueError(f"{f}: missing bone table(s) {missing}")
     root = path.parent
-    bones, endplates, frames = [], {}, {}
+    bones, endplates, frames, repairs, files = [], {}, {}, {}, {}
     for name in BONE_NAMES:
         spec = bones_t[name]
         where = f"{f} [bones.{name}]"
@@ -161,8 +152,9 @@ def load_landmarks(path: Path | str) -> Subject:
             raise ValueError(f"{where}: unknown key(s) {bad}; valid: {sorted(allowed)}")
         if not isinstance(spec.get("mesh"), str):
             raise ValueError(f"{where}: 'mesh' (a file path relative to the landmark file) is required")
-        mesh = _load_mesh(root / spec["mesh"], scale, f"{where} mesh")
+        mesh = _load_mesh(root / spec["mesh"], scale, f"{where} mesh", repairs)
         bones.append(Bone(name=name, kind=_kind(name), mesh=mesh, com=np.asarray(mesh.center_mass, dtype=float)))
+        files[name] = f"{where} mesh {str(root / spec['mesh'])!r}"
         if name in VERTEBRAE:
             sup = _vec(spec["superior_normal"], f"{where} superior_normal") if "superior_normal" in spec else None
             inf = _vec(spec["inferior_normal"], f"{where} inferior_normal") if "inferior_normal" in spec else None
@@ -207,35 +199,52 @@ def load_landmarks(path: Path | str) -> Subject:
     if "skin" in data:
         if not isinstance(data["skin"], str):
             raise ValueError(f"{f}: 'skin' must be a mesh file path")
-        skin = _load_mesh(root / data["skin"], scale, f"{f} skin")
+        skin = _load_mesh(root / data["skin"], scale, f"{f} skin", repairs, skin=True)
+        from exutorso.geometry.repair import check_bones_in_skin
+
+        check_bones_in_skin(skin, [(files[b.name], b.mesh) for b in bones], f"{f} skin {str(root / data['skin'])!r}")
+    meta = {"source": "meshes", "landmarks": str(path), "units": units}
+    if repairs:
+        meta["repairs"] = repairs
     return Subject(name=f"meshes:{path.stem}", bones=bones, endplates=endplates, frames=frames,
                    rib_heads=rib_heads, skin=skin,
-                   meta={"source": "meshes", "landmarks": str(path), "units": units})
+                   meta=meta)
 
 
 def _fmt(v: np.ndarray) -> str:
     return "[" + ", ".join(repr(float(x)) for x in v) + "]"
 
 
-def write_example(subject: Subject, directory: Path | str, units: str = "mm", binary: bool = True) -> Path:
+def write_example(subject: Subject, directory: Path | str, units: str = "mm", binary: bool = True,
+                  skin: trimesh.Trimesh | None = None) -> Path:
     """Export a subject's bones as STL files plus ``landmarks.toml``; returns the TOML path.
 
     binary=True writes compact float32 STL (COMs then agree to about 1e-7 m); binary=False
-    writes ASCII STL with full float64 precision.
+    writes ASCII STL with full float64 precision. ``skin`` (else the subject's skin, if it
+    has one) is written as ``skin.stl`` and named by the landmark file's ``skin`` key.
     """
     if units not in _UNITS:
         raise ValueError(f"write_example: units must be one of {sorted(_UNITS)}, got {units!r}")
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     k = 1.0 / _UNITS[units]
-    lines = [f"# bones of subject {subject.name!r} exported by exutorso_plugins.subjects.meshes.write_example",
-             f'units = "{units}"', ""]
-    for b in subject.bones:
-        m = b.mesh.copy()
+    skin = subject.skin if skin is None else skin
+    lines = [f"# bones{' and skin' if skin is not None else ''} of subject {subject.name!r} exported by "
+             "exutorso_plugins.subjects.meshes.write_example", f'units = "{units}"']
+
+    def export(m: trimesh.Trimesh, fn: str) -> None:
+        m = m.copy()
         m.vertices = m.vertices * k
-        fn = f"{b.name}.stl"
         data = trimesh.exchange.stl.export_stl(m) if binary else trimesh.exchange.stl.export_stl_ascii(m).encode()
         (d / fn).write_bytes(data)
+
+    if skin is not None:
+        export(skin, "skin.stl")
+        lines.append('skin = "skin.stl"')
+    lines.append("")
+    for b in subject.bones:
+        fn = f"{b.name}.stl"
+        export(b.mesh, fn)
         lines.append(f"[bones.{b.name}]")
         lines.append(f'mesh = "{fn}"')
         if b.name in subject.endplates:
