@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
 import exutorso as et
 from exutorso.mechanics.joints import JOINT_TYPES, TABLE1, build_joints
@@ -74,7 +75,9 @@ def test_rib_frames(subject, joints):
 
 COARSE = {"scoliosis": ["tissue.n_tets=3000"],
           "healthy": ["tissue.n_tets=3000", 'load.options.source_overrides=["tissue.n_tets=3000"]'],
-          "bone_pads": [], "user_meshes": []}
+          "bone_pads": [], "user_meshes": [],
+          # the user's skin and bones, through the embedded mesher here (the shipped case carves them)
+          "user_meshes_skin": ["tissue.bones=embedded", "tissue.size=default", "tissue.n_tets=3000"]}
 
 
 @pytest.mark.parametrize("name", sorted(COARSE))
@@ -101,6 +104,13 @@ def test_shipped_case_runs(tmp_path, name):
     target = 3.0 if name == "healthy" else 32.0
     assert abs(res["cobb_deg"]["rest"] - target) < 1.0
     assert res["cobb_deg"]["loaded"] != res["cobb_deg"]["rest"]
+    if name == "user_meshes_skin":  # the tissue inside the user's skin, the brace on it, correcting the curve
+        skin = r.model.subject.skin
+        assert skin is not None and r.model.tissue.skin is skin
+        ids = r.model.load_context.skin.node_ids
+        _, dist, _ = trimesh.proximity.closest_point(skin, r.model.tissue.mesh.nodes[ids])
+        assert dist.max() < 1e-6  # the skin nodes the brace presses lie on the user's skin
+        assert res["cobb_deg"]["loaded"] < res["cobb_deg"]["rest"] - 1.0
     for k in ("subject", "joint_law", "load", "engine"):
         assert res["plugins"][k]["name"] and res["plugins"][k]["version"]
     assert res["resolved_case"]["params"]["kv_gamma"] == 1.0
