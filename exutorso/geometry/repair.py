@@ -141,7 +141,7 @@ def read_surface(path: Path | str, scale: float, what: str, *, one_part: bool = 
     if (use == 1).any():
         loops = _boundary_loops(d, use)
         if loops is None:
-            raise ValueError(f"{f}: open surface (not closed): its boundary edges ({int((use == 1).sum())}) do not form simple loops "
+            raise ValueError(f"{f}: open surface (not watertight): its boundary edges ({int((use == 1).sum())}) do not form simple loops "
                              "(holes that touch at a vertex); close it")
         Vm = np.asarray(mesh.vertices)
         area = float(mesh.area)
@@ -149,7 +149,7 @@ def read_surface(path: Path | str, scale: float, what: str, *, one_part: bool = 
         big = [(a, lp) for a, lp in zip(fans, loops) if a > max_hole_fraction * area]
         if big:
             a, lp = max(big, key=lambda x: x[0])
-            raise ValueError(f"{f}: open surface (not closed): {len(loops)} hole(s), {len(big)} too large to fill (the largest has "
+            raise ValueError(f"{f}: open surface (not watertight): {len(loops)} hole(s), {len(big)} too large to fill (the largest has "
                              f"{len(lp)} boundary edges and would need {a * 1e6:.4g} mm^2, {100 * a / area:.2g} % of the "
                              f"surface's area; the repair fills holes of at most {100 * max_hole_fraction:g} %); "
                              "close the surface")
@@ -162,7 +162,7 @@ def read_surface(path: Path | str, scale: float, what: str, *, one_part: bool = 
         mesh = trimesh.Trimesh(np.vstack(newV), np.vstack(newF), process=False)
         rec["holes_filled"] = [{"edges": int(len(lp)), "area_mm2": round(a * 1e6, 4)} for a, lp in zip(fans, loops)]
     if not mesh.is_watertight:
-        raise ValueError(f"{f}: open surface (not closed) after the repair")
+        raise ValueError(f"{f}: open surface (not watertight) after the repair")
     parts = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1)
     label = np.empty(len(mesh.faces), dtype=np.int64)
     for i, p in enumerate(parts):
@@ -184,7 +184,7 @@ def read_surface(path: Path | str, scale: float, what: str, *, one_part: bool = 
     if not one_part:  # separate parts may overlap (a bone's pieces); a skin's may not
         bad = [(i, j) for i, j in bad if label[i] == label[j]]
     if bad:
-        raise ValueError(f"{f}: self-intersecting surface: it crosses itself at {len(bad)} pair(s) of faces (faces "
+        raise ValueError(f"{f}: self-intersecting surface: it intersects itself at {len(bad)} pair(s) of faces (faces "
                          f"{', '.join(f'{i} and {j}' for i, j in bad[:3])}{' ...' if len(bad) > 3 else ''} of the "
                          "repaired surface); a surface must not cross itself: repair it (e.g. a boolean union of the "
                          "overlapping parts)")

@@ -22,11 +22,20 @@ Frame: X = subject's left, Y = cranial, Z = anterior. When normals are missing, 
 vertebra's axial direction is the axis of its oriented bounding box (OBB) closest to +Y
 (signed to point cranially) and both endplate normals equal it; with only one normal
 given, the other equals it. When ``anterior`` is missing it is the OBB axis closest to +Z;
-it is made orthogonal to the axial direction in every case. Every mesh must be closed
-(watertight) with positive volume; COMs are those of a homogeneous solid.
+it is made orthogonal to the axial direction in every case. COMs are those of a
+homogeneous solid.
 
-Validation is strict: unknown keys, missing bones, unreadable or open meshes raise
-``ValueError`` naming the file and the key.
+Every mesh file is read and repaired by :func:`exutorso.geometry.repair.read_surface`
+(duplicate vertices merged, degenerate and duplicate faces removed, the winding made
+consistent, holes of at most 1 % of the surface's area filled, parts turned outward; what
+was repaired goes to the subject's ``meta["repairs"]`` and to result.json,
+``model.surface_repairs``). A bone may be several closed parts that overlap; the skin must
+be one closed part, and every bone must lie inside it without crossing it
+(:func:`exutorso.geometry.repair.check_bones_in_skin`).
+
+Validation is strict: unknown keys, missing bones, unreadable meshes and what the repair
+cannot fix (an open surface, a self-intersecting one, a bone outside or crossing the skin)
+raise ``ValueError`` naming the file, the key and the defect (exit code 2 from the command line).
 
 :func:`write_example` exports any :class:`~exutorso.geometry.subject.Subject` in this format (used
 to build ``cases/user_meshes_example`` from the synthetic subject).

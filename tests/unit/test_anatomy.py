@@ -341,7 +341,7 @@ def test_meshes_bad_files(tmp_path, scol):
     m = scol.bone("T4").mesh.copy()
     m.update_faces(np.arange(len(m.faces) - 3))
     m.export(tmp_path / "T4_open.stl")
-    with pytest.raises(ValueError, match=r"T4_open.stl.*not closed"):
+    with pytest.raises(ValueError, match=r"T4_open.stl.*open surface"):
         load_landmarks(_write(tmp_path, good.replace('mesh = "T4.stl"', 'mesh = "T4_open.stl"')))
     with pytest.raises(ValueError, match=r"T4_missing.stl.*not found"):
         load_landmarks(_write(tmp_path, good.replace('mesh = "T4.stl"', 'mesh = "T4_missing.stl"')))
