@@ -124,7 +124,8 @@ def box_pairs(lo_a, hi_a, lo_b, hi_b, eps: float = 0.0) -> tuple[np.ndarray, np.
     off = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
     j = bb[np.repeat(start, count) + off]
     for ax in range(3):  # the boxes overlap along each axis (one axis at a time: fewer rows each)
-        keep = (lo_a[i, ax] <= hi_b[j, ax]) & (lo_b[j, ax] <= hi_a[i, ax])
+        la, ha, lb, hb = (np.ascontiguousarray(x[:, ax]) for x in (lo_a, hi_a, lo_b, hi_b))
+        keep = (la[i] <= hb[j]) & (lb[j] <= ha[i])
         i, j, c = i[keep], j[keep], c[keep]
     # each overlapping pair once: in the cell of its overlap's lower corner, which both boxes touch
     once = flat(index(np.maximum(lo_a[i], lo_b[j]))) == c
