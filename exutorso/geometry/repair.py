@@ -2,16 +2,21 @@
 checked (docs/theory.md, section "User meshes").
 
 :func:`read_surface` reads one file and repairs what it can, in this order, counting each
-repair:
+repair (the keys of the record in parentheses):
 
 1. **Duplicate vertices** merged (trimesh; an STL file stores every triangle's corners
-   apart, so for STL this is reading, not a repair, and is not counted).
+   apart, so for STL this is reading, not a repair, and is not counted;
+   ``duplicate_vertices_merged``).
 2. **Degenerate faces** (two corners at one vertex, after the merge) and **duplicate
-   faces** (the same three vertices again) removed, and the vertices no face uses.
+   faces** (the same three vertices again) removed, and the vertices no face uses
+   (``degenerate_faces_removed``, ``duplicate_faces_removed``).
 3. **Winding** made consistent over each connected part (trimesh's ``fix_winding``).
 4. **Small holes** filled: every boundary loop whose fan from the loop's centroid covers at
-   most :data:`MAX_HOLE_AREA_FRACTION` of the surface's area gets that fan.
+   most :data:`MAX_HOLE_AREA_FRACTION` of the surface's area gets that fan
+   (``holes_filled``: each hole's edges and area in mm^2).
 5. **Normals**: each closed part that encloses a negative volume is turned inside out.
+   Steps 3 and 5 are recorded together, as the faces whose winding differs from the file's
+   (``faces_reoriented``).
 
 What it cannot repair is a :class:`ValueError` that names the file and the defect: an
 open surface (a hole larger than that, or a boundary that is not a simple loop), an edge
@@ -132,9 +137,6 @@ def read_surface(path: Path | str, scale: float, what: str, *, one_part: bool = 
     before = F.copy()
     trimesh.repair.fix_winding(mesh)
     F = _as_faces(mesh)
-    flipped = int((~np.all(F == before, axis=1)).sum())
-    if flipped:
-        rec["faces_reoriented"] = flipped
     if not mesh.is_winding_consistent:
         raise ValueError(f"{f}: the triangles cannot be oriented consistently (a non-orientable surface)")
     d, use = _edge_use(F)
@@ -160,7 +162,7 @@ def read_surface(path: Path | str, scale: float, what: str, *, one_part: bool = 
             newF.append(np.stack([np.roll(lp, -1), lp, np.full(len(lp), k)], axis=1))
             k += 1
         mesh = trimesh.Trimesh(np.vstack(newV), np.vstack(newF), process=False)
-        rec["holes_filled"] = [{"edges": int(len(lp)), "area_mm2": round(a * 1e6, 4)} for a, lp in zip(fans, loops)]
+        rec["holes_filled"] = [{"edges": len(lp), "area_mm2": round(a * 1e6, 4)} for a, lp in zip(fans, loops)]
     if not mesh.is_watertight:
         raise ValueError(f"{f}: open surface (not watertight) after the repair")
     parts = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1)
@@ -168,14 +170,18 @@ def read_surface(path: Path | str, scale: float, what: str, *, one_part: bool = 
     for i, p in enumerate(parts):
         label[p] = i
     F = _as_faces(mesh)
-    inverted = 0
     for p in parts:  # each closed part outward (the volume it encloses positive)
         sub = trimesh.Trimesh(np.asarray(mesh.vertices), F[p], process=False)
         if sub.volume < 0:
             F[p] = F[p][:, ::-1]
-            inverted += 1
-    if inverted:
-        rec["parts_turned_outward"] = inverted
+    # the faces now wound against the file's (fix_winding keeps a part's first face and may
+    # turn all the others, the outward pass then turns them back): the net change
+    G = F[:len(before)]
+    same = np.zeros(len(before), dtype=bool)
+    for k in range(3):
+        same |= np.all(np.roll(G, k, axis=1) == before, axis=1)
+    if (~same).any():
+        rec["faces_reoriented"] = int((~same).sum())
     mesh = trimesh.Trimesh(np.asarray(mesh.vertices), F, process=False)
     t1 = time.perf_counter()
     from ..validation import self_intersections

@@ -238,8 +238,9 @@ def write_example(subject: Subject, directory: Path | str, units: str = "mm", bi
     d.mkdir(parents=True, exist_ok=True)
     k = 1.0 / _UNITS[units]
     skin = subject.skin if skin is None else skin
-    lines = [f"# bones{' and skin' if skin is not None else ''} of subject {subject.name!r} exported by "
-             "exutorso_plugins.subjects.meshes.write_example", f'units = "{units}"']
+    what = "bones and skin" if skin is not None else "bones"
+    lines = [f"# {what} of subject {subject.name!r} exported by exutorso_plugins.subjects.meshes.write_example",
+             f'units = "{units}"']
 
     def export(m: trimesh.Trimesh, fn: str) -> None:
         m = m.copy()

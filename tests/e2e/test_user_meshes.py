@@ -84,4 +84,5 @@ def test_small_defects_repaired_and_recorded(tmp_path, capsys):
     assert rec["faces_reoriented"] == 10
     assert [h["edges"] for h in rec["holes_filled"]] == [3, 3]
     assert all(0 < h["area_mm2"] < 2000 for h in rec["holes_filled"])  # one skin triangle, ~20 mm a side
-    assert "repaired  " in out and "skin_damaged.stl: faces reoriented 10, holes filled 2" in out
+    line = next(ln for ln in out.splitlines() if ln.startswith("repaired  "))  # the run's summary says so too
+    assert "skin_damaged.stl: " in line and "faces reoriented 10" in line and "holes filled 2" in line

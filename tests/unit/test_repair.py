@@ -91,7 +91,7 @@ def test_inverted_surface_turned_outward(tmp_path):
     s = _sphere()
     s.invert()
     m, rec = read_surface(_write(s, tmp_path / "i.stl", "stl"), 1.0, "t")
-    assert rec["parts_turned_outward"] == 1 and m.volume > 0
+    assert rec["faces_reoriented"] == len(s.faces) and m.volume > 0
 
 
 def test_large_hole_refused(tmp_path):
