@@ -84,8 +84,8 @@ def box_pairs(lo_a, hi_a, lo_b, hi_b, eps: float = 0.0) -> tuple[np.ndarray, np.
     pair once, sorted by ``i`` then ``j``. A uniform grid of cells the size of the median
     box of B: every box is listed in each cell it touches, the lists of a cell are joined, their
     boxes compared, and a pair kept in the one cell of its overlap's lower corner.
-    Vectorised: the candidates of a surface's edges against its triangles come in about a
-    second per 10^5 triangles, about as fast as an R-tree or faster (docs/theory.md, "User meshes")."""
+    Vectorised: the self-intersection test of a surface of 82k triangles takes 0.8 s with
+    it, 1.5 s with an R-tree of the triangles (docs/theory.md, "User meshes")."""
     lo_a, hi_a = np.asarray(lo_a, float) - eps, np.asarray(hi_a, float) + eps
     lo_b, hi_b = np.asarray(lo_b, float) - eps, np.asarray(hi_b, float) + eps
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
