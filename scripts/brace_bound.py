@@ -36,6 +36,8 @@ def main(argv=None) -> int:
                          "angle between the rest end vertebrae")
     ap.add_argument("--sagittal-tolerance-deg", type=float, default=5.0,
                     help="kyphosis and lordosis within this of rest, as the design's constraints (negative: free)")
+    ap.add_argument("--rotation-tolerance-deg", type=float,
+                    help="the apical rotation at most this above rest (default: free, as in the design)")
     args = ap.parse_args(argv)
     over = ["sensitivity.enabled=false", "output.report=false", *args.set]
     try:
@@ -44,11 +46,12 @@ def main(argv=None) -> int:
         report = brace_bound(case, Path(args.out), budget_N=args.budget, pressure_limit_kPa=args.pressure_limit_kPa,
                              friction=args.friction, iterations=args.iterations, measure=args.measure,
                              sagittal_tolerance_deg=None if args.sagittal_tolerance_deg < 0
-                             else args.sagittal_tolerance_deg,
+                             else args.sagittal_tolerance_deg, rotation_tolerance_deg=args.rotation_tolerance_deg,
                              pads_case=pads, log=lambda s: print(s, flush=True))
     except CaseError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    report["case"] = args.case  # as given (the record's own is the resolved path)
     report["command"] = " ".join(["scripts/brace_bound.py", *(argv if argv is not None else sys.argv[1:])])
     out = Path(args.out)
     tmp = out / "bound.json.tmp"

@@ -240,8 +240,10 @@ def bound_lp(a: np.ndarray, nodes: np.ndarray, frames: np.ndarray, X: np.ndarray
         gn = g[nodes]
         row = np.concatenate([-np.einsum("ij,ij->i", gn, n_), np.einsum("ij,ij->i", gn, t1),
                               np.einsum("ij,ij->i", gn, t2)])
-        rows.append(sp.csr_matrix(np.vstack([row, -row])))
-        rhs.append([hi, -lo])
+        for r, b in ((row, hi), (-row, -lo)):
+            if np.isfinite(b):
+                rows.append(sp.csr_matrix(r[None, :]))
+                rhs.append([b])
     c = X[nodes] - X[nodes].mean(axis=0)
     eq_rows = []
     dirs = np.stack([-n_, t1, t2])  # (3, N, 3): the force per unit of each unknown
@@ -267,11 +269,12 @@ def bound_lp(a: np.ndarray, nodes: np.ndarray, frames: np.ndarray, X: np.ndarray
 def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressure_limit_kPa: float | None = None,
                 friction: float | None = None, iterations: int = 3, measure: str = "cobb",
                 sagittal_tolerance_deg: float | None = DEFAULTS["sagittal_tolerance_deg"],
-                pads_case: Case | None = None, log=print) -> dict:
+                rotation_tolerance_deg: float | None = None, pads_case: Case | None = None, log=print) -> dict:
     """The bound of the module docstring for a contact-brace ``case``: its default brace, the
     rest state, ``iterations`` linear programmes (each linearised at the last field, its field
     solved in full and written to ``out/field_<k>.npz``; kyphosis and lordosis within
-    ``sagittal_tolerance_deg`` of rest, linearised, as the design's constraints; None: free)
+    ``sagittal_tolerance_deg`` of rest, linearised, as the design's constraints; None: free;
+    the apical rotation at most ``rotation_tolerance_deg`` above rest, None: free, as in the design)
     and, given ``pads_case``, pads of fixed force on the same mesh. Returns the JSON-able
     record (also the caller's to write)."""
     if case.get("load.scenario") != "contact_brace":
@@ -289,7 +292,7 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
     sag_tol = sagittal_tolerance_deg
     report: dict = {"case": str(case.path), "budget_N": budget, "pressure_limit_kPa": p_lim, "friction": mu,
                     "patch_cm2": DEFAULTS["pressure_patch_cm2"], "measure": measure,
-                    "sagittal_tolerance_deg": sag_tol}
+                    "sagittal_tolerance_deg": sag_tol, "rotation_tolerance_deg": rotation_tolerance_deg}
     m_c, eq_c = solve(case)  # the default brace, and the region a brace can touch
     nodes, report["region"] = admissible_nodes(m_c)
     ref = spine_reference(m_c)
@@ -302,14 +305,17 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
     area = np.asarray(sk.areas, float)[np.searchsorted(sk.node_ids, nodes)]
     frames = skin_frames(m_c, nodes)
     m0, eq0 = solve(case_with_load(case, "none", {}))  # the rest state on the same mesh
-    names = (measure, "kyphosis", "lordosis")
+    names = (measure, "kyphosis", "lordosis", "apical_rotation")
     vals0, g0 = spine_adjoint(m0, eq0, ref, names)
     a0 = g0[measure]
     report["rest"] = {**{m: vals0[m] for m in MEASURES}, "loaded_cobb": loaded_cobb(m0, eq0)}
     report["contact_brace"]["influence"] = influence_by_pad(m_c, contact_field(m_c, eq_c), a0)
 
-    def sagittal_ok(v):
-        return all(abs(v[k] - vals0[k]) <= sag_tol + 1e-9 for k in ("kyphosis", "lordosis"))
+    rot_tol = rotation_tolerance_deg
+
+    def sagittal_ok(v):  # (and the apical rotation, when held)
+        sag = sag_tol is None or all(abs(v[k] - vals0[k]) <= sag_tol + 1e-9 for k in ("kyphosis", "lordosis"))
+        return sag and (rot_tol is None or v["apical_rotation"] <= vals0["apical_rotation"] + rot_tol + 1e-9)
 
     def field_solve(F_nodes, k, beta):
         path = out / (f"field_{k}.npz" if beta == 1.0 else f"field_{k}_step{beta:g}.npz")
@@ -322,9 +328,14 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
     v_at, g_at, F_prev, best_cobb = vals0, g0, np.zeros_like(X), np.inf
     for k in range(iterations):
         a = g_at[measure]
-        limits = [] if sag_tol is None else [
-            (g_at[s], vals0[s] - sag_tol - v_at[s] + float(np.sum(g_at[s] * F_prev)),
-             vals0[s] + sag_tol - v_at[s] + float(np.sum(g_at[s] * F_prev))) for s in ("kyphosis", "lordosis")]
+        held = {s: sag_tol for s in ("kyphosis", "lordosis") if sag_tol is not None}
+        limits = []  # measure(F) ~ v_at + g_at . (F - F_prev) within its tolerance of rest
+        for s, tol in held.items():
+            shift = v_at[s] - float(np.sum(g_at[s] * F_prev))
+            limits.append((g_at[s], vals0[s] - tol - shift, vals0[s] + tol - shift))
+        if rot_tol is not None:
+            shift = v_at["apical_rotation"] - float(np.sum(g_at["apical_rotation"] * F_prev))
+            limits.append((g_at["apical_rotation"], -np.inf, vals0["apical_rotation"] + rot_tol - shift))
         outer = bound_lp(a, nodes, frames, X, area, M, budget, 1e3 * p_lim, mu, "outer", limits)
         lp = bound_lp(a, nodes, frames, X, area, M, budget, 1e3 * p_lim, mu, "inner", limits)
         F_lp = np.zeros_like(X)
@@ -345,7 +356,7 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
                 vk, gk = spine_adjoint(mk, eqk, ref, names)
                 step.update({**{m: vk[m] for m in MEASURES}, "loaded_cobb": loaded_cobb(mk, eqk),
                              "max_vertebra_displacement_mm": max_displacement_mm(mk, eqk),
-                             "sagittal_ok": sagittal_ok(vk) if sag_tol is not None else True})
+                             "sagittal_ok": sagittal_ok(vk)})
                 if step["loaded_cobb"] < best_cobb and step["sagittal_ok"]:
                     accepted = (F, vk, gk, step)
             row["steps"].append(step)

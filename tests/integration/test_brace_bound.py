@@ -53,6 +53,12 @@ def test_the_optimal_field_keeps_every_constraint(setup):
     assert abs(free_kyph) > 0.5  # the limit binds
     assert abs(float(np.sum(g["kyphosis"][nodes] * held["F"]))) <= 0.5 + 1e-9
     assert lp["dcobb"] < held["dcobb"] < 0
+    half = free_kyph / 2  # a one-sided limit (as the apical rotation's): towards rest, half way
+    lim = (g["kyphosis"], -np.inf, half) if half > 0 else (g["kyphosis"], half, np.inf)
+    one_sided = bound.bound_lp(a0, nodes, frames, X, area, M, budget, p_max, mu, "inner", [lim])
+    k1 = float(np.sum(g["kyphosis"][nodes] * one_sided["F"]))
+    assert (k1 <= half + 1e-9) if half > 0 else (k1 >= half - 1e-9)
+    assert lp["dcobb"] < one_sided["dcobb"] < 0
 
 
 def test_cobb_derivative_by_skin_forces_matches_differences_of_full_solves(setup, tmp_path):
