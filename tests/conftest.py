@@ -17,11 +17,50 @@ import pytest
 LAYERS = ("unit", "integration", "e2e")
 
 
-def pytest_collection_modifyitems(items):
+#: the test files that take longest, longest first (measured with ``--durations=0``): the
+#: workers start on them, so that the run does not end on one long file while the other
+#: worker is idle. Only the order depends on this list; a file not in it runs after these.
+SLOW_FILES = (
+    "e2e/test_docs.py", "e2e/test_report.py", "integration/test_design.py", "e2e/test_robustness.py",
+    "e2e/test_convergence.py", "e2e/test_study.py", "integration/test_contact.py", "integration/test_carve.py",
+    "e2e/test_findings_study.py", "e2e/test_design_outputs.py", "integration/test_fast_path.py",
+    "integration/test_loadpath.py", "integration/test_reference_contact.py", "integration/test_force_target.py",
+    "integration/test_refine.py",
+)
+
+
+def _shares_a_module_fixture(item) -> bool:
+    """Whether the test uses a module- or session-scoped fixture of its own file (a model
+    built or a run made once for the file), rather than only this conftest's."""
+    info = getattr(item, "_fixtureinfo", None)
+    for defs in (info.name2fixturedefs.values() if info else ()):
+        d = defs[-1]
+        if d.scope in ("module", "package", "session") and d.baseid.endswith(".py"):
+            return True
+    return False
+
+
+def pytest_collection_modifyitems(config, items):
+    """The layer markers; and for pytest-xdist (``--dist loadgroup``, pyproject.toml): the
+    tests of a file that share a module or session fixture stay together on one worker (the
+    fixture is made once), every other test goes to whichever worker is free, and the
+    slowest files are handed out first (:data:`SLOW_FILES`). A file's tests keep their order."""
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    grouped = config.pluginmanager.hasplugin("xdist")
     for item in items:
-        layer = Path(str(item.fspath)).parent.name
+        path = Path(str(item.fspath))
+        layer = path.parent.name
         if layer in LAYERS:
             item.add_marker(getattr(pytest.mark, layer))
+        if grouped and _shares_a_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(f"{layer}/{path.name}"))
+    order = {id(item): (rank.get(f"{Path(str(item.fspath)).parent.name}/{Path(str(item.fspath)).name}", len(rank)), k)
+             for k, item in enumerate(items)}
+    # files stay contiguous (their module fixtures are torn down once, after their last test)
+    first = {}
+    for k, item in enumerate(items):
+        first.setdefault(str(item.fspath), k)
+    items.sort(key=lambda it: (order[id(it)][0], first[str(it.fspath)], order[id(it)][1]))
 
 
 @pytest.fixture(scope="session", autouse=True)
