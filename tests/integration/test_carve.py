@@ -49,6 +49,20 @@ def carved():
     return skin, subject, mesh, surfaces
 
 
+@pytest.fixture(scope="module")
+def carved_again(tmp_path_factory):
+    """The same subject carved a second time, through the cache on an empty folder (a miss:
+    the mesher runs again, on a new copy of the inputs): ``(cache folder, mesh, bone
+    surfaces, cache record)``. test_deterministic compares it with :func:`carved`;
+    test_cache_round_trip reads it back from the cache."""
+    skin, subject = _subject()
+    folder = tmp_path_factory.mktemp("carve-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("EXUTORSO_MESH_CACHE", str(folder))
+        mesh, surfaces, rec = mesh_cache.carved_mesh_cached(skin, subject, SIZES)
+    return folder, mesh, surfaces, rec
+
+
 def _union_volume(mesh, n=200_000, seed=0) -> float:
     rng = np.random.default_rng(seed)
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
@@ -59,6 +73,17 @@ def _union_volume(mesh, n=200_000, seed=0) -> float:
 def _tet_volume(mesh) -> float:
     p = mesh.nodes[mesh.tets]
     return float(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])).sum() / 6)
+
+
+def _farther_than(mesh, x, gap) -> np.ndarray:
+    """``|signed distance of x to mesh| > gap``, computed only for the points within ``gap``
+    of the mesh's bounding box (a point farther from the box is farther from the mesh)."""
+    lo, hi = mesh.bounds
+    far = np.linalg.norm(np.maximum(0.0, np.maximum(lo - x, x - hi)), axis=1) > gap
+    near = np.flatnonzero(~far)
+    if len(near):
+        far[near] = np.abs(trimesh.proximity.signed_distance(mesh, x[near])) > gap
+    return far
 
 
 def test_grid_occupancy_matches_the_exact_inside_test():
@@ -100,7 +125,7 @@ def test_no_tissue_inside_the_bones(carved):
         x = x[_UnionInsideTest(carve._pieces(b.mesh))(x)]
         for j, other in enumerate(subject.bones):
             if j != i:
-                x = x[np.abs(trimesh.proximity.signed_distance(other.mesh, x)) > carve.GAP_M]
+                x = x[_farther_than(other.mesh, x, carve.GAP_M)]
         covered = carve.tissue_cover(mesh, x)
         assert covered.mean() < 0.05, (b.name, covered.mean())
 
@@ -133,9 +158,10 @@ def test_quality_and_histogram(carved):
     assert set(q["bone_surfaces"]) == {"T1", "T2", "rib_L1"}
 
 
-def test_deterministic(carved):
-    skin, subject, mesh, _ = carved
-    again, _ = carve.carved_mesh(skin, subject, SIZES)
+def test_deterministic(carved, carved_again):
+    mesh = carved[2]
+    _, again, _, rec = carved_again
+    assert not rec["hit"]  # made again by the mesher, not read from a cache
     for name in ("nodes", "tets", "bone", "skin_faces"):
         assert np.array_equal(getattr(mesh, name), getattr(again, name)), name
 
@@ -161,10 +187,14 @@ def test_cache_key_changes_with_every_input(monkeypatch):
     assert mesh_cache.cache_key(skin, subject, SIZES) != base
 
 
-def test_cache_round_trip(tmp_path, monkeypatch, carved):
+def test_cache_round_trip(tmp_path, monkeypatch, carved, carved_again):
+    import shutil
+
     skin, subject, mesh, _ = carved
+    # the first call (the fixture: a miss on an empty folder, the mesher run) and its entry
+    folder, m1, s1, r1 = carved_again
+    shutil.copytree(folder, tmp_path, dirs_exist_ok=True)
     monkeypatch.setenv("EXUTORSO_MESH_CACHE", str(tmp_path))
-    m1, s1, r1 = mesh_cache.carved_mesh_cached(skin, subject, SIZES)
     m2, s2, r2 = mesh_cache.carved_mesh_cached(skin, subject, SIZES)
     assert not r1["hit"] and r2["hit"] and r2["load_s"] < 1.0
     assert len(list(tmp_path.glob("*.npz"))) == 1
