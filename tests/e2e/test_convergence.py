@@ -79,17 +79,37 @@ def _script(args, monkeypatch):
     return exc.value.code
 
 
-def test_script_end_to_end_tiny_meshes(cluster, tmp_path, monkeypatch, capsys):
-    out = tmp_path / "conv"
-    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500", "--out", str(out),
-            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000", "--keep-runs",
-            "--scheduler", cluster.scheduler_address]
-    code = _script(args, monkeypatch)
-    assert code == 0
-    text = capsys.readouterr().out
+#: the tiny mesh sequence of the pad case that the script's end-to-end tests solve
+TINY = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500",
+        "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"]
+
+
+@pytest.fixture(scope="module")
+def scheduler_study(cluster, tmp_path_factory):
+    """The tiny sequence solved once on the module's cluster (--scheduler, --keep-runs): its
+    folder, its arguments, what it printed and its files as first written. The end-to-end
+    test checks this study and its re-run; the cluster test compares it with the same study
+    solved on the script's own LocalCluster (the same command, run once for both)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("conv") / "conv"
+    args = TINY + ["--out", str(out), "--keep-runs", "--scheduler", cluster.scheduler_address]
+    text = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(text):
+        code = _script(args, mp)
+    files = {f: (out / f).read_text() for f in ("convergence.csv", "convergence.json", "study.json")}
+    return {"out": out, "args": args, "code": code, "text": text.getvalue(), "files": files}
+
+
+def test_script_end_to_end_tiny_meshes(scheduler_study, monkeypatch, capsys):
+    out, args = scheduler_study["out"], scheduler_study["args"]
+    assert scheduler_study["code"] == 0
+    text = scheduler_study["text"]
     assert len(list(out.glob("runs/mesh-n*-*/result.json"))) == 3  # --keep-runs: beside each record
     assert len(list(out.glob("runs/mesh-n4500-*/result.json"))) == 1
-    first = (out / "convergence.csv").read_text()
+    first = scheduler_study["files"]["convergence.csv"]
+    assert (out / "convergence.csv").read_text() == first  # (the other test reads the study, never writes it)
     # a re-run (--reuse, as the runner's resume) reads the three meshes back (nothing solved
     # again) and gives the same table
     assert _script(args + ["--reuse"], monkeypatch) == 0
@@ -405,24 +425,25 @@ def test_a_nested_sequence_runs_after_its_default_mesh(tmp_path, monkeypatch, ca
     assert "nested sequence: the mesh for n_tets = 400 refined [0, 1, 2] times" in capsys.readouterr().out
 
 
-def test_script_on_a_dask_cluster_gives_the_local_answers(cluster, tmp_path, monkeypatch, capsys):
+def test_script_on_a_dask_cluster_gives_the_local_answers(cluster, scheduler_study, tmp_path, monkeypatch, capsys):
     """--scheduler ADDRESS: every mesh is a task on that Dask cluster; the rows are those of
     the same study solved on this machine's own cluster (no --scheduler), in the same
     order; an unreachable scheduler and a scheduler with --jobs are input errors (exit 2)."""
-    args = [str(ROOT / "cases" / "scoliosis_pads.toml"), "--sizes", "2000", "3000", "4500",
-            "--set", "sensitivity.enabled=false", "--set", "tissue.n_tets=3000"]
+    args = TINY
     assert _script(args + ["--out", str(tmp_path / "here")], monkeypatch) == 0
     assert json.loads((tmp_path / "here" / "study.json").read_text())["cluster"]["kind"] == "LocalCluster"
-    assert _script(args + ["--out", str(tmp_path / "there"), "--scheduler", cluster.scheduler_address],
-                   monkeypatch) == 0
-    assert json.loads((tmp_path / "there" / "study.json").read_text())["cluster"] == {
+    # there: the same study on the module's cluster (--scheduler), solved once for this
+    # module by the fixture (with --keep-runs, which keeps the run folders and changes no row)
+    assert scheduler_study["code"] == 0
+    assert json.loads(scheduler_study["files"]["study.json"])["cluster"] == {
         "kind": "existing", "scheduler": cluster.scheduler_address, "n_workers": 2}
     assert _script(args + ["--out", str(tmp_path / "x"), "--scheduler", cluster.scheduler_address, "--jobs", "2"],
                    monkeypatch) == 2
     assert "not both" in capsys.readouterr().err
     here, there = ([(r["n_tets_requested"], r["n_tets"], r["max_vertebra_displacement_mm"], r["cobb_loaded_deg"])
-                    for r in json.loads((tmp_path / d / "convergence.json").read_text())["meshes"]]
-                   for d in ("here", "there"))
+                    for r in json.loads(text)["meshes"]]
+                   for text in ((tmp_path / "here" / "convergence.json").read_text(),
+                                scheduler_study["files"]["convergence.json"]))
     assert there == here and len(here) == 3
     monkeypatch.setattr(sys.modules["exutorso.study.runner"], "SCHEDULER_TIMEOUT", "2s")
     assert _script(args + ["--out", str(tmp_path / "y"), "--scheduler", "tcp://127.0.0.1:9"], monkeypatch) == 2

@@ -172,10 +172,17 @@ def _contact_point(friction, variables=CONTACT_VARS, extra=()):
     return P, Point(P.x0, model, eq, vals, grads)
 
 
-def test_contact_adjoint_gradients_match_fd_without_friction():
+@pytest.fixture(scope="module")
+def frictionless_point():
+    """The frictionless contact design point, built and solved once for the two tests that
+    start from it (each design solve makes its own model: the point is only read)."""
+    return _contact_point(0.0)
+
+
+def test_contact_adjoint_gradients_match_fd_without_friction(frictionless_point):
     """Frictionless contact: the equilibrium is path independent and the adjoint gradient is
     that of the full solve, for the pads' level, angle, depth, size and the strap tension."""
-    P, pt = _contact_point(0.0)
+    P, pt = frictionless_point
     assert {v.kind for v in P.variables} == {"level", "angle", "depth", "size", "force"}
     assert pt.values["total_force"] == pytest.approx(pt.model.contact.summary(
         pt.eq.engine["contact_points"], 1.0)["total_normal_N"], rel=1e-9)
@@ -185,13 +192,13 @@ def test_contact_adjoint_gradients_match_fd_without_friction():
         assert max(abs(r["fd"]) for r in fd["measures"][n].values()) > 1e-4
 
 
-def test_a_failed_contact_step_is_refitted_in_halves(monkeypatch):
+def test_a_failed_contact_step_is_refitted_in_halves(frictionless_point, monkeypatch):
     """A contact design step whose warm re-fit fails is taken in halves: frictionless, the
     path does not matter, so the result is the direct solve's; when every solve fails, the
     halving stops after its bound and the failure is kept."""
     from exutorso.design.optimise import solve_by_halves
 
-    P, pt = _contact_point(0.0)
+    P, pt = frictionless_point
     x = np.array(pt.x, float)
     x[P.names.index("main_depth_m")] += 0.008
     m_ref, eq_ref = P.solve(x, warm=pt)
