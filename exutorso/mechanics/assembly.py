@@ -90,16 +90,25 @@ class RxyzAssembly:
         return np.array(sorted(out), dtype=int)
 
     # ----------------------------------------------------------------- joints
-    def _joint_parts(self, qp, qc):
+    def _joint_arrays(self, reps: int = 1):
+        """The joints' ``parent, child, R0, r_p, r_c``, repeated ``reps`` times along the
+        joints (for ``reps`` joint states at once)."""
         J = self.model.joints
-        pp = self.model.com[J.parent] + qp[:, :3]
-        pc = self.model.com[J.child] + qc[:, :3]
+        if reps == 1:
+            return J.parent, J.child, J.R0, J.r_p, J.r_c
+        return (np.tile(J.parent, reps), np.tile(J.child, reps), np.tile(J.R0, (reps, 1, 1)),
+                np.tile(J.r_p, (reps, 1)), np.tile(J.r_c, (reps, 1)))
+
+    def _joint_parts(self, qp, qc, reps: int = 1):
+        parent, child, R0, r_p, r_c = self._joint_arrays(reps)
+        pp = self.model.com[parent] + qp[:, :3]
+        pc = self.model.com[child] + qc[:, :3]
         Ap, Ac = rxyz(qp[:, 3:]), rxyz(qc[:, 3:])
-        R0T = np.swapaxes(J.R0, 1, 2)
+        R0T = np.swapaxes(R0, 1, 2)
         Mp = R0T @ np.swapaxes(Ap, 1, 2)
-        Acrc = _mv(Ac, J.r_c)
-        d = _mv(Mp, pc + Acrc - pp - _mv(Ap, J.r_p))
-        theta = log_so3(Mp @ Ac @ J.R0)
+        Acrc = _mv(Ac, r_c)
+        d = _mv(Mp, pc + Acrc - pp - _mv(Ap, r_p))
+        theta = log_so3(Mp @ Ac @ R0)
         return pp, pc, Ap, Ac, Mp, Acrc, d, theta
 
     def joint_displacements(self, q: np.ndarray) -> np.ndarray:
@@ -113,17 +122,20 @@ class RxyzAssembly:
         J = self.model.joints
         return qb[J.parent], qb[J.child]
 
-    def _joint_B(self, qp, qc):
-        J = self.model.joints
-        pp, pc, Ap, Ac, Mp, Acrc, d, theta = self._joint_parts(qp, qc)
+    def _joint_B(self, qp, qc, reps: int = 1):
+        """Joint displacements ``(n, 6)`` and their derivatives ``(n, 6, 12)`` in the joints'
+        12 bone coordinates, at ``qp, qc`` (``(n, 6)``: one state of the joints, or ``reps``
+        states of them one after the other, ``n = reps * n_joints``)."""
+        pp, pc, Ap, Ac, Mp, Acrc, d, theta = self._joint_parts(qp, qc, reps)
+        R0 = self._joint_arrays(reps)[2]
         Gp, Gc = rxyz_G(qp[:, 3:]), rxyz_G(qc[:, 3:])
-        n = len(J.names)
+        n = len(qp)
         B = np.zeros((n, 6, 12), dtype=np.result_type(qp, qc, float))
         B[:, :3, 0:3] = -Mp
         B[:, :3, 3:6] = Mp @ skew(pc + Acrc - pp) @ Gp
         B[:, :3, 6:9] = Mp
         B[:, :3, 9:12] = -Mp @ skew(Acrc) @ Gc
-        Jt = jr_inv(theta) @ np.swapaxes(J.R0, 1, 2) @ np.swapaxes(Ac, 1, 2)
+        Jt = jr_inv(theta) @ np.swapaxes(R0, 1, 2) @ np.swapaxes(Ac, 1, 2)
         B[:, 3:, 3:6] = -Jt @ Gp
         B[:, 3:, 9:12] = Jt @ Gc
         return np.concatenate([d, theta], axis=1), B
@@ -150,12 +162,14 @@ class RxyzAssembly:
         w = law.wrench(u, k)
         H = law.tangent(u, k)
         Ke = np.einsum("nai,nab,nbj->nij", B, H, B)
-        ql = np.concatenate([qp, qc], axis=1).astype(complex)
-        for i in range(12):
-            qi = ql.copy()
-            qi[:, i] += 1j * H_CS
-            _, Bc = self._joint_B(qi[:, :6], qi[:, 6:])
-            Ke[:, :, i] += np.einsum("nai,na->ni", Bc, w).imag / H_CS
+        # the derivative of B^T w along each of the 12 coordinates by the complex step, the
+        # 12 perturbed states of every joint in one evaluation
+        nj = len(qp)
+        qi = np.tile(np.concatenate([qp, qc], axis=1).astype(complex), (12, 1, 1))  # (12, nj, 12)
+        qi[np.arange(12), :, np.arange(12)] += 1j * H_CS
+        qi = qi.reshape(12 * nj, 12)
+        _, Bc = self._joint_B(qi[:, :6], qi[:, 6:], reps=12)
+        Ke += np.einsum("knai,na->nik", Bc.reshape(12, nj, 6, 12), w).imag / H_CS
         return Ke
 
     def joints_stiffness(self, q, k=None) -> sp.csr_matrix:

@@ -20,15 +20,11 @@ _SMALL = 1e-2  # below |theta|^2 of this, series expansions are used
 def skew(a: np.ndarray) -> np.ndarray:
     """``(..., 3) -> (..., 3, 3)`` cross-product matrix."""
     a = np.asarray(a)
-    z = np.zeros_like(a[..., 0])
-    return np.stack(
-        [
-            np.stack([z, -a[..., 2], a[..., 1]], axis=-1),
-            np.stack([a[..., 2], z, -a[..., 0]], axis=-1),
-            np.stack([-a[..., 1], a[..., 0], z], axis=-1),
-        ],
-        axis=-2,
-    )
+    S = np.zeros(a.shape[:-1] + (3, 3), dtype=a.dtype)
+    S[..., 0, 1], S[..., 0, 2] = -a[..., 2], a[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = a[..., 2], -a[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -a[..., 1], a[..., 0]
+    return S
 
 
 def vee(M: np.ndarray) -> np.ndarray:
@@ -38,28 +34,18 @@ def vee(M: np.ndarray) -> np.ndarray:
     )
 
 
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
-
-
-def _ry(a):
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
-
-
-def _rz(a):
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
 def rxyz(angles: np.ndarray) -> np.ndarray:
-    """``(..., 3) -> (..., 3, 3)``: ``A = Rx(a) Ry(b) Rz(c)`` (Exudyn's Rxyz node convention)."""
+    """``(..., 3) -> (..., 3, 3)``: ``A = Rx(a) Ry(b) Rz(c)`` (Exudyn's Rxyz node convention),
+    written out entry by entry (the product of the three elementary rotations)."""
     angles = np.asarray(angles)
-    return _rx(angles[..., 0]) @ _ry(angles[..., 1]) @ _rz(angles[..., 2])
+    a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    A = np.empty(angles.shape[:-1] + (3, 3), dtype=np.result_type(ca, sc))
+    sasb, casb = sa * sb, ca * sb
+    A[..., 0, 0], A[..., 0, 1], A[..., 0, 2] = cb * cc, -(cb * sc), sb
+    A[..., 1, 0], A[..., 1, 1], A[..., 1, 2] = sasb * cc + ca * sc, ca * cc - sasb * sc, -(sa * cb)
+    A[..., 2, 0], A[..., 2, 1], A[..., 2, 2] = sa * sc - casb * cc, casb * sc + sa * cc, ca * cb
+    return A
 
 
 def rxyz_G(angles: np.ndarray) -> np.ndarray:
@@ -68,11 +54,11 @@ def rxyz_G(angles: np.ndarray) -> np.ndarray:
     angles = np.asarray(angles)
     a, b = angles[..., 0], angles[..., 1]
     ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    c0 = np.stack([o, z, z], -1)
-    c1 = np.stack([z, ca, sa], -1)
-    c2 = np.stack([sb, -sa * cb, ca * cb], -1)
-    return np.stack([c0, c1, c2], -1)
+    G = np.zeros(angles.shape[:-1] + (3, 3), dtype=np.result_type(ca, sb))
+    G[..., 0, 0] = 1.0
+    G[..., 1, 1], G[..., 2, 1] = ca, sa
+    G[..., 0, 2], G[..., 1, 2], G[..., 2, 2] = sb, -sa * cb, ca * cb
+    return G
 
 
 def _series_asin_over_x(w):
