@@ -54,13 +54,18 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(getattr(pytest.mark, layer))
         if grouped and _shares_a_module_fixture(item):
             item.add_marker(pytest.mark.xdist_group(f"{layer}/{path.name}"))
-    order = {id(item): (rank.get(f"{Path(str(item.fspath)).parent.name}/{Path(str(item.fspath)).name}", len(rank)), k)
-             for k, item in enumerate(items)}
-    # files stay contiguous (their module fixtures are torn down once, after their last test)
-    first = {}
+    # by file (a file stays contiguous: its module fixtures are made and torn down once), the
+    # slow files first, the others and the tests of each file in their collection order
+    first: dict[str, int] = {}
     for k, item in enumerate(items):
         first.setdefault(str(item.fspath), k)
-    items.sort(key=lambda it: (order[id(it)][0], first[str(it.fspath)], order[id(it)][1]))
+
+    def key(pair):
+        k, item = pair
+        path = Path(str(item.fspath))
+        return rank.get(f"{path.parent.name}/{path.name}", len(rank)), first[str(item.fspath)], k
+
+    items[:] = [item for _, item in sorted(enumerate(items), key=key)]
 
 
 @pytest.fixture(scope="session", autouse=True)
