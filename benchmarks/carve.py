@@ -75,6 +75,10 @@ def describe(mesh, subject, extra: dict) -> dict:
         ratios = [v["volume_ratio"] for v in bs.values() if v["volume_ratio"] is not None]
         row["bone_volume_ratio_range"] = [min(ratios), max(ratios)]
         row["n_slivers_peeled"] = q.get("n_slivers_peeled")
+        # the size each bone kind's surfaces were remeshed to (a rib's is capped at its thickness)
+        sz = {k: [1e3 * v["size_m"] for n, v in bs.items() if kinds[n] == k and v.get("size_m") is not None]
+              for k in sorted(set(kinds.values()))}
+        row["bone_size_mm_by_kind"] = {k: [round(min(v), 3), round(max(v), 3)] for k, v in sz.items() if v}
     return row
 
 
@@ -84,6 +88,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scales", nargs="+", type=float, default=[1.0])
     ap.add_argument("--no-embedded", action="store_true", help="skip the embedded mesh")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "carve.json"))
+    ap.add_argument("--cache", default=None, metavar="DIR",
+                    help="use this mesh cache folder instead of a fresh one: a mesh already in it is read "
+                         "(its row says miss: false and has no miss time), e.g. the meshes of a convergence study")
     a = ap.parse_args(argv)
     subject = generate("scoliosis")
     skin = meshing.synthetic_skin(subject)
@@ -98,16 +105,18 @@ def main(argv=None) -> int:
         for sc in a.scales:
             sizes = carve.SIZE_TIERS[tier].scaled(sc)
             with tempfile.TemporaryDirectory() as d:
-                os.environ["EXUTORSO_MESH_CACHE"] = d
+                os.environ["EXUTORSO_MESH_CACHE"] = a.cache or d
                 try:
-                    mesh, _, miss = carved_mesh_cached(skin, subject, sizes)
+                    mesh, _, first = carved_mesh_cached(skin, subject, sizes)
                     _, _, hit = carved_mesh_cached(skin, subject, sizes)
                 except carve.CarveError as exc:
                     rows.append({"mesher": "carved", "tier": tier, "scale": sc, "failed": str(exc)})
                     print(json.dumps(rows[-1]), flush=True)
                     continue
+            missed = first.get("make_s") is not None
             rows.append(describe(mesh, subject, {
-                "mesher": "carved", "tier": tier, "scale": sc, "make_s": round(miss["make_s"], 2),
+                "mesher": "carved", "tier": tier, "scale": sc, "miss": missed,
+                "make_s": round(first["make_s"], 2) if missed else None,
                 "load_s": round(hit["load_s"], 3), "steps_s": {k: round(v, 2) for k, v in mesh.quality["time_s"].items()}}))
             print(json.dumps(rows[-1]), flush=True)
     out = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},

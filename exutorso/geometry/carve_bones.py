@@ -386,8 +386,19 @@ def _surface_at(name, field, lo, p, target, level, region, h):
     X = best["X"]
     if self_intersections(X, T, limit=1):  # the move folded a thin part: remeshed at that level instead
         V, F = _contour(field, lo, p, best["level"])
-        P, T, hs = _remesh_clean(V * 1e3, F, h * 1e3, what)
-        X = P * 1e-3
+        try:
+            P, T2, hs2 = _remesh_clean(V * 1e3, F, h * 1e3, what)
+        except CarveError:
+            # that level's contour crosses itself at every remeshing at this size (the sternum at 0.79x the
+            # coarse sizes): the surface at another level tried, moved without folding, if there is one
+            # (the least cover within the volume excess); only where the mesher refused the bone before
+            clean = [s for s in tried if s["volume"] <= (1.0 + VOLUME_EXCESS) * target
+                     and not self_intersections(s["X"], T, limit=1)]
+            if not clean:
+                raise
+            best = min(clean, key=lambda s: (s["cover"], abs(target - s["volume"])))
+            return best["X"], T, hs, best, len(tried)
+        T, hs, X = T2, hs2, P * 1e-3
         m = trimesh.Trimesh(X, T, process=False)
         best.update(volume=float(m.volume), cover=float((region & ~grid_occupancy([m], lo, region.shape, p)).sum())
                     / n_region)
