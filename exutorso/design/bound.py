@@ -36,33 +36,25 @@ from scipy.optimize import linprog
 
 from .. import pipeline
 from ..case import Case
-from ..geometry.features import cobb_angle
-from ..geometry.skinmap import level_height, skin_coordinates, vertebra_heights
-from ..geometry.subject import VERTEBRAE
-from ..mechanics.rotations import rxyz
+from ..geometry.skinmap import level_height, skin_coordinates, skin_frames, vertebra_heights
 from ..mechanics.skin_pressure import patch_of
+from ..solvers.equilibrium import spine_angles
 from ..solvers.linalg import factorize
-from .measures import spine_reference, spine_values
+from .measures import spine_gradients, spine_reference, spine_values
 from .table import DEFAULTS, DesignError
 
-H_CS = 1e-30
 MEASURES = ("cobb", "cobb_fixed_ends", "apical_rotation", "kyphosis", "lordosis")
 
 
 def loaded_cobb(model, eq) -> float:
     """The Cobb angle as a run reports it (the largest over every pair of end plates)."""
-    nb = model.n_bones
-    ang = np.asarray(eq.q)[: 6 * nb].reshape(nb, 6)[model.vertebrae, 3:]
-    R = rxyz(ang)
-    sup = np.einsum("nij,nj->ni", R, model.endplate_sup)
-    inf = np.einsum("nij,nj->ni", R, model.endplate_inf)
-    return float(cobb_angle(sup, inf, VERTEBRAE)[0])
+    return float(spine_angles(model, eq.rotation)["cobb_deg"])
 
 
-def max_displacement_mm(model, eq) -> float:
-    nb = model.n_bones
-    u = np.asarray(eq.q)[: 6 * nb].reshape(nb, 6)[model.vertebrae, :3]
-    return float(1e3 * np.linalg.norm(u, axis=1).max())
+def max_com_displacement_mm(model, eq) -> float:
+    """The largest displacement of a vertebra's centre of mass [mm] (a run's
+    ``spine.max_vertebra_com_displacement_mm``)."""
+    return float(1e3 * np.linalg.norm(eq.position - model.com, axis=1)[model.vertebrae].max())
 
 
 #: load steps of the fixed-field solves (a field concentrated on a few nodes is put on gradually)
@@ -101,13 +93,8 @@ def spine_adjoint(model, eq, ref, names=("cobb",)) -> tuple[dict, dict[str, np.n
     nb = model.n_bones
     ang = q[: 6 * nb].reshape(nb, 6)[:, 3:]
     vals = {k: float(np.real(v)) for k, v in spine_values(model, ang, ref).items()}
-    dq = np.zeros((asm.ndof, len(names)))
-    for b in model.vertebrae:
-        for a in range(3):
-            angc = ang.astype(complex)
-            angc[b, a] += 1j * H_CS
-            v = spine_values(model, angc, ref)
-            dq[6 * b + 3 + a] = [np.imag(v[k]) / H_CS for k in names]
+    dm = spine_gradients(model, ang, ref, names, asm.ndof)
+    dq = np.column_stack([dm[k] for k in names])
     ft = eq.engine["system"].free_tangent
     free = ft.free
     lam = np.zeros((asm.ndof, len(names)))
@@ -126,28 +113,11 @@ def cobb_adjoint(model, eq, ref, measure: str = "cobb") -> tuple[dict, np.ndarra
     return vals, g[measure]
 
 
-def skin_frames(model, nodes: np.ndarray) -> np.ndarray:
-    """``(n, 3, 3)`` rows ``[n, t1, t2]`` at skin nodes: outward normal (area-weighted facet
-    normals, turned away from the trunk axis), the cranial axis projected on the tangent
-    plane, ``n x t1``."""
-    mesh = model.tissue.mesh
-    X = np.asarray(mesh.nodes, float)
-    pp = patch_of(mesh)
-    tri = pp.tri
-    fn = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])  # 2 A n
-    N = np.zeros_like(X)
-    for k in range(3):
-        np.add.at(N, tri[:, k], fn)
-    n = N[nodes]
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
+def node_frames(model, nodes: np.ndarray) -> np.ndarray:
+    """``(n, 3, 3)`` rows ``[n, t1, t2]`` at skin nodes: the skin's outward normal
+    (``SkinInfo.normals``) and its tangent frame (:func:`~exutorso.geometry.skinmap.skin_frames`)."""
     sk = model.load_context.skin
-    centre = sk.points.mean(axis=0)
-    radial = X[nodes] - centre
-    radial[:, 1] = 0.0
-    n *= np.sign(np.einsum("ij,ij->i", n, radial))[:, None]
-    t1 = np.array([0.0, 1.0, 0.0]) - n[:, 1:2] * n
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return np.stack([n, t1, np.cross(n, t1)], axis=1)
+    return skin_frames(sk.normals[np.searchsorted(sk.node_ids, nodes)])
 
 
 def admissible_nodes(contact_model) -> tuple[np.ndarray, dict]:
@@ -223,9 +193,12 @@ def bound_lp(a: np.ndarray, nodes: np.ndarray, frames: np.ndarray, X: np.ndarray
     tolerances, linearised)."""
     n_, t1, t2 = frames[:, 0], frames[:, 1], frames[:, 2]
     N = len(nodes)
-    an = a[nodes]
-    cost = np.concatenate([-np.einsum("ij,ij->i", an, n_), np.einsum("ij,ij->i", an, t1),
-                           np.einsum("ij,ij->i", an, t2)])
+    dirs = np.stack([-n_, t1, t2])  # (3, N, 3): the force per unit of each unknown
+
+    def per_unknown(g):  # sum_n g_n . F_n as a row over the unknowns (f, c1, c2)
+        return np.concatenate([np.einsum("ij,ij->i", g[nodes], d) for d in dirs])
+
+    cost = per_unknown(a)
     I = sp.identity(N, format="csr")
     reach = mu * (1.0 if cone == "outer" else np.cos(np.pi / POLYGON))
     rows = [sp.hstack([-reach * I, np.cos(t) * I, np.sin(t) * I])
@@ -237,16 +210,13 @@ def bound_lp(a: np.ndarray, nodes: np.ndarray, frames: np.ndarray, X: np.ndarray
     rows.append(sp.hstack([P[keep], sp.csr_matrix((len(keep), 2 * N))]))
     rhs.append(np.full(len(keep), p_max))
     for g, lo, hi in limits:
-        gn = g[nodes]
-        row = np.concatenate([-np.einsum("ij,ij->i", gn, n_), np.einsum("ij,ij->i", gn, t1),
-                              np.einsum("ij,ij->i", gn, t2)])
+        row = per_unknown(g)
         for r, b in ((row, hi), (-row, -lo)):
             if np.isfinite(b):
                 rows.append(sp.csr_matrix(r[None, :]))
                 rhs.append([b])
     c = X[nodes] - X[nodes].mean(axis=0)
     eq_rows = []
-    dirs = np.stack([-n_, t1, t2])  # (3, N, 3): the force per unit of each unknown
     for k in range(3):  # sum F = 0
         eq_rows.append(np.concatenate([dirs[u][:, k] for u in range(3)]))
     for k in range(3):  # sum c x F = 0
@@ -298,12 +268,12 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
     ref = spine_reference(m_c)
     vals_c, _ = cobb_adjoint(m_c, eq_c, ref)
     report["contact_brace"] = {**{m: vals_c[m] for m in MEASURES}, "loaded_cobb": loaded_cobb(m_c, eq_c),
-                               "max_vertebra_displacement_mm": max_displacement_mm(m_c, eq_c)}
+                               "max_vertebra_com_displacement_mm": max_com_displacement_mm(m_c, eq_c)}
     X = np.asarray(m_c.tissue.mesh.nodes, float)
     M = patch_of(m_c.tissue.mesh).pair_matrix(nodes)
     sk = m_c.load_context.skin
     area = np.asarray(sk.areas, float)[np.searchsorted(sk.node_ids, nodes)]
-    frames = skin_frames(m_c, nodes)
+    frames = node_frames(m_c, nodes)
     m0, eq0 = solve(case_with_load(case, "none", {}))  # the rest state on the same mesh
     names = (measure, "kyphosis", "lordosis", "apical_rotation")
     vals0, g0 = spine_adjoint(m0, eq0, ref, names)
@@ -355,7 +325,7 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
             if eqk is not None:
                 vk, gk = spine_adjoint(mk, eqk, ref, names)
                 step.update({**{m: vk[m] for m in MEASURES}, "loaded_cobb": loaded_cobb(mk, eqk),
-                             "max_vertebra_displacement_mm": max_displacement_mm(mk, eqk),
+                             "max_vertebra_com_displacement_mm": max_com_displacement_mm(mk, eqk),
                              "sagittal_ok": sagittal_ok(vk)})
                 if step["loaded_cobb"] < best_cobb and step["sagittal_ok"]:
                     accepted = (F, vk, gk, step)
@@ -379,7 +349,7 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
     if ok:
         best = ok[-1]  # each accepted step lowers the Cobb angle
         report["best_field"] = {"iteration": best, **{k: its[best][k] for k in (
-            "loaded_cobb", *MEASURES, "max_vertebra_displacement_mm", "field", "accepted_step")}}
+            "loaded_cobb", *MEASURES, "max_vertebra_com_displacement_mm", "field", "accepted_step")}}
     if pads_case is not None:  # pads of fixed force on the same mesh, at the same budget
         pc = case_with_load(case, "three_point_brace", {**pads_case.data["load"]["options"], "total_N": budget})
         mp, eqp = solve(pc)
@@ -387,7 +357,7 @@ def brace_bound(case: Case, out: Path, *, budget_N: float | None = None, pressur
         Fp = np.asarray(mp.loads.node_force, float)
         report["pads"] = {"case": str(pads_case.path), **{m: vp[m] for m in MEASURES},
                           "loaded_cobb": loaded_cobb(mp, eqp),
-                          "max_vertebra_displacement_mm": max_displacement_mm(mp, eqp),
+                          "max_vertebra_com_displacement_mm": max_com_displacement_mm(mp, eqp),
                           "linear_prediction": vals0["cobb"] + float(np.sum(a0 * Fp)) if measure == "cobb" else None,
                           "influence": influence_by_pad(mp, Fp, a0)}
     report["time_s"] = time.perf_counter() - t_start

@@ -75,6 +75,21 @@ def spine_values(model, angles, ref) -> dict[str, Any]:
     }
 
 
+def spine_gradients(model, angles, ref, names, ndof: int) -> dict[str, np.ndarray]:
+    """``(ndof,)`` the derivative of each spinal measure in ``names`` by the coordinates
+    (bone ``b``'s angles at ``6 b + 3 ...``), by the complex step on each vertebra's angles."""
+    h = 1e-30
+    out = {k: np.zeros(ndof) for k in names}
+    for b in model.vertebrae:
+        for a in range(3):
+            angc = angles.astype(complex)
+            angc[b, a] += 1j * h
+            sc = spine_values(model, angc, ref)
+            for k in names:
+                out[k][6 * b + 3 + a] = np.imag(sc[k]) / h
+    return out
+
+
 def ks(p: np.ndarray, rho: float) -> tuple[float, np.ndarray]:
     """Kreisselmeier-Steinhauser aggregate of ``p`` and its gradient (softmax weights)."""
     p = np.asarray(p, float)

@@ -14,7 +14,7 @@ import numpy as np
 from .. import pipeline, registry
 from ..case import Case
 from ..solvers.equilibrium import SolveSettings
-from .measures import derived, load_values, solved_history, spine_reference, spine_values
+from .measures import derived, load_values, solved_history, spine_gradients, spine_reference, spine_values
 from .table import DEFAULT_VARIABLES, SPINE_ALL, SPINE_MEASURES, VARIABLE_KINDS, DesignError, spec_of
 from .variables import Variable, default_variables, get_option, set_option
 
@@ -235,17 +235,7 @@ class Problem:
             vals.update(shell_slopes(m.loads.info["pads"]))
         if not gradients:
             return vals, None
-        dq: dict[str, np.ndarray] = {}
-        h = 1e-30
-        for k in SPINE_ALL:
-            dq[k] = np.zeros(asm.ndof)
-        for i, b in enumerate(m.vertebrae):
-            for a in range(3):
-                angc = ang.astype(complex)
-                angc[b, a] += 1j * h
-                sc = spine_values(m, angc, self.ref)
-                for k in SPINE_ALL:
-                    dq[k][6 * b + 3 + a] = np.imag(sc[k]) / h
+        dq = spine_gradients(m, ang, self.ref, SPINE_ALL, asm.ndof)
         for k in ("score", "sagittal"):
             dq[k] = sum(der[f"_d_{k}"][s] * dq[s] for s in SPINE_MEASURES)
         for k, (_, g) in lv.items():

@@ -76,3 +76,21 @@ def mean_level_spacing(bone_names: list[str], com: np.ndarray) -> float:
     """Mean height of one vertebral level [m]."""
     h = vertebra_heights(bone_names, com)
     return float(abs(h[0] - h[-1]) / (len(h) - 1))
+
+
+#: the cranial axis (+Y)
+CRANIAL = np.array([0.0, 1.0, 0.0])
+
+
+def skin_frames(normals: np.ndarray) -> np.ndarray:
+    """``(n, 3, 3)`` orthonormal frames ``[n, t1, t2]`` (rows) of skin points from their outward
+    normals: ``t1`` the cranial axis projected on the tangent plane, ``t2 = n x t1``."""
+    n = np.asarray(normals, dtype=float)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    t1 = CRANIAL - (n @ CRANIAL)[:, None] * n
+    norm = np.linalg.norm(t1, axis=1, keepdims=True)
+    if np.any(norm < 1e-6):
+        raise ValueError(f"{int(np.sum(norm < 1e-6))} skin points have a normal along the cranial axis (a "
+                         "horizontal skin patch, such as the torso's end caps): no cranial tangent there")
+    t1 /= norm
+    return np.stack([n, t1, np.cross(n, t1)], axis=1)

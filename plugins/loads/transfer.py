@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 from exutorso.contracts import Configurable, Option
 from exutorso.mechanics.loads import LinearInParameters, LoadContext, Loads
 from exutorso.geometry.skinmap import mean_level_spacing, skin_coordinates
+from exutorso.geometry.skinmap import skin_frames as frames_of
 
 
 def embed(level: np.ndarray, angle: np.ndarray, h: float, radius: float) -> np.ndarray:
@@ -51,22 +52,14 @@ def embed(level: np.ndarray, angle: np.ndarray, h: float, radius: float) -> np.n
 
 
 DIRECTIONS = ("global", "skin_frame")
-CRANIAL = np.array([0.0, 1.0, 0.0])
-
-
 def skin_frames(normals: np.ndarray) -> np.ndarray:
-    """``(n, 3, 3)`` orthonormal frames ``[n, t1, t2]`` (rows) of skin points from their outward
-    normals: ``t1`` the cranial axis projected on the tangent plane, ``t2 = n x t1``."""
-    n = np.asarray(normals, dtype=float)
-    n = n / np.linalg.norm(n, axis=1, keepdims=True)
-    t1 = CRANIAL - (n @ CRANIAL)[:, None] * n
-    norm = np.linalg.norm(t1, axis=1, keepdims=True)
-    if np.any(norm < 1e-6):
-        raise ValueError(f"transfer: {int(np.sum(norm < 1e-6))} loaded skin points have a normal along the cranial "
-                         "axis (a horizontal skin patch, such as the torso's end caps); directions = 'skin_frame' "
-                         "needs loaded skin that is not horizontal; use directions = 'global'")
-    t1 /= norm
-    return np.stack([n, t1, np.cross(n, t1)], axis=1)
+    """:func:`exutorso.geometry.skinmap.skin_frames` of the loaded skin points, refusing a
+    horizontal patch with what to do instead."""
+    try:
+        return frames_of(normals)
+    except ValueError as e:
+        raise ValueError(f"transfer: {e}; directions = 'skin_frame' needs loaded skin that is not horizontal; "
+                         "use directions = 'global'") from None
 
 
 def transfer_forces(src_pts, src_f, src_skin, src_names, src_com, dst_pts, dst_names, dst_com, k=4, radius=0.1,

@@ -24,7 +24,7 @@ def setup():
     sk = m_c.load_context.skin
     area = np.asarray(sk.areas, float)[np.searchsorted(sk.node_ids, nodes)]
     M = patch_of(m_c.tissue.mesh).pair_matrix(nodes)
-    return case, m_c, nodes, ref, vals0, a0, X, area, M, bound.skin_frames(m_c, nodes)
+    return case, m_c, nodes, ref, vals0, a0, X, area, M, bound.node_frames(m_c, nodes)
 
 
 def test_the_optimal_field_keeps_every_constraint(setup):
